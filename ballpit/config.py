@@ -1,0 +1,132 @@
+"""The one root config: typed defaults, YAML files, `key=value` overrides, validation.
+
+    cfg = load_config(["my.yaml"], ["perception.backend=oracle", "world.num_balls=7"])
+
+Defaults live in the section classes (each sub-package owns its own); a run is configured by
+YAML files applied in order, then `key=value` overrides with dotted keys. Values are parsed as
+YAML (`7`, `0.5`, `true`, `[0.5, 0, 0]`, `mug`). Every problem (unknown key, wrong type, value out
+of range, unreadable file) raises `ConfigError` with a one-line message naming the key.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+import yaml
+from pydantic import Field, ValidationError
+
+from ballpit.configbase import Section
+from ballpit.errors import ConfigError
+from ballpit.pipeline.grasping.config import GraspingConfig
+from ballpit.pipeline.kinematics.config import KinematicsConfig
+from ballpit.pipeline.perception.config import PerceptionConfig
+from ballpit.record.config import CamerasConfig, EpisodeConfig, WorldConfig
+
+
+class Config(Section):
+    world: WorldConfig = Field(default_factory=WorldConfig)
+    cameras: CamerasConfig = Field(default_factory=CamerasConfig)
+    episode: EpisodeConfig = Field(default_factory=EpisodeConfig)
+    perception: PerceptionConfig = Field(default_factory=PerceptionConfig)
+    grasping: GraspingConfig = Field(default_factory=GraspingConfig)
+    kinematics: KinematicsConfig = Field(default_factory=KinematicsConfig)
+
+    def to_json(self) -> str:
+        return self.model_dump_json()
+
+    @staticmethod
+    def from_json(text: str) -> Config:
+        return build_config(json.loads(text))
+
+    def override(self, overrides: Iterable[str]) -> Config:
+        """A copy with `key=value` overrides applied (validated like any other config)."""
+        return build_config(apply_overrides(self.model_dump(mode="json"), overrides))
+
+
+def _format_error(err: ValidationError) -> str:
+    first = err.errors()[0]
+    key = ".".join(str(p) for p in first["loc"]) or "<root>"
+    kind = first["type"]
+    if kind == "extra_forbidden":
+        return f"unknown config key '{key}'"
+    given = first.get("input")
+    given_text = f" (got {given!r})" if not isinstance(given, dict) else ""
+    return f"config key '{key}': {first['msg'].lower()}{given_text}"
+
+
+def build_config(data: dict[str, Any] | None = None) -> Config:
+    """Validate a nested dict into a Config; one-line `ConfigError` on any problem."""
+    try:
+        return Config.model_validate(data or {})
+    except ValidationError as err:
+        raise ConfigError(_format_error(err)) from None
+
+
+def _parse_value(text: str) -> Any:
+    try:
+        return yaml.safe_load(text) if text.strip() else ""
+    except yaml.YAMLError:
+        return text
+
+
+def apply_overrides(data: dict[str, Any], overrides: Iterable[str]) -> dict[str, Any]:
+    """Apply `a.b.c=value` overrides to a nested dict (a new dict is returned)."""
+    out = json.loads(json.dumps(data))
+    for item in overrides:
+        key, sep, value = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise ConfigError(f"override '{item}' is not of the form key=value")
+        node = out
+        parts = key.split(".")
+        for i, part in enumerate(parts[:-1]):
+            child = node.get(part)
+            if child is None:
+                child = node[part] = {}
+            elif not isinstance(child, dict):
+                raise ConfigError(f"config key '{'.'.join(parts[: i + 1])}' has no sub-keys")
+            node = child
+        node[parts[-1]] = _parse_value(value)
+    return out
+
+
+def _deep_merge(base: dict[str, Any], update: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for key, value in update.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = _deep_merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def read_yaml(path: str | Path) -> dict[str, Any]:
+    path = Path(path)
+    try:
+        data = yaml.safe_load(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"config file not found: {path}") from None
+    except (OSError, UnicodeDecodeError) as err:
+        raise ConfigError(f"cannot read config file {path}: {err}") from None
+    except yaml.YAMLError as err:
+        mark = getattr(err, "problem_mark", None)
+        where = f" at line {mark.line + 1}" if mark else ""
+        raise ConfigError(f"config file {path} is not valid YAML{where}") from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"config file {path} must hold a mapping of keys, not {type(data).__name__}")
+    return data
+
+
+def load_config(
+    files: Iterable[str | Path] = (), overrides: Iterable[str] = (), base: dict[str, Any] | None = None
+) -> Config:
+    """Defaults (or `base`), then each YAML file in order, then the `key=value` overrides."""
+    data: dict[str, Any] = dict(base or {})
+    for f in files:
+        data = _deep_merge(data, read_yaml(f))
+    return build_config(apply_overrides(data, overrides))

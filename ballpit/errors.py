@@ -1,0 +1,20 @@
+"""Errors a user can act on.
+
+A `UserError` is anything caused by what the user gave us (a bad config key, a missing or corrupt
+file, an input a stage cannot work with). The CLI prints its message on one line and exits with
+status 2; it never prints a traceback for one.
+"""
+
+
+class UserError(Exception):
+    """A problem with the user's input, explained in one line."""
+
+    exit_code = 2
+
+
+class ConfigError(UserError):
+    """A bad configuration key, type or value."""
+
+
+class LogFormatError(UserError):
+    """A file that is not an episode log of ours, or that cannot be read."""
