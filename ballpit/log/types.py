@@ -101,6 +101,26 @@ class CameraFrame:
 
 
 @dataclass(eq=False)
+class Image:
+    """One image of a camera: (H, W, 3) uint8 RGB, (H, W) float32 depth in metres, or an
+    (H, W) uint8 / uint16 single-channel image. `frame_id` names the camera's optical frame."""
+
+    frame_id: str
+    data: np.ndarray
+    stamp: float = 0.0
+
+
+@dataclass(eq=False)
+class Transforms:
+    """Poses of named frames at one instant: `poses[i]` is `parent_from_child[i]`
+    (the parent is `poses[i].frame_id`)."""
+
+    children: list[str]
+    poses: list[Pose]
+    stamp: float = 0.0
+
+
+@dataclass(eq=False)
 class Mask:
     """A per-camera segmentation: `labels` (H, W) int32, 0 background, k > 0 instance k."""
 
@@ -216,6 +236,17 @@ class Event:
     stamp: float = 0.0
 
 
+@dataclass(eq=False)
+class ContactSet:
+    """Ground-truth contacts at one instant: body names per pair, points (N, 3), forces (N,)."""
+
+    body_a: list[str]
+    body_b: list[str]
+    positions: np.ndarray
+    normal_forces: np.ndarray
+    stamp: float = 0.0
+
+
 @dataclass(frozen=True)
 class StageRecord:
     """What a stage did: its config, a digest of its inputs, its wall time and its status."""
@@ -257,7 +288,8 @@ class EpisodeCard:
 
 
 LoggedValue = (
-    CameraFrame
+    Image
+    | Transforms
     | CameraIntrinsics
     | Pose
     | Mask
@@ -269,6 +301,7 @@ LoggedValue = (
     | JointTrajectory
     | PlannerTransition
     | Event
+    | ContactSet
     | StageRecord
     | EpisodeOutcome
 )

@@ -1,0 +1,118 @@
+"""Topic names of the episode log: the one place they are spelled.
+
+Topic names are public interface (the README's table is generated from `TOPICS`). Per-camera
+and per-stage topics are patterns with one `{name}` part; use the helper functions to build them.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+from ballpit.log import types as t
+
+
+@dataclass(frozen=True)
+class Topic:
+    pattern: str
+    value_type: type
+    description: str
+
+    def matches(self, topic: str) -> bool:
+        regex = "^" + re.escape(self.pattern).replace(re.escape("{name}"), "[^/]+") + "$"
+        return re.match(regex, topic) is not None
+
+
+TOPICS: tuple[Topic, ...] = (
+    Topic("/camera/{name}/rgb", t.Image, "RGB image of a camera (rgb8)"),
+    Topic("/camera/{name}/depth", t.Image, "metric depth in metres (32FC1, NaN where nothing was hit)"),
+    Topic("/camera/{name}/calibration", t.CameraIntrinsics, "pinhole intrinsics (depth range in channel metadata)"),
+    Topic("/camera/{name}/gt_mask", t.Mask, "simulator instance mask: ground truth, never read by the pipeline"),
+    Topic("/tf", t.Transforms, "frames: world_from_camera/<name> (optical), world_from_object, balls, robot links"),
+    Topic("/perception/{name}/detections", t.Detections, "boxes with label, score and prompt"),
+    Topic("/perception/{name}/mask", t.Mask, "predicted mask of the container"),
+    Topic("/perception/{name}/cloud", t.PointCloud, "one camera's cropped cloud (world frame)"),
+    Topic("/perception/cloud", t.PointCloud, "merged partial cloud of the container (world frame)"),
+    Topic("/perception/quality", t.Tensor, "mask IoU and cloud precision against the ground truth"),
+    Topic("/grasp/query_points", t.PointCloud, "query points in the gripper frame"),
+    Topic("/grasp/candidates", t.PoseSet, "optimised grasp candidates with their final energies"),
+    Topic("/grasp/energies", t.Tensor, "energy of every candidate at every iteration (iterations x candidates)"),
+    Topic("/grasp/descriptors", t.Tensor, "descriptors at the chosen pose's query points"),
+    Topic("/grasp/target_descriptors", t.Tensor, "demo-mean target descriptors"),
+    Topic("/grasp/pose", t.Pose, "chosen grasp pose (world_from_hand)"),
+    Topic("/grasp/ground_truth", t.PoseSet, "ground-truth handle grasp frames of the container"),
+    Topic("/kinematics/plan", t.JointTrajectory, "planned joint trajectory"),
+    Topic("/kinematics/keyframes", t.PoseSet, "Cartesian keyframes of the plan"),
+    Topic("/robot/joint_command", t.JointState, "commanded joint positions at sim rate"),
+    Topic("/robot/joint_state", t.JointState, "measured joint positions, velocities, efforts"),
+    Topic("/planner/state", t.PlannerTransition, "pour state machine transitions with reasons"),
+    Topic("/events", t.Event, "IK not converged, joint limit, singularity, unexpected contact..."),
+    Topic("/sim/contacts", t.ContactSet, "ground-truth gripper-object contacts"),
+    Topic("/sim/objects", t.Transforms, "ground-truth poses of the container and the balls"),
+    Topic("/stage/{name}", t.StageRecord, "stage record: config, inputs digest, wall time, status"),
+    Topic("/episode/outcome", t.EpisodeOutcome, "success, balls in the pit, failure mode"),
+)
+
+TF = "/tf"
+PERCEPTION_CLOUD = "/perception/cloud"
+PERCEPTION_QUALITY = "/perception/quality"
+GRASP_QUERY_POINTS = "/grasp/query_points"
+GRASP_CANDIDATES = "/grasp/candidates"
+GRASP_ENERGIES = "/grasp/energies"
+GRASP_DESCRIPTORS = "/grasp/descriptors"
+GRASP_TARGET_DESCRIPTORS = "/grasp/target_descriptors"
+GRASP_POSE = "/grasp/pose"
+GRASP_GROUND_TRUTH = "/grasp/ground_truth"
+KINEMATICS_PLAN = "/kinematics/plan"
+KINEMATICS_KEYFRAMES = "/kinematics/keyframes"
+JOINT_COMMAND = "/robot/joint_command"
+JOINT_STATE = "/robot/joint_state"
+PLANNER_STATE = "/planner/state"
+EVENTS = "/events"
+CONTACTS = "/sim/contacts"
+OBJECTS = "/sim/objects"
+OUTCOME = "/episode/outcome"
+
+
+def camera_rgb(camera: str) -> str:
+    return f"/camera/{camera}/rgb"
+
+
+def camera_depth(camera: str) -> str:
+    return f"/camera/{camera}/depth"
+
+
+def camera_calibration(camera: str) -> str:
+    return f"/camera/{camera}/calibration"
+
+
+def camera_gt_mask(camera: str) -> str:
+    return f"/camera/{camera}/gt_mask"
+
+
+def camera_frame_id(camera: str) -> str:
+    return f"camera/{camera}"
+
+
+def perception_detections(camera: str) -> str:
+    return f"/perception/{camera}/detections"
+
+
+def perception_mask(camera: str) -> str:
+    return f"/perception/{camera}/mask"
+
+
+def perception_camera_cloud(camera: str) -> str:
+    return f"/perception/{camera}/cloud"
+
+
+def stage(name: str) -> str:
+    return f"/stage/{name}"
+
+
+def spec_for(topic: str) -> Topic:
+    """The topic's declared spec; ValueError for a topic that is not part of the format."""
+    for spec in TOPICS:
+        if spec.matches(topic):
+            return spec
+    raise ValueError(f"unknown topic {topic!r}: topics are declared in ballpit.log.topics")

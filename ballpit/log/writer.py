@@ -1,0 +1,146 @@
+"""Writing an episode log: one MCAP file per episode.
+
+    with EpisodeWriter(path, card, config) as log:
+        log.camera_frame(frame)
+        log.write(topics.PERCEPTION_CLOUD, cloud)
+        log.stage_boundary()          # flushes a chunk: a crash now loses nothing before it
+
+Messages go into zstd chunks; `stage_boundary()` closes the chunk in flight and flushes the
+file, so a process killed later leaves a file whose completed chunks the reader can recover.
+The file starts with metadata records (episode card, resolved config, package versions, code
+revision) written before any chunk, so even a file cut short says what it was.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from mcap.writer import CompressionType, Writer
+from mcap_protobuf.schema import build_file_descriptor_set
+
+from ballpit.errors import UserError
+from ballpit.log import codec, topics
+from ballpit.log import types as t
+from ballpit.log.versions import code_revision, package_versions
+
+PROFILE = "ballpit"
+FORMAT_VERSION = "1"
+DEFAULT_CHUNK_SIZE = 4 * 1024 * 1024
+
+
+def card_to_metadata(card: t.EpisodeCard) -> dict[str, str]:
+    data = asdict(card)
+    extra = dict(data.pop("extra"))
+    out = {k: json.dumps(v) for k, v in data.items()}
+    out["extra"] = json.dumps(extra)
+    out["format_version"] = FORMAT_VERSION
+    return out
+
+
+class EpisodeWriter:
+    """Writes typed values to an episode log. Refuses to overwrite an existing file."""
+
+    def __init__(
+        self,
+        path: str | Path,
+        card: t.EpisodeCard,
+        config_json: str,
+        *,
+        overwrite: bool = False,
+        chunk_size: int = DEFAULT_CHUNK_SIZE,
+        compression: str = "zstd",
+    ) -> None:
+        self.path = Path(path)
+        if self.path.exists() and not overwrite:
+            raise UserError(f"{self.path} exists already: choose another path or remove it first")
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}[compression]
+        self._file = open(self.path, "wb")  # noqa: SIM115 (closed in close())
+        self._mcap = Writer(self._file, chunk_size=chunk_size, compression=comp)
+        self._mcap.start(profile=PROFILE, library=f"ballpit {package_versions().get('ballpit', '?')}")
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, tuple[int, dict[str, str], type]] = {}
+        self._closed = False
+        self.bytes_payload = 0
+        self.card = card
+        self._mcap.add_metadata("episode", card_to_metadata(card))
+        self._mcap.add_metadata("config", {"json": config_json})
+        self._mcap.add_metadata("versions", package_versions())
+        self._mcap.add_metadata("code", code_revision())
+        self._mcap.flush()
+
+    # -- channels ---------------------------------------------------------------------------
+
+    def _channel(self, topic: str, value: Any, c: codec.Codec) -> int:
+        meta = c.channel_metadata(value)
+        known = self._channels.get(topic)
+        if known is not None:
+            if known[2] is not type(value):
+                raise TypeError(f"{topic} carries {known[2].__name__}, not {type(value).__name__}")
+            if known[1] != meta:
+                raise ValueError(f"{topic}: channel metadata changed from {known[1]} to {meta}")
+            return known[0]
+        spec = topics.spec_for(topic)
+        if spec.value_type is not type(value):
+            raise TypeError(f"{topic} carries {spec.value_type.__name__}, not {type(value).__name__}")
+        schema_id = self._schemas.get(c.schema_name)
+        if schema_id is None:
+            fds = build_file_descriptor_set(c.message_class).SerializeToString()
+            schema_id = self._mcap.register_schema(c.schema_name, "protobuf", fds)
+            self._schemas[c.schema_name] = schema_id
+        channel_id = self._mcap.register_channel(topic, "protobuf", schema_id, meta)
+        self._channels[topic] = (channel_id, meta, type(value))
+        return channel_id
+
+    # -- writing ----------------------------------------------------------------------------
+
+    def write(self, topic: str, value: Any, stamp: float | None = None) -> None:
+        """Log `value` on `topic` at sim time `stamp` (default: the value's own stamp)."""
+        if self._closed:
+            raise RuntimeError(f"{self.path} is closed")
+        c = codec.codec_for_value(value)
+        when = stamp if stamp is not None else getattr(value, "stamp", 0.0)
+        msg = c.encode(value, {"stamp": when, "topic": topic})
+        data = msg.SerializeToString()
+        self.bytes_payload += len(data)
+        ns = codec.to_ns(when)
+        self._mcap.add_message(self._channel(topic, value, c), log_time=ns, data=data, publish_time=ns)
+
+    def camera_frame(self, frame: t.CameraFrame) -> None:
+        """Log a capture as its rgb, depth, calibration, extrinsics (on /tf) and gt mask."""
+        name, s = frame.name, frame.stamp
+        optical = topics.camera_frame_id(name)
+        self.write(topics.camera_rgb(name), t.Image(optical, frame.rgb, s))
+        self.write(topics.camera_depth(name), t.Image(optical, np.asarray(frame.depth, np.float32), s))
+        self.write(topics.camera_calibration(name), frame.intrinsics, s)
+        self.write(topics.TF, t.Transforms([optical], [frame.extrinsics], s))
+        if frame.gt_mask is not None:
+            self.write(topics.camera_gt_mask(name), t.Mask(name, frame.gt_mask, ground_truth=True, stamp=s))
+
+    def attach(self, name: str, data: bytes, media_type: str = "application/octet-stream", stamp: float = 0.0) -> None:
+        """Store a file that replay needs to stand alone (object mesh, robot description)."""
+        ns = codec.to_ns(stamp)
+        self._mcap.add_attachment(create_time=ns, log_time=ns, name=name, media_type=media_type, data=bytes(data))
+
+    def metadata(self, name: str, data: dict[str, str]) -> None:
+        self._mcap.add_metadata(name, {str(k): str(v) for k, v in data.items()})
+
+    def stage_boundary(self) -> None:
+        """Close the chunk in flight and flush the file to the OS."""
+        self._mcap.flush()
+
+    def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            self._mcap.finish()
+            self._file.close()
+
+    def __enter__(self) -> EpisodeWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -1,0 +1,69 @@
+"""Shared fixtures: small but real episode values and logs."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from ballpit.config import Config
+from ballpit.log import topics
+from ballpit.log import types as t
+from ballpit.log.writer import EpisodeWriter
+
+
+def make_card(episode_id: str = "ep-0000") -> t.EpisodeCard:
+    return t.EpisodeCard(episode_id, "test", "mug", "mug-eval-3", 7, 0.25, 1, (("note", "fixture"),))
+
+
+def make_frame(rng: np.random.Generator, name: str = "left", h: int = 48, w: int = 64, stamp: float = 0.5) -> t.CameraFrame:
+    depth = rng.uniform(0.3, 2.0, (h, w)).astype(np.float32)
+    depth[0, :5] = np.nan
+    return t.CameraFrame(
+        name=name,
+        rgb=rng.integers(0, 256, (h, w, 3), dtype=np.uint8),
+        depth=depth,
+        intrinsics=t.CameraIntrinsics(w, h, 57.9, 57.9, w / 2, h / 2, 0.1, 10.0),
+        extrinsics=t.Pose(rng.normal(size=3), _unit(rng.normal(size=4))),
+        stamp=stamp,
+        gt_mask=rng.integers(-1, 6, (h, w)).astype(np.int32),
+    )
+
+
+def _unit(q: np.ndarray) -> np.ndarray:
+    return q / np.linalg.norm(q)
+
+
+def write_episode(path, rng: np.random.Generator, *, steps: int = 200, chunk_size: int = 1 << 20) -> EpisodeWriter:
+    """A small episode touching every stage, with a stage boundary after each."""
+    w = EpisodeWriter(path, make_card(), Config().to_json(), chunk_size=chunk_size)
+    for cam in ("left", "front", "right"):
+        w.camera_frame(make_frame(rng, cam))
+    w.stage_boundary()
+    w.write(topics.PERCEPTION_CLOUD, t.PointCloud(rng.random((500, 3), dtype=np.float32), stamp=0.6))
+    w.write(topics.stage("perception"), t.StageRecord("perception", "ok", "d1", "{}", 0.2, stamp=0.6))
+    w.stage_boundary()
+    n = 20
+    w.write(topics.GRASP_CANDIDATES, t.PoseSet("grasp", rng.normal(size=(n, 3)), np.tile([0, 0, 0, 1.0], (n, 1)), {"energy": rng.random(n)}, stamp=0.7))
+    w.write(topics.GRASP_POSE, t.Pose([0.5, 0.0, 0.1], [1, 0, 0, 0]), 0.7)
+    w.stage_boundary()
+    names = [f"panda_joint{i}" for i in range(1, 8)]
+    for k in range(steps):
+        q = rng.normal(size=7)
+        w.write(topics.JOINT_COMMAND, t.JointState(names, q, stamp=1 + k / 240))
+        w.write(topics.JOINT_STATE, t.JointState(names, q, q * 0.1, q * 0.01, stamp=1 + k / 240))
+    w.write(topics.OUTCOME, t.EpisodeOutcome(True, 1, 1, stamp=40.0))
+    w.attach("object/mesh.obj", b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n", "model/obj")
+    w.close()
+    return w
+
+
+@pytest.fixture
+def rng() -> np.random.Generator:
+    return np.random.default_rng(1234)
+
+
+@pytest.fixture
+def episode_file(tmp_path, rng):
+    path = tmp_path / "episode.mcap"
+    write_episode(path, rng)
+    return path
