@@ -49,8 +49,9 @@ def write_episode(path, rng: np.random.Generator, *, steps: int = 200, chunk_siz
     names = [f"panda_joint{i}" for i in range(1, 8)]
     for k in range(steps):
         q = rng.normal(size=7)
-        w.write(topics.JOINT_COMMAND, t.JointState(names, q, stamp=1 + k / 240))
-        w.write(topics.JOINT_STATE, t.JointState(names, q, q * 0.1, q * 0.01, stamp=1 + k / 240))
+        w.joint_sample(topics.JOINT_COMMAND, names, 1 + k / 240, q)
+        w.joint_sample(topics.JOINT_STATE, names, 1 + k / 240, q, q * 0.1, q * 0.01)
+    w.stage_boundary()
     w.write(topics.OUTCOME, t.EpisodeOutcome(True, 1, 1, stamp=40.0))
     w.attach("object/mesh.obj", b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n", "model/obj")
     w.close()

@@ -143,7 +143,7 @@ def test_joint_state_presence(tmp_path, n, has_vel, has_eff, data):
         data.draw(arr) if has_eff else None,
         3.0,
     )
-    assert_same(value, roundtrip(tmp_path, topics.JOINT_STATE, value).value)
+    assert_same(value, roundtrip(tmp_path, topics.INITIAL_STATE, value).value)
 
 
 @given(steps=st.integers(0, 100), joints=st.integers(1, 9), with_vel=st.booleans(), data=st.data())
@@ -154,6 +154,7 @@ def test_joint_trajectory(tmp_path, steps, joints, with_vel, data):
         np.arange(steps) / 240.0,
         data.draw(hnp.arrays(np.float64, (steps, joints))),
         data.draw(hnp.arrays(np.float32, (steps, joints))) if with_vel else None,
+        data.draw(hnp.arrays(np.float64, (steps, joints))) if with_vel else None,
         0.0,
     )
     assert_same(value, roundtrip(tmp_path, topics.KINEMATICS_PLAN, value).value)
@@ -210,7 +211,13 @@ def test_order_card_config_and_attachments(episode_file):
     assert written[:4] == [topics.camera_rgb("left"), topics.camera_depth("left"), topics.camera_calibration("left"), topics.TF]
     assert written[-1] == topics.OUTCOME
     counts = {i.topic: i.count for i in log.topics()}
-    assert counts[topics.JOINT_STATE] == 200 and counts[topics.TF] == 3
+    assert counts[topics.TF] == 3
+    blocks = log.values(topics.JOINT_STATE)
+    assert [len(b.times) for b in blocks] == [60, 60, 60, 20]  # JOINT_BLOCK_SIZE, then the rest at close
+    times = np.concatenate([b.times for b in blocks])
+    assert np.array_equal(times, 1 + np.arange(200) / 240)
+    assert all(b.kind == "measured" and b.efforts is not None for b in blocks)
+    assert all(b.kind == "commanded" and b.velocities is None for b in log.values(topics.JOINT_COMMAND))
 
 
 def test_topic_filter_reads_only_those(episode_file):
@@ -229,3 +236,19 @@ def test_writer_rejects_wrong_type_unknown_topic_and_clobbering(tmp_path, episod
     with pytest.raises(Exception, match="exists already"):
         EpisodeWriter(episode_file, make_card(), "{}")
     assert episode_file.read_bytes() == before
+
+
+def test_joint_blocks_flush_at_stage_boundary_and_on_layout_change(tmp_path):
+    path = tmp_path / "joints.mcap"
+    names = ["a", "b"]
+    with EpisodeWriter(path, make_card(), "{}", joint_block_size=10) as w:
+        for k in range(5):
+            w.joint_sample(topics.JOINT_COMMAND, names, k / 240, np.array([k, -k]))
+        w.stage_boundary()
+        w.joint_sample(topics.JOINT_COMMAND, names, 1.0, np.zeros(2), np.ones(2))
+        with pytest.raises(ValueError):
+            w.joint_sample(topics.GRASP_POSE, names, 1.0, np.zeros(2))
+    blocks = EpisodeReader(path).values(topics.JOINT_COMMAND)
+    assert [len(b.times) for b in blocks] == [5, 1]
+    assert np.array_equal(blocks[0].positions[:, 1], -np.arange(5.0))
+    assert blocks[0].velocities is None and np.array_equal(blocks[1].velocities, np.ones((1, 2)))

@@ -305,6 +305,8 @@ def _encode_trajectory(v: t.JointTrajectory, ctx: dict) -> pb.JointTrajectory:
     encode_array(v.positions, msg.positions)
     if v.velocities is not None:
         encode_array(v.velocities, msg.velocities)
+    if v.efforts is not None:
+        encode_array(v.efforts, msg.efforts)
     _set_stamp(msg, v.stamp)
     return msg
 
@@ -316,6 +318,7 @@ def _decode_trajectory(msg: pb.JointTrajectory, meta: dict) -> t.JointTrajectory
         times=decode_array(msg.times),
         positions=decode_array(msg.positions),
         velocities=_opt_array(msg, "velocities"),
+        efforts=_opt_array(msg, "efforts"),
         stamp=_stamp(msg),
     )
 

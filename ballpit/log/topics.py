@@ -43,8 +43,9 @@ TOPICS: tuple[Topic, ...] = (
     Topic("/grasp/ground_truth", t.PoseSet, "ground-truth handle grasp frames of the container"),
     Topic("/kinematics/plan", t.JointTrajectory, "planned joint trajectory"),
     Topic("/kinematics/keyframes", t.PoseSet, "Cartesian keyframes of the plan"),
-    Topic("/robot/joint_command", t.JointState, "commanded joint positions at sim rate"),
-    Topic("/robot/joint_state", t.JointState, "measured joint positions, velocities, efforts"),
+    Topic("/robot/joint_command", t.JointTrajectory, "commanded joints at sim rate, in blocks"),
+    Topic("/robot/joint_state", t.JointTrajectory, "measured joint positions, velocities, efforts at sim rate, in blocks"),
+    Topic("/robot/initial_state", t.JointState, "joint state at the start of the episode"),
     Topic("/planner/state", t.PlannerTransition, "pour state machine transitions with reasons"),
     Topic("/events", t.Event, "IK not converged, joint limit, singularity, unexpected contact..."),
     Topic("/sim/contacts", t.ContactSet, "ground-truth gripper-object contacts"),
@@ -67,6 +68,7 @@ KINEMATICS_PLAN = "/kinematics/plan"
 KINEMATICS_KEYFRAMES = "/kinematics/keyframes"
 JOINT_COMMAND = "/robot/joint_command"
 JOINT_STATE = "/robot/joint_state"
+INITIAL_STATE = "/robot/initial_state"
 PLANNER_STATE = "/planner/state"
 EVENTS = "/events"
 CONTACTS = "/sim/contacts"

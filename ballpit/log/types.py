@@ -202,9 +202,11 @@ class JointState:
 
 @dataclass(eq=False)
 class JointTrajectory:
-    """A time series of joint positions: `times` (T,), `positions` (T, J).
+    """A time series of joints: `times` (T,), `positions` (T, J), optional velocities and
+    efforts (T, J). `kind` says what it is ("planned", "commanded", "measured").
 
-    `kind` says what it is ("commanded", "measured", "planned").
+    At sim rate the commanded and measured joints are logged as consecutive blocks of this
+    type (`EpisodeWriter.joint_sample`), one message per block rather than per step.
     """
 
     kind: str
@@ -212,6 +214,7 @@ class JointTrajectory:
     times: np.ndarray
     positions: np.ndarray
     velocities: np.ndarray | None = None
+    efforts: np.ndarray | None = None
     stamp: float = 0.0
 
 

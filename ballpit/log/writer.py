@@ -14,7 +14,7 @@ revision) written before any chunk, so even a file cut short says what it was.
 from __future__ import annotations
 
 import json
-from dataclasses import asdict
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -28,6 +28,8 @@ from ballpit.log import types as t
 from ballpit.log.versions import code_revision, package_versions
 
 PROFILE = "ballpit"
+JOINT_BLOCK_SIZE = 60  # samples per joint block: 0.25 s at 240 Hz
+_JOINT_KINDS = {topics.JOINT_COMMAND: "commanded", topics.JOINT_STATE: "measured"}
 FORMAT_VERSION = "1"
 DEFAULT_CHUNK_SIZE = 4 * 1024 * 1024
 
@@ -39,6 +41,15 @@ def card_to_metadata(card: t.EpisodeCard) -> dict[str, str]:
     out["extra"] = json.dumps(extra)
     out["format_version"] = FORMAT_VERSION
     return out
+
+
+@dataclass
+class _JointBlock:
+    layout: tuple[list[str], bool, bool]  # names, has velocities, has efforts
+    times: list[float] = field(default_factory=list)
+    positions: list[np.ndarray] = field(default_factory=list)
+    velocities: list[np.ndarray] = field(default_factory=list)
+    efforts: list[np.ndarray] = field(default_factory=list)
 
 
 class EpisodeWriter:
@@ -53,6 +64,7 @@ class EpisodeWriter:
         overwrite: bool = False,
         chunk_size: int = DEFAULT_CHUNK_SIZE,
         compression: str = "zstd",
+        joint_block_size: int = JOINT_BLOCK_SIZE,
     ) -> None:
         self.path = Path(path)
         if self.path.exists() and not overwrite:
@@ -65,6 +77,8 @@ class EpisodeWriter:
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, tuple[int, dict[str, str], type]] = {}
         self._closed = False
+        self._joint_blocks: dict[str, _JointBlock] = {}
+        self._joint_block_size = joint_block_size
         self.bytes_payload = 0
         self.card = card
         self._mcap.add_metadata("episode", card_to_metadata(card))
@@ -121,6 +135,61 @@ class EpisodeWriter:
         if frame.gt_mask is not None:
             self.write(topics.camera_gt_mask(name), t.Mask(name, frame.gt_mask, ground_truth=True, stamp=s))
 
+    def joint_sample(
+        self,
+        topic: str,
+        names: list[str],
+        stamp: float,
+        positions: np.ndarray,
+        velocities: np.ndarray | None = None,
+        efforts: np.ndarray | None = None,
+    ) -> None:
+        """Buffer one sample of the commanded or measured joints; written in blocks.
+
+        Thousands of one-sample messages would cost more than the data is worth (the per-message
+        overhead dwarfs nine doubles), so samples go out as `JointTrajectory` blocks of
+        `joint_block_size`, and at every stage boundary.
+        """
+        if topic not in _JOINT_KINDS:
+            raise ValueError(f"joint samples go to {sorted(_JOINT_KINDS)}, not {topic}")
+        block = self._joint_blocks.get(topic)
+        layout = (list(names), velocities is not None, efforts is not None)
+        if block is not None and block.layout != layout:
+            self._flush_joint_block(topic)
+            block = None
+        if block is None:
+            block = self._joint_blocks[topic] = _JointBlock(layout)
+        block.times.append(stamp)
+        block.positions.append(np.asarray(positions, dtype=np.float64))
+        if velocities is not None:
+            block.velocities.append(np.asarray(velocities, dtype=np.float64))
+        if efforts is not None:
+            block.efforts.append(np.asarray(efforts, dtype=np.float64))
+        if len(block.times) >= self._joint_block_size:
+            self._flush_joint_block(topic)
+
+    def _flush_joint_block(self, topic: str) -> None:
+        block = self._joint_blocks.pop(topic, None)
+        if block is None or not block.times:
+            return
+        names, has_vel, has_eff = block.layout
+        self.write(
+            topic,
+            t.JointTrajectory(
+                kind=_JOINT_KINDS[topic],
+                names=names,
+                times=np.array(block.times, dtype=np.float64),
+                positions=np.stack(block.positions),
+                velocities=np.stack(block.velocities) if has_vel else None,
+                efforts=np.stack(block.efforts) if has_eff else None,
+                stamp=block.times[0],
+            ),
+        )
+
+    def _flush_joint_blocks(self) -> None:
+        for topic in list(self._joint_blocks):
+            self._flush_joint_block(topic)
+
     def attach(self, name: str, data: bytes, media_type: str = "application/octet-stream", stamp: float = 0.0) -> None:
         """Store a file that replay needs to stand alone (object mesh, robot description)."""
         ns = codec.to_ns(stamp)
@@ -130,11 +199,13 @@ class EpisodeWriter:
         self._mcap.add_metadata(name, {str(k): str(v) for k, v in data.items()})
 
     def stage_boundary(self) -> None:
-        """Close the chunk in flight and flush the file to the OS."""
+        """Write buffered joint blocks, close the chunk in flight, flush the file to the OS."""
+        self._flush_joint_blocks()
         self._mcap.flush()
 
     def close(self) -> None:
         if not self._closed:
+            self._flush_joint_blocks()
             self._closed = True
             self._mcap.finish()
             self._file.close()

@@ -1,0 +1,111 @@
+"""Episode log throughput: write and read MB/s of raw payload, file size, compression ratio.
+
+    .venv/bin/python benchmarks/log_throughput.py [--repeat 3]
+
+A realistic episode: 3 cameras of 640x480 RGB + depth + instance mask (rendered-looking images:
+flat shaded regions, a floor plane, a container), a 20k-point cloud, a 1000x32 descriptor
+tensor, and a 40 s joint trajectory at 240 Hz (commanded and measured joints per step, written
+in blocks by `EpisodeWriter.joint_sample`). Raw payload counts array bytes only, not protobuf framing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ballpit.config import Config
+from ballpit.log import topics
+from ballpit.log import types as t
+from ballpit.log.reader import EpisodeReader
+from ballpit.log.writer import EpisodeWriter
+
+H, W = 480, 640
+JOINTS = [f"panda_joint{i}" for i in range(1, 8)] + ["panda_finger_joint1", "panda_finger_joint2"]
+
+
+def rendered_frame(rng: np.random.Generator, name: str) -> t.CameraFrame:
+    v, u = np.mgrid[0:H, 0:W]
+    depth = (1.0 + 0.6 * v / H).astype(np.float32)  # a floor plane seen at an angle
+    rgb = np.empty((H, W, 3), np.uint8)
+    rgb[...] = (np.array([180, 170, 150]) * (0.8 + 0.2 * v / H)[..., None]).astype(np.uint8)
+    mask = np.full((H, W), -1, np.int32)
+    cx, cy, r = W // 2 + rng.integers(-40, 40), H // 2 + rng.integers(-30, 30), 90
+    body = (u - cx) ** 2 / r**2 + (v - cy) ** 2 / (1.3 * r) ** 2 < 1
+    depth[body] = 0.9 + 0.05 * ((u[body] - cx) / r) ** 2
+    shade = (200 * (1 - 0.4 * (u[body] - cx) / r)).clip(0, 255).astype(np.uint8)
+    rgb[body] = np.stack([shade, shade // 3, shade // 4], axis=1)
+    mask[body] = 3
+    robot = (u < 120) & (v < 300)
+    depth[robot], rgb[robot], mask[robot] = 0.7, (230, 230, 235), 1
+    depth[:10] = np.nan  # beyond the far plane
+    return t.CameraFrame(name, rgb, depth, t.CameraIntrinsics(W, H, 579.4, 579.4, 320, 240), t.Pose([1, 0, 0.8], [0, 0, 0, 1]), 0.5, mask)
+
+
+def payload_bytes(frames, cloud, desc, joint_steps) -> int:
+    per_frame = sum(f.rgb.nbytes + f.depth.nbytes + f.gt_mask.nbytes for f in frames)
+    joints = joint_steps * (len(JOINTS) * 8 * 4)  # command (positions) + state (positions, velocities, efforts)
+    return per_frame + cloud.xyz.nbytes + cloud.rgb.nbytes + desc.data.nbytes + joints
+
+
+def write_episode(path: Path, frames, cloud, desc, steps: int, rng) -> None:
+    with EpisodeWriter(path, t.EpisodeCard("bench", "bench", "mug", "mug-0", 0), Config().to_json()) as log:
+        for f in frames:
+            log.camera_frame(f)
+        log.stage_boundary()
+        log.write(topics.PERCEPTION_CLOUD, cloud)
+        log.write(topics.GRASP_DESCRIPTORS, desc)
+        log.stage_boundary()
+        q = np.cumsum(rng.normal(0, 1e-3, (steps, len(JOINTS))), axis=0)
+        for k in range(steps):
+            stamp = 1.0 + k / 240
+            log.joint_sample(topics.JOINT_COMMAND, JOINTS, stamp, q[k])
+            log.joint_sample(topics.JOINT_STATE, JOINTS, stamp, q[k], q[k] * 0.1, q[k] * 0.01)
+
+
+def read_episode(path: Path) -> int:
+    """Read and decode every message back into typed values; returns the joint sample count."""
+    samples = 0
+    for m in EpisodeReader(path).messages():
+        if isinstance(m.value, t.JointTrajectory):
+            samples += len(m.value.times)
+    return samples
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeat", type=int, default=3)
+    args = parser.parse_args()
+    rng = np.random.default_rng(0)
+    frames = [rendered_frame(rng, n) for n in ("left", "front", "right")]
+    cloud = t.PointCloud(rng.normal(0, 0.05, (20_000, 3)).astype(np.float32) + [0.5, 0, 0.05], rng.integers(0, 256, (20_000, 3), dtype=np.uint8), stamp=0.6)
+    desc = t.Tensor("descriptors", rng.normal(size=(1000, 32)).astype(np.float32), 0.7)
+    steps = 40 * 240
+    payload = payload_bytes(frames, cloud, desc, steps)
+    writes, reads, sizes = [], [], []
+    with tempfile.TemporaryDirectory() as tmp:
+        for i in range(args.repeat):
+            path = Path(tmp) / f"episode{i}.mcap"
+            t0 = time.perf_counter()
+            write_episode(path, frames, cloud, desc, steps, rng)
+            writes.append(time.perf_counter() - t0)
+            sizes.append(path.stat().st_size)
+            t0 = time.perf_counter()
+            count = read_episode(path)
+            reads.append(time.perf_counter() - t0)
+    w, r = statistics.median(writes), statistics.median(reads)
+    mb = payload / 1e6
+    print(f"episode: 3 x {W}x{H} rgb+depth+mask, 20k-point cloud, 1000x32 descriptors, {steps} joint steps x 2 topics")
+    print(f"joint samples read {count}")
+    print(f"raw payload        {mb:8.2f} MB")
+    print(f"file size          {sizes[0] / 1e6:8.2f} MB  (compression ratio {payload / sizes[0]:.1f}x)")
+    print(f"write              {w:8.3f} s   {mb / w:8.1f} MB/s  (floor 100 MB/s: {mb / w / 100:.2f}x)")
+    print(f"read + decode      {r:8.3f} s   {mb / r:8.1f} MB/s  (floor 200 MB/s: {mb / r / 200:.2f}x)")
+
+
+if __name__ == "__main__":
+    main()

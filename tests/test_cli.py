@@ -1,0 +1,74 @@
+"""The `ballpit` command: help texts, one-line errors with status 2, info and recover."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+BALLPIT = str(Path(sys.executable).with_name("ballpit"))
+
+
+def run(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([BALLPIT, *args], capture_output=True, text=True, timeout=120)
+
+
+@pytest.mark.parametrize("args", [[], ["replay"], ["replay", "info"], ["replay", "recover"], ["config", "show"]])
+def test_help(args):
+    proc = run(*args, "--help")
+    assert proc.returncode == 0, proc.stderr
+    assert "Usage" in proc.stdout
+
+
+def test_info_complete(episode_file):
+    proc = run("replay", "info", str(episode_file))
+    assert proc.returncode == 0, proc.stderr
+    assert "status    complete" in proc.stdout
+    assert "ep-0000" in proc.stdout
+    line = next(l for l in proc.stdout.splitlines() if l.startswith("/robot/joint_state"))
+    assert line.split()[1] == "4"  # 200 samples in blocks of 60
+
+
+def test_info_and_recover_truncated(episode_file, tmp_path):
+    broken = tmp_path / "broken.mcap"
+    broken.write_bytes(episode_file.read_bytes()[: episode_file.stat().st_size - 100])
+    proc = run("replay", "info", str(broken))
+    assert proc.returncode == 0 and "TRUNCATED" in proc.stdout
+    fixed = tmp_path / "fixed.mcap"
+    proc = run("replay", "recover", str(broken), str(fixed))
+    assert proc.returncode == 0, proc.stderr
+    assert "status    complete" in run("replay", "info", str(fixed)).stdout
+    before = fixed.read_bytes()
+    proc = run("replay", "recover", str(broken), str(fixed))
+    assert proc.returncode == 2 and "exists already" in proc.stderr
+    assert fixed.read_bytes() == before
+
+
+@pytest.mark.parametrize(
+    "args,message",
+    [
+        (["replay", "info", "/nonexistent/x.mcap"], "no such file"),
+        (["config", "show", "world.num_balls=-1"], "world.num_balls"),
+        (["config", "show", "world.bogus=1"], "unknown config key"),
+    ],
+)
+def test_user_errors_are_one_line_status_2(args, message):
+    proc = run(*args)
+    assert proc.returncode == 2
+    assert message in proc.stderr
+    assert "Traceback" not in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_not_mcap(tmp_path):
+    junk = tmp_path / "junk.mcap"
+    junk.write_text("not an mcap")
+    proc = run("replay", "info", str(junk))
+    assert proc.returncode == 2 and "not an MCAP file" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_config_show_prints_resolved_yaml():
+    proc = run("config", "show", "world.num_balls=4")
+    assert proc.returncode == 0
+    assert "num_balls: 4" in proc.stdout
