@@ -33,7 +33,7 @@ TOPICS: tuple[Topic, ...] = (
     Topic("/perception/{name}/mask", t.Mask, "predicted mask of the container"),
     Topic("/perception/{name}/cloud", t.PointCloud, "one camera's cropped cloud (world frame)"),
     Topic("/perception/cloud", t.PointCloud, "merged partial cloud of the container (world frame)"),
-    Topic("/perception/quality", t.Tensor, "mask IoU and cloud precision against the ground truth"),
+    Topic("/perception/quality", t.Tensor, "against the ground truth: mask_iou (per camera), cloud_precision, cloud_coverage"),
     Topic("/grasp/query_points", t.PointCloud, "query points in the gripper frame"),
     Topic("/grasp/candidates", t.PoseSet, "optimised grasp candidates with their final energies"),
     Topic("/grasp/energies", t.Tensor, "energy of every candidate at every iteration (iterations x candidates)"),
@@ -43,6 +43,7 @@ TOPICS: tuple[Topic, ...] = (
     Topic("/grasp/ground_truth", t.PoseSet, "ground-truth handle grasp frames of the container"),
     Topic("/kinematics/plan", t.JointTrajectory, "planned joint trajectory"),
     Topic("/kinematics/keyframes", t.PoseSet, "Cartesian keyframes of the plan"),
+    Topic("/kinematics/diagnostics", t.Tensor, "per plan sample: IK position_error_mm, rotation_error_deg, manipulability"),
     Topic("/robot/joint_command", t.JointTrajectory, "commanded joints at sim rate, in blocks"),
     Topic("/robot/joint_state", t.JointTrajectory, "measured joint positions, velocities, efforts at sim rate, in blocks"),
     Topic("/robot/initial_state", t.JointState, "joint state at the start of the episode"),
@@ -51,6 +52,7 @@ TOPICS: tuple[Topic, ...] = (
     Topic("/sim/contacts", t.ContactSet, "ground-truth gripper-object contacts"),
     Topic("/sim/objects", t.Transforms, "ground-truth poses of the container and the balls"),
     Topic("/stage/{name}", t.StageRecord, "stage record: config, inputs digest, wall time, status"),
+    Topic("/episode/final_state", t.Transforms, "poses of the container and the balls at the end"),
     Topic("/episode/outcome", t.EpisodeOutcome, "success, balls in the pit, failure mode"),
 )
 
@@ -66,6 +68,7 @@ GRASP_POSE = "/grasp/pose"
 GRASP_GROUND_TRUTH = "/grasp/ground_truth"
 KINEMATICS_PLAN = "/kinematics/plan"
 KINEMATICS_KEYFRAMES = "/kinematics/keyframes"
+KINEMATICS_DIAGNOSTICS = "/kinematics/diagnostics"
 JOINT_COMMAND = "/robot/joint_command"
 JOINT_STATE = "/robot/joint_state"
 INITIAL_STATE = "/robot/initial_state"
@@ -73,6 +76,7 @@ PLANNER_STATE = "/planner/state"
 EVENTS = "/events"
 CONTACTS = "/sim/contacts"
 OBJECTS = "/sim/objects"
+FINAL_STATE = "/episode/final_state"
 OUTCOME = "/episode/outcome"
 
 

@@ -1,0 +1,23 @@
+"""The vocabulary of `/events`: what the stages and the runner report, by kind.
+
+Kinematics reports what its plan could not do; the runner watches the simulation and reports
+what happened to the container and the balls. The failure-mode classifier
+(`ballpit.analysis.failures`) reads these kinds, so they are spelled here once.
+"""
+
+# planned (kinematics stage)
+IK_NOT_CONVERGED = "ik_not_converged"
+JOINT_LIMIT = "joint_limit"
+SINGULARITY = "singularity"
+POUR_VARIANT = "pour_variant"
+
+# observed in the simulation (runner)
+CONTACT_BEFORE_GRASP = "contact_before_grasp"  # robot touched the container before closing
+CONTAINER_DISPLACED = "container_displaced"  # the container moved before the grasp closed
+CONTAINER_LIFTED = "container_lifted"  # the lift raised the container with the hand
+GRASP_MISSED = "grasp_missed"  # the lift ended with the container still on the floor
+GRASP_LOST = "grasp_lost"  # the container left the hand after the lift
+BALL_LEFT_CONTAINER = "ball_left_container"  # a ball left the container (state tells when)
+BALL_IN_PIT = "ball_in_pit"
+TRACKING_ERROR = "tracking_error"  # measured joints far from the commanded ones
+STAGE_FAILED = "stage_failed"
