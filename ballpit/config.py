@@ -23,7 +23,7 @@ from ballpit.errors import ConfigError
 from ballpit.pipeline.grasping.config import GraspingConfig
 from ballpit.pipeline.kinematics.config import KinematicsConfig
 from ballpit.pipeline.perception.config import PerceptionConfig
-from ballpit.record.config import CamerasConfig, EpisodeConfig, WorldConfig
+from ballpit.record.config import CamerasConfig, DemonstrationConfig, EpisodeConfig, WorldConfig
 
 
 class Config(Section):
@@ -33,6 +33,7 @@ class Config(Section):
     perception: PerceptionConfig = Field(default_factory=PerceptionConfig)
     grasping: GraspingConfig = Field(default_factory=GraspingConfig)
     kinematics: KinematicsConfig = Field(default_factory=KinematicsConfig)
+    demo: DemonstrationConfig = Field(default_factory=DemonstrationConfig)
 
     def to_json(self) -> str:
         return self.model_dump_json()

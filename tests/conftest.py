@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import os
+import tempfile
+
 import numpy as np
 import pytest
 
@@ -9,6 +12,9 @@ from ballpit.config import Config
 from ballpit.log import topics
 from ballpit.log import types as t
 from ballpit.log.writer import EpisodeWriter
+
+# Derived meshes are cached by content; keep the tests' cache out of the user's home.
+os.environ.setdefault("BALLPIT_CACHE_DIR", tempfile.mkdtemp(prefix="ballpit-test-cache-"))
 
 
 def make_card(episode_id: str = "ep-0000") -> t.EpisodeCard:

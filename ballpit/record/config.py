@@ -1,4 +1,4 @@
-"""Config sections of the simulated world, its cameras and the episode runner."""
+"""Config sections of the simulated world, its cameras, the episode runner and the demonstrator."""
 
 from typing import Literal
 
@@ -7,27 +7,58 @@ from pydantic import Field
 from ballpit.configbase import Section
 
 Vec3 = tuple[float, float, float]
+Vec7 = tuple[float, float, float, float, float, float, float]
+
+# The Panda's usual "ready" pose: hand 0.3 m in front of the base, 0.6 m up, pointing down.
+PANDA_READY: Vec7 = (0.0, -0.785398, 0.0, -2.356194, 0.0, 1.570796, 0.785398)
 
 
 class WorldConfig(Section):
-    """The PyBullet scene: robot at the origin, a container, balls and a ball pit."""
+    """The PyBullet scene: robot at the origin, a container, balls and a ball pit.
+
+    The container (`ballpit.record.world.container_for`) is instance number `object_instance` of
+    `object_class` in `object_split` (None: the episode seed is the number), or, when set, the
+    external mesh `object_mesh` (OBJ, STL or URDF) scaled by `object_scale` (external meshes only),
+    turned upright by `object_upright_rpy_deg`, with an optional handle grasp frame
+    `object_handle_frame` (x, y, z, qx, qy, qz, qw of the EE frame in the object frame).
+
+    Friction: PyBullet has one lateral coefficient per body and multiplies the two bodies'
+    coefficients at a contact. The container gets `friction_dynamic` (or `friction_static` when
+    `lateral_friction` = "static"); the floor, ball pit, robot and balls get 1.0, so every contact
+    with the container has exactly that coefficient. The default is the dynamic one because
+    PyBullet's solver bounds sticking and sliding friction by the same coefficient: the lower one
+    never overstates how well a grasp holds.
+    """
 
     gui: bool = False
     time_step_hz: int = Field(240, ge=60, le=2000)
-    object_class: Literal["mug", "basket", "bowl"] = "mug"
+    solver_iterations: int = Field(50, ge=1, le=1000)
+    object_class: Literal["mug", "basket", "bowl", "cup", "bottle", "box"] = "mug"
+    object_instance: int | None = Field(None, ge=0)
+    object_split: Literal["demo", "train", "eval"] = "eval"
+    object_mesh: str | None = None
+    object_scale: float = Field(1.0, gt=0.0)
+    object_upright_rpy_deg: Vec3 = (0.0, 0.0, 0.0)
+    object_handle_frame: Vec7 | None = None
     container_position: Vec3 = (0.5, 0.0, 0.0)
     yaw_range_deg: tuple[float, float] = (-180.0, 180.0)
     num_balls: int = Field(1, ge=0, le=20)
     ball_radius: float = Field(0.012, gt=0.003, le=0.05)
+    ball_mass: float = Field(0.01, gt=0.0)
+    ball_rolling_friction: float = Field(0.0005, ge=0.0)
     ball_drop_height_range: tuple[float, float] = (0.05, 0.15)
     ball_pit_position: Vec3 = (0.0, 0.55, 0.0)
     ball_pit_size: Vec3 = (0.30, 0.30, 0.12)
+    ball_pit_wall: float = Field(0.01, gt=0.0, le=0.05)
     friction_static: float = Field(1.2, ge=0.0)
     friction_dynamic: float = Field(0.8, ge=0.0)
+    lateral_friction: Literal["dynamic", "static"] = "dynamic"
+    robot_home: Vec7 = PANDA_READY
+    gripper_force: float = Field(40.0, gt=0.0, le=140.0)
 
 
 class CameraConfig(Section):
-    """One RGB-D camera looking at `target` from `position`."""
+    """One RGB-D camera looking at `target` from `position`; `fov_deg` is the vertical one."""
 
     name: str
     position: Vec3
@@ -58,3 +89,29 @@ class EpisodeConfig(Section):
     duration_s: float = Field(40.0, gt=0.0, le=600.0)
     seed: int = Field(0, ge=0)
     joint_log_decimation: int = Field(1, ge=1, le=240)
+
+
+class DemonstrationConfig(Section):
+    """The scripted demonstrator: which grasp target, on which instances, and its motion.
+
+    `target` names the container's grasp frames to use ("handle", or "rim" for the paper's bowl
+    rim demos); demos are recorded on the `demo` split of `object_class`, from `first_index` on,
+    keeping only attempts whose lift holds, until `num_demos` are kept or `max_attempts` tried.
+    """
+
+    target: Literal["handle", "rim"] = "handle"
+    object_class: Literal["mug", "basket", "bowl", "cup", "bottle", "box"] = "mug"
+    num_demos: int = Field(10, ge=1, le=1000)
+    max_attempts: int = Field(30, ge=1, le=10000)
+    first_index: int = Field(0, ge=0)
+    num_balls: int = Field(0, ge=0, le=20)
+    settle_s: float = Field(1.0, ge=0.0)
+    approach_distance: float = Field(0.10, gt=0.0, le=0.5)
+    approach_s: float = Field(2.5, gt=0.0)
+    descend_s: float = Field(1.5, gt=0.0)
+    close_s: float = Field(0.8, gt=0.0)
+    lift_height: float = Field(0.15, gt=0.0, le=0.5)
+    lift_s: float = Field(2.0, gt=0.0)
+    hold_s: float = Field(1.0, ge=0.0)
+    min_lift_fraction: float = Field(0.8, gt=0.0, le=1.0)
+    cloud_points: int = Field(2048, ge=16)

@@ -1,4 +1,5 @@
-"""Config of the L-NDF grasping stage."""
+"""Configs of the L-NDF grasping stage (`GraspingConfig`) and of its occupancy network
+(`LNDFConfig`, stored inside every weights file so that a file alone rebuilds its model)."""
 
 from typing import Literal
 
@@ -7,7 +8,30 @@ from pydantic import Field
 from ballpit.configbase import Section
 
 
+class LNDFConfig(Section):
+    """Architecture of the local occupancy network (see `ballpit.pipeline.grasping.model`)."""
+
+    feature_grid: Literal["triplane", "grid3d"] = "triplane"
+    resolution: int = Field(64, ge=4, le=256)  # cells per side of each plane / of the grid
+    latent_dim: int = Field(32, ge=1)  # channels of the feature grid
+    encoder_hidden: int = Field(32, ge=1)
+    encoder_blocks: int = Field(5, ge=1)
+    unet_levels: int = Field(4, ge=1, le=5)
+    unet_channels: int = Field(16, ge=1)  # channels of the U-Net's first level, doubled per level
+    decoder_hidden: int = Field(32, ge=1)
+    decoder_blocks: int = Field(5, ge=1)
+    # Decoder blocks whose activations, concatenated, form the descriptor (L-NDF: the last one).
+    descriptor_layers: tuple[int, ...] = (-1,)
+    # Side, in metres, of the cube around the cloud's mean that maps onto the unit cube; the
+    # feature grid covers the unit cube plus `padding` so that a cloud whose mean is off its
+    # centre still falls inside.
+    extent: float = Field(0.4, gt=0.0)
+    padding: float = Field(0.1, ge=0.0)
+
+
 class GraspingConfig(Section):
+    """Energy minimisation over grasp poses (L-NDF), plus the query points' box."""
+
     num_inits: int = Field(20, ge=1, le=1024)
     iterations: int = Field(500, ge=1, le=10000)
     learning_rate: float = Field(1e-2, gt=0.0)
@@ -15,5 +39,19 @@ class GraspingConfig(Section):
     num_query_points: int = Field(1000, ge=3)
     query_box_min: tuple[float, float, float] = (-0.04, -0.02, -0.05)
     query_box_max: tuple[float, float, float] = (0.04, 0.02, 0.02)
+    query_shape: Literal["box", "grid"] = "box"  # uniform random in the box, or a lattice
+    query_seed: int = 0  # of the random box points (they are fixed for a config, like demos)
+    # Origin of the query frame in the panda_hand frame: the point between the fingertips. The
+    # paper's "hand offset (0, 0, -0.1)" is the inverse transform.
+    query_frame_offset: tuple[float, float, float] = (0.0, 0.0, 0.1)
+    # Successive halving: the iterations at which the worse half of the candidates is dropped.
+    prune_at: tuple[int, ...] = ()
+    # Early stopping: stop once no candidate improved by more than the tolerance (energy units)
+    # over `early_stop_patience` iterations; 0 disables it.
+    early_stop_tol: float = Field(0.0, ge=0.0)
+    early_stop_patience: int = Field(20, ge=1)
+    # Torch intra-op threads during the stage: part of what makes its result bit-exact. One,
+    # because on a shared 2-core machine two threads made each kernel up to 100x slower.
+    num_threads: int = Field(1, ge=1)
     weights: str = "default"
     demos: str = "default"

@@ -1,0 +1,498 @@
+"""The simulated pouring world: the one impure part of the system.
+
+A `World` owns one PyBullet client (DIRECT unless `gui`), so several worlds can live in one
+process. It holds the Panda of `pybullet_data` fixed at the origin, a floor, one container upright
+at `container_position` with a random yaw, N balls dropped into it from random heights, and a
+ball pit (a fixed bin) elsewhere. Everything random about the start is drawn up front by
+`plan_scene` from the seed (a numpy Generator, never a global RNG) into a `Scene`, which is logged
+and is all that is needed to rebuild the same world: same scene, same state, bit for bit.
+
+A runner uses it as: `World.build(...)`, `settle()`, render cameras (`ballpit.record.cameras`),
+then in closed loop `command_arm(q)` / `command_gripper(...)`, `step()`, `joint_state()`; and at
+the end `outcome()`. Ground truth for the log: `container_pose()`, `ball_poses()`,
+`gripper_contacts()`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pybullet as p
+import pybullet_data
+from scipy.spatial.transform import Rotation
+
+from ballpit.datasets import shapes
+from ballpit.datasets.cache import default_cache_dir, digest, write_once
+from ballpit.datasets.containers import Container
+from ballpit.datasets.external import load_external
+from ballpit.datasets.splits import split_container
+from ballpit.log.types import EpisodeOutcome, JointState, Pose, PoseSet
+from ballpit.record.config import WorldConfig
+
+ARM_JOINTS = tuple(f"panda_joint{i}" for i in range(1, 8))
+FINGER_JOINTS = ("panda_finger_joint1", "panda_finger_joint2")
+HAND_LINK = "panda_hand"
+FINGER_LINKS = ("panda_leftfinger", "panda_rightfinger")
+MAX_FINGER_OPENING = 0.04  # per finger: the Panda hand opens 8 cm
+# Bodies that are not "objects" get this coefficient; PyBullet multiplies the two of a contact.
+NEUTRAL_FRICTION = 1.0
+# A body is at rest below these speeds (m/s, rad/s).
+REST_LINEAR = 2e-3
+REST_ANGULAR = 2e-2
+# PyBullet keeps convex hulls this far apart (their collision margin): a container set exactly on
+# the floor starts 1 mm "inside" it and is pushed up; starting it 1 mm up, it starts touching.
+COLLISION_MARGIN = 0.001
+
+
+@dataclass(frozen=True, eq=False)
+class Scene:
+    """Everything random about an episode's start: enough, with the config and the container,
+    to rebuild the world exactly. Positions are in the world frame."""
+
+    seed: int
+    container_yaw: float
+    container_position: np.ndarray
+    ball_positions: np.ndarray  # (N, 3)
+
+    def container_pose(self) -> Pose:
+        quat = Rotation.from_euler("z", self.container_yaw).as_quat()
+        return Pose(self.container_position, quat)
+
+
+@dataclass(frozen=True, eq=False)
+class Contact:
+    """One contact point between a robot link and the container, in the world frame."""
+
+    link: str
+    position: np.ndarray  # on the container
+    normal: np.ndarray  # from the container towards the robot
+    normal_force: float
+    distance: float
+
+
+def _drop_candidates(rng: np.random.Generator, container: Container, radius: float, count: int) -> np.ndarray:
+    """Ball centres (object frame, xy only) over the opening whose fall is clear of the walls
+    and handle, and that land inside the cavity with a margin."""
+    margin = radius + 0.003
+    lo, hi = container.cavity.vertices.min(axis=0), container.cavity.vertices.max(axis=0)
+    xy = rng.uniform(lo[:2], hi[:2], size=(count, 2))
+    rim = container.rim_height
+    below_rim = np.column_stack([xy, np.full(count, rim - margin - 1e-4)])
+    ok = container.cavity.contains(below_rim, margin=-margin)
+    # The fall column from the rim up past the handle must not touch any piece.
+    for z in np.arange(rim - radius, container.height + 2 * radius, radius / 2):
+        column = np.column_stack([xy, np.full(count, z)])
+        ok &= ~shapes.union_contains(container.pieces, column, margin=margin)
+    return xy[ok]
+
+
+def _ball_starts(rng: np.random.Generator, config: WorldConfig, container: Container) -> np.ndarray:
+    """Start positions (object frame) of the balls: over the opening, at random heights above the
+    container's top, at least a diameter plus 2 mm apart."""
+    r = config.ball_radius
+    candidates = _drop_candidates(rng, container, r, 4096)
+    if config.num_balls and len(candidates) == 0:
+        raise ValueError(f"{container.name}: no place to drop a ball of radius {r} m into its opening")
+    placed: list[np.ndarray] = []
+    lo, hi = config.ball_drop_height_range
+    base = max(container.height, container.rim_height) + r
+    for k in range(config.num_balls):
+        # Raise the height window a little after each failed sweep, so many balls always fit.
+        for attempt in range(10_000):
+            lift = (attempt // 200) * 2 * r
+            xy = candidates[rng.integers(len(candidates))]
+            point = np.array([xy[0], xy[1], base + rng.uniform(lo, hi) + lift])
+            if all(np.linalg.norm(point - q) >= 2 * r + 0.002 for q in placed):
+                placed.append(point)
+                break
+        else:
+            raise ValueError(f"cannot place ball {k + 1} of {config.num_balls}")
+    return np.array(placed).reshape(-1, 3)
+
+
+def plan_scene(config: WorldConfig, container: Container, seed: int) -> Scene:
+    """Draw the random start of an episode from `seed`: container yaw and ball drop points."""
+    rng = np.random.default_rng(seed)
+    yaw = float(np.deg2rad(rng.uniform(*config.yaw_range_deg)))
+    # Stand the lowest collision point on the floor (VHACD pieces may reach below the mesh).
+    bottom = min(float(piece.vertices[:, 2].min()) for piece in container.pieces)
+    position = np.array(config.container_position, dtype=np.float64) + [0.0, 0.0, COLLISION_MARGIN - bottom]
+    pose = Pose(position, Rotation.from_euler("z", yaw).as_quat()).matrix()
+    balls = shapes.apply(pose, _ball_starts(rng, config, container))
+    return Scene(seed=seed, container_yaw=yaw, container_position=position, ball_positions=balls)
+
+
+def container_for(config: WorldConfig, episode_seed: int, cache_dir: Path | None = None) -> Container:
+    """The container `config` names (see `WorldConfig`) for an episode of `episode_seed`."""
+    if config.object_mesh:
+        handle = config.object_handle_frame
+        frame = None if handle is None else Pose(handle[:3], handle[3:]).matrix()
+        return load_external(config.object_mesh, config.object_scale, config.object_upright_rpy_deg,
+                             handle_frame=frame, cache_dir=cache_dir)
+    index = episode_seed if config.object_instance is None else config.object_instance
+    return split_container(config.object_split, config.object_class, index)
+
+
+def _pose_tuple(matrix: np.ndarray) -> tuple[list[float], list[float]]:
+    return matrix[:3, 3].tolist(), Rotation.from_matrix(matrix[:3, :3]).as_quat().tolist()
+
+
+def _matrix(position, quaternion) -> np.ndarray:
+    return Pose(np.asarray(position), np.asarray(quaternion)).matrix()
+
+
+def _principal_frame(inertia: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Principal moments and a right-handed rotation to the principal axes."""
+    moments, axes = np.linalg.eigh(inertia)
+    if np.linalg.det(axes) < 0:
+        axes[:, 2] *= -1
+    return moments, axes
+
+
+class World:
+    """One PyBullet world (see the module docstring). Use as a context manager or `close()`."""
+
+    def __init__(self, config: WorldConfig, container: Container, scene: Scene, cache_dir: Path | None = None):
+        self.config = config
+        self.container = container
+        self.scene = scene
+        self.client = p.connect(p.GUI if config.gui else p.DIRECT)
+        self._steps = 0
+        self._cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+        try:
+            self._setup_physics()
+            self.floor = self._load_floor()
+            self._load_robot()
+            self.ball_pit = self._load_ball_pit()
+            self.container_body, self._object_from_inertial = self._load_container()
+            self.balls = [self._load_ball(pos) for pos in scene.ball_positions]
+        except Exception:
+            p.disconnect(self.client)
+            raise
+
+    @staticmethod
+    def build(config: WorldConfig, container: Container, seed: int, cache_dir: Path | None = None) -> World:
+        """The world of `container` with the random start drawn from `seed`."""
+        return World(config, container, plan_scene(config, container, seed), cache_dir)
+
+    # --- construction -------------------------------------------------------------------------
+
+    def _setup_physics(self) -> None:
+        c = self.client
+        p.resetSimulation(physicsClientId=c)
+        p.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=c)
+        p.setGravity(0.0, 0.0, -9.81, physicsClientId=c)
+        # Deterministic pair ordering makes the contact solver's order, hence the state, repeatable.
+        p.setPhysicsEngineParameter(
+            fixedTimeStep=1.0 / self.config.time_step_hz,
+            numSolverIterations=self.config.solver_iterations,
+            deterministicOverlappingPairs=1,
+            physicsClientId=c,
+        )
+
+    def _load_floor(self) -> int:
+        shape = p.createCollisionShape(p.GEOM_PLANE, physicsClientId=self.client)
+        # PyBullet draws no plane; a thin slab whose top is the plane stands in for it.
+        visual = p.createVisualShape(p.GEOM_BOX, halfExtents=(3.0, 3.0, 0.0005), visualFramePosition=(0, 0, -0.0005),
+                                     rgbaColor=(0.55, 0.55, 0.5, 1.0), physicsClientId=self.client)
+        body = p.createMultiBody(0.0, shape, visual, physicsClientId=self.client)
+        p.changeDynamics(body, -1, lateralFriction=NEUTRAL_FRICTION, physicsClientId=self.client)
+        return body
+
+    def _load_robot(self) -> None:
+        c = self.client
+        self.robot = robot = p.loadURDF("franka_panda/panda.urdf", (0, 0, 0), useFixedBase=True, physicsClientId=c)
+        names = {p.getJointInfo(robot, j, physicsClientId=c)[1].decode(): j
+                 for j in range(p.getNumJoints(robot, physicsClientId=c))}
+        links = {p.getJointInfo(robot, j, physicsClientId=c)[12].decode(): j
+                 for j in range(p.getNumJoints(robot, physicsClientId=c))}
+        self.arm_joints = [names[n] for n in ARM_JOINTS]
+        self.finger_joints = [names[n] for n in FINGER_JOINTS]
+        self.hand_link = links[HAND_LINK]
+        self.link_names = {index: name for name, index in links.items()}
+        infos = [p.getJointInfo(robot, j, physicsClientId=c) for j in self.arm_joints]
+        self.arm_limits = np.array([(i[8], i[9]) for i in infos])
+        self._arm_forces = [i[10] for i in infos]
+        for j in range(-1, p.getNumJoints(robot, physicsClientId=c)):
+            p.changeDynamics(robot, j, lateralFriction=NEUTRAL_FRICTION, physicsClientId=c)
+        for j, info in zip(self.arm_joints, infos):
+            p.changeDynamics(robot, j, maxJointVelocity=info[11], physicsClientId=c)
+        for j, q in zip(self.arm_joints, self.config.robot_home):
+            p.resetJointState(robot, j, q, physicsClientId=c)
+        for j in self.finger_joints:
+            p.resetJointState(robot, j, MAX_FINGER_OPENING, physicsClientId=c)
+        self.command_arm(np.array(self.config.robot_home))
+        self.open_gripper()
+
+    def _load_ball_pit(self) -> int:
+        sx, sy, sz = self.config.ball_pit_size
+        t = self.config.ball_pit_wall
+        boxes = [
+            ((0.0, 0.0, t / 2), (sx / 2, sy / 2, t / 2)),
+            ((sx / 2 - t / 2, 0.0, sz / 2), (t / 2, sy / 2, sz / 2)),
+            ((-sx / 2 + t / 2, 0.0, sz / 2), (t / 2, sy / 2, sz / 2)),
+            ((0.0, sy / 2 - t / 2, sz / 2), (sx / 2 - t, t / 2, sz / 2)),
+            ((0.0, -sy / 2 + t / 2, sz / 2), (sx / 2 - t, t / 2, sz / 2)),
+        ]
+        kw = dict(
+            halfExtents=[h for _, h in boxes],
+            collisionFramePositions=[c for c, _ in boxes],
+            physicsClientId=self.client,
+        )
+        shape = p.createCollisionShapeArray([p.GEOM_BOX] * len(boxes), **kw)
+        visual = p.createVisualShapeArray([p.GEOM_BOX] * len(boxes), visualFramePositions=kw["collisionFramePositions"],
+                                          halfExtents=kw["halfExtents"], physicsClientId=self.client)
+        body = p.createMultiBody(0.0, shape, visual, basePosition=self.config.ball_pit_position,
+                                 physicsClientId=self.client)
+        p.changeVisualShape(body, -1, rgbaColor=(0.3, 0.3, 0.35, 1.0), physicsClientId=self.client)
+        p.changeDynamics(body, -1, lateralFriction=NEUTRAL_FRICTION, physicsClientId=self.client)
+        return body
+
+    def _mesh_file(self, kind: str, text: str) -> str:
+        path = self._cache_dir / "meshes" / f"{kind}-{digest(text)}.obj"
+        return str(write_once(path, text.encode()))
+
+    def _load_container(self) -> tuple[int, np.ndarray]:
+        c, k = self.client, self.container
+        collision = self._mesh_file("collision", shapes.obj_text([piece.mesh() for piece in k.pieces]))
+        visual = self._mesh_file("visual", shapes.obj_text([k.visual_mesh()]))
+        shape = p.createCollisionShape(p.GEOM_MESH, fileName=collision, physicsClientId=c)
+        vis = p.createVisualShape(p.GEOM_MESH, fileName=visual, rgbaColor=k.rgba, physicsClientId=c)
+        mp = k.mass_properties
+        moments, axes = _principal_frame(mp.inertia)
+        object_from_inertial = np.eye(4)
+        object_from_inertial[:3, :3] = axes
+        object_from_inertial[:3, 3] = mp.com
+        inertial_pos, inertial_quat = _pose_tuple(object_from_inertial)
+        body = p.createMultiBody(mp.mass, shape, vis, baseInertialFramePosition=inertial_pos,
+                                 baseInertialFrameOrientation=inertial_quat, physicsClientId=c)
+        p.changeDynamics(body, -1, lateralFriction=self._object_friction(), localInertiaDiagonal=moments.tolist(),
+                         physicsClientId=c)
+        # PyBullet places and reports a base by its inertial frame, not by its link frame.
+        world_from_object = self.scene.container_pose().matrix()
+        p.resetBasePositionAndOrientation(body, *_pose_tuple(world_from_object @ object_from_inertial),
+                                          physicsClientId=c)
+        return body, object_from_inertial
+
+    def _object_friction(self) -> float:
+        cfg = self.config
+        return cfg.friction_dynamic if cfg.lateral_friction == "dynamic" else cfg.friction_static
+
+    def _load_ball(self, position: np.ndarray) -> int:
+        c, r = self.client, self.config.ball_radius
+        shape = p.createCollisionShape(p.GEOM_SPHERE, radius=r, physicsClientId=c)
+        visual = p.createVisualShape(p.GEOM_SPHERE, radius=r, rgbaColor=(0.95, 0.8, 0.1, 1.0), physicsClientId=c)
+        body = p.createMultiBody(self.config.ball_mass, shape, visual, basePosition=position.tolist(),
+                                 physicsClientId=c)
+        # A little rolling and spinning resistance, as any real ball has, lets balls come to rest.
+        p.changeDynamics(body, -1, lateralFriction=NEUTRAL_FRICTION, rollingFriction=self.config.ball_rolling_friction,
+                         spinningFriction=self.config.ball_rolling_friction, physicsClientId=c)
+        return body
+
+    # --- time ---------------------------------------------------------------------------------
+
+    @property
+    def dt(self) -> float:
+        return 1.0 / self.config.time_step_hz
+
+    @property
+    def time(self) -> float:
+        """Simulation time in seconds since the world was built."""
+        return self._steps * self.dt
+
+    def step(self, n: int = 1) -> None:
+        for _ in range(n):
+            p.stepSimulation(physicsClientId=self.client)
+        self._steps += n
+
+    def dynamic_bodies(self) -> list[int]:
+        return [self.container_body, *self.balls]
+
+    def at_rest(self) -> bool:
+        for body in self.dynamic_bodies():
+            linear, angular = p.getBaseVelocity(body, physicsClientId=self.client)
+            if np.linalg.norm(linear) > REST_LINEAR or np.linalg.norm(angular) > REST_ANGULAR:
+                return False
+        return True
+
+    def settle(self, max_s: float = 3.0, min_s: float = 0.25) -> float:
+        """Step until the container and the balls are at rest (checked every 10 steps after
+        `min_s`) or `max_s` has passed; returns the simulated time spent."""
+        start = self.time
+        self.step(round(min_s * self.config.time_step_hz))
+        while self.time - start < max_s and not self.at_rest():
+            self.step(10)
+        return self.time - start
+
+    # --- robot --------------------------------------------------------------------------------
+
+    def command_arm(self, positions: np.ndarray) -> None:
+        """Joint position targets (7,) for the arm's motors, held until the next command."""
+        p.setJointMotorControlArray(
+            self.robot, self.arm_joints, p.POSITION_CONTROL, targetPositions=np.asarray(positions).tolist(),
+            forces=self._arm_forces, physicsClientId=self.client,
+        )
+
+    def command_gripper(self, width: float, force: float | None = None) -> None:
+        """Drive the fingers to an opening `width` (0 to 0.08 m), each pushing with at most
+        `force` newtons (default `gripper_force`)."""
+        target = float(np.clip(width / 2, 0.0, MAX_FINGER_OPENING))
+        f = self.config.gripper_force if force is None else force
+        p.setJointMotorControlArray(self.robot, self.finger_joints, p.POSITION_CONTROL,
+                                    targetPositions=[target, target], forces=[f, f], physicsClientId=self.client)
+
+    def open_gripper(self) -> None:
+        self.command_gripper(2 * MAX_FINGER_OPENING)
+
+    def close_gripper(self) -> None:
+        self.command_gripper(0.0)
+
+    def reset_arm(self, positions: np.ndarray) -> None:
+        """Teleport the arm (no dynamics) and hold it there: for setting up, never mid-episode."""
+        for j, q in zip(self.arm_joints, positions):
+            p.resetJointState(self.robot, j, float(q), physicsClientId=self.client)
+        self.command_arm(positions)
+
+    def joint_state(self) -> JointState:
+        """Measured positions, velocities and applied efforts of the 7 arm and 2 finger joints."""
+        joints = self.arm_joints + self.finger_joints
+        states = p.getJointStates(self.robot, joints, physicsClientId=self.client)
+        return JointState(
+            names=list(ARM_JOINTS + FINGER_JOINTS),
+            positions=np.array([s[0] for s in states]),
+            velocities=np.array([s[1] for s in states]),
+            efforts=np.array([s[3] for s in states]),
+            stamp=self.time,
+        )
+
+    def gripper_width(self) -> float:
+        states = p.getJointStates(self.robot, self.finger_joints, physicsClientId=self.client)
+        return float(sum(s[0] for s in states))
+
+    def link_pose(self, link: int) -> Pose:
+        """A robot link's frame (not its centre of mass) in the world."""
+        state = p.getLinkState(self.robot, link, computeForwardKinematics=True, physicsClientId=self.client)
+        return Pose(np.array(state[4]), np.array(state[5]))
+
+    def hand_pose(self) -> Pose:
+        """The `panda_hand` link frame in the world."""
+        return self.link_pose(self.hand_link)
+
+    def inverse_kinematics(self, hand: Pose) -> np.ndarray:
+        """Arm joints (7,) that put `panda_hand` at `hand`: PyBullet's damped least squares
+        started at the measured joints, clipped to the joint limits. Its null-space variant
+        misses by centimetres, so none is used: started from the measured joints, the minimal-norm
+        steps keep a scripted motion close to where the arm is. For scripted motions in
+        `record/`; the pipeline's kinematics stage has its own."""
+        q = p.calculateInverseKinematics(
+            self.robot, self.hand_link, hand.position.tolist(), hand.quaternion.tolist(),
+            maxNumIterations=100, residualThreshold=1e-7, physicsClientId=self.client,
+        )
+        return np.clip(np.array(q[:7]), self.arm_limits[:, 0], self.arm_limits[:, 1])
+
+    # --- ground truth -------------------------------------------------------------------------
+
+    def container_pose(self) -> Pose:
+        """The container's object frame (bottom centre, z up) in the world."""
+        pos, quat = p.getBasePositionAndOrientation(self.container_body, physicsClientId=self.client)
+        world_from_inertial = _matrix(pos, quat)
+        return Pose.from_matrix(world_from_inertial @ np.linalg.inv(self._object_from_inertial))
+
+    def container_tilt(self) -> float:
+        """Angle (rad) between the container's z axis and the world's."""
+        z = self.container_pose().matrix()[:3, 2]
+        return float(np.arccos(np.clip(z[2], -1.0, 1.0)))
+
+    def ball_positions(self) -> np.ndarray:
+        return np.array([p.getBasePositionAndOrientation(b, physicsClientId=self.client)[0]
+                         for b in self.balls]).reshape(-1, 3)
+
+    def ball_poses(self) -> PoseSet:
+        states = [p.getBasePositionAndOrientation(b, physicsClientId=self.client) for b in self.balls]
+        return PoseSet(
+            name="balls",
+            positions=np.array([s[0] for s in states]).reshape(-1, 3),
+            quaternions=np.array([s[1] for s in states]).reshape(-1, 4),
+            stamp=self.time,
+        )
+
+    def gripper_contacts(self) -> list[Contact]:
+        """Contact points between any robot link and the container."""
+        points = p.getContactPoints(self.robot, self.container_body, physicsClientId=self.client)
+        return [
+            # PyBullet's normal points from body B (the container) to body A (the robot).
+            Contact(self.link_names.get(cp[3], "panda_link0"), np.array(cp[6]), np.array(cp[7]), float(cp[9]),
+                    float(cp[8]))
+            for cp in points
+        ]
+
+    def fingers_touching(self) -> bool:
+        """Both fingers touch the container."""
+        links = {contact.link for contact in self.gripper_contacts()}
+        return all(name in links for name in FINGER_LINKS)
+
+    def balls_in_container(self) -> np.ndarray:
+        """For each ball, whether its centre lies in the container's cavity."""
+        object_from_world = np.linalg.inv(self.container_pose().matrix())
+        return self.container.in_cavity(shapes.apply(object_from_world, self.ball_positions()))
+
+    def balls_in_pit(self) -> np.ndarray:
+        """For each ball, whether its centre lies in the ball pit's interior (inside the walls,
+        above the floor, below the walls' top)."""
+        sx, sy, sz = self.config.ball_pit_size
+        t = self.config.ball_pit_wall
+        local = self.ball_positions() - np.array(self.config.ball_pit_position)
+        inside = (np.abs(local[:, 0]) < sx / 2 - t) & (np.abs(local[:, 1]) < sy / 2 - t)
+        return inside & (local[:, 2] > t) & (local[:, 2] < sz)
+
+    def outcome(self) -> EpisodeOutcome:
+        """The episode's result now: success when every ball is inside the ball pit. The runner,
+        which knows what went wrong, fills in `failure_mode`."""
+        in_pit = self.balls_in_pit()
+        n = len(in_pit)
+        return EpisodeOutcome(
+            success=bool(n > 0 and in_pit.all()),
+            balls_total=n,
+            balls_in_pit=int(in_pit.sum()),
+            details=f"{int(in_pit.sum())} of {n} balls in the ball pit",
+            stamp=self.time,
+        )
+
+    def min_distance(self) -> float:
+        """The smallest signed distance between a dynamic body (container, ball) and any other
+        body (negative where they interpenetrate), among those closer than 1 cm; 0.01 if none."""
+        dynamic = self.dynamic_bodies()
+        others = [self.floor, self.robot, self.ball_pit]
+        pairs = [(a, b) for i, a in enumerate(dynamic) for b in dynamic[i + 1:] + others]
+        best = 0.01
+        for a, b in pairs:
+            for cp in p.getClosestPoints(a, b, 0.01, physicsClientId=self.client):
+                best = min(best, float(cp[8]))
+        return best
+
+    def state_vector(self) -> np.ndarray:
+        """Poses and velocities of every dynamic body and the robot's joints, concatenated: two
+        worlds are in the same state when these are equal."""
+        parts = []
+        for body in self.dynamic_bodies():
+            pos, quat = p.getBasePositionAndOrientation(body, physicsClientId=self.client)
+            lin, ang = p.getBaseVelocity(body, physicsClientId=self.client)
+            parts += [pos, quat, lin, ang]
+        joints = self.joint_state()
+        parts += [joints.positions, joints.velocities]
+        return np.concatenate([np.asarray(x, dtype=np.float64).ravel() for x in parts])
+
+    # --- lifetime -----------------------------------------------------------------------------
+
+    def close(self) -> None:
+        if self.client >= 0:
+            p.disconnect(self.client)
+            self.client = -1
+
+    def __enter__(self) -> World:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

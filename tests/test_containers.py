@@ -1,0 +1,160 @@
+"""Procedural containers, splits and external meshes: determinism, geometry, grasp frames."""
+
+from pathlib import Path
+
+import numpy as np
+import pybullet_data
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from ballpit.datasets import shapes
+from ballpit.datasets.containers import CLASSES, EVAL_CLASSES, make_container, mass_properties
+from ballpit.datasets.external import ExternalMeshError, load_external
+from ballpit.datasets.splits import SPLIT_CLASSES, SPLIT_SEEDS, split_container, split_of, split_seed
+
+classes = st.sampled_from(CLASSES)
+seeds = st.integers(0, 2_000_000)
+
+# The Panda hand in the EE frame (EE = panda_hand shifted 0.1 m along its z): each finger spans
+# x +-0.0105, y from the pad (at half the opening) 0.0264 outwards, z 0.0584-0.1122 of the hand;
+# the palm's collision box spans x +-0.032, y +-0.104, z -0.026-0.066 of the hand.
+FINGER_X, FINGER_DEPTH, FINGER_Z = 0.0105, 0.0264, (0.0584 - 0.1, 0.1122 - 0.1)
+PALM = ((-0.032, 0.032), (-0.104, 0.104), (-0.026 - 0.1, 0.066 - 0.1))
+
+
+def _grid(bounds, n=7) -> np.ndarray:
+    axes = [np.linspace(lo, hi, n) for lo, hi in bounds]
+    return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+
+
+def open_hand_points(half_opening: float = 0.04) -> np.ndarray:
+    fingers = [_grid(((-FINGER_X, FINGER_X), (s * half_opening, s * (half_opening + FINGER_DEPTH)), FINGER_Z))
+               for s in (-1, 1)]
+    return np.concatenate([*fingers, _grid(PALM)])
+
+
+def test_same_class_and_seed_give_the_same_instance():
+    for cls in CLASSES:
+        a, b = make_container(cls, 17), make_container(cls, 17)
+        assert a.params == b.params and a.name == b.name
+        assert all(np.array_equal(p.vertices, q.vertices) for p, q in zip(a.pieces, b.pieces))
+        assert make_container(cls, 18).params != a.params
+
+
+def test_unknown_class_and_negative_seed_are_refused():
+    with pytest.raises(ValueError, match="unknown container class"):
+        make_container("teapot", 0)
+    with pytest.raises(ValueError, match=">= 0"):
+        make_container("mug", -1)
+
+
+@settings(max_examples=30, deadline=None)
+@given(classes, seeds)
+def test_cavity_is_empty_and_walls_are_solid(cls, seed):
+    k = make_container(cls, seed)
+    centre = k.cavity.vertices.mean(axis=0)
+    assert k.in_cavity(centre[None])[0] and not k.occupancy(centre[None])[0]
+    inner = np.array([piece.vertices.mean(axis=0) for piece in k.pieces])
+    assert k.occupancy(inner).all()
+    assert not k.in_cavity(np.array([[0.0, 0.0, -0.01], [0.0, 0.0, k.height + 0.05]])).any()
+    assert 0.05 < k.mass_properties.mass < 1.0
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.sampled_from(EVAL_CLASSES), seeds)
+def test_handle_grasp_fits_the_open_panda_hand(cls, seed):
+    k = make_container(cls, seed)
+    for frame in k.grasps["handle"]:
+        for pose in frame.equivalents():
+            origin = pose[:3, 3]
+            assert k.occupancy(origin[None])[0], "the EE origin sits on the handle"
+            hand = shapes.apply(pose, open_hand_points())
+            assert not k.occupancy(hand).any(), "the open hand does not touch the container"
+            # Closing along y from 4 cm on each side meets the handle before the middle.
+            closing = shapes.apply(pose, np.array([[0.0, y, 0.0] for y in np.linspace(-0.04, 0.04, 81)]))
+            hits = np.flatnonzero(k.occupancy(closing))
+            assert 0.005 < 0.001 * (hits[-1] - hits[0]) < 0.04
+
+
+def test_grasp_frames_are_right_handed_with_a_flip_symmetry():
+    for cls in CLASSES:
+        k = make_container(cls, 3)
+        for frames in k.grasps.values():
+            for frame in frames:
+                r = frame.object_from_grasp[:3, :3]
+                assert np.allclose(r.T @ r, np.eye(3)) and np.isclose(np.linalg.det(r), 1.0)
+                flipped = frame.equivalents()[1]
+                assert np.allclose(flipped[:3, 2], r[:, 2]) and np.allclose(flipped[:3, 1], -r[:, 1])
+        assert "rim" in k.grasps
+
+
+def test_mass_properties_of_a_box_match_the_formula():
+    a, b, c, rho = 0.1, 0.06, 0.02, 1000.0
+    mp = mass_properties([shapes.box((0.3, 0.0, 0.0), (a / 2, b / 2, c / 2))], rho)
+    m = a * b * c * rho
+    assert np.isclose(mp.mass, m)
+    assert np.allclose(mp.com, [0.3, 0.0, 0.0])
+    assert np.allclose(np.diag(mp.inertia), m / 12 * np.array([b * b + c * c, a * a + c * c, a * a + b * b]))
+
+
+def test_two_pieces_combine_by_parallel_axes():
+    mp = mass_properties([shapes.box((-0.1, 0, 0), (0.01,) * 3), shapes.box((0.1, 0, 0), (0.01,) * 3)], 1000.0)
+    single = 0.008 * 0.02 * 0.02 / 12 * 2  # one cube's Ixx: m (b^2 + c^2) / 12, m = 0.008 kg
+    assert np.allclose(mp.com, 0.0, atol=1e-12)
+    assert np.isclose(mp.inertia[1, 1], 2 * (single + 0.008 * 0.01))
+
+
+@given(st.floats(-0.2, 0.2), st.floats(-0.2, 0.2), st.floats(-0.2, 0.2))
+def test_convex_piece_contains_matches_the_box(x, y, z):
+    piece = shapes.box((0.0, 0.0, 0.0), (0.1, 0.05, 0.02))
+    expected = abs(x) <= 0.1 and abs(y) <= 0.05 and abs(z) <= 0.02
+    near_face = min(abs(abs(x) - 0.1), abs(abs(y) - 0.05), abs(abs(z) - 0.02)) < 1e-9
+    if not near_face:
+        assert piece.contains(np.array([[x, y, z]]))[0] == expected
+
+
+def test_splits_are_disjoint_and_hold_their_classes():
+    ranges = sorted(SPLIT_SEEDS.values())
+    assert all(a[1] <= b[0] for a, b in zip(ranges, ranges[1:]))
+    assert SPLIT_CLASSES["demo"] == ("mug",)
+    assert set(SPLIT_CLASSES["eval"]) == {"mug", "basket", "bowl"}
+    for split in SPLIT_SEEDS:
+        assert split_of(split_seed(split, 0)) == split
+        assert split_of(split_seed(split, 999)) == split
+    assert split_container("eval", "bowl", 4).seed == split_seed("eval", 4)
+    with pytest.raises(ValueError, match="not in split"):
+        split_container("demo", "bowl", 0)
+    with pytest.raises(ValueError, match="out of range"):
+        split_seed("demo", 1000)
+
+
+MUG_URDF = Path(pybullet_data.getDataPath()) / "objects" / "mug.urdf"
+
+
+def test_external_urdf_mug_is_decomposed_and_cached(tmp_path):
+    k = load_external(MUG_URDF, cache_dir=tmp_path)
+    assert len(k.pieces) > 3 and len(list((tmp_path / "vhacd").glob("*.obj"))) == 1
+    lo, hi = k.visual_mesh().bounds
+    assert np.allclose([lo[2], (lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2], 0.0, atol=1e-9)
+    again = load_external(MUG_URDF, cache_dir=tmp_path)
+    assert all(np.array_equal(p.vertices, q.vertices) for p, q in zip(k.pieces, again.pieces))
+    # The mug stays hollow: its axis is free above the floor, its wall is solid.
+    axis = np.array([[0.0, -0.02, z] for z in (0.03, 0.06, 0.09)])
+    assert not k.occupancy(axis).any() and k.in_cavity(axis).all()
+
+
+def test_external_scale_and_upright_rotation(tmp_path):
+    k = load_external(MUG_URDF, scale=2.0, upright_rpy_deg=(90.0, 0.0, 0.0), cache_dir=tmp_path)
+    lo, hi = k.visual_mesh().bounds
+    # Rolled by 90 degrees about x, the mug's 0.1 m height lies along -y, doubled.
+    assert np.isclose(hi[1] - lo[1], 0.2, atol=1e-6)
+
+
+def test_external_rejects_what_it_cannot_read(tmp_path):
+    bad = tmp_path / "thing.ply"
+    bad.write_text("ply")
+    with pytest.raises(ExternalMeshError, match="OBJ, STL or URDF"):
+        load_external(bad, cache_dir=tmp_path)
+    with pytest.raises(ExternalMeshError):
+        load_external(tmp_path / "missing.obj", cache_dir=tmp_path)

@@ -1,0 +1,185 @@
+"""The PyBullet world: physical sanity per class, determinism, robot access, ground truth."""
+
+from pathlib import Path
+
+import numpy as np
+import pybullet as p
+import pybullet_data
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from ballpit.datasets.containers import CLASSES, make_container
+from ballpit.record.config import WorldConfig
+from ballpit.datasets.splits import split_seed
+from ballpit.record.world import World, container_for, plan_scene
+
+MAX_TILT = np.deg2rad(2.0)
+
+
+def _balls_for(cls: str, n: int) -> int:
+    # A bottle's neck is narrower than a ball: it is only checked for standing upright.
+    return 0 if cls == "bottle" else n
+
+
+def check_sanity(cls: str, seed: int, num_balls: int) -> None:
+    container = make_container(cls, seed)
+    with World.build(WorldConfig(num_balls=_balls_for(cls, num_balls)), container, seed) as world:
+        assert world.min_distance() > -1e-4, "nothing interpenetrates at the start"
+        world.settle(max_s=3.0)
+        assert world.container_tilt() < MAX_TILT
+        assert world.balls_in_container().all()
+        assert np.linalg.norm(world.container_pose().position[:2] - [0.5, 0.0]) < 0.005
+
+
+@pytest.mark.parametrize("cls", CLASSES)
+@pytest.mark.parametrize("seed,num_balls", [(0, 1), (1, 7)])
+def test_container_settles_upright_with_its_balls_inside(cls, seed, num_balls):
+    check_sanity(cls, seed, num_balls)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("cls", CLASSES)
+@pytest.mark.parametrize("num_balls", [1, 7])
+def test_sanity_over_ten_seeds(cls, num_balls):
+    for seed in range(10):
+        check_sanity(cls, seed, num_balls)
+
+
+def _run(seed: int, container_seed: int = 2) -> np.ndarray:
+    with World.build(WorldConfig(num_balls=3), make_container("basket", container_seed), seed) as world:
+        home = np.array(world.config.robot_home)
+        for k in range(120):
+            world.command_arm(home + 0.3 * np.sin(k / 40.0))
+            world.step()
+        world.close_gripper()
+        world.step(60)
+        return world.state_vector()
+
+
+def test_same_seed_gives_the_same_state_bit_for_bit():
+    a, b = _run(5), _run(5)
+    assert a.tobytes() == b.tobytes()
+    assert not np.array_equal(a, _run(6))
+
+
+def test_worlds_in_one_process_are_independent():
+    cfg = WorldConfig(num_balls=1)
+    with World.build(cfg, make_container("mug", 0), 0) as a, World.build(cfg, make_container("mug", 0), 0) as b:
+        assert a.client != b.client
+        before = b.state_vector()
+        a.step(120)
+        assert np.array_equal(b.state_vector(), before)
+        assert not np.array_equal(a.state_vector(), before)
+
+
+@settings(max_examples=12, deadline=None)
+@given(st.sampled_from(["mug", "basket", "bowl", "box"]), st.integers(0, 10_000), st.integers(0, 12),
+       st.floats(-180.0, 180.0), st.floats(0.0, 90.0))
+def test_scene_drops_balls_apart_above_the_container(cls, seed, num_balls, yaw_lo, yaw_span):
+    container = make_container(cls, seed)
+    cfg = WorldConfig(num_balls=num_balls, yaw_range_deg=(yaw_lo, yaw_lo + yaw_span))
+    scene = plan_scene(cfg, container, seed)
+    assert scene.ball_positions.shape == (num_balls, 3)
+    assert yaw_lo - 1e-9 <= np.rad2deg(scene.container_yaw) <= yaw_lo + yaw_span + 1e-9
+    if num_balls > 1:
+        d = np.linalg.norm(scene.ball_positions[:, None] - scene.ball_positions[None], axis=-1)
+        assert d[np.triu_indices(num_balls, 1)].min() >= 2 * cfg.ball_radius
+    assert (scene.ball_positions[:, 2] > container.height + cfg.ball_radius).all()
+    again = plan_scene(cfg, container, seed)
+    assert np.array_equal(again.ball_positions, scene.ball_positions)
+
+
+def test_outcome_counts_balls_in_the_ball_pit():
+    cfg = WorldConfig(num_balls=2)
+    with World.build(cfg, make_container("mug", 3), 3) as world:
+        world.settle()
+        assert not world.outcome().success and world.outcome().balls_in_pit == 0
+        pit = np.array(cfg.ball_pit_position)
+        p.resetBasePositionAndOrientation(world.balls[0], (pit + [0.05, 0.0, 0.03]).tolist(), (0, 0, 0, 1),
+                                          physicsClientId=world.client)
+        world.step(240)
+        assert world.outcome().balls_in_pit == 1 and not world.outcome().success
+        p.resetBasePositionAndOrientation(world.balls[1], (pit + [-0.05, 0.05, 0.03]).tolist(), (0, 0, 0, 1),
+                                          physicsClientId=world.client)
+        world.step(240)
+        outcome = world.outcome()
+        assert outcome.success and outcome.balls_total == 2 and outcome.balls_in_pit == 2
+        assert world.balls_in_pit().all() and not world.balls_in_container().any()
+
+
+def test_friction_mapping_follows_the_config():
+    container = make_container("mug", 0)
+    for choice, expected in (("dynamic", 0.8), ("static", 1.2)):
+        with World.build(WorldConfig(num_balls=0, lateral_friction=choice), container, 0) as world:
+            info = p.getDynamicsInfo(world.container_body, -1, physicsClientId=world.client)
+            assert info[1] == pytest.approx(expected)
+
+
+def test_container_mass_and_inertia_reach_the_simulator():
+    container = make_container("bowl", 4)
+    with World.build(WorldConfig(num_balls=0), container, 4) as world:
+        info = p.getDynamicsInfo(world.container_body, -1, physicsClientId=world.client)
+        assert info[0] == pytest.approx(container.mass_properties.mass)
+        moments = np.linalg.eigvalsh(container.mass_properties.inertia)
+        assert np.allclose(sorted(info[2]), moments, rtol=1e-6)
+        # The object frame is the bottom centre at the planned pose, not the centre of mass.
+        assert np.allclose(world.container_pose().matrix(), world.scene.container_pose().matrix(), atol=1e-9)
+
+
+def test_arm_tracks_joint_commands_and_reports_measured_joints():
+    with World.build(WorldConfig(num_balls=0), make_container("mug", 0), 0) as world:
+        target = np.array(world.config.robot_home) + [0.2, -0.1, 0.1, 0.2, 0.0, -0.1, 0.3]
+        world.command_arm(target)
+        world.step(480)
+        state = world.joint_state()
+        assert state.names[:7] == [f"panda_joint{i}" for i in range(1, 8)]
+        assert np.abs(state.positions[:7] - target).max() < 2e-3
+        assert state.stamp == pytest.approx(2.0)
+
+
+def test_gripper_opens_and_closes():
+    with World.build(WorldConfig(num_balls=0), make_container("mug", 0), 0) as world:
+        assert world.gripper_width() == pytest.approx(0.08)
+        world.close_gripper()
+        world.step(240)
+        assert world.gripper_width() < 0.002
+        world.command_gripper(0.05)
+        world.step(240)
+        assert world.gripper_width() == pytest.approx(0.05, abs=1e-3)
+        assert world.gripper_contacts() == []
+
+
+def test_inverse_kinematics_reaches_a_top_down_pose():
+    with World.build(WorldConfig(num_balls=0), make_container("mug", 0), 0) as world:
+        target = world.hand_pose()
+        goal = type(target)(target.position + [0.15, 0.1, -0.25], target.quaternion)
+        world.reset_arm(world.inverse_kinematics(goal))
+        assert np.linalg.norm(world.hand_pose().position - goal.position) < 1e-4
+        reached = world.hand_pose().matrix()[:3, :3]
+        assert np.allclose(reached, goal.matrix()[:3, :3], atol=1e-3)
+
+
+def test_ball_pit_holds_a_dropped_ball():
+    cfg = WorldConfig(num_balls=1)
+    with World.build(cfg, make_container("mug", 1), 1) as world:
+        pit = np.array(cfg.ball_pit_position)
+        p.resetBasePositionAndOrientation(world.balls[0], (pit + [0.1, -0.1, 0.3]).tolist(), (0, 0, 0, 1),
+                                          physicsClientId=world.client)
+        world.step(720)
+        assert world.balls_in_pit().all()
+
+
+def test_container_for_follows_the_config(tmp_path):
+    by_seed = container_for(WorldConfig(object_class="bowl"), episode_seed=7)
+    assert by_seed.object_class == "bowl" and by_seed.seed == split_seed("eval", 7)
+    fixed = container_for(WorldConfig(object_class="basket", object_split="train", object_instance=3), 7)
+    assert fixed.seed == split_seed("train", 3)
+    mesh = Path(pybullet_data.getDataPath()) / "objects" / "mug.urdf"
+    handle = (0.0, 0.07, 0.06, 1.0, 0.0, 0.0, 0.0)
+    external = container_for(WorldConfig(object_mesh=str(mesh), object_handle_frame=handle), 0, cache_dir=tmp_path)
+    assert external.seed == -1 and np.allclose(external.grasps["handle"][0].object_from_grasp[:3, 3], handle[:3])
+    with World.build(WorldConfig(num_balls=1), external, 0, cache_dir=tmp_path) as world:
+        assert world.min_distance() > -1e-4
+        world.settle()
+        assert world.container_tilt() < MAX_TILT and world.balls_in_container().all()
