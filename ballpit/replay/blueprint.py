@@ -1,0 +1,121 @@
+"""The Rerun blueprint of `ballpit replay view`: one function per layout, from entity paths only.
+
+Every episode's entities live under its own prefix (see `ballpit.replay.view`), so one layout
+function, given a prefix, lays out one episode; two episodes go side by side (an episode and its
+re-run or re-simulation), more go into one tab each (the failures of a run). The layout depends
+only on the prefixes and camera names, so it can be sent before any data is logged.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Literal
+
+import rerun.blueprint as rrb
+
+Layout = Literal["auto", "single", "side_by_side", "tabs"]
+
+# The children of a camera entity that are images: the 3-D view shows the camera's frustum only.
+CAMERA_IMAGES = ("rgb", "depth", "mask", "gt_mask", "detections")
+
+
+@dataclass(frozen=True)
+class EpisodeEntities:
+    """Where one episode was logged: `prefix` ("/<label>") and the cameras found in its log."""
+
+    label: str
+    prefix: str
+    cameras: tuple[str, ...]
+
+    @property
+    def world(self) -> str:
+        return f"{self.prefix}/world"
+
+    def camera(self, name: str) -> str:
+        return f"{self.world}/cameras/{name}"
+
+    @property
+    def plots(self) -> str:
+        return f"{self.prefix}/plots"
+
+    @property
+    def log(self) -> str:
+        return f"{self.prefix}/log"
+
+    @property
+    def outcome(self) -> str:
+        return f"{self.prefix}/outcome"
+
+
+def scene_view(ep: EpisodeEntities, title: str) -> rrb.Spatial3DView:
+    hidden = [f"- {ep.camera(c)}/{child}" for c in ep.cameras for child in CAMERA_IMAGES]
+    return rrb.Spatial3DView(origin=ep.world, contents=[f"+ {ep.world}/**", *hidden], name=title)
+
+
+def camera_views(ep: EpisodeEntities, title: str) -> list[rrb.Spatial2DView]:
+    """Per camera, left to right: RGB with the predicted mask and the detections over it, RGB with
+    the ground-truth mask, depth."""
+    views = []
+    for c in ep.cameras:
+        cam = ep.camera(c)
+        views += [
+            rrb.Spatial2DView(origin=cam, contents=[f"+ {cam}/rgb", f"+ {cam}/mask", f"+ {cam}/detections"], name=f"{title}{c}: predicted"),
+            rrb.Spatial2DView(origin=cam, contents=[f"+ {cam}/rgb", f"+ {cam}/gt_mask"], name=f"{title}{c}: ground truth"),
+            rrb.Spatial2DView(origin=cam, contents=[f"+ {cam}/depth"], name=f"{title}{c}: depth"),
+        ]
+    return views
+
+
+def plot_views(ep: EpisodeEntities, title: str) -> list[rrb.TimeSeriesView]:
+    return [
+        rrb.TimeSeriesView(origin=f"{ep.plots}/joints", name=f"{title}joints: commanded vs measured"),
+        rrb.TimeSeriesView(
+            origin=ep.plots,
+            contents=[f"+ {ep.plots}/{part}/**" for part in ("kinematics", "events", "contacts", "perception")],
+            name=f"{title}IK residual, manipulability, contacts, events",
+        ),
+        # Energies are indexed by optimiser iteration only: they show on the `step` timeline.
+        rrb.TimeSeriesView(origin=f"{ep.plots}/grasp_energy", name=f"{title}grasp energy per candidate (timeline: step)"),
+    ]
+
+
+def text_views(ep: EpisodeEntities, title: str) -> list[rrb.View]:
+    return [
+        rrb.TextDocumentView(origin=ep.outcome, name=f"{title}outcome"),
+        rrb.TextLogView(origin=ep.log, name=f"{title}planner, events, stages"),
+    ]
+
+
+def episode_container(ep: EpisodeEntities, *, compact: bool = False, titled: bool = False) -> rrb.Container:
+    """One episode's views. `compact` stacks them in one column (for a side-by-side comparison)."""
+    title = f"{ep.label}: " if titled else ""
+    scene = scene_view(ep, f"{title}scene")
+    cameras = rrb.Grid(*camera_views(ep, title), grid_columns=3, name=f"{title}cameras")
+    plots = rrb.Tabs(*plot_views(ep, title))
+    text = rrb.Tabs(*text_views(ep, title))
+    if compact:
+        return rrb.Vertical(rrb.Tabs(scene, cameras), plots, text, row_shares=[3, 2, 1.5], name=ep.label)
+    return rrb.Horizontal(
+        rrb.Vertical(scene, plots, row_shares=[3, 2]),
+        rrb.Vertical(cameras, text, row_shares=[3, 2]),
+        column_shares=[3, 2],
+        name=ep.label,
+    )
+
+
+def view_blueprint(episodes: Sequence[EpisodeEntities], layout: Layout = "auto") -> rrb.Blueprint:
+    """`auto`: one episode alone, two side by side, more in one tab each."""
+    if not episodes:
+        raise ValueError("a view needs at least one episode")
+    if layout == "auto":
+        layout = {1: "single", 2: "side_by_side"}.get(len(episodes), "tabs")
+    if layout == "single" and len(episodes) > 1:
+        raise ValueError(f"layout 'single' shows one episode, got {len(episodes)}")
+    if layout == "single":
+        root = episode_container(episodes[0])
+    elif layout == "side_by_side":
+        root = rrb.Horizontal(*(episode_container(ep, compact=True, titled=True) for ep in episodes))
+    else:
+        root = rrb.Tabs(*(episode_container(ep) for ep in episodes))
+    return rrb.Blueprint(root, rrb.TimePanel(timeline="sim_time"), collapse_panels=False)
