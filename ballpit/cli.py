@@ -78,6 +78,39 @@ def replay_recover(
     typer.echo(f"{fixed}: {report.messages} messages, {report.metadata} metadata, {report.attachments} attachments ({broken} {state})")
 
 
+@replay_app.command("view")
+def replay_view(
+    paths: Annotated[list[Path], typer.Argument(help="One or more episode logs (an episode and its re-run, or many failures).")],
+    save: Annotated[Optional[Path], typer.Option("--save", help="Write the Rerun recording (.rrd) here.")] = None,
+    serve_web: Annotated[bool, typer.Option("--serve-web", help="Serve the web viewer on 127.0.0.1 until Ctrl-C.")] = False,
+    spawn: Annotated[bool, typer.Option("--spawn", help="Open the native Rerun viewer.")] = False,
+    layout: Annotated[str, typer.Option(help="auto, single, side_by_side or tabs.")] = "auto",
+    web_port: Annotated[int, typer.Option(help="Port of the web viewer (with --serve-web).")] = 9090,
+) -> None:
+    """Build a Rerun recording of episode logs with a blueprint: cameras, 3-D scene, plots, text."""
+    from ballpit.replay.view import build_view
+
+    if serve_web + spawn > 1:
+        raise UserError("choose one of --serve-web and --spawn")
+    if not (save or serve_web or spawn):
+        raise UserError("say where the view goes: --save OUT.rrd, --serve-web or --spawn")
+    if layout not in ("auto", "single", "side_by_side", "tabs"):
+        raise UserError(f"unknown layout {layout!r}: auto, single, side_by_side or tabs")
+    mode = "serve" if serve_web else "spawn" if spawn else "save"
+    result = build_view(paths, save, mode, layout=layout, web_port=web_port)  # type: ignore[arg-type]
+    names = ", ".join(e.prefix for e in result.episodes)
+    if result.rrd is not None and save is not None:
+        typer.echo(f"{result.rrd}: {len(result.episodes)} episode(s) ({names}) in {result.seconds:.2f} s")
+    if result.viewer is not None:
+        typer.echo(f"web viewer at {result.viewer.url} (Ctrl-C to stop)")
+        try:
+            result.viewer.wait()
+        except KeyboardInterrupt:
+            pass
+        finally:
+            result.viewer.close()
+
+
 def main(argv: list[str] | None = None) -> None:
     try:
         app(args=argv, prog_name="ballpit", standalone_mode=True)

@@ -10,11 +10,16 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import trimesh
 from scipy.optimize import linprog
 from scipy.spatial import ConvexHull, HalfspaceIntersection
+
+
+# Relative tolerance for recognising a piece as a box (see `ConvexPiece.as_box`).
+BOX_TOLERANCE = 1e-9
 
 
 @dataclass(frozen=True, eq=False)
@@ -42,7 +47,40 @@ class ConvexPiece:
         return self.signed_distance_bound(points) <= margin
 
     def mesh(self) -> trimesh.Trimesh:
+        """The hull as a closed mesh, built once (mass properties, OBJ files and the visual mesh
+        all need it): shared, so do not modify it."""
+        return self._mesh
+
+    @cached_property
+    def _mesh(self) -> trimesh.Trimesh:
         return trimesh.convex.convex_hull(self.vertices)
+
+    def as_box(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """`(frame, half_extents)` when the piece is a rectangular box in any orientation (`frame`
+        a 4x4 pose of its centre and axes), else None. The simulator collides primitive boxes
+        faster than hulls, and exactly (a hull carries a collision margin outside it)."""
+        return self._box
+
+    @cached_property
+    def _box(self) -> tuple[np.ndarray, np.ndarray] | None:
+        if len(self.vertices) != 8 or len(self.halfspaces) != 6:
+            return None
+        normals = self.halfspaces[:, :3]
+        second = np.flatnonzero(np.abs(normals @ normals[0]) < BOX_TOLERANCE)
+        if len(second) == 0:
+            return None
+        axes = np.column_stack([normals[0], normals[second[0]], np.cross(normals[0], normals[second[0]])])
+        # Every face normal must be one of the three axes, either way round.
+        if not np.allclose(np.sort(np.abs(normals @ axes), axis=1), [0.0, 0.0, 1.0], atol=BOX_TOLERANCE):
+            return None
+        centre = self.vertices.mean(axis=0)
+        local = np.abs((self.vertices - centre) @ axes)
+        half = local.max(axis=0)
+        if not np.allclose(local, half, atol=BOX_TOLERANCE * half.max()):
+            return None
+        frame = np.eye(4)
+        frame[:3, :3], frame[:3, 3] = axes, centre
+        return frame, half
 
 
 def _unique_planes(equations: np.ndarray) -> np.ndarray:
@@ -65,6 +103,24 @@ def union_contains(pieces: Sequence[ConvexPiece], points: np.ndarray, margin: fl
     for piece in pieces:
         inside |= piece.contains(points, margin)
     return inside
+
+
+def column_hits(pieces: Sequence[ConvexPiece], xy: np.ndarray, z_range: tuple[float, float],
+                margin: float = 0.0) -> np.ndarray:
+    """True where the vertical segment over a point of `xy` (N, 2), from height `z_range[0]` to
+    `z_range[1]`, meets at least one piece grown by `margin` (exact, not sampled)."""
+    xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    hits = np.zeros(len(xy), dtype=bool)
+    for piece in pieces:
+        n, d = piece.halfspaces[:, :3], piece.halfspaces[:, 3]
+        # Face f holds the points with n_z z <= slack_f: an upper bound on z where n_z > 0, a lower
+        # one where n_z < 0, and a condition on xy alone for vertical faces.
+        slack = margin - d - xy @ n[:, :2].T
+        up, down, flat = n[:, 2] > 1e-12, n[:, 2] < -1e-12, np.abs(n[:, 2]) <= 1e-12
+        top = np.min(slack[:, up] / n[up, 2], axis=1, initial=z_range[1])
+        bottom = np.max(slack[:, down] / n[down, 2], axis=1, initial=z_range[0])
+        hits |= (bottom <= top) & (slack[:, flat] >= 0.0).all(axis=1)
+    return hits
 
 
 def box(center: Sequence[float], half_extents: Sequence[float]) -> ConvexPiece:

@@ -148,6 +148,17 @@ class EpisodeReader:
         for schema in self._schemas.values():
             if schema.name not in codec.BY_SCHEMA:
                 raise LogFormatError(f"{self.path} has schema {schema.name!r}, which is not a ballpit schema")
+        for channel in self._channels.values():
+            try:
+                want = codec.BY_TYPE[topics.spec_for(channel.topic).value_type].schema_name
+            except ValueError:
+                raise LogFormatError(f"{self.path} has topic {channel.topic!r}, which this version does not know") from None
+            got = self._schemas[channel.schema_id].name
+            if got != want:
+                raise LogFormatError(
+                    f"{self.path}: topic {channel.topic} holds {got}, this version expects {want} "
+                    "(the log was written by another version of ballpit)"
+                )
 
     # -- raw records ------------------------------------------------------------------------
 

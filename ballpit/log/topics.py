@@ -33,13 +33,16 @@ TOPICS: tuple[Topic, ...] = (
     Topic("/perception/{name}/mask", t.Mask, "predicted mask of the container"),
     Topic("/perception/{name}/cloud", t.PointCloud, "one camera's cropped cloud (world frame)"),
     Topic("/perception/cloud", t.PointCloud, "merged partial cloud of the container (world frame)"),
+    Topic("/perception/sample", t.PointCloud, "the fixed-size sample of the merged cloud handed to grasping"),
+    Topic("/perception/outliers", t.Tensor, "per camera: mask points, outliers removed, points cropped, kept, crop box"),
     Topic("/perception/quality", t.Tensor, "against the ground truth: mask_iou (per camera), cloud_precision, cloud_coverage"),
     Topic("/grasp/query_points", t.PointCloud, "query points in the gripper frame"),
-    Topic("/grasp/candidates", t.PoseSet, "optimised grasp candidates with their final energies"),
+    Topic("/grasp/candidates", t.PoseSet, "optimised grasp candidates (world_from_grasp) with their final energies"),
+    Topic("/grasp/initial_candidates", t.PoseSet, "the candidates' random initial poses"),
     Topic("/grasp/energies", t.Tensor, "energy of every candidate at every iteration (iterations x candidates)"),
     Topic("/grasp/descriptors", t.Tensor, "descriptors at the chosen pose's query points"),
     Topic("/grasp/target_descriptors", t.Tensor, "demo-mean target descriptors"),
-    Topic("/grasp/pose", t.Pose, "chosen grasp pose (world_from_hand)"),
+    Topic("/grasp/pose", t.Pose, "chosen grasp pose: world_from_grasp (hand axes, origin between the fingertips)"),
     Topic("/grasp/ground_truth", t.PoseSet, "ground-truth handle grasp frames of the container"),
     Topic("/kinematics/plan", t.JointTrajectory, "planned joint trajectory"),
     Topic("/kinematics/keyframes", t.PoseSet, "Cartesian keyframes of the plan"),
@@ -59,8 +62,11 @@ TOPICS: tuple[Topic, ...] = (
 TF = "/tf"
 PERCEPTION_CLOUD = "/perception/cloud"
 PERCEPTION_QUALITY = "/perception/quality"
+PERCEPTION_SAMPLE = "/perception/sample"
+PERCEPTION_OUTLIERS = "/perception/outliers"
 GRASP_QUERY_POINTS = "/grasp/query_points"
 GRASP_CANDIDATES = "/grasp/candidates"
+GRASP_INITIAL_CANDIDATES = "/grasp/initial_candidates"
 GRASP_ENERGIES = "/grasp/energies"
 GRASP_DESCRIPTORS = "/grasp/descriptors"
 GRASP_TARGET_DESCRIPTORS = "/grasp/target_descriptors"

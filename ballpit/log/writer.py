@@ -215,3 +215,34 @@ class EpisodeWriter:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+class NullWriter:
+    """Stands in for an `EpisodeWriter` when logging is off (benchmarks): accepts and drops all."""
+
+    def write(self, topic: str, value: Any, stamp: float | None = None) -> None:
+        pass
+
+    def camera_frame(self, frame: t.CameraFrame) -> None:
+        pass
+
+    def joint_sample(self, topic: str, names: list[str], stamp: float, positions, velocities=None, efforts=None) -> None:
+        pass
+
+    def attach(self, name: str, data: bytes, media_type: str = "", stamp: float = 0.0) -> None:
+        pass
+
+    def metadata(self, name: str, data: dict[str, str]) -> None:
+        pass
+
+    def stage_boundary(self) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+    def __enter__(self) -> NullWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        pass

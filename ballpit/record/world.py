@@ -43,6 +43,7 @@ REST_LINEAR = 2e-3
 REST_ANGULAR = 2e-2
 # PyBullet keeps convex hulls this far apart (their collision margin): a container set exactly on
 # the floor starts 1 mm "inside" it and is pushed up; starting it 1 mm up, it starts touching.
+# Primitive boxes have their margin inside: they collide at their true faces.
 COLLISION_MARGIN = 0.001
 
 
@@ -82,9 +83,7 @@ def _drop_candidates(rng: np.random.Generator, container: Container, radius: flo
     below_rim = np.column_stack([xy, np.full(count, rim - margin - 1e-4)])
     ok = container.cavity.contains(below_rim, margin=-margin)
     # The fall column from the rim up past the handle must not touch any piece.
-    for z in np.arange(rim - radius, container.height + 2 * radius, radius / 2):
-        column = np.column_stack([xy, np.full(count, z)])
-        ok &= ~shapes.union_contains(container.pieces, column, margin=margin)
+    ok &= ~shapes.column_hits(container.pieces, xy, (rim - radius, container.height + 2 * radius), margin)
     return xy[ok]
 
 
@@ -92,8 +91,10 @@ def _ball_starts(rng: np.random.Generator, config: WorldConfig, container: Conta
     """Start positions (object frame) of the balls: over the opening, at random heights above the
     container's top, at least a diameter plus 2 mm apart."""
     r = config.ball_radius
+    if config.num_balls == 0:
+        return np.zeros((0, 3))
     candidates = _drop_candidates(rng, container, r, 4096)
-    if config.num_balls and len(candidates) == 0:
+    if len(candidates) == 0:
         raise ValueError(f"{container.name}: no place to drop a ball of radius {r} m into its opening")
     placed: list[np.ndarray] = []
     lo, hi = config.ball_drop_height_range
@@ -116,12 +117,17 @@ def plan_scene(config: WorldConfig, container: Container, seed: int) -> Scene:
     """Draw the random start of an episode from `seed`: container yaw and ball drop points."""
     rng = np.random.default_rng(seed)
     yaw = float(np.deg2rad(rng.uniform(*config.yaw_range_deg)))
-    # Stand the lowest collision point on the floor (VHACD pieces may reach below the mesh).
-    bottom = min(float(piece.vertices[:, 2].min()) for piece in container.pieces)
-    position = np.array(config.container_position, dtype=np.float64) + [0.0, 0.0, COLLISION_MARGIN - bottom]
+    # Stand the lowest collision surface on the floor (VHACD pieces may reach below the mesh).
+    bottom = min(float(piece.vertices[:, 2].min()) - collision_margin(piece) for piece in container.pieces)
+    position = np.array(config.container_position, dtype=np.float64) + [0.0, 0.0, -bottom]
     pose = Pose(position, Rotation.from_euler("z", yaw).as_quat()).matrix()
     balls = shapes.apply(pose, _ball_starts(rng, config, container))
     return Scene(seed=seed, container_yaw=yaw, container_position=position, ball_positions=balls)
+
+
+def collision_margin(piece: shapes.ConvexPiece) -> float:
+    """How far outside `piece` the simulator's collision surface lies (see `COLLISION_MARGIN`)."""
+    return 0.0 if piece.as_box() is not None else COLLISION_MARGIN
 
 
 def container_for(config: WorldConfig, episode_seed: int, cache_dir: Path | None = None) -> Container:
@@ -254,11 +260,30 @@ class World:
         path = self._cache_dir / "meshes" / f"{kind}-{digest(text)}.obj"
         return str(write_once(path, text.encode()))
 
+    def _container_collision_shape(self) -> int:
+        """One compound of the container's pieces: box pieces as primitive boxes, the others as
+        hulls, all hulls from one OBJ file (PyBullet makes a hull of each of its groups)."""
+        boxes = [(piece.as_box(), piece) for piece in self.container.pieces]
+        hulls = [piece.mesh() for box, piece in boxes if box is None]
+        frames = [box for box, _ in boxes if box is not None]
+        types = [p.GEOM_BOX] * len(frames)
+        half_extents = [half.tolist() for _, half in frames]
+        files = [""] * len(frames)
+        poses = [_pose_tuple(frame) for frame, _ in frames]
+        if hulls:
+            types.append(p.GEOM_MESH)
+            half_extents.append([0.0, 0.0, 0.0])
+            files.append(self._mesh_file("collision", shapes.obj_text(hulls)))
+            poses.append(([0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]))
+        return p.createCollisionShapeArray(
+            types, halfExtents=half_extents, fileNames=files, collisionFramePositions=[pos for pos, _ in poses],
+            collisionFrameOrientations=[quat for _, quat in poses], physicsClientId=self.client,
+        )
+
     def _load_container(self) -> tuple[int, np.ndarray]:
         c, k = self.client, self.container
-        collision = self._mesh_file("collision", shapes.obj_text([piece.mesh() for piece in k.pieces]))
+        shape = self._container_collision_shape()
         visual = self._mesh_file("visual", shapes.obj_text([k.visual_mesh()]))
-        shape = p.createCollisionShape(p.GEOM_MESH, fileName=collision, physicsClientId=c)
         vis = p.createVisualShape(p.GEOM_MESH, fileName=visual, rgbaColor=k.rgba, physicsClientId=c)
         mp = k.mass_properties
         moments, axes = _principal_frame(mp.inertia)

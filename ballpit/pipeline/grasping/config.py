@@ -30,22 +30,29 @@ class LNDFConfig(Section):
 
 
 class GraspingConfig(Section):
-    """Energy minimisation over grasp poses (L-NDF), plus the query points' box."""
+    """Energy minimisation over grasp poses (L-NDF), plus the query points' box.
+
+    Defaults differ from the paper's 20 inits x 500 iterations x 1000 random points: 200
+    iterations, 150 lattice points and successive halving (20 -> 10 -> 5 -> 3 candidates at
+    iterations 25, 50, 100) reached the same paper-energy of the chosen grasp on the benchmark
+    scenes at a fraction of the cost (`benchmarks/grasp_speed.py --sweep`). Set
+    `iterations=500 num_query_points=1000 query_shape=box prune_at=[]` for the paper's method.
+    """
 
     num_inits: int = Field(20, ge=1, le=1024)
-    iterations: int = Field(500, ge=1, le=10000)
+    iterations: int = Field(200, ge=1, le=10000)
     learning_rate: float = Field(1e-2, gt=0.0)
     energy: Literal["l1", "cosine"] = "l1"
-    num_query_points: int = Field(1000, ge=3)
+    num_query_points: int = Field(150, ge=3)
     query_box_min: tuple[float, float, float] = (-0.04, -0.02, -0.05)
     query_box_max: tuple[float, float, float] = (0.04, 0.02, 0.02)
-    query_shape: Literal["box", "grid"] = "box"  # uniform random in the box, or a lattice
+    query_shape: Literal["box", "grid"] = "grid"  # a lattice in the box, or uniform random in it
     query_seed: int = 0  # of the random box points (they are fixed for a config, like demos)
     # Origin of the query frame in the panda_hand frame: the point between the fingertips. The
     # paper's "hand offset (0, 0, -0.1)" is the inverse transform.
     query_frame_offset: tuple[float, float, float] = (0.0, 0.0, 0.1)
     # Successive halving: the iterations at which the worse half of the candidates is dropped.
-    prune_at: tuple[int, ...] = ()
+    prune_at: tuple[int, ...] = (25, 50, 100)
     # Early stopping: stop once no candidate improved by more than the tolerance (energy units)
     # over `early_stop_patience` iterations; 0 disables it.
     early_stop_tol: float = Field(0.0, ge=0.0)

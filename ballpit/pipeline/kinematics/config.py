@@ -1,14 +1,90 @@
-"""Config of the kinematics stage (differential IK and the pour state machine)."""
+"""Config of the kinematics stage (differential IK and the pour state machine).
 
-from pydantic import Field
+Frames and offsets (see `ballpit.pipeline.kinematics.planner` for the full story):
+- the grasp pose is `world_from_grasp`, a frame with the Panda hand's axes (fingers close along
+  y, approach along +z) whose origin is the point to grasp;
+- `hand_offset` is where the commanded link (`panda_hand`) sits in that grasp frame:
+  world_from_hand = world_from_grasp @ Translation(hand_offset). The paper's (0, 0, -0.1) puts the
+  hand 10 cm behind the grasp point along the approach axis, which is about where the finger pads
+  of the Panda close (they are 0.1034 m ahead of `panda_hand`). A grasp stage that already
+  outputs `panda_hand` poses uses (0, 0, 0).
+"""
+
+import math
+from typing import Literal
+
+from pydantic import Field, field_validator
 
 from ballpit.configbase import Section
 
+Vec3 = tuple[float, float, float]
+Joints7 = tuple[float, float, float, float, float, float, float]
+
+# The Panda's usual "ready" configuration: elbow up, hand pointing down, mid-range joints.
+READY_JOINTS: Joints7 = (0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785)
+
+
+class StateDurations(Section):
+    """Shortest time (s) of each part of the pour. Motions last longer when the joint, linear or
+    angular speed limits demand it; holds last exactly this long."""
+
+    initial_s: float = Field(0.5, ge=0.0)  # hold at the initial joints while the gripper opens
+    settle_s: float = Field(1.0, ge=0.0)  # wait for the container and balls to settle
+    pregrasp_s: float = Field(2.5, ge=0.0)  # joint-space move to the pre-grasp pose
+    grasp_s: float = Field(1.5, ge=0.0)  # straight approach along the hand's +z
+    close_s: float = Field(1.0, ge=0.0)  # gripper closing, arm still
+    lift_s: float = Field(1.5, ge=0.0)  # straight up
+    move_to_pit_s: float = Field(3.0, ge=0.0)  # joint-space move over the ball pit
+    pour_s: float = Field(2.0, ge=0.0)  # tilt about the pour axis
+    pour_hold_s: float = Field(2.0, ge=0.0)  # hold tilted while the balls fall out
+    unpour_s: float = Field(2.0, ge=0.0)  # tilt back
+    unpour_hold_s: float = Field(1.0, ge=0.0)  # wait until level and still
+    return_s: float = Field(3.0, ge=0.0)  # joint-space back above the pick-up place
+    home_s: float = Field(3.0, ge=0.0)  # joint-space to the home joints
+
 
 class KinematicsConfig(Section):
+    # Differential IK.
     damping: float = Field(0.05, gt=0.0)
-    max_joint_velocity: float = Field(1.5, gt=0.0)
-    hand_offset: tuple[float, float, float] = (0.0, 0.0, -0.1)
-    pour_angle_deg: float = Field(120.0, ge=0.0, le=180.0)
-    pour_axis: tuple[float, float, float] = (1.0, 0.0, 0.0)
+    max_joint_velocity: float = Field(1.5, gt=0.0)  # rad/s, caps the URDF limit of every joint
+    joint_limit_margin: float = Field(0.02, ge=0.0, le=0.2)  # rad kept clear of each URDF limit
+    posture_gain: float = Field(0.05, ge=0.0, le=1.0)  # null-space pull per keyframe iteration
+    tracking_posture_gain: float = Field(0.5, ge=0.0, le=10.0)  # 1/s, along Cartesian paths
+    home_joints: Joints7 = READY_JOINTS  # the posture of the null-space term and the home state
+    ik_position_tolerance_mm: float = Field(1.0, gt=0.0)
+    ik_rotation_tolerance_deg: float = Field(1.0, gt=0.0)
+    ik_max_iterations: int = Field(200, ge=1, le=10000)
+    ik_max_step: float = Field(0.2, gt=0.0, le=1.0)  # rad per keyframe iteration
+    ik_restarts: int = Field(8, ge=0, le=256)  # random initial guesses when the seed fails
+    ik_seed: int = Field(0, ge=0)  # seeds those guesses
+    tracking_iterations: int = Field(2, ge=1, le=20)  # IK steps per trajectory sample on paths
     manipulability_threshold: float = Field(0.01, ge=0.0)
+
+    # Trajectory.
+    # 40 Hz divides the world's 240 Hz, so every plan sample falls on a simulation step.
+    trajectory_rate_hz: float = Field(40.0, ge=5.0, le=1000.0)
+    max_linear_speed: float = Field(0.2, gt=0.0)  # m/s of the hand on Cartesian paths
+    max_angular_speed: float = Field(1.0, gt=0.0)  # rad/s of the hand on Cartesian paths
+
+    # Geometry of the pour (metres, world frame unless noted).
+    hand_offset: Vec3 = (0.0, 0.0, -0.1)  # commanded link in the grasp frame
+    pregrasp_distance: float = Field(0.10, ge=0.0, le=0.5)  # back-off along the approach axis
+    lift_height: float = Field(0.20, ge=0.0, le=1.0)
+    pour_height: float = Field(0.30, ge=0.0, le=1.5)  # container point above the ball pit
+    pour_angle_deg: float = Field(120.0, ge=0.0, le=180.0)
+    pour_axis: Vec3 = (1.0, 0.0, 0.0)
+    pour_axis_frame: Literal["world", "base", "handle"] = "base"
+    # Equivalent variants tried, in turn, when the pour as given does not plan without errors.
+    try_turned_grasp: bool = True  # the grasp turned 180 deg about its approach axis
+    try_reversed_pour: bool = True  # the pour axis negated
+    gripper_open_width: float = Field(0.08, ge=0.0, le=0.08)
+    gripper_closed_width: float = Field(0.0, ge=0.0, le=0.08)
+
+    durations: StateDurations = Field(default_factory=StateDurations)
+
+    @field_validator("pour_axis")
+    @classmethod
+    def _axis_has_a_direction(cls, axis: Vec3) -> Vec3:
+        if math.hypot(*axis) < 1e-9:
+            raise ValueError("the pour axis must not be the zero vector")
+        return axis

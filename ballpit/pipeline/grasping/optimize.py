@@ -1,0 +1,251 @@
+"""L-NDF energy minimisation over SE(3): many candidate poses descended together, in one batch.
+
+A candidate's pose is `(R_init @ exp(v), t)`; the optimiser descends on `t` (metres, world frame)
+and the axis-angle delta `v` (radians) with Adam. Everything is batched over candidates: one
+decoder call per iteration evaluates every query point of every live candidate.
+
+Two ways of spending fewer decoder evaluations than the paper's 20 x 500, both optional and
+both measured in `benchmarks/grasp_speed.py`:
+
+- successive halving: at the iterations listed in `prune_at`, the worse half of the live
+  candidates (by current energy) is dropped, so early iterations explore widely and late ones
+  refine few;
+- early stopping: stop once no live candidate has lowered its best energy by more than
+  `early_stop_tol` over the last `early_stop_patience` iterations.
+
+Adam is written out here (it is a few lines) rather than taken from `torch.optim` because
+pruning slices its state together with the parameters; the update is the textbook one, so a
+run without pruning equals `torch.optim.Adam` on the same parameters.
+
+Determinism: the caller supplies the initial poses (drawn from a `torch.Generator`); nothing
+here draws random numbers, and on a fixed number of torch threads every operation is
+deterministic on CPU, so the same inputs give the same result bit for bit.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from contextlib import contextmanager
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+from ballpit.pipeline.grasping.model import LNDF, FeatureGrid
+from ballpit.pipeline.grasping.rotations import axis_angle_to_matrix, random_rotations
+
+# Energy of candidate poses: (B, 3, 3) rotations, (B, 3) translations -> (B,) energies.
+EnergyFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+
+_ADAM_BETAS = (0.9, 0.999)
+_ADAM_EPS = 1e-8
+
+
+@dataclass(frozen=True)
+class Schedule:
+    """How long to descend and which candidates to keep."""
+
+    iterations: int
+    learning_rate: float = 1e-2
+    prune_at: tuple[int, ...] = ()
+    min_candidates: int = 1
+    early_stop_tol: float = 0.0  # 0 disables early stopping
+    early_stop_patience: int = 20
+
+
+@dataclass(frozen=True)
+class Trace:
+    """What the descent did, for every candidate (indexed as the initial poses were given).
+
+    `energies` (T + 1, K): the energy at each iteration, row T after the last step; NaN once a
+    candidate was pruned. `rotations` (K, 3, 3) and `translations` (K, 3): each candidate's last
+    pose (where it was pruned, or where the descent stopped). `winner`: index of the live
+    candidate with the lowest final energy.
+    """
+
+    energies: torch.Tensor
+    rotations: torch.Tensor
+    translations: torch.Tensor
+    winner: int
+
+    @property
+    def iterations_run(self) -> int:
+        return self.energies.shape[0] - 1
+
+
+def initial_poses(
+    num: int, cloud: torch.Tensor, generator: torch.Generator
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """L-NDF's initialisation: rotations uniform on SO(3), translations uniform inside the
+    axis-aligned bounding box of the observed (N, 3) cloud. Rotations are drawn first."""
+    rotations = random_rotations(num, generator, dtype=torch.float64).to(cloud.dtype)
+    lo, hi = cloud.min(0).values, cloud.max(0).values
+    u = torch.rand(num, 3, generator=generator, dtype=torch.float64).to(cloud.dtype)
+    return rotations, lo + u * (hi - lo)
+
+
+def minimise(
+    energy_fn: EnergyFn,
+    init_rotations: torch.Tensor,
+    init_translations: torch.Tensor,
+    schedule: Schedule,
+) -> Trace:
+    """Descend all candidates together; return every candidate's energies and final pose."""
+    k = init_translations.shape[0]
+    dtype = init_translations.dtype
+    alive = torch.arange(k)
+    r0 = init_rotations.detach().clone()
+    x = torch.cat([init_translations.detach(), torch.zeros_like(init_translations)], 1)
+    adam = _AdamState.zeros_like(x)
+    history = torch.full((schedule.iterations + 1, k), math.nan, dtype=dtype)
+    last_r, last_t = r0.clone(), init_translations.detach().clone()
+    best = torch.full((k,), math.inf, dtype=dtype)
+    best_at = torch.zeros(k, dtype=torch.long)
+    step = 0
+    for step in range(schedule.iterations):
+        energy, grad = _energy_and_grad(energy_fn, r0[alive], x)
+        history[step, alive] = energy.detach()
+        improved = energy.detach() < best[alive] - schedule.early_stop_tol
+        best[alive] = torch.minimum(best[alive], energy.detach())
+        best_at[alive] = torch.where(improved, step, best_at[alive])
+        if step in schedule.prune_at and len(alive) > schedule.min_candidates:
+            keep = _better_half(energy.detach(), schedule.min_candidates)
+            with torch.no_grad():
+                last_r[alive], last_t[alive] = _poses(r0[alive], x)
+            alive, x, grad = alive[keep], x[keep], grad[keep]
+            adam = adam.select(keep)
+        x = adam.step(x, grad, schedule.learning_rate)
+        if schedule.early_stop_tol > 0 and step - int(best_at[alive].max()) >= schedule.early_stop_patience:
+            break
+    with torch.no_grad():
+        rotations, translations = _poses(r0[alive], x)
+        final = energy_fn(rotations, translations)
+    history = history[: step + 2]
+    history[-1, alive] = final
+    last_r[alive], last_t[alive] = rotations, translations
+    return Trace(history, last_r, last_t, int(alive[final.argmin()]))
+
+
+def _poses(r0: torch.Tensor, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Parameters (B, 6) = (translation, axis-angle delta) -> rotations and translations."""
+    return r0 @ axis_angle_to_matrix(x[:, 3:]), x[:, :3]
+
+
+def _energy_and_grad(energy_fn: EnergyFn, r0: torch.Tensor, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    x = x.detach().requires_grad_(True)
+    energy = energy_fn(*_poses(r0, x))
+    # Summing keeps each candidate's gradient independent of how many candidates there are;
+    # autograd.grad (not backward) leaves no .grad on the model's weights.
+    (grad,) = torch.autograd.grad(energy.sum(), [x])
+    return energy, grad
+
+
+def _better_half(energy: torch.Tensor, min_keep: int) -> torch.Tensor:
+    """Indices of the ceil(B / 2) (at least `min_keep`) lowest energies, in their original order.
+
+    A stable sort makes ties resolve by index, so pruning is deterministic.
+    """
+    keep = max(min_keep, math.ceil(energy.shape[0] / 2))
+    order = torch.sort(energy, stable=True).indices[:keep]
+    return order.sort().values
+
+
+class _AdamState:
+    """Adam's moments for a (B, P) parameter batch; rows can be selected when pruning."""
+
+    def __init__(self, m: torch.Tensor, v: torch.Tensor, t: int = 0) -> None:
+        self.m, self.v, self.t = m, v, t
+
+    @staticmethod
+    def zeros_like(x: torch.Tensor) -> _AdamState:
+        return _AdamState(torch.zeros_like(x), torch.zeros_like(x))
+
+    def select(self, rows: torch.Tensor) -> _AdamState:
+        return _AdamState(self.m[rows], self.v[rows], self.t)
+
+    def step(self, x: torch.Tensor, grad: torch.Tensor, lr: float) -> torch.Tensor:
+        b1, b2 = _ADAM_BETAS
+        self.t += 1
+        self.m = b1 * self.m + (1 - b1) * grad
+        self.v = b2 * self.v + (1 - b2) * grad * grad
+        m_hat = self.m / (1 - b1**self.t)
+        v_hat = self.v / (1 - b2**self.t)
+        return (x - lr * m_hat / (v_hat.sqrt() + _ADAM_EPS)).detach()
+
+
+@contextmanager
+def torch_threads(n: int):
+    """Run a block on exactly `n` intra-op threads, restoring the previous count afterwards.
+
+    CPU kernels split reductions by thread, so the thread count is part of what makes a result
+    reproducible bit for bit; the stage pins it from its config.
+    """
+    previous = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
+
+
+def minimise_reference(
+    energy_fn: EnergyFn,
+    init_rotations: torch.Tensor,
+    init_translations: torch.Tensor,
+    iterations: int,
+    learning_rate: float,
+) -> Trace:
+    """The plain method, one candidate after another with `torch.optim.Adam`.
+
+    The yardstick that `minimise` is checked against (tests) and timed against
+    (`benchmarks/grasp_speed.py`); not used by the stage.
+    """
+    k = init_translations.shape[0]
+    history = torch.empty(iterations + 1, k, dtype=init_translations.dtype)
+    rotations, translations = torch.empty_like(init_rotations), torch.empty_like(init_translations)
+    for i in range(k):
+        x = torch.cat([init_translations[i], torch.zeros(3, dtype=init_translations.dtype)]).unsqueeze(0)
+        x.requires_grad_(True)
+        opt = torch.optim.Adam([x], lr=learning_rate, betas=_ADAM_BETAS, eps=_ADAM_EPS)
+        r0 = init_rotations[i : i + 1]
+        for step in range(iterations):
+            energy = energy_fn(*_poses(r0, x))
+            history[step, i] = energy.detach()[0]
+            (x.grad,) = torch.autograd.grad(energy.sum(), [x])
+            opt.step()
+        with torch.no_grad():
+            r, t = _poses(r0, x)
+            history[iterations, i] = energy_fn(r, t)[0]
+        rotations[i], translations[i] = r[0], t[0]
+    return Trace(history, rotations, translations, int(history[-1].argmin()))
+
+
+def descriptor_energy(
+    model: LNDF, grid: FeatureGrid, query_points: torch.Tensor, target: torch.Tensor, kind: str
+) -> EnergyFn:
+    """L-NDF's energy: the distance between the descriptors at a candidate's query points
+    (Q, 3), moved by its pose, and the target descriptors (Q, D).
+
+    `l1`: mean absolute difference over points and channels (L-NDF); `cosine`: one minus the
+    mean cosine similarity per point.
+    """
+    if kind == "cosine":
+        target = F.normalize(target, dim=-1)
+
+    def energy(rotations: torch.Tensor, translations: torch.Tensor) -> torch.Tensor:
+        d = pose_descriptors(model, grid, query_points, rotations, translations)
+        if kind == "l1":
+            return (d - target).abs().mean(dim=(1, 2))
+        return 1.0 - (d * target).sum(-1).mean(-1)
+
+    return energy
+
+
+def pose_descriptors(
+    model: LNDF, grid: FeatureGrid, query_points: torch.Tensor, rotations: torch.Tensor, translations: torch.Tensor
+) -> torch.Tensor:
+    """Descriptors (B, Q, D) at query points (Q, 3) moved by B poses, in one decoder call."""
+    b, q = rotations.shape[0], query_points.shape[0]
+    world = query_points @ rotations.transpose(1, 2) + translations.unsqueeze(1)
+    return model.descriptors(grid, world.reshape(1, b * q, 3)).reshape(b, q, -1)

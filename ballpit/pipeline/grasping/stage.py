@@ -1,0 +1,187 @@
+"""The grasp stage: partial cloud + mug-handle demos -> grasp pose, by L-NDF energy minimisation.
+
+    result = predict_grasp(cloud, demos, query_points, model, config, seed)
+
+A pure function: the model comes in already loaded, the query points come in already made
+(`query_points.query_points_from_config`), randomness comes from `seed` only, and nothing is
+read or written. Poses in and out are `world_from_panda_hand` (closing along hand y, approach
+along hand +z); internally the optimiser moves the query frame, `config.query_frame_offset`
+ahead of the hand, so that rotations turn about the fingertips rather than the wrist.
+
+The stage record (timing, input digest) is the recorder's job: it wraps this call.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from ballpit.log.types import PointCloud, Pose, PoseSet
+from ballpit.pipeline.grasping.config import GraspingConfig
+from ballpit.pipeline.grasping.model import LNDF
+from ballpit.pipeline.grasping.optimize import (
+    Schedule,
+    Trace,
+    descriptor_energy,
+    initial_poses,
+    minimise,
+    pose_descriptors,
+    torch_threads,
+)
+from ballpit.pipeline.grasping.rotations import matrix_to_quaternion
+
+
+@dataclass(frozen=True)
+class GraspDemo:
+    """One demonstration: the object's cloud (N, 3) in the world and the grasp that was made,
+    `world_from_hand` (4, 4), hand = panda_hand."""
+
+    cloud: np.ndarray
+    world_from_hand: np.ndarray
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "cloud", np.asarray(self.cloud, dtype=np.float32).reshape(-1, 3))
+        object.__setattr__(self, "world_from_hand", np.asarray(self.world_from_hand, dtype=np.float64).reshape(4, 4))
+
+
+def demos_from_arrays(clouds: Sequence[np.ndarray], world_from_hand: np.ndarray) -> list[GraspDemo]:
+    """Demos from parallel sequences: K clouds (each (N_k, 3)) and K grasp poses (K, 4, 4)."""
+    poses = np.asarray(world_from_hand).reshape(-1, 4, 4)
+    if len(clouds) != len(poses):
+        raise ValueError(f"{len(clouds)} demo clouds but {len(poses)} grasp poses")
+    return [GraspDemo(c, p) for c, p in zip(clouds, poses)]
+
+
+@dataclass(eq=False)
+class GraspResult:
+    """What the stage decided and how.
+
+    `energies` (T + 1, K): every candidate's energy at every iteration (NaN after it was pruned).
+    `candidates` / `initial_candidates`: each candidate's last / first `world_from_hand` pose,
+    values "energy" (its last finite energy) and "iterations" (how long it was descended).
+    `descriptors` and `target_descriptors` (Q, D): at the chosen pose, and the demos' mean.
+    """
+
+    grasp_pose: Pose
+    candidates: PoseSet
+    initial_candidates: PoseSet
+    energies: np.ndarray
+    descriptors: np.ndarray
+    target_descriptors: np.ndarray
+    winner: int
+
+
+def predict_grasp(
+    cloud: PointCloud,
+    demos: Sequence[GraspDemo],
+    query_points: np.ndarray,
+    model: LNDF,
+    config: GraspingConfig,
+    seed: int,
+) -> GraspResult:
+    """Find the grasp on `cloud` whose query-point descriptors best match the demos'."""
+    if len(cloud) == 0:
+        raise ValueError("the grasp stage needs a non-empty cloud")
+    if not demos:
+        raise ValueError("the grasp stage needs at least one demo")
+    with torch_threads(config.num_threads), _frozen(model):
+        q = torch.from_numpy(np.asarray(query_points, dtype=np.float32))
+        target = demo_target_descriptors(model, demos, q, config)
+        points = torch.from_numpy(np.asarray(cloud.xyz, dtype=np.float32))
+        with torch.no_grad():
+            grid = model.encode(points.unsqueeze(0))
+        generator = torch.Generator().manual_seed(seed)
+        r_init, t_init = initial_poses(config.num_inits, points, generator)
+        energy_fn = descriptor_energy(model, grid, q, target, config.energy)
+        trace = minimise(energy_fn, r_init, t_init, _schedule(config))
+        with torch.no_grad():
+            w = trace.winner
+            chosen = pose_descriptors(model, grid, q, trace.rotations[w : w + 1], trace.translations[w : w + 1])[0]
+    return _result(trace, r_init, t_init, chosen, target, config, cloud.frame_id)
+
+
+def demo_target_descriptors(
+    model: LNDF, demos: Sequence[GraspDemo], query_points: torch.Tensor, config: GraspingConfig
+) -> torch.Tensor:
+    """(Q, D): the mean over demos of the descriptors at each demo's grasp query points."""
+    offset = torch.tensor(config.query_frame_offset, dtype=torch.float32)
+    total = None
+    with torch.no_grad():
+        for demo in demos:
+            pose = torch.from_numpy(demo.world_from_hand.astype(np.float32))
+            rotation, position = pose[:3, :3], pose[:3, 3] + pose[:3, :3] @ offset
+            grid = model.encode(torch.from_numpy(demo.cloud).unsqueeze(0))
+            d = pose_descriptors(model, grid, query_points, rotation[None], position[None])[0]
+            total = d if total is None else total + d
+    return total / len(demos)
+
+
+def _schedule(config: GraspingConfig) -> Schedule:
+    return Schedule(
+        iterations=config.iterations,
+        learning_rate=config.learning_rate,
+        prune_at=config.prune_at,
+        early_stop_tol=config.early_stop_tol,
+        early_stop_patience=config.early_stop_patience,
+    )
+
+
+class _frozen:
+    """Evaluate a model without tracking its weights' gradients, restoring its flags after:
+    the optimiser differentiates with respect to the poses only, and the caller's model must
+    come out as it went in."""
+
+    def __init__(self, model: LNDF) -> None:
+        self.model = model
+
+    def __enter__(self) -> None:
+        self.flags = [p.requires_grad for p in self.model.parameters()]
+        self.training = self.model.training
+        self.model.eval().requires_grad_(False)
+
+    def __exit__(self, *exc) -> None:
+        for p, flag in zip(self.model.parameters(), self.flags):
+            p.requires_grad_(flag)
+        self.model.train(self.training)
+
+
+def _result(
+    trace: Trace,
+    r_init: torch.Tensor,
+    t_init: torch.Tensor,
+    chosen: torch.Tensor,
+    target: torch.Tensor,
+    config: GraspingConfig,
+    frame_id: str,
+) -> GraspResult:
+    energies = trace.energies.numpy()
+    finite = np.isfinite(energies)
+    last_row = finite.shape[0] - 1 - np.argmax(finite[::-1], axis=0)  # last finite row per column
+    values = {
+        "energy": energies[last_row, np.arange(energies.shape[1])].astype(np.float64),
+        "iterations": last_row.astype(np.float64),
+    }
+    candidates = _hand_poses("grasp_candidates", trace.rotations, trace.translations, config, frame_id, values)
+    initial = _hand_poses("grasp_initial_candidates", r_init, t_init, config, frame_id, {})
+    return GraspResult(
+        grasp_pose=candidates.pose(trace.winner),
+        candidates=candidates,
+        initial_candidates=initial,
+        energies=energies,
+        descriptors=chosen.numpy(),
+        target_descriptors=target.numpy(),
+        winner=trace.winner,
+    )
+
+
+def _hand_poses(name, rotations, translations, config, frame_id, values) -> PoseSet:
+    """Query-frame poses -> `world_from_hand` poses (the hand sits `offset` behind the frame)."""
+    r = rotations.double()
+    offset = torch.tensor(config.query_frame_offset, dtype=torch.float64)
+    positions = translations.double() - r @ offset
+    quaternions = matrix_to_quaternion(r)
+    quaternions = torch.where(quaternions[:, 3:] < 0, -quaternions, quaternions)  # w >= 0
+    return PoseSet(name, positions.numpy(), quaternions.numpy(), values, frame_id)

@@ -1,0 +1,244 @@
+"""Differential inverse kinematics for the Panda hand: damped least squares, batched.
+
+One step (`ik_step`) moves the joints towards a target hand pose:
+
+    e   = [p_target - p, log(R_target R^T)]          world-frame pose error (m, rad)
+    dq  = J^T (J J^T + damping^2 I)^-1 e              damped least squares
+        + (I - J^+ J) posture_gain (q_posture - q)    posture, only in the task's null space
+    dq *= min(1, min_i max_step_i / |dq_i|)            per-joint step (velocity) limit, uniform
+    q'  = clip(q + dq, lower, upper)                   joint position limits
+
+and reports, for the joints it started from, the residual (mm, deg), the manipulability
+sqrt(det J J^T) and the smallest singular value of J, plus which joints the step clipped.
+`solve_ik` iterates steps until the tolerance is met. Every row of a batch is independent, which
+is how the planner tries several initial guesses for one target at once.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from ballpit.pipeline.kinematics.robot import PandaArm
+
+
+@dataclass(frozen=True, eq=False)
+class IKOptions:
+    """How `solve_ik` iterates. Tolerances bound the residual; `max_step` (rad per step, a
+    scalar or one per joint) is the velocity limit times the step's duration when tracking."""
+
+    damping: float = 0.05
+    posture_gain: float = 0.05
+    position_tolerance_mm: float = 1.0
+    rotation_tolerance_deg: float = 1.0
+    max_iterations: int = 200
+    max_step: float | np.ndarray = 0.2
+
+
+@dataclass(frozen=True, eq=False)
+class IKStep:
+    """One batched step: `joints` (B, 7) after the step; the rest describe the joints it
+    started from, except `limit_hits` (B, 7), the joints that the step clipped at a limit."""
+
+    joints: torch.Tensor
+    position_error_mm: torch.Tensor
+    rotation_error_deg: torch.Tensor
+    manipulability: torch.Tensor
+    min_singular_value: torch.Tensor
+    limit_hits: torch.Tensor
+
+    def converged(self, options: IKOptions) -> torch.Tensor:
+        return (self.position_error_mm <= options.position_tolerance_mm) & (
+            self.rotation_error_deg <= options.rotation_tolerance_deg
+        )
+
+
+@dataclass(frozen=True, eq=False)
+class IKResult:
+    """The outcome of `solve_ik` per batch row (numpy): final `joints` (B, 7) and the residual,
+    manipulability and smallest singular value there; `limit_hits` (B, 7) is any joint clipped on
+    the way; `iterations` (B,) the steps taken."""
+
+    joints: np.ndarray
+    position_error_mm: np.ndarray
+    rotation_error_deg: np.ndarray
+    manipulability: np.ndarray
+    min_singular_value: np.ndarray
+    converged: np.ndarray
+    limit_hits: np.ndarray
+    iterations: np.ndarray
+
+
+def rotation_log(rot: torch.Tensor) -> torch.Tensor:
+    """Rotation vectors (B, 3) of rotation matrices (B, 3, 3), exact up to and including pi."""
+    antisym = (rot - rot.transpose(1, 2)) / 2
+    skew = torch.stack([antisym[:, 2, 1], antisym[:, 0, 2], antisym[:, 1, 0]], dim=1)  # sin(angle) axis
+    sin = skew.norm(dim=1)
+    cos = (rot.diagonal(dim1=1, dim2=2).sum(dim=1) - 1.0) / 2.0
+    angle = torch.atan2(sin, cos)
+    small = sin < 1e-7
+    scale = torch.where(small, torch.ones_like(sin), angle / torch.where(small, torch.ones_like(sin), sin))
+    # Near pi the skew part vanishes; the axis is then the largest column of (R + I), up to sign.
+    sym = rot + torch.eye(3, dtype=rot.dtype)
+    column = sym.gather(2, sym.norm(dim=1).argmax(dim=1).view(-1, 1, 1).expand(-1, 3, 1)).squeeze(2)
+    flipped = column / column.norm(dim=1, keepdim=True).clamp(min=1e-12) * angle.unsqueeze(1)
+    return torch.where((small & (cos < 0)).unsqueeze(1), flipped, skew * scale.unsqueeze(1))
+
+
+def pose_error(current: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """World-frame error (B, 6) from `current` to `target` poses (B, 4, 4): position, then the
+    rotation vector of target R current R^T (matching the Jacobian's angular rows)."""
+    dp = target[:, :3, 3] - current[:, :3, 3]
+    dr = rotation_log(target[:, :3, :3] @ current[:, :3, :3].transpose(1, 2))
+    return torch.cat([dp, dr], dim=1)
+
+
+def manipulability(jac: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Yoshikawa's sqrt(det J J^T) and the smallest singular value, per row of (B, 6, 7)."""
+    sigma = torch.linalg.svdvals(jac)
+    return sigma.prod(dim=1), sigma[:, -1]
+
+
+# Singular values below this are treated as zero when projecting onto the null space.
+_RANK_EPS = 1e-9
+
+
+def _damped_step(jac: torch.Tensor, error: torch.Tensor, posture_pull: torch.Tensor, damping: float):
+    """DLS task step plus the posture pull projected onto the null space, from one SVD.
+
+    With J = U S V^T: J^T (J J^T + d^2 I)^-1 = V diag(s / (s^2 + d^2)) U^T, and the exact null
+    space projector is I - V_r V_r^T over the non-zero singular values. The projector is exact
+    (not damped) because a damped one would let the posture pull leak into the task and leave a
+    steady-state error of a few millimetres.
+    """
+    u, sigma, vh = torch.linalg.svd(jac, full_matrices=False)  # (B,6,6), (B,6), (B,6,7)
+    gain = sigma / (sigma**2 + damping**2)
+    task = vh.transpose(1, 2) @ (gain.unsqueeze(2) * (u.transpose(1, 2) @ error.unsqueeze(2)))
+    v_rank = vh * (sigma > _RANK_EPS).unsqueeze(2)
+    pull = posture_pull.unsqueeze(2)
+    null = pull - v_rank.transpose(1, 2) @ (v_rank @ pull)
+    return (task + null).squeeze(2), sigma
+
+
+def _limit_step(dq: torch.Tensor, max_step: torch.Tensor) -> torch.Tensor:
+    # Uniform scaling keeps the direction of the step, so the hand keeps moving along the
+    # commanded twist instead of veering off when one joint saturates.
+    ratio = (dq.abs() / max_step).amax(dim=1, keepdim=True)
+    return dq / torch.clamp(ratio, min=1.0)
+
+
+def ik_step(
+    arm: PandaArm,
+    q: torch.Tensor,
+    target: torch.Tensor,
+    posture: torch.Tensor,
+    options: IKOptions,
+    lower: torch.Tensor,
+    upper: torch.Tensor,
+) -> IKStep:
+    """One damped-least-squares step for joints (B, 7) towards hand targets (B, 4, 4).
+
+    `posture` (7,) or (B, 7) is pulled towards in the null space; `lower`/`upper` (7,) are the
+    joint bounds the result is clipped to (the URDF limits, possibly shrunk by a margin).
+    """
+    jac, pose = arm.jacobian(q)
+    error = pose_error(pose, target)
+    dq, sigma = _damped_step(jac, error, options.posture_gain * (posture - q), options.damping)
+    dq = _limit_step(dq, torch.as_tensor(options.max_step, dtype=q.dtype))
+    wanted = q + dq
+    clipped = torch.minimum(torch.maximum(wanted, lower), upper)
+    return IKStep(
+        joints=clipped,
+        position_error_mm=error[:, :3].norm(dim=1) * 1e3,
+        rotation_error_deg=torch.rad2deg(error[:, 3:].norm(dim=1)),
+        manipulability=sigma.prod(dim=1),
+        min_singular_value=sigma[:, -1],
+        limit_hits=clipped != wanted,
+    )
+
+
+def solve_ik(
+    arm: PandaArm,
+    target: np.ndarray,
+    seed: np.ndarray,
+    posture: np.ndarray,
+    options: IKOptions,
+    lower: np.ndarray | None = None,
+    upper: np.ndarray | None = None,
+) -> IKResult:
+    """Iterate `ik_step` from `seed` (B, 7) towards `target` (B, 4, 4) until every row is within
+    tolerance or `options.max_iterations` steps were taken. Rows that converge stop moving.
+
+    The last evaluation is never applied, so the reported residual is that of the returned joints.
+    Bounds default to the URDF limits.
+    """
+    q = torch.as_tensor(np.asarray(seed, dtype=np.float64).reshape(-1, arm.dof)).clone()
+    goal = torch.as_tensor(np.asarray(target, dtype=np.float64).reshape(-1, 4, 4))
+    rest = torch.as_tensor(np.asarray(posture, dtype=np.float64))
+    lo = torch.as_tensor(arm.lower if lower is None else lower, dtype=torch.float64)
+    hi = torch.as_tensor(arm.upper if upper is None else upper, dtype=torch.float64)
+    hits = torch.zeros_like(q, dtype=torch.bool)
+    iterations = torch.zeros(q.shape[0], dtype=torch.int64)
+    for it in range(options.max_iterations + 1):
+        step = ik_step(arm, q, goal, rest, options, lo, hi)
+        done = step.converged(options)
+        if it == options.max_iterations or bool(done.all()):
+            break
+        moving = ~done
+        q = torch.where(moving.unsqueeze(1), step.joints, q)
+        hits |= step.limit_hits & moving.unsqueeze(1)
+        iterations += moving.long()
+    return IKResult(
+        joints=q.numpy(),
+        position_error_mm=step.position_error_mm.numpy(),
+        rotation_error_deg=step.rotation_error_deg.numpy(),
+        manipulability=step.manipulability.numpy(),
+        min_singular_value=step.min_singular_value.numpy(),
+        converged=done.numpy(),
+        limit_hits=hits.numpy(),
+        iterations=iterations.numpy(),
+    )
+
+
+def restart_seeds(arm: PandaArm, seed: np.ndarray, count: int, rng_seed: int) -> np.ndarray:
+    """`seed` followed by `count` configurations drawn uniformly inside the joint limits from a
+    generator seeded with `rng_seed` (so that the same call always tries the same guesses)."""
+    rng = np.random.default_rng(rng_seed)
+    draws = rng.uniform(arm.lower, arm.upper, size=(count, arm.dof))
+    return np.vstack([np.asarray(seed, dtype=np.float64).reshape(1, arm.dof), draws])
+
+
+def _select(result: IKResult, seed: np.ndarray) -> int:
+    # Among the rows that converged, the one nearest the seed keeps the motion short; without
+    # any, the smallest residual (metres and radians weighted alike, 1 mm ~ 0.057 deg) wins.
+    if result.converged.any():
+        distance = np.abs(result.joints - seed).sum(axis=1)
+        return int(np.argmin(np.where(result.converged, distance, np.inf)))
+    cost = result.position_error_mm * 1e-3 + np.deg2rad(result.rotation_error_deg)
+    return int(np.argmin(cost))
+
+
+def solve_ik_restarts(
+    arm: PandaArm,
+    target: np.ndarray,
+    seed: np.ndarray,
+    posture: np.ndarray,
+    options: IKOptions,
+    restarts: int,
+    rng_seed: int,
+    lower: np.ndarray | None = None,
+    upper: np.ndarray | None = None,
+) -> IKResult:
+    """Solve one target (4, 4) from `seed` (7,); if that fails, from `restarts` random guesses at
+    once (one batch), and keep the converged solution nearest the seed. Returns a 1-row result."""
+    seed = np.asarray(seed, dtype=np.float64)
+    first = solve_ik(arm, target, seed, posture, options, lower, upper)
+    if first.converged[0] or restarts == 0:
+        return first
+    guesses = restart_seeds(arm, seed, restarts, rng_seed)
+    targets = np.repeat(np.reshape(target, (1, 4, 4)), len(guesses), axis=0)
+    batch = solve_ik(arm, targets, guesses, posture, options, lower, upper)
+    best = _select(batch, seed)
+    return IKResult(**{name: value[best : best + 1] for name, value in vars(batch).items()})

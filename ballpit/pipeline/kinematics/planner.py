@@ -1,0 +1,251 @@
+"""The paper's pour state machine as a pure script of Cartesian keyframes and segments.
+
+States, in order: initial, settle, pregrasp, grasp, close, lift, move_to_pit, pour, unpour,
+return, home. Each state is one or two segments: a hold, a joint-space move to a keyframe, or a
+Cartesian path (a rigid motion of the hand). This module only does geometry; the kinematics stage
+(`stage.py`) turns the script into joints with IK and times it.
+
+Frames (all `world_from_*` 4x4 matrices):
+- `grasp`: the grasp pose given to the stage; Panda hand axes (close along y, approach along +z),
+  origin at the point to grasp.
+- `hand` = grasp @ Translation(config.hand_offset): the commanded link, `panda_hand`.
+- `pregrasp`: the grasp frame backed off by `pregrasp_distance` along its -z (approach) axis.
+- `lift`: the grasp keyframe raised by `lift_height` along world z.
+- `pit`: the lift keyframe moved rigidly so that the container point (the pour pivot) sits
+  `pour_height` above the ball pit, and turned about world z by the change in bearing from the
+  robot base (container -> pit), so that the arm keeps the same posture relative to its base.
+- `pour`: the pit keyframe rotated by `pour_angle_deg` about `pour_axis` through the pivot.
+  `pour_axis_frame` "world" reads the axis in world axes; "base" in a frame with z up and x the
+  horizontal direction from the robot base to the pivot, so (1, 0, 0) tips the container
+  sideways as seen from the robot; "handle" in a frame with z up and x the horizontal direction
+  from the pivot to the grasp point, so (1, 0, 0) turns the container about the line through its
+  handle, the way a hand pours from a mug.
+- `level`: the end of unpour, the reverse rotation, back at `pit`.
+Return is a joint-space move back to the joints of `lift` (above the pick-up place, container
+still held); home one to the home joints. The gripper stays closed after `close`: the paper does
+not put the container down, and the success check only looks at the balls.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from ballpit.pipeline.kinematics.config import KinematicsConfig
+
+STATES = (
+    "initial",
+    "settle",
+    "pregrasp",
+    "grasp",
+    "close",
+    "lift",
+    "move_to_pit",
+    "pour",
+    "unpour",
+    "return",
+    "home",
+)
+
+# Below this horizontal length (m) a direction that defines a pour frame's x axis is too
+# ill-defined to use (pivot above the base, grasp above the pivot); world x stands in.
+_MIN_ARM = 0.01
+
+
+def translation(offset: np.ndarray) -> np.ndarray:
+    out = np.eye(4)
+    out[:3, 3] = offset
+    return out
+
+
+def rotation_about(axis: np.ndarray, angle: float, pivot: np.ndarray) -> np.ndarray:
+    """The world transform rotating by `angle` about the line through `pivot` along `axis`."""
+    rot = np.eye(4)
+    rot[:3, :3] = Rotation.from_rotvec(np.asarray(axis) / np.linalg.norm(axis) * angle).as_matrix()
+    return translation(pivot) @ rot @ translation(-np.asarray(pivot))
+
+
+@dataclass(frozen=True, eq=False)
+class RigidMotion:
+    """A world-frame screw applied to the hand: rotation by `angle` about `axis` through `pivot`,
+    then `shift`. `at(s)` is the fraction `s` in [0, 1] of it, so paths are straight lines (no
+    rotation) or arcs about the pivot (no shift)."""
+
+    shift: np.ndarray
+    axis: np.ndarray
+    angle: float
+    pivot: np.ndarray
+
+    @staticmethod
+    def straight(shift: np.ndarray) -> RigidMotion:
+        return RigidMotion(np.asarray(shift, dtype=np.float64), np.array([0.0, 0.0, 1.0]), 0.0, np.zeros(3))
+
+    def at(self, s: float) -> np.ndarray:
+        return translation(s * self.shift) @ rotation_about(self.axis, s * self.angle, self.pivot)
+
+    def hand_travel(self, start: np.ndarray) -> tuple[float, float]:
+        """Path length (m) of the hand origin and rotation (rad) of the hand from `start`."""
+        radius = np.linalg.norm(np.cross(self.axis / np.linalg.norm(self.axis), start[:3, 3] - self.pivot))
+        return float(np.linalg.norm(self.shift) + abs(self.angle) * radius), abs(self.angle)
+
+
+@dataclass(frozen=True, eq=False)
+class Segment:
+    """One part of a state. `motion` is "hold", "joint" (to keyframe `goal`) or "cartesian"
+    (`path` applied to the hand pose at the segment's start, ending at keyframe `goal`).
+    `gripper_width` (m) is the opening commanded by the segment's end, ramped linearly.
+    `done` says, in words, what is true when it ends: the reason of the next transition.
+    `base_turn` lets the stage seed the goal's IK with the start joints, joint 1 turned by it;
+    `seed_from_home` seeds it with the home joints instead, for the first reach, whose start
+    (the episode's initial joints) can be anything."""
+
+    state: str
+    motion: Literal["hold", "joint", "cartesian"]
+    goal: str
+    min_duration: float
+    gripper_width: float
+    done: str
+    path: RigidMotion | None = None
+    base_turn: float = 0.0  # rad the goal is turned about the base z from the start (IK seed)
+    seed_from_home: bool = False  # seed the goal's IK with the home joints, not the start
+
+
+@dataclass(frozen=True, eq=False)
+class PourScript:
+    """Hand keyframes (`world_from_hand`, 4x4) by name and the segments, in order.
+    Keyframes "initial", "return" and "home" are joint keyframes and have no Cartesian target.
+    A Cartesian segment's path starts at the hand keyframe its previous segment ended at."""
+
+    hands: dict[str, np.ndarray]
+    segments: tuple[Segment, ...]
+    pivot: np.ndarray
+    pour_axis: np.ndarray
+
+
+def _bearing(point: np.ndarray) -> float:
+    return float(np.arctan2(point[1], point[0]))
+
+
+def _horizontal_unit(vector: np.ndarray) -> np.ndarray | None:
+    flat = np.asarray(vector, dtype=np.float64) * np.array([1.0, 1.0, 0.0])
+    norm = np.linalg.norm(flat)
+    return flat / norm if norm >= _MIN_ARM else None
+
+
+def _pour_axis(config: KinematicsConfig, pit_grasp: np.ndarray, pivot: np.ndarray) -> np.ndarray:
+    """The pour axis in world axes, read in the frame `config.pour_axis_frame` names."""
+    axis = np.asarray(config.pour_axis, dtype=np.float64)
+    if config.pour_axis_frame == "world":
+        return axis / np.linalg.norm(axis)
+    x = _horizontal_unit(pivot) if config.pour_axis_frame == "base" else _horizontal_unit(pit_grasp[:3, 3] - pivot)
+    if x is None:
+        x = np.array([1.0, 0.0, 0.0])
+    z = np.array([0.0, 0.0, 1.0])
+    axis = np.column_stack([x, np.cross(z, x), z]) @ axis
+    return axis / np.linalg.norm(axis)
+
+
+def _transport(lifted: np.ndarray, pivot: np.ndarray) -> np.ndarray:
+    """World transform taking the lifted container point to the pivot, turned about world z by
+    the change in bearing from the robot base."""
+    turn = _bearing(pivot) - _bearing(lifted)
+    return translation(pivot) @ rotation_about(np.array([0.0, 0.0, 1.0]), turn, np.zeros(3)) @ translation(-lifted)
+
+
+def grasp_keyframes(
+    grasp: np.ndarray, config: KinematicsConfig, container: np.ndarray, pit_position: np.ndarray
+) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
+    """Grasp-frame keyframes by name, the pour pivot and the pour axis (world)."""
+    up = np.array([0.0, 0.0, config.lift_height])
+    frames = {
+        "pregrasp": grasp @ translation(np.array([0.0, 0.0, -config.pregrasp_distance])),
+        "grasp": grasp,
+        "lift": translation(up) @ grasp,
+    }
+    pivot = pit_position + np.array([0.0, 0.0, config.pour_height])
+    frames["pit"] = _transport(container + up, pivot) @ frames["lift"]
+    axis = _pour_axis(config, frames["pit"], pivot)
+    frames["pour"] = rotation_about(axis, np.deg2rad(config.pour_angle_deg), pivot) @ frames["pit"]
+    frames["level"] = frames["pit"]
+    return frames, pivot, axis
+
+
+@dataclass(frozen=True, eq=False)
+class PourVariant:
+    """One equivalent way to do the pour: the grasp frame to use and the config to plan with.
+    `label` is empty for the grasp and config as given."""
+
+    label: str
+    grasp: np.ndarray
+    config: KinematicsConfig
+
+
+def pour_variants(grasp_pose: np.ndarray, config: KinematicsConfig) -> list[PourVariant]:
+    """The variants the stage tries, in order, until one plans without errors.
+
+    The Panda's fingers are symmetric, so the grasp turned by 180 deg about its approach axis
+    holds the handle the same way but can spare the wrist (joint 7) a limit; and the container
+    empties just as well tipped the other way about the pour axis.
+    """
+    grasp = np.asarray(grasp_pose, dtype=np.float64)
+    turned = grasp @ rotation_about(np.array([0.0, 0.0, 1.0]), np.pi, np.zeros(3))
+    reversed_config = config.model_copy(update={"pour_axis": tuple(-np.asarray(config.pour_axis, dtype=np.float64))})
+    variants = [PourVariant("", grasp, config)]
+    if config.try_turned_grasp:
+        variants.append(PourVariant("grasp turned 180 deg about its approach axis", turned, config))
+    if config.try_reversed_pour:
+        variants.append(PourVariant("pour axis reversed", grasp, reversed_config))
+    if config.try_turned_grasp and config.try_reversed_pour:
+        variants.append(PourVariant("grasp turned and pour axis reversed", turned, reversed_config))
+    return variants
+
+
+def build_pour_script(
+    grasp_pose: np.ndarray,
+    ball_pit_position: np.ndarray,
+    config: KinematicsConfig,
+    container_position: np.ndarray | None = None,
+) -> PourScript:
+    """The keyframes and segments of one pour.
+
+    `grasp_pose` is world_from_grasp (4, 4); `container_position` (3,) the point of the held
+    container that is brought over the pit and pivoted about (its centre, e.g. from the point
+    cloud), by default the grasp point itself; `ball_pit_position` (3,) the pit's base position.
+    """
+    grasp = np.asarray(grasp_pose, dtype=np.float64)
+    container = grasp[:3, 3] if container_position is None else np.asarray(container_position, dtype=np.float64)
+    frames, pivot, axis = grasp_keyframes(grasp, config, container, np.asarray(ball_pit_position, dtype=np.float64))
+    to_hand = translation(np.asarray(config.hand_offset, dtype=np.float64))
+    hands = {name: frame @ to_hand for name, frame in frames.items()}
+    return PourScript(hands, _segments(config, hands, pivot, axis), pivot, axis)
+
+
+def _segments(config: KinematicsConfig, hands: dict[str, np.ndarray], pivot: np.ndarray, axis: np.ndarray):
+    d = config.durations
+    # The transport is a pure turn about world z: R_pit = Rz(turn) R_lift.
+    turn_matrix = hands["pit"][:3, :3] @ hands["lift"][:3, :3].T
+    turn = float(np.arctan2(turn_matrix[1, 0], turn_matrix[0, 0]))
+    opened, closed = config.gripper_open_width, config.gripper_closed_width
+    angle = np.deg2rad(config.pour_angle_deg)
+    approach = RigidMotion.straight(hands["grasp"][:3, 3] - hands["pregrasp"][:3, 3])
+    lift = RigidMotion.straight(np.array([0.0, 0.0, config.lift_height]))
+    tilt = RigidMotion(np.zeros(3), axis, angle, pivot)
+    untilt = RigidMotion(np.zeros(3), axis, -angle, pivot)
+    return (
+        Segment("initial", "hold", "initial", d.initial_s, opened, "gripper open"),
+        Segment("settle", "hold", "initial", d.settle_s, opened, f"objects settled (waited {d.settle_s:g} s)"),
+        Segment("pregrasp", "joint", "pregrasp", d.pregrasp_s, opened, "at the pre-grasp pose", seed_from_home=True),
+        Segment("grasp", "cartesian", "grasp", d.grasp_s, opened, "at the grasp pose", approach),
+        Segment("close", "hold", "grasp", d.close_s, closed, "gripper closed"),
+        Segment("lift", "cartesian", "lift", d.lift_s, closed, f"lifted {config.lift_height:g} m", lift),
+        Segment("move_to_pit", "joint", "pit", d.move_to_pit_s, closed, "over the ball pit", base_turn=turn),
+        Segment("pour", "cartesian", "pour", d.pour_s, closed, "tilted", tilt),
+        Segment("pour", "hold", "pour", d.pour_hold_s, closed, f"poured (held {d.pour_hold_s:g} s)"),
+        Segment("unpour", "cartesian", "level", d.unpour_s, closed, "tilted back", untilt),
+        Segment("unpour", "hold", "level", d.unpour_hold_s, closed, f"level again (waited {d.unpour_hold_s:g} s)"),
+        Segment("return", "joint", "return", d.return_s, closed, "back above the pick-up place"),
+        Segment("home", "joint", "home", d.home_s, closed, "at the home joints"),
+    )

@@ -1,0 +1,443 @@
+"""The kinematics stage: grasp pose + initial joints + config -> a timed, executable pour plan.
+
+`plan_episode` is a pure function (no simulator, no global state, deterministic): it scripts the
+pour (`planner.build_pour_script`), solves the joint keyframes with damped-least-squares IK, tracks
+the Cartesian paths (approach, lift, pour, unpour) with differential IK at the trajectory rate,
+interpolates joint-space moves with a quintic (zero velocity and acceleration at both ends), and
+reports what went wrong as events instead of raising: a keyframe or path IK did not converge, a
+joint sat at its limit, the manipulability fell below the threshold.
+
+The plan is meant to be executed open-loop by a position controller: `trajectory` holds, on a
+uniform time grid, the 7 arm joints and the two finger joints (each half the gripper width), and
+`states` the state machine's state at every sample; `sample(t)` interpolates between samples for
+a controller that runs faster than the plan.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from scipy.spatial.transform import Rotation
+
+from ballpit.log.types import Event, JointTrajectory, PlannerTransition, Pose
+from ballpit.pipeline.kinematics.config import KinematicsConfig
+from ballpit.pipeline.kinematics.ik import IKOptions, manipulability, solve_ik, solve_ik_restarts
+from ballpit.pipeline.kinematics.planner import PourScript, Segment, build_pour_script, pour_variants
+from ballpit.pipeline.kinematics.robot import ARM_JOINTS, FINGER_JOINTS, PandaArm, gripper_width_to_fingers
+
+# A joint is "at its limit" when it is this close (rad) to the bound IK clips to.
+_AT_LIMIT = 1e-6
+
+
+@dataclass(frozen=True, eq=False)
+class Keyframe:
+    """A pose the plan reaches at `stamp`, at the end of a motion of `state`.
+
+    `hand_pose` is the commanded link's target (`panda_hand`, world_from_hand), or its forward
+    kinematics for joint keyframes (initial, return, home); `joints` (7,) the arm joints planned
+    there and the residual between the two.
+    """
+
+    name: str
+    state: str
+    stamp: float
+    hand_pose: Pose
+    joints: np.ndarray
+    position_error_mm: float
+    rotation_error_deg: float
+    converged: bool
+
+
+@dataclass(eq=False)
+class KinematicsPlan:
+    """The stage's output. Per-sample arrays share the time grid `trajectory.times` (T,).
+
+    `trajectory.positions` (T, 9): ARM_JOINTS then FINGER_JOINTS; `gripper_width` (T,) m;
+    `states` the state per sample; `position_error_mm`/`rotation_error_deg` (T,) the IK residual
+    on Cartesian paths (NaN elsewhere); `manipulability` (T,) sqrt(det J J^T).
+    A transition's stamp is the time of the last sample of the state it leaves. Keyframes are
+    listed in the order reached: initial, pregrasp, grasp, lift, pit, pour, level, return, home.
+    """
+
+    keyframes: list[Keyframe]
+    trajectory: JointTrajectory
+    states: tuple[str, ...]
+    gripper_width: np.ndarray
+    position_error_mm: np.ndarray
+    rotation_error_deg: np.ndarray
+    manipulability: np.ndarray
+    transitions: list[PlannerTransition]
+    events: list[Event]
+    pour_pivot: np.ndarray
+    pour_axis: np.ndarray
+
+    @property
+    def ok(self) -> bool:
+        """True when no event is an error (every keyframe was reached)."""
+        return not any(e.severity == "error" for e in self.events)
+
+    @property
+    def duration(self) -> float:
+        return float(self.trajectory.times[-1])
+
+    @property
+    def arm_positions(self) -> np.ndarray:
+        return self.trajectory.positions[:, : len(ARM_JOINTS)]
+
+    def keyframe(self, name: str) -> Keyframe:
+        return next(k for k in self.keyframes if k.name == name)
+
+    def sample(self, t: float) -> PlanSample:
+        """The plan at time `t`, linearly interpolated between samples; before the start and
+        after the end the first and last samples hold (with zero velocity)."""
+        times = self.trajectory.times
+        if len(times) == 1 or t <= times[0] or t >= times[-1]:
+            k = 0 if len(times) == 1 or t <= times[0] else len(times) - 1
+            return PlanSample(self.trajectory.positions[k].copy(), np.zeros(len(self.trajectory.names)), self.states[k])
+        k = int(np.searchsorted(times, t, side="right"))
+        w = float((t - times[k - 1]) / (times[k] - times[k - 1]))
+        weights = np.array([1.0 - w, w])
+        state = self.states[k if w > 0.0 else k - 1]
+        positions = weights @ self.trajectory.positions[k - 1 : k + 1]
+        return PlanSample(positions, weights @ self.trajectory.velocities[k - 1 : k + 1], state)
+
+
+@dataclass(frozen=True, eq=False)
+class PlanSample:
+    """What to command at one instant: joint positions and velocities (9,), in the order of
+    `trajectory.names`, and the state. Passing the velocities to PyBullet's POSITION_CONTROL as
+    `targetVelocities` cuts its tracking lag by more than an order of magnitude."""
+
+    positions: np.ndarray
+    velocities: np.ndarray
+    state: str
+
+
+@dataclass(frozen=True, eq=False)
+class _Samples:
+    """The samples one segment adds (after its start): joints (n, 7), widths (n,), residuals."""
+
+    joints: np.ndarray
+    width: np.ndarray
+    position_error_mm: np.ndarray
+    rotation_error_deg: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class _Context:
+    arm: PandaArm
+    config: KinematicsConfig
+    script: PourScript
+    lower: np.ndarray
+    upper: np.ndarray
+    max_velocity: np.ndarray
+    dt: float
+
+
+def _quintic(tau: np.ndarray) -> np.ndarray:
+    return tau**3 * (10.0 - 15.0 * tau + 6.0 * tau**2)
+
+
+# Peak of d/dtau of the quintic: a move of D in time T peaks at 15/8 D/T.
+_QUINTIC_PEAK = 1.875
+
+
+def _sample_count(ctx: _Context, duration: float) -> int:
+    # Durations are rounded up to whole samples so the time grid stays uniform.
+    return math.ceil(duration / ctx.dt - 1e-9)
+
+
+# IK iterates until the residual is this fraction of the tolerance, so that keyframes are reached
+# with margin; the tolerance itself decides what counts as converged in the events.
+_AIM = 0.1
+
+
+def _ik_options(config: KinematicsConfig, posture_gain: float, max_iterations: int, max_step) -> IKOptions:
+    return IKOptions(
+        damping=config.damping,
+        posture_gain=posture_gain,
+        position_tolerance_mm=_AIM * config.ik_position_tolerance_mm,
+        rotation_tolerance_deg=_AIM * config.ik_rotation_tolerance_deg,
+        max_iterations=max_iterations,
+        max_step=max_step,
+    )
+
+
+def _keyframe_options(config: KinematicsConfig) -> IKOptions:
+    return _ik_options(config, config.posture_gain, config.ik_max_iterations, config.ik_max_step)
+
+
+def _tracking_options(ctx: _Context) -> IKOptions:
+    # Each of the iterations of one sample gets an equal share of the sample's velocity budget,
+    # so the joints never move faster than the limit between two samples.
+    n = ctx.config.tracking_iterations
+    return _ik_options(ctx.config, ctx.config.tracking_posture_gain * ctx.dt / n, n, ctx.max_velocity * ctx.dt / n)
+
+
+def _ramp(start: float, end: float, n: int) -> np.ndarray:
+    return start + (end - start) * np.arange(1, n + 1) / max(n, 1)
+
+
+def _hold(ctx: _Context, seg: Segment, q: np.ndarray, width: float) -> _Samples:
+    n = _sample_count(ctx, seg.min_duration)
+    nan = np.full(n, np.nan)
+    return _Samples(np.tile(q, (n, 1)), _ramp(width, seg.gripper_width, n), nan, nan)
+
+
+def _joint_goal(ctx: _Context, seg: Segment, q: np.ndarray, solved: dict[str, np.ndarray]) -> np.ndarray:
+    if seg.goal == "home":
+        return np.asarray(ctx.config.home_joints, dtype=np.float64)
+    if seg.goal == "return":
+        return solved["lift"]
+    home = np.asarray(ctx.config.home_joints, dtype=np.float64)
+    start = home if seg.seed_from_home else q + np.eye(len(q))[0] * seg.base_turn
+    return solve_ik_restarts(
+        ctx.arm,
+        ctx.script.hands[seg.goal],
+        np.clip(start, ctx.lower, ctx.upper),
+        home,
+        _keyframe_options(ctx.config),
+        ctx.config.ik_restarts,
+        ctx.config.ik_seed,
+        ctx.lower,
+        ctx.upper,
+    ).joints[0]
+
+
+def _joint_move(ctx: _Context, seg: Segment, q: np.ndarray, width: float, solved: dict[str, np.ndarray]) -> _Samples:
+    target = _joint_goal(ctx, seg, q, solved)
+    fastest = _QUINTIC_PEAK * float(np.max(np.abs(target - q) / ctx.max_velocity))
+    n = _sample_count(ctx, max(seg.min_duration, fastest))
+    s = _quintic(np.arange(1, n + 1) / max(n, 1))[:, None]
+    nan = np.full(n, np.nan)
+    # (1 - s) q + s target, unlike q + s (target - q), ends exactly on the target.
+    return _Samples((1.0 - s) * q + s * target, _ramp(width, seg.gripper_width, n), nan, nan)
+
+
+def _path_duration(ctx: _Context, seg: Segment, start: np.ndarray) -> float:
+    length, angle = seg.path.hand_travel(start)
+    fastest = _QUINTIC_PEAK * max(length / ctx.config.max_linear_speed, angle / ctx.config.max_angular_speed)
+    return max(seg.min_duration, fastest)
+
+
+def _cartesian_move(ctx: _Context, seg: Segment, q: np.ndarray, width: float, start: np.ndarray) -> _Samples:
+    n = _sample_count(ctx, _path_duration(ctx, seg, start))
+    options = _tracking_options(ctx)
+    posture = np.asarray(ctx.config.home_joints)
+    joints, pos_err, rot_err = np.empty((n, len(q))), np.empty(n), np.empty(n)
+    for k, s in enumerate(_quintic(np.arange(1, n + 1) / max(n, 1))):
+        result = solve_ik(ctx.arm, seg.path.at(s) @ start, q, posture, options, ctx.lower, ctx.upper)
+        q = result.joints[0]
+        joints[k], pos_err[k], rot_err[k] = q, result.position_error_mm[0], result.rotation_error_deg[0]
+    return _Samples(joints, _ramp(width, seg.gripper_width, n), pos_err, rot_err)
+
+
+def _run_segment(ctx: _Context, seg: Segment, previous_goal: str, q: np.ndarray, width: float, solved) -> _Samples:
+    if seg.motion == "hold":
+        return _hold(ctx, seg, q, width)
+    if seg.motion == "joint":
+        return _joint_move(ctx, seg, q, width, solved)
+    return _cartesian_move(ctx, seg, q, width, ctx.script.hands[previous_goal])
+
+
+def _keyframe(ctx: _Context, name: str, state: str, stamp: float, q: np.ndarray) -> Keyframe:
+    reached = ctx.arm.forward_np(q)
+    target = ctx.script.hands.get(name, reached)
+    dp = np.linalg.norm(target[:3, 3] - reached[:3, 3]) * 1e3
+    dr = float(np.rad2deg(Rotation.from_matrix(target[:3, :3] @ reached[:3, :3].T).magnitude()))
+    converged = dp <= ctx.config.ik_position_tolerance_mm and dr <= ctx.config.ik_rotation_tolerance_deg
+    return Keyframe(name, state, stamp, Pose.from_matrix(target), q.copy(), float(dp), dr, bool(converged))
+
+
+def _transition_reason(ctx: _Context, seg: Segment, keyframe: Keyframe) -> str:
+    # Motions to a Cartesian keyframe say how closely they reached it.
+    if seg.motion == "hold" or seg.goal not in ctx.script.hands:
+        return seg.done
+    return f"{seg.done} ({keyframe.position_error_mm:.2f} mm, {keyframe.rotation_error_deg:.2f} deg)"
+
+
+def _validate(arm: PandaArm, grasp_pose: Pose, initial_joints: np.ndarray) -> np.ndarray:
+    q = np.asarray(initial_joints, dtype=np.float64)
+    if q.shape != (arm.dof,) or not np.all(np.isfinite(q)):
+        raise ValueError(f"initial_joints must be {arm.dof} finite arm joint positions, got shape {q.shape}")
+    if np.any(q < arm.lower - _AT_LIMIT) or np.any(q > arm.upper + _AT_LIMIT):
+        raise ValueError("initial_joints lie outside the Panda's joint limits")
+    if grasp_pose.frame_id != "world":
+        raise ValueError(f"grasp_pose must be in the world frame, got '{grasp_pose.frame_id}'")
+    return q
+
+
+def _context(arm: PandaArm, config: KinematicsConfig, script: PourScript) -> _Context:
+    margin = config.joint_limit_margin
+    return _Context(
+        arm=arm,
+        config=config,
+        script=script,
+        lower=arm.lower + margin,
+        upper=arm.upper - margin,
+        max_velocity=np.minimum(arm.max_velocity, config.max_joint_velocity),
+        dt=1.0 / config.trajectory_rate_hz,
+    )
+
+
+def plan_episode(
+    grasp_pose: Pose,
+    initial_joints: np.ndarray,
+    ball_pit_position: np.ndarray,
+    config: KinematicsConfig,
+    *,
+    container_position: np.ndarray | None = None,
+    arm: PandaArm | None = None,
+) -> KinematicsPlan:
+    """Plan the whole pour for one episode.
+
+    grasp_pose: world_from_grasp, hand axes (fingers close along y, approach along +z), origin
+        at the grasp point; the commanded `panda_hand` goes to grasp @ Translation(hand_offset).
+    initial_joints: (7,) arm joints at the start of the plan (inside the URDF limits).
+    ball_pit_position: (3,) the pit's base; the container point is poured from
+        `config.pour_height` above it.
+    container_position: (3,) the held container's point brought over the pit and pivoted about
+        (e.g. the centroid of its cloud); by default the grasp point.
+    arm: the kinematic model; loaded from `pybullet_data` when not given (pass one to reuse it).
+
+    The pour as given is planned first; if it has errors, the equivalent variants of
+    `planner.pour_variants` (turned grasp, reversed pour) are tried in turn, and the first without
+    errors is returned, with a "pour_variant" info event naming it. Never raises for an
+    unreachable pose: the plan with the fewest errors is still complete and executable (IK keeps
+    its best effort), and each failure is an "ik_not_converged" error event.
+    """
+    arm = arm or PandaArm.load()
+    q = _validate(arm, grasp_pose, initial_joints)
+    best: KinematicsPlan | None = None
+    for variant in pour_variants(grasp_pose.matrix(), config):
+        script = build_pour_script(variant.grasp, ball_pit_position, variant.config, container_position)
+        plan = _assemble(_context(arm, variant.config, script), q)
+        if variant.label:
+            plan.events.insert(0, Event("pour_variant", f"planned with the {variant.label}", "info"))
+        if plan.ok:
+            return plan
+        best = best if best is not None and _errors(best) <= _errors(plan) else plan
+    return best
+
+
+def _errors(plan: KinematicsPlan) -> int:
+    return sum(e.severity == "error" for e in plan.events)
+
+
+def _assemble(ctx: _Context, q0: np.ndarray) -> KinematicsPlan:
+    """Run the script's segments in order from the initial joints, the first sample."""
+    width = ctx.config.gripper_open_width
+    chunks = [_Samples(q0[None], np.array([width]), np.full(1, np.nan), np.full(1, np.nan))]
+    states = ["initial"]
+    transitions = [PlannerTransition("", "initial", "plan start", 0.0)]
+    keyframes = [_keyframe(ctx, "initial", "initial", 0.0, q0)]
+    solved = {"initial": q0}
+    q, previous = q0, None
+    for seg in ctx.script.segments:
+        if previous is not None and seg.state != previous.state:
+            reason = _transition_reason(ctx, previous, keyframes[-1])
+            transitions.append(PlannerTransition(previous.state, seg.state, reason, (len(states) - 1) * ctx.dt))
+        start_goal = previous.goal if previous is not None else "initial"
+        samples = _run_segment(ctx, seg, start_goal, q, width, solved)
+        chunks.append(samples)
+        states += [seg.state] * len(samples.width)
+        if len(samples.width):
+            q, width = samples.joints[-1], float(samples.width[-1])
+        if seg.motion != "hold":
+            keyframes.append(_keyframe(ctx, seg.goal, seg.state, (len(states) - 1) * ctx.dt, q))
+            solved[seg.goal] = q
+        previous = seg
+    return _finish(ctx, chunks, tuple(states), transitions, keyframes)
+
+
+def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """[start, end) index ranges where a boolean series is True."""
+    edges = np.diff(np.concatenate([[0], mask.astype(np.int8), [0]]))
+    return list(zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1), strict=True))
+
+
+def _span(times: np.ndarray, states: tuple[str, ...], start: int, end: int) -> str:
+    return f"for {times[end - 1] - times[start]:.2f} s during {states[start]}"
+
+
+def _limit_events(ctx: _Context, times: np.ndarray, joints: np.ndarray, states: tuple[str, ...]) -> list[Event]:
+    events = []
+    for j, name in enumerate(ARM_JOINTS):
+        for side, bound in (("lower", ctx.lower[j]), ("upper", ctx.upper[j])):
+            for start, end in _runs(np.abs(joints[:, j] - bound) <= _AT_LIMIT):
+                message = f"{name} at its {side} limit ({bound:.3f} rad) {_span(times, states, start, end)}"
+                values = (("joint_index", float(j)), ("limit", float(bound)))
+                events.append(Event("joint_limit", message, "warning", values, float(times[start])))
+    return events
+
+
+def _singularity_events(ctx: _Context, times: np.ndarray, manip: np.ndarray, states: tuple[str, ...]) -> list[Event]:
+    threshold = ctx.config.manipulability_threshold
+    events = []
+    for start, end in _runs(manip < threshold):
+        lowest = float(manip[start:end].min())
+        message = f"manipulability {lowest:.4f} below {threshold:g} {_span(times, states, start, end)}"
+        events.append(Event("singularity", message, "warning", (("manipulability", lowest),), float(times[start])))
+    return events
+
+
+def _residual_values(position_mm: float, rotation_deg: float) -> tuple[tuple[str, float], ...]:
+    return (("position_error_mm", float(position_mm)), ("rotation_error_deg", float(rotation_deg)))
+
+
+def _ik_events(ctx: _Context, keyframes: list[Keyframe], times, pos_err, rot_err, states) -> list[Event]:
+    cfg = ctx.config
+    events = [
+        Event(
+            "ik_not_converged",
+            f"IK did not reach the {kf.name} keyframe: "
+            f"{kf.position_error_mm:.1f} mm, {kf.rotation_error_deg:.1f} deg off",
+            "error",
+            _residual_values(kf.position_error_mm, kf.rotation_error_deg),
+            kf.stamp,
+        )
+        for kf in keyframes
+        if not kf.converged
+    ]
+    # Cartesian paths may lag transiently (velocity limits) and still end on their keyframe.
+    off = (pos_err > cfg.ik_position_tolerance_mm) | (rot_err > cfg.ik_rotation_tolerance_deg)
+    for start, end in _runs(off):
+        worst_mm, worst_deg = pos_err[start:end].max(), rot_err[start:end].max()
+        message = f"path off by up to {worst_mm:.1f} mm, {worst_deg:.1f} deg {_span(times, states, start, end)}"
+        values = _residual_values(worst_mm, worst_deg)
+        events.append(Event("ik_not_converged", message, "warning", values, float(times[start])))
+    return events
+
+
+def _manipulability(arm: PandaArm, joints: np.ndarray) -> np.ndarray:
+    jac, _ = arm.jacobian(torch.as_tensor(joints))
+    return manipulability(jac)[0].numpy()
+
+
+def _finish(ctx: _Context, chunks: list[_Samples], states, transitions, keyframes) -> KinematicsPlan:
+    arm_joints = np.concatenate([c.joints for c in chunks])
+    width = np.concatenate([c.width for c in chunks])
+    pos_err = np.concatenate([c.position_error_mm for c in chunks])
+    rot_err = np.concatenate([c.rotation_error_deg for c in chunks])
+    times = np.arange(len(width)) * ctx.dt
+    positions = np.hstack([arm_joints, gripper_width_to_fingers(width)])
+    velocities = np.gradient(positions, times, axis=0) if len(times) > 1 else np.zeros_like(positions)
+    manip = _manipulability(ctx.arm, arm_joints)
+    ik = _ik_events(ctx, keyframes, times, pos_err, rot_err, states)
+    events = ik + _limit_events(ctx, times, arm_joints, states) + _singularity_events(ctx, times, manip, states)
+    return KinematicsPlan(
+        keyframes=keyframes,
+        trajectory=JointTrajectory("planned", [*ARM_JOINTS, *FINGER_JOINTS], times, positions, velocities),
+        states=states,
+        gripper_width=width,
+        position_error_mm=pos_err,
+        rotation_error_deg=rot_err,
+        manipulability=manip,
+        transitions=transitions,
+        events=sorted(events, key=lambda e: e.stamp),
+        pour_pivot=ctx.script.pivot,
+        pour_axis=ctx.script.pour_axis,
+    )

@@ -1,0 +1,1 @@
+"""Segmentation backends of the perception stage: `geometric`, `grounded_sam`, `oracle`."""

@@ -1,0 +1,95 @@
+"""Watches an executing episode and reports what happened to the container and the balls.
+
+The simulation knows things no stage output says: that the fingers brushed the container on
+the way in, that the lift left it on the floor, that a ball jumped out on the way to the pit.
+`EpisodeMonitor.observe` is called at a decimated rate with the planner's current state and
+returns `/events` entries (each kind at most once, at the moment it first became true), which
+the failure-mode classifier reads.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ballpit.log import events as ev
+from ballpit.log.types import Event
+
+# States before the fingers close, and those in which the container should be in the hand.
+_BEFORE_CLOSE = {"initial", "settle", "pregrasp", "grasp"}
+_CARRYING = {"move_to_pit", "pour", "unpour"}
+_BEFORE_POUR = {"initial", "settle", "pregrasp", "grasp", "close", "lift", "move_to_pit"}
+
+
+@dataclass(frozen=True)
+class MonitorConfig:
+    displaced_m: float = 0.01  # container moved this far before the grasp closed
+    lifted_m: float = 0.03  # the container rose at least this much by the end of the lift
+    dropped_m: float = 0.03  # while carrying, container this close to its resting height: dropped
+    tracking_rad: float = 0.2  # measured arm joints this far from the commanded ones
+
+
+@dataclass
+class Observation:
+    """One look at the simulation."""
+
+    stamp: float
+    state: str
+    container_position: np.ndarray
+    robot_touches_container: bool
+    balls_in_container: np.ndarray  # (N,) bool
+    balls_in_pit: np.ndarray  # (N,) bool
+    tracking_error: float  # max |commanded - measured| over the arm joints, rad
+
+
+@dataclass
+class EpisodeMonitor:
+    resting_position: np.ndarray  # the container's position after settling
+    config: MonitorConfig = field(default_factory=MonitorConfig)
+    _reported: set[str] = field(default_factory=set)
+    _balls_left: set[int] = field(default_factory=set)
+    _balls_in_pit: set[int] = field(default_factory=set)
+    _previous_state: str = ""
+    _max_rise: float = 0.0
+
+    def _once(self, kind: str, message: str, stamp: float, severity: str = "warning", **values: float) -> list[Event]:
+        if kind in self._reported:
+            return []
+        self._reported.add(kind)
+        return [Event(kind, message, severity, tuple(values.items()), stamp)]
+
+    def observe(self, o: Observation) -> list[Event]:
+        out: list[Event] = []
+        moved = float(np.linalg.norm(o.container_position[:2] - self.resting_position[:2]))
+        rise = float(o.container_position[2] - self.resting_position[2])
+        self._max_rise = max(self._max_rise, rise) if o.state == "lift" else self._max_rise
+        if o.state in _BEFORE_CLOSE:
+            if o.robot_touches_container:
+                out += self._once(ev.CONTACT_BEFORE_GRASP, f"robot touched the container during {o.state}", o.stamp)
+            if moved > self.config.displaced_m:
+                out += self._once(ev.CONTAINER_DISPLACED, f"container moved {moved * 1000:.0f} mm during {o.state}", o.stamp, moved_m=moved)
+        if self._previous_state == "lift" and o.state != "lift":
+            if self._max_rise >= self.config.lifted_m:
+                out += self._once(ev.CONTAINER_LIFTED, f"container rose {self._max_rise * 1000:.0f} mm", o.stamp, "info", rise_m=self._max_rise)
+            else:
+                out += self._once(ev.GRASP_MISSED, f"the lift raised the container {self._max_rise * 1000:.0f} mm only", o.stamp, "error", rise_m=self._max_rise)
+        if o.state in _CARRYING and ev.CONTAINER_LIFTED in self._reported and rise < self.config.dropped_m:
+            out += self._once(ev.GRASP_LOST, f"container fell out of the hand during {o.state}", o.stamp, "error", rise_m=rise)
+        if o.tracking_error > self.config.tracking_rad:
+            out += self._once(ev.TRACKING_ERROR, f"arm {o.tracking_error:.2f} rad off its command during {o.state}", o.stamp, error_rad=o.tracking_error)
+        out += self._balls(o)
+        self._previous_state = o.state
+        return out
+
+    def _balls(self, o: Observation) -> list[Event]:
+        out = []
+        for i, (inside, in_pit) in enumerate(zip(o.balls_in_container, o.balls_in_pit)):
+            if not inside and not in_pit and i not in self._balls_left:
+                self._balls_left.add(i)
+                severity = "warning" if o.state in _BEFORE_POUR else "info"
+                out.append(Event(ev.BALL_LEFT_CONTAINER, f"ball {i} left the container during {o.state}", severity, (("ball", float(i)),), o.stamp))
+            if in_pit and i not in self._balls_in_pit:
+                self._balls_in_pit.add(i)
+                out.append(Event(ev.BALL_IN_PIT, f"ball {i} landed in the ball pit during {o.state}", "info", (("ball", float(i)),), o.stamp))
+        return out

@@ -1,0 +1,289 @@
+"""One recorded episode: build the world, settle, capture, perceive, grasp, plan, execute, judge.
+
+    summary = run_episode(spec, config, resources, out=Path("runs/x/ep.mcap"))
+
+Every stage goes through `ballpit.record.stages.run_stage` (inputs digest, config, outputs,
+wall time, status, a chunk flushed after it). The simulation is the only impure part; what it
+did (initial scene, joints at sim rate, object poses, contacts, what the monitor saw, the
+outcome) is logged beside the stage outputs. A stage that fails ends the episode early with
+the outcome it has (the balls are not in the pit), recorded as such.
+"""
+
+from __future__ import annotations
+
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import trimesh
+from scipy.spatial.transform import Rotation
+
+from ballpit.config import Config
+from ballpit.datasets.containers import Container
+from ballpit.log import events as ev
+from ballpit.log import topics
+from ballpit.log import types as t
+from ballpit.log.writer import EpisodeWriter, NullWriter
+from ballpit.pipeline.grasping.stage import predict_grasp
+from ballpit.pipeline.kinematics.stage import KinematicsPlan, plan_episode
+from ballpit.pipeline.perception import quality
+from ballpit.pipeline.perception.stage import perceive
+from ballpit.record import stage_io
+from ballpit.record.cameras import capture
+from ballpit.record.monitor import EpisodeMonitor, Observation
+from ballpit.record.resources import Resources
+from ballpit.record.stages import StageRun, run_stage
+from ballpit.record.world import World, container_for, plan_scene
+
+OBJECTS_RATE_HZ = 30.0  # object poses, contacts and the monitor: enough to see any event
+SURFACE_SAMPLES = 60_000  # about 1 mm apart on a mug: well under the 5 mm precision tolerance
+
+
+@dataclass(frozen=True)
+class EpisodeSpec:
+    """Which episode: its id and kind, the container instance, and the seed of its randomness
+    (yaw, ball drops, the stages' seeds)."""
+
+    episode_id: str
+    kind: str
+    object_class: str
+    instance: int
+    seed: int
+
+    def config_for(self, config: Config) -> Config:
+        """The episode's resolved config: the run's, with this episode's container."""
+        return config.override([f"world.object_class={self.object_class}", f"world.object_instance={self.instance}"])
+
+
+@dataclass
+class EpisodeSummary:
+    spec: EpisodeSpec
+    outcome: t.EpisodeOutcome
+    stage_times: dict[str, float] = field(default_factory=dict)
+    wall_time_s: float = 0.0
+    path: Path | None = None
+
+
+def _card(spec: EpisodeSpec, container: Container, yaw: float, num_balls: int) -> t.EpisodeCard:
+    return t.EpisodeCard(
+        episode_id=spec.episode_id,
+        kind=spec.kind,
+        object_class=spec.object_class,
+        object_instance=container.name,
+        seed=spec.seed,
+        yaw=float(yaw),
+        num_balls=num_balls,
+        extra=(("instance_index", str(spec.instance)),),
+    )
+
+
+def ground_truth_grasps(container: Container, world_from_object: np.ndarray, target: str = "handle") -> t.PoseSet:
+    """Every equivalent ground-truth grasp frame of `target`, in the world."""
+    frames = container.grasps.get(target, ())
+    poses = np.concatenate([world_from_object @ g.equivalents() for g in frames]) if frames else np.zeros((0, 4, 4))
+    return t.PoseSet(
+        "ground_truth",
+        poses[:, :3, 3].reshape(-1, 3),
+        Rotation.from_matrix(poses[:, :3, :3]).as_quat().reshape(-1, 4) if len(poses) else np.zeros((0, 4)),
+        {},
+    )
+
+
+def surface_samples(container: Container, world_from_object: np.ndarray, seed: int) -> np.ndarray:
+    """(M, 3) points on the container's true surface, in the world: the truth of cloud precision."""
+    mesh = container.visual_mesh()
+    points, _ = trimesh.sample.sample_surface(mesh, SURFACE_SAMPLES, seed=seed)
+    return points @ world_from_object[:3, :3].T + world_from_object[:3, 3]
+
+
+class _Episode:
+    """The state of one episode while it runs (one method per phase)."""
+
+    def __init__(self, spec: EpisodeSpec, config: Config, container: Container, scene, resources: Resources, log) -> None:
+        self.spec, self.config, self.res, self.log = spec, config, resources, log
+        self.container, self.scene = container, scene
+        self.world = World(config.world, container, scene)
+        self.stage_times: dict[str, float] = {}
+
+    # -- phases -------------------------------------------------------------------------------
+
+    def start(self) -> None:
+        w = self.world
+        self.log.attach("object/mesh.obj", self.container.visual_mesh().export(file_type="obj").encode(), "model/obj")
+        self.log.write(topics.INITIAL_STATE, w.joint_state())
+        w.settle()
+        self.resting = w.container_pose()
+        self.log.write(topics.OBJECTS, self._objects())
+        self.log.write(topics.GRASP_GROUND_TRUTH, self._ground_truth())
+        self.frames = capture(w, self.config.cameras)
+        for frame in self.frames:
+            self.log.camera_frame(frame)
+        self.log.stage_boundary()
+
+    def _ground_truth(self) -> t.PoseSet:
+        gt = ground_truth_grasps(self.container, self.resting.matrix())
+        gt.stamp = self.world.time
+        return gt
+
+    def perception(self) -> StageRun:
+        cfg = self.config.perception
+        prompt = cfg.prompts.get(self.spec.object_class, self.spec.object_class)
+        run = run_stage(
+            self.log, "perception", perceive, {"frames": self.frames}, cfg, stamp=self.world.time,
+            scalars={"prompt": prompt, "seed": self.spec.seed, "target_body_id": self.world.container_body},
+            references=self.res.perception_references(), call_extra={"models": self.res.gsam},
+            failed=lambda r: "" if r.ok else r.reason, log_outputs=stage_io.log_perception,
+        )
+        if run.output is not None:
+            self._log_quality(run.output)
+        return run
+
+    def _log_quality(self, result) -> None:
+        body = self.world.container_body
+        ious = quality.mask_ious(result.masks, self.frames, body)
+        surface = surface_samples(self.container, self.resting.matrix(), self.spec.seed)
+        visible = quality.visible_surface(self.frames, body)
+        stamp = self.world.time
+        self.log.write(topics.PERCEPTION_QUALITY, t.Tensor("mask_iou", np.array([ious.get(f.name, np.nan) for f in self.frames]), stamp))
+        self.log.write(topics.PERCEPTION_QUALITY, t.Tensor("cloud_precision", np.array(quality.cloud_precision(result.cloud.xyz, surface)), stamp))
+        self.log.write(topics.PERCEPTION_QUALITY, t.Tensor("cloud_coverage", np.array(quality.cloud_coverage(result.cloud.xyz, visible)), stamp))
+
+    def grasping(self, cloud: t.PointCloud) -> StageRun:
+        return run_stage(
+            self.log, "grasping", predict_grasp,
+            {"cloud": cloud, "demos": self.res.demos, "query_points": self.res.query_points},
+            self.config.grasping, stamp=self.world.time, scalars={"seed": self.spec.seed},
+            references=self.res.grasp_references(), call_extra={"model": self.res.model},
+            log_outputs=stage_io.log_grasp,
+        )
+
+    def kinematics(self, grasp_pose: t.Pose) -> StageRun:
+        start = self.world.time
+        q0 = self.world.joint_state().positions[:7]
+        return run_stage(
+            self.log, "kinematics", plan_episode,
+            {"grasp_pose": grasp_pose, "initial_joints": q0,
+             "ball_pit_position": np.asarray(self.config.world.ball_pit_position, dtype=np.float64)},
+            self.config.kinematics, stamp=start,
+            call_extra={"container_position": self.resting.position, "arm": self.res.arm},
+            failed=lambda plan: "" if plan.ok else "; ".join(e.message for e in plan.events if e.severity == "error"),
+            log_outputs=lambda log, plan, stamp: stage_io.log_kinematics(log, plan, stamp, start),
+        )
+
+    def execute(self, plan: KinematicsPlan) -> None:
+        """Run the plan in the world until the episode's duration, logging at sim rate."""
+        w, log, cfg = self.world, self.log, self.config
+        start, end = w.time, cfg.episode.duration_s
+        steps_per_look = max(1, round(cfg.world.time_step_hz / OBJECTS_RATE_HZ))
+        decimation = cfg.episode.joint_log_decimation
+        monitor = EpisodeMonitor(self.resting.position)
+        transitions = {tr.state: tr for tr in plan.transitions}
+        state, k, t0 = "", 0, time.perf_counter()
+        while w.time < end - 1e-9:
+            sample = plan.sample(w.time - start)
+            if sample.state != state:
+                reason = transitions[sample.state].reason if sample.state in transitions else ""
+                log.write(topics.PLANNER_STATE, t.PlannerTransition(state, sample.state, reason, w.time))
+                state = sample.state
+            w.command_arm(sample.positions[:7])
+            w.command_gripper(float(sample.positions[7] + sample.positions[8]))
+            w.step()
+            k += 1
+            if k % decimation == 0:
+                measured = w.joint_state()
+                log.joint_sample(topics.JOINT_COMMAND, measured.names, w.time, sample.positions)
+                log.joint_sample(topics.JOINT_STATE, measured.names, w.time, measured.positions, measured.velocities, measured.efforts)
+            if k % steps_per_look == 0:
+                self._look(monitor, state, sample.positions)
+        self.stage_times["execution"] = time.perf_counter() - t0
+
+    def _look(self, monitor: EpisodeMonitor, state: str, command: np.ndarray) -> None:
+        w, log = self.world, self.log
+        contacts = w.gripper_contacts()
+        measured = w.joint_state().positions
+        obs = Observation(
+            stamp=w.time,
+            state=state,
+            container_position=w.container_pose().position,
+            robot_touches_container=bool(contacts),
+            balls_in_container=w.balls_in_container(),
+            balls_in_pit=w.balls_in_pit(),
+            tracking_error=float(np.max(np.abs(measured[:7] - command[:7]))),
+        )
+        for event in monitor.observe(obs):
+            log.write(topics.EVENTS, event)
+        log.write(topics.OBJECTS, self._objects())
+        if contacts:
+            log.write(topics.CONTACTS, t.ContactSet(
+                [c.link for c in contacts], ["container"] * len(contacts),
+                np.array([c.position for c in contacts]), np.array([c.normal_force for c in contacts]), w.time,
+            ))
+
+    def _objects(self) -> t.Transforms:
+        balls = self.world.ball_poses()
+        names = ["object", *(f"ball/{i}" for i in range(len(balls.positions)))]
+        poses = [self.world.container_pose(), *(balls.pose(i) for i in range(len(balls.positions)))]
+        return t.Transforms(names, poses, self.world.time)
+
+    def finish(self, failure: str = "") -> t.EpisodeOutcome:
+        w = self.world
+        self.log.stage_boundary()
+        final = self._objects()
+        self.log.write(topics.FINAL_STATE, final)
+        outcome = w.outcome()
+        if failure:
+            outcome = t.EpisodeOutcome(False, outcome.balls_total, outcome.balls_in_pit, "", f"{failure}; {outcome.details}", w.time)
+        self.log.write(topics.OUTCOME, outcome)
+        return outcome
+
+
+def _run(ep: _Episode) -> t.EpisodeOutcome:
+    ep.start()
+    perception = ep.perception()
+    ep.stage_times["perception"] = perception.record.wall_time_s
+    if not perception.ok:
+        return ep.finish(f"perception {perception.record.status}: {perception.record.error.splitlines()[0]}")
+    grasp = ep.grasping(perception.output.sample)
+    ep.stage_times["grasping"] = grasp.record.wall_time_s
+    if not grasp.ok:
+        return ep.finish(f"grasping {grasp.record.status}: {grasp.record.error.splitlines()[0]}")
+    kin = ep.kinematics(grasp.output.grasp_pose)
+    ep.stage_times["kinematics"] = kin.record.wall_time_s
+    if kin.output is None:
+        return ep.finish(f"kinematics error: {kin.record.error.splitlines()[0]}")
+    # A plan with IK errors still runs: what the robot does with it is worth seeing in the log.
+    ep.execute(kin.output)
+    return ep.finish()
+
+
+def _crashed(log, stamp: float, err: Exception) -> t.EpisodeOutcome:
+    message = f"{type(err).__name__}: {err}"
+    log.write(topics.EVENTS, t.Event(ev.CRASH, f"{message}\n{traceback.format_exc(limit=12)}", "error", (), stamp))
+    outcome = t.EpisodeOutcome(False, 0, 0, "", f"crashed: {message}", stamp)
+    log.stage_boundary()
+    log.write(topics.OUTCOME, outcome)
+    return outcome
+
+
+def run_episode(spec: EpisodeSpec, config: Config, resources: Resources, out: Path | None) -> EpisodeSummary:
+    """Run and record one episode to `out` (None: run without a log, for benchmarks)."""
+    t0 = time.perf_counter()
+    ep_config = spec.config_for(config)
+    container = container_for(ep_config.world, spec.seed)
+    scene = plan_scene(ep_config.world, container, spec.seed)
+    card = _card(spec, container, scene.container_yaw, ep_config.world.num_balls)
+    log = EpisodeWriter(out, card, ep_config.to_json()) if out is not None else NullWriter()
+    with log:
+        log.metadata("models", resources.metadata())
+        ep = _Episode(spec, ep_config, container, scene, resources, log)
+        try:
+            outcome = _run(ep)
+        except Exception as err:  # noqa: BLE001 (one broken episode must not end a run: it is logged)
+            outcome = _crashed(log, ep.world.time, err)
+        finally:
+            ep.world.close()
+    return EpisodeSummary(spec, outcome, ep.stage_times, time.perf_counter() - t0, out)
+
+

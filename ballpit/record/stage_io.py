@@ -1,0 +1,79 @@
+"""How each stage's outputs go into the log, in one place for the recorder and for replay.
+
+A stage result is logged on the topics of `ballpit.log.topics`; replay re-runs a stage and
+writes its new outputs with the same functions, so a recorded and a re-run log read the same.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from ballpit.log import topics
+from ballpit.log import types as t
+from ballpit.pipeline.grasping.stage import GraspResult
+from ballpit.pipeline.kinematics.stage import KinematicsPlan
+from ballpit.pipeline.perception.stage import PerceptionResult
+
+
+def log_perception(log: Any, result: PerceptionResult, stamp: float) -> None:
+    for dets in result.detections:
+        log.write(topics.perception_detections(dets.camera), t.Detections(dets.camera, dets.detections, stamp))
+    for mask in result.masks:
+        log.write(topics.perception_mask(mask.camera), t.Mask(mask.camera, mask.labels, mask.ground_truth, stamp))
+    # camera clouds come in the order of the cameras, like the masks
+    for mask, cloud in zip(result.masks, result.camera_clouds):
+        log.write(topics.perception_camera_cloud(mask.camera), _stamped(cloud, stamp))
+    for stats in result.outliers:
+        tensor = stats.as_tensor()
+        log.write(topics.PERCEPTION_OUTLIERS, t.Tensor(tensor.name, tensor.data, stamp))
+    log.write(topics.PERCEPTION_CLOUD, _stamped(result.cloud, stamp))
+    log.write(topics.PERCEPTION_SAMPLE, _stamped(result.sample, stamp))
+
+
+def _stamped(cloud: t.PointCloud, stamp: float) -> t.PointCloud:
+    return t.PointCloud(cloud.xyz, cloud.rgb, cloud.fields, cloud.frame_id, stamp)
+
+
+def log_grasp(log: Any, result: GraspResult, stamp: float) -> None:
+    log.write(topics.GRASP_INITIAL_CANDIDATES, _restamp_set(result.initial_candidates, stamp))
+    log.write(topics.GRASP_CANDIDATES, _restamp_set(result.candidates, stamp))
+    log.write(topics.GRASP_ENERGIES, t.Tensor("energies", np.asarray(result.energies), stamp))
+    log.write(topics.GRASP_DESCRIPTORS, t.Tensor("descriptors", np.asarray(result.descriptors), stamp))
+    log.write(topics.GRASP_TARGET_DESCRIPTORS, t.Tensor("target_descriptors", np.asarray(result.target_descriptors), stamp))
+    log.write(topics.GRASP_POSE, result.grasp_pose, stamp)
+
+
+def _restamp_set(poses: t.PoseSet, stamp: float) -> t.PoseSet:
+    return t.PoseSet(poses.name, poses.positions, poses.quaternions, poses.values, poses.frame_id, stamp)
+
+
+def log_kinematics(log: Any, plan: KinematicsPlan, stamp: float, start: float) -> None:
+    """The plan, its keyframes and diagnostics. Plan times are shifted by `start`, the sim time
+    the plan begins at, so every logged time is sim time."""
+    traj = plan.trajectory
+    log.write(
+        topics.KINEMATICS_PLAN,
+        t.JointTrajectory("planned", traj.names, traj.times + start, traj.positions, traj.velocities, None, stamp),
+    )
+    keyframes = plan.keyframes
+    log.write(
+        topics.KINEMATICS_KEYFRAMES,
+        t.PoseSet(
+            "keyframes",
+            np.array([k.hand_pose.position for k in keyframes]).reshape(-1, 3),
+            np.array([k.hand_pose.quaternion for k in keyframes]).reshape(-1, 4),
+            {
+                "stamp": np.array([k.stamp + start for k in keyframes]),
+                "position_error_mm": np.array([k.position_error_mm for k in keyframes]),
+                "rotation_error_deg": np.array([k.rotation_error_deg for k in keyframes]),
+                "converged": np.array([k.converged for k in keyframes], dtype=np.float64),
+            },
+            stamp=stamp,
+        ),
+    )
+    for name in ("position_error_mm", "rotation_error_deg", "manipulability"):
+        log.write(topics.KINEMATICS_DIAGNOSTICS, t.Tensor(name, np.asarray(getattr(plan, name)), stamp))
+    for event in plan.events:
+        log.write(topics.EVENTS, t.Event(event.kind, event.message, event.severity, event.values, event.stamp + start))

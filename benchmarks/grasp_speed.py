@@ -1,0 +1,171 @@
+"""Grasp prediction speed: the plain reference method against the project's stage, one process.
+
+    python benchmarks/grasp_speed.py              # reference once, stage median of --repeats
+    python benchmarks/grasp_speed.py --sweep      # candidate optimiser settings, several scenes
+
+Reference: candidates one after another (`optimize.minimise_reference`, torch.optim.Adam),
+1000 random query points in the paper's box, 20 initialisations x 500 iterations. Stage:
+`predict_grasp` at the default `GraspingConfig`, demo encoding included. Both run on one torch
+thread (the stage's default) with the same occupancy network: the default architecture with
+randomly initialised weights (seeded). Weights do not change the cost; for accuracy the sweep
+scores every setting's chosen pose by the *reference* energy (1000 points) and by its distance
+to the true handle grasp, so settings are compared on the same footing.
+
+Scenes are procedural mugs (`grasping.synthetic.mug`) in random yaw, seen from one random side
+above; demos are 10 other mugs grasped at the handle.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import numpy as np
+import torch
+
+from ballpit.log.types import PointCloud
+from ballpit.pipeline.grasping.config import GraspingConfig, LNDFConfig
+from ballpit.pipeline.grasping.model import LNDF
+from ballpit.pipeline.grasping.optimize import (
+    descriptor_energy,
+    initial_poses,
+    minimise_reference,
+    pose_descriptors,
+    torch_threads,
+)
+from ballpit.pipeline.grasping.query_points import box_query_points, query_points_from_config
+from ballpit.pipeline.grasping.stage import GraspDemo, demo_target_descriptors, predict_grasp
+from ballpit.pipeline.grasping.synthetic import mug, partial_cloud, surface_points
+
+PAPER = GraspingConfig(num_inits=20, iterations=500, num_query_points=1000, query_shape="box", prune_at=())
+SWEEP = {
+    "paper 20x500, 1000 pts (batched)": PAPER,
+    "20x500, 300 grid pts": PAPER.model_copy(update={"num_query_points": 300, "query_shape": "grid"}),
+    "20x200, 150 grid pts": PAPER.model_copy(update={"iterations": 200, "num_query_points": 150, "query_shape": "grid"}),
+    "32x300 halving@40,80,160, 150 grid": PAPER.model_copy(
+        update={"num_inits": 32, "iterations": 300, "num_query_points": 150, "query_shape": "grid", "prune_at": (40, 80, 160)}
+    ),
+    "default: 20x200 halving@25,50,100, 150 grid": GraspingConfig(),
+}
+
+
+def make_model(seed: int = 0) -> LNDF:
+    with torch.random.fork_rng():
+        torch.manual_seed(seed)
+        return LNDF(LNDFConfig()).eval()
+
+
+def mug_scene(rng: np.random.Generator, yaw: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """A partial cloud of a random mug at (0.5, 0, 0) in random yaw, and its handle grasp
+    `world_from_hand` (fingertips on the outer handle bar, approaching the cup, closing across
+    the bar's thickness)."""
+    radius, height, wall, handle = rng.uniform(0.035, 0.05), rng.uniform(0.08, 0.11), 0.006, rng.uniform(0.02, 0.03)
+    surface, normals = surface_points(mug(radius, height, wall, handle), 6000, rng)
+    view = np.array([rng.uniform(-1, 1), rng.uniform(-1, 1), -1.0])
+    cloud = partial_cloud(surface, normals, view / np.linalg.norm(view))
+    yaw = rng.uniform(-np.pi, np.pi) if yaw is None else yaw
+    c, s = np.cos(yaw), np.sin(yaw)
+    turn = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    grasp = np.eye(4)
+    grasp[:3, :3] = turn @ np.array([[0.0, 0.0, -1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]])
+    grasp[:3, 3] = turn @ np.array([radius + handle + 0.1, 0.0, height / 2]) + [0.5, 0.0, 0.0]
+    return (cloud @ turn.T + [0.5, 0.0, 0.0]).astype(np.float32), grasp
+
+
+def demo_set(seed: int = 100, count: int = 10) -> list[GraspDemo]:
+    rng = np.random.default_rng(seed)
+    return [GraspDemo(*mug_scene(rng)) for _ in range(count)]
+
+
+def reference_grasp(model: LNDF, cloud: np.ndarray, demos: list[GraspDemo], seed: int) -> tuple[float, np.ndarray]:
+    """The plain method at the paper's setting -> (seconds, chosen world_from_hand)."""
+    q = torch.from_numpy(box_query_points(1000, PAPER.query_box_min, PAPER.query_box_max, seed=0))
+    start = time.perf_counter()
+    model.requires_grad_(False)
+    target = demo_target_descriptors(model, demos, q, PAPER)
+    points = torch.from_numpy(cloud)
+    with torch.no_grad():
+        grid = model.encode(points[None])
+    r0, t0 = initial_poses(PAPER.num_inits, points, torch.Generator().manual_seed(seed))
+    trace = minimise_reference(descriptor_energy(model, grid, q, target, "l1"), r0, t0, PAPER.iterations, PAPER.learning_rate)
+    elapsed = time.perf_counter() - start
+    pose = np.eye(4)
+    w = trace.winner
+    pose[:3, :3] = trace.rotations[w].double().numpy()
+    pose[:3, 3] = trace.translations[w].double().numpy() - pose[:3, :3] @ np.array(PAPER.query_frame_offset)
+    return elapsed, pose
+
+
+def stage_grasp(model: LNDF, cloud: np.ndarray, demos: list[GraspDemo], config: GraspingConfig, seed: int) -> tuple[float, np.ndarray]:
+    query_points = query_points_from_config(config)
+    start = time.perf_counter()
+    result = predict_grasp(PointCloud(cloud), demos, query_points, model, config, seed)
+    return time.perf_counter() - start, result.grasp_pose.matrix()
+
+
+def reference_energy(model: LNDF, cloud: np.ndarray, demos: list[GraspDemo], pose: np.ndarray) -> float:
+    """The paper's energy (1000 random points) of a world_from_hand pose: the common yardstick."""
+    q = torch.from_numpy(box_query_points(1000, PAPER.query_box_min, PAPER.query_box_max, seed=12345))
+    with torch.no_grad():
+        target = demo_target_descriptors(model, demos, q, PAPER)
+        grid = model.encode(torch.from_numpy(cloud)[None])
+        r = torch.from_numpy(pose[:3, :3]).float()
+        t = torch.from_numpy(pose[:3, 3] + pose[:3, :3] @ np.array(PAPER.query_frame_offset)).float()
+        d = pose_descriptors(model, grid, q, r[None], t[None])[0]
+    return float((d - target).abs().mean())
+
+
+def handle_error(pose: np.ndarray, truth: np.ndarray) -> float:
+    """Distance (m) between the fingertip centres of a grasp and of the true handle grasp."""
+    tip = np.array([*PAPER.query_frame_offset, 1.0])
+    return float(np.linalg.norm((pose @ tip)[:3] - (truth @ tip)[:3]))
+
+
+def compare(model: LNDF, repeats: int, seed: int) -> None:
+    demos = demo_set()
+    cloud, truth = mug_scene(np.random.default_rng(seed))
+    ref_time, ref_pose = reference_grasp(model, cloud, demos, seed)
+    runs = [stage_grasp(model, cloud, demos, GraspingConfig(), seed + i) for i in range(repeats)]
+    fast_time = statistics.median(t for t, _ in runs)
+    fast_pose = runs[0][1]
+    print(f"reference (one by one, 20 x 500, 1000 pts): {ref_time:8.2f} s")
+    print(f"stage default (median of {repeats}):          {fast_time:8.3f} s")
+    print(f"ratio:                                       {ref_time / fast_time:8.1f} x")
+    for name, pose in (("reference", ref_pose), ("stage", fast_pose)):
+        print(f"{name:9s}: reference energy {reference_energy(model, cloud, demos, pose):.4f}, "
+              f"handle error {handle_error(pose, truth) * 1000:.1f} mm")
+
+
+def sweep(model: LNDF, scenes: int, seed: int) -> None:
+    demos = demo_set()
+    rng = np.random.default_rng(seed)
+    clouds = [mug_scene(rng) for _ in range(scenes)]
+    print(f"{'setting':40s} {'median s':>9s} {'ref energy':>11s} {'handle err mm':>14s}", flush=True)
+    for name, config in SWEEP.items():
+        times, energies, errors = [], [], []
+        for i, (cloud, truth) in enumerate(clouds):
+            elapsed, pose = stage_grasp(model, cloud, demos, config, seed + i)
+            times.append(elapsed)
+            energies.append(reference_energy(model, cloud, demos, pose))
+            errors.append(handle_error(pose, truth) * 1000)
+        print(f"{name:40s} {statistics.median(times):9.3f} {np.mean(energies):11.5f} {np.median(errors):14.1f}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--sweep", action="store_true", help="compare optimiser settings instead")
+    parser.add_argument("--scenes", type=int, default=4)
+    args = parser.parse_args()
+    model = make_model()
+    with torch_threads(1):
+        if args.sweep:
+            sweep(model, args.scenes, args.seed)
+        else:
+            compare(model, args.repeats, args.seed)
+
+
+if __name__ == "__main__":
+    main()

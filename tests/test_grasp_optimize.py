@@ -1,0 +1,145 @@
+"""SO(3) helpers and the batched energy minimiser, on synthetic energies with known minima."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
+
+from ballpit.pipeline.grasping.optimize import torch_threads, Schedule, initial_poses, minimise, minimise_reference
+from ballpit.pipeline.grasping.rotations import (
+    axis_angle_to_matrix,
+    matrix_to_axis_angle,
+    matrix_to_quaternion,
+    quaternion_to_matrix,
+    random_rotations,
+)
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """One torch thread: reproducible, and fast on a busy machine (see GraspingConfig.num_threads)."""
+    with torch_threads(1):
+        yield
+
+
+vectors = st.lists(st.floats(-1.0, 1.0, allow_nan=False), min_size=3, max_size=3).map(np.array)
+angles = st.floats(0.0, math.pi - 1e-3)
+
+
+def _axis_angle(direction: np.ndarray, angle: float) -> torch.Tensor:
+    norm = np.linalg.norm(direction)
+    axis = direction / norm if norm > 1e-6 else np.array([1.0, 0.0, 0.0])
+    return torch.tensor(axis * angle, dtype=torch.float64)
+
+
+@settings(max_examples=100, deadline=None)
+@given(vectors, angles)
+def test_axis_angle_matrix_round_trip(direction, angle):
+    v = _axis_angle(direction, angle)
+    r = axis_angle_to_matrix(v)
+    torch.testing.assert_close(r @ r.T, torch.eye(3, dtype=torch.float64), atol=1e-12, rtol=0)
+    assert abs(torch.linalg.det(r).item() - 1.0) < 1e-12
+    torch.testing.assert_close(matrix_to_axis_angle(r), v, atol=1e-7, rtol=0)
+    np.testing.assert_allclose(r.numpy(), Rotation.from_rotvec(v.numpy()).as_matrix(), atol=1e-12)
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.lists(st.floats(-1.0, 1.0, allow_nan=False), min_size=4, max_size=4).filter(lambda q: np.linalg.norm(q) > 0.1))
+def test_quaternion_matrix_round_trip(q):
+    r = quaternion_to_matrix(torch.tensor(q, dtype=torch.float64))
+    torch.testing.assert_close(quaternion_to_matrix(matrix_to_quaternion(r)), r, atol=1e-12, rtol=0)
+    np.testing.assert_allclose(r.numpy(), Rotation.from_quat(q).as_matrix(), atol=1e-12)
+
+
+def test_exp_gradient_at_zero_is_the_generators():
+    v = torch.zeros(3, dtype=torch.float64, requires_grad=True)
+    jac = torch.autograd.functional.jacobian(axis_angle_to_matrix, v)
+    for i, generator in enumerate(torch.eye(3, dtype=torch.float64)):
+        cross = torch.linalg.cross(generator.expand(3, 3), torch.eye(3, dtype=torch.float64), dim=-1).T
+        torch.testing.assert_close(jac[..., i], cross)
+
+
+def test_random_rotations_are_haar_uniform_and_seeded():
+    r = random_rotations(20000, torch.Generator().manual_seed(0))
+    assert torch.allclose(torch.linalg.det(r), torch.ones(20000, dtype=torch.float64))
+    assert r.mean(0).abs().max() < 0.02  # E[R] = 0 under the Haar measure
+    again = random_rotations(20000, torch.Generator().manual_seed(0))
+    assert torch.equal(r, again)
+
+
+def _target(seed: int = 5):
+    g = torch.Generator().manual_seed(seed)
+    rotation = random_rotations(1, g)[0].float()
+    return rotation, torch.tensor([0.1, -0.05, 0.2])
+
+
+def _alignment_energy(points, rotation, translation):
+    """Mean L1 distance between moved points and the target placement: minimum 0 at the target."""
+    goal = points @ rotation.T + translation
+
+    def energy(r, t):
+        return (points @ r.transpose(1, 2) + t.unsqueeze(1) - goal).abs().mean(dim=(1, 2))
+
+    return energy
+
+
+def _problem(num=8, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    points = torch.rand(40, 3, generator=g) * torch.tensor([0.08, 0.04, 0.07]) - torch.tensor([0.04, 0.02, 0.05])
+    cloud = torch.rand(200, 3, generator=g) * 0.3
+    r0, t0 = initial_poses(num, cloud, g)
+    return points, r0, t0
+
+
+def test_minimise_finds_a_known_minimum_and_lowers_every_energy():
+    points, r0, t0 = _problem()
+    rotation, translation = _target()
+    trace = minimise(_alignment_energy(points, rotation, translation), r0, t0, Schedule(iterations=400))
+    assert trace.energies.shape == (401, 8)
+    assert (trace.energies[-1] < trace.energies[0]).all()
+    w = trace.winner
+    assert trace.energies[-1, w] == trace.energies[-1].min()
+    assert (trace.translations[w] - translation).norm() < 0.01
+    assert matrix_to_axis_angle(trace.rotations[w].T @ rotation).norm() < 0.1
+
+
+def test_batched_descent_equals_one_candidate_at_a_time():
+    points, r0, t0 = _problem(num=4)
+    energy = _alignment_energy(points, *_target())
+    fast = minimise(energy, r0, t0, Schedule(iterations=50))
+    plain = minimise_reference(energy, r0, t0, iterations=50, learning_rate=1e-2)
+    torch.testing.assert_close(fast.energies, plain.energies, atol=1e-5, rtol=0)
+    torch.testing.assert_close(fast.translations, plain.translations, atol=1e-5, rtol=0)
+    assert fast.winner == plain.winner
+
+
+def test_successive_halving_keeps_the_better_half():
+    points, r0, t0 = _problem(num=8)
+    energy = _alignment_energy(points, *_target())
+    trace = minimise(energy, r0, t0, Schedule(iterations=30, prune_at=(10, 20)))
+    alive = torch.isfinite(trace.energies).sum(1)
+    assert alive[:11].eq(8).all() and alive[11:21].eq(4).all() and alive[21:].eq(2).all()
+    survivors = torch.isfinite(trace.energies[11])
+    assert trace.energies[10][survivors].max() <= trace.energies[10][~survivors].min()
+    assert torch.isfinite(trace.energies[-1, trace.winner])
+
+
+def test_early_stopping_ends_a_converged_descent():
+    points, r0, t0 = _problem(num=2)
+    energy = _alignment_energy(points, *_target())
+    trace = minimise(energy, r0, t0, Schedule(iterations=2000, early_stop_tol=1e-4, early_stop_patience=10))
+    assert 10 < trace.iterations_run < 2000
+
+
+def test_a_rotated_target_gives_a_correspondingly_rotated_optimum():
+    points, r0, t0 = _problem()
+    rotation, translation = _target()
+    turn = torch.from_numpy(Rotation.from_euler("z", 1.2).as_matrix()).float()
+    base = minimise(_alignment_energy(points, rotation, translation), r0, t0, Schedule(iterations=400))
+    turned = minimise(_alignment_energy(points, turn @ rotation, turn @ translation), r0, t0, Schedule(iterations=400))
+    a, b = base.winner, turned.winner
+    assert (turn @ base.translations[a] - turned.translations[b]).norm() < 0.01
+    assert matrix_to_axis_angle((turn @ base.rotations[a]).T @ turned.rotations[b]).norm() < 0.1

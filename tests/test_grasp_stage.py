@@ -1,0 +1,136 @@
+"""The grasp stage end to end, with a small occupancy network trained here for a few steps."""
+
+import numpy as np
+import pytest
+import torch
+
+from ballpit.log.types import PointCloud, Pose
+from ballpit.pipeline.grasping.config import GraspingConfig, LNDFConfig
+from ballpit.pipeline.grasping.model import LNDF
+from ballpit.pipeline.grasping.optimize import torch_threads
+from ballpit.pipeline.grasping.query_points import box_query_points, grid_query_points, query_points_from_config
+from ballpit.pipeline.grasping.stage import GraspDemo, demo_target_descriptors, demos_from_arrays, predict_grasp
+from ballpit.pipeline.grasping.synthetic import make_dataset, mug, surface_points
+from ballpit.pipeline.grasping.train import TrainSettings, train
+
+CONFIG = GraspingConfig(num_inits=6, iterations=30, num_query_points=60, query_shape="box", prune_at=())
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    with torch_threads(1):
+        yield
+
+
+@pytest.fixture(scope="module")
+def model(tmp_path_factory):
+    cfg = LNDFConfig(resolution=16, latent_dim=8, encoder_hidden=8, encoder_blocks=2, unet_levels=2,
+                     unet_channels=8, decoder_hidden=16, decoder_blocks=3)
+    with torch.random.fork_rng():
+        torch.manual_seed(0)
+        net = LNDF(cfg)
+    data = make_dataset(6, seed=1, cloud_points=300, query_points=400)
+    settings = TrainSettings(steps=15, batch_size=2, learning_rate=3e-3, progress=False, num_threads=1)
+    train(net, data, settings, tmp_path_factory.mktemp("lndf"))
+    return net
+
+
+def _mug_cloud(yaw: float = 0.0, seed: int = 0) -> np.ndarray:
+    points, _ = surface_points(mug(), 400, np.random.default_rng(seed))
+    c, s = np.cos(yaw), np.sin(yaw)
+    turn = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return (points @ turn.T + [0.5, 0.0, 0.0]).astype(np.float32)
+
+
+def _handle_grasp() -> np.ndarray:
+    """world_from_hand: fingertips on the handle (x = 0.565 at mid-height), approaching along -x."""
+    pose = np.eye(4)
+    pose[:3, :3] = [[0.0, 0.0, -1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]]  # hand z = world -x
+    pose[:3, 3] = [0.565 + 0.1, 0.0, 0.045]
+    return pose
+
+
+def _demos():
+    return demos_from_arrays([_mug_cloud(seed=s) for s in (1, 2)], np.stack([_handle_grasp()] * 2))
+
+
+def _predict(model, seed=0, config=CONFIG, cloud=None):
+    cloud = PointCloud(_mug_cloud(yaw=0.7) if cloud is None else cloud)
+    return predict_grasp(cloud, _demos(), query_points_from_config(config), model, config, seed)
+
+
+def test_same_inputs_and_seed_give_the_same_grasp_bit_for_bit(model):
+    a, b = _predict(model), _predict(model)
+    assert a.grasp_pose == b.grasp_pose
+    assert np.array_equal(a.energies, b.energies) and np.array_equal(a.descriptors, b.descriptors)
+    assert not np.array_equal(_predict(model, seed=1).energies, a.energies)
+
+
+def test_result_holds_every_candidate_at_every_iteration(model):
+    result = _predict(model)
+    k, q, d = CONFIG.num_inits, CONFIG.num_query_points, model.descriptor_dim
+    assert result.energies.shape == (CONFIG.iterations + 1, k)
+    assert len(result.candidates.positions) == len(result.initial_candidates.positions) == k
+    assert result.descriptors.shape == result.target_descriptors.shape == (q, d)
+    final = result.candidates.values["energy"]
+    assert result.winner == int(np.argmin(final)) and np.array_equal(final, result.energies[-1])
+    assert result.grasp_pose == result.candidates.pose(result.winner)
+    assert final.min() < result.energies[0].min()  # the descent lowered the best energy
+
+
+def test_descriptors_at_the_chosen_pose_are_those_of_a_demo_made_there(model):
+    """The hand <-> query-frame offset is applied the same way to demos and to results."""
+    cloud = _mug_cloud(yaw=0.7)
+    result = _predict(model, cloud=cloud)
+    q = torch.from_numpy(query_points_from_config(CONFIG))
+    again = demo_target_descriptors(model, [GraspDemo(cloud, result.grasp_pose.matrix())], q, CONFIG)
+    np.testing.assert_allclose(again.numpy(), result.descriptors, atol=2e-5)
+
+
+def test_a_demo_on_the_same_cloud_has_zero_energy_at_its_own_pose(model):
+    cloud = _mug_cloud()
+    config = CONFIG.model_copy(update={"num_inits": 1, "iterations": 1, "learning_rate": 1e-9})
+    demo = GraspDemo(cloud, _handle_grasp())
+    hand = Pose.from_matrix(_handle_grasp())
+    result = predict_grasp(PointCloud(cloud), [demo], query_points_from_config(config), model, config, 0)
+    assert result.energies[0, 0] > 1e-3  # a random start is far from the demo...
+    q = torch.from_numpy(query_points_from_config(config))
+    at_demo = demo_target_descriptors(model, [GraspDemo(cloud, hand.matrix())], q, config)
+    assert np.abs(at_demo.numpy() - result.target_descriptors).max() < 1e-6  # ...the demo pose is not
+
+
+def test_successive_halving_and_early_stopping_are_honoured(model):
+    config = CONFIG.model_copy(update={"prune_at": (10, 20), "iterations": 200, "early_stop_tol": 1e-3, "early_stop_patience": 5})
+    result = _predict(model, config=config)
+    assert result.energies.shape[0] < 201
+    alive_at_end = np.isfinite(result.energies[-1]).sum()
+    assert alive_at_end in (2, 3, 6)  # pruned twice, once, or stopped before the first pruning
+    assert np.isfinite(result.energies[-1, result.winner])
+
+
+def test_the_model_comes_out_as_it_went_in(model):
+    model.train()
+    grads = [None if p.grad is None else p.grad.clone() for p in model.parameters()]
+    _predict(model)
+    assert model.training and all(p.requires_grad for p in model.parameters())
+    for p, before in zip(model.parameters(), grads):  # autograd.grad left no gradient behind
+        assert (p.grad is None and before is None) or torch.equal(p.grad, before)
+    model.eval()
+
+
+def test_inputs_are_checked(model):
+    with pytest.raises(ValueError, match="2 demo clouds but 1 grasp poses"):
+        demos_from_arrays([_mug_cloud(), _mug_cloud()], _handle_grasp()[None])
+    with pytest.raises(ValueError, match="at least one demo"):
+        predict_grasp(PointCloud(_mug_cloud()), [], query_points_from_config(CONFIG), model, CONFIG, 0)
+
+
+def test_query_points_fill_the_configured_box():
+    lo, hi = (-0.04, -0.02, -0.05), (0.04, 0.02, 0.02)
+    box = box_query_points(500, lo, hi, seed=3)
+    assert box.shape == (500, 3) and box.dtype == np.float32
+    assert (box >= lo).all() and (box <= hi).all()
+    assert np.array_equal(box, box_query_points(500, lo, hi, seed=3))
+    grid = grid_query_points(300, lo, hi)
+    assert 0.7 * 300 < len(grid) < 1.3 * 300 and (grid >= lo).all() and (grid <= hi).all()
+    np.testing.assert_allclose(grid.mean(0), np.add(lo, hi) / 2, atol=1e-6)

@@ -1,0 +1,245 @@
+"""The kinematics stage end to end: plans for typical grasps, limits, events, determinism."""
+
+import numpy as np
+import pybullet
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
+
+from ballpit.log.types import Pose
+from ballpit.pipeline.kinematics.config import READY_JOINTS, KinematicsConfig
+from ballpit.pipeline.kinematics.planner import STATES
+from ballpit.pipeline.kinematics.robot import ARM_JOINTS, FINGER_JOINTS, PandaArm, panda_urdf_path
+from ballpit.pipeline.kinematics.stage import plan_episode
+
+PIT = np.array([0.0, 0.55, 0.0])
+CONTAINER = np.array([0.5, 0.0, 0.05])
+READY = np.array(READY_JOINTS)
+KEYFRAMES = ["initial", "pregrasp", "grasp", "lift", "pit", "pour", "level", "return", "home"]
+# A coarser trajectory for the tests that only need some plan: a third of the tracking work.
+QUICK = KinematicsConfig(trajectory_rate_hz=20.0)
+
+
+def _down_grasp() -> Pose:
+    """Hand at (0.5, 0.1, 0.1) pointing down (approach = world -z), fingers closing along y."""
+    return Pose([0.5, 0.1, 0.1], Rotation.from_euler("x", 180, degrees=True).as_quat())
+
+
+def _side_grasp() -> Pose:
+    """Approaching a handle on the -y side of the container horizontally, along world +y."""
+    rot = Rotation.from_euler("z", 90, degrees=True) * Rotation.from_euler("y", 90, degrees=True)
+    return Pose([0.5, -0.08, 0.08], rot.as_quat())
+
+
+def _handle_grasp(yaw: float, radius: float = 0.07, height: float = 0.1) -> Pose:
+    """From above, on the rim of a handle at bearing `yaw` around the container."""
+    out = np.array([np.cos(yaw), np.sin(yaw), 0.0])
+    z = np.array([0.0, 0.0, -1.0])
+    rot = np.column_stack([np.cross(out, z), out, z])
+    position = np.array([*(CONTAINER[:2] + radius * out[:2]), height])
+    return Pose(position, Rotation.from_matrix(rot).as_quat())
+
+
+@pytest.fixture(scope="module")
+def arm() -> PandaArm:
+    return PandaArm.load()
+
+
+@pytest.fixture(scope="module", params=["down", "side"])
+def typical(request, arm):
+    grasp = _down_grasp() if request.param == "down" else _side_grasp()
+    config = KinematicsConfig()
+    return grasp, config, plan_episode(grasp, READY, PIT, config, container_position=CONTAINER, arm=arm)
+
+
+def test_typical_grasps_reach_every_keyframe(typical):
+    _, _, plan = typical
+    assert plan.ok, [e.message for e in plan.events]
+    assert [k.name for k in plan.keyframes] == KEYFRAMES
+    for keyframe in plan.keyframes:
+        assert keyframe.converged and keyframe.position_error_mm < 1.0 and keyframe.rotation_error_deg < 1.0
+
+
+def test_keyframes_are_where_the_joints_put_the_hand(typical, arm):
+    grasp, config, plan = typical
+    expected_hand = grasp.matrix() @ np.vstack([np.column_stack([np.eye(3), config.hand_offset]), [0, 0, 0, 1]])
+    np.testing.assert_allclose(plan.keyframe("grasp").hand_pose.matrix(), expected_hand, atol=1e-9)
+    for keyframe in plan.keyframes:
+        reached = arm.forward_np(keyframe.joints)
+        assert np.linalg.norm(reached[:3, 3] - keyframe.hand_pose.position) < 1e-3
+        k = round(keyframe.stamp * config.trajectory_rate_hz)
+        np.testing.assert_array_equal(plan.arm_positions[k], keyframe.joints)
+
+
+def test_trajectory_respects_joint_position_and_velocity_limits(typical, arm):
+    _, config, plan = typical
+    q = plan.arm_positions
+    assert np.all(q >= arm.lower + config.joint_limit_margin - 1e-9)
+    assert np.all(q <= arm.upper - config.joint_limit_margin + 1e-9)
+    speed = np.abs(np.diff(q, axis=0)) * config.trajectory_rate_hz
+    assert np.all(speed <= np.minimum(arm.max_velocity, config.max_joint_velocity) + 1e-9)
+
+
+def test_time_grid_states_and_transitions_agree(typical):
+    _, config, plan = typical
+    times = plan.trajectory.times
+    np.testing.assert_allclose(np.diff(times), 1.0 / config.trajectory_rate_hz)
+    assert list(dict.fromkeys(plan.states)) == list(STATES)
+    assert [t.state for t in plan.transitions] == list(STATES)
+    for transition in plan.transitions[1:]:
+        k = round(transition.stamp * config.trajectory_rate_hz)
+        assert plan.states[k] == transition.previous and plan.states[k + 1] == transition.state
+        assert transition.reason
+    assert plan.trajectory.names == [*ARM_JOINTS, *FINGER_JOINTS]
+    assert plan.trajectory.kind == "planned" and plan.trajectory.velocities.shape == plan.trajectory.positions.shape
+
+
+def test_approach_and_lift_are_straight_lines(typical, arm):
+    _, _, plan = typical
+    for state, start, end in (("grasp", "pregrasp", "grasp"), ("lift", "grasp", "lift")):
+        a, b = plan.keyframe(start).hand_pose, plan.keyframe(end).hand_pose
+        rows = [i for i, s in enumerate(plan.states) if s == state]
+        hands = arm.forward_np(plan.arm_positions[rows])
+        direction = (b.position - a.position) / np.linalg.norm(b.position - a.position)
+        offsets = hands[:, :3, 3] - a.position
+        off_line = offsets - np.outer(offsets @ direction, direction)
+        assert np.linalg.norm(off_line, axis=1).max() < 1e-3
+        tilt = Rotation.from_matrix(hands[:, :3, :3] @ a.matrix()[:3, :3].T).magnitude()
+        assert np.rad2deg(tilt).max() < 1.0
+
+
+def test_pour_turns_the_held_container_over_the_pit(typical, arm):
+    _, config, plan = typical
+    grasp_hand = arm.forward_np(plan.keyframe("grasp").joints)
+    poured = arm.forward_np(plan.keyframe("pour").joints)
+    carry = poured @ np.linalg.inv(grasp_hand)
+    pivot = PIT + np.array([0.0, 0.0, config.pour_height])
+    np.testing.assert_allclose(carry[:3, :3] @ CONTAINER + carry[:3, 3], pivot, atol=2e-3)
+    up = carry[:3, :3] @ np.array([0.0, 0.0, 1.0])
+    assert up[2] == pytest.approx(np.cos(np.deg2rad(config.pour_angle_deg)), abs=0.02)  # opening down
+
+
+def test_gripper_opens_for_the_approach_and_stays_closed_from_close_on(typical):
+    _, config, plan = typical
+    states = np.array(plan.states)
+    before = np.isin(states, ["settle", "pregrasp", "grasp"])
+    assert np.all(plan.gripper_width[before] == config.gripper_open_width)
+    after_close = np.flatnonzero(states == "close")[-1]
+    assert np.all(plan.gripper_width[after_close:] == config.gripper_closed_width)
+    np.testing.assert_allclose(plan.trajectory.positions[:, 7:], np.column_stack([plan.gripper_width] * 2) / 2)
+
+
+def test_sample_interpolates_between_grid_points(typical):
+    _, config, plan = typical
+    dt = 1.0 / config.trajectory_rate_hz
+    k = len(plan.states) // 2
+    at = plan.sample(plan.trajectory.times[k])
+    np.testing.assert_array_equal(at.positions, plan.trajectory.positions[k])
+    np.testing.assert_array_equal(at.velocities, plan.trajectory.velocities[k])
+    assert at.state == plan.states[k]
+    mid = plan.sample(plan.trajectory.times[k] + dt / 2)
+    np.testing.assert_allclose(mid.positions, plan.trajectory.positions[k : k + 2].mean(axis=0))
+    assert mid.state == plan.states[k + 1]
+    np.testing.assert_array_equal(plan.sample(-1.0).positions, plan.trajectory.positions[0])
+    after = plan.sample(plan.duration + 5.0)
+    np.testing.assert_array_equal(after.positions, plan.trajectory.positions[-1])
+    assert not after.velocities.any() and after.state == "home"
+
+
+def test_unreachable_grasp_is_an_event_not_a_crash(arm):
+    config = QUICK.model_copy(update={"ik_restarts": 2, "try_turned_grasp": False, "try_reversed_pour": False})
+    far = Pose([1.6, 0.0, 0.3], _down_grasp().quaternion)
+    plan = plan_episode(far, READY, PIT, config, arm=arm)
+    assert not plan.ok
+    failed = [e for e in plan.events if e.kind == "ik_not_converged" and e.severity == "error"]
+    assert failed and "pregrasp" in failed[0].message
+    assert dict(failed[0].values)["position_error_mm"] > 100.0
+    assert not plan.keyframe("pregrasp").converged
+    assert np.all(np.isfinite(plan.trajectory.positions)) and plan.states[-1] == "home"
+
+
+def test_plans_are_deterministic(arm):
+    a = plan_episode(_down_grasp(), READY, PIT, QUICK, container_position=CONTAINER, arm=arm)
+    b = plan_episode(_down_grasp(), READY, PIT, QUICK, container_position=CONTAINER, arm=arm)
+    np.testing.assert_array_equal(a.trajectory.positions, b.trajectory.positions)
+    np.testing.assert_array_equal(a.manipulability, b.manipulability)
+    assert a.events == b.events and a.transitions == b.transitions and a.states == b.states
+
+
+def test_low_manipulability_and_joint_limits_become_warnings(arm):
+    config = QUICK.model_copy(update={"manipulability_threshold": 1.0})
+    start = READY.copy()
+    start[6] = arm.upper[6] - config.joint_limit_margin
+    plan = plan_episode(_down_grasp(), start, PIT, config, container_position=CONTAINER, arm=arm)
+    kinds = {e.kind: e for e in plan.events}
+    assert kinds["singularity"].severity == "warning" and kinds["singularity"].stamp == 0.0
+    assert "panda_joint7 at its upper limit" in kinds["joint_limit"].message
+    assert "during initial" in kinds["joint_limit"].message
+    assert plan.ok
+
+
+@settings(max_examples=4, deadline=None)
+@given(yaw=st.floats(-np.pi, np.pi))
+def test_handle_grasps_all_around_the_container_plan_without_errors(arm, yaw):
+    plan = plan_episode(_handle_grasp(yaw), READY, PIT, QUICK, container_position=CONTAINER, arm=arm)
+    assert plan.ok, [e.message for e in plan.events]
+
+
+def test_any_initial_joints_reach_the_same_pregrasp(arm):
+    # The first reach is solved from the home joints, so where the arm starts does not matter.
+    start = np.array([2.0, 1.0, -2.0, -0.5, 2.0, 3.0, -2.0])
+    plan = plan_episode(_down_grasp(), start, PIT, QUICK, container_position=CONTAINER, arm=arm)
+    reference = plan_episode(_down_grasp(), READY, PIT, QUICK, container_position=CONTAINER, arm=arm)
+    assert plan.ok
+    np.testing.assert_array_equal(plan.keyframe("pregrasp").joints, reference.keyframe("pregrasp").joints)
+
+
+def test_inputs_are_validated(arm):
+    with pytest.raises(ValueError, match="7 finite"):
+        plan_episode(_down_grasp(), READY[:6], PIT, QUICK, arm=arm)
+    with pytest.raises(ValueError, match="outside"):
+        plan_episode(_down_grasp(), READY + np.array([0, 0, 0, 3.0, 0, 0, 0]), PIT, QUICK, arm=arm)
+    with pytest.raises(ValueError, match="world frame"):
+        plan_episode(Pose([0.5, 0, 0.1], [0, 0, 0, 1], "camera"), READY, PIT, QUICK, arm=arm)
+
+
+def _execute_in_pybullet(plan, steps_per_sample: int) -> np.ndarray:
+    """Run the plan on a bare Panda with POSITION_CONTROL (URDF forces, feed-forward velocities,
+    default gains) and return the measured arm joints at every plan sample."""
+    client = pybullet.connect(pybullet.DIRECT)
+    try:
+        hz = steps_per_sample / (plan.trajectory.times[1] - plan.trajectory.times[0])
+        pybullet.setTimeStep(1.0 / hz, physicsClientId=client)
+        robot = pybullet.loadURDF(str(panda_urdf_path()), useFixedBase=True, physicsClientId=client)
+        count = pybullet.getNumJoints(robot, physicsClientId=client)
+        info = [pybullet.getJointInfo(robot, j, physicsClientId=client) for j in range(count)]
+        index = {i[1].decode(): i[0] for i in info}
+        joints = [index[n] for n in plan.trajectory.names]
+        forces = [info[j][10] for j in joints]
+        for j, q in zip(joints, plan.trajectory.positions[0], strict=True):
+            pybullet.resetJointState(robot, j, q, physicsClientId=client)
+        measured = []
+        for step in range(steps_per_sample * (len(plan.states) - 1) + 1):
+            if step % steps_per_sample == 0:
+                measured.append([pybullet.getJointState(robot, j, physicsClientId=client)[0] for j in joints[:7]])
+            # Command the next step's reference, so the step ends where the plan says.
+            command = plan.sample((step + 1) / hz)
+            pybullet.setJointMotorControlArray(
+                robot, joints, pybullet.POSITION_CONTROL, targetPositions=command.positions.tolist(),
+                targetVelocities=command.velocities.tolist(), forces=forces, physicsClientId=client,
+            )
+            pybullet.stepSimulation(physicsClientId=client)
+        return np.asarray(measured)
+    finally:
+        pybullet.disconnect(client)
+
+
+@pytest.mark.slow
+def test_plan_tracks_in_pybullet_position_control(arm):
+    config = KinematicsConfig()
+    plan = plan_episode(_down_grasp(), READY, PIT, config, container_position=CONTAINER, arm=arm)
+    measured = _execute_in_pybullet(plan, steps_per_sample=round(240 / config.trajectory_rate_hz))
+    assert np.abs(measured - plan.arm_positions).max() < 0.01
+    hands, planned = arm.forward_np(measured), arm.forward_np(plan.arm_positions)
+    assert np.linalg.norm(hands[:, :3, 3] - planned[:, :3, 3], axis=1).max() < 5e-3

@@ -1,0 +1,154 @@
+"""The pour script: keyframe geometry, frames and offsets, segment order. Pure numpy, no IK."""
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
+
+from ballpit.config import build_config
+from ballpit.pipeline.kinematics.config import KinematicsConfig
+from ballpit.pipeline.kinematics.planner import STATES, RigidMotion, build_pour_script, pour_variants, rotation_about
+
+PIT = np.array([0.0, 0.55, 0.0])
+CONTAINER = np.array([0.5, 0.0, 0.05])
+
+
+def _grasp(position, rotvec) -> np.ndarray:
+    out = np.eye(4)
+    out[:3, :3] = Rotation.from_rotvec(rotvec).as_matrix()
+    out[:3, 3] = position
+    return out
+
+
+def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.rad2deg(Rotation.from_matrix(a[:3, :3] @ b[:3, :3].T).magnitude()))
+
+
+grasps = st.builds(
+    _grasp,
+    st.tuples(st.floats(0.3, 0.7), st.floats(-0.3, 0.3), st.floats(0.02, 0.3)),
+    st.tuples(st.floats(-3.0, 3.0), st.floats(-3.0, 3.0), st.floats(-3.0, 3.0)),
+)
+offsets = st.tuples(st.floats(-0.05, 0.05), st.floats(-0.05, 0.05), st.floats(-0.15, 0.0))
+
+
+@settings(max_examples=40, deadline=None)
+@given(grasp=grasps, offset=offsets)
+def test_hand_offset_is_the_commanded_link_in_the_grasp_frame(grasp, offset):
+    script = build_pour_script(grasp, PIT, KinematicsConfig(hand_offset=offset), CONTAINER)
+    hand = script.hands["grasp"]
+    np.testing.assert_allclose(hand[:3, :3], grasp[:3, :3], atol=1e-12)
+    np.testing.assert_allclose(hand[:3, 3], grasp[:3, 3] + grasp[:3, :3] @ np.asarray(offset), atol=1e-12)
+
+
+def test_paper_offset_puts_the_hand_behind_the_grasp_point_along_the_approach():
+    grasp = _grasp([0.5, 0.1, 0.1], [np.pi, 0.0, 0.0])  # pointing down: approach is world -z
+    hand = build_pour_script(grasp, PIT, KinematicsConfig(), CONTAINER).hands["grasp"]
+    np.testing.assert_allclose(hand[:3, 3], [0.5, 0.1, 0.2], atol=1e-12)
+
+
+@settings(max_examples=40, deadline=None)
+@given(grasp=grasps, back_off=st.floats(0.0, 0.3), lift=st.floats(0.0, 0.4))
+def test_pregrasp_backs_off_along_the_approach_and_lift_goes_straight_up(grasp, back_off, lift):
+    config = KinematicsConfig(pregrasp_distance=back_off, lift_height=lift)
+    hands = build_pour_script(grasp, PIT, config, CONTAINER).hands
+    approach = grasp[:3, 2]
+    np.testing.assert_allclose(hands["grasp"][:3, 3] - hands["pregrasp"][:3, 3], back_off * approach, atol=1e-12)
+    np.testing.assert_allclose(hands["lift"][:3, 3] - hands["grasp"][:3, 3], [0.0, 0.0, lift], atol=1e-12)
+    assert _angle_deg(hands["lift"], hands["grasp"]) < 1e-6 and _angle_deg(hands["pregrasp"], hands["grasp"]) < 1e-6
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    grasp=grasps,
+    pit=st.tuples(st.floats(-0.4, 0.4), st.floats(0.3, 0.7), st.floats(0.0, 0.1)),
+    height=st.floats(0.1, 0.5),
+    angle=st.floats(30.0, 180.0),
+    frame=st.sampled_from(["world", "base", "handle"]),
+)
+def test_container_is_carried_over_the_pit_and_tipped_about_the_pivot(grasp, pit, height, angle, frame):
+    config = KinematicsConfig(pour_height=height, pour_angle_deg=angle, pour_axis_frame=frame)
+    script = build_pour_script(grasp, np.asarray(pit), config, CONTAINER)
+    hands = script.hands
+    np.testing.assert_allclose(script.pivot, np.asarray(pit) + np.array([0.0, 0.0, height]), atol=1e-12)
+    # The held container moves rigidly with the hand: its point ends at the pivot, still upright.
+    carry = hands["pit"] @ np.linalg.inv(hands["grasp"])
+    np.testing.assert_allclose(carry[:3, :3] @ CONTAINER + carry[:3, 3], script.pivot, atol=1e-9)
+    assert carry[2, 2] == pytest.approx(1.0)
+    # Pouring turns it by the pour angle about the pivot: the pivot stays, its up axis tips.
+    tip = hands["pour"] @ np.linalg.inv(hands["pit"])
+    np.testing.assert_allclose(tip[:3, :3] @ script.pivot + tip[:3, 3], script.pivot, atol=1e-9)
+    assert _angle_deg(hands["pour"], hands["pit"]) == pytest.approx(angle, abs=1e-6)
+    if frame != "world":
+        assert abs(script.pour_axis[2]) < 1e-12  # both named frames keep the axis horizontal
+    np.testing.assert_allclose(hands["level"], hands["pit"])
+
+
+def test_default_pour_tips_the_opening_below_horizontal_sideways_to_the_base():
+    grasp = _grasp([0.5, 0.1, 0.1], [np.pi, 0.0, 0.0])
+    script = build_pour_script(grasp, PIT, KinematicsConfig(), CONTAINER)
+    tip = script.hands["pour"][:3, :3] @ script.hands["pit"][:3, :3].T
+    up = tip @ np.array([0.0, 0.0, 1.0])
+    assert up[2] == pytest.approx(np.cos(np.deg2rad(120.0)))
+    np.testing.assert_allclose(script.pour_axis, [0.0, 1.0, 0.0], atol=1e-12)  # base -> pit is +y
+
+
+def test_handle_frame_pours_about_the_line_from_the_pivot_to_the_grasp():
+    grasp = _grasp(CONTAINER + np.array([0.0, 0.07, 0.05]), [np.pi, 0.0, 0.0])
+    config = KinematicsConfig(pour_axis_frame="handle")
+    script = build_pour_script(grasp, PIT, config, CONTAINER)
+    handle = script.hands["pit"] @ np.linalg.inv(script.hands["grasp"])
+    direction = handle[:3, :3] @ (grasp[:3, 3] - CONTAINER)
+    direction[2] = 0.0
+    np.testing.assert_allclose(script.pour_axis, direction / np.linalg.norm(direction), atol=1e-9)
+
+
+@settings(max_examples=25, deadline=None)
+@given(grasp=grasps)
+def test_segments_follow_the_state_machine_and_paths_end_on_their_keyframes(grasp):
+    script = build_pour_script(grasp, PIT, KinematicsConfig(), CONTAINER)
+    order = [s.state for s in script.segments]
+    assert list(dict.fromkeys(order)) == list(STATES)
+    previous = "initial"
+    for seg in script.segments:
+        if seg.motion == "cartesian":
+            np.testing.assert_allclose(seg.path.at(1.0) @ script.hands[previous], script.hands[seg.goal], atol=1e-9)
+            np.testing.assert_allclose(seg.path.at(0.0), np.eye(4), atol=1e-12)
+        previous = seg.goal
+    closed = [s.gripper_width for s in script.segments[order.index("close"):]]
+    assert set(closed) == {0.0} and script.segments[order.index("grasp")].gripper_width == 0.08
+
+
+def test_rigid_motion_reports_hand_travel():
+    start = np.eye(4)
+    start[:3, 3] = [0.1, 0.0, 0.0]
+    arc = RigidMotion(np.zeros(3), np.array([0.0, 0.0, 2.0]), np.pi / 2, np.zeros(3))
+    assert arc.hand_travel(start) == pytest.approx((0.1 * np.pi / 2, np.pi / 2))
+    np.testing.assert_allclose((arc.at(1.0) @ start)[:3, 3], [0.0, 0.1, 0.0], atol=1e-12)
+    assert RigidMotion.straight(np.array([0.0, 0.3, 0.4])).hand_travel(start) == pytest.approx((0.5, 0.0))
+
+
+def test_variants_turn_the_grasp_about_its_approach_and_reverse_the_axis():
+    grasp = _grasp([0.5, 0.1, 0.1], [np.pi, 0.0, 0.0])
+    variants = pour_variants(grasp, KinematicsConfig())
+    assert variants[0].label == "" and len(variants) == 4
+    turned = variants[1].grasp
+    np.testing.assert_allclose(turned[:3, 2], grasp[:3, 2], atol=1e-12)
+    np.testing.assert_allclose(turned[:3, 0], -grasp[:3, 0], atol=1e-12)
+    assert variants[2].config.pour_axis == (-1.0, -0.0, -0.0)
+    assert len(pour_variants(grasp, KinematicsConfig(try_turned_grasp=False, try_reversed_pour=False))) == 1
+
+
+def test_rotation_about_keeps_the_pivot_fixed():
+    pivot = np.array([0.2, -0.1, 0.4])
+    moved = rotation_about(np.array([1.0, 1.0, 0.0]), 1.0, pivot)
+    np.testing.assert_allclose(moved[:3, :3] @ pivot + moved[:3, 3], pivot, atol=1e-12)
+
+
+def test_kinematics_section_composes_into_the_root_config():
+    config = build_config({"kinematics": {"durations": {"pour_s": 3.5}, "pour_axis_frame": "handle"}})
+    assert config.kinematics.durations.pour_s == 3.5
+    assert config.kinematics.hand_offset == (0.0, 0.0, -0.1)
+    overridden = config.override(["kinematics.pour_angle_deg=90", "kinematics.durations.settle_s=2"])
+    assert overridden.kinematics.pour_angle_deg == 90.0 and overridden.kinematics.durations.settle_s == 2.0
