@@ -20,13 +20,108 @@ app = typer.Typer(
     add_completion=False,
     pretty_exceptions_enable=False,
 )
-replay_app = typer.Typer(help="Inspect, recover and re-run recorded episode logs.", no_args_is_help=True)
+record_app = typer.Typer(help="Record episodes: evaluations and scripted demonstrations.", no_args_is_help=True)
+replay_app = typer.Typer(help="Inspect, recover, view and re-run recorded episode logs.", no_args_is_help=True)
+analysis_app = typer.Typer(help="Failure-mode analysis of recorded runs (pandas).", no_args_is_help=True)
 config_app = typer.Typer(help="Show and check configuration.", no_args_is_help=True)
+app.add_typer(record_app, name="record")
 app.add_typer(replay_app, name="replay")
+app.add_typer(analysis_app, name="analysis")
 app.add_typer(config_app, name="config")
 
 ConfigFiles = Annotated[Optional[list[Path]], typer.Option("--config", "-c", help="YAML config file (repeatable).")]
 Overrides = Annotated[Optional[list[str]], typer.Argument(help="key=value overrides, e.g. world.num_balls=7")]
+
+
+MAIN_CLASSES = ("mug", "basket", "bowl")
+
+
+@app.command("main")
+def main_job(
+    out: Annotated[Path, typer.Option(help="Run directory.")] = Path("runs/main"),
+    seed: Annotated[int, typer.Option(help="Seed of the episodes.")] = 0,
+    overrides: Overrides = None,
+    config: ConfigFiles = None,
+) -> None:
+    """The main job: one evaluation episode per class on the embedded defaults, then where the logs are."""
+    from ballpit.config import load_config
+    from ballpit.record.run import eval_specs, record_run
+
+    cfg = load_config(config or [], overrides or [])
+    specs = [s for cls in MAIN_CLASSES for s in eval_specs(cls, 1, seed)]
+    index = record_run(out, cfg, specs)
+    _print_outcomes(out, index)
+
+
+def _print_outcomes(out: Path, index) -> None:
+    from ballpit.analysis.table import episode_table
+
+    table = episode_table([out / p for p in index["path"]])
+    for row in table.itertuples():
+        verdict = "success" if row.success else f"FAILED ({row.failure_mode})"
+        typer.echo(f"{row.episode_id:<28} {row.object_class:<7} {verdict:<34} {row.path}")
+    typer.echo(f"\n{int(table['success'].sum())}/{len(table)} succeeded; index: {out / 'index.parquet'}")
+    if len(table):
+        first = table.iloc[0]["path"]
+        typer.echo(f"inspect one in Rerun:  ballpit replay view {first} --save {Path(first).with_suffix('.rrd')}")
+
+
+@record_app.command("eval")
+def record_eval(
+    object_class: Annotated[str, typer.Option("--object", help="mug, basket or bowl.")],
+    episodes: Annotated[int, typer.Option("--episodes", min=1, help="How many episodes.")] = 1,
+    seed: Annotated[int, typer.Option("--seed", min=0, help="Seed of the run: episodes derive theirs from it.")] = 0,
+    out: Annotated[Path, typer.Option("--out", help="Run directory (resumed when it exists).")] = Path("runs/eval"),
+    overrides: Overrides = None,
+    config: ConfigFiles = None,
+) -> None:
+    """Record evaluation episodes on held-out instances; resumes an interrupted run."""
+    from ballpit.config import load_config
+    from ballpit.record.run import eval_specs, record_run
+
+    cfg = load_config(config or [], overrides or [])
+    index = record_run(out, cfg, eval_specs(object_class, episodes, seed))
+    _print_outcomes(out, index)
+
+
+@record_app.command("demos")
+def record_demos_cmd(
+    n: Annotated[int, typer.Option("--n", min=1, help="How many demonstrations to keep.")] = 10,
+    out: Annotated[Path, typer.Option("--out", help="Directory for the demo logs and the demo set.")] = Path("runs/demos"),
+    overrides: Overrides = None,
+    config: ConfigFiles = None,
+) -> None:
+    """Record scripted demonstrations (mug handles by default; demo.target=rim for rims)."""
+    from ballpit.config import load_config
+    from ballpit.record.demos import record_demos
+
+    cfg = load_config(config or [], [f"demo.num_demos={n}", *(overrides or [])])
+    path, kept, attempts = record_demos(out, cfg)
+    typer.echo(f"{kept} of {attempts} attempts held; demo set: {path} (use it with grasping.demos={path})")
+
+
+@analysis_app.command("table")
+def analysis_table(
+    run: Annotated[Path, typer.Argument(help="A run directory (or one episode log).")],
+    out: Annotated[Optional[Path], typer.Option("--out", help="Write the table (.parquet or .csv).")] = None,
+) -> None:
+    """One row per episode: outcome, failure mode, stage times, perception and grasp quality."""
+    from ballpit.analysis.table import episode_table, log_paths
+
+    if not run.exists():
+        raise UserError(f"{run}: no such run directory or file")
+    if out is not None and out.suffix not in (".parquet", ".csv"):
+        raise UserError(f"--out {out}: use a .parquet or .csv file name")
+    paths = log_paths(run)
+    if not paths:
+        raise UserError(f"{run}: no episode logs (*.mcap) found")
+    table = episode_table(paths)
+    if out is not None:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        table.to_parquet(out, index=False) if out.suffix == ".parquet" else table.to_csv(out, index=False)
+        typer.echo(f"{out}: {len(table)} episodes")
+    cols = ["episode_id", "object_class", "success", "failure_mode", "mask_iou", "grasp_distance_mm", "time_grasping_s"]
+    typer.echo(table[cols].to_string(index=False))
 
 
 @config_app.command("show")

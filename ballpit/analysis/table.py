@@ -149,10 +149,17 @@ def episode_row(path: str | Path) -> dict[str, Any]:
 
 
 def log_paths(run: str | Path | Iterable[str | Path]) -> list[Path]:
-    if isinstance(run, (str, Path)):
-        root = Path(run)
-        return sorted(root.rglob("*.mcap")) if root.is_dir() else [root]
-    return [Path(p) for p in run]
+    """The episode logs of a run: those its index lists, else every log below it (not the
+    recovered remains of interrupted episodes, `*.broken-<k>.mcap`); or the given paths."""
+    if not isinstance(run, (str, Path)):
+        return [Path(p) for p in run]
+    root = Path(run)
+    if not root.is_dir():
+        return [root]
+    index = root / "index.parquet"
+    if index.exists():
+        return [root / p for p in pd.read_parquet(index, columns=["path"])["path"]]
+    return sorted(p for p in root.rglob("*.mcap") if ".broken-" not in p.name)
 
 
 def episode_table(run: str | Path | Iterable[str | Path], workers: int = 1) -> pd.DataFrame:

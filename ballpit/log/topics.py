@@ -44,6 +44,7 @@ TOPICS: tuple[Topic, ...] = (
     Topic("/grasp/target_descriptors", t.Tensor, "demo-mean target descriptors"),
     Topic("/grasp/pose", t.Pose, "chosen grasp pose: world_from_grasp (hand axes, origin between the fingertips)"),
     Topic("/grasp/ground_truth", t.PoseSet, "ground-truth handle grasp frames of the container"),
+    Topic("/demo/grasp_object", t.Pose, "a demonstration's grasp in the object frame (frame_id: the instance)"),
     Topic("/kinematics/plan", t.JointTrajectory, "planned joint trajectory"),
     Topic("/kinematics/keyframes", t.PoseSet, "Cartesian keyframes of the plan"),
     Topic("/kinematics/diagnostics", t.Tensor, "per plan sample: IK position_error_mm, rotation_error_deg, manipulability"),
@@ -72,6 +73,7 @@ GRASP_DESCRIPTORS = "/grasp/descriptors"
 GRASP_TARGET_DESCRIPTORS = "/grasp/target_descriptors"
 GRASP_POSE = "/grasp/pose"
 GRASP_GROUND_TRUTH = "/grasp/ground_truth"
+DEMO_GRASP_OBJECT = "/demo/grasp_object"
 KINEMATICS_PLAN = "/kinematics/plan"
 KINEMATICS_KEYFRAMES = "/kinematics/keyframes"
 KINEMATICS_DIAGNOSTICS = "/kinematics/diagnostics"

@@ -1,0 +1,61 @@
+"""`ballpit record demos`: scripted demonstrations, one episode log each, and the demo set.
+
+Each attempt's log holds its camera frames, the partial cloud the demo set keeps (deprojected
+with the simulator's mask, as the demonstrator sees it), the grasp in the world and in the
+object frame, the query points, and whether the lift held (the outcome). The kept attempts
+make the demo set the grasping stage loads.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from tqdm import tqdm
+
+from ballpit.config import Config
+from ballpit.errors import UserError
+from ballpit.log import topics
+from ballpit.log import types as t
+from ballpit.log.writer import EpisodeWriter
+from ballpit.record.demonstrator import DemoResult, attempt_demos, make_demo_set
+
+
+def log_demo(path: Path, result: DemoResult, config: Config) -> None:
+    card = t.EpisodeCard(f"demo-{result.container.name}", "demo", result.container.object_class, result.container.name, result.seed)
+    with EpisodeWriter(path, card, config.to_json()) as log:
+        log.attach("object/mesh.obj", result.container.visual_mesh().export(file_type="obj").encode(), "model/obj")
+        for frame in result.frames:
+            log.camera_frame(frame)
+        stamp = result.frames[0].stamp if result.frames else 0.0
+        log.write(topics.PERCEPTION_CLOUD, t.PointCloud(result.cloud.xyz, result.cloud.rgb, result.cloud.fields, "world", stamp))
+        log.write(topics.GRASP_QUERY_POINTS, t.PointCloud(result.query_points, frame_id="grasp", stamp=stamp))
+        log.write(topics.GRASP_POSE, result.grasp_world, stamp)
+        log.write(topics.DEMO_GRASP_OBJECT, result.grasp_object, stamp)
+        log.write(topics.OBJECTS, t.Transforms(["object"], [result.object_pose], stamp))
+        log.stage_boundary()
+        held = t.EpisodeOutcome(result.success, 0, 0, "" if result.success else "grasp_missed_handle", result.reason, stamp)
+        log.write(topics.OUTCOME, held)
+
+
+def record_demos(out: Path, config: Config, progress: bool = True) -> tuple[Path, int, int]:
+    """Record demonstrations into `out`; returns (demo set path, kept, attempted)."""
+    out = Path(out)
+    demo_set_path = out / f"{config.demo.object_class}_{config.demo.target}.npz"
+    if demo_set_path.exists():
+        raise UserError(f"{demo_set_path} exists already: choose another --out")
+    (out / "episodes").mkdir(parents=True, exist_ok=True)
+    kept: list[DemoResult] = []
+    attempts = 0
+    bar = tqdm(total=config.demo.num_demos, desc="demos", unit="demo", disable=not progress)
+    for result in attempt_demos(config, config.demo):
+        log_demo(out / "episodes" / f"demo-{attempts:04d}-{result.container.name}.mcap", result, config)
+        attempts += 1
+        if result.success:
+            kept.append(result)
+            bar.update(1)
+        bar.set_postfix_str(f"{attempts} attempts")
+    bar.close()
+    if not kept:
+        raise UserError(f"no demonstration held in {attempts} attempts: see the logs in {out / 'episodes'}")
+    make_demo_set(kept, config, config.demo).save(demo_set_path)
+    return demo_set_path, len(kept), attempts

@@ -1,0 +1,118 @@
+"""The episode runner and runs: real worlds, real stages, real logs (short episodes).
+
+The grasp model here is a small randomly initialised L-NDF: these tests check the plumbing
+(every stage recorded, outputs on their topics, resumption), not grasp accuracy.
+"""
+
+from __future__ import annotations
+
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from ballpit.analysis.table import episode_table
+from ballpit.config import Config
+from ballpit.datasets.demos import DemoSet, default_demo_path
+from ballpit.log import topics
+from ballpit.log.reader import EpisodeReader
+from ballpit.pipeline.grasping.config import LNDFConfig
+from ballpit.pipeline.grasping.model import LNDF
+from ballpit.pipeline.grasping.query_points import query_points_from_config
+from ballpit.pipeline.kinematics.robot import PandaArm
+from ballpit.record.resources import Resources, grasp_demos
+from ballpit.record.run import eval_specs, finished, record_run
+from ballpit.record.runner import run_episode
+
+SHORT = ["episode.duration_s=8", "grasping.iterations=20", "grasping.num_query_points=100"]
+
+
+@pytest.fixture(scope="module")
+def config() -> Config:
+    return Config().override(SHORT)
+
+
+@pytest.fixture(scope="module")
+def resources(config) -> Resources:
+    torch.manual_seed(0)
+    model = LNDF(LNDFConfig(resolution=16, unet_levels=2)).eval()
+    demos = grasp_demos(DemoSet.load(default_demo_path()))
+    return Resources(model, "random-init", demos, "shipped", query_points_from_config(config.grasping), PandaArm.load())
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory, config, resources):
+    out = tmp_path_factory.mktemp("run") / "eval"
+    record_run(out, config, eval_specs("mug", 2, seed=3), progress=False, resources=resources)
+    return out
+
+
+def test_every_stage_is_recorded(run_dir):
+    log = EpisodeReader(next((run_dir / "episodes").glob("*.mcap")))
+    names = set(log.topic_names())
+    for stage in ("perception", "grasping", "kinematics"):
+        record = log.last(topics.stage(stage))
+        assert record.status in ("ok", "failed") and len(record.inputs_digest) == 64 and record.wall_time_s > 0
+    for topic in (topics.PERCEPTION_CLOUD, topics.PERCEPTION_SAMPLE, topics.GRASP_CANDIDATES, topics.GRASP_ENERGIES,
+                  topics.GRASP_POSE, topics.KINEMATICS_PLAN, topics.JOINT_STATE, topics.JOINT_COMMAND,
+                  topics.PLANNER_STATE, topics.OBJECTS, topics.FINAL_STATE, topics.OUTCOME, topics.GRASP_GROUND_TRUTH):
+        assert topic in names, topic
+    assert log.last(topics.OUTCOME).stamp == pytest.approx(8.0)
+    assert set(log.metadata["models"]) >= {"lndf_weights_sha256", "demos_sha256"}
+    assert "object/mesh.obj" in log.attachments
+    samples = sum(len(b.times) for b in log.values(topics.JOINT_STATE))
+    assert samples > 0.9 * (8.0 - log.last(topics.stage("kinematics")).stamp) * 240
+
+
+def test_run_index_and_table(run_dir):
+    import pandas as pd
+
+    index = pd.read_parquet(run_dir / "index.parquet")
+    assert len(index) == 2 and set(index["object_class"]) == {"mug"}
+    table = episode_table(run_dir)
+    assert list(table["episode_id"]) == list(index["episode_id"])
+    assert table["mask_iou"].between(0, 1).all()
+
+
+def test_same_spec_same_outcome(tmp_path, config, resources, run_dir):
+    spec = eval_specs("mug", 1, seed=3)[0]
+    summary = run_episode(spec, config, resources, tmp_path / "again.mcap")
+    recorded = EpisodeReader(run_dir / "episodes" / f"{spec.episode_id}.mcap")
+    again = EpisodeReader(tmp_path / "again.mcap")
+    assert summary.outcome.balls_in_pit == recorded.last(topics.OUTCOME).balls_in_pit
+    a = np.concatenate([b.positions for b in recorded.values(topics.JOINT_STATE)])
+    b = np.concatenate([b.positions for b in again.values(topics.JOINT_STATE)])
+    assert np.array_equal(a, b)
+    assert recorded.last(topics.GRASP_POSE) == again.last(topics.GRASP_POSE)
+
+
+def test_resume_skips_finished_and_redoes_the_cut_one(tmp_path, config, resources, run_dir):
+    out = tmp_path / "eval"
+    shutil.copytree(run_dir, out)
+    paths = sorted((out / "episodes").glob("*.mcap"))
+    cut = paths[1]
+    data = cut.read_bytes()
+    cut.write_bytes(data[: len(data) // 2])
+    untouched = paths[0].stat().st_mtime_ns
+    calls = []
+
+    def counting_runner(spec, cfg, res, path):
+        calls.append(spec.episode_id)
+        return run_episode(spec, cfg, res, path)
+
+    index = record_run(out, config, eval_specs("mug", 2, seed=3), progress=False, resources=resources, runner=counting_runner)
+    assert calls == [cut.stem]
+    assert paths[0].stat().st_mtime_ns == untouched
+    assert finished(cut) and len(index) == 2
+    kept = list((out / "episodes").glob("*.broken-0.mcap"))
+    assert len(kept) == 1 and EpisodeReader(kept[0]).complete  # what the cut log had is kept
+
+
+def test_a_run_dir_refuses_another_config(tmp_path, config, resources, run_dir):
+    from ballpit.errors import UserError
+
+    out = tmp_path / "eval"
+    shutil.copytree(run_dir, out)
+    with pytest.raises(UserError, match="another config"):
+        record_run(out, config.override(["world.num_balls=2"]), eval_specs("mug", 2, seed=3), progress=False, resources=resources)
