@@ -206,6 +206,40 @@ def replay_view(
             result.viewer.close()
 
 
+@replay_app.command("rerun")
+def replay_rerun(
+    stage: Annotated[str, typer.Argument(help="perception, grasping or kinematics.")],
+    source: Annotated[Path, typer.Argument(help="An episode log, or a run directory (with --failed or --all).")],
+    overrides: Overrides = None,
+    out: Annotated[Optional[Path], typer.Option("--out", help="Derived log (one episode) or directory (a run).")] = None,
+    failed: Annotated[bool, typer.Option("--failed", help="With a run directory: re-run the failed episodes.")] = False,
+    all_: Annotated[bool, typer.Option("--all", help="With a run directory: re-run every episode.")] = False,
+    workers: Annotated[int, typer.Option(min=1, help="Parallel processes for a run.")] = 1,
+) -> None:
+    """Re-run a stage offline from the recorded inputs (recorded config + overrides) and diff."""
+    from ballpit.replay.rerun import report_lines, rerun_batch, rerun_stage
+
+    if source.is_dir():
+        from ballpit.analysis.table import episode_table, log_paths
+
+        if failed == all_:
+            raise UserError("with a run directory, say which episodes: --failed or --all")
+        paths = log_paths(source)
+        if failed:
+            table = episode_table(paths)
+            paths = [Path(p) for p in table.loc[~table["success"], "path"]]
+        results = rerun_batch(paths, stage, overrides or [], out or source / f"rerun-{stage}", workers)
+        for path, identical, status, change in results:
+            typer.echo(f"{'identical' if identical else 'CHANGED  '} {status:<7} {path}  {change}")
+        changed = sum(not r[1] for r in results)
+        typer.echo(f"\n{changed} of {len(results)} re-runs changed their outputs")
+        return
+    if out is None:
+        raise UserError("say where the derived log goes: --out NEW.mcap")
+    for line in report_lines(rerun_stage(source, stage, overrides or [], out)):
+        typer.echo(line)
+
+
 def main(argv: list[str] | None = None) -> None:
     try:
         app(args=argv, prog_name="ballpit", standalone_mode=True)

@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 import yaml
-from pydantic import Field, ValidationError
+from pydantic import BaseModel, Field, ValidationError, model_validator
 
 from ballpit.configbase import Section
 from ballpit.errors import ConfigError
@@ -34,6 +34,26 @@ class Config(Section):
     grasping: GraspingConfig = Field(default_factory=GraspingConfig)
     kinematics: KinematicsConfig = Field(default_factory=KinematicsConfig)
     demo: DemonstrationConfig = Field(default_factory=DemonstrationConfig)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _prior_follows_world(cls, data: Any) -> Any:
+        """The geometric backend's workspace prior (where the container should be, how big the
+        balls are) follows `world` unless it is given explicitly, so that moving the container
+        or resizing the balls does not silently leave perception looking elsewhere."""
+        if not isinstance(data, dict):
+            return data
+        world = data.get("world") or {}
+        world = world.model_dump() if isinstance(world, BaseModel) else world
+        perception = data.get("perception") or {}
+        if isinstance(perception, BaseModel):
+            return data
+        geometric = dict(perception.get("geometric") or {})
+        follows = {"expected_position": "container_position", "ball_radius": "ball_radius"}
+        changed = {k: world[w] for k, w in follows.items() if k not in geometric and w in world}
+        if not changed:
+            return data
+        return {**data, "perception": {**perception, "geometric": {**geometric, **changed}}}
 
     def to_json(self) -> str:
         return self.model_dump_json()

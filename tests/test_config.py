@@ -76,3 +76,12 @@ def test_apply_overrides_does_not_mutate():
     base = {"world": {"num_balls": 1}}
     out = apply_overrides(base, ["world.num_balls=2"])
     assert base == {"world": {"num_balls": 1}} and out["world"]["num_balls"] == 2
+
+
+def test_perception_prior_follows_the_world_unless_set():
+    moved = load_config([], ["world.container_position=[0.45,0.1,0]", "world.ball_radius=0.015"])
+    assert moved.perception.geometric.expected_position == (0.45, 0.1, 0.0)
+    assert moved.perception.geometric.ball_radius == 0.015
+    pinned = load_config([], ["world.container_position=[0.45,0.1,0]", "perception.geometric.expected_position=[0.5,0,0]"])
+    assert pinned.perception.geometric.expected_position == (0.5, 0.0, 0.0)
+    assert Config.from_json(pinned.to_json()) == pinned

@@ -21,7 +21,7 @@ from ballpit.log.types import CameraFrame, CameraIntrinsics, Pose
 from ballpit.pipeline.perception import quality
 from ballpit.pipeline.perception.config import GeometricConfig, PerceptionConfig
 from ballpit.pipeline.perception.crop import crop_camera
-from ballpit.pipeline.perception.geometry import deproject
+from ballpit.pipeline.perception.geometry import deproject, world_image
 from ballpit.pipeline.perception.stage import perceive
 from ballpit.record.config import CamerasConfig, CameraConfig
 
@@ -136,6 +136,14 @@ def test_deprojection_of_a_box_top_face_is_exact_to_half_a_millimetre():
         assert len(top) > 200, frame.name
         assert np.abs(top[:, 2] - 0.1).max() < 5e-4, frame.name
         assert np.abs(top[:, :2] - TRAY_CENTRE[:2]).max() < 0.04 + 5e-4
+
+
+def test_the_image_grid_deprojection_agrees_with_the_per_pixel_one(tray_scene):
+    frame = tray_scene[0][1]
+    points, index = deproject(frame)
+    grid = world_image(frame).reshape(-1, 3)
+    np.testing.assert_allclose(grid[index], points, rtol=0, atol=1e-12)
+    assert np.isnan(np.delete(grid, index, axis=0)).all()
 
 
 def test_geometric_backend_matches_the_ground_truth(tray_scene, geometric_result):

@@ -10,6 +10,10 @@ IK_NOT_CONVERGED = "ik_not_converged"
 JOINT_LIMIT = "joint_limit"
 SINGULARITY = "singularity"
 POUR_VARIANT = "pour_variant"
+PLANNED = frozenset({IK_NOT_CONVERGED, JOINT_LIMIT, SINGULARITY, POUR_VARIANT})
+
+# perception
+PERCEPTION_WARNING = "perception_warning"  # e.g. a camera saw no valid depth
 
 # observed in the simulation (runner)
 CONTACT_BEFORE_GRASP = "contact_before_grasp"  # robot touched the container before closing

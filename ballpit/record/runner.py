@@ -138,6 +138,8 @@ class _Episode:
         )
         if run.output is not None:
             self._log_quality(run.output)
+            for warning in run.output.warnings:
+                self.log.write(topics.EVENTS, t.Event(ev.PERCEPTION_WARNING, warning, "warning", (), self.world.time))
         return run
 
     def _log_quality(self, result) -> None:
@@ -151,6 +153,7 @@ class _Episode:
         self.log.write(topics.PERCEPTION_QUALITY, t.Tensor("cloud_coverage", np.array(quality.cloud_coverage(result.cloud.xyz, visible)), stamp))
 
     def grasping(self, cloud: t.PointCloud) -> StageRun:
+        self.log.write(topics.GRASP_QUERY_POINTS, t.PointCloud(self.res.query_points, frame_id="grasp", stamp=self.world.time))
         return run_stage(
             self.log, "grasping", predict_grasp,
             {"cloud": cloud, "demos": self.res.demos, "query_points": self.res.query_points},
@@ -161,13 +164,14 @@ class _Episode:
 
     def kinematics(self, grasp_pose: t.Pose) -> StageRun:
         start = self.world.time
-        q0 = self.world.joint_state().positions[:7]
         return run_stage(
-            self.log, "kinematics", plan_episode,
-            {"grasp_pose": grasp_pose, "initial_joints": q0,
-             "ball_pit_position": np.asarray(self.config.world.ball_pit_position, dtype=np.float64)},
-            self.config.kinematics, stamp=start,
-            call_extra={"container_position": self.resting.position, "arm": self.res.arm},
+            self.log, "kinematics", plan_episode, {"grasp_pose": grasp_pose}, self.config.kinematics, stamp=start,
+            scalars={
+                "initial_joints": self.world.joint_state().positions[:7],
+                "ball_pit_position": np.asarray(self.config.world.ball_pit_position, dtype=np.float64),
+                "container_position": self.resting.position,
+            },
+            call_extra={"arm": self.res.arm},
             failed=lambda plan: "" if plan.ok else "; ".join(e.message for e in plan.events if e.severity == "error"),
             log_outputs=lambda log, plan, stamp: stage_io.log_kinematics(log, plan, stamp, start),
         )

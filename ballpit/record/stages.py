@@ -19,6 +19,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 from pydantic import BaseModel
 
 from ballpit.log import topics
@@ -38,6 +39,30 @@ class StageRun:
         return self.record.status == "ok"
 
 
+def to_jsonable(value: Any) -> Any:
+    """Small stage inputs as JSON, arrays tagged with dtype and shape so they come back exact
+    (JSON writes floats with repr, which round-trips float64 bit for bit)."""
+    if isinstance(value, np.ndarray):
+        return {"__array__": value.tolist(), "dtype": value.dtype.str, "shape": list(value.shape)}
+    if isinstance(value, dict):
+        return {k: to_jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [to_jsonable(v) for v in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+def from_jsonable(value: Any) -> Any:
+    if isinstance(value, dict) and "__array__" in value:
+        return np.array(value["__array__"], dtype=np.dtype(value["dtype"])).reshape(value["shape"])
+    if isinstance(value, dict):
+        return {k: from_jsonable(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [from_jsonable(v) for v in value]
+    return value
+
+
 def inputs_digest(inputs: dict[str, Any], references: dict[str, str]) -> str:
     return digest({"inputs": inputs, "references": references})
 
@@ -45,7 +70,9 @@ def inputs_digest(inputs: dict[str, Any], references: dict[str, str]) -> str:
 def stage_config_json(config: BaseModel, references: dict[str, str], extra: dict[str, Any]) -> str:
     """The record's config field: the stage config, plus the references and scalar inputs that
     replay needs to rebuild the call."""
-    return json.dumps({"config": config.model_dump(mode="json"), "references": references, "inputs": extra}, sort_keys=True)
+    return json.dumps(
+        {"config": config.model_dump(mode="json"), "references": references, "inputs": to_jsonable(extra)}, sort_keys=True
+    )
 
 
 def run_stage(

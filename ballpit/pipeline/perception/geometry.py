@@ -47,6 +47,23 @@ def deproject(frame: CameraFrame, pixels: np.ndarray | None = None) -> tuple[np.
     return transform(frame.extrinsics.matrix(), cam), index
 
 
+def world_image(frame: CameraFrame) -> np.ndarray:
+    """(H, W, 3) float64 world points of every pixel, NaN where the depth is not valid.
+
+    Same formula as `deproject`, computed on the image grid: a pixel's world ray is a sum of a
+    per-column and a per-row term, so no pixel indices are gathered (several times faster for a
+    whole image).
+    """
+    k, m = frame.intrinsics, frame.extrinsics.matrix()
+    a = (np.arange(k.width, dtype=np.float64) - k.cx) / k.fx
+    b = (np.arange(k.height, dtype=np.float64) - k.cy) / k.fy
+    z = np.where(valid_depth(frame), frame.depth, np.nan).astype(np.float64)
+    out = np.empty((k.height, k.width, 3))
+    for i in range(3):
+        out[..., i] = m[i, 3] + z * ((m[i, 0] * a)[None, :] + (m[i, 1] * b + m[i, 2])[:, None])
+    return out
+
+
 def box_corners(intrinsics: CameraIntrinsics, box: tuple[float, float, float, float], z_min: float, z_max: float) -> np.ndarray:
     """(8, 3) optical-frame points: the four corners of a pixel box at depth z_min and at z_max."""
     x0, y0, x1, y1 = box

@@ -22,7 +22,7 @@ from scipy.spatial import cKDTree
 from ballpit.log.types import CameraFrame, Detection
 from ballpit.pipeline.perception.config import GeometricConfig
 from ballpit.pipeline.perception.crop import mask_box
-from ballpit.pipeline.perception.geometry import deproject, surface_normals
+from ballpit.pipeline.perception.geometry import surface_normals, world_image
 from ballpit.pipeline.perception.segmentation import CameraSegmentation, PerceptionFailure
 
 LABEL = "geometric cluster"
@@ -52,12 +52,12 @@ class Plane:
 
 def pool(frames: list[CameraFrame], config: GeometricConfig) -> PooledPoints:
     """World points of all cameras within `workspace_radius` (horizontally) of the expected position."""
-    centre, parts = np.asarray(config.expected_position[:2]), []
+    (cx, cy), parts = config.expected_position[:2], []
     for k, frame in enumerate(frames):
-        xyz, index = deproject(frame)
-        offset = xyz[:, :2] - centre
-        near = np.einsum("ij,ij->i", offset, offset) < config.workspace_radius**2
-        parts.append((xyz[near], np.full(int(near.sum()), k, dtype=np.int32), index[near]))
+        xyz = world_image(frame).reshape(-1, 3)
+        with np.errstate(invalid="ignore"):  # NaN (no depth) compares False: not in the workspace
+            index = np.flatnonzero((xyz[:, 0] - cx) ** 2 + (xyz[:, 1] - cy) ** 2 < config.workspace_radius**2)
+        parts.append((xyz[index], np.full(len(index), k, dtype=np.int32), index))
     return PooledPoints(*(np.concatenate(column) for column in zip(*parts)))
 
 
@@ -141,7 +141,7 @@ def ball_centres(points: np.ndarray, normals: np.ndarray, config: GeometricConfi
     Greedy: the densest pile of votes (within a third of the radius) is a candidate when it holds
     at least `ball_min_votes`. A ball's pile comes from points facing many ways, a strip's or a
     wall's from a patch facing one way, so a candidate is a ball only when the mean of its
-    voters' normals is shorter than `ball_max_mean_normal`. Piles are looked for around every 4th
+    voters' normals is shorter than `ball_max_mean_normal`. Piles are looked for around every 8th
     vote only: a ball's pile holds hundreds, so none is missed.
     """
     finite = np.isfinite(normals).all(axis=1)
@@ -149,7 +149,7 @@ def ball_centres(points: np.ndarray, normals: np.ndarray, config: GeometricConfi
     votes = points[finite] - config.ball_radius * normals
     if len(votes) < config.ball_min_votes:
         return np.zeros((0, 3))
-    tree, spread, seeds = cKDTree(votes), config.ball_radius / 3.0, votes[::4]
+    tree, spread, seeds = cKDTree(votes), config.ball_radius / 3.0, votes[::8]
     density = tree.query_ball_point(seeds, spread, return_length=True)
     centres = []
     while density.max() >= config.ball_min_votes:
