@@ -31,3 +31,7 @@ def test_any_change_changes_the_digest():
     assert digest({"config": Config()}) != digest({"config": Config().override(["world.num_balls=2"])})
     assert digest(0.1) != digest(float(np.nextafter(0.1, 1.0)))  # one ulp counts
     assert digest([1, 2]) != digest([[1, 2]])
+
+
+def test_stamps_do_not_count():
+    assert digest(t.Tensor("x", np.zeros(2), stamp=1 / 3)) == digest(t.Tensor("x", np.zeros(2), stamp=0.3333333333))

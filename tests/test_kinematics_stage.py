@@ -21,24 +21,42 @@ KEYFRAMES = ["initial", "pregrasp", "grasp", "lift", "pit", "pour", "level", "re
 QUICK = KinematicsConfig(trajectory_rate_hz=20.0)
 
 
+HAND_OFFSET = np.array(KinematicsConfig().hand_offset)
+
+
+def _grasp_for_hand(hand: Pose) -> Pose:
+    """The grasp (end-effector) frame that puts panda_hand at `hand`: hand @ T(-hand_offset)."""
+    m = hand.matrix()
+    m[:3, 3] -= m[:3, :3] @ HAND_OFFSET
+    return Pose.from_matrix(m)
+
+
+def _hand_of(grasp: Pose) -> np.ndarray:
+    m = grasp.matrix()
+    m[:3, 3] += m[:3, :3] @ HAND_OFFSET
+    return m
+
+
 def _down_grasp() -> Pose:
     """Hand at (0.5, 0.1, 0.1) pointing down (approach = world -z), fingers closing along y."""
-    return Pose([0.5, 0.1, 0.1], Rotation.from_euler("x", 180, degrees=True).as_quat())
+    return _grasp_for_hand(Pose([0.5, 0.1, 0.1], Rotation.from_euler("x", 180, degrees=True).as_quat()))
 
 
 def _side_grasp() -> Pose:
-    """Approaching a handle on the -y side of the container horizontally, along world +y."""
+    """Approaching a handle on the -y side of the container horizontally, along world +y: the
+    hand 10 cm short of the handle at (0.5, -0.07, 0.08)."""
     rot = Rotation.from_euler("z", 90, degrees=True) * Rotation.from_euler("y", 90, degrees=True)
-    return Pose([0.5, -0.08, 0.08], rot.as_quat())
+    return _grasp_for_hand(Pose([0.5, -0.17, 0.08], rot.as_quat()))
 
 
 def _handle_grasp(yaw: float, radius: float = 0.07, height: float = 0.1) -> Pose:
-    """From above, on the rim of a handle at bearing `yaw` around the container."""
+    """From above, on the top of a handle at bearing `yaw` around the container (grasp point
+    `height` above the floor, the hand 10 cm above it)."""
     out = np.array([np.cos(yaw), np.sin(yaw), 0.0])
     z = np.array([0.0, 0.0, -1.0])
     rot = np.column_stack([np.cross(out, z), out, z])
-    position = np.array([*(CONTAINER[:2] + radius * out[:2]), height])
-    return Pose(position, Rotation.from_matrix(rot).as_quat())
+    position = np.array([*(CONTAINER[:2] + radius * out[:2]), height + 0.1])
+    return _grasp_for_hand(Pose(position, Rotation.from_matrix(rot).as_quat()))
 
 
 @pytest.fixture(scope="module")
@@ -63,8 +81,7 @@ def test_typical_grasps_reach_every_keyframe(typical):
 
 def test_keyframes_are_where_the_joints_put_the_hand(typical, arm):
     grasp, config, plan = typical
-    expected_hand = grasp.matrix() @ np.vstack([np.column_stack([np.eye(3), config.hand_offset]), [0, 0, 0, 1]])
-    np.testing.assert_allclose(plan.keyframe("grasp").hand_pose.matrix(), expected_hand, atol=1e-9)
+    np.testing.assert_allclose(plan.keyframe("grasp").hand_pose.matrix(), _hand_of(grasp), atol=1e-9)
     for keyframe in plan.keyframes:
         reached = arm.forward_np(keyframe.joints)
         assert np.linalg.norm(reached[:3, 3] - keyframe.hand_pose.position) < 1e-3
@@ -118,6 +135,16 @@ def test_pour_turns_the_held_container_over_the_pit(typical, arm):
     np.testing.assert_allclose(carry[:3, :3] @ CONTAINER + carry[:3, 3], pivot, atol=2e-3)
     up = carry[:3, :3] @ np.array([0.0, 0.0, 1.0])
     assert up[2] == pytest.approx(np.cos(np.deg2rad(config.pour_angle_deg)), abs=0.02)  # opening down
+
+
+def test_container_stays_upright_on_the_way_to_the_pit(typical, arm):
+    # The pit keyframe is seeded with the lift joints turned about the base, so the joint-space
+    # move is nearly a pure base rotation and does not spill the balls early.
+    _, _, plan = typical
+    rows = [i for i, s in enumerate(plan.states) if s in ("lift", "move_to_pit")]
+    grasped = arm.forward_np(plan.keyframe("grasp").joints)[:3, :3]
+    carry = arm.forward_np(plan.arm_positions[rows])[:, :3, :3] @ grasped.T
+    assert np.rad2deg(np.arccos(np.clip(carry[:, 2, 2], -1.0, 1.0))).max() < 2.0
 
 
 def test_gripper_opens_for_the_approach_and_stays_closed_from_close_on(typical):

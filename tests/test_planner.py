@@ -35,17 +35,20 @@ offsets = st.tuples(st.floats(-0.05, 0.05), st.floats(-0.05, 0.05), st.floats(-0
 
 @settings(max_examples=40, deadline=None)
 @given(grasp=grasps, offset=offsets)
-def test_hand_offset_is_the_commanded_link_in_the_grasp_frame(grasp, offset):
-    script = build_pour_script(grasp, PIT, KinematicsConfig(hand_offset=offset), CONTAINER)
-    hand = script.hands["grasp"]
-    np.testing.assert_allclose(hand[:3, :3], grasp[:3, :3], atol=1e-12)
-    np.testing.assert_allclose(hand[:3, 3], grasp[:3, 3] + grasp[:3, :3] @ np.asarray(offset), atol=1e-12)
+def test_grasp_pose_is_the_hand_target_and_the_offset_locates_the_grasp_point(grasp, offset):
+    config = KinematicsConfig(hand_offset=offset, pour_axis_frame="handle")
+    script = build_pour_script(grasp, PIT, config)  # no container point: the grasp point stands in
+    np.testing.assert_array_equal(script.hands["grasp"], grasp)
+    grasp_point = grasp[:3, 3] - grasp[:3, :3] @ np.asarray(offset)
+    carry = script.hands["pit"] @ np.linalg.inv(grasp)
+    np.testing.assert_allclose(carry[:3, :3] @ grasp_point + carry[:3, 3], script.pivot, atol=1e-9)
 
 
-def test_paper_offset_puts_the_hand_behind_the_grasp_point_along_the_approach():
-    grasp = _grasp([0.5, 0.1, 0.1], [np.pi, 0.0, 0.0])  # pointing down: approach is world -z
-    hand = build_pour_script(grasp, PIT, KinematicsConfig(), CONTAINER).hands["grasp"]
-    np.testing.assert_allclose(hand[:3, 3], [0.5, 0.1, 0.2], atol=1e-12)
+def test_paper_offset_puts_the_grasp_point_ahead_of_the_hand_along_the_approach():
+    grasp = _grasp([0.5, 0.1, 0.2], [np.pi, 0.0, 0.0])  # pointing down: approach is world -z
+    script = build_pour_script(grasp, PIT, KinematicsConfig())
+    carry = script.hands["pit"] @ np.linalg.inv(grasp)
+    np.testing.assert_allclose(carry[:3, :3] @ [0.5, 0.1, 0.1] + carry[:3, 3], script.pivot, atol=1e-12)
 
 
 @settings(max_examples=40, deadline=None)
@@ -94,12 +97,13 @@ def test_default_pour_tips_the_opening_below_horizontal_sideways_to_the_base():
     np.testing.assert_allclose(script.pour_axis, [0.0, 1.0, 0.0], atol=1e-12)  # base -> pit is +y
 
 
-def test_handle_frame_pours_about_the_line_from_the_pivot_to_the_grasp():
-    grasp = _grasp(CONTAINER + np.array([0.0, 0.07, 0.05]), [np.pi, 0.0, 0.0])
+def test_handle_frame_pours_about_the_line_from_the_pivot_to_the_grasp_point():
+    grasp_point = CONTAINER + np.array([0.0, 0.07, 0.05])
+    grasp = _grasp(grasp_point + np.array([0.0, 0.0, 0.1]), [np.pi, 0.0, 0.0])  # hand 10 cm above
     config = KinematicsConfig(pour_axis_frame="handle")
     script = build_pour_script(grasp, PIT, config, CONTAINER)
     handle = script.hands["pit"] @ np.linalg.inv(script.hands["grasp"])
-    direction = handle[:3, :3] @ (grasp[:3, 3] - CONTAINER)
+    direction = handle[:3, :3] @ (grasp_point - CONTAINER)
     direction[2] = 0.0
     np.testing.assert_allclose(script.pour_axis, direction / np.linalg.norm(direction), atol=1e-9)
 

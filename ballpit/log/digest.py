@@ -2,8 +2,10 @@
 
 `digest(value)` is a sha256 over a canonical walk of the value: dataclasses field by field,
 arrays by dtype, shape and bytes, mappings in key order, pydantic models by their JSON. Two
-values with equal digests are equal bit for bit; a re-run whose inputs digest differs from the
-recorded one was not fed the same inputs.
+values with equal digests are equal bit for bit, except for their `stamp` fields: a stamp says
+when a value was made, not what it is (and the log keeps time in integer nanoseconds, so a
+stamp read back may differ from the float it was written as in the last bit). A re-run whose
+inputs digest differs from the recorded one was not fed the same inputs.
 """
 
 from __future__ import annotations
@@ -27,6 +29,8 @@ def _feed(h: Any, value: Any) -> None:
     elif dataclasses.is_dataclass(value) and not isinstance(value, type):
         h.update(b"D" + type(value).__name__.encode())
         for f in dataclasses.fields(value):
+            if f.name == "stamp":
+                continue
             h.update(f.name.encode())
             _feed(h, getattr(value, f.name))
     elif isinstance(value, dict):

@@ -24,6 +24,7 @@ from ballpit.config import Config
 from ballpit.datasets.containers import Container
 from ballpit.log import events as ev
 from ballpit.log import topics
+from ballpit.log.codec import from_ns, to_ns
 from ballpit.log import types as t
 from ballpit.log.writer import EpisodeWriter, NullWriter
 from ballpit.pipeline.grasping.stage import predict_grasp
@@ -107,6 +108,11 @@ class _Episode:
         self.world = World(config.world, container, scene)
         self.stage_times: dict[str, float] = {}
 
+    def now(self) -> float:
+        """Sim time as the log keeps it (whole nanoseconds), so that what a stage was given
+        (a plan's start time, say) reads back from the log as exactly the same float."""
+        return from_ns(to_ns(self.world.time))
+
     # -- phases -------------------------------------------------------------------------------
 
     def start(self) -> None:
@@ -131,7 +137,7 @@ class _Episode:
         cfg = self.config.perception
         prompt = cfg.prompts.get(self.spec.object_class, self.spec.object_class)
         run = run_stage(
-            self.log, "perception", perceive, {"frames": self.frames}, cfg, stamp=self.world.time,
+            self.log, "perception", perceive, {"frames": self.frames}, cfg, stamp=self.now(),
             scalars={"prompt": prompt, "seed": self.spec.seed, "target_body_id": self.world.container_body},
             references=self.res.perception_references(), call_extra={"models": self.res.gsam},
             failed=lambda r: "" if r.ok else r.reason, log_outputs=stage_io.log_perception,
@@ -157,13 +163,13 @@ class _Episode:
         return run_stage(
             self.log, "grasping", predict_grasp,
             {"cloud": cloud, "demos": self.res.demos, "query_points": self.res.query_points},
-            self.config.grasping, stamp=self.world.time, scalars={"seed": self.spec.seed},
+            self.config.grasping, stamp=self.now(), scalars={"seed": self.spec.seed},
             references=self.res.grasp_references(), call_extra={"model": self.res.model},
             log_outputs=stage_io.log_grasp,
         )
 
     def kinematics(self, grasp_pose: t.Pose) -> StageRun:
-        start = self.world.time
+        start = self.now()
         return run_stage(
             self.log, "kinematics", plan_episode, {"grasp_pose": grasp_pose}, self.config.kinematics, stamp=start,
             scalars={
@@ -179,7 +185,7 @@ class _Episode:
     def execute(self, plan: KinematicsPlan) -> None:
         """Run the plan in the world until the episode's duration, logging at sim rate."""
         w, log, cfg = self.world, self.log, self.config
-        start, end = w.time, cfg.episode.duration_s
+        start, end = self.now(), cfg.episode.duration_s
         steps_per_look = max(1, round(cfg.world.time_step_hz / OBJECTS_RATE_HZ))
         decimation = cfg.episode.joint_log_decimation
         monitor = EpisodeMonitor(self.resting.position)

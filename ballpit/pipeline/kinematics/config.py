@@ -1,13 +1,12 @@
 """Config of the kinematics stage (differential IK and the pour state machine).
 
 Frames and offsets (see `ballpit.pipeline.kinematics.planner` for the full story):
-- the grasp pose is `world_from_grasp`, a frame with the Panda hand's axes (fingers close along
-  y, approach along +z) whose origin is the point to grasp;
-- `hand_offset` is where the commanded link (`panda_hand`) sits in that grasp frame:
-  world_from_hand = world_from_grasp @ Translation(hand_offset). The paper's (0, 0, -0.1) puts the
-  hand 10 cm behind the grasp point along the approach axis, which is about where the finger pads
-  of the Panda close (they are 0.1034 m ahead of `panda_hand`). A grasp stage that already
-  outputs `panda_hand` poses uses (0, 0, 0).
+- the grasp pose is `world_from_hand`, the target of the commanded link `panda_hand` (fingers
+  close along its y, approach along its +z), as the grasping stage outputs it;
+- `hand_offset` is where `panda_hand` sits in the descriptor (end-effector) frame of L-NDF:
+  world_from_hand = world_from_ee @ Translation(hand_offset). The paper's (0, 0, -0.1) puts the
+  grasp point 10 cm ahead of the hand along the approach axis, about where the Panda's finger
+  pads close (0.1034 m ahead of `panda_hand`). Kinematics only uses it to locate that point.
 """
 
 import math
@@ -67,7 +66,7 @@ class KinematicsConfig(Section):
     max_angular_speed: float = Field(1.0, gt=0.0)  # rad/s of the hand on Cartesian paths
 
     # Geometry of the pour (metres, world frame unless noted).
-    hand_offset: Vec3 = (0.0, 0.0, -0.1)  # commanded link in the grasp frame
+    hand_offset: Vec3 = (0.0, 0.0, -0.1)  # panda_hand in the end-effector (descriptor) frame
     pregrasp_distance: float = Field(0.10, ge=0.0, le=0.5)  # back-off along the approach axis
     lift_height: float = Field(0.20, ge=0.0, le=1.0)
     pour_height: float = Field(0.30, ge=0.0, le=1.5)  # container point above the ball pit

@@ -6,10 +6,14 @@ Cartesian path (a rigid motion of the hand). This module only does geometry; the
 (`stage.py`) turns the script into joints with IK and times it.
 
 Frames (all `world_from_*` 4x4 matrices):
-- `grasp`: the grasp pose given to the stage; Panda hand axes (close along y, approach along +z),
-  origin at the point to grasp.
-- `hand` = grasp @ Translation(config.hand_offset): the commanded link, `panda_hand`.
-- `pregrasp`: the grasp frame backed off by `pregrasp_distance` along its -z (approach) axis.
+- `grasp`: the target of the commanded link `panda_hand` at the grasp (fingers close along its
+  y, approach along its +z): the stage's grasp pose (the end-effector frame) @ hand_offset.
+- the grasp point: grasp @ Translation(-config.hand_offset). `hand_offset` is where the hand
+  sits in the descriptor (end-effector) frame, so with the paper's (0, 0, -0.1) the grasp point
+  is 10 cm ahead of the hand along the approach axis, between the finger pads. It is the default
+  container point and defines the "handle" pour frame; the hand keyframes below do not depend
+  on it.
+- `pregrasp`: the grasp pose backed off by `pregrasp_distance` along its -z (approach) axis.
 - `lift`: the grasp keyframe raised by `lift_height` along world z.
 - `pit`: the lift keyframe moved rigidly so that the container point (the pour pivot) sits
   `pour_height` above the ball pit, and turned about world z by the change in bearing from the
@@ -18,8 +22,8 @@ Frames (all `world_from_*` 4x4 matrices):
   `pour_axis_frame` "world" reads the axis in world axes; "base" in a frame with z up and x the
   horizontal direction from the robot base to the pivot, so (1, 0, 0) tips the container
   sideways as seen from the robot; "handle" in a frame with z up and x the horizontal direction
-  from the pivot to the grasp point, so (1, 0, 0) turns the container about the line through its
-  handle, the way a hand pours from a mug.
+  from the pivot to the (carried) grasp point, so (1, 0, 0) turns the container about the line
+  through its handle, the way a hand pours from a mug.
 - `level`: the end of unpour, the reverse rotation, back at `pit`.
 Return is a joint-space move back to the joints of `lift` (above the pick-up place, container
 still held); home one to the home joints. The gripper stays closed after `close`: the paper does
@@ -98,7 +102,7 @@ class Segment:
     (`path` applied to the hand pose at the segment's start, ending at keyframe `goal`).
     `gripper_width` (m) is the opening commanded by the segment's end, ramped linearly.
     `done` says, in words, what is true when it ends: the reason of the next transition.
-    `base_turn` lets the stage seed the goal's IK with the start joints, joint 1 turned by it;
+    `base_turn` (rad) lets the stage seed the goal's IK with the start joints, joint 1 turned by it;
     `seed_from_home` seeds it with the home joints instead, for the first reach, whose start
     (the episode's initial joints) can be anything."""
 
@@ -109,8 +113,8 @@ class Segment:
     gripper_width: float
     done: str
     path: RigidMotion | None = None
-    base_turn: float = 0.0  # rad the goal is turned about the base z from the start (IK seed)
-    seed_from_home: bool = False  # seed the goal's IK with the home joints, not the start
+    base_turn: float = 0.0
+    seed_from_home: bool = False
 
 
 @dataclass(frozen=True, eq=False)
@@ -135,12 +139,17 @@ def _horizontal_unit(vector: np.ndarray) -> np.ndarray | None:
     return flat / norm if norm >= _MIN_ARM else None
 
 
-def _pour_axis(config: KinematicsConfig, pit_grasp: np.ndarray, pivot: np.ndarray) -> np.ndarray:
-    """The pour axis in world axes, read in the frame `config.pour_axis_frame` names."""
+def _apply(transform: np.ndarray, point: np.ndarray) -> np.ndarray:
+    return transform[:3, :3] @ point + transform[:3, 3]
+
+
+def _pour_axis(config: KinematicsConfig, grasp_point: np.ndarray, pivot: np.ndarray) -> np.ndarray:
+    """The pour axis in world axes, read in the frame `config.pour_axis_frame` names;
+    `grasp_point` is where the grasp point is once over the pit."""
     axis = np.asarray(config.pour_axis, dtype=np.float64)
     if config.pour_axis_frame == "world":
         return axis / np.linalg.norm(axis)
-    x = _horizontal_unit(pivot) if config.pour_axis_frame == "base" else _horizontal_unit(pit_grasp[:3, 3] - pivot)
+    x = _horizontal_unit(pivot) if config.pour_axis_frame == "base" else _horizontal_unit(grasp_point - pivot)
     if x is None:
         x = np.array([1.0, 0.0, 0.0])
     z = np.array([0.0, 0.0, 1.0])
@@ -155,22 +164,28 @@ def _transport(lifted: np.ndarray, pivot: np.ndarray) -> np.ndarray:
     return translation(pivot) @ rotation_about(np.array([0.0, 0.0, 1.0]), turn, np.zeros(3)) @ translation(-lifted)
 
 
-def grasp_keyframes(
-    grasp: np.ndarray, config: KinematicsConfig, container: np.ndarray, pit_position: np.ndarray
+def hand_keyframes(
+    grasp: np.ndarray,
+    grasp_point: np.ndarray,
+    container: np.ndarray,
+    pit_position: np.ndarray,
+    config: KinematicsConfig,
 ) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
-    """Grasp-frame keyframes by name, the pour pivot and the pour axis (world)."""
-    up = np.array([0.0, 0.0, config.lift_height])
-    frames = {
+    """Hand keyframes by name, the pour pivot and the pour axis (world), from the grasp pose
+    (world_from_hand) and the world points of the grasp and of the container."""
+    lift = translation(np.array([0.0, 0.0, config.lift_height]))
+    hands = {
         "pregrasp": grasp @ translation(np.array([0.0, 0.0, -config.pregrasp_distance])),
         "grasp": grasp,
-        "lift": translation(up) @ grasp,
+        "lift": lift @ grasp,
     }
     pivot = pit_position + np.array([0.0, 0.0, config.pour_height])
-    frames["pit"] = _transport(container + up, pivot) @ frames["lift"]
-    axis = _pour_axis(config, frames["pit"], pivot)
-    frames["pour"] = rotation_about(axis, np.deg2rad(config.pour_angle_deg), pivot) @ frames["pit"]
-    frames["level"] = frames["pit"]
-    return frames, pivot, axis
+    carry = _transport(_apply(lift, container), pivot) @ lift
+    hands["pit"] = carry @ grasp
+    axis = _pour_axis(config, _apply(carry, grasp_point), pivot)
+    hands["pour"] = rotation_about(axis, np.deg2rad(config.pour_angle_deg), pivot) @ hands["pit"]
+    hands["level"] = hands["pit"]
+    return hands, pivot, axis
 
 
 @dataclass(frozen=True, eq=False)
@@ -186,13 +201,13 @@ class PourVariant:
 def pour_variants(grasp_pose: np.ndarray, config: KinematicsConfig) -> list[PourVariant]:
     """The variants the stage tries, in order, until one plans without errors.
 
-    The Panda's fingers are symmetric, so the grasp turned by 180 deg about its approach axis
-    holds the handle the same way but can spare the wrist (joint 7) a limit; and the container
-    empties just as well tipped the other way about the pour axis.
+    The Panda's fingers are symmetric about the hand's z axis, so the grasp turned by 180 deg
+    about it holds the handle the same way but can spare the wrist (joint 7) a limit; and the
+    container empties just as well tipped the other way about the pour axis.
     """
     grasp = np.asarray(grasp_pose, dtype=np.float64)
     turned = grasp @ rotation_about(np.array([0.0, 0.0, 1.0]), np.pi, np.zeros(3))
-    reversed_config = config.model_copy(update={"pour_axis": tuple(-np.asarray(config.pour_axis, dtype=np.float64))})
+    reversed_config = config.model_copy(update={"pour_axis": tuple(-float(v) for v in config.pour_axis)})
     variants = [PourVariant("", grasp, config)]
     if config.try_turned_grasp:
         variants.append(PourVariant("grasp turned 180 deg about its approach axis", turned, config))
@@ -211,15 +226,15 @@ def build_pour_script(
 ) -> PourScript:
     """The keyframes and segments of one pour.
 
-    `grasp_pose` is world_from_grasp (4, 4); `container_position` (3,) the point of the held
-    container that is brought over the pit and pivoted about (its centre, e.g. from the point
-    cloud), by default the grasp point itself; `ball_pit_position` (3,) the pit's base position.
+    `grasp_pose` is world_from_hand (4, 4) at the grasp; `container_position` (3,) the point of
+    the held container that is brought over the pit and pivoted about (its centre, e.g. from the
+    point cloud), by default the grasp point; `ball_pit_position` (3,) the pit's base position.
     """
     grasp = np.asarray(grasp_pose, dtype=np.float64)
-    container = grasp[:3, 3] if container_position is None else np.asarray(container_position, dtype=np.float64)
-    frames, pivot, axis = grasp_keyframes(grasp, config, container, np.asarray(ball_pit_position, dtype=np.float64))
-    to_hand = translation(np.asarray(config.hand_offset, dtype=np.float64))
-    hands = {name: frame @ to_hand for name, frame in frames.items()}
+    grasp_point = _apply(grasp, -np.asarray(config.hand_offset, dtype=np.float64))
+    container = grasp_point if container_position is None else np.asarray(container_position, dtype=np.float64)
+    pit = np.asarray(ball_pit_position, dtype=np.float64)
+    hands, pivot, axis = hand_keyframes(grasp, grasp_point, container, pit, config)
     return PourScript(hands, _segments(config, hands, pivot, axis), pivot, axis)
 
 

@@ -22,10 +22,11 @@ import numpy as np
 import torch
 from scipy.spatial.transform import Rotation
 
+from ballpit.log import events as kinds
 from ballpit.log.types import Event, JointTrajectory, PlannerTransition, Pose
 from ballpit.pipeline.kinematics.config import KinematicsConfig
 from ballpit.pipeline.kinematics.ik import IKOptions, manipulability, solve_ik, solve_ik_restarts
-from ballpit.pipeline.kinematics.planner import PourScript, Segment, build_pour_script, pour_variants
+from ballpit.pipeline.kinematics.planner import PourScript, Segment, build_pour_script, pour_variants, translation
 from ballpit.pipeline.kinematics.robot import ARM_JOINTS, FINGER_JOINTS, PandaArm, gripper_width_to_fingers
 
 # A joint is "at its limit" when it is this close (rad) to the bound IK clips to.
@@ -294,13 +295,15 @@ def plan_episode(
 ) -> KinematicsPlan:
     """Plan the whole pour for one episode.
 
-    grasp_pose: world_from_grasp, hand axes (fingers close along y, approach along +z), origin
-        at the grasp point; the commanded `panda_hand` goes to grasp @ Translation(hand_offset).
+    grasp_pose: world_from_grasp, the L-NDF end-effector (descriptor) frame the grasping stage
+        outputs: the panda_hand axes (fingers close along y, approach along +z), origin at the
+        grasp point between the finger pads. The commanded link goes to
+        world_from_hand = grasp_pose @ Translation(config.hand_offset).
     initial_joints: (7,) arm joints at the start of the plan (inside the URDF limits).
     ball_pit_position: (3,) the pit's base; the container point is poured from
         `config.pour_height` above it.
     container_position: (3,) the held container's point brought over the pit and pivoted about
-        (e.g. the centroid of its cloud); by default the grasp point.
+        (e.g. the centroid of its cloud, or its resting position); by default the grasp point.
     arm: the kinematic model; loaded from `pybullet_data` when not given (pass one to reuse it).
 
     The pour as given is planned first; if it has errors, the equivalent variants of
@@ -312,11 +315,12 @@ def plan_episode(
     arm = arm or PandaArm.load()
     q = _validate(arm, grasp_pose, initial_joints)
     best: KinematicsPlan | None = None
-    for variant in pour_variants(grasp_pose.matrix(), config):
+    world_from_hand = grasp_pose.matrix() @ translation(np.asarray(config.hand_offset, dtype=np.float64))
+    for variant in pour_variants(world_from_hand, config):
         script = build_pour_script(variant.grasp, ball_pit_position, variant.config, container_position)
         plan = _assemble(_context(arm, variant.config, script), q)
         if variant.label:
-            plan.events.insert(0, Event("pour_variant", f"planned with the {variant.label}", "info"))
+            plan.events.insert(0, Event(kinds.POUR_VARIANT, f"planned with the {variant.label}", "info"))
         if plan.ok:
             return plan
         best = best if best is not None and _errors(best) <= _errors(plan) else plan
@@ -370,7 +374,7 @@ def _limit_events(ctx: _Context, times: np.ndarray, joints: np.ndarray, states: 
             for start, end in _runs(np.abs(joints[:, j] - bound) <= _AT_LIMIT):
                 message = f"{name} at its {side} limit ({bound:.3f} rad) {_span(times, states, start, end)}"
                 values = (("joint_index", float(j)), ("limit", float(bound)))
-                events.append(Event("joint_limit", message, "warning", values, float(times[start])))
+                events.append(Event(kinds.JOINT_LIMIT, message, "warning", values, float(times[start])))
     return events
 
 
@@ -380,7 +384,7 @@ def _singularity_events(ctx: _Context, times: np.ndarray, manip: np.ndarray, sta
     for start, end in _runs(manip < threshold):
         lowest = float(manip[start:end].min())
         message = f"manipulability {lowest:.4f} below {threshold:g} {_span(times, states, start, end)}"
-        events.append(Event("singularity", message, "warning", (("manipulability", lowest),), float(times[start])))
+        events.append(Event(kinds.SINGULARITY, message, "warning", (("manipulability", lowest),), float(times[start])))
     return events
 
 
@@ -392,7 +396,7 @@ def _ik_events(ctx: _Context, keyframes: list[Keyframe], times, pos_err, rot_err
     cfg = ctx.config
     events = [
         Event(
-            "ik_not_converged",
+            kinds.IK_NOT_CONVERGED,
             f"IK did not reach the {kf.name} keyframe: "
             f"{kf.position_error_mm:.1f} mm, {kf.rotation_error_deg:.1f} deg off",
             "error",
@@ -408,7 +412,7 @@ def _ik_events(ctx: _Context, keyframes: list[Keyframe], times, pos_err, rot_err
         worst_mm, worst_deg = pos_err[start:end].max(), rot_err[start:end].max()
         message = f"path off by up to {worst_mm:.1f} mm, {worst_deg:.1f} deg {_span(times, states, start, end)}"
         values = _residual_values(worst_mm, worst_deg)
-        events.append(Event("ik_not_converged", message, "warning", values, float(times[start])))
+        events.append(Event(kinds.IK_NOT_CONVERGED, message, "warning", values, float(times[start])))
     return events
 
 

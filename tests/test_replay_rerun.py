@@ -1,0 +1,93 @@
+"""Offline stage re-runs: bit-exact without overrides on every class, diffs with overrides."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from ballpit.config import Config
+from ballpit.datasets.demos import DemoSet, default_demo_path
+from ballpit.log import topics
+from ballpit.log.reader import EpisodeReader
+from ballpit.pipeline.grasping.config import LNDFConfig
+from ballpit.pipeline.grasping.model import LNDF
+from ballpit.pipeline.grasping.query_points import query_points_from_config
+from ballpit.pipeline.kinematics.robot import PandaArm
+from ballpit.record.resources import Resources, grasp_demos
+from ballpit.record.run import eval_specs
+from ballpit.record.runner import run_episode
+from ballpit.replay.rerun import rerun_batch, rerun_stage
+
+SHORT = ["episode.duration_s=6", "grasping.iterations=20", "grasping.num_query_points=100"]
+
+
+@pytest.fixture(scope="module")
+def resources() -> Resources:
+    torch.manual_seed(1)
+    cfg = Config().override(SHORT)
+    model = LNDF(LNDFConfig(resolution=16, unet_levels=2)).eval()
+    demos = grasp_demos(DemoSet.load(default_demo_path()))
+    return Resources(model, "random-init", demos, "shipped", query_points_from_config(cfg.grasping), PandaArm.load())
+
+
+@pytest.fixture(scope="module")
+def episodes(tmp_path_factory, resources) -> dict[str, Path]:
+    root = tmp_path_factory.mktemp("episodes")
+    out = {}
+    for cls in ("mug", "basket", "bowl"):
+        spec = eval_specs(cls, 1, seed=11)[0]
+        out[cls] = root / f"{cls}.mcap"
+        run_episode(spec, Config().override(SHORT), resources, out[cls])
+    return out
+
+
+@pytest.mark.parametrize("cls", ["mug", "basket", "bowl"])
+@pytest.mark.parametrize("stage", ["perception", "grasping", "kinematics"])
+def test_rerun_without_overrides_is_bit_exact(episodes, resources, tmp_path, cls, stage):
+    report = rerun_stage(episodes[cls], stage, [], tmp_path / "rerun.mcap", resources=resources)
+    assert report.inputs_match, report.warnings
+    assert report.identical, [d.summary() for d in report.diffs if not d.identical]
+    assert report.diffs and all(d.counts[0] > 0 for d in report.diffs if d.topic != topics.EVENTS)
+    derived = EpisodeReader(tmp_path / "rerun.mcap")
+    assert derived.metadata["provenance"]["stage"] == stage
+    assert derived.last(topics.stage(stage)).inputs_digest == EpisodeReader(episodes[cls]).last(topics.stage(stage)).inputs_digest
+
+
+def test_rerun_with_override_reports_what_changed(episodes, resources, tmp_path):
+    report = rerun_stage(episodes["mug"], "grasping", ["iterations=5"], tmp_path / "g.mcap", resources=resources)
+    assert not report.identical
+    pose = next(d for d in report.diffs if d.topic == topics.GRASP_POSE)
+    assert pose.pose_mm is not None and (pose.pose_mm > 0 or pose.pose_deg > 0)
+    energies = next(d for d in report.diffs if d.topic == topics.GRASP_ENERGIES)
+    assert any("shape" in c for c in energies.changed)
+    assert EpisodeReader(tmp_path / "g.mcap").last(topics.stage("grasping")).config_json.count('"iterations": 5') == 1
+
+
+def test_rerun_of_a_rerun_is_exact(episodes, resources, tmp_path):
+    first = tmp_path / "first.mcap"
+    rerun_stage(episodes["bowl"], "grasping", ["iterations=7"], first, resources=resources)
+    again = rerun_stage(first, "grasping", [], tmp_path / "second.mcap", resources=resources)
+    assert again.identical
+
+
+def test_batch_rerun_in_parallel(episodes, tmp_path, monkeypatch):
+    # Worker processes load resources themselves; a random-init model has no file, so the batch
+    # runs the perception stage (geometric backend needs no weights).
+    results = rerun_batch(list(episodes.values()), "perception", [], tmp_path / "batch", workers=2)
+    assert len(results) == 3 and all(identical for _, identical, _, _ in results)
+    changed = rerun_batch(list(episodes.values()), "perception", ["num_points=512"], tmp_path / "batch2", workers=2)
+    assert all(not identical for _, identical, _, _ in changed)
+
+
+def test_cli_rerun_errors_are_one_line(episodes, tmp_path):
+    ballpit = str(Path(sys.executable).with_name("ballpit"))
+    proc = subprocess.run([ballpit, "replay", "rerun", "planning", str(episodes["mug"]), "--out", str(tmp_path / "x.mcap")], capture_output=True, text=True)
+    assert proc.returncode == 2 and "unknown stage" in proc.stderr and "Traceback" not in proc.stderr
+    proc = subprocess.run([ballpit, "replay", "rerun", "perception", str(episodes["mug"]), "nope.key=1", "--out", str(tmp_path / "y.mcap")], capture_output=True, text=True)
+    assert proc.returncode == 2 and "unknown config key" in proc.stderr
+    proc = subprocess.run([ballpit, "replay", "rerun", "perception", str(episodes["mug"]), "--out", str(tmp_path / "z.mcap")], capture_output=True, text=True)
+    assert proc.returncode == 0 and "identical to the recorded outputs" in proc.stdout, proc.stderr
