@@ -240,6 +240,21 @@ def replay_rerun(
         typer.echo(line)
 
 
+@replay_app.command("resim")
+def replay_resim(
+    source: Annotated[Path, typer.Argument(help="An episode log.")],
+    overrides: Overrides = None,
+    out: Annotated[Path, typer.Option("--out", help="The re-simulated episode's log (must not exist).")] = ...,
+    grasp_from: Annotated[Optional[Path], typer.Option("--grasp-from", help="Take the grasp from this log (e.g. a re-run).")] = None,
+) -> None:
+    """Re-simulate an episode from its log (same scene), optionally re-configured or with another
+    log's grasp, and compare outcome and joint trajectory with the original."""
+    from ballpit.replay.resim import resim
+
+    for line in resim(source, overrides or [], out, grasp_from=grasp_from).lines():
+        typer.echo(line)
+
+
 def main(argv: list[str] | None = None) -> None:
     try:
         app(args=argv, prog_name="ballpit", standalone_mode=True)

@@ -15,6 +15,7 @@ import time
 import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any, Callable
 
 import numpy as np
 import trimesh
@@ -102,8 +103,10 @@ def surface_samples(container: Container, world_from_object: np.ndarray, seed: i
 class _Episode:
     """The state of one episode while it runs (one method per phase)."""
 
-    def __init__(self, spec: EpisodeSpec, config: Config, container: Container, scene, resources: Resources, log) -> None:
+    def __init__(self, spec: EpisodeSpec, config: Config, container: Container, scene, resources: Resources, log,
+                 replacements: dict[str, Callable[..., Any]]) -> None:
         self.spec, self.config, self.res, self.log = spec, config, resources, log
+        self.replacements = replacements
         self.container, self.scene = container, scene
         self.world = World(config.world, container, scene)
         self.stage_times: dict[str, float] = {}
@@ -137,7 +140,8 @@ class _Episode:
         cfg = self.config.perception
         prompt = cfg.prompts.get(self.spec.object_class, self.spec.object_class)
         run = run_stage(
-            self.log, "perception", perceive, {"frames": self.frames}, cfg, stamp=self.now(),
+            self.log, "perception", self.replacements.get("perception", perceive), {"frames": self.frames}, cfg,
+            stamp=self.now(),
             scalars={"prompt": prompt, "seed": self.spec.seed, "target_body_id": self.world.container_body},
             references=self.res.perception_references(), call_extra={"models": self.res.gsam},
             failed=lambda r: "" if r.ok else r.reason, log_outputs=stage_io.log_perception,
@@ -161,7 +165,7 @@ class _Episode:
     def grasping(self, cloud: t.PointCloud) -> StageRun:
         self.log.write(topics.GRASP_QUERY_POINTS, t.PointCloud(self.res.query_points, frame_id="grasp", stamp=self.world.time))
         return run_stage(
-            self.log, "grasping", predict_grasp,
+            self.log, "grasping", self.replacements.get("grasping", predict_grasp),
             {"cloud": cloud, "demos": self.res.demos, "query_points": self.res.query_points},
             self.config.grasping, stamp=self.now(), scalars={"seed": self.spec.seed},
             references=self.res.grasp_references(), call_extra={"model": self.res.model},
@@ -171,7 +175,8 @@ class _Episode:
     def kinematics(self, grasp_pose: t.Pose) -> StageRun:
         start = self.now()
         return run_stage(
-            self.log, "kinematics", plan_episode, {"grasp_pose": grasp_pose}, self.config.kinematics, stamp=start,
+            self.log, "kinematics", self.replacements.get("kinematics", plan_episode), {"grasp_pose": grasp_pose},
+            self.config.kinematics, stamp=start,
             scalars={
                 "initial_joints": self.world.joint_state().positions[:7],
                 "ball_pit_position": np.asarray(self.config.world.ball_pit_position, dtype=np.float64),
@@ -277,8 +282,19 @@ def _crashed(log, stamp: float, err: Exception) -> t.EpisodeOutcome:
     return outcome
 
 
-def run_episode(spec: EpisodeSpec, config: Config, resources: Resources, out: Path | None) -> EpisodeSummary:
-    """Run and record one episode to `out` (None: run without a log, for benchmarks)."""
+def run_episode(
+    spec: EpisodeSpec,
+    config: Config,
+    resources: Resources,
+    out: Path | None,
+    *,
+    replacements: dict[str, Callable[..., Any]] | None = None,
+    metadata: dict[str, dict[str, str]] | None = None,
+) -> EpisodeSummary:
+    """Run and record one episode to `out` (None: run without a log, for benchmarks).
+
+    `replacements` swap a stage's function (same signature) for another, e.g. one returning the
+    grasp another log recorded (re-simulation); `metadata` adds records to the log."""
     t0 = time.perf_counter()
     ep_config = spec.config_for(config)
     container = container_for(ep_config.world, spec.seed)
@@ -287,7 +303,9 @@ def run_episode(spec: EpisodeSpec, config: Config, resources: Resources, out: Pa
     log = EpisodeWriter(out, card, ep_config.to_json()) if out is not None else NullWriter()
     with log:
         log.metadata("models", resources.metadata())
-        ep = _Episode(spec, ep_config, container, scene, resources, log)
+        for name, record in (metadata or {}).items():
+            log.metadata(name, record)
+        ep = _Episode(spec, ep_config, container, scene, resources, log, replacements or {})
         try:
             outcome = _run(ep)
         except Exception as err:  # noqa: BLE001 (one broken episode must not end a run: it is logged)

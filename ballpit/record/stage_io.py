@@ -77,3 +77,22 @@ def log_kinematics(log: Any, plan: KinematicsPlan, stamp: float, start: float) -
         log.write(topics.KINEMATICS_DIAGNOSTICS, t.Tensor(name, np.asarray(getattr(plan, name)), stamp))
     for event in plan.events:
         log.write(topics.EVENTS, t.Event(event.kind, event.message, event.severity, event.values, event.stamp + start))
+
+
+def read_grasp(log: Any) -> GraspResult | None:
+    """The grasp stage's result as a log recorded it (None when it has none)."""
+    pose = log.last(topics.GRASP_POSE)
+    candidates = log.last(topics.GRASP_CANDIDATES)
+    if pose is None or candidates is None:
+        return None
+    initial = log.last(topics.GRASP_INITIAL_CANDIDATES, candidates)
+    energy = candidates.values.get("energy", np.zeros(len(candidates.positions)))
+    return GraspResult(
+        grasp_pose=pose,
+        candidates=candidates,
+        initial_candidates=initial,
+        energies=log.last(topics.GRASP_ENERGIES).data,
+        descriptors=log.last(topics.GRASP_DESCRIPTORS).data,
+        target_descriptors=log.last(topics.GRASP_TARGET_DESCRIPTORS).data,
+        winner=int(np.nanargmin(energy)) if len(energy) else 0,
+    )

@@ -1,0 +1,58 @@
+"""Re-simulation from a log reproduces the episode; with another log's grasp it runs that one."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from ballpit.config import Config
+from ballpit.datasets.demos import DemoSet, default_demo_path
+from ballpit.log import topics
+from ballpit.log.reader import EpisodeReader
+from ballpit.pipeline.grasping.config import LNDFConfig
+from ballpit.pipeline.grasping.model import LNDF
+from ballpit.pipeline.grasping.query_points import query_points_from_config
+from ballpit.pipeline.kinematics.robot import PandaArm
+from ballpit.record.resources import Resources, grasp_demos
+from ballpit.record.run import eval_specs
+from ballpit.record.runner import run_episode
+from ballpit.replay.rerun import rerun_stage
+from ballpit.replay.resim import resim
+
+SHORT = ["episode.duration_s=7", "grasping.iterations=15", "grasping.num_query_points=100"]
+CASES = [("mug", 0), ("mug", 1), ("basket", 0), ("bowl", 0), ("bowl", 1)]
+
+
+@pytest.fixture(scope="module")
+def resources() -> Resources:
+    torch.manual_seed(2)
+    cfg = Config().override(SHORT)
+    model = LNDF(LNDFConfig(resolution=16, unet_levels=2)).eval()
+    return Resources(model, "random-init", grasp_demos(DemoSet.load(default_demo_path())), "shipped",
+                     query_points_from_config(cfg.grasping), PandaArm.load())
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("cls,index", CASES)
+def test_resim_reproduces_outcome_and_trajectory(tmp_path, resources, cls, index):
+    spec = eval_specs(cls, index + 1, seed=21)[index]
+    original = tmp_path / "original.mcap"
+    run_episode(spec, Config().override(SHORT), resources, original)
+    report = resim(original, [], tmp_path / "resim.mcap", resources=resources)
+    assert report.same_trajectory and report.joint_max_abs_diff == 0.0
+    assert (report.success, report.balls_in_pit) == (report.original_success, report.original_balls_in_pit)
+    assert EpisodeReader(tmp_path / "resim.mcap").metadata["provenance"]["kind"] == "resim"
+
+
+def test_resim_with_the_grasp_of_another_log(tmp_path, resources):
+    spec = eval_specs("mug", 1, seed=22)[0]
+    original = tmp_path / "original.mcap"
+    run_episode(spec, Config().override(SHORT), resources, original)
+    rerun = tmp_path / "rerun.mcap"
+    rerun_stage(original, "grasping", ["iterations=3", "num_inits=2"], rerun, resources=resources)
+    report = resim(original, [], tmp_path / "fixed.mcap", grasp_from=rerun, resources=resources)
+    fixed = EpisodeReader(tmp_path / "fixed.mcap")
+    assert fixed.last(topics.GRASP_POSE) == EpisodeReader(rerun).last(topics.GRASP_POSE)
+    assert fixed.last(topics.GRASP_POSE) != EpisodeReader(original).last(topics.GRASP_POSE)
+    assert not report.same_trajectory
+    assert fixed.metadata["provenance"]["grasp_from"] == str(rerun)
