@@ -1,121 +1,264 @@
 """Failure modes from logged signals: one primary mode per failed episode, plus secondary signals.
 
-The rules, in the order they are tried (upstream first, so the primary mode is the earliest
-cause in the pipeline; every other rule that matches becomes a secondary signal):
+A failure shows late (the ball is not in the pit) but starts early (a bad crop, a grasp beside
+the handle, a keyframe IK could not reach). The rules below are tried in this order, causes
+before the symptoms they produce, so the first rule that matches names the primary mode and
+every other rule that matches is a secondary signal. Each matching rule also says why (its
+evidence), in words taken from the log.
 
-| mode | rule |
-|---|---|
-| `timeout_or_crash` | no outcome was logged, a stage raised (status `error`), or the episode crashed (a `crash` event) |
-| `perception` | the perception stage failed, or (with ground truth) the mean mask IoU is below `min_mask_iou` or the cloud precision below `min_cloud_precision` |
-| `ik_not_converged` | an `ik_not_converged` event of severity error |
-| `singularity_or_joint_limit` | a `singularity` or `joint_limit` event of severity error |
-| `kinematic_collision` | a `contact_before_grasp` or `container_displaced` event (the approach hit the container) |
-| `grasp_missed_handle` | the grasping stage failed, or a `grasp_missed` event (the lift left the container down) |
-| `grasp_slipped` | a `grasp_lost` event (the container left the hand after the lift) |
-| `ball_lost_before_pour` | a `ball_left_container` event before the planner entered `pour` |
-| `pour_missed_pit` | balls were poured out but not all of them are in the pit |
-| `unexplained` | failed, and none of the above |
+| # | mode | rule |
+|---|---|---|
+| 1 | `timeout_or_crash` | the episode did not end normally: no outcome was logged (the process was killed, e.g. by a wall-clock timeout), a stage raised (status `error`), or a `crash` event |
+| 2 | `perception` | bad crop: the perception stage failed, or against the ground truth the mean mask IoU is below `min_mask_iou`, the cloud precision below `min_cloud_precision` or the cloud coverage below `min_cloud_coverage` |
+| 3 | `grasp_missed_handle` | the chosen grasp pose is more than `max_grasp_distance_mm` from every valid handle grasp |
+| 4 | `singularity_or_joint_limit` | a relevant `ik_not_converged` error, preceded in the same planner state by a `singularity` or `joint_limit` event (the arm ran out of reach, so IK could not converge) |
+| 5 | `ik_not_converged` | a relevant `ik_not_converged` error: a keyframe the plan never reached |
+| 6 | `kinematic_collision` | the approach pushed the container (`container_displaced`), or touched it (`contact_before_grasp`) and the grasp then failed (`grasp_missed` or `grasp_lost`) |
+| 7 | `grasp_missed_handle` | the lift left the container on the floor (`grasp_missed`) |
+| 8 | `grasp_slipped` | the container left the hand after the lift (`grasp_lost`) |
+| 9 | `ball_lost_before_pour` | a ball left the container (`ball_left_container`) before the planner entered `pour` |
+| 10 | `timeout_or_crash` | out of time: the robot was executing its plan, but the episode's duration ended before the pour had finished |
+| 11 | `pour_missed_pit` | the pour finished with the container in the hand (no `grasp_missed` or `grasp_lost`) and fewer balls are in the pit than were still in the container when the pour began: they stayed in it or landed beside the pit |
+| 12 | `unexplained` | failed, and none of the above |
 
-Successful episodes get no primary mode; their secondary signals (warnings) are still listed.
+Kinematics events are relevant when they happened no later than the failure showed (the first
+`grasp_missed`, `grasp_lost` or ball lost before the pour; else the end of the pour; else the
+end of the episode): an IK error on the way home cannot have failed the pour. `singularity` and
+`joint_limit` are warnings of the planner (a plan that brushes a limit can still be fine), which
+is why rule 4 asks for the IK error they led to.
+
+Successful episodes get no primary mode; the rules they match are listed as their secondary
+signals (near misses: an IK error during the pour that the ball survived).
 """
 
 from __future__ import annotations
 
+import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
-import numpy as np
-
 from ballpit.log import events as ev
-from ballpit.log.types import Event
+from ballpit.log.types import Event, PlannerTransition
 
 TIMEOUT_OR_CRASH = "timeout_or_crash"
 PERCEPTION = "perception"
-IK_NOT_CONVERGED = "ik_not_converged"
-SINGULARITY_OR_JOINT_LIMIT = "singularity_or_joint_limit"
-KINEMATIC_COLLISION = "kinematic_collision"
 GRASP_MISSED_HANDLE = "grasp_missed_handle"
+SINGULARITY_OR_JOINT_LIMIT = "singularity_or_joint_limit"
+IK_NOT_CONVERGED = "ik_not_converged"
+KINEMATIC_COLLISION = "kinematic_collision"
 GRASP_SLIPPED = "grasp_slipped"
 BALL_LOST_BEFORE_POUR = "ball_lost_before_pour"
 POUR_MISSED_PIT = "pour_missed_pit"
 UNEXPLAINED = "unexplained"
 
-MODES = (
-    TIMEOUT_OR_CRASH,
-    PERCEPTION,
-    IK_NOT_CONVERGED,
-    SINGULARITY_OR_JOINT_LIMIT,
-    KINEMATIC_COLLISION,
-    GRASP_MISSED_HANDLE,
-    GRASP_SLIPPED,
-    BALL_LOST_BEFORE_POUR,
-    POUR_MISSED_PIT,
-)
+POUR = "pour"  # the planner state in which the container is tipped over the pit
 
 
 @dataclass(frozen=True)
 class Thresholds:
+    """Where perception and grasp quality stop being good enough (see the rules above)."""
+
     min_mask_iou: float = 0.7
-    min_cloud_precision: float = 0.9
+    min_cloud_precision: float = 0.9  # fraction of cloud points within 5 mm of the true surface
+    min_cloud_coverage: float = 0.5  # fraction of the truly visible surface the cloud covers
+    max_grasp_distance_mm: float = 40.0  # beyond this the fingers close beside the handle
 
 
-@dataclass
+@dataclass(frozen=True)
 class EpisodeSignals:
-    """What the classifier looks at, extracted from one log (`ballpit.analysis.table`)."""
+    """What the classifier looks at, extracted from one log (`ballpit.analysis.table.signals_of`)."""
 
     has_outcome: bool
     success: bool
     balls_total: int = 0
     balls_in_pit: int = 0
+    end: float | None = None  # sim time of the outcome
     stage_status: dict[str, str] = field(default_factory=dict)
-    mask_iou: float = float("nan")
-    cloud_precision: float = float("nan")
-    events: list[Event] = field(default_factory=list)
-    pour_start: float | None = None  # sim time the planner entered `pour`, if it did
+    stage_error: dict[str, str] = field(default_factory=dict)  # first line of each stage's error
+    mask_iou: float = math.nan  # mean over the cameras
+    cloud_precision: float = math.nan
+    cloud_coverage: float = math.nan
+    grasp_distance_mm: float = math.nan  # chosen grasp to the nearest valid handle grasp
+    events: tuple[Event, ...] = ()
+    transitions: tuple[PlannerTransition, ...] = ()  # as executed, in sim time
+
+    @property
+    def pour_start(self) -> float | None:
+        return next((tr.stamp for tr in self.transitions if tr.state == POUR), None)
+
+    @property
+    def pour_end(self) -> float | None:
+        return next((tr.stamp for tr in self.transitions if tr.previous == POUR), None)
+
+    def state_at(self, stamp: float) -> str:
+        """The planner state at sim time `stamp` ("" before the first transition)."""
+        state = ""
+        for tr in self.transitions:
+            if tr.stamp > stamp:
+                break
+            state = tr.state
+        return state
 
 
 @dataclass(frozen=True)
 class Classification:
     primary: str  # "" for a success
-    secondary: tuple[str, ...]
+    secondary: tuple[str, ...]  # other modes whose rules matched, each once, in rule order
+    evidence: str  # why the primary rule matched ("" for a success)
 
 
-def _has(events: list[Event], kinds: set[str], severity: str | None = None) -> bool:
-    return any(e.kind in kinds and (severity is None or e.severity == severity) for e in events)
+Check = Callable[[EpisodeSignals, Thresholds], str | None]
 
 
-def _ball_lost_before_pour(s: EpisodeSignals) -> bool:
-    lost = [e.stamp for e in s.events if e.kind == ev.BALL_LEFT_CONTAINER]
-    return bool(lost) and (s.pour_start is None or min(lost) < s.pour_start)
+@dataclass(frozen=True)
+class Rule:
+    mode: str
+    check: Check  # the evidence when the rule matches, else None
 
 
-def _rules(s: EpisodeSignals, th: Thresholds) -> dict[str, bool]:
-    bad_iou = not np.isnan(s.mask_iou) and s.mask_iou < th.min_mask_iou
-    bad_precision = not np.isnan(s.cloud_precision) and s.cloud_precision < th.min_cloud_precision
-    return {
-        TIMEOUT_OR_CRASH: not s.has_outcome or "error" in s.stage_status.values() or _has(s.events, {ev.CRASH}),
-        PERCEPTION: s.stage_status.get("perception") == "failed" or bad_iou or bad_precision,
-        IK_NOT_CONVERGED: _has(s.events, {ev.IK_NOT_CONVERGED}, "error"),
-        SINGULARITY_OR_JOINT_LIMIT: _has(s.events, {ev.SINGULARITY, ev.JOINT_LIMIT}, "error"),
-        KINEMATIC_COLLISION: _has(s.events, {ev.CONTACT_BEFORE_GRASP, ev.CONTAINER_DISPLACED}),
-        GRASP_MISSED_HANDLE: s.stage_status.get("grasping") == "failed" or _has(s.events, {ev.GRASP_MISSED}),
-        GRASP_SLIPPED: _has(s.events, {ev.GRASP_LOST}),
-        BALL_LOST_BEFORE_POUR: _ball_lost_before_pour(s),
-        POUR_MISSED_PIT: s.has_outcome and s.balls_in_pit < s.balls_total and s.pour_start is not None,
-    }
+def _first(events: tuple[Event, ...], kinds: set[str]) -> Event | None:
+    return next((e for e in events if e.kind in kinds), None)
+
+
+def _lost_before_pour(s: EpisodeSignals) -> list[Event]:
+    """The monitor's `ball_left_container` events (one per ball) before the pour began."""
+    start = s.pour_start if s.pour_start is not None else math.inf
+    return [e for e in s.events if e.kind == ev.BALL_LEFT_CONTAINER and e.stamp < start]
+
+
+def failure_time(s: EpisodeSignals) -> float:
+    """When the failure showed (see the module docstring): the horizon of relevant events."""
+    shown = [e.stamp for e in s.events if e.kind in (ev.GRASP_MISSED, ev.GRASP_LOST)]
+    shown += [e.stamp for e in _lost_before_pour(s)]
+    if shown:
+        return min(shown)
+    if s.pour_end is not None:
+        return s.pour_end
+    return s.end if s.end is not None else math.inf
+
+
+def _ik_errors(s: EpisodeSignals) -> list[Event]:
+    horizon = failure_time(s)
+    return [e for e in s.events if e.kind == ev.IK_NOT_CONVERGED and e.severity == "error" and e.stamp <= horizon]
+
+
+def _at(e: Event) -> str:
+    return f"{e.message} ({e.stamp:.2f} s)"
+
+
+def _crash(s: EpisodeSignals, th: Thresholds) -> str | None:
+    if not s.has_outcome:
+        return "no outcome logged: the episode was killed or cut short"
+    raised = [name for name, status in s.stage_status.items() if status == "error"]
+    if raised:
+        return f"the {raised[0]} stage raised: {s.stage_error.get(raised[0], '')}"
+    crash = _first(s.events, {ev.CRASH})
+    return f"crashed: {crash.message.splitlines()[0]}" if crash else None
+
+
+def _bad_crop(s: EpisodeSignals, th: Thresholds) -> str | None:
+    if s.stage_status.get("perception") == "failed":
+        return f"perception failed: {s.stage_error.get('perception', '')}"
+    # NaN (no ground truth, an empty cloud) compares False: no evidence either way.
+    low = [
+        f"{name} {value:.2f} < {limit:g}"
+        for name, value, limit in (
+            ("mask IoU", s.mask_iou, th.min_mask_iou),
+            ("cloud precision", s.cloud_precision, th.min_cloud_precision),
+            ("cloud coverage", s.cloud_coverage, th.min_cloud_coverage),
+        )
+        if value < limit
+    ]
+    return "bad crop: " + ", ".join(low) if low else None
+
+
+def _grasp_off_handle(s: EpisodeSignals, th: Thresholds) -> str | None:
+    if s.grasp_distance_mm > th.max_grasp_distance_mm:
+        return f"the chosen grasp is {s.grasp_distance_mm:.0f} mm from the nearest handle grasp"
+    return None
+
+
+def _out_of_reach(s: EpisodeSignals, th: Thresholds) -> str | None:
+    for ik in _ik_errors(s):
+        state = s.state_at(ik.stamp)
+        limits = (e for e in s.events if e.kind in (ev.SINGULARITY, ev.JOINT_LIMIT) and e.stamp <= ik.stamp)
+        cause = next((e for e in limits if s.state_at(e.stamp) == state), None)
+        if cause is not None:
+            return f"{_at(cause)}, then {_at(ik)}"
+    return None
+
+
+def _ik_not_converged(s: EpisodeSignals, th: Thresholds) -> str | None:
+    errors = _ik_errors(s)
+    return _at(errors[0]) if errors else None
+
+
+def _collision(s: EpisodeSignals, th: Thresholds) -> str | None:
+    displaced = _first(s.events, {ev.CONTAINER_DISPLACED})
+    if displaced:
+        return _at(displaced)
+    touched = _first(s.events, {ev.CONTACT_BEFORE_GRASP})
+    failed = _first(s.events, {ev.GRASP_MISSED, ev.GRASP_LOST})
+    return f"{_at(touched)}, then {_at(failed)}" if touched and failed else None
+
+
+def _event_rule(kind: str) -> Check:
+    def check(s: EpisodeSignals, th: Thresholds) -> str | None:
+        found = _first(s.events, {kind})
+        return _at(found) if found else None
+
+    return check
+
+
+def _ball_lost(s: EpisodeSignals, th: Thresholds) -> str | None:
+    lost = _lost_before_pour(s)
+    return _at(lost[0]) if lost else None
+
+
+def _out_of_time(s: EpisodeSignals, th: Thresholds) -> str | None:
+    if not s.has_outcome or s.success or not s.transitions or s.pour_end is not None:
+        return None
+    return f"the episode ended at {s.end:.2f} s during {s.transitions[-1].state}, before the pour had finished"
+
+
+def _pour_missed(s: EpisodeSignals, th: Thresholds) -> str | None:
+    carried = s.balls_total - len(_lost_before_pour(s))
+    if s.pour_end is None or s.balls_in_pit >= carried or _first(s.events, {ev.GRASP_MISSED, ev.GRASP_LOST}):
+        return None
+    poured = sum(e.kind == ev.BALL_LEFT_CONTAINER and e.stamp >= s.pour_start for e in s.events)
+    return (f"{s.balls_in_pit} of {s.balls_total} balls in the pit after the pour "
+            f"({poured} left the container during it)")
+
+
+RULES: tuple[Rule, ...] = (
+    Rule(TIMEOUT_OR_CRASH, _crash),
+    Rule(PERCEPTION, _bad_crop),
+    Rule(GRASP_MISSED_HANDLE, _grasp_off_handle),
+    Rule(SINGULARITY_OR_JOINT_LIMIT, _out_of_reach),
+    Rule(IK_NOT_CONVERGED, _ik_not_converged),
+    Rule(KINEMATIC_COLLISION, _collision),
+    Rule(GRASP_MISSED_HANDLE, _event_rule(ev.GRASP_MISSED)),
+    Rule(GRASP_SLIPPED, _event_rule(ev.GRASP_LOST)),
+    Rule(BALL_LOST_BEFORE_POUR, _ball_lost),
+    Rule(TIMEOUT_OR_CRASH, _out_of_time),
+    Rule(POUR_MISSED_PIT, _pour_missed),
+)
+
+MODES: tuple[str, ...] = (*dict.fromkeys(r.mode for r in RULES), UNEXPLAINED)
 
 
 def warnings_of(s: EpisodeSignals) -> tuple[str, ...]:
     """Event kinds of severity warning or error, each once, in order of first appearance."""
-    seen: dict[str, None] = {}
-    for e in s.events:
-        if e.severity in ("warning", "error"):
-            seen.setdefault(e.kind, None)
-    return tuple(seen)
+    return tuple(dict.fromkeys(e.kind for e in s.events if e.severity in ("warning", "error")))
 
 
 def classify(s: EpisodeSignals, thresholds: Thresholds = Thresholds()) -> Classification:
-    matched = [mode for mode, hit in _rules(s, thresholds).items() if hit]
+    """The primary mode (the first rule that matches), the other matching modes, the evidence."""
+    matched = [(rule.mode, why) for rule in RULES if (why := rule.check(s, thresholds)) is not None]
+    modes = tuple(dict.fromkeys(mode for mode, _ in matched))
     if s.has_outcome and s.success:
-        return Classification("", tuple(matched))
-    primary = matched[0] if matched else UNEXPLAINED
-    return Classification(primary, tuple(matched[1:]))
+        return Classification("", modes, "")
+    if not matched:
+        return Classification(UNEXPLAINED, (), "failed, and no rule matched")
+    primary, evidence = matched[0]
+    return Classification(primary, tuple(m for m in modes if m != primary), evidence)

@@ -1,17 +1,38 @@
 """One pandas row per episode log: who it was, how it ended, why, and what each stage measured.
 
-    df = episode_table("runs/eval")          # every *.mcap below the run directory
-    df = episode_table([path1, path2])
+    df = episode_table("runs/eval")               # the run's episodes (its index, else every log)
+    df = episode_table([path1, path2], workers=2)
 
-Only the topics the table needs are read (the images are never decompressed unless they share
-a chunk with them), so hundreds of logs take seconds. Logs cut short are read in recovery
-mode and flagged (`complete` is False); their missing outcome makes them `timeout_or_crash`.
+Only the small topics the table needs are decoded (outcome, events, planner transitions, stage
+records, perception quality, grasp candidates, pose and ground truth, kinematics diagnostics,
+final state): never an image, a cloud or the joints at sim rate, so hundreds of logs take
+seconds. A log cut short is read in recovery mode and flagged (`complete` is False); its missing
+outcome makes it `timeout_or_crash`.
+
+Columns, in order:
+    episode_id, kind, object_class, object_instance, seed, yaw, num_balls   the episode card
+    success, failure_mode, secondary, evidence, warnings                   `failures.classify`
+    balls_total, balls_in_pit, complete                                   outcome, file state
+    status_<stage>, time_<stage>_s         per stage record: status and wall time (seconds);
+                                           perception, grasping, kinematics, then any other
+    mask_iou, cloud_precision, cloud_coverage      perception against the ground truth
+    grasp_energy                           L-NDF energy of the chosen candidate
+    grasp_distance_mm, grasp_angle_deg     chosen grasp to the nearest valid handle grasp
+    ik_position_error_max_mm, ik_rotation_error_max_deg, manipulability_min   over the plan
+    contact_events                         unexpected contacts (touched or displaced the container)
+    events                                 every event kind, comma-separated, in order
+    final_ball_positions                   [[x, y, z], ...] in metres, one per ball
+    code_version, code_revision, code_dirty, weights_sha256   what made the log
+    path
+`secondary` and `warnings` are comma-separated; empty strings and NaN stand for "not logged".
 """
 
 from __future__ import annotations
 
+import multiprocessing
 from collections.abc import Iterable
 from concurrent.futures import ProcessPoolExecutor
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -19,14 +40,15 @@ import numpy as np
 import pandas as pd
 from scipy.spatial.transform import Rotation
 
-from ballpit.analysis.failures import EpisodeSignals, classify, warnings_of
+from ballpit.analysis.failures import EpisodeSignals, Thresholds, classify, warnings_of
 from ballpit.log import events as ev
 from ballpit.log import topics
 from ballpit.log import types as t
 from ballpit.log.reader import EpisodeReader
 
-STAGES = ("perception", "grasping", "kinematics", "execution")
-_TOPICS = {
+PIPELINE_STAGES = ("perception", "grasping", "kinematics")
+_STAGE_PREFIX = topics.stage("")
+_TOPICS = frozenset({
     topics.OUTCOME,
     topics.PERCEPTION_QUALITY,
     topics.EVENTS,
@@ -36,8 +58,10 @@ _TOPICS = {
     topics.KINEMATICS_DIAGNOSTICS,
     topics.PLANNER_STATE,
     topics.FINAL_STATE,
-    *(topics.stage(s) for s in STAGES),
-}
+})
+_CONTACT_KINDS = (ev.CONTACT_BEFORE_GRASP, ev.CONTAINER_DISPLACED)
+
+Found = dict[str, list[Any]]  # topic -> its decoded values, in log order
 
 
 def grasp_error(pose: t.Pose, truth: t.PoseSet) -> tuple[float, float]:
@@ -55,55 +79,74 @@ def grasp_error(pose: t.Pose, truth: t.PoseSet) -> tuple[float, float]:
     return float(dist_mm[best]), float(angle_deg[best])
 
 
-def _collect(log: EpisodeReader) -> dict[str, list[Any]]:
-    found: dict[str, list[Any]] = {}
-    for m in log.messages(_TOPICS & set(log.topic_names())):
+def read_topics(log: EpisodeReader) -> Found:
+    """The values of the topics the table needs (and every stage record) of one log."""
+    names = set(log.topic_names())
+    wanted = (_TOPICS | {n for n in names if n.startswith(_STAGE_PREFIX)}) & names
+    found: Found = {}
+    for m in log.messages(wanted):
         found.setdefault(m.topic, []).append(m.value)
     return found
 
 
-def _tensor(values: list[t.Tensor], name: str) -> np.ndarray | None:
-    for v in values:
-        if v.name == name:
-            return v.data
-    return None
+def _last(found: Found, topic: str) -> Any:
+    return found.get(topic, [None])[-1]
 
 
-def _nanmean(arr: np.ndarray | None) -> float:
-    return float(np.nanmean(arr)) if arr is not None and np.size(arr) and not np.all(np.isnan(arr)) else float("nan")
+def _tensor(found: Found, topic: str, name: str) -> np.ndarray | None:
+    return next((v.data for v in found.get(topic, []) if v.name == name), None)
 
 
-def _extreme(arr: np.ndarray | None, fn) -> float:
-    if arr is None or not np.size(arr) or np.all(np.isnan(arr)):
+def _reduce(arr: np.ndarray | None, fn) -> float:
+    """`fn` over the finite values; NaN when there are none (not logged, or all NaN)."""
+    if arr is None:
         return float("nan")
-    return float(fn(arr))
+    finite = np.asarray(arr, dtype=np.float64)[np.isfinite(arr)]
+    return float(fn(finite)) if finite.size else float("nan")
 
 
-def signals_of(found: dict[str, list[Any]]) -> EpisodeSignals:
-    outcome = found.get(topics.OUTCOME, [None])[-1]
-    quality = found.get(topics.PERCEPTION_QUALITY, [])
-    pour = [tr.stamp for tr in found.get(topics.PLANNER_STATE, []) if tr.state == "pour"]
+def _stage_names(found: Found) -> list[str]:
+    logged = sorted(n.removeprefix(_STAGE_PREFIX) for n in found if n.startswith(_STAGE_PREFIX))
+    return [*PIPELINE_STAGES, *(n for n in logged if n not in PIPELINE_STAGES)]
+
+
+def _chosen_grasp(found: Found) -> tuple[float, float, float]:
+    """Energy of the chosen candidate, and its distance (mm) and angle (deg) to the handle."""
+    pose, truth = _last(found, topics.GRASP_POSE), _last(found, topics.GRASP_GROUND_TRUTH)
+    distance, angle = grasp_error(pose, truth) if pose is not None and truth is not None else (np.nan, np.nan)
+    candidates = _last(found, topics.GRASP_CANDIDATES)
+    energy = float("nan")
+    if pose is not None and candidates is not None and "energy" in candidates.values and len(candidates.positions):
+        # the chosen pose is one of the candidates, bit for bit
+        chosen = int(np.argmin(np.linalg.norm(candidates.positions - pose.position, axis=1)))
+        energy = float(candidates.values["energy"][chosen])
+    return energy, distance, angle
+
+
+def signals_of(found: Found) -> EpisodeSignals:
+    """What the failure-mode classifier reads, from the topics of one log."""
+    outcome = _last(found, topics.OUTCOME)
+    records = {s: _last(found, topics.stage(s)) for s in _stage_names(found)}
+    records = {s: r for s, r in records.items() if r is not None}
     return EpisodeSignals(
         has_outcome=outcome is not None,
-        success=bool(outcome and outcome.success),
+        success=bool(outcome is not None and outcome.success),
         balls_total=outcome.balls_total if outcome else 0,
         balls_in_pit=outcome.balls_in_pit if outcome else 0,
-        stage_status={s: found[topics.stage(s)][-1].status for s in STAGES if topics.stage(s) in found},
-        mask_iou=_nanmean(_tensor(quality, "mask_iou")),
-        cloud_precision=_nanmean(_tensor(quality, "cloud_precision")),
-        events=list(found.get(topics.EVENTS, [])),
-        pour_start=min(pour) if pour else None,
+        end=outcome.stamp if outcome else None,
+        stage_status={s: r.status for s, r in records.items()},
+        stage_error={s: r.error.splitlines()[0] for s, r in records.items() if r.error},
+        mask_iou=_reduce(_tensor(found, topics.PERCEPTION_QUALITY, "mask_iou"), np.mean),
+        cloud_precision=_reduce(_tensor(found, topics.PERCEPTION_QUALITY, "cloud_precision"), np.mean),
+        cloud_coverage=_reduce(_tensor(found, topics.PERCEPTION_QUALITY, "cloud_coverage"), np.mean),
+        grasp_distance_mm=_chosen_grasp(found)[1],
+        events=tuple(found.get(topics.EVENTS, [])),
+        transitions=tuple(found.get(topics.PLANNER_STATE, [])),
     )
 
 
-def episode_row(path: str | Path) -> dict[str, Any]:
-    """The table's row for one log."""
-    log = EpisodeReader(path, recover=True)
-    card = log.card
-    found = _collect(log)
-    signals = signals_of(found)
-    verdict = classify(signals)
-    row: dict[str, Any] = {
+def _card_columns(card: t.EpisodeCard) -> dict[str, Any]:
+    return {
         "episode_id": card.episode_id,
         "kind": card.kind,
         "object_class": card.object_class,
@@ -111,41 +154,82 @@ def episode_row(path: str | Path) -> dict[str, Any]:
         "seed": card.seed,
         "yaw": card.yaw,
         "num_balls": card.num_balls,
-        "success": signals.success,
+    }
+
+
+def _verdict_columns(s: EpisodeSignals, thresholds: Thresholds) -> dict[str, Any]:
+    verdict = classify(s, thresholds)
+    return {
+        "success": s.success,
         "failure_mode": verdict.primary,
         "secondary": ",".join(verdict.secondary),
-        "warnings": ",".join(warnings_of(signals)),
-        "balls_in_pit": signals.balls_in_pit,
-        "complete": log.complete,
+        "evidence": verdict.evidence,
+        "warnings": ",".join(warnings_of(s)),
+        "balls_total": s.balls_total,
+        "balls_in_pit": s.balls_in_pit,
     }
-    for stage in STAGES:
-        rec = found.get(topics.stage(stage), [None])[-1]
-        row[f"status_{stage}"] = rec.status if rec else ""
-        row[f"time_{stage}_s"] = rec.wall_time_s if rec else float("nan")
-    quality = found.get(topics.PERCEPTION_QUALITY, [])
-    row["mask_iou"] = signals.mask_iou
-    row["cloud_precision"] = signals.cloud_precision
-    row["cloud_coverage"] = _nanmean(_tensor(quality, "cloud_coverage"))
-    candidates = found.get(topics.GRASP_CANDIDATES, [None])[-1]
-    energies = candidates.values.get("energy") if candidates is not None else None
-    row["grasp_energy"] = _extreme(energies, np.nanmin)
-    pose, truth = found.get(topics.GRASP_POSE, [None])[-1], found.get(topics.GRASP_GROUND_TRUTH, [None])[-1]
-    row["grasp_distance_mm"], row["grasp_angle_deg"] = grasp_error(pose, truth) if pose and truth else (np.nan, np.nan)
-    diagnostics = found.get(topics.KINEMATICS_DIAGNOSTICS, [])
-    row["ik_position_error_max_mm"] = _extreme(_tensor(diagnostics, "position_error_mm"), np.nanmax)
-    row["ik_rotation_error_max_deg"] = _extreme(_tensor(diagnostics, "rotation_error_deg"), np.nanmax)
-    row["manipulability_min"] = _extreme(_tensor(diagnostics, "manipulability"), np.nanmin)
-    kinds = [e.kind for e in signals.events]
-    row["contact_events"] = sum(k in (ev.CONTACT_BEFORE_GRASP, ev.CONTAINER_DISPLACED) for k in kinds)
-    row["events"] = ",".join(kinds)
-    final = found.get(topics.FINAL_STATE, [None])[-1]
-    balls = [p.position.tolist() for c, p in zip(final.children, final.poses) if c.startswith("ball")] if final else []
-    row["final_ball_positions"] = balls
-    meta = log.metadata
-    row["code_revision"] = meta.get("code", {}).get("revision", "")
-    row["weights_sha256"] = meta.get("models", {}).get("lndf_weights_sha256", "")
-    row["path"] = str(path)
+
+
+def _stage_columns(found: Found) -> dict[str, Any]:
+    row: dict[str, Any] = {}
+    for stage in _stage_names(found):
+        record = _last(found, topics.stage(stage))
+        row[f"status_{stage}"] = record.status if record else ""
+        row[f"time_{stage}_s"] = record.wall_time_s if record else float("nan")
     return row
+
+
+def _measure_columns(found: Found, s: EpisodeSignals) -> dict[str, Any]:
+    energy, distance, angle = _chosen_grasp(found)
+    diagnostics = partial(_tensor, found, topics.KINEMATICS_DIAGNOSTICS)
+    return {
+        "mask_iou": s.mask_iou,
+        "cloud_precision": s.cloud_precision,
+        "cloud_coverage": s.cloud_coverage,
+        "grasp_energy": energy,
+        "grasp_distance_mm": distance,
+        "grasp_angle_deg": angle,
+        "ik_position_error_max_mm": _reduce(diagnostics("position_error_mm"), np.max),
+        "ik_rotation_error_max_deg": _reduce(diagnostics("rotation_error_deg"), np.max),
+        "manipulability_min": _reduce(diagnostics("manipulability"), np.min),
+    }
+
+
+def _final_columns(found: Found, s: EpisodeSignals) -> dict[str, Any]:
+    final = _last(found, topics.FINAL_STATE)
+    balls = [p.position.tolist() for c, p in zip(final.children, final.poses) if c.startswith("ball")] if final else []
+    return {
+        "contact_events": sum(e.kind in _CONTACT_KINDS for e in s.events),
+        "events": ",".join(e.kind for e in s.events),
+        "final_ball_positions": balls,
+    }
+
+
+def _version_columns(meta: dict[str, dict[str, str]]) -> dict[str, Any]:
+    code = meta.get("code", {})
+    return {
+        "code_version": code.get("version", ""),
+        "code_revision": code.get("revision", ""),
+        "code_dirty": code.get("dirty", ""),
+        "weights_sha256": meta.get("models", {}).get("lndf_weights_sha256", ""),
+    }
+
+
+def episode_row(path: str | Path, thresholds: Thresholds = Thresholds()) -> dict[str, Any]:
+    """The table's row for one log (columns: see the module docstring)."""
+    log = EpisodeReader(path, recover=True)
+    found = read_topics(log)
+    signals = signals_of(found)
+    return {
+        **_card_columns(log.card),
+        **_verdict_columns(signals, thresholds),
+        "complete": log.complete,
+        **_stage_columns(found),
+        **_measure_columns(found, signals),
+        **_final_columns(found, signals),
+        **_version_columns(log.metadata),
+        "path": str(path),
+    }
 
 
 def log_paths(run: str | Path | Iterable[str | Path]) -> list[Path]:
@@ -162,12 +246,16 @@ def log_paths(run: str | Path | Iterable[str | Path]) -> list[Path]:
     return sorted(p for p in root.rglob("*.mcap") if ".broken-" not in p.name)
 
 
-def episode_table(run: str | Path | Iterable[str | Path], workers: int = 1) -> pd.DataFrame:
-    """The DataFrame of every log of a run directory (or of the given paths), one row each."""
+def episode_table(
+    run: str | Path | Iterable[str | Path], workers: int = 1, thresholds: Thresholds = Thresholds()
+) -> pd.DataFrame:
+    """The DataFrame of every log of a run directory (or of the given paths), one row each, in
+    the order of `log_paths`. `workers` > 1 reads the logs in that many processes."""
     paths = log_paths(run)
+    row = partial(episode_row, thresholds=thresholds)
     if workers > 1 and len(paths) > 1:
-        with ProcessPoolExecutor(workers) as pool:
-            rows = list(pool.map(episode_row, paths, chunksize=8))
+        with ProcessPoolExecutor(min(workers, len(paths)), mp_context=multiprocessing.get_context("spawn")) as pool:
+            rows = list(pool.map(row, paths, chunksize=max(1, len(paths) // (4 * workers))))
     else:
-        rows = [episode_row(p) for p in paths]
+        rows = [row(p) for p in paths]
     return pd.DataFrame(rows)

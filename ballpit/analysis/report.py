@@ -1,0 +1,185 @@
+"""The evaluation report of a run: the paper's Table II, failure modes, stage timing, plots, and
+the command that replays each failure in Rerun.
+
+    path = write_report("runs/eval", "runs/eval/report")     # -> runs/eval/report/report.md
+
+`out_dir` receives `report.md` and the two plots it shows, `success_by_class.png` (success rate
+per class with its Wilson 95 % interval) and `failure_modes_by_class.png` (primary failure modes,
+stacked). Classes appear in the order of the run's episodes (`table.log_paths`). The summaries are also functions of
+the episode table (`success_by_class`, `failure_modes_by_class`, `stage_timing`), for notebooks.
+"""
+
+from __future__ import annotations
+
+import os
+import shlex
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from matplotlib.figure import Figure
+from matplotlib.ticker import MaxNLocator
+
+from ballpit.analysis.failures import MODES
+from ballpit.analysis.stats import wilson_interval
+from ballpit.analysis.table import episode_table
+from ballpit.errors import UserError
+
+AVERAGE = "average"  # Table II's last row: every episode of the run pooled, as in the paper
+SUCCESS_PLOT = "success_by_class.png"
+FAILURE_PLOT = "failure_modes_by_class.png"
+
+
+def _classes(table: pd.DataFrame) -> list[str]:
+    return list(dict.fromkeys(table["object_class"]))
+
+
+def _rate_row(name: str, success: pd.Series) -> dict[str, object]:
+    n, k = len(success), int(success.sum())
+    low, high = wilson_interval(k, n)
+    return {"object_class": name, "episodes": n, "successes": k, "success_rate": k / n, "ci_low": low, "ci_high": high}
+
+
+def success_by_class(table: pd.DataFrame) -> pd.DataFrame:
+    """Table II: per class, episodes, successes, success rate and its Wilson 95 % interval (as
+    fractions), and the `average` row over all episodes."""
+    rows = [_rate_row(c, table.loc[table["object_class"] == c, "success"]) for c in _classes(table)]
+    return pd.DataFrame([*rows, _rate_row(AVERAGE, table["success"])])
+
+
+def failure_modes_by_class(table: pd.DataFrame) -> pd.DataFrame:
+    """Failed episodes per class (rows) and primary mode (columns, those that occur, in rule
+    order), with a `failures` column."""
+    failed = table[~table["success"]]
+    classes = _classes(table)
+    counts = pd.DataFrame(
+        {m: [int(((failed["object_class"] == c) & (failed["failure_mode"] == m)).sum()) for c in classes]
+         for m in MODES if m in set(failed["failure_mode"])},
+        index=pd.Index(classes, name="object_class"),
+    )
+    return counts.assign(failures=counts.sum(axis=1))
+
+
+def stage_timing(table: pd.DataFrame) -> pd.DataFrame:
+    """Per stage: episodes that ran it, and the median and 90th percentile of its wall time (s)."""
+    rows = []
+    for column in (c for c in table.columns if c.startswith("time_") and c.endswith("_s")):
+        times = table[column].dropna()
+        if len(times):
+            rows.append({"stage": column.removeprefix("time_").removesuffix("_s"), "episodes": len(times),
+                         "median_s": float(np.median(times)), "p90_s": float(np.percentile(times, 90))})
+    return pd.DataFrame(rows, columns=["stage", "episodes", "median_s", "p90_s"])
+
+
+def _markdown(header: Sequence[str], rows: Sequence[Sequence[object]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(str(v) for v in row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def _percent(x: float) -> str:
+    return f"{100 * x:.1f}"
+
+
+def _table_ii(rates: pd.DataFrame) -> str:
+    rows = [(f"`{r.object_class}`" if r.object_class != AVERAGE else AVERAGE, r.episodes, r.successes,
+             _percent(r.success_rate), f"[{_percent(r.ci_low)}, {_percent(r.ci_high)}]") for r in rates.itertuples()]
+    return _markdown(["Object class", "Episodes", "Successes", "Success rate (%)", "Wilson 95 % CI (%)"], rows)
+
+
+def _failure_section(modes: pd.DataFrame) -> str:
+    header = ["Object class", *(f"`{m}`" for m in modes.columns[:-1]), "failures"]
+    rows = [(f"`{name}`", *(int(v) for v in counts)) for name, counts in modes.iterrows()]
+    return _markdown(header, rows)
+
+
+def _timing_section(timing: pd.DataFrame) -> str:
+    rows = [(r.stage, r.episodes, f"{r.median_s:.2f}", f"{r.p90_s:.2f}") for r in timing.itertuples()]
+    return _markdown(["Stage", "Episodes", "Median (s)", "p90 (s)"], rows)
+
+
+def replay_command(path: str, episode_id: str) -> str:
+    """The command that opens an episode log in Rerun, saved to `<episode_id>.rrd`."""
+    return f"ballpit replay view {shlex.quote(path)} --save {shlex.quote(episode_id + '.rrd')}"
+
+
+def _failure_lines(table: pd.DataFrame, out_dir: Path) -> list[str]:
+    lines = []
+    for row in table[~table["success"]].itertuples():
+        also = f" (also: {row.secondary.replace(',', ', ')})" if row.secondary else ""
+        link = Path(os.path.relpath(Path(row.path).resolve(), out_dir.resolve())).as_posix()
+        lines.append(f"- [{row.episode_id}]({link}) `{row.object_class}` {row.object_instance}: "
+                     f"**{row.failure_mode}**{also}: {row.evidence}. Replay: `{replay_command(row.path, row.episode_id)}`")
+    return lines
+
+
+def plot_success(rates: pd.DataFrame, path: Path) -> None:
+    """Bars of the success rate per class and on average, with their Wilson intervals."""
+    fig = Figure(figsize=(6, 4), dpi=100, layout="constrained")
+    ax = fig.subplots()
+    pct = 100 * rates[["success_rate", "ci_low", "ci_high"]].to_numpy()
+    colours = ["tab:blue" if c != AVERAGE else "tab:gray" for c in rates["object_class"]]
+    yerr = np.vstack([pct[:, 0] - pct[:, 1], pct[:, 2] - pct[:, 0]])
+    ax.bar(rates["object_class"], pct[:, 0], color=colours, yerr=yerr, capsize=6)
+    for x, (rate, high, n) in enumerate(zip(pct[:, 0], pct[:, 2], rates["episodes"])):
+        ax.annotate(f"{rate:.0f} % (n={n})", (x, high + 2), ha="center", fontsize=9)
+    ax.set(ylim=(0, 112), ylabel="pouring success rate (%)", title="Success by class (Wilson 95 % interval)")
+    fig.savefig(path)
+
+
+def plot_failures(modes: pd.DataFrame, path: Path) -> None:
+    """Stacked bars: per class, its failed episodes by primary mode."""
+    fig = Figure(figsize=(7, 4), dpi=100, layout="constrained")  # makes room for the legend
+    ax = fig.subplots()
+    bottom = np.zeros(len(modes))
+    for mode in modes.columns[:-1]:
+        colour = f"C{MODES.index(mode)}"  # one colour per mode, the same in every report
+        ax.bar(modes.index.astype(str), modes[mode], bottom=bottom, label=mode, color=colour)
+        bottom += modes[mode].to_numpy()
+    if len(modes.columns) > 1:
+        ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.0, 1.0))
+    ax.yaxis.set_major_locator(MaxNLocator(integer=True))
+    ax.set(ylabel="failed episodes", title="Failure modes by class (primary)")
+    fig.savefig(path)
+
+
+def _provenance(table: pd.DataFrame, run_dir: Path) -> str:
+    revisions = ", ".join(f"`{r[:12]}`" for r in dict.fromkeys(table["code_revision"]) if r) or "unknown"
+    weights = ", ".join(f"`{w[:12]}`" for w in dict.fromkeys(table["weights_sha256"]) if w) or "unknown"
+    cut = int((~table["complete"]).sum())
+    note = f"; {cut} log(s) cut short, read in recovery mode" if cut else ""
+    return f"{len(table)} episodes from `{run_dir}`; code {revisions}; L-NDF weights {weights}{note}."
+
+
+def render_report(table: pd.DataFrame, run_dir: Path, out_dir: Path) -> Path:
+    """Write report.md and its plots for an episode table (`episode_table`) into `out_dir`."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    rates, modes, timing = success_by_class(table), failure_modes_by_class(table), stage_timing(table)
+    plot_success(rates, out_dir / SUCCESS_PLOT)
+    plot_failures(modes, out_dir / FAILURE_PLOT)
+    failures = _failure_lines(table, out_dir)
+    sections = [
+        f"# Evaluation report: {run_dir.name}", _provenance(table, run_dir),
+        "## Pouring results (Table II)", _table_ii(rates),
+        f"The `{AVERAGE}` row pools every episode of the run, as the paper's does.",
+        f"![success by class]({SUCCESS_PLOT})",
+        "## Failure modes by class",
+        "Primary modes (the earliest cause; the rules are in `ballpit.analysis.failures`).",
+        _failure_section(modes), f"![failure modes by class]({FAILURE_PLOT})",
+        "## Stage timing (wall clock)", _timing_section(timing),
+        f"## Failed episodes ({len(failures)})", "\n".join(failures) or "None.",
+    ]
+    path = out_dir / "report.md"
+    path.write_text("\n\n".join(sections) + "\n")
+    return path
+
+
+def write_report(run_dir: str | Path, out_dir: str | Path, *, workers: int = 1) -> Path:
+    """Read every episode of `run_dir` (`episode_table`) and write its report into `out_dir`;
+    returns the path of report.md. `workers` > 1 reads the logs in that many processes."""
+    run_dir = Path(run_dir)
+    table = episode_table(run_dir, workers=workers)
+    if table.empty:
+        raise UserError(f"{run_dir}: no episode logs (*.mcap) to report on")
+    return render_report(table, run_dir, Path(out_dir))

@@ -1,0 +1,120 @@
+"""The episode table: every column from the topics it needs and no others, runs, the CLI."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+from conftest import make_card, make_frame
+from test_analysis_failures import WEIGHTS, Episode, case, event, write_episode
+from typer.testing import CliRunner
+
+from ballpit.analysis import failures as f
+from ballpit.analysis.table import episode_row, episode_table, log_paths
+from ballpit.cli import app
+from ballpit.log import codec, topics
+from ballpit.log import events as ev
+from ballpit.log import types as t
+from ballpit.log.versions import code_revision
+from ballpit.log.writer import EpisodeWriter
+
+COLUMNS = [
+    "episode_id", "kind", "object_class", "object_instance", "seed", "yaw", "num_balls",
+    "success", "failure_mode", "secondary", "evidence", "warnings", "balls_total", "balls_in_pit", "complete",
+    "status_perception", "time_perception_s", "status_grasping", "time_grasping_s", "status_kinematics", "time_kinematics_s",
+    "mask_iou", "cloud_precision", "cloud_coverage", "grasp_energy", "grasp_distance_mm", "grasp_angle_deg",
+    "ik_position_error_max_mm", "ik_rotation_error_max_deg", "manipulability_min",
+    "contact_events", "events", "final_ball_positions",
+    "code_version", "code_revision", "code_dirty", "weights_sha256", "path",
+]
+
+
+def test_every_column_is_there_and_right(tmp_path):
+    touched = event(ev.CONTACT_BEFORE_GRASP, 5.0)
+    near_miss = event(ev.IK_NOT_CONVERGED, 15.0, "error", "IK did not reach the pour keyframe")
+    ep = case(grasp_offset_mm=12.0, grasp_turn_deg=10.0, events=(touched, near_miss, *Episode().events))
+    row = episode_row(write_episode(tmp_path / "ep.mcap", ep))
+    assert list(row) == COLUMNS
+    assert row["episode_id"] == "eval-mug-0000" and row["kind"] == "eval"
+    assert (row["object_class"], row["object_instance"], row["seed"], row["yaw"], row["num_balls"]) == ("mug", "mug-7", 11, 0.35, 1)
+    assert row["success"] and row["failure_mode"] == "" and row["secondary"] == f.IK_NOT_CONVERGED and row["evidence"] == ""
+    assert row["warnings"] == "contact_before_grasp,ik_not_converged"
+    assert (row["balls_total"], row["balls_in_pit"], row["complete"]) == (1, 1, True)
+    assert [row[f"status_{s}"] for s in ("perception", "grasping", "kinematics")] == ["ok"] * 3
+    assert [row[f"time_{s}_s"] for s in ("perception", "grasping", "kinematics")] == [0.4, 1.8, 2.5]
+    assert row["mask_iou"] == pytest.approx(0.94)  # the camera without the container (NaN) is left out
+    assert (row["cloud_precision"], row["cloud_coverage"]) == (0.98, 0.97)
+    assert row["grasp_energy"] == 0.02  # the chosen candidate's, not the lowest
+    assert row["grasp_distance_mm"] == pytest.approx(12.0) and row["grasp_angle_deg"] == pytest.approx(10.0)
+    assert row["ik_position_error_max_mm"] == 3.5 and row["ik_rotation_error_max_deg"] == 0.35
+    assert row["manipulability_min"] == 0.03
+    assert row["contact_events"] == 1
+    assert row["events"] == "contact_before_grasp,ik_not_converged,container_lifted,ball_left_container,ball_in_pit"
+    assert row["final_ball_positions"] == [[0.1, 0.5, 0.02]]
+    assert row["code_revision"] == code_revision()["revision"] and row["weights_sha256"] == WEIGHTS
+
+
+def test_a_stage_that_never_ran_is_empty(tmp_path):
+    ep = case(statuses={"perception": "failed", "grasping": "ok", "kinematics": "ok"}, error="no box")
+    row = episode_row(write_episode(tmp_path / "ep.mcap", ep))
+    assert (row["status_perception"], row["status_grasping"], row["failure_mode"]) == ("failed", "", f.PERCEPTION)
+    assert np.isnan(row["time_grasping_s"]) and np.isnan(row["grasp_distance_mm"]) and np.isnan(row["mask_iou"])
+    assert row["final_ball_positions"] == [[0.1, 0.5, 0.02]]
+
+
+def test_a_cut_log_is_flagged(tmp_path):
+    row = episode_row(write_episode(tmp_path / "ep.mcap", case(killed=True)))
+    assert (row["complete"], row["success"], row["failure_mode"]) == (False, False, f.TIMEOUT_OR_CRASH)
+    assert row["episode_id"] == "eval-mug-0000" and row["status_kinematics"] == "ok"
+
+
+def test_only_the_needed_topics_are_decoded(tmp_path, rng, monkeypatch):
+    path = tmp_path / "ep.mcap"
+    with EpisodeWriter(path, make_card(), "{}") as log:
+        for camera in ("left", "front", "right"):
+            log.camera_frame(make_frame(rng, camera))
+        log.write(topics.PERCEPTION_CLOUD, t.PointCloud(rng.random((100, 3), dtype=np.float32)), 0.5)
+        log.stage_boundary()
+        for k in range(240):
+            log.joint_sample(topics.JOINT_STATE, ["j1", "j2"], 1 + k / 240, rng.normal(size=2))
+        log.write(topics.stage("execution"), t.StageRecord("execution", "ok", "", "{}", 3.0), 40.0)
+        log.write(topics.OUTCOME, t.EpisodeOutcome(True, 1, 1, stamp=40.0))
+    decoded = []
+    real_decode = codec.decode
+    monkeypatch.setattr(codec, "decode", lambda schema, *a: decoded.append(schema) or real_decode(schema, *a))
+    row = episode_row(path)
+    # the images, depth, masks, calibration, /tf, the cloud and the joints are never decoded
+    assert set(decoded) == {"ballpit.StageRecord", "ballpit.EpisodeOutcome"}
+    assert (row["status_execution"], row["time_execution_s"]) == ("ok", 3.0)  # a stage beyond the pipeline's three
+
+
+@pytest.fixture
+def run_dir(tmp_path):
+    episodes = tmp_path / "run" / "episodes"
+    episodes.mkdir(parents=True)
+    write_episode(episodes / "b.mcap", case(episode_id="b", balls_in_pit=0, events=(event(ev.GRASP_MISSED, 8.8, "error"),)))
+    write_episode(episodes / "a.mcap", case(episode_id="a", object_class="bowl"))
+    write_episode(episodes / "a.broken-0.mcap", case(episode_id="a", killed=True))
+    return tmp_path / "run"
+
+
+def test_log_paths_follow_the_index_else_every_complete_log(run_dir):
+    assert [p.name for p in log_paths(run_dir)] == ["a.mcap", "b.mcap"]
+    pd.DataFrame({"path": ["episodes/b.mcap", "episodes/a.mcap"]}).to_parquet(run_dir / "index.parquet")
+    assert log_paths(run_dir) == [run_dir / "episodes" / "b.mcap", run_dir / "episodes" / "a.mcap"]
+    assert list(episode_table(run_dir)["episode_id"]) == ["b", "a"]
+
+
+def test_the_cli_writes_the_api_table(run_dir, tmp_path):
+    out = tmp_path / "table.parquet"
+    result = CliRunner().invoke(app, ["analysis", "table", str(run_dir), "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    expected = episode_table(run_dir)
+    written = pd.read_parquet(out)
+    assert list(written["failure_mode"]) == ["", f.GRASP_MISSED_HANDLE]
+    pd.testing.assert_frame_equal(written.drop(columns="final_ball_positions"), expected.drop(columns="final_ball_positions"))
+    assert [np.stack(v).tolist() for v in written["final_ball_positions"]] == list(expected["final_ball_positions"])
+
+
+def test_workers_read_the_same_table(run_dir):
+    pd.testing.assert_frame_equal(episode_table(run_dir, workers=2), episode_table(run_dir))
