@@ -56,9 +56,14 @@ def test_the_usual_pixel_centre_convention_would_miss(world_with_box):
     assert np.abs(ours).max() < 5e-4 < np.abs(centred).max()
 
 
+# Cameras on the box's far side from the robot (within 80 degrees of the base-to-box direction):
+# from the near side the arm can hide the box entirely.
+AWAY_FROM_ROBOT = float(np.arctan2(CENTRE[1], CENTRE[0]))
+
+
 @settings(max_examples=12, deadline=None)
 @given(
-    st.floats(0.0, 2 * np.pi), st.floats(0.25, 0.8), st.floats(0.3, 0.9),
+    st.floats(AWAY_FROM_ROBOT - 1.4, AWAY_FROM_ROBOT + 1.4), st.floats(0.25, 0.8), st.floats(0.3, 0.9),
     st.sampled_from([(96, 72), (160, 120), (200, 150)]), st.floats(30.0, 70.0),
 )
 def test_every_box_point_lies_on_its_surface(world_with_box, azimuth, distance, height, size, fov):

@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from ballpit.datasets import shapes
-from ballpit.datasets.containers import CLASSES, EVAL_CLASSES, make_container, mass_properties
+from ballpit.datasets.containers import CLASSES, EVAL_CLASSES, WALL_SEGMENTS, make_container, mass_properties
 from ballpit.datasets.external import ExternalMeshError, load_external
 from ballpit.datasets.splits import SPLIT_CLASSES, SPLIT_SEEDS, split_container, split_of, split_seed
 
@@ -158,3 +158,45 @@ def test_external_rejects_what_it_cannot_read(tmp_path):
         load_external(bad, cache_dir=tmp_path)
     with pytest.raises(ExternalMeshError):
         load_external(tmp_path / "missing.obj", cache_dir=tmp_path)
+
+
+@pytest.mark.parametrize("cls", CLASSES)
+def test_only_the_floor_piece_touches_the_ground(cls):
+    # One piece on the ground means one contact manifold for a resting container: the solver's
+    # cost grows with the number of contact points.
+    for seed in range(3):
+        k = make_container(cls, seed)
+        bottoms = np.array([piece.vertices[:, 2].min() for piece in k.pieces])
+        assert np.isclose(bottoms.min(), 0.0, atol=1e-12)
+        assert np.sum(bottoms < 0.005) == 1
+
+
+def test_boxes_are_recognised_in_any_orientation():
+    mug = make_container("mug", 5)
+    handle = mug.pieces[-1]
+    frame, half = handle.as_box()
+    assert np.allclose(frame[:3, :3].T @ frame[:3, :3], np.eye(3)) and np.isclose(np.linalg.det(frame[:3, :3]), 1.0)
+    assert np.isclose(sorted(half)[0] * 2, mug.params["handle_thickness"])
+    corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * half
+    assert np.allclose(np.sort(shapes.apply(frame, corners), axis=0), np.sort(handle.vertices, axis=0))
+    # Wall sectors and the floor are not boxes (their faces are not pairwise orthogonal); every
+    # handle segment is.
+    assert [piece.as_box() is None for piece in mug.pieces].count(True) == WALL_SEGMENTS + 1
+    assert shapes.box((0.1, 0.2, 0.3), (0.01, 0.02, 0.03)).as_box() is not None
+
+
+@settings(max_examples=20, deadline=None)
+@given(st.sampled_from(EVAL_CLASSES), seeds, st.floats(0.0, 0.01))
+def test_column_hits_agrees_with_points_along_the_column(cls, seed, margin):
+    k = make_container(cls, seed)
+    rng = np.random.default_rng(seed)
+    xy = rng.uniform(-0.12, 0.12, size=(300, 2))
+    z_range = (0.02, k.height + 0.02)
+    hits = shapes.column_hits(k.pieces, xy, z_range, margin)
+    zs = np.linspace(*z_range, 400)
+    sampled = np.zeros(len(xy), dtype=bool)
+    for z in zs:
+        sampled |= shapes.union_contains(k.pieces, np.column_stack([xy, np.full(len(xy), z)]), margin)
+    # Sampling can only miss hits (between samples), never invent them.
+    assert not (sampled & ~hits).any()
+    assert (hits & ~sampled).sum() <= 0.02 * len(xy)

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from ballpit.config import Config
 from ballpit.datasets import shapes
@@ -68,8 +69,11 @@ def test_demo_set_round_trips_and_its_bytes_are_stable(handle_demo, tmp_path):
     for name in ("clouds", "grasp_world", "grasp_object", "object_poses", "query_points"):
         assert np.array_equal(getattr(loaded, name), getattr(demo_set, name))
     assert loaded.hand_offset == tuple(config.kinematics.hand_offset)
-    # grasp_world = object pose @ grasp_object, for every demo
-    assert np.allclose(loaded.object_poses @ loaded.grasp_object, loaded.grasp_world, atol=1e-3)
+    # grasp_world = object pose @ grasp_object for every demo, up to how far the closing fingers
+    # nudged the mug (the object pose is taken when the cameras fire, the grasp once closed).
+    nudge = np.linalg.inv(loaded.object_poses @ loaded.grasp_object) @ loaded.grasp_world
+    assert np.linalg.norm(nudge[:, :3, 3], axis=1).max() < 0.002
+    assert Rotation.from_matrix(nudge[:, :3, :3]).magnitude().max() < np.deg2rad(1.0)
 
 
 def test_a_failed_set_and_a_bad_file_are_refused(handle_demo, tmp_path):

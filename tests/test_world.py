@@ -183,3 +183,48 @@ def test_container_for_follows_the_config(tmp_path):
         assert world.min_distance() > -1e-4
         world.settle()
         assert world.container_tilt() < MAX_TILT and world.balls_in_container().all()
+
+
+def _swing(world: World, steps: int) -> np.ndarray:
+    """(steps, 9) joint targets: the arm moves off home, the gripper closes to 2 cm."""
+    home = np.array(world.config.robot_home)
+    arm = home + 0.3 * np.sin(np.arange(steps) / 40.0)[:, None]
+    return np.hstack([arm, np.full((steps, 2), 0.01)])
+
+
+def test_follow_is_the_per_step_loop_in_fewer_calls():
+    cfg = WorldConfig(num_balls=2)
+    with World.build(cfg, make_container("mug", 4), 4) as a, World.build(cfg, make_container("mug", 4), 4) as b:
+        a.step(5)
+        b.step(5)
+        targets = _swing(a, 30)
+        measured = []
+        for row in targets:
+            a.command_arm(row[:7])
+            a.command_gripper(2 * row[7])
+            a.step()
+            measured.append(a.joint_state())
+        stretch = b.follow(targets[:13], record_every=4)
+        rest = b.follow(targets[13:], record_every=4)
+        assert a.state_vector().tobytes() == b.state_vector().tobytes()
+        # Recorded after steps 8, 12, 16, ... since the build, across both calls.
+        expected = [s for s in measured if round(s.stamp * cfg.time_step_hz) % 4 == 0]
+        times = np.concatenate([stretch.times, rest.times])
+        assert np.allclose(times * cfg.time_step_hz, [8, 12, 16, 20, 24, 28, 32])
+        assert np.array_equal(times, [s.stamp for s in expected])
+        positions = np.concatenate([stretch.positions, rest.positions])
+        assert np.array_equal(positions, [s.positions for s in expected])
+        assert stretch.names == expected[0].names and stretch.kind == "measured"
+        assert np.array_equal(rest.efforts[-1], expected[-1].efforts)
+
+
+def test_command_joints_is_command_arm_and_command_gripper():
+    cfg = WorldConfig(num_balls=0)
+    with World.build(cfg, make_container("mug", 0), 0) as a, World.build(cfg, make_container("mug", 0), 0) as b:
+        for row in _swing(a, 20):
+            a.command_arm(row[:7])
+            a.command_gripper(2 * row[7], force=25.0)
+            a.step()
+            b.command_joints(row, gripper_force=25.0)
+            b.step()
+        assert a.state_vector().tobytes() == b.state_vector().tobytes()

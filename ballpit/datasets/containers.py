@@ -162,10 +162,15 @@ def round_rim_grasps(radius: float, top: float, avoid_x: bool, count: int = 8) -
 def _round_body(rng: np.random.Generator, r_bottom: float, r_top: float, height: float) -> tuple:
     wall = rng.uniform(0.004, 0.006)
     floor = rng.uniform(0.006, 0.009)
-    pieces = shapes.ring((r_bottom - wall, r_top - wall), (r_bottom, r_top), (0.0, height), WALL_SEGMENTS)
-    pieces.append(shapes.disc(r_bottom - wall / 2, (0.0, floor), WALL_SEGMENTS))
+    # The walls stand on the floor piece, which spans the whole footprint: resting, the container
+    # touches the ground with that one piece, one contact manifold instead of one per wall sector
+    # (the contact solver's cost grows with the contact points). The union, hence the occupancy,
+    # is the same as with walls down to the ground.
+    r_floor = r_bottom + (r_top - r_bottom) * floor / height
+    pieces = shapes.ring((r_floor - wall, r_top - wall), (r_floor, r_top), (floor, height), WALL_SEGMENTS)
+    pieces.append(shapes.frustum((r_bottom, r_floor), (0.0, floor), WALL_SEGMENTS))
     # The cavity's corners match the wall sectors' inner chords.
-    cavity = shapes.frustum((r_bottom - wall, r_top - wall), (floor, height), WALL_SEGMENTS)
+    cavity = shapes.frustum((r_floor - wall, r_top - wall), (floor, height), WALL_SEGMENTS)
     return pieces, cavity, wall, floor
 
 
@@ -210,12 +215,14 @@ def _box_body(rng: np.random.Generator, half_x: float, half_y: float, height: fl
     wall = rng.uniform(0.004, 0.006)
     floor = rng.uniform(0.006, 0.009)
     ox, oy = half_x + wall, half_y + wall
+    # As for round bodies, the walls stand on the floor slab, the only piece touching the ground.
+    z, hz = (floor + height) / 2, (height - floor) / 2
     pieces = [
         shapes.box((0.0, 0.0, floor / 2), (ox, oy, floor / 2)),
-        shapes.box((half_x + wall / 2, 0.0, height / 2), (wall / 2, oy, height / 2)),
-        shapes.box((-half_x - wall / 2, 0.0, height / 2), (wall / 2, oy, height / 2)),
-        shapes.box((0.0, half_y + wall / 2, height / 2), (half_x, wall / 2, height / 2)),
-        shapes.box((0.0, -half_y - wall / 2, height / 2), (half_x, wall / 2, height / 2)),
+        shapes.box((half_x + wall / 2, 0.0, z), (wall / 2, oy, hz)),
+        shapes.box((-half_x - wall / 2, 0.0, z), (wall / 2, oy, hz)),
+        shapes.box((0.0, half_y + wall / 2, z), (half_x, wall / 2, hz)),
+        shapes.box((0.0, -half_y - wall / 2, z), (half_x, wall / 2, hz)),
     ]
     cavity = shapes.box((0.0, 0.0, (floor + height) / 2), (half_x, half_y, (height - floor) / 2))
     return pieces, cavity, wall, floor
@@ -318,8 +325,8 @@ _GENERATORS: dict[str, Callable[[np.random.Generator], _Shape]] = {
 def mass_properties(pieces: list[ConvexPiece] | tuple[ConvexPiece, ...], density: float) -> MassProperties:
     """Mass, centre of mass and inertia of a union of pieces of uniform `density`.
 
-    Pieces overlap a little where they are welded (handle feet, wall corners); the overlap is
-    counted twice, an error of well under 1 % of the mass.
+    Pieces overlap a little where they are welded (handle feet); the overlap is counted twice,
+    an error of well under 1 % of the mass.
     """
     meshes = [piece.mesh() for piece in pieces]
     masses = np.array([m.volume * density for m in meshes])

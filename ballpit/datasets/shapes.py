@@ -1,8 +1,9 @@
 """Convex pieces: the building block of every container's collision geometry and occupancy.
 
-A container is a union of convex pieces (wall sectors, floor discs, handle segments). A union of
-convex pieces is exact for both uses we have: PyBullet simulates each piece as a convex hull, so a
-hollow container stays hollow, and inside/outside is a half-space test per piece. The helpers
+A container is a union of convex pieces (wall sectors, floors, handle segments). A union of
+convex pieces is exact for both uses we have: PyBullet simulates each piece as a convex hull (a
+box as a primitive box), so a hollow container stays hollow, and inside/outside is a half-space
+test per piece. The helpers
 here build the pieces used by the procedural generators and answer point queries on them.
 """
 
@@ -154,16 +155,8 @@ def ring(
     return [ring_sector(r_in, r_out, z, (edges[i], edges[i + 1])) for i in range(segments)]
 
 
-def disc(radius: float, z: tuple[float, float], segments: int) -> ConvexPiece:
-    """A flat regular polygon prism (a floor), its corners on the circle of `radius`."""
-    angles = np.linspace(0.0, 2.0 * np.pi, segments, endpoint=False)
-    rim = np.stack([radius * np.cos(angles), radius * np.sin(angles)], axis=1)
-    points = [np.column_stack([rim, np.full(segments, h)]) for h in z]
-    return ConvexPiece.from_points(np.concatenate(points))
-
-
 def frustum(radius: tuple[float, float], z: tuple[float, float], segments: int) -> ConvexPiece:
-    """A solid polygonal frustum; the cavity of a round container."""
+    """A solid polygonal frustum: the cavity or the floor of a round container."""
     angles = np.linspace(0.0, 2.0 * np.pi, segments, endpoint=False)
     points = [
         np.column_stack([r * np.cos(angles), r * np.sin(angles), np.full(segments, h)]) for r, h in zip(radius, z)

@@ -116,6 +116,16 @@ def _execute(world: World, hand_target: np.ndarray, demo: DemonstrationConfig) -
     return hand, obj, float(world.container_pose().position[2] - obj[2, 3])
 
 
+def grasp_and_lift(world: World, demo: DemonstrationConfig, hand_offset) -> tuple[np.ndarray, np.ndarray, float]:
+    """Grasp the world's container by the `demo.target` frame that turns the wrist least, then
+    lift and hold it. Returns the measured EE pose and object pose (4x4, world) once the fingers
+    closed, and how far the object rose."""
+    ee_target = choose_grasp(world.container, demo.target, world.container_pose().matrix(),
+                             world.hand_pose().matrix()[:3, :3])
+    hand, obj, rise = _execute(world, ee_target @ _translate(hand_offset), demo)
+    return hand @ np.linalg.inv(_translate(hand_offset)), obj, rise
+
+
 def record_demo(
     container: Container,
     world_config: WorldConfig,
@@ -132,10 +142,7 @@ def record_demo(
         world.step(round(demo.settle_s * world_config.time_step_hz))
         object_pose = world.container_pose()
         frames, cloud = observe(world, cameras, demo.cloud_points, seed)
-        ee_target = choose_grasp(container, demo.target, object_pose.matrix(), world.hand_pose().matrix()[:3, :3])
-        hand_from_ee = np.linalg.inv(_translate(hand_offset))
-        hand, obj, rise = _execute(world, ee_target @ _translate(hand_offset), demo)
-        ee = hand @ hand_from_ee
+        ee, obj, rise = grasp_and_lift(world, demo, hand_offset)
         held = world.fingers_touching()
     success = held and rise >= demo.min_lift_fraction * demo.lift_height
     reason = "held" if success else ("dropped" if not held else f"rose only {rise:.3f} m")

@@ -8,9 +8,10 @@ ball pit (a fixed bin) elsewhere. Everything random about the start is drawn up 
 and is all that is needed to rebuild the same world: same scene, same state, bit for bit.
 
 A runner uses it as: `World.build(...)`, `settle()`, render cameras (`ballpit.record.cameras`),
-then in closed loop `command_arm(q)` / `command_gripper(...)`, `step()`, `joint_state()`; and at
-the end `outcome()`. Ground truth for the log: `container_pose()`, `ball_poses()`,
-`gripper_contacts()`.
+then in closed loop `command_joints(q)` (or `command_arm(q)` / `command_gripper(...)`), `step()`,
+`joint_state()`, or `follow(trajectory)` for a stretch of planned joints at once; and at the end
+`outcome()`. Ground truth for the log: `container_pose()`, `ball_poses()`, `gripper_contacts()`,
+which cost far more than a step's commands: query them at a decimated rate.
 """
 
 from __future__ import annotations
@@ -28,11 +29,12 @@ from ballpit.datasets.cache import default_cache_dir, digest, write_once
 from ballpit.datasets.containers import Container
 from ballpit.datasets.external import load_external
 from ballpit.datasets.splits import split_container
-from ballpit.log.types import EpisodeOutcome, JointState, Pose, PoseSet
+from ballpit.log.types import EpisodeOutcome, JointState, JointTrajectory, Pose, PoseSet
 from ballpit.record.config import WorldConfig
 
 ARM_JOINTS = tuple(f"panda_joint{i}" for i in range(1, 8))
 FINGER_JOINTS = ("panda_finger_joint1", "panda_finger_joint2")
+JOINTS = ARM_JOINTS + FINGER_JOINTS
 HAND_LINK = "panda_hand"
 FINGER_LINKS = ("panda_leftfinger", "panda_rightfinger")
 MAX_FINGER_OPENING = 0.04  # per finger: the Panda hand opens 8 cm
@@ -145,10 +147,6 @@ def _pose_tuple(matrix: np.ndarray) -> tuple[list[float], list[float]]:
     return matrix[:3, 3].tolist(), Rotation.from_matrix(matrix[:3, :3]).as_quat().tolist()
 
 
-def _matrix(position, quaternion) -> np.ndarray:
-    return Pose(np.asarray(position), np.asarray(quaternion)).matrix()
-
-
 def _principal_frame(inertia: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Principal moments and a right-handed rotation to the principal axes."""
     moments, axes = np.linalg.eigh(inertia)
@@ -173,6 +171,8 @@ class World:
             self._load_robot()
             self.ball_pit = self._load_ball_pit()
             self.container_body, self._object_from_inertial = self._load_container()
+            inverse = np.linalg.inv(self._object_from_inertial)
+            self._inertial_from_object = (inverse[:3, 3], Rotation.from_matrix(inverse[:3, :3]))
             self.balls = [self._load_ball(pos) for pos in scene.ball_positions]
         except Exception:
             p.disconnect(self.client)
@@ -221,6 +221,7 @@ class World:
         infos = [p.getJointInfo(robot, j, physicsClientId=c) for j in self.arm_joints]
         self.arm_limits = np.array([(i[8], i[9]) for i in infos])
         self._arm_forces = [i[10] for i in infos]
+        self._joints = self.arm_joints + self.finger_joints
         for j in range(-1, p.getNumJoints(robot, physicsClientId=c)):
             p.changeDynamics(robot, j, lateralFriction=NEUTRAL_FRICTION, physicsClientId=c)
         for j, info in zip(self.arm_joints, infos):
@@ -368,6 +369,43 @@ class World:
         p.setJointMotorControlArray(self.robot, self.finger_joints, p.POSITION_CONTROL,
                                     targetPositions=[target, target], forces=[f, f], physicsClientId=self.client)
 
+    def command_joints(self, positions: np.ndarray, gripper_force: float | None = None) -> None:
+        """Position targets for the 7 arm and the 2 finger joints (9,) in `JOINTS` order, as the
+        kinematics stage plans them (each finger half the gripper width): `command_arm` and
+        `command_gripper` in one simulator call."""
+        targets = self._joint_targets(np.asarray(positions, dtype=np.float64).reshape(1, 9))[0]
+        p.setJointMotorControlArray(self.robot, self._joints, p.POSITION_CONTROL, targetPositions=targets,
+                                    forces=self._joint_forces(gripper_force), physicsClientId=self.client)
+
+    def follow(self, positions: np.ndarray, record_every: int = 1,
+               gripper_force: float | None = None) -> JointTrajectory:
+        """Command row k of `positions` (T, 9) (as `command_joints`) and step, for every row:
+        T steps. Returns the measured joints after each step whose number (since the world was
+        built) is a multiple of `record_every`, so that calls on consecutive stretches record on
+        one grid. The loop stays in few simulator calls per step, for a long execution."""
+        rows = self._joint_targets(np.asarray(positions, dtype=np.float64).reshape(-1, 9))
+        robot, joints, forces, c = self.robot, self._joints, self._joint_forces(gripper_force), self.client
+        times, samples = [], []
+        for row in rows:
+            p.setJointMotorControlArray(robot, joints, p.POSITION_CONTROL, targetPositions=row, forces=forces,
+                                        physicsClientId=c)
+            p.stepSimulation(physicsClientId=c)
+            self._steps += 1
+            if self._steps % record_every == 0:
+                times.append(self.time)
+                samples.append(p.getJointStates(robot, joints, physicsClientId=c))
+        values = np.array([[(s[0], s[1], s[3]) for s in sample] for sample in samples]).reshape(-1, len(joints), 3)
+        return JointTrajectory("measured", list(JOINTS), np.array(times), values[:, :, 0].copy(),
+                               values[:, :, 1].copy(), values[:, :, 2].copy(), stamp=self.time)
+
+    def _joint_targets(self, positions: np.ndarray) -> list[list[float]]:
+        fingers = np.clip(positions[:, 7:], 0.0, MAX_FINGER_OPENING)
+        return np.hstack([positions[:, :7], fingers]).tolist()
+
+    def _joint_forces(self, gripper_force: float | None) -> list[float]:
+        f = self.config.gripper_force if gripper_force is None else gripper_force
+        return [*self._arm_forces, f, f]
+
     def open_gripper(self) -> None:
         self.command_gripper(2 * MAX_FINGER_OPENING)
 
@@ -382,15 +420,9 @@ class World:
 
     def joint_state(self) -> JointState:
         """Measured positions, velocities and applied efforts of the 7 arm and 2 finger joints."""
-        joints = self.arm_joints + self.finger_joints
-        states = p.getJointStates(self.robot, joints, physicsClientId=self.client)
-        return JointState(
-            names=list(ARM_JOINTS + FINGER_JOINTS),
-            positions=np.array([s[0] for s in states]),
-            velocities=np.array([s[1] for s in states]),
-            efforts=np.array([s[3] for s in states]),
-            stamp=self.time,
-        )
+        states = p.getJointStates(self.robot, self._joints, physicsClientId=self.client)
+        positions, velocities, efforts = np.array([(s[0], s[1], s[3]) for s in states]).T.copy()
+        return JointState(list(JOINTS), positions, velocities, efforts, stamp=self.time)
 
     def gripper_width(self) -> float:
         states = p.getJointStates(self.robot, self.finger_joints, physicsClientId=self.client)
@@ -421,9 +453,13 @@ class World:
 
     def container_pose(self) -> Pose:
         """The container's object frame (bottom centre, z up) in the world."""
-        pos, quat = p.getBasePositionAndOrientation(self.container_body, physicsClientId=self.client)
-        world_from_inertial = _matrix(pos, quat)
-        return Pose.from_matrix(world_from_inertial @ np.linalg.inv(self._object_from_inertial))
+        position, quaternion = p.getBasePositionAndOrientation(self.container_body, physicsClientId=self.client)
+        # Composed as (position, rotation), not 4x4 matrices: the runner asks for this at every
+        # look, and a matrix's quaternion is slow to extract. (PyBullet's own multiplyTransforms
+        # works in single precision.)
+        offset, rotation = self._inertial_from_object
+        world_from_inertial = Rotation.from_quat(quaternion)
+        return Pose(np.add(position, world_from_inertial.apply(offset)), (world_from_inertial * rotation).as_quat())
 
     def container_tilt(self) -> float:
         """Angle (rad) between the container's z axis and the world's."""
