@@ -21,6 +21,7 @@ from ballpit.pipeline.grasping.config import LNDFConfig
 from ballpit.pipeline.grasping.model import LNDF
 from ballpit.pipeline.grasping.query_points import query_points_from_config
 from ballpit.pipeline.kinematics.robot import PandaArm
+from ballpit.record.executors import SerialExecutor
 from ballpit.record.resources import Resources, grasp_demos
 from ballpit.record.run import eval_specs, finished, record_run
 from ballpit.record.runner import run_episode
@@ -97,11 +98,12 @@ def test_resume_skips_finished_and_redoes_the_cut_one(tmp_path, config, resource
     untouched = paths[0].stat().st_mtime_ns
     calls = []
 
-    def counting_runner(spec, cfg, res, path):
-        calls.append(spec.episode_id)
-        return run_episode(spec, cfg, res, path)
+    class Counting(SerialExecutor):
+        def run(self, cfg, jobs):
+            calls.extend(spec.episode_id for spec, _ in jobs)
+            yield from super().run(cfg, jobs)
 
-    index = record_run(out, config, eval_specs("mug", 2, seed=3), progress=False, resources=resources, runner=counting_runner)
+    index = record_run(out, config, eval_specs("mug", 2, seed=3), progress=False, executor=Counting(resources))
     assert calls == [cut.stem]
     assert paths[0].stat().st_mtime_ns == untouched
     assert finished(cut) and len(index) == 2

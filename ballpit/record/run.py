@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
 
@@ -28,7 +27,8 @@ from ballpit.log import topics
 from ballpit.log.reader import EpisodeReader
 from ballpit.log.recover import recover
 from ballpit.record.resources import Resources
-from ballpit.record.runner import EpisodeSpec, EpisodeSummary, run_episode
+from ballpit.record.executors import Executor, SerialExecutor
+from ballpit.record.runner import EpisodeSpec
 
 CLASS_IDS = {"mug": 0, "basket": 1, "bowl": 2, "cup": 3, "bottle": 4, "box": 5}
 INSTANCES = 1_000_000  # instances per class in the eval split
@@ -141,25 +141,27 @@ def record_run(
     specs: list[EpisodeSpec],
     *,
     progress: bool = True,
-    runner: Callable[[EpisodeSpec, Config, Resources, Path], EpisodeSummary] = run_episode,
+    executor: Executor | None = None,
     resources: Resources | None = None,
 ) -> pd.DataFrame:
-    """Record every episode of `specs` not yet finished in `out`; returns the run's index."""
+    """Record every episode of `specs` not yet finished in `out`; returns the run's index.
+
+    The index is rewritten after every episode, so an interrupted run loses nothing finished."""
     out = Path(out)
     prepare_run_dir(out, config, specs)
     rows = {s.episode_id: index_row(p) for s in specs if finished(p := episode_path(out, s))}
     todo = [s for s in specs if s.episode_id not in rows]
-    if todo:
-        resources = resources or Resources.load(config)
+    for spec in todo:
+        if episode_path(out, spec).exists():
+            set_aside(episode_path(out, spec))
+    executor = executor or SerialExecutor(resources)
     successes = sum(r["success"] for r in rows.values())
-    bar = tqdm(todo, desc=f"recording {out.name}", unit="episode", disable=not progress)
-    for spec in bar:
-        path = episode_path(out, spec)
-        if path.exists():
-            set_aside(path)
-        summary = runner(spec, config, resources, path)
-        rows[spec.episode_id] = index_row(path)
+    bar = tqdm(total=len(todo), desc=f"recording {out.name}", unit="episode", disable=not progress)
+    for summary in executor.run(config, [(s, episode_path(out, s)) for s in todo]):
+        rows[summary.spec.episode_id] = index_row(summary.path)
         successes += int(summary.outcome.success)
+        bar.update(1)
         bar.set_postfix_str(f"success {successes}/{len(rows)}")
         write_index(out, [rows[s.episode_id] for s in specs if s.episode_id in rows])
+    bar.close()
     return write_index(out, [rows[s.episode_id] for s in specs if s.episode_id in rows])

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import multiprocessing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -256,5 +257,5 @@ def rerun_batch(sources: list[Path], stage: str, overrides: list[str], out_dir: 
         raise UserError(f"{clash[0]} exists already: choose another --out")
     if workers <= 1:
         return [_rerun_one(j) for j in jobs]
-    with ProcessPoolExecutor(workers) as pool:
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
         return list(pool.map(_rerun_one, jobs))
