@@ -104,6 +104,7 @@ def record_demos_cmd(
 def analysis_table(
     run: Annotated[Path, typer.Argument(help="A run directory (or one episode log).")],
     out: Annotated[Optional[Path], typer.Option("--out", help="Write the table (.parquet or .csv).")] = None,
+    workers: Annotated[int, typer.Option(min=1, help="Processes reading the logs.")] = 1,
 ) -> None:
     """One row per episode: outcome, failure mode, stage times, perception and grasp quality."""
     from ballpit.analysis.table import episode_table, log_paths
@@ -115,13 +116,73 @@ def analysis_table(
     paths = log_paths(run)
     if not paths:
         raise UserError(f"{run}: no episode logs (*.mcap) found")
-    table = episode_table(paths)
+    table = episode_table(paths, workers=workers)
     if out is not None:
         out.parent.mkdir(parents=True, exist_ok=True)
         table.to_parquet(out, index=False) if out.suffix == ".parquet" else table.to_csv(out, index=False)
         typer.echo(f"{out}: {len(table)} episodes")
     cols = ["episode_id", "object_class", "success", "failure_mode", "mask_iou", "grasp_distance_mm", "time_grasping_s"]
     typer.echo(table[cols].to_string(index=False))
+
+
+@analysis_app.command("report")
+def analysis_report(
+    run: Annotated[Path, typer.Argument(help="A run directory.")],
+    out: Annotated[Path, typer.Option("--out", help="Directory for report.md and its plots.")] = ...,
+    workers: Annotated[int, typer.Option(min=1, help="Processes reading the logs.")] = 1,
+) -> None:
+    """Table II (success per class with Wilson intervals), failure modes, stage timing, plots."""
+    from ballpit.analysis.report import write_report
+
+    if not run.is_dir():
+        raise UserError(f"{run}: no such run directory")
+    typer.echo(f"report: {write_report(run, out, workers=workers)}")
+
+
+EVALUATION_KEYS = {"classes", "episodes", "seed", "executor", "workers", "ray_address"}
+
+
+def _split_evaluation_args(args: list[str]) -> tuple[dict[str, str], list[str]]:
+    """Bare `key=value` arguments naming evaluation settings, and the config overrides."""
+    settings, overrides = {}, []
+    for arg in args:
+        key, sep, value = arg.partition("=")
+        if sep and "." not in key and key in EVALUATION_KEYS:
+            settings[key] = value
+        elif sep and "." not in key:
+            raise UserError(f"unknown evaluation setting {key!r} (known: {', '.join(sorted(EVALUATION_KEYS))}); config keys have dots")
+        else:
+            overrides.append(arg)
+    return settings, overrides
+
+
+@app.command("evaluate", context_settings={"allow_extra_args": True})
+def evaluate(
+    args: Annotated[Optional[list[str]], typer.Argument(help="classes=mug,basket,bowl episodes=100 seed=0 executor=process|ray|serial workers=N ray_address=ADDR, and config key=value overrides.")] = None,
+    out: Annotated[Path, typer.Option("--out", help="Run directory (resumed when it exists).")] = Path("runs/evaluation"),
+) -> None:
+    """The paper's protocol: held-out instances, random yaw, balls dropped from random heights,
+    40 s, per class; in parallel, resumable, with the report at the end."""
+    import os
+
+    from ballpit.analysis.report import write_report
+    from ballpit.config import load_config
+    from ballpit.record.executors import make_executor
+    from ballpit.record.run import eval_specs, record_run
+
+    settings, overrides = _split_evaluation_args(args or [])
+    classes = [c for c in settings.get("classes", "mug,basket,bowl").split(",") if c]
+    try:
+        episodes, seed = int(settings.get("episodes", 100)), int(settings.get("seed", 0))
+        workers = int(settings.get("workers", os.cpu_count() or 1))
+    except ValueError as err:
+        raise UserError(f"evaluation setting: {err}") from None
+    cfg = load_config([], overrides)
+    specs = [s for cls in classes for s in eval_specs(cls, episodes, seed)]
+    executor = make_executor(settings.get("executor", "process"), workers, settings.get("ray_address"))
+    index = record_run(out, cfg, specs, executor=executor)
+    typer.echo(f"{int(index['success'].sum())}/{len(index)} succeeded")
+    typer.echo(f"report: {write_report(out, out / 'report')}")
 
 
 @config_app.command("show")

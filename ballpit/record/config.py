@@ -87,6 +87,9 @@ class EpisodeConfig(Section):
     """How long an episode runs and what the log keeps."""
 
     duration_s: float = Field(40.0, gt=0.0, le=600.0)
+    # Where the grasp comes from: the L-NDF stage, or the container's ground-truth handle grasp
+    # (an oracle that isolates kinematics and pouring from grasp prediction).
+    grasp: Literal["lndf", "ground_truth"] = "lndf"
     seed: int = Field(0, ge=0)
     joint_log_decimation: int = Field(1, ge=1, le=240)
 

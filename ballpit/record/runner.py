@@ -35,6 +35,7 @@ from ballpit.pipeline.perception.stage import perceive
 from ballpit.record import stage_io
 from ballpit.record.cameras import capture
 from ballpit.record.monitor import EpisodeMonitor, Observation
+from ballpit.record.oracle import ground_truth_grasp
 from ballpit.record.resources import Resources
 from ballpit.record.stages import StageRun, run_stage
 from ballpit.record.world import World, container_for, plan_scene
@@ -91,6 +92,15 @@ def ground_truth_grasps(container: Container, world_from_object: np.ndarray, tar
         Rotation.from_matrix(poses[:, :3, :3]).as_quat().reshape(-1, 4) if len(poses) else np.zeros((0, 4)),
         {},
     )
+
+
+def pour_point(cloud: t.PointCloud) -> np.ndarray:
+    """The point of the container to bring over the pit and pour about: the centre of its
+    opening, estimated from the perceived cloud (the middle of its footprint, at its top).
+    Pivoting about the opening keeps it over the pit as the container tilts, so the balls
+    leave from above the pit's centre."""
+    lo, hi = cloud.xyz.min(axis=0).astype(np.float64), cloud.xyz.max(axis=0).astype(np.float64)
+    return np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, hi[2]])
 
 
 def surface_samples(container: Container, world_from_object: np.ndarray, seed: int) -> np.ndarray:
@@ -163,6 +173,11 @@ class _Episode:
         self.log.write(topics.PERCEPTION_QUALITY, t.Tensor("cloud_coverage", np.array(quality.cloud_coverage(result.cloud.xyz, visible)), stamp))
 
     def grasping(self, cloud: t.PointCloud) -> StageRun:
+        if self.config.episode.grasp == "ground_truth":
+            return run_stage(
+                self.log, "grasping", ground_truth_grasp, {"ground_truth": self._ground_truth()}, self.config.grasping,
+                stamp=self.now(), references={"method": "ground_truth"}, log_outputs=stage_io.log_grasp,
+            )
         self.log.write(topics.GRASP_QUERY_POINTS, t.PointCloud(self.res.query_points, frame_id="grasp", stamp=self.world.time))
         return run_stage(
             self.log, "grasping", self.replacements.get("grasping", predict_grasp),
@@ -172,7 +187,7 @@ class _Episode:
             log_outputs=stage_io.log_grasp,
         )
 
-    def kinematics(self, grasp_pose: t.Pose) -> StageRun:
+    def kinematics(self, grasp_pose: t.Pose, cloud: t.PointCloud) -> StageRun:
         start = self.now()
         return run_stage(
             self.log, "kinematics", self.replacements.get("kinematics", plan_episode), {"grasp_pose": grasp_pose},
@@ -180,7 +195,7 @@ class _Episode:
             scalars={
                 "initial_joints": self.world.joint_state().positions[:7],
                 "ball_pit_position": np.asarray(self.config.world.ball_pit_position, dtype=np.float64),
-                "container_position": self.resting.position,
+                "container_position": pour_point(cloud),
             },
             call_extra={"arm": self.res.arm},
             failed=lambda plan: "" if plan.ok else "; ".join(e.message for e in plan.events if e.severity == "error"),
@@ -202,8 +217,7 @@ class _Episode:
                 reason = transitions[sample.state].reason if sample.state in transitions else ""
                 log.write(topics.PLANNER_STATE, t.PlannerTransition(state, sample.state, reason, w.time))
                 state = sample.state
-            w.command_arm(sample.positions[:7])
-            w.command_gripper(float(sample.positions[7] + sample.positions[8]))
+            w.command_joints(sample.positions, velocities=sample.velocities)
             w.step()
             k += 1
             if k % decimation == 0:
@@ -264,7 +278,7 @@ def _run(ep: _Episode) -> t.EpisodeOutcome:
     ep.stage_times["grasping"] = grasp.record.wall_time_s
     if not grasp.ok:
         return ep.finish(f"grasping {grasp.record.status}: {grasp.record.error.splitlines()[0]}")
-    kin = ep.kinematics(grasp.output.grasp_pose)
+    kin = ep.kinematics(grasp.output.grasp_pose, perception.output.cloud)
     ep.stage_times["kinematics"] = kin.record.wall_time_s
     if kin.output is None:
         return ep.finish(f"kinematics error: {kin.record.error.splitlines()[0]}")

@@ -12,6 +12,7 @@ outputs with the recorded ones topic by topic.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import multiprocessing
@@ -31,6 +32,7 @@ from ballpit.pipeline.grasping.stage import predict_grasp
 from ballpit.pipeline.kinematics.stage import plan_episode
 from ballpit.pipeline.perception.stage import perceive
 from ballpit.record import stage_io
+from ballpit.record.oracle import ground_truth_grasp
 from ballpit.record.resources import Resources
 from ballpit.record.stages import StageRun, from_jsonable, inputs_digest, run_stage
 from ballpit.replay.diff import TopicDiff, diff_topics
@@ -161,17 +163,20 @@ def rerun_stage(
     stage_config = getattr(config, spec.config_section)
     references = recorded_config.get("references", {})
     scalars = from_jsonable(recorded_config.get("inputs", {}))
-    inputs = _inputs(log, stage)
-    if stage != "perception" or config.perception.backend == "grounded_sam":
+    oracle = stage == "grasping" and references.get("method") == "ground_truth"
+    inputs = {"ground_truth": log.last(topics.GRASP_GROUND_TRUTH)} if oracle else _inputs(log, stage)
+    if not oracle and (stage != "perception" or config.perception.backend == "grounded_sam"):
         resources = resources or Resources.load(config)
-    call_extra = _call_extra(stage, resources)
-    if stage == "grasping":
+    call_extra = {} if oracle else _call_extra(stage, resources)
+    if stage == "grasping" and not oracle:
         inputs["demos"] = resources.demos
+    if oracle:
+        spec = dataclasses.replace(spec, function=ground_truth_grasp)
     warnings = _version_warnings(log, resources, references)
     matches = inputs_digest({**inputs, **scalars}, references) == record.inputs_digest
     if not matches:
         warnings.append("the rebuilt inputs differ from the recorded ones (digest mismatch)")
-    run = _write_derived(log, source, out, stage, full, config, stage_config, inputs, scalars, references, call_extra, record)
+    run = _write_derived(log, source, out, spec, full, config, stage_config, inputs, scalars, references, call_extra, record)
     diffs = diff_topics(log, EpisodeReader(out), spec.outputs, _keep)
     return RerunReport(stage, source, out, list(overrides), run.record.status, record.status, matches, warnings, diffs)
 
@@ -190,8 +195,8 @@ def _call_extra(stage: str, resources: Resources | None) -> dict[str, Any]:
     return {"arm": resources.arm}
 
 
-def _write_derived(log, source, out, stage, overrides, config, stage_config, inputs, scalars, references, call_extra, record) -> StageRun:
-    spec = STAGES[stage]
+def _write_derived(log, source, out, spec, overrides, config, stage_config, inputs, scalars, references, call_extra, record) -> StageRun:
+    stage = spec.name
     card = log.card
     with EpisodeWriter(out, card, config.to_json()) as w:
         w.metadata("provenance", {
@@ -215,7 +220,7 @@ def _write_inputs(w: EpisodeWriter, log: EpisodeReader, stage: str, inputs: dict
     if stage == "perception":
         for frame in inputs["frames"]:
             w.camera_frame(frame)
-    elif stage == "grasping":
+    elif stage == "grasping" and "cloud" in inputs:
         w.write(topics.PERCEPTION_SAMPLE, inputs["cloud"])
         w.write(topics.GRASP_QUERY_POINTS, log.last(topics.GRASP_QUERY_POINTS))
     else:
