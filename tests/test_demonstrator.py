@@ -8,6 +8,7 @@ from ballpit.config import Config
 from ballpit.datasets import shapes
 from ballpit.datasets.containers import make_container
 from ballpit.datasets.demos import DemoSet, DemoSetError, default_demo_path
+from ballpit.pipeline.grasping.query_points import query_points_from_config
 from ballpit.record.config import CamerasConfig, DemonstrationConfig
 from ballpit.record.demonstrator import attempt_demos, choose_grasp, make_demo_set, regenerate_default_demos
 
@@ -53,7 +54,8 @@ def test_demo_cloud_is_the_partial_surface_of_the_mug(handle_demo):
 def test_query_points_come_from_the_grasping_config(handle_demo):
     config, _, (result,) = handle_demo
     g = config.grasping
-    assert result.query_points.shape == (g.num_query_points, 3)
+    # a lattice holds about num_query_points (as many as fill the box evenly)
+    np.testing.assert_array_equal(result.query_points, query_points_from_config(g))
     assert (result.query_points >= np.array(g.query_box_min) - 1e-6).all()
     assert (result.query_points <= np.array(g.query_box_max) + 1e-6).all()
 

@@ -131,8 +131,10 @@ def test_pour_turns_the_held_container_over_the_pit(typical, arm):
     grasp_hand = arm.forward_np(plan.keyframe("grasp").joints)
     poured = arm.forward_np(plan.keyframe("pour").joints)
     carry = poured @ np.linalg.inv(grasp_hand)
-    pivot = PIT + np.array([0.0, 0.0, config.pour_height])
-    np.testing.assert_allclose(carry[:3, :3] @ CONTAINER + carry[:3, 3], pivot, atol=2e-3)
+    np.testing.assert_allclose(carry[:3, :3] @ CONTAINER + carry[:3, 3], plan.pour_pivot, atol=2e-3)
+    above = PIT + np.array([0.0, 0.0, config.pour_height])
+    assert plan.pour_pivot[2] == pytest.approx(above[2])
+    assert np.linalg.norm(plan.pour_pivot[:2] - above[:2]) == pytest.approx(config.pour_lead)  # set back
     up = carry[:3, :3] @ np.array([0.0, 0.0, 1.0])
     assert up[2] == pytest.approx(np.cos(np.deg2rad(config.pour_angle_deg)), abs=0.02)  # opening down
 

@@ -74,7 +74,14 @@ def test_container_is_carried_over_the_pit_and_tipped_about_the_pivot(grasp, pit
     config = KinematicsConfig(pour_height=height, pour_angle_deg=angle, pour_axis_frame=frame)
     script = build_pour_script(grasp, np.asarray(pit), config, CONTAINER)
     hands = script.hands
-    np.testing.assert_allclose(script.pivot, np.asarray(pit) + np.array([0.0, 0.0, height]), atol=1e-12)
+    above = np.asarray(pit) + np.array([0.0, 0.0, height])
+    assert script.pivot[2] == pytest.approx(above[2], abs=1e-12)
+    # set back from above the pit by pour_lead, against the way the opening tips
+    tipped_up = (hands["pour"] @ np.linalg.inv(hands["pit"]))[:3, :3] @ np.array([0.0, 0.0, 1.0])
+    back = above[:2] - script.pivot[:2]
+    if np.linalg.norm(tipped_up[:2]) > 1e-6:
+        assert np.linalg.norm(back) == pytest.approx(config.pour_lead, abs=1e-9)
+        assert np.dot(back, tipped_up[:2]) > 0
     # The held container moves rigidly with the hand: its point ends at the pivot, still upright.
     carry = hands["pit"] @ np.linalg.inv(hands["grasp"])
     np.testing.assert_allclose(carry[:3, :3] @ CONTAINER + carry[:3, 3], script.pivot, atol=1e-9)
@@ -86,6 +93,12 @@ def test_container_is_carried_over_the_pit_and_tipped_about_the_pivot(grasp, pit
     if frame != "world":
         assert abs(script.pour_axis[2]) < 1e-12  # both named frames keep the axis horizontal
     np.testing.assert_allclose(hands["level"], hands["pit"])
+
+
+def test_without_lead_the_pivot_is_above_the_pit():
+    grasp = _grasp([0.5, 0.1, 0.1], [np.pi, 0.0, 0.0])
+    script = build_pour_script(grasp, PIT, KinematicsConfig(pour_lead=0.0), CONTAINER)
+    np.testing.assert_allclose(script.pivot, np.asarray(PIT) + [0.0, 0.0, KinematicsConfig().pour_height], atol=1e-12)
 
 
 def test_default_pour_tips_the_opening_below_horizontal_sideways_to_the_base():

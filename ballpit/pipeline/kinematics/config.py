@@ -70,6 +70,9 @@ class KinematicsConfig(Section):
     pregrasp_distance: float = Field(0.10, ge=0.0, le=0.5)  # back-off along the approach axis
     lift_height: float = Field(0.20, ge=0.0, le=1.0)
     pour_height: float = Field(0.30, ge=0.0, le=1.5)  # container point above the ball pit
+    # The pivot is set back this far (m) against the way the opening tips: balls roll out of a
+    # tilting container with some speed and land ahead of where they left it.
+    pour_lead: float = Field(0.08, ge=0.0, le=0.5)
     pour_angle_deg: float = Field(120.0, ge=0.0, le=180.0)
     pour_axis: Vec3 = (1.0, 0.0, 0.0)
     pour_axis_frame: Literal["world", "base", "handle"] = "base"

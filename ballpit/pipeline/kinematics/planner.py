@@ -164,6 +164,15 @@ def _transport(lifted: np.ndarray, pivot: np.ndarray) -> np.ndarray:
     return translation(pivot) @ rotation_about(np.array([0.0, 0.0, 1.0]), turn, np.zeros(3)) @ translation(-lifted)
 
 
+def _tip_direction(axis: np.ndarray, angle_deg: float) -> np.ndarray:
+    """The horizontal direction an upright opening tips towards when turned by `angle_deg`
+    about `axis`: the way the balls leave it, rolling out with some speed."""
+    up = rotation_about(axis, np.deg2rad(angle_deg), np.zeros(3))[:3, :3] @ np.array([0.0, 0.0, 1.0])
+    horizontal = np.array([up[0], up[1], 0.0])
+    norm = np.linalg.norm(horizontal)
+    return horizontal / norm if norm > 1e-9 else np.zeros(3)
+
+
 def hand_keyframes(
     grasp: np.ndarray,
     grasp_point: np.ndarray,
@@ -179,10 +188,13 @@ def hand_keyframes(
         "grasp": grasp,
         "lift": lift @ grasp,
     }
-    pivot = pit_position + np.array([0.0, 0.0, config.pour_height])
+    above = pit_position + np.array([0.0, 0.0, config.pour_height])
+    # The axis is read with the container above the pit; the pivot is then set back against
+    # the way the opening tips, and the container poured about that same axis through it.
+    axis = _pour_axis(config, _apply(_transport(_apply(lift, container), above) @ lift, grasp_point), above)
+    pivot = above - config.pour_lead * _tip_direction(axis, config.pour_angle_deg)
     carry = _transport(_apply(lift, container), pivot) @ lift
     hands["pit"] = carry @ grasp
-    axis = _pour_axis(config, _apply(carry, grasp_point), pivot)
     hands["pour"] = rotation_about(axis, np.deg2rad(config.pour_angle_deg), pivot) @ hands["pit"]
     hands["level"] = hands["pit"]
     return hands, pivot, axis
