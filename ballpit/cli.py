@@ -6,6 +6,7 @@ status 2; anything else is a bug and keeps its traceback.
 
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 from typing import Annotated, Optional
@@ -23,10 +24,14 @@ app = typer.Typer(
 record_app = typer.Typer(help="Record episodes: evaluations and scripted demonstrations.", no_args_is_help=True)
 replay_app = typer.Typer(help="Inspect, recover, view and re-run recorded episode logs.", no_args_is_help=True)
 analysis_app = typer.Typer(help="Failure-mode analysis of recorded runs (pandas).", no_args_is_help=True)
+datasets_app = typer.Typer(help="Data sets: the occupancy training shapes.", no_args_is_help=True)
+train_app = typer.Typer(help="Train models: the L-NDF occupancy network.", no_args_is_help=True)
 config_app = typer.Typer(help="Show and check configuration.", no_args_is_help=True)
 app.add_typer(record_app, name="record")
 app.add_typer(replay_app, name="replay")
 app.add_typer(analysis_app, name="analysis")
+app.add_typer(datasets_app, name="datasets")
+app.add_typer(train_app, name="train")
 app.add_typer(config_app, name="config")
 
 ConfigFiles = Annotated[Optional[list[Path]], typer.Option("--config", "-c", help="YAML config file (repeatable).")]
@@ -185,6 +190,42 @@ def evaluate(
     typer.echo(f"report: {write_report(out, out / 'report')}")
 
 
+@datasets_app.command("shapes")
+def datasets_shapes(
+    out: Annotated[Path, typer.Option("--out", help="Directory for the shards (resumed when it exists).")] = Path("runs/shapes-seed0"),
+    count: Annotated[int, typer.Option(min=1, help="Samples (partial cloud + occupancy queries) to make.")] = 3250,
+    seed: Annotated[int, typer.Option(min=0, help="Seed of the data set.")] = 0,
+    workers: Annotated[int, typer.Option(min=1, help="Processes.")] = 1,
+) -> None:
+    """Build the occupancy training set from the container library's train split: partial
+    clouds seen as the world's cameras see them, and occupancy samples near the surface."""
+    from ballpit.datasets.shapes_data import build_shapes
+
+    try:
+        shards = build_shapes(out, count, seed, workers)
+    except ValueError as err:
+        raise UserError(str(err)) from None
+    typer.echo(f"{out}: {count} samples in {len(shards)} shards")
+
+
+@train_app.command("lndf")
+def train_lndf_cmd(
+    data: Annotated[Path, typer.Option("--data", help="Shards made by `ballpit datasets shapes`.")] = Path("runs/shapes-seed0"),
+    out: Annotated[Path, typer.Option("--out", help="Checkpoints, losses and the weights (resumed when it exists).")] = Path("runs/lndf"),
+    steps: Annotated[Optional[int], typer.Option(min=1, help="Training steps (default: the shipped recipe's).")] = None,
+) -> None:
+    """Train the L-NDF occupancy network (BCE + rotation-contrastive); resumable."""
+    from dataclasses import replace
+
+    from ballpit.pipeline.grasping.train import SHIPPED_RECIPE, train_lndf
+
+    if not (data / "manifest.json").exists():
+        raise UserError(f"{data}: no training shapes here: make them with `ballpit datasets shapes --out {data}`")
+    settings = SHIPPED_RECIPE if steps is None else replace(SHIPPED_RECIPE, steps=steps)
+    digest = train_lndf(data, out, settings)
+    typer.echo(f"{out / 'lndf.safetensors'}: sha256 {digest} (use it with grasping.weights={out / 'lndf.safetensors'})")
+
+
 @config_app.command("show")
 def config_show(overrides: Overrides = None, config: ConfigFiles = None) -> None:
     """Print the resolved config (defaults, then YAML files, then overrides) as YAML."""
@@ -316,7 +357,21 @@ def replay_resim(
         typer.echo(line)
 
 
+def _import_pybullet_quietly() -> None:
+    """pybullet prints its build time on stderr when imported; import it once with stderr
+    closed, so that the command's stderr holds only what it has to say."""
+    saved, devnull = os.dup(2), os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, 2)
+    try:
+        import pybullet  # noqa: F401
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        os.close(devnull)
+
+
 def main(argv: list[str] | None = None) -> None:
+    _import_pybullet_quietly()
     try:
         app(args=argv, prog_name="ballpit", standalone_mode=True)
     except UserError as err:

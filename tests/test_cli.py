@@ -15,7 +15,14 @@ def run(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([BALLPIT, *args], capture_output=True, text=True, timeout=120)
 
 
-@pytest.mark.parametrize("args", [[], ["replay"], ["replay", "info"], ["replay", "recover"], ["config", "show"]])
+@pytest.mark.parametrize(
+    "args",
+    [
+        [], ["main"], ["evaluate"], ["record"], ["record", "eval"], ["record", "demos"],
+        ["replay"], ["replay", "info"], ["replay", "recover"], ["replay", "view"], ["replay", "rerun"], ["replay", "resim"],
+        ["analysis", "table"], ["analysis", "report"], ["datasets", "shapes"], ["train", "lndf"], ["config", "show"],
+    ],
+)
 def test_help(args):
     proc = run(*args, "--help")
     assert proc.returncode == 0, proc.stderr
@@ -52,6 +59,11 @@ def test_info_and_recover_truncated(episode_file, tmp_path):
         (["replay", "info", "/nonexistent/x.mcap"], "no such file"),
         (["config", "show", "world.num_balls=-1"], "world.num_balls"),
         (["config", "show", "world.bogus=1"], "unknown config key"),
+        (["record", "eval", "--object", "teapot", "--out", "/tmp/ballpit-never"], "unknown object class"),
+        (["evaluate", "bogus=1"], "unknown evaluation setting"),
+        (["replay", "view", "/nonexistent/x.mcap", "--save", "/tmp/x.rrd"], "no such file"),
+        (["analysis", "table", "/nonexistent/run"], "no such run"),
+        (["train", "lndf", "--data", "/nonexistent/shapes"], "no training shapes"),
     ],
 )
 def test_user_errors_are_one_line_status_2(args, message):
