@@ -61,7 +61,7 @@ def test_every_stage_is_recorded(run_dir):
         assert topic in names, topic
     assert log.last(topics.OUTCOME).stamp == pytest.approx(8.0)
     assert set(log.metadata["models"]) >= {"lndf_weights_sha256", "demos_sha256"}
-    assert "object/mesh.obj" in log.attachments
+    assert "object/mesh.obj" in log.attachments and b"<robot" in log.attachments["robot/panda.urdf"]
     samples = sum(len(b.times) for b in log.values(topics.JOINT_STATE))
     assert samples > 0.9 * (8.0 - log.last(topics.stage("kinematics")).stamp) * 240
 

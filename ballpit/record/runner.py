@@ -29,6 +29,7 @@ from ballpit.log.codec import from_ns, to_ns
 from ballpit.log import types as t
 from ballpit.log.writer import EpisodeWriter, NullWriter
 from ballpit.pipeline.grasping.stage import predict_grasp
+from ballpit.pipeline.kinematics.robot import panda_urdf_path
 from ballpit.pipeline.kinematics.stage import KinematicsPlan, plan_episode
 from ballpit.pipeline.perception import quality
 from ballpit.pipeline.perception.stage import perceive
@@ -131,6 +132,8 @@ class _Episode:
     def start(self) -> None:
         w = self.world
         self.log.attach("object/mesh.obj", self.container.visual_mesh().export(file_type="obj").encode(), "model/obj")
+        # the robot description (its meshes are pybullet_data's, named in it)
+        self.log.attach("robot/panda.urdf", panda_urdf_path().read_bytes(), "application/xml")
         self.log.write(topics.INITIAL_STATE, w.joint_state())
         w.settle()
         self.resting = w.container_pose()
