@@ -6,10 +6,10 @@
 Reference: candidates one after another (`optimize.minimise_reference`, torch.optim.Adam),
 1000 random query points in the paper's box, 20 initialisations x 500 iterations. Stage:
 `predict_grasp` at the default `GraspingConfig`, demo encoding included. Both run on one torch
-thread (the stage's default) with the same occupancy network: the default architecture with
-randomly initialised weights (seeded). Weights do not change the cost; for accuracy the sweep
-scores every setting's chosen pose by the *reference* energy (1000 points) and by its distance
-to the true handle grasp, so settings are compared on the same footing.
+thread (the stage's default) with the same occupancy network: the shipped weights (`--weights`).
+For accuracy the sweep scores every setting's chosen pose by the *reference* energy (1000
+points) and by its distance to the true handle grasp, so settings are compared on the same
+footing; `benchmarks/grasp_accuracy.py` measures accuracy in the world.
 
 Scenes are procedural mugs (`grasping.synthetic.mug`) in random yaw, seen from one random side
 above; demos are 10 other mugs grasped at the handle.
@@ -20,13 +20,14 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
 
 from ballpit.log.types import PointCloud
-from ballpit.pipeline.grasping.config import GraspingConfig, LNDFConfig
-from ballpit.pipeline.grasping.model import LNDF
+from ballpit.pipeline.grasping.config import GraspingConfig
+from ballpit.pipeline.grasping.model import LNDF, load_model
 from ballpit.pipeline.grasping.optimize import (
     descriptor_energy,
     initial_poses,
@@ -37,6 +38,7 @@ from ballpit.pipeline.grasping.optimize import (
 from ballpit.pipeline.grasping.query_points import box_query_points, query_points_from_config
 from ballpit.pipeline.grasping.stage import GraspDemo, demo_target_descriptors, predict_grasp
 from ballpit.pipeline.grasping.synthetic import mug, partial_cloud, surface_points
+from ballpit.record.resources import DEFAULT_WEIGHTS
 
 PAPER = GraspingConfig(num_inits=20, iterations=500, num_query_points=1000, query_shape="box", prune_at=())
 SWEEP = {
@@ -50,15 +52,9 @@ SWEEP = {
 }
 
 
-def make_model(seed: int = 0) -> LNDF:
-    with torch.random.fork_rng():
-        torch.manual_seed(seed)
-        return LNDF(LNDFConfig()).eval()
-
-
 def mug_scene(rng: np.random.Generator, yaw: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """A partial cloud of a random mug at (0.5, 0, 0) in random yaw, and its handle grasp
-    `world_from_hand` (fingertips on the outer handle bar, approaching the cup, closing across
+    `world_from_grasp` (fingertips on the outer handle bar, approaching the cup, closing across
     the bar's thickness)."""
     radius, height, wall, handle = rng.uniform(0.035, 0.05), rng.uniform(0.08, 0.11), 0.006, rng.uniform(0.02, 0.03)
     surface, normals = surface_points(mug(radius, height, wall, handle), 6000, rng)
@@ -69,7 +65,7 @@ def mug_scene(rng: np.random.Generator, yaw: float | None = None) -> tuple[np.nd
     turn = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
     grasp = np.eye(4)
     grasp[:3, :3] = turn @ np.array([[0.0, 0.0, -1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]])
-    grasp[:3, 3] = turn @ np.array([radius + handle + 0.1, 0.0, height / 2]) + [0.5, 0.0, 0.0]
+    grasp[:3, 3] = turn @ np.array([radius + handle, 0.0, height / 2]) + [0.5, 0.0, 0.0]
     return (cloud @ turn.T + [0.5, 0.0, 0.0]).astype(np.float32), grasp
 
 
@@ -79,11 +75,11 @@ def demo_set(seed: int = 100, count: int = 10) -> list[GraspDemo]:
 
 
 def reference_grasp(model: LNDF, cloud: np.ndarray, demos: list[GraspDemo], seed: int) -> tuple[float, np.ndarray]:
-    """The plain method at the paper's setting -> (seconds, chosen world_from_hand)."""
+    """The plain method at the paper's setting -> (seconds, chosen world_from_grasp)."""
     q = torch.from_numpy(box_query_points(1000, PAPER.query_box_min, PAPER.query_box_max, seed=0))
     start = time.perf_counter()
     model.requires_grad_(False)
-    target = demo_target_descriptors(model, demos, q, PAPER)
+    target = demo_target_descriptors(model, demos, q)
     points = torch.from_numpy(cloud)
     with torch.no_grad():
         grid = model.encode(points[None])
@@ -93,7 +89,7 @@ def reference_grasp(model: LNDF, cloud: np.ndarray, demos: list[GraspDemo], seed
     pose = np.eye(4)
     w = trace.winner
     pose[:3, :3] = trace.rotations[w].double().numpy()
-    pose[:3, 3] = trace.translations[w].double().numpy() - pose[:3, :3] @ np.array(PAPER.query_frame_offset)
+    pose[:3, 3] = trace.translations[w].double().numpy()
     return elapsed, pose
 
 
@@ -105,21 +101,21 @@ def stage_grasp(model: LNDF, cloud: np.ndarray, demos: list[GraspDemo], config: 
 
 
 def reference_energy(model: LNDF, cloud: np.ndarray, demos: list[GraspDemo], pose: np.ndarray) -> float:
-    """The paper's energy (1000 random points) of a world_from_hand pose: the common yardstick."""
+    """The paper's energy (1000 random points) of a world_from_grasp pose: the common yardstick."""
     q = torch.from_numpy(box_query_points(1000, PAPER.query_box_min, PAPER.query_box_max, seed=12345))
     with torch.no_grad():
-        target = demo_target_descriptors(model, demos, q, PAPER)
+        target = demo_target_descriptors(model, demos, q)
         grid = model.encode(torch.from_numpy(cloud)[None])
         r = torch.from_numpy(pose[:3, :3]).float()
-        t = torch.from_numpy(pose[:3, 3] + pose[:3, :3] @ np.array(PAPER.query_frame_offset)).float()
+        t = torch.from_numpy(pose[:3, 3]).float()
         d = pose_descriptors(model, grid, q, r[None], t[None])[0]
     return float((d - target).abs().mean())
 
 
 def handle_error(pose: np.ndarray, truth: np.ndarray) -> float:
-    """Distance (m) between the fingertip centres of a grasp and of the true handle grasp."""
-    tip = np.array([*PAPER.query_frame_offset, 1.0])
-    return float(np.linalg.norm((pose @ tip)[:3] - (truth @ tip)[:3]))
+    """Distance (m) between the fingertip centres (grasp-frame origins) of a grasp and of the
+    true handle grasp."""
+    return float(np.linalg.norm(pose[:3, 3] - truth[:3, 3]))
 
 
 def compare(model: LNDF, repeats: int, seed: int) -> None:
@@ -158,8 +154,9 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--sweep", action="store_true", help="compare optimiser settings instead")
     parser.add_argument("--scenes", type=int, default=4)
+    parser.add_argument("--weights", type=Path, default=DEFAULT_WEIGHTS)
     args = parser.parse_args()
-    model = make_model()
+    model, _ = load_model(args.weights)
     with torch_threads(1):
         if args.sweep:
             sweep(model, args.scenes, args.seed)

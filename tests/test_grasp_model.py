@@ -8,7 +8,14 @@ from ballpit.pipeline.grasping.config import LNDFConfig
 from ballpit.pipeline.grasping.model import LNDF, _local_max, _scatter_mean, content_hash, load_model, save_model
 from ballpit.pipeline.grasping.optimize import torch_threads
 from ballpit.pipeline.grasping.synthetic import make_dataset
-from ballpit.pipeline.grasping.train import TrainSettings, make_batch, occupancy_loss, train
+from ballpit.pipeline.grasping.train import (
+    TrainSettings,
+    learning_rate_at,
+    make_batch,
+    occupancy_loss,
+    train,
+    train_lndf,
+)
 
 @pytest.fixture(autouse=True)
 def one_thread():
@@ -121,3 +128,26 @@ def test_resumed_training_equals_uninterrupted_training(shapes, tmp_path):
     assert [r["step"] for r in history] == list(range(6))
     for a, b in zip(straight.state_dict().values(), fresh.state_dict().values()):
         torch.testing.assert_close(a, b, rtol=0, atol=0)
+
+
+def test_the_cosine_schedule_decays_to_its_final_fraction():
+    settings = TrainSettings(steps=100, learning_rate=1e-3, final_lr_fraction=0.1)
+    rates = [learning_rate_at(settings, s) for s in range(100)]
+    assert rates[0] == pytest.approx(1e-3) and rates[-1] == pytest.approx(1e-4, rel=0.01)
+    assert all(a >= b for a, b in zip(rates, rates[1:]))
+    assert learning_rate_at(TrainSettings(steps=100, learning_rate=1e-3), 60) == 1e-3  # constant by default
+
+
+def test_train_lndf_writes_weights_that_load_and_a_loss_curve(tmp_path):
+    from ballpit.datasets.shapes_data import ShapesSettings, build_shapes
+
+    build_shapes(tmp_path / "data", count=4, seed=0, settings=ShapesSettings(cloud_points=200, query_points=200))
+    settings = TrainSettings(steps=3, batch_size=2, learning_rate=1e-3, progress=False, num_threads=1)
+    sha = train_lndf(tmp_path / "data", tmp_path / "run", settings, LNDFConfig(**TINY), query_points=100)
+    model, loaded_sha = load_model(tmp_path / "run" / "lndf.safetensors")
+    assert loaded_sha == sha and model.cfg == LNDFConfig(**TINY)
+    assert (tmp_path / "run" / "losses.png").stat().st_size > 0
+    rows = (tmp_path / "run" / "losses.csv").read_text().splitlines()
+    assert rows[0].split(",") == ["step", "loss", "bce", "contrastive", "time_s"] and len(rows) == 4
+    # Rerunning resumes from the finished checkpoint: no step again, the same weights.
+    assert train_lndf(tmp_path / "data", tmp_path / "run", settings, LNDFConfig(**TINY), query_points=100) == sha

@@ -43,10 +43,10 @@ def _mug_cloud(yaw: float = 0.0, seed: int = 0) -> np.ndarray:
 
 
 def _handle_grasp() -> np.ndarray:
-    """world_from_hand: fingertips on the handle (x = 0.565 at mid-height), approaching along -x."""
+    """world_from_grasp: fingertips on the handle (x = 0.565 at mid-height), approaching along -x."""
     pose = np.eye(4)
-    pose[:3, :3] = [[0.0, 0.0, -1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]]  # hand z = world -x
-    pose[:3, 3] = [0.565 + 0.1, 0.0, 0.045]
+    pose[:3, :3] = [[0.0, 0.0, -1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]]  # grasp z = world -x
+    pose[:3, 3] = [0.565, 0.0, 0.045]
     return pose
 
 
@@ -79,11 +79,11 @@ def test_result_holds_every_candidate_at_every_iteration(model):
 
 
 def test_descriptors_at_the_chosen_pose_are_those_of_a_demo_made_there(model):
-    """The hand <-> query-frame offset is applied the same way to demos and to results."""
+    """Demo grasps and results are the same frame: the one the query points live in."""
     cloud = _mug_cloud(yaw=0.7)
     result = _predict(model, cloud=cloud)
     q = torch.from_numpy(query_points_from_config(CONFIG))
-    again = demo_target_descriptors(model, [GraspDemo(cloud, result.grasp_pose.matrix())], q, CONFIG)
+    again = demo_target_descriptors(model, [GraspDemo(cloud, result.grasp_pose.matrix())], q)
     np.testing.assert_allclose(again.numpy(), result.descriptors, atol=2e-5)
 
 
@@ -91,11 +91,11 @@ def test_a_demo_on_the_same_cloud_has_zero_energy_at_its_own_pose(model):
     cloud = _mug_cloud()
     config = CONFIG.model_copy(update={"num_inits": 1, "iterations": 1, "learning_rate": 1e-9})
     demo = GraspDemo(cloud, _handle_grasp())
-    hand = Pose.from_matrix(_handle_grasp())
+    grasp = Pose.from_matrix(_handle_grasp())
     result = predict_grasp(PointCloud(cloud), [demo], query_points_from_config(config), model, config, 0)
     assert result.energies[0, 0] > 1e-3  # a random start is far from the demo...
     q = torch.from_numpy(query_points_from_config(config))
-    at_demo = demo_target_descriptors(model, [GraspDemo(cloud, hand.matrix())], q, config)
+    at_demo = demo_target_descriptors(model, [GraspDemo(cloud, grasp.matrix())], q)
     assert np.abs(at_demo.numpy() - result.target_descriptors).max() < 1e-6  # ...the demo pose is not
 
 
@@ -134,3 +134,16 @@ def test_query_points_fill_the_configured_box():
     grid = grid_query_points(300, lo, hi)
     assert 0.7 * 300 < len(grid) < 1.3 * 300 and (grid >= lo).all() and (grid <= hi).all()
     np.testing.assert_allclose(grid.mean(0), np.add(lo, hi) / 2, atol=1e-6)
+
+
+def test_query_points_live_in_the_grasp_frame(model):
+    """The chosen pose maps the query points straight to where the descriptors were taken: no
+    hand offset inside the stage (kinematics applies it)."""
+    cloud = _mug_cloud(yaw=0.7)
+    result = _predict(model, cloud=cloud)
+    pose = result.grasp_pose.matrix()
+    world = query_points_from_config(CONFIG) @ pose[:3, :3].T + pose[:3, 3]
+    with torch.no_grad():
+        grid = model.encode(torch.from_numpy(cloud)[None])
+        expected = model.descriptors(grid, torch.from_numpy(world.astype(np.float32))[None])[0]
+    np.testing.assert_allclose(expected.numpy(), result.descriptors, atol=2e-5)

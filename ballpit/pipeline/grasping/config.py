@@ -9,23 +9,30 @@ from ballpit.configbase import Section
 
 
 class LNDFConfig(Section):
-    """Architecture of the local occupancy network (see `ballpit.pipeline.grasping.model`)."""
+    """Architecture of the local occupancy network (see `ballpit.pipeline.grasping.model`).
+
+    The defaults are the shipped weights' architecture, their read-out aside (all decoder blocks:
+    `train.SHIPPED_MODEL`; the default is L-NDF's last block). ConvONet's 64-cell planes, 4 U-Net
+    levels and 5-block encoder / decoder took 5 s per batch of 8 on this shared 2-core machine,
+    too slow to train within the 45-minute budget; 32 cells over a 0.3 m cube (1 cm cells,
+    enough for every container of the library), 3 levels, 3 + 4 blocks took 0.9 s.
+    """
 
     feature_grid: Literal["triplane", "grid3d"] = "triplane"
-    resolution: int = Field(64, ge=4, le=256)  # cells per side of each plane / of the grid
+    resolution: int = Field(32, ge=4, le=256)  # cells per side of each plane / of the grid
     latent_dim: int = Field(32, ge=1)  # channels of the feature grid
     encoder_hidden: int = Field(32, ge=1)
-    encoder_blocks: int = Field(5, ge=1)
-    unet_levels: int = Field(4, ge=1, le=5)
+    encoder_blocks: int = Field(3, ge=1)
+    unet_levels: int = Field(3, ge=1, le=5)
     unet_channels: int = Field(16, ge=1)  # channels of the U-Net's first level, doubled per level
     decoder_hidden: int = Field(32, ge=1)
-    decoder_blocks: int = Field(5, ge=1)
+    decoder_blocks: int = Field(4, ge=1)
     # Decoder blocks whose activations, concatenated, form the descriptor (L-NDF: the last one).
     descriptor_layers: tuple[int, ...] = (-1,)
     # Side, in metres, of the cube around the cloud's mean that maps onto the unit cube; the
     # feature grid covers the unit cube plus `padding` so that a cloud whose mean is off its
     # centre still falls inside.
-    extent: float = Field(0.4, gt=0.0)
+    extent: float = Field(0.3, gt=0.0)
     padding: float = Field(0.1, ge=0.0)
 
 
@@ -48,9 +55,6 @@ class GraspingConfig(Section):
     query_box_max: tuple[float, float, float] = (0.04, 0.02, 0.02)
     query_shape: Literal["box", "grid"] = "grid"  # a lattice in the box, or uniform random in it
     query_seed: int = 0  # of the random box points (they are fixed for a config, like demos)
-    # Origin of the query frame in the panda_hand frame: the point between the fingertips. The
-    # paper's "hand offset (0, 0, -0.1)" is the inverse transform.
-    query_frame_offset: tuple[float, float, float] = (0.0, 0.0, 0.1)
     # Successive halving: the iterations at which the worse half of the candidates is dropped.
     prune_at: tuple[int, ...] = (25, 50, 100)
     # Early stopping: stop once no candidate improved by more than the tolerance (energy units)

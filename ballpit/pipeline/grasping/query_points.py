@@ -1,9 +1,8 @@
-"""Query points: the rigid point set, in the gripper's query frame, whose descriptors describe a
-grasp pose.
+"""Query points: the rigid point set, in the grasp frame, whose descriptors describe a grasp pose.
 
-The query frame sits between the fingertips (`GraspingConfig.query_frame_offset` from the
-panda_hand frame): x across the fingers' width, y the closing direction, z the approach. The
-paper's box is x in [-0.04, 0.04], y in [-0.02, 0.02], z in [-0.05, 0.02].
+The grasp frame has the panda_hand's axes and its origin between the fingertips (0.1 m ahead of
+the panda_hand origin): x across the fingers' width, y the closing direction, z the approach.
+The paper's box is x in [-0.04, 0.04], y in [-0.02, 0.02], z in [-0.05, 0.02].
 
 Query points are an input of the grasp stage (and are logged), so they are made once, here,
 from the config and a seed, not inside the stage.

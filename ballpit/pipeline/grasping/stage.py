@@ -4,9 +4,11 @@
 
 A pure function: the model comes in already loaded, the query points come in already made
 (`query_points.query_points_from_config`), randomness comes from `seed` only, and nothing is
-read or written. Poses in and out are `world_from_panda_hand` (closing along hand y, approach
-along hand +z); internally the optimiser moves the query frame, `config.query_frame_offset`
-ahead of the hand, so that rotations turn about the fingertips rather than the wrist.
+read or written. Poses in and out are grasp frames, `world_from_grasp`: the panda_hand's axes
+(closing along y, approach along +z) with the origin between the fingertips, the end-effector
+frame of L-NDF's descriptor. The query points live in that frame, so the optimiser's rotations
+turn about the fingertips rather than the wrist; the kinematics stage puts the panda_hand at
+`kinematics.hand_offset` from it.
 
 The stage record (timing, input digest) is the recorder's job: it wraps this call.
 """
@@ -37,19 +39,19 @@ from ballpit.pipeline.grasping.rotations import matrix_to_quaternion
 @dataclass(frozen=True)
 class GraspDemo:
     """One demonstration: the object's cloud (N, 3) in the world and the grasp that was made,
-    `world_from_hand` (4, 4), hand = panda_hand."""
+    `world_from_grasp` (4, 4)."""
 
     cloud: np.ndarray
-    world_from_hand: np.ndarray
+    world_from_grasp: np.ndarray
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "cloud", np.asarray(self.cloud, dtype=np.float32).reshape(-1, 3))
-        object.__setattr__(self, "world_from_hand", np.asarray(self.world_from_hand, dtype=np.float64).reshape(4, 4))
+        object.__setattr__(self, "world_from_grasp", np.asarray(self.world_from_grasp, dtype=np.float64).reshape(4, 4))
 
 
-def demos_from_arrays(clouds: Sequence[np.ndarray], world_from_hand: np.ndarray) -> list[GraspDemo]:
-    """Demos from parallel sequences: K clouds (each (N_k, 3)) and K grasp poses (K, 4, 4)."""
-    poses = np.asarray(world_from_hand).reshape(-1, 4, 4)
+def demos_from_arrays(clouds: Sequence[np.ndarray], world_from_grasp: np.ndarray) -> list[GraspDemo]:
+    """Demos from parallel sequences: K clouds (each (N_k, 3)) and K grasp frames (K, 4, 4)."""
+    poses = np.asarray(world_from_grasp).reshape(-1, 4, 4)
     if len(clouds) != len(poses):
         raise ValueError(f"{len(clouds)} demo clouds but {len(poses)} grasp poses")
     return [GraspDemo(c, p) for c, p in zip(clouds, poses)]
@@ -60,7 +62,7 @@ class GraspResult:
     """What the stage decided and how.
 
     `energies` (T + 1, K): every candidate's energy at every iteration (NaN after it was pruned).
-    `candidates` / `initial_candidates`: each candidate's last / first `world_from_hand` pose,
+    `candidates` / `initial_candidates`: each candidate's last / first `world_from_grasp` pose,
     values "energy" (its last finite energy) and "iterations" (how long it was descended).
     `descriptors` and `target_descriptors` (Q, D): at the chosen pose, and the demos' mean.
     """
@@ -89,7 +91,7 @@ def predict_grasp(
         raise ValueError("the grasp stage needs at least one demo")
     with torch_threads(config.num_threads), _frozen(model):
         q = torch.from_numpy(np.asarray(query_points, dtype=np.float32))
-        target = demo_target_descriptors(model, demos, q, config)
+        target = demo_target_descriptors(model, demos, q)
         points = torch.from_numpy(np.asarray(cloud.xyz, dtype=np.float32))
         with torch.no_grad():
             grid = model.encode(points.unsqueeze(0))
@@ -100,21 +102,19 @@ def predict_grasp(
         with torch.no_grad():
             w = trace.winner
             chosen = pose_descriptors(model, grid, q, trace.rotations[w : w + 1], trace.translations[w : w + 1])[0]
-    return _result(trace, r_init, t_init, chosen, target, config, cloud.frame_id)
+    return _result(trace, r_init, t_init, chosen, target, cloud.frame_id)
 
 
 def demo_target_descriptors(
-    model: LNDF, demos: Sequence[GraspDemo], query_points: torch.Tensor, config: GraspingConfig
+    model: LNDF, demos: Sequence[GraspDemo], query_points: torch.Tensor
 ) -> torch.Tensor:
     """(Q, D): the mean over demos of the descriptors at each demo's grasp query points."""
-    offset = torch.tensor(config.query_frame_offset, dtype=torch.float32)
     total = None
     with torch.no_grad():
         for demo in demos:
-            pose = torch.from_numpy(demo.world_from_hand.astype(np.float32))
-            rotation, position = pose[:3, :3], pose[:3, 3] + pose[:3, :3] @ offset
+            pose = torch.from_numpy(demo.world_from_grasp.astype(np.float32))
             grid = model.encode(torch.from_numpy(demo.cloud).unsqueeze(0))
-            d = pose_descriptors(model, grid, query_points, rotation[None], position[None])[0]
+            d = pose_descriptors(model, grid, query_points, pose[None, :3, :3], pose[None, :3, 3])[0]
             total = d if total is None else total + d
     return total / len(demos)
 
@@ -154,7 +154,6 @@ def _result(
     t_init: torch.Tensor,
     chosen: torch.Tensor,
     target: torch.Tensor,
-    config: GraspingConfig,
     frame_id: str,
 ) -> GraspResult:
     energies = trace.energies.numpy()
@@ -164,8 +163,8 @@ def _result(
         "energy": energies[last_row, np.arange(energies.shape[1])].astype(np.float64),
         "iterations": last_row.astype(np.float64),
     }
-    candidates = _hand_poses("grasp_candidates", trace.rotations, trace.translations, config, frame_id, values)
-    initial = _hand_poses("grasp_initial_candidates", r_init, t_init, config, frame_id, {})
+    candidates = _pose_set("grasp_candidates", trace.rotations, trace.translations, frame_id, values)
+    initial = _pose_set("grasp_initial_candidates", r_init, t_init, frame_id, {})
     return GraspResult(
         grasp_pose=candidates.pose(trace.winner),
         candidates=candidates,
@@ -177,11 +176,8 @@ def _result(
     )
 
 
-def _hand_poses(name, rotations, translations, config, frame_id, values) -> PoseSet:
-    """Query-frame poses -> `world_from_hand` poses (the hand sits `offset` behind the frame)."""
-    r = rotations.double()
-    offset = torch.tensor(config.query_frame_offset, dtype=torch.float64)
-    positions = translations.double() - r @ offset
-    quaternions = matrix_to_quaternion(r)
-    quaternions = torch.where(quaternions[:, 3:] < 0, -quaternions, quaternions)  # w >= 0
-    return PoseSet(name, positions.numpy(), quaternions.numpy(), values, frame_id)
+def _pose_set(name, rotations, translations, frame_id, values) -> PoseSet:
+    """Candidate poses (K, 3, 3) and (K, 3) -> a PoseSet in float64 with quaternion w >= 0."""
+    quaternions = matrix_to_quaternion(rotations.double())
+    quaternions = torch.where(quaternions[:, 3:] < 0, -quaternions, quaternions)
+    return PoseSet(name, translations.double().numpy(), quaternions.numpy(), values, frame_id)

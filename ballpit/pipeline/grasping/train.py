@@ -1,6 +1,10 @@
 """Training the occupancy network: occupancy BCE plus L-NDF's rotation-contrastive term.
 
+    sha256 = train_lndf(Path("data/shapes"), Path("runs/lndf"))   # the shipped recipe
     history = train(model, dataset, TrainSettings(steps=6000), Path("runs/lndf"))
+
+`train_lndf` is the entry point: shards of `ballpit.datasets.shapes_data` in, a weights file,
+`losses.csv` and `losses.png` out.
 
 `dataset` is any sequence of `OccupancySample` (partial cloud, query points, occupancy labels),
 all with the same cloud and query-point counts so that they stack into batches. Step `s` draws
@@ -18,7 +22,9 @@ descriptors on a randomly rotated copy are logits; the target distribution is pr
 from __future__ import annotations
 
 import csv
+import math
 import os
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,7 +34,9 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from ballpit.pipeline.grasping.model import LNDF
+from ballpit.datasets.shapes_data import load_shapes
+from ballpit.pipeline.grasping.config import LNDFConfig
+from ballpit.pipeline.grasping.model import LNDF, FeatureGrid, save_model
 from ballpit.pipeline.grasping.optimize import torch_threads
 from ballpit.pipeline.grasping.rotations import random_rotations
 from ballpit.pipeline.grasping.synthetic import OccupancySample
@@ -41,6 +49,9 @@ class TrainSettings:
     steps: int
     batch_size: int = 8
     learning_rate: float = 1e-4
+    # Cosine decay from `learning_rate` to this fraction of it at the last step; 1 keeps it
+    # constant. A function of the step only, so resuming does not change the schedule.
+    final_lr_fraction: float = 1.0
     contrastive_weight: float = 0.1
     contrastive_points: int = 256
     checkpoint_every: int = 100
@@ -66,24 +77,30 @@ def make_batch(samples: Sequence[OccupancySample]) -> Batch:
     )
 
 
-def occupancy_loss(model: LNDF, batch: Batch) -> torch.Tensor:
-    grid = model.encode(batch.cloud)
+def occupancy_loss(model: LNDF, batch: Batch, grid: FeatureGrid | None = None) -> torch.Tensor:
+    """Mean BCE of the occupancy logits; `grid` is the batch's encoding if already made."""
+    grid = model.encode(batch.cloud) if grid is None else grid
     return F.binary_cross_entropy_with_logits(model.occupancy_logits(grid, batch.points), batch.occupancy)
 
 
-def rotation_contrastive_loss(model: LNDF, batch: Batch, num_points: int, generator: torch.Generator) -> torch.Tensor:
-    """L-NDF's term, one anchor per sample; samples without occupied points are skipped."""
+def rotation_contrastive_loss(
+    model: LNDF, batch: Batch, num_points: int, generator: torch.Generator, grid: FeatureGrid | None = None
+) -> torch.Tensor:
+    """L-NDF's term, one anchor per sample; samples without occupied points are skipped.
+    `grid` is the batch's encoding if already made (the encoder is most of a step's cost)."""
     anchors, others = _contrastive_points(batch, num_points, generator)
     keep = anchors >= 0
     if not keep.any():
         return batch.cloud.new_zeros(())
+    grid = model.encode(batch.cloud) if grid is None else grid
+    grid = FeatureGrid(grid.kind, grid.features[keep], grid.centre[keep])
     cloud, points = batch.cloud[keep], batch.points[keep]
     anchors, others = anchors[keep], others[keep]
     rows = torch.arange(len(cloud))
     anchor_xyz = points[rows, anchors].unsqueeze(1)  # (B, 1, 3)
     other_xyz = torch.cat([anchor_xyz, points[rows.unsqueeze(1), others]], 1)  # (B, 1 + K, 3)
     rotation = random_rotations(len(cloud), generator, dtype=cloud.dtype)
-    d_anchor = model.descriptors(model.encode(cloud), anchor_xyz)
+    d_anchor = model.descriptors(grid, anchor_xyz)
     d_rotated = model.descriptors(model.encode(cloud @ rotation.transpose(1, 2)), other_xyz @ rotation.transpose(1, 2))
     logits = (d_anchor * d_rotated).sum(-1)  # (B, 1 + K) cosine similarities
     weights = 1.0 / ((other_xyz - anchor_xyz).norm(dim=-1) + _DISTANCE_FLOOR)
@@ -92,8 +109,10 @@ def rotation_contrastive_loss(model: LNDF, batch: Batch, num_points: int, genera
 
 
 def _contrastive_points(batch: Batch, k: int, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per sample: an anchor index (-1 if nothing is occupied) and k occupied indices."""
+    """Per sample: an anchor index (-1 if nothing is occupied) and k occupied indices (at most
+    one fewer than the sample's points)."""
     b, m = batch.occupancy.shape
+    k = min(k, m - 1)
     # Random keys, occupied points first: the k + 1 smallest keys are random occupied points
     # (repeats of the anchor fill in when fewer are occupied).
     keys = torch.rand(b, m, generator=generator) + 2.0 * (batch.occupancy < 0.5)
@@ -107,8 +126,9 @@ def _contrastive_points(batch: Batch, k: int, generator: torch.Generator) -> tup
 
 def train_step(model: LNDF, optimiser: torch.optim.Optimizer, batch: Batch, settings: TrainSettings, generator: torch.Generator) -> dict[str, float]:
     model.train()
-    bce = occupancy_loss(model, batch)
-    contrastive = rotation_contrastive_loss(model, batch, settings.contrastive_points, generator)
+    grid = model.encode(batch.cloud)
+    bce = occupancy_loss(model, batch, grid)
+    contrastive = rotation_contrastive_loss(model, batch, settings.contrastive_points, generator, grid)
     loss = bce + settings.contrastive_weight * contrastive
     optimiser.zero_grad(set_to_none=True)
     loss.backward()
@@ -122,16 +142,26 @@ def train(model: LNDF, dataset: Sequence[OccupancySample], settings: TrainSettin
     optimiser = torch.optim.Adam(model.parameters(), lr=settings.learning_rate)
     start, history = _resume(model, optimiser, out_dir)
     steps = tqdm(range(start, settings.steps), initial=start, total=settings.steps, disable=not settings.progress)
+    # Wall time accumulates across resumptions: it is what a from-scratch run would have cost.
+    clock = time.perf_counter() - (history[-1]["time_s"] if history else 0.0)
     with torch_threads(settings.num_threads):
         for step in steps:
             generator = torch.Generator().manual_seed(settings.seed * 1_000_003 + step)
             picks = torch.randint(len(dataset), (settings.batch_size,), generator=generator).tolist()
+            for group in optimiser.param_groups:
+                group["lr"] = learning_rate_at(settings, step)
             record = train_step(model, optimiser, make_batch([dataset[i] for i in picks]), settings, generator)
-            history.append({"step": step, **record})
+            history.append({"step": step, **record, "time_s": time.perf_counter() - clock})
+            steps.set_postfix(loss=f"{record['loss']:.4f}", bce=f"{record['bce']:.4f}", refresh=False)
             if (step + 1) % settings.checkpoint_every == 0 or step + 1 == settings.steps:
                 _checkpoint(model, optimiser, step + 1, history, out_dir)
     model.eval()
     return history
+
+
+def learning_rate_at(settings: TrainSettings, step: int) -> float:
+    f = settings.final_lr_fraction
+    return settings.learning_rate * (f + (1.0 - f) * 0.5 * (1.0 + math.cos(math.pi * step / settings.steps)))
 
 
 def _resume(model: LNDF, optimiser: torch.optim.Optimizer, out_dir: Path) -> tuple[int, list[dict[str, float]]]:
@@ -160,3 +190,56 @@ def _checkpoint(model: LNDF, optimiser: torch.optim.Optimizer, step: int, histor
         writer = csv.DictWriter(f, fieldnames=keys)
         writer.writeheader()
         writer.writerows(history)
+
+
+# The shipped weights' recipe (`ballpit/assets/weights/README.md`): about 20 minutes on one
+# thread of this shared 2-core machine. A higher rate than ConvONet's 1e-4, decayed, because
+# the budget allows thousands of steps, not hundreds of thousands.
+SHIPPED_RECIPE = TrainSettings(steps=2400, batch_size=8, learning_rate=1e-3, final_lr_fraction=0.05, num_threads=1)
+SHIPPED_QUERY_POINTS = 1024  # of each sample's 2048: half the decoder cost, same balance
+# Descriptors from every decoder block, the contrastive term acting on all of them: on train-split
+# instances this lifted 17 of 24 handles against 12 with the last block only (README there).
+SHIPPED_MODEL = LNDFConfig(descriptor_layers=(0, 1, 2, 3))
+
+
+def train_lndf(
+    data_dir: Path,
+    out_dir: Path,
+    settings: TrainSettings = SHIPPED_RECIPE,
+    model_config: LNDFConfig = SHIPPED_MODEL,
+    cloud_points: int | None = None,
+    query_points: int | None = SHIPPED_QUERY_POINTS,
+) -> str:
+    """Train an occupancy network on the shards in `data_dir` (`ballpit.datasets.shapes_data`),
+    checkpointing into and resuming from `out_dir`; write `out_dir/lndf.safetensors` and
+    `out_dir/losses.png`, and return the weights' content hash. `cloud_points` / `query_points`
+    train on that many of each sample's points (None: all)."""
+    dataset = load_shapes(data_dir, cloud_points, query_points)
+    with torch.random.fork_rng():
+        torch.manual_seed(settings.seed)  # the initial weights are part of the recipe
+        model = LNDF(model_config)
+    history = train(model, dataset, settings, out_dir)
+    plot_losses(history, out_dir / "losses.png")
+    return save_model(model, out_dir / "lndf.safetensors")
+
+
+def plot_losses(history: list[dict[str, float]], path: Path, window: int = 50) -> None:
+    """The loss terms against steps, each smoothed by a running mean over `window` steps."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.2))
+    steps = np.array([row["step"] for row in history])
+    for ax, key in zip(axes, ("loss", "bce", "contrastive")):
+        values = np.array([row[key] for row in history])
+        smooth = np.convolve(values, np.ones(window) / window, mode="valid") if len(values) >= window else values
+        ax.plot(steps, values, alpha=0.25, lw=0.5)
+        ax.plot(steps[len(steps) - len(smooth):], smooth)
+        ax.set_title(key)
+        ax.set_xlabel("step")
+        ax.set_yscale("log")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
