@@ -52,10 +52,18 @@ def main_job(
     from ballpit.config import load_config
     from ballpit.record.run import eval_specs, record_run
 
+    from ballpit.replay.view import build_view
+
     cfg = load_config(config or [], overrides or [])
     specs = [s for cls in MAIN_CLASSES for s in eval_specs(cls, 1, seed)]
     index = record_run(out, cfg, specs)
     _print_outcomes(out, index)
+    logs = [out / p for p in index["path"]]
+    rrd = out / "main.rrd"
+    if rrd.exists():
+        rrd.unlink()  # derived from the logs, rebuilt every time
+    build_view(logs, rrd, "save")
+    typer.echo(f"Rerun recording of the {len(logs)} episodes: {rrd}  (open it with: rerun {rrd})")
 
 
 def _print_outcomes(out: Path, index) -> None:
