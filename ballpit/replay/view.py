@@ -460,11 +460,13 @@ def _log_clouds(rec: rr.RecordingStream, root: str, by_topic: dict[str, list[Log
 # -- grasp ------------------------------------------------------------------------------------
 
 
-def gripper_outlines(positions: np.ndarray, quaternions: np.ndarray) -> np.ndarray:
-    """(N, 7, 3): for each world_from_hand pose, one strip from the left fingertip down to the
-    palm, along the stem to the hand origin and back, and out to the right fingertip."""
+def gripper_outlines(positions: np.ndarray, quaternions: np.ndarray, hand_offset=(0.0, 0.0, -0.1)) -> np.ndarray:
+    """(N, 7, 3): for each world_from_grasp pose (the grasp stage's end-effector frame, with the
+    panda_hand at `hand_offset` in it), one strip from the left fingertip down to the palm,
+    along the stem to the hand origin and back, and out to the right fingertip."""
     y, palm, tip = GRIPPER_HALF_WIDTH, GRIPPER_PALM_Z, GRIPPER_TIP_Z
     local = np.array([[0, y, tip], [0, y, palm], [0, 0, palm], [0, 0, 0], [0, 0, palm], [0, -y, palm], [0, -y, tip]])
+    local = local + np.asarray(hand_offset, dtype=np.float64)
     rotations = quaternion_to_matrix(np.asarray(quaternions).reshape(-1, 4))
     return np.einsum("nij,kj->nki", rotations, local) + np.asarray(positions).reshape(-1, 1, 3)
 
@@ -479,27 +481,29 @@ def energy_colors(energy: np.ndarray) -> np.ndarray:
     return (230 * ramp).astype(np.uint8)
 
 
-def _log_pose_set(rec: rr.RecordingStream, entity: str, messages: list[LoggedMessage], *, colored_by: str | None) -> None:
+def _log_pose_set(rec: rr.RecordingStream, entity: str, messages: list[LoggedMessage], *, colored_by: str | None,
+                  hand_offset) -> None:
     for m in messages:
         poses = m.value
         energy = poses.values.get(colored_by) if colored_by else None
         colors = energy_colors(energy) if energy is not None else [[160, 160, 160]]
         labels = [f"#{i} {e:.4f}" for i, e in enumerate(energy)] if energy is not None else None
         _at(rec, m.time)
-        outlines = gripper_outlines(poses.positions, poses.quaternions)
+        outlines = gripper_outlines(poses.positions, poses.quaternions, hand_offset)
         rec.log(entity, rr.LineStrips3D(outlines, colors=colors, labels=labels, radii=0.0015, show_labels=False))
 
 
 def _log_grasp(rec: rr.RecordingStream, root: str, by_topic: dict[str, list[LoggedMessage]], config: dict) -> None:
-    _log_pose_set(rec, f"{root}/candidates", by_topic.get(topics.GRASP_CANDIDATES, []), colored_by="energy")
-    _log_pose_set(rec, f"{root}/ground_truth", by_topic.get(topics.GRASP_GROUND_TRUTH, []), colored_by=None)
-    offset = config.get("grasping", {}).get("query_frame_offset", (0.0, 0.0, 0.0))
+    hand_offset = config.get("kinematics", {}).get("hand_offset", (0.0, 0.0, -0.1))
+    _log_pose_set(rec, f"{root}/candidates", by_topic.get(topics.GRASP_CANDIDATES, []), colored_by="energy", hand_offset=hand_offset)
+    _log_pose_set(rec, f"{root}/ground_truth", by_topic.get(topics.GRASP_GROUND_TRUTH, []), colored_by=None, hand_offset=hand_offset)
     for m in by_topic.get(topics.GRASP_POSE, []):
         _at(rec, m.time)
         rec.log(f"{root}/pose", rr.Transform3D(translation=m.value.position, quaternion=m.value.quaternion))
-        rec.log(f"{root}/pose/gripper", rr.LineStrips3D(gripper_outlines(np.zeros(3), [0, 0, 0, 1]), colors=[[40, 220, 90]], radii=0.003))
-        # The query points live in the query frame, which sits `query_frame_offset` ahead of the hand.
-        rec.log(f"{root}/pose/query_frame", rr.Transform3D(translation=offset))
+        outline = gripper_outlines(np.zeros(3), [0, 0, 0, 1], hand_offset)
+        rec.log(f"{root}/pose/gripper", rr.LineStrips3D(outline, colors=[[40, 220, 90]], radii=0.003))
+        # The query points live in the grasp frame itself.
+        rec.log(f"{root}/pose/query_frame", rr.Transform3D(translation=(0.0, 0.0, 0.0)))
     for m in by_topic.get(topics.GRASP_QUERY_POINTS, []):
         entity = f"{root}/query_points" if m.value.frame_id == "world" else f"{root}/pose/query_frame/points"
         _at(rec, m.time)
