@@ -11,6 +11,7 @@ the outcome it has (the balls are not in the pit), recorded as such.
 
 from __future__ import annotations
 
+import json
 import time
 import traceback
 from dataclasses import dataclass, field
@@ -27,6 +28,7 @@ from ballpit.log import events as ev
 from ballpit.log import topics
 from ballpit.log.codec import from_ns, to_ns
 from ballpit.log import types as t
+from ballpit.log.versions import code_revision
 from ballpit.log.writer import EpisodeWriter, NullWriter
 from ballpit.pipeline.grasping.stage import predict_grasp
 from ballpit.pipeline.kinematics.robot import panda_urdf_path
@@ -230,6 +232,11 @@ class _Episode:
             if k % steps_per_look == 0:
                 self._look(monitor, state, sample.positions)
         self.stage_times["execution"] = time.perf_counter() - t0
+        # The simulation is not a pure stage (no inputs digest), but its wall time belongs with theirs.
+        log.write(topics.stage("execution"), t.StageRecord(
+            "execution", "ok", "", json.dumps({"duration_s": end, "joint_log_decimation": decimation}),
+            self.stage_times["execution"], code_version=code_revision()["revision"], stamp=self.now(),
+        ))
 
     def _look(self, monitor: EpisodeMonitor, state: str, command: np.ndarray) -> None:
         w, log = self.world, self.log
