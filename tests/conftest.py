@@ -74,3 +74,22 @@ def episode_file(tmp_path, rng):
     path = tmp_path / "episode.mcap"
     write_episode(path, rng)
     return path
+
+
+def tiny_resources(seed: int, overrides: list[str]):
+    """Resources for real episodes in tests: a small randomly initialised L-NDF (the tests check
+    plumbing, not grasp accuracy), the shipped demos, and query points from `overrides`."""
+    import torch
+
+    from ballpit.datasets.demos import DemoSet, default_demo_path
+    from ballpit.pipeline.grasping.config import LNDFConfig
+    from ballpit.pipeline.grasping.model import LNDF
+    from ballpit.pipeline.grasping.query_points import query_points_from_config
+    from ballpit.pipeline.kinematics.robot import PandaArm
+    from ballpit.record.resources import Resources, grasp_demos
+
+    torch.manual_seed(seed)
+    model = LNDF(LNDFConfig(resolution=16, unet_levels=2)).eval()
+    grasping = Config().override(overrides).grasping
+    demos = grasp_demos(DemoSet.load(default_demo_path()))
+    return Resources(model, "random-init", demos, "shipped", query_points_from_config(grasping), PandaArm.load())

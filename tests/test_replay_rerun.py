@@ -7,31 +7,22 @@ import sys
 from pathlib import Path
 
 import pytest
-import torch
 
 from ballpit.config import Config
-from ballpit.datasets.demos import DemoSet, default_demo_path
 from ballpit.log import topics
 from ballpit.log.reader import EpisodeReader
-from ballpit.pipeline.grasping.config import LNDFConfig
-from ballpit.pipeline.grasping.model import LNDF
-from ballpit.pipeline.grasping.query_points import query_points_from_config
-from ballpit.pipeline.kinematics.robot import PandaArm
-from ballpit.record.resources import Resources, grasp_demos
 from ballpit.record.run import eval_specs
 from ballpit.record.runner import run_episode
 from ballpit.replay.rerun import rerun_batch, rerun_stage
+
+from conftest import tiny_resources
 
 SHORT = ["episode.duration_s=6", "grasping.iterations=20", "grasping.num_query_points=100"]
 
 
 @pytest.fixture(scope="module")
-def resources() -> Resources:
-    torch.manual_seed(1)
-    cfg = Config().override(SHORT)
-    model = LNDF(LNDFConfig(resolution=16, unet_levels=2)).eval()
-    demos = grasp_demos(DemoSet.load(default_demo_path()))
-    return Resources(model, "random-init", demos, "shipped", query_points_from_config(cfg.grasping), PandaArm.load())
+def resources():
+    return tiny_resources(1, SHORT)
 
 
 @pytest.fixture(scope="module")

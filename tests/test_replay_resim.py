@@ -3,33 +3,24 @@
 from __future__ import annotations
 
 import pytest
-import torch
 
 from ballpit.config import Config
-from ballpit.datasets.demos import DemoSet, default_demo_path
 from ballpit.log import topics
 from ballpit.log.reader import EpisodeReader
-from ballpit.pipeline.grasping.config import LNDFConfig
-from ballpit.pipeline.grasping.model import LNDF
-from ballpit.pipeline.grasping.query_points import query_points_from_config
-from ballpit.pipeline.kinematics.robot import PandaArm
-from ballpit.record.resources import Resources, grasp_demos
 from ballpit.record.run import eval_specs
 from ballpit.record.runner import run_episode
 from ballpit.replay.rerun import rerun_stage
 from ballpit.replay.resim import resim
+
+from conftest import tiny_resources
 
 SHORT = ["episode.duration_s=7", "grasping.iterations=15", "grasping.num_query_points=100"]
 CASES = [("mug", 0), ("mug", 1), ("basket", 0), ("bowl", 0), ("bowl", 1)]
 
 
 @pytest.fixture(scope="module")
-def resources() -> Resources:
-    torch.manual_seed(2)
-    cfg = Config().override(SHORT)
-    model = LNDF(LNDFConfig(resolution=16, unet_levels=2)).eval()
-    return Resources(model, "random-init", grasp_demos(DemoSet.load(default_demo_path())), "shipped",
-                     query_points_from_config(cfg.grasping), PandaArm.load())
+def resources():
+    return tiny_resources(2, SHORT)
 
 
 @pytest.mark.slow

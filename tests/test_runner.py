@@ -10,21 +10,16 @@ import shutil
 
 import numpy as np
 import pytest
-import torch
 
 from ballpit.analysis.table import episode_table
 from ballpit.config import Config
-from ballpit.datasets.demos import DemoSet, default_demo_path
 from ballpit.log import topics
 from ballpit.log.reader import EpisodeReader
-from ballpit.pipeline.grasping.config import LNDFConfig
-from ballpit.pipeline.grasping.model import LNDF
-from ballpit.pipeline.grasping.query_points import query_points_from_config
-from ballpit.pipeline.kinematics.robot import PandaArm
 from ballpit.record.executors import SerialExecutor
-from ballpit.record.resources import Resources, grasp_demos
 from ballpit.record.run import eval_specs, finished, record_run
 from ballpit.record.runner import run_episode
+
+from conftest import tiny_resources
 
 SHORT = ["episode.duration_s=8", "grasping.iterations=20", "grasping.num_query_points=100"]
 
@@ -35,11 +30,8 @@ def config() -> Config:
 
 
 @pytest.fixture(scope="module")
-def resources(config) -> Resources:
-    torch.manual_seed(0)
-    model = LNDF(LNDFConfig(resolution=16, unet_levels=2)).eval()
-    demos = grasp_demos(DemoSet.load(default_demo_path()))
-    return Resources(model, "random-init", demos, "shipped", query_points_from_config(config.grasping), PandaArm.load())
+def resources():
+    return tiny_resources(0, SHORT)
 
 
 @pytest.fixture(scope="module")
