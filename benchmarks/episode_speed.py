@@ -3,7 +3,8 @@
     .venv/bin/python benchmarks/episode_speed.py [--episodes 3] [--classes mug basket bowl] [key=value ...]
 
 Runs the same episodes (shipped weights and demos, default config unless overridden) twice,
-interleaved: once without a log (`NullWriter`) and once with the default logging, and prints
+interleaved (alternating which goes first): once without a log (`NullWriter`) and once with
+the default logging, and prints
 the median wall time per stage and per episode, and the cost of logging as a ratio.
 Floors (issue 6): one episode at most 15 s; logging at most 10 % on top.
 """
@@ -38,8 +39,9 @@ def main() -> None:
     specs = [s for cls in args.classes for s in eval_specs(cls, args.episodes, args.seed)]
     times: dict[str, dict[str, list[float]]] = {"off": {}, "on": {}}
     with tempfile.TemporaryDirectory() as tmp:
-        for spec in specs:
-            for mode in ("off", "on"):
+        for k, spec in enumerate(specs):
+            # alternate which mode goes first, so that neither always runs on a warmer machine
+            for mode in (("off", "on") if k % 2 == 0 else ("on", "off")):
                 out = Path(tmp) / f"{spec.episode_id}.mcap" if mode == "on" else None
                 summary = run_episode(spec, config, resources, out)
                 for stage in STAGES:
