@@ -84,3 +84,20 @@ def test_config_show_prints_resolved_yaml():
     proc = run("config", "show", "world.num_balls=4")
     assert proc.returncode == 0
     assert "num_balls: 4" in proc.stdout
+
+
+def test_record_demos_writes_logs_and_a_loadable_demo_set(tmp_path):
+    from ballpit.datasets.demos import DemoSet
+    from ballpit.log import topics
+    from ballpit.log.reader import EpisodeReader
+
+    proc = run("record", "demos", "--n", "1", "--out", str(tmp_path / "demos"))
+    assert proc.returncode == 0, proc.stderr
+    demo_set = DemoSet.load(tmp_path / "demos" / "mug_handle.npz")
+    assert len(demo_set) == 1
+    (log_path,) = (tmp_path / "demos" / "episodes").glob("*.mcap")
+    log = EpisodeReader(log_path)
+    assert log.card.kind == "demo" and log.last(topics.OUTCOME).success
+    assert {topics.GRASP_POSE, topics.DEMO_GRASP_OBJECT, topics.PERCEPTION_CLOUD, topics.GRASP_QUERY_POINTS} <= set(log.topic_names())
+    again = run("record", "demos", "--n", "1", "--out", str(tmp_path / "demos"))
+    assert again.returncode == 2 and "exists already" in again.stderr

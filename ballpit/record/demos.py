@@ -21,7 +21,8 @@ from ballpit.record.demonstrator import DemoResult, attempt_demos, make_demo_set
 
 
 def log_demo(path: Path, result: DemoResult, config: Config) -> None:
-    card = t.EpisodeCard(f"demo-{result.container.name}", "demo", result.container.object_class, result.container.name, result.seed)
+    card = t.EpisodeCard(f"demo-{result.container.name}", "demo", result.container.object_class, result.container.name,
+                         result.seed, num_balls=config.demo.num_balls)
     with EpisodeWriter(path, card, config.to_json()) as log:
         log.attach("object/mesh.obj", result.container.visual_mesh().export(file_type="obj").encode(), "model/obj")
         for frame in result.frames:
