@@ -110,6 +110,7 @@ class EpisodeReader:
             raise LogFormatError(f"{self.path} is not an MCAP file")
         self.complete = tail == MAGIC and len(head) == len(MAGIC)
         self._scan: _Scan | None = None
+        self._cached_records: dict[str, list[Any]] = {}
         if self.complete:
             self._load_summary()
         if not self.complete:
@@ -197,6 +198,12 @@ class EpisodeReader:
         return self._records("attachments")
 
     def _records(self, kind: str) -> list[Any]:
+        """Metadata or attachment records, read once: `card`, `config` and `metadata` all ask."""
+        if kind not in self._cached_records:
+            self._cached_records[kind] = self._read_records(kind)
+        return self._cached_records[kind]
+
+    def _read_records(self, kind: str) -> list[Any]:
         if self._scan is not None:
             return list(self._scan.metadata if kind == "metadata" else self._scan.attachments)
         with open(self.path, "rb") as f:

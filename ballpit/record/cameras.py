@@ -17,6 +17,7 @@ import numpy as np
 import pybullet as p
 
 from ballpit.log.types import CameraFrame, CameraIntrinsics, Pose
+from ballpit.pipeline.perception import geometry
 from ballpit.record.config import CameraConfig, CamerasConfig
 from ballpit.record.world import World
 
@@ -84,20 +85,10 @@ def capture(world: World, cameras: CamerasConfig) -> list[CameraFrame]:
     return [render(world, camera) for camera in cameras.cameras]
 
 
-def camera_points(frame: CameraFrame, mask: np.ndarray | None = None) -> np.ndarray:
-    """Points (N, 3) in the camera's optical frame for the pixels of `mask` with finite depth,
-    in row-major pixel order."""
-    k = frame.intrinsics
-    valid = np.isfinite(frame.depth)
-    if mask is not None:
-        valid &= np.asarray(mask, dtype=bool)
-    v, u = np.nonzero(valid)
-    z = frame.depth[v, u].astype(np.float64)
-    return np.column_stack([(u - k.cx) / k.fx * z, (v - k.cy) / k.fy * z, z])
-
-
 def deproject(frame: CameraFrame, mask: np.ndarray | None = None) -> np.ndarray:
-    """World points (N, 3) float64 of the pixels of `mask` (all pixels if None) that saw something."""
-    world_from_camera = frame.extrinsics.matrix()
-    points = camera_points(frame, mask)
-    return points @ world_from_camera[:3, :3].T + world_from_camera[:3, 3]
+    """World points (N, 3) float64 of the pixels of `mask` (all pixels if None) that saw something.
+
+    The pinhole maths is the perception stage's (`ballpit.pipeline.perception.geometry`); what
+    makes it exact for PyBullet is the principal point `intrinsics` publishes."""
+    pixels = None if mask is None else np.asarray(mask, dtype=bool)
+    return geometry.deproject(frame, pixels)[0]
