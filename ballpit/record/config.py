@@ -90,7 +90,6 @@ class EpisodeConfig(Section):
     # Where the grasp comes from: the L-NDF stage, or the container's ground-truth handle grasp
     # (an oracle that isolates kinematics and pouring from grasp prediction).
     grasp: Literal["lndf", "ground_truth"] = "lndf"
-    seed: int = Field(0, ge=0)
     joint_log_decimation: int = Field(1, ge=1, le=240)
 
 
