@@ -147,3 +147,45 @@ def test_query_points_live_in_the_grasp_frame(model):
         grid = model.encode(torch.from_numpy(cloud)[None])
         expected = model.descriptors(grid, torch.from_numpy(world.astype(np.float32))[None])[0]
     np.testing.assert_allclose(expected.numpy(), result.descriptors, atol=2e-5)
+
+
+def test_every_candidate_carries_the_gripper_verdict_and_the_winner_is_feasible_if_any_is(model):
+    result = _predict(model, config=CONFIG.model_copy(update={"num_inits": 12}))
+    values = result.candidates.values
+    for key in ("feasible", "collision_points", "points_between", "below_floor", "reachable"):
+        assert values[key].shape == (12,)
+    if values["feasible"].any():
+        assert values["feasible"][result.winner] == 1.0
+        feasible = values["feasible"] == 1.0
+        assert values["energy"][result.winner] == values["energy"][feasible & (values["iterations"] == values["iterations"].max())].min()
+
+
+def test_the_paper_method_is_one_config_away(model):
+    """L-NDF as published: no feasibility, unbounded translations, bounding-box initialisation."""
+    paper = CONFIG.model_copy(update={"feasibility": CONFIG.feasibility.model_copy(update={"enabled": False}),
+                                      "translation_margin": None, "init_translations": "bbox"})
+    result = _predict(model, config=paper)
+    energies = result.candidates.values["energy"]
+    assert result.winner == int(np.argmin(energies))
+    assert _predict(model, config=paper).grasp_pose == result.grasp_pose
+
+
+def test_demo_targets_are_reused_only_for_the_same_model_demos_and_points(model):
+    demos = _demos()
+    q = torch.from_numpy(query_points_from_config(CONFIG))
+    with torch.no_grad():
+        first = demo_target_descriptors(model, demos, q)
+        assert torch.equal(demo_target_descriptors(model, demos, q), first)
+        other = demo_target_descriptors(model, demos[:1], q)  # other demos: recomputed
+        assert not torch.equal(other, first)
+        assert torch.equal(demo_target_descriptors(model, demos, q + 0.001), demo_target_descriptors(model, demos, q + 0.001))
+        assert not torch.equal(demo_target_descriptors(model, demos, q + 0.001), first)
+        saved = [p.detach().clone() for p in model.parameters()]
+        try:
+            for p in model.parameters():  # weights changed in place: recomputed
+                p.mul_(1.1)
+            assert not torch.equal(demo_target_descriptors(model, demos, q), first)
+        finally:
+            for p, v in zip(model.parameters(), saved):
+                p.copy_(v)
+        assert torch.equal(demo_target_descriptors(model, demos, q), first)

@@ -36,6 +36,41 @@ class LNDFConfig(Section):
     padding: float = Field(0.1, ge=0.0)
 
 
+Vec3 = tuple[float, float, float]
+
+
+class FeasibilityConfig(Section):
+    """The open gripper against the observed cloud (`ballpit.pipeline.grasping.feasibility`).
+
+    Boxes in the grasp frame (m), measured on the Panda URDF with the fingers open (finger AABB
+    |x| <= 14.5 mm, |y| in [35.9, 70.4] mm, z in [-45.5, 16.3] mm; hand |x| <= 35.6 mm, |y| <= 108 mm,
+    z in [-130, -30] mm), the fingers' inner faces at the open width (|y| = 40 mm), the rest shrunk
+    by 2-4 mm for the AABBs' margin.
+
+    Reach: the arm stands at `robot_base_xy` and cannot take grasps that approach from below or
+    back toward its base (measured: such poses were the benchmark's `unreachable` failures), so
+    the approach axis's upward component must be at most `max_approach_up` and its component
+    toward the base (horizontal, from the grasp to the base) at most `max_approach_toward_base`.
+    """
+
+    enabled: bool = True
+    finger_half_width: float = Field(0.011, gt=0.0)
+    finger_y: tuple[float, float] = (0.040, 0.066)  # inner and outer face of a finger, |y|
+    finger_z: tuple[float, float] = (-0.044, 0.014)
+    palm_box: tuple[Vec3, Vec3] = ((-0.033, -0.104, -0.128), (0.033, 0.104, -0.032))
+    # Weight of `feasibility.collision_penalty` (per metre of summed depth) added to the
+    # descriptor energy during the descent, so that candidates slide out of the cloud and the
+    # floor; 0 leaves the energy L-NDF's alone (the verdict still ranks the candidates).
+    collision_weight: float = Field(0.1, ge=0.0)
+    penalty_points: int = Field(256, ge=1)  # cloud points the penalty looks at (every k-th)
+    max_collision_points: int = Field(0, ge=0)
+    floor_tolerance: float = Field(0.005, ge=0.0)  # m below the cloud's lowest point
+    min_points_between: int = Field(20, ge=0)
+    robot_base_xy: tuple[float, float] = (0.0, 0.0)
+    max_approach_up: float = Field(0.5, ge=-1.0, le=1.0)
+    max_approach_toward_base: float = Field(0.5, ge=-1.0, le=1.0)
+
+
 class GraspingConfig(Section):
     """Energy minimisation over grasp poses (L-NDF), plus the query points' box.
 
@@ -46,7 +81,12 @@ class GraspingConfig(Section):
     `iterations=500 num_query_points=1000 query_shape=box prune_at=[]` for the paper's method.
     """
 
-    num_inits: int = Field(20, ge=1, le=1024)
+    num_inits: int = Field(40, ge=1, le=1024)
+    # Where candidates start: uniform in the cloud's bounding box (L-NDF) or at observed points.
+    # Most of a container's bounding box is air, where the descriptor field is flat, so from
+    # "bbox" most candidates never reach the surface (measured: 1-2 of 20 ended with anything
+    # between the fingers); "cloud" starts every candidate on it.
+    init_translations: Literal["bbox", "cloud"] = "cloud"
     iterations: int = Field(200, ge=1, le=10000)
     learning_rate: float = Field(1e-2, gt=0.0)
     energy: Literal["l1", "cosine"] = "l1"
@@ -56,7 +96,7 @@ class GraspingConfig(Section):
     query_shape: Literal["box", "grid"] = "grid"  # a lattice in the box, or uniform random in it
     query_seed: int = 0  # of the random box points (they are fixed for a config, like demos)
     # Successive halving: the iterations at which the worse half of the candidates is dropped.
-    prune_at: tuple[int, ...] = (25, 50, 100)
+    prune_at: tuple[int, ...] = (10, 25, 50, 100)
     # Early stopping: stop once no candidate improved by more than the tolerance (energy units)
     # over `early_stop_patience` iterations; 0 disables it.
     early_stop_tol: float = Field(0.0, ge=0.0)
@@ -64,5 +104,10 @@ class GraspingConfig(Section):
     # Torch intra-op threads during the stage: part of what makes its result bit-exact. One,
     # because on a shared 2-core machine two threads made each kernel up to 100x slower.
     num_threads: int = Field(1, ge=1)
+    # The optimiser keeps each candidate's grasp origin inside the cloud's bounding box grown by
+    # this margin (m): the origin lies between the fingertips, so a grasp far from every
+    # observed point cannot hold anything. None: unbounded (the paper's method).
+    translation_margin: float | None = Field(0.02, ge=0.0)
+    feasibility: FeasibilityConfig = FeasibilityConfig()
     weights: str = "default"
     demos: str = "default"

@@ -37,6 +37,8 @@ from ballpit.pipeline.grasping.rotations import axis_angle_to_matrix, random_rot
 
 # Energy of candidate poses: (B, 3, 3) rotations, (B, 3) translations -> (B,) energies.
 EnergyFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+# Feasibility of candidate poses, same arguments -> (B,) bools (`feasibility.check`).
+FeasibleFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
 _ADAM_BETAS = (0.9, 0.999)
 _ADAM_EPS = 1e-8
@@ -52,6 +54,8 @@ class Schedule:
     min_candidates: int = 1
     early_stop_tol: float = 0.0  # 0 disables early stopping
     early_stop_patience: int = 20
+    # Box (lo, hi), each (3,), that the translations are projected into after every step.
+    bounds: tuple[torch.Tensor, torch.Tensor] | None = None
 
 
 @dataclass(frozen=True)
@@ -61,13 +65,16 @@ class Trace:
     `energies` (T + 1, K): the energy at each iteration, row T after the last step; NaN once a
     candidate was pruned. `rotations` (K, 3, 3) and `translations` (K, 3): each candidate's last
     pose (where it was pruned, or where the descent stopped). `winner`: index of the live
-    candidate with the lowest final energy.
+    candidate with the lowest final energy among the feasible ones (among all when none is, or
+    when no feasibility was given). `feasible` (K,): each last pose's verdict (all True without
+    a feasibility function).
     """
 
     energies: torch.Tensor
     rotations: torch.Tensor
     translations: torch.Tensor
     winner: int
+    feasible: torch.Tensor | None = None
 
     @property
     def iterations_run(self) -> int:
@@ -75,11 +82,17 @@ class Trace:
 
 
 def initial_poses(
-    num: int, cloud: torch.Tensor, generator: torch.Generator
+    num: int, cloud: torch.Tensor, generator: torch.Generator, translations: str = "bbox"
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """L-NDF's initialisation: rotations uniform on SO(3), translations uniform inside the
-    axis-aligned bounding box of the observed (N, 3) cloud. Rotations are drawn first."""
+    """Random initial poses: rotations uniform on SO(3), drawn first; translations uniform inside
+    the axis-aligned bounding box of the observed (N, 3) cloud (`"bbox"`, L-NDF's) or at
+    observed points drawn uniformly (`"cloud"`)."""
     rotations = random_rotations(num, generator, dtype=torch.float64).to(cloud.dtype)
+    if translations == "cloud":
+        picks = torch.randint(len(cloud), (num,), generator=generator)
+        return rotations, cloud[picks].clone()
+    if translations != "bbox":
+        raise ValueError(f"unknown initial translations {translations!r} (bbox or cloud)")
     lo, hi = cloud.min(0).values, cloud.max(0).values
     u = torch.rand(num, 3, generator=generator, dtype=torch.float64).to(cloud.dtype)
     return rotations, lo + u * (hi - lo)
@@ -90,8 +103,12 @@ def minimise(
     init_rotations: torch.Tensor,
     init_translations: torch.Tensor,
     schedule: Schedule,
+    feasible_fn: FeasibleFn | None = None,
 ) -> Trace:
-    """Descend all candidates together; return every candidate's energies and final pose."""
+    """Descend all candidates together; return every candidate's energies and final pose.
+
+    With `feasible_fn`, pruning drops infeasible candidates before feasible ones (by energy
+    within each group) and the winner is the best feasible candidate."""
     k = init_translations.shape[0]
     dtype = init_translations.dtype
     alive = torch.arange(k)
@@ -110,12 +127,18 @@ def minimise(
         best[alive] = torch.minimum(best[alive], energy.detach())
         best_at[alive] = torch.where(improved, step, best_at[alive])
         if step in schedule.prune_at and len(alive) > schedule.min_candidates:
-            keep = _better_half(energy.detach(), schedule.min_candidates)
+            infeasible = None
+            if feasible_fn is not None:
+                with torch.no_grad():
+                    infeasible = ~feasible_fn(*_poses(r0[alive], x))
+            keep = _better_half(energy.detach(), schedule.min_candidates, infeasible)
             with torch.no_grad():
                 last_r[alive], last_t[alive] = _poses(r0[alive], x)
             alive, x, grad = alive[keep], x[keep], grad[keep]
             adam = adam.select(keep)
         x = adam.step(x, grad, schedule.learning_rate)
+        if schedule.bounds is not None:
+            x[:, :3] = torch.maximum(torch.minimum(x[:, :3], schedule.bounds[1]), schedule.bounds[0])
         if schedule.early_stop_tol > 0 and step - int(best_at[alive].max()) >= schedule.early_stop_patience:
             break
     with torch.no_grad():
@@ -124,7 +147,13 @@ def minimise(
     history = history[: step + 2]
     history[-1, alive] = final
     last_r[alive], last_t[alive] = rotations, translations
-    return Trace(history, last_r, last_t, int(alive[final.argmin()]))
+    if feasible_fn is None:
+        return Trace(history, last_r, last_t, int(alive[final.argmin()]), torch.ones(k, dtype=torch.bool))
+    with torch.no_grad():
+        feasible = feasible_fn(last_r, last_t)
+    ranked = torch.where(feasible[alive], final, math.inf)
+    winner = alive[ranked.argmin()] if torch.isfinite(ranked).any() else alive[final.argmin()]
+    return Trace(history, last_r, last_t, int(winner), feasible)
 
 
 def _poses(r0: torch.Tensor, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -141,14 +170,17 @@ def _energy_and_grad(energy_fn: EnergyFn, r0: torch.Tensor, x: torch.Tensor) -> 
     return energy, grad
 
 
-def _better_half(energy: torch.Tensor, min_keep: int) -> torch.Tensor:
-    """Indices of the ceil(B / 2) (at least `min_keep`) lowest energies, in their original order.
+def _better_half(energy: torch.Tensor, min_keep: int, infeasible: torch.Tensor | None = None) -> torch.Tensor:
+    """Indices of the ceil(B / 2) (at least `min_keep`) lowest energies, in their original order;
+    with `infeasible` (B,) bools, every feasible candidate ranks before every infeasible one.
 
-    A stable sort makes ties resolve by index, so pruning is deterministic.
+    Stable sorts make ties resolve by index, so pruning is deterministic.
     """
     keep = max(min_keep, math.ceil(energy.shape[0] / 2))
-    order = torch.sort(energy, stable=True).indices[:keep]
-    return order.sort().values
+    order = torch.sort(energy, stable=True).indices
+    if infeasible is not None:
+        order = order[torch.sort(infeasible[order].to(torch.uint8), stable=True).indices]
+    return order[:keep].sort().values
 
 
 class _AdamState:

@@ -15,6 +15,8 @@ The stage record (timing, input digest) is the recorder's job: it wraps this cal
 
 from __future__ import annotations
 
+import weakref
+
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -22,6 +24,7 @@ import numpy as np
 import torch
 
 from ballpit.log.types import PointCloud, Pose, PoseSet
+from ballpit.pipeline.grasping import feasibility
 from ballpit.pipeline.grasping.config import GraspingConfig
 from ballpit.pipeline.grasping.model import LNDF
 from ballpit.pipeline.grasping.optimize import (
@@ -96,19 +99,54 @@ def predict_grasp(
         with torch.no_grad():
             grid = model.encode(points.unsqueeze(0))
         generator = torch.Generator().manual_seed(seed)
-        r_init, t_init = initial_poses(config.num_inits, points, generator)
+        r_init, t_init = initial_poses(config.num_inits, points, generator, config.init_translations)
         energy_fn = descriptor_energy(model, grid, q, target, config.energy)
-        trace = minimise(energy_fn, r_init, t_init, _schedule(config))
+        feasible_fn = None
+        if config.feasibility.enabled and config.feasibility.collision_weight > 0:
+            energy_fn = _with_collision_penalty(energy_fn, points, config)
+        if config.feasibility.enabled:
+            def feasible_fn(rotations: torch.Tensor, translations: torch.Tensor) -> torch.Tensor:
+                return feasibility.check(points, rotations, translations, config.feasibility).feasible
+        trace = minimise(energy_fn, r_init, t_init, _schedule(config, points), feasible_fn)
         with torch.no_grad():
             w = trace.winner
             chosen = pose_descriptors(model, grid, q, trace.rotations[w : w + 1], trace.translations[w : w + 1])[0]
-    return _result(trace, r_init, t_init, chosen, target, cloud.frame_id)
+            verdict = feasibility.check(points, trace.rotations, trace.translations, config.feasibility)
+    return _result(trace, r_init, t_init, chosen, target, cloud.frame_id, verdict)
 
 
 def demo_target_descriptors(
     model: LNDF, demos: Sequence[GraspDemo], query_points: torch.Tensor
 ) -> torch.Tensor:
-    """(Q, D): the mean over demos of the descriptors at each demo's grasp query points."""
+    """(Q, D): the mean over demos of the descriptors at each demo's grasp query points.
+
+    The last result is kept and returned again for the same model (same object, weights not
+    modified since: torch's per-tensor version counters, and the same read-out), the same demo
+    objects and equal query points: an episode run encodes the ten demos once, not per
+    episode. Anything else recomputes, so the function stays a pure one of its inputs."""
+    key = (
+        tuple(p._version for p in model.parameters()),
+        tuple(model.cfg.descriptor_layers),
+        query_points.detach().numpy().tobytes(),
+    )
+    cached = _TARGET_CACHE.get("last")
+    if cached is not None:
+        model_ref, cached_demos, cached_key, value = cached
+        if model_ref() is model and cached_key == key and len(cached_demos) == len(demos) and all(
+            a is b for a, b in zip(cached_demos, demos)
+        ):
+            return value.clone()
+    value = _demo_target_descriptors(model, demos, query_points)
+    _TARGET_CACHE["last"] = (weakref.ref(model), tuple(demos), key, value.clone())
+    return value
+
+
+_TARGET_CACHE: dict = {}
+
+
+def _demo_target_descriptors(
+    model: LNDF, demos: Sequence[GraspDemo], query_points: torch.Tensor
+) -> torch.Tensor:
     total = None
     with torch.no_grad():
         for demo in demos:
@@ -119,13 +157,32 @@ def demo_target_descriptors(
     return total / len(demos)
 
 
-def _schedule(config: GraspingConfig) -> Schedule:
+def _with_collision_penalty(energy_fn, points: torch.Tensor, config: GraspingConfig):
+    weight = config.feasibility.collision_weight
+    # A guide for the descent, not the verdict: an even subsample of the cloud (the perception
+    # stage's clouds are in random order) keeps its cost a fraction of the decoder's.
+    stride = max(1, len(points) // config.feasibility.penalty_points)
+    points = points[::stride]
+
+    def energy(rotations: torch.Tensor, translations: torch.Tensor) -> torch.Tensor:
+        penalty = feasibility.collision_penalty(points, rotations, translations, config.feasibility)
+        return energy_fn(rotations, translations) + weight * penalty
+
+    return energy
+
+
+def _schedule(config: GraspingConfig, cloud: torch.Tensor) -> Schedule:
+    bounds = None
+    if config.translation_margin is not None:
+        margin = config.translation_margin
+        bounds = (cloud.min(0).values - margin, cloud.max(0).values + margin)
     return Schedule(
         iterations=config.iterations,
         learning_rate=config.learning_rate,
         prune_at=config.prune_at,
         early_stop_tol=config.early_stop_tol,
         early_stop_patience=config.early_stop_patience,
+        bounds=bounds,
     )
 
 
@@ -155,6 +212,7 @@ def _result(
     chosen: torch.Tensor,
     target: torch.Tensor,
     frame_id: str,
+    verdict: feasibility.Feasibility,
 ) -> GraspResult:
     energies = trace.energies.numpy()
     finite = np.isfinite(energies)
@@ -162,6 +220,14 @@ def _result(
     values = {
         "energy": energies[last_row, np.arange(energies.shape[1])].astype(np.float64),
         "iterations": last_row.astype(np.float64),
+        # The open gripper against the cloud at each last pose (whether or not the config
+        # ranked by it): 1/0 verdict, cloud points inside the gripper, points between the
+        # fingers, deepest corner below the floor estimate (m), approach the arm can take (1/0).
+        "feasible": verdict.feasible.double().numpy(),
+        "collision_points": verdict.collisions.double().numpy(),
+        "points_between": verdict.between.double().numpy(),
+        "below_floor": verdict.below_floor.double().numpy(),
+        "reachable": verdict.reachable.double().numpy(),
     }
     candidates = _pose_set("grasp_candidates", trace.rotations, trace.translations, frame_id, values)
     initial = _pose_set("grasp_initial_candidates", r_init, t_init, frame_id, {})

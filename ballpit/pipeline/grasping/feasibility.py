@@ -1,0 +1,106 @@
+"""Which grasp candidates the open gripper could physically take, judged from the observed cloud.
+
+L-NDF ranks candidates by descriptor energy alone, so a pose whose query points look like the
+demos' can still put a finger through the container wall, the palm under the floor, or close on
+air. The stage uses this check to rank candidates (an infeasible candidate is pruned before any
+feasible one, and the winner is the feasible candidate of lowest energy), never to move them.
+Everything here comes from the stage's own inputs: the partial cloud and the poses.
+
+In the grasp frame (x across the fingers' width, y the closing direction, z the approach, origin
+between the fingertips) the open Panda gripper is three boxes, measured on the URDF with the
+fingers open (`GripperBoxes` defaults, each shrunk by a few millimetres so that the collision
+margin does not count): two fingers and the palm. A candidate is feasible when
+
+- at most `max_collision_points` cloud points lie inside the fingers or the palm;
+- no corner of those boxes lies more than `floor_tolerance` below the cloud's lowest point (the
+  container stands on the floor, so its lowest observed point estimates the floor);
+- at least `min_points_between` cloud points lie between the fingers (the gripper closes on
+  something);
+- the arm can approach that way: the approach axis (z) rises at most `max_approach_up` and
+  points back toward the robot's base at most `max_approach_toward_base` (cosines).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from ballpit.pipeline.grasping.config import FeasibilityConfig
+
+Box = tuple[tuple[float, float, float], tuple[float, float, float]]
+
+
+@dataclass(frozen=True)
+class Feasibility:
+    """Per candidate (B,): points of the cloud inside the gripper, the deepest corner below the
+    floor estimate (m, <= 0 when clear), points between the fingers, whether the arm can
+    approach that way, and the verdict."""
+
+    collisions: torch.Tensor
+    below_floor: torch.Tensor
+    between: torch.Tensor
+    reachable: torch.Tensor
+    feasible: torch.Tensor
+
+
+def gripper_boxes(config: FeasibilityConfig) -> list[Box]:
+    """The fingers' and the palm's boxes in the grasp frame, open gripper."""
+    w, (y0, y1), (z0, z1) = config.finger_half_width, config.finger_y, config.finger_z
+    fingers = [((-w, y0, z0), (w, y1, z1)), ((-w, -y1, z0), (w, -y0, z1))]
+    return fingers + [config.palm_box]
+
+
+def check(cloud: torch.Tensor, rotations: torch.Tensor, translations: torch.Tensor, config: FeasibilityConfig) -> Feasibility:
+    """Judge B candidate grasp frames (B, 3, 3), (B, 3) against the (N, 3) cloud."""
+    # Cloud points in every candidate's grasp frame: (B, N, 3).
+    local = (cloud.unsqueeze(0) - translations.unsqueeze(1)) @ rotations
+    collisions = torch.zeros(len(rotations), dtype=torch.long)
+    corners = []
+    for lo, hi in gripper_boxes(config):
+        lo_t, hi_t = local.new_tensor(lo), local.new_tensor(hi)
+        collisions += ((local >= lo_t) & (local <= hi_t)).all(-1).sum(-1)
+        box = torch.stack(torch.meshgrid(*[torch.stack([lo_t[i], hi_t[i]]) for i in range(3)], indexing="ij"), -1)
+        corners.append(box.reshape(8, 3))
+    corners = torch.cat(corners)  # (C, 3) in the grasp frame
+    world_z = (corners @ rotations.transpose(1, 2) + translations.unsqueeze(1))[..., 2]  # (B, C)
+    below_floor = (world_z.min(-1).values - cloud[:, 2].min()).clamp(max=0.0)
+    w, y0, (z0, z1) = config.finger_half_width, config.finger_y[0], config.finger_z
+    between_lo, between_hi = local.new_tensor((-w, -y0, z0)), local.new_tensor((w, y0, z1))
+    between = ((local >= between_lo) & (local <= between_hi)).all(-1).sum(-1)
+    reachable = approach_ok(rotations, translations, config)
+    feasible = (
+        (collisions <= config.max_collision_points)
+        & (below_floor >= -config.floor_tolerance)
+        & (between >= config.min_points_between)
+        & reachable
+    )
+    return Feasibility(collisions, below_floor, between, reachable, feasible)
+
+
+def approach_ok(rotations: torch.Tensor, translations: torch.Tensor, config: FeasibilityConfig) -> torch.Tensor:
+    """(B,) whether each grasp's approach axis is one the arm at `robot_base_xy` can take."""
+    approach = rotations[:, :, 2]
+    to_base = translations.new_tensor(config.robot_base_xy) - translations[:, :2]
+    to_base = to_base / to_base.norm(dim=-1, keepdim=True).clamp(min=1e-9)
+    toward_base = (approach[:, :2] * to_base).sum(-1)
+    return (approach[:, 2] <= config.max_approach_up) & (toward_base <= config.max_approach_toward_base)
+
+
+def collision_penalty(cloud: torch.Tensor, rotations: torch.Tensor, translations: torch.Tensor, config: FeasibilityConfig) -> torch.Tensor:
+    """(B,) differentiable measure (m) of how far the open gripper is inside the cloud and
+    below the floor estimate: the sum over cloud points of each point's depth inside the finger
+    and palm boxes (distance to the nearest face, 0 outside), plus the sum over the boxes'
+    corners of their depth below the cloud's lowest point. Zero for a clear pose."""
+    local = (cloud.unsqueeze(0) - translations.unsqueeze(1)) @ rotations
+    total = local.new_zeros(len(rotations))
+    corners = []
+    for lo, hi in gripper_boxes(config):
+        lo_t, hi_t = local.new_tensor(lo), local.new_tensor(hi)
+        depth = torch.minimum(local - lo_t, hi_t - local).min(-1).values  # > 0 inside
+        total = total + depth.clamp(min=0.0).sum(-1)
+        box = torch.stack(torch.meshgrid(*[torch.stack([lo_t[i], hi_t[i]]) for i in range(3)], indexing="ij"), -1)
+        corners.append(box.reshape(8, 3))
+    corners = torch.cat(corners)
+    world_z = (corners @ rotations.transpose(1, 2) + translations.unsqueeze(1))[..., 2]
+    return total + (cloud[:, 2].min() - world_z).clamp(min=0.0).sum(-1)

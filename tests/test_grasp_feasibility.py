@@ -1,0 +1,163 @@
+"""The open gripper against the observed cloud: collisions, floor, something to close on, reach;
+and how the optimiser and the stage use the verdict."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from ballpit.pipeline.grasping import feasibility
+from ballpit.pipeline.grasping.config import FeasibilityConfig
+from ballpit.pipeline.grasping.optimize import Schedule, initial_poses, minimise
+
+CFG = FeasibilityConfig()
+
+
+def plate(x: float = 0.5, height: float = 0.12, thickness: float = 0.006, step: float = 0.003) -> torch.Tensor:
+    """A thin vertical plate (normal along world y) standing on the floor at z = 0, centred on x."""
+    xs = np.arange(x - 0.04, x + 0.04, step)
+    zs = np.arange(0.0, height, step)
+    ys = np.linspace(-thickness / 2, thickness / 2, 3)
+    grid = np.stack(np.meshgrid(xs, ys, zs, indexing="ij"), -1).reshape(-1, 3)
+    return torch.tensor(grid, dtype=torch.float32)
+
+
+def top_down(position, closing=(0.0, 1.0, 0.0)) -> tuple[torch.Tensor, torch.Tensor]:
+    """A grasp frame approaching straight down (z = world -z), closing along `closing`."""
+    y = np.asarray(closing, dtype=float)
+    z = np.array([0.0, 0.0, -1.0])
+    x = np.cross(y, z)
+    r = np.stack([x, y, z], 1)
+    return torch.tensor(r, dtype=torch.float32)[None], torch.tensor([position], dtype=torch.float32)
+
+
+def test_fingers_straddling_a_plate_are_feasible():
+    r, t = top_down((0.5, 0.0, 0.10))
+    v = feasibility.check(plate(), r, t, CFG)
+    assert v.collisions.item() == 0 and v.between.item() >= CFG.min_points_between
+    assert v.reachable.item() and v.feasible.item()
+
+
+def test_a_finger_through_the_plate_is_a_collision():
+    r, t = top_down((0.5, 0.05, 0.10))  # the right finger (y in [-0.066, -0.040]) cuts the plate
+    v = feasibility.check(plate(), r, t, CFG)
+    assert v.collisions.item() > 0 and not v.feasible.item()
+
+
+def test_closing_on_air_is_infeasible():
+    r, t = top_down((0.5, 0.0, 0.30))
+    v = feasibility.check(plate(), r, t, CFG)
+    assert v.between.item() == 0 and v.collisions.item() == 0 and not v.feasible.item()
+
+
+def test_fingers_below_the_floor_are_infeasible():
+    r, t = top_down((0.5, 0.0, 0.005))  # fingertips 14 mm past the origin: under the floor
+    v = feasibility.check(plate(), r, t, CFG)
+    assert v.below_floor.item() < -CFG.floor_tolerance and not v.feasible.item()
+
+
+def test_approaching_from_below_or_back_toward_the_base_is_out_of_reach():
+    up = torch.eye(3)[None]  # z = world +z: the hand under the object
+    toward_base = torch.tensor([[0.0, 0.0, -1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]])[None]  # z = world -x
+    away = torch.tensor([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])[None]  # z = world +x
+    t = torch.tensor([[0.5, 0.0, 0.1]])
+    assert not feasibility.approach_ok(up, t, CFG).item()
+    assert not feasibility.approach_ok(toward_base, t, CFG).item()
+    assert feasibility.approach_ok(away, t, CFG).item()
+    moved_base = CFG.model_copy(update={"robot_base_xy": (1.0, 0.0)})  # now the base is beyond
+    assert feasibility.approach_ok(toward_base, t, moved_base).item()
+    assert not feasibility.approach_ok(away, t, moved_base).item()
+
+
+def _random_rotation(a, b, c) -> torch.Tensor:
+    from scipy.spatial.transform import Rotation
+
+    return torch.tensor(Rotation.from_euler("zyx", [a, b, c]).as_matrix(), dtype=torch.float32)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    st.floats(-math.pi, math.pi), st.floats(-1.5, 1.5), st.floats(-math.pi, math.pi),
+    st.floats(0.42, 0.58), st.floats(-0.05, 0.05), st.floats(0.0, 0.2), st.floats(-math.pi, math.pi),
+)
+def test_the_verdict_does_not_change_when_robot_scene_and_grasp_turn_together(a, b, c, x, y, z, yaw):
+    """Every criterion is stated in the grasp frame, against the floor, or relative to the base
+    at the origin: turning cloud and pose together about the base's vertical axis changes none."""
+    cloud = plate()
+    r, t = _random_rotation(a, b, c)[None], torch.tensor([[x, y, z]])
+    turn = _random_rotation(yaw, 0.0, 0.0)
+    before = feasibility.check(cloud, r, t, CFG)
+    after = feasibility.check(cloud @ turn.T, turn @ r, t @ turn.T, CFG)
+    assert after.collisions.item() == before.collisions.item()
+    assert after.between.item() == before.between.item()
+    assert after.below_floor.item() == pytest.approx(before.below_floor.item(), abs=1e-5)
+    # The reach test compares cosines with thresholds: allow disagreement only at the boundary.
+    if after.reachable.item() != before.reachable.item():
+        approach = r[0, :, 2]
+        to_base = -t[0, :2] / t[0, :2].norm()
+        margin = min(abs(approach[2].item() - CFG.max_approach_up),
+                     abs((approach[:2] * to_base).sum().item() - CFG.max_approach_toward_base))
+        assert margin < 1e-4
+
+
+def test_the_collision_penalty_is_zero_when_clear_and_pushes_out_of_the_plate():
+    cloud = plate()
+    r, clear = top_down((0.5, 0.0, 0.10))
+    assert feasibility.collision_penalty(cloud, r, clear, CFG).item() == 0.0
+    t = torch.tensor([[0.5, 0.05, 0.10]], requires_grad=True)  # right finger inside the plate
+    penalty = feasibility.collision_penalty(cloud, r, t, CFG)
+    assert penalty.item() > 0
+    (grad,) = torch.autograd.grad(penalty.sum(), [t])
+    # Descending the penalty moves the hand so that the finger leaves the plate (along world y).
+    assert abs(grad[0, 1].item()) > 0
+    stepped = (t - 1e-3 * grad / grad.norm()).detach()
+    assert feasibility.collision_penalty(cloud, r, stepped, CFG).item() < penalty.item()
+    low = torch.tensor([[0.5, 0.0, 0.0]])
+    assert feasibility.collision_penalty(cloud, r, low, CFG).item() > 0  # fingertips under the floor
+
+
+def test_the_winner_is_the_best_feasible_candidate_and_infeasible_ones_are_pruned_first():
+    target = torch.tensor([0.0, 0.0, 0.0])
+
+    def energy(rotations, translations):
+        return (translations - target).norm(dim=-1)
+
+    def feasible(rotations, translations):
+        return translations[:, 0] > 0.5  # the energy's minimum is infeasible
+
+    r = torch.eye(3).repeat(4, 1, 1)
+    t = torch.tensor([[0.1, 0, 0], [0.2, 0, 0], [0.9, 0, 0], [1.0, 0, 0]])
+    trace = minimise(energy, r, t, Schedule(iterations=5, learning_rate=1e-3, prune_at=(1,)), feasible)
+    assert trace.winner in (2, 3) and bool(trace.feasible[trace.winner])
+    # At iteration 1 the two infeasible (lower-energy) candidates were the ones dropped.
+    assert torch.isnan(trace.energies[-1, :2]).all() and torch.isfinite(trace.energies[-1, 2:]).all()
+    plain = minimise(energy, r, t, Schedule(iterations=5, learning_rate=1e-3, prune_at=(1,)))
+    assert plain.winner == 0  # without feasibility, energy alone decides
+
+
+def test_translations_are_kept_inside_the_bounds():
+    def energy(rotations, translations):
+        return -translations[:, 0]  # runs off to +x for ever
+
+    r, t = torch.eye(3)[None], torch.zeros(1, 3)
+    bounds = (torch.tensor([-0.1, -0.1, -0.1]), torch.tensor([0.05, 0.1, 0.1]))
+    trace = minimise(energy, r, t, Schedule(iterations=50, learning_rate=1e-2, bounds=bounds))
+    assert trace.translations[0, 0].item() == pytest.approx(0.05)
+    free = minimise(energy, r, t, Schedule(iterations=50, learning_rate=1e-2))
+    assert free.translations[0, 0].item() > 0.4
+
+
+def test_initial_translations_at_cloud_points_are_cloud_points_and_seeded():
+    cloud = plate()
+    r1, t1 = initial_poses(16, cloud, torch.Generator().manual_seed(3), "cloud")
+    r2, t2 = initial_poses(16, cloud, torch.Generator().manual_seed(3), "cloud")
+    assert torch.equal(r1, r2) and torch.equal(t1, t2)
+    distances = torch.cdist(t1, cloud).min(1).values
+    assert distances.max().item() == 0.0
+    _, t_box = initial_poses(16, cloud, torch.Generator().manual_seed(3), "bbox")
+    assert torch.cdist(t_box, cloud).min(1).values.max().item() > 0.0
+    with pytest.raises(ValueError, match="unknown initial translations"):
+        initial_poses(4, cloud, torch.Generator(), "sphere")
