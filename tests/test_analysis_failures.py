@@ -97,7 +97,8 @@ def _write_stages(log: EpisodeWriter, ep: Episode, ran: list[str]) -> None:
             # a pruned candidate with a lower energy than the chosen one: the table must not take the minimum
             positions = np.stack([chosen + 0.05, chosen, chosen - 0.05])
             log.write(topics.GRASP_CANDIDATES, t.PoseSet("grasp_candidates", positions, np.tile(turn, (3, 1)),
-                                                         {"energy": np.array([0.05, 0.02, 0.01])}), stamp)
+                                                         {"energy": np.array([0.05, 0.02, 0.01]),
+                                                          "feasible": np.array([1.0, 1.0, 0.0])}), stamp)
             log.write(topics.GRASP_POSE, t.Pose(chosen, turn), stamp)
         if stage == "kinematics" and ep.statuses[stage] != "error":
             for name, values in (("position_error_mm", ep.ik_error_mm), ("rotation_error_deg", np.divide(ep.ik_error_mm, 10)),

@@ -22,8 +22,8 @@ COLUMNS = [
     "episode_id", "kind", "object_class", "object_instance", "seed", "yaw", "num_balls",
     "success", "failure_mode", "secondary", "evidence", "warnings", "balls_total", "balls_in_pit", "complete",
     "status_perception", "time_perception_s", "status_grasping", "time_grasping_s", "status_kinematics", "time_kinematics_s",
-    "mask_iou", "cloud_precision", "cloud_coverage", "grasp_energy", "grasp_distance_mm", "grasp_angle_deg",
-    "ik_position_error_max_mm", "ik_rotation_error_max_deg", "manipulability_min",
+    "mask_iou", "cloud_precision", "cloud_coverage", "grasp_energy", "grasp_feasible", "grasp_feasible_candidates",
+    "grasp_distance_mm", "grasp_angle_deg", "ik_position_error_max_mm", "ik_rotation_error_max_deg", "manipulability_min",
     "contact_events", "events", "final_ball_positions",
     "code_version", "code_revision", "code_dirty", "weights_sha256", "path",
 ]
@@ -45,6 +45,7 @@ def test_every_column_is_there_and_right(tmp_path):
     assert row["mask_iou"] == pytest.approx(0.94)  # the camera without the container (NaN) is left out
     assert (row["cloud_precision"], row["cloud_coverage"]) == (0.98, 0.97)
     assert row["grasp_energy"] == 0.02  # the chosen candidate's, not the lowest
+    assert (row["grasp_feasible"], row["grasp_feasible_candidates"]) == (1.0, 2.0)
     assert row["grasp_distance_mm"] == pytest.approx(12.0) and row["grasp_angle_deg"] == pytest.approx(10.0)
     assert row["ik_position_error_max_mm"] == 3.5 and row["ik_rotation_error_max_deg"] == 0.35
     assert row["manipulability_min"] == 0.03

@@ -17,6 +17,9 @@ Columns, in order:
                                            perception, grasping, kinematics, then any other
     mask_iou, cloud_precision, cloud_coverage      perception against the ground truth
     grasp_energy                           L-NDF energy of the chosen candidate
+    grasp_feasible, grasp_feasible_candidates   the chosen candidate's gripper verdict (1/0;
+                                           NaN for logs made before the verdict existed) and
+                                           how many candidates passed it
     grasp_distance_mm, grasp_angle_deg     chosen grasp to the nearest valid handle grasp
     ik_position_error_max_mm, ik_rotation_error_max_deg, manipulability_min   over the plan
     contact_events                         unexpected contacts (touched or displaced the container)
@@ -110,6 +113,18 @@ def _stage_names(found: Found) -> list[str]:
     return [*PIPELINE_STAGES, *(n for n in logged if n not in PIPELINE_STAGES)]
 
 
+def _chosen_candidate(found: Found) -> dict[str, float]:
+    """The chosen candidate's gripper verdict and the number of feasible candidates (NaN when
+    the log has no verdict)."""
+    pose, candidates = _last(found, topics.GRASP_POSE), _last(found, topics.GRASP_CANDIDATES)
+    out = {"grasp_feasible": float("nan"), "grasp_feasible_candidates": float("nan")}
+    if pose is None or candidates is None or "feasible" not in candidates.values or not len(candidates.positions):
+        return out
+    chosen = int(np.argmin(np.linalg.norm(candidates.positions - pose.position, axis=1)))
+    feasible = np.asarray(candidates.values["feasible"])
+    return {"grasp_feasible": float(feasible[chosen]), "grasp_feasible_candidates": float(np.sum(feasible == 1.0))}
+
+
 def _chosen_grasp(found: Found) -> tuple[float, float, float]:
     """Energy of the chosen candidate, and its distance (mm) and angle (deg) to the handle."""
     pose, truth = _last(found, topics.GRASP_POSE), _last(found, topics.GRASP_GROUND_TRUTH)
@@ -187,6 +202,7 @@ def _measure_columns(found: Found, s: EpisodeSignals) -> dict[str, Any]:
         "cloud_precision": s.cloud_precision,
         "cloud_coverage": s.cloud_coverage,
         "grasp_energy": energy,
+        **_chosen_candidate(found),
         "grasp_distance_mm": distance,
         "grasp_angle_deg": angle,
         "ik_position_error_max_mm": _reduce(diagnostics("position_error_mm"), np.max),
