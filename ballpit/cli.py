@@ -176,23 +176,24 @@ def evaluate(
 ) -> None:
     """The paper's protocol: held-out instances, random yaw, balls dropped from random heights,
     40 s, per class; in parallel, resumable, with the report at the end."""
-    import os
-
-    from ballpit.analysis.report import write_report
     from ballpit.config import load_config
     from ballpit.record.executors import make_executor
-    from ballpit.record.run import eval_specs, record_run
 
     settings, overrides = _split_evaluation_args(args or [])
     classes = [c for c in settings.get("classes", "mug,basket,bowl").split(",") if c]
     try:
         episodes, seed = int(settings.get("episodes", 100)), int(settings.get("seed", 0))
-        workers = int(settings.get("workers", os.cpu_count() or 1))
+        workers = int(settings["workers"]) if "workers" in settings else None  # the executor's default
     except ValueError as err:
         raise UserError(f"evaluation setting: {err}") from None
     cfg = load_config([], overrides)
-    specs = [s for cls in classes for s in eval_specs(cls, episodes, seed)]
+    # before the heavy imports below: a wrong executor setting is refused at once
     executor = make_executor(settings.get("executor", "process"), workers, settings.get("ray_address"))
+
+    from ballpit.analysis.report import write_report
+    from ballpit.record.run import eval_specs, record_run
+
+    specs = [s for cls in classes for s in eval_specs(cls, episodes, seed)]
     index = record_run(out, cfg, specs, executor=executor)
     typer.echo(f"{int(index['success'].sum())}/{len(index)} succeeded")
     typer.echo(f"report: {write_report(out, out / 'report')}")

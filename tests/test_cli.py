@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -101,3 +102,35 @@ def test_record_demos_writes_logs_and_a_loadable_demo_set(tmp_path):
     assert {topics.GRASP_POSE, topics.DEMO_GRASP_OBJECT, topics.PERCEPTION_CLOUD, topics.GRASP_QUERY_POINTS} <= set(log.topic_names())
     again = run("record", "demos", "--n", "1", "--out", str(tmp_path / "demos"))
     assert again.returncode == 2 and "exists already" in again.stderr
+
+
+def test_evaluate_on_ray_without_ray_installed_names_the_fix(tmp_path):
+    """As if Ray were not installed (its import fails): one line naming the extra, status 2, nothing made."""
+    out = tmp_path / "run"
+    hide_ray = "import sys; sys.modules['ray'] = None; from ballpit.cli import main; main()"
+    proc = subprocess.run([sys.executable, "-c", hide_ray, "evaluate", "executor=ray", "episodes=1", "--out", str(out)],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2, proc.stderr
+    assert "pip install 'ballpit[ray]'" in proc.stderr
+    assert "Traceback" not in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+    assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    "args,message",
+    [
+        (["executor=ray", "ray_address=127.0.0.1:1"], "ray_address=127.0.0.1:1: no Ray cluster reachable there"),
+        (["executor=ray", "ray_address=nowhere"], "expected auto, HOST:PORT or ray://HOST:PORT"),
+        (["executor=ray", "workers=0"], "workers=0: at least 1"),
+        (["executor=process", "ray_address=127.0.0.1:1"], "ray_address is for executor=ray"),
+    ],
+)
+def test_evaluate_ray_settings_errors_are_one_line_status_2(tmp_path, args, message):
+    if "ray_address=" in args[1] and args[0] == "executor=ray" and os.environ.get("BALLPIT_ALLOW_NO_RAY") == "1":
+        pytest.importorskip("ray")  # without Ray these stop at 'needs Ray' (tests/test_executors.py says when that may be)
+    out = tmp_path / "run"
+    proc = run("evaluate", *args, "episodes=1", "--out", str(out))
+    assert proc.returncode == 2, proc.stderr
+    assert message in proc.stderr
+    assert "Traceback" not in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+    assert not out.exists()

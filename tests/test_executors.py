@@ -1,48 +1,191 @@
-"""Executors: a pool of processes records the same logs as one process, bit for bit."""
+"""Executors: a pool of processes, and Ray (a cluster joined by address, or a local instance it
+starts), record the same logs as one process, bit for bit.
+
+The Ray tests need the `ray` extra, which `./bp test` installs: without Ray they fail (CI must not
+pass a Ray test it skipped) unless BALLPIT_ALLOW_NO_RAY=1 says to skip them.
+"""
 
 from __future__ import annotations
 
-import numpy as np
+import dataclasses
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
 import pytest
 import torch
 
 from ballpit.config import Config
-from ballpit.log import topics
+from ballpit.errors import UserError
+from ballpit.log import types as t
+from ballpit.log.digest import digest
 from ballpit.log.reader import EpisodeReader
 from ballpit.pipeline.grasping.config import LNDFConfig
 from ballpit.pipeline.grasping.model import LNDF, save_model
-from ballpit.record.executors import ProcessExecutor, SerialExecutor, make_executor
+from ballpit.record.executors import ProcessExecutor, RayExecutor, SerialExecutor, make_executor
 from ballpit.record.run import eval_specs, episode_path, record_run
+
+BALLPIT = str(Path(sys.executable).with_name("ballpit"))
+SPECS = eval_specs("mug", 1, seed=5) + eval_specs("bowl", 1, seed=5)
+
+
+def require_ray():
+    if os.environ.get("BALLPIT_ALLOW_NO_RAY") == "1":
+        return pytest.importorskip("ray")
+    try:
+        import ray
+    except ImportError:
+        pytest.fail("ray is not installed: ./bp test installs the extra (pip install -e '.[ray]'); BALLPIT_ALLOW_NO_RAY=1 skips the Ray tests")
+    return ray
 
 
 @pytest.fixture(scope="module")
-def config(tmp_path_factory) -> Config:
+def ray():
+    """The ray module (first among a test's fixtures, so that a missing Ray stops it at once)."""
+    return require_ray()
+
+
+@pytest.fixture(scope="module")
+def overrides(tmp_path_factory) -> list[str]:
+    """Short episodes with a small random-init L-NDF (the same as tests/conftest.py's
+    `tiny_resources`), saved to a file because worker processes load their own resources."""
     torch.manual_seed(3)
     weights = tmp_path_factory.mktemp("weights") / "tiny.safetensors"
     save_model(LNDF(LNDFConfig(resolution=16, unet_levels=2)), weights)
-    return Config().override(["episode.duration_s=6", "grasping.iterations=10", "grasping.num_query_points=100", f"grasping.weights={weights}"])
+    return ["episode.duration_s=2", "grasping.iterations=10", "grasping.num_query_points=100", f"grasping.weights={weights}"]
 
 
-def _signature(path):
+@pytest.fixture(scope="module")
+def config(overrides) -> Config:
+    return Config().override(overrides)
+
+
+@pytest.fixture(scope="module")
+def serial(tmp_path_factory, config) -> Path:
+    """The reference: the episodes recorded in this process."""
+    out = tmp_path_factory.mktemp("runs") / "serial"
+    record_run(out, config, SPECS, progress=False, executor=SerialExecutor())
+    return out
+
+
+def log_digest(path: Path) -> str:
+    """Everything in a log (card, config, metadata, attachments, every message with its time and
+    topic) but the stages' wall times, which no two runs share."""
     log = EpisodeReader(path)
-    joints = np.concatenate([b.positions for b in log.values(topics.JOINT_STATE)])
-    return joints.tobytes(), log.last(topics.GRASP_POSE), log.last(topics.OUTCOME).balls_in_pit
+    messages = []
+    for m in log.messages():
+        value = dataclasses.replace(m.value, wall_time_s=0.0) if isinstance(m.value, t.StageRecord) else m.value
+        messages.append((m.topic, m.time, value))
+    return digest([log.metadata, log.attachments, messages])
+
+
+def assert_same_logs(a: Path, b: Path, specs=SPECS) -> None:
+    for spec in specs:
+        assert log_digest(episode_path(a, spec)) == log_digest(episode_path(b, spec)), spec.episode_id
 
 
 @pytest.mark.slow
-def test_process_pool_matches_serial(tmp_path, config):
-    specs = eval_specs("mug", 1, seed=5) + eval_specs("bowl", 1, seed=5)
-    serial = record_run(tmp_path / "serial", config, specs, progress=False, executor=SerialExecutor())
-    pooled = record_run(tmp_path / "pooled", config, specs, progress=False, executor=ProcessExecutor(2))
-    assert list(serial["episode_id"]) == list(pooled["episode_id"])
-    for spec in specs:
-        assert _signature(episode_path(tmp_path / "serial", spec)) == _signature(episode_path(tmp_path / "pooled", spec))
+def test_process_pool_matches_serial(tmp_path, config, serial):
+    pooled = record_run(tmp_path / "pooled", config, SPECS, progress=False, executor=ProcessExecutor(2))
+    assert list(pooled["episode_id"]) == [s.episode_id for s in SPECS]
+    assert_same_logs(serial, tmp_path / "pooled")
+
+
+def test_log_digest_sees_a_difference(tmp_path, serial):
+    """The comparison above can fail: another episode's log has another digest."""
+    mug, bowl = (episode_path(serial, s) for s in SPECS)
+    assert log_digest(mug) == log_digest(mug) and log_digest(mug) != log_digest(bowl)
+
+
+@pytest.mark.slow
+def test_cli_evaluate_on_a_local_ray_instance_matches_serial(ray, tmp_path, overrides, serial):
+    """`ballpit evaluate executor=ray` with no address starts a Ray instance here, quietly; one
+    worker records both episodes, one after the other."""
+    out = tmp_path / "cli"
+    env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
+    proc = subprocess.run(
+        [BALLPIT, "evaluate", "executor=ray", "workers=1", "classes=mug,bowl", "episodes=1", "seed=5", *overrides, "--out", str(out)],
+        capture_output=True, text=True, timeout=300, env=env,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert "report:" in proc.stdout
+    noisy = [line for line in proc.stderr.splitlines() if "INFO" in line or "WARNING" in line or " W " in line]
+    assert not noisy, noisy
+    assert_same_logs(serial, out)
+
+
+HEAD = """
+import logging, sys, ray
+ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level=logging.ERROR)
+print(ray.get_runtime_context().gcs_address, flush=True)
+sys.stdin.read()  # until the test closes it
+ray.shutdown()
+"""
+
+
+@pytest.fixture(scope="module")
+def ray_cluster(ray):
+    """A local Ray cluster of 2 CPUs in a process of its own (as a head node is), for a driver
+    to join by address; stopped when the module's tests are done. Token authentication is off
+    in it: a driver only uses a token when RAY_AUTH_MODE=token was set before it imported Ray."""
+    env = {**os.environ, "RAY_AUTH_MODE": "disabled"}
+    head = subprocess.Popen([sys.executable, "-c", HEAD], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env)
+    address = head.stdout.readline().strip()
+    if not address:
+        head.kill()
+        pytest.fail(f"the Ray head did not start (exit status {head.wait()})")
+    yield address
+    head.stdin.close()
+    try:
+        head.wait(timeout=60)
+    except subprocess.TimeoutExpired:
+        head.kill()
+
+
+def _reachable(address: str) -> bool:
+    host, _, port = address.rpartition(":")
+    try:
+        socket.create_connection((host, int(port)), timeout=5).close()
+    except OSError:
+        return False
+    return True
+
+
+@pytest.mark.slow
+def test_ray_cluster_by_address_matches_serial(ray, tmp_path, config, serial, ray_cluster):
+    # workers unset: one per CPU of the cluster (2), so both episodes run at once
+    index = record_run(tmp_path / "ray", config, SPECS, progress=False, executor=RayExecutor(ray_cluster))
+    assert list(index["episode_id"]) == [s.episode_id for s in SPECS]
+    assert list(index["path"]) == [f"episodes/{s.episode_id}.mcap" for s in SPECS]
+    assert_same_logs(serial, tmp_path / "ray")
+    assert not ray.is_initialized()  # the driver let go of the cluster it joined...
+    assert _reachable(ray_cluster)  # ...and left it running
+
+
+@pytest.mark.slow
+def test_ray_worker_errors_reach_the_driver_as_themselves(ray, tmp_path, config, overrides, ray_cluster):
+    # in an episode: the log's directory is not there on the worker (no shared filesystem)
+    executor = RayExecutor(ray_cluster, workers=1)
+    with pytest.raises(UserError, match="is not there on Ray node .* every node mounts") as err:
+        list(executor.run(config, [(SPECS[0], tmp_path / "elsewhere" / "episodes" / "x.mcap")]))
+    assert "\n" not in str(err.value)
+    assert not ray.is_initialized()
+    # in a worker's set-up: resources it cannot load
+    broken = Config().override([*overrides, f"grasping.weights={tmp_path / 'missing.safetensors'}"])
+    with pytest.raises(UserError, match="no weights file at"):
+        record_run(tmp_path / "run", broken, SPECS[:1], progress=False, executor=RayExecutor(ray_cluster, workers=1))
+    assert not ray.is_initialized() and _reachable(ray_cluster)
 
 
 def test_make_executor():
-    from ballpit.errors import UserError
-
     assert isinstance(make_executor("process", 1), SerialExecutor)
     assert isinstance(make_executor("process", 2), ProcessExecutor)
+    assert isinstance(make_executor("serial", None), SerialExecutor)
     with pytest.raises(UserError, match="unknown executor"):
         make_executor("threads", 2)
+    with pytest.raises(UserError, match="workers=0"):
+        make_executor("process", 0)
+    with pytest.raises(UserError, match="ray_address is for executor=ray"):
+        make_executor("process", 2, "auto")

@@ -9,18 +9,23 @@ directory says, which for Ray must be a path every worker can reach (a shared fi
 
 from __future__ import annotations
 
+import logging
 import multiprocessing
+import os
+import socket
 from collections.abc import Iterator
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from pathlib import Path
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 from ballpit.config import Config
 from ballpit.errors import UserError
-from ballpit.record.resources import Resources
-from ballpit.record.runner import EpisodeSpec, EpisodeSummary, run_episode
 
-Job = tuple[EpisodeSpec, Path]
+if TYPE_CHECKING:  # the runner and the resources import torch and the models: only where episodes run
+    from ballpit.record.resources import Resources
+    from ballpit.record.runner import EpisodeSpec, EpisodeSummary
+
+Job = tuple["EpisodeSpec", Path]
 
 
 class Executor(Protocol):
@@ -35,6 +40,9 @@ class SerialExecutor:
     def run(self, config: Config, jobs: list[Job]) -> Iterator[EpisodeSummary]:
         if not jobs:
             return
+        from ballpit.record.resources import Resources
+        from ballpit.record.runner import run_episode
+
         resources = self.resources or Resources.load(config)
         for spec, path in jobs:
             yield run_episode(spec, config, resources, path)
@@ -44,11 +52,23 @@ _WORKER: dict[str, object] = {}
 
 
 def _init_worker(config_json: str) -> None:
+    import torch
+
+    from ballpit.record.resources import Resources
+
+    # One intra-op thread per worker: the pool already has a worker per core, and torch's
+    # default (a thread per core in every worker) oversubscribed the cores (measured: 6 episodes
+    # on 2 workers took 125 s against 89-95 s serial). Stages that need a fixed thread count for
+    # bit-exact results (the grasp stage) set their own.
+    torch.set_num_threads(1)
+
     config = Config.from_json(config_json)
     _WORKER["config"], _WORKER["resources"] = config, Resources.load(config)
 
 
 def _work(job: Job) -> EpisodeSummary:
+    from ballpit.record.runner import run_episode
+
     spec, path = job
     return run_episode(spec, _WORKER["config"], _WORKER["resources"], path)
 
@@ -73,34 +93,125 @@ class ProcessExecutor:
 
 
 class RayExecutor:
-    """Episodes as Ray tasks: a local instance by default, or the cluster at `address`."""
+    """Episodes as tasks on Ray actors, each of which loads the resources once (as a pool worker does).
+
+    `address` None (and no RAY_ADDRESS): a local Ray instance is started for the run (no
+    dashboard, quiet logs, `workers` CPUs) and shut down after it. Otherwise the cluster there
+    ('auto', HOST:PORT or ray://HOST:PORT) is joined at once, so that a wrong address is refused
+    before anything is recorded, and let go of (left running) after the run. A Ray session this
+    process already had is used as it is and left open. The workers write each log at the run
+    directory's absolute path: on a cluster, a filesystem every node mounts at the same path.
+    """
 
     def __init__(self, address: str | None = None, workers: int | None = None) -> None:
-        try:
-            import ray  # noqa: F401
-        except ImportError:
-            raise UserError("executor=ray needs Ray: pip install 'ballpit[ray]'") from None
-        self.address, self.workers = address, workers
+        ray = _import_ray()
+        if workers is not None and workers < 1:
+            raise UserError(f"workers={workers}: at least 1")
+        self.address = address or os.environ.get("RAY_ADDRESS") or None  # Ray's own variable, as ray.init reads it
+        self.workers = workers
+        self._owned = False  # whether the Ray session open in this process is ours to close
+        if self.address is not None:
+            self._connect(ray)
 
     def run(self, config: Config, jobs: list[Job]) -> Iterator[EpisodeSummary]:
-        import ray
-
-        if not jobs:
-            return
-        started = not ray.is_initialized()
-        if started:
-            ray.init(address=self.address, num_cpus=self.workers if self.address is None else None,
-                     include_dashboard=False, log_to_driver=False)
+        ray = _import_ray()
+        self._connect(ray)
+        actors: list = []
         try:
+            if not jobs:
+                return
+            count = min(len(jobs), self.workers or max(1, int(ray.cluster_resources().get("CPU", 1))))
             worker = _ray_worker_class()
-            actors = [worker.remote(config.to_json()) for _ in range(self.workers or 1)]
-            refs = [actors[i % len(actors)].run.remote(job) for i, job in enumerate(jobs)]
-            while refs:
-                done, refs = ray.wait(refs, num_returns=1)
-                yield ray.get(done[0])
+            actors = [worker.remote(config.to_json()) for _ in range(count)]
+            todo = list(reversed(jobs))
+            running: dict = {}  # ObjectRef -> (actor, job)
+
+            def submit(actor) -> None:
+                spec, path = job = todo.pop()
+                running[actor.run.remote((spec, Path(path).absolute()))] = (actor, job)
+
+            for actor in actors:
+                if todo:
+                    submit(actor)
+            while running:
+                (ref,), _ = ray.wait(list(running), num_returns=1)
+                actor, (spec, path) = running.pop(ref)
+                summary = _ray_result(ray, ref)
+                if todo:
+                    submit(actor)  # one episode at a time per actor: the fast ones take more
+                else:
+                    ray.kill(actor)  # its CPU may be what a pending actor waits for
+                    actors.remove(actor)
+                summary.path = path  # as the job named it (the worker got it absolute)
+                yield summary
         finally:
-            if started:
+            for actor in actors:
+                ray.kill(actor)
+            if self._owned:
                 ray.shutdown()
+                self._owned = False
+
+    def _connect(self, ray) -> None:
+        """Join the cluster at the address, or start a local instance, unless a session is open."""
+        if ray.is_initialized():
+            return
+        quiet = {"log_to_driver": False, "logging_level": logging.ERROR}
+        if self.address is None:
+            ray.init(address="local", num_cpus=self.workers or os.cpu_count() or 1, include_dashboard=False, **quiet)
+            self._owned = True
+            return
+        if self.address != "auto":
+            _check_reachable(self.address)
+        try:
+            ray.init(address=self.address, **quiet)
+        except (ConnectionError, RuntimeError, ValueError) as err:
+            text = str(err).strip()
+            if self.address == "auto" and text.startswith("Could not find any running Ray instance"):
+                raise UserError("ray_address=auto: no Ray cluster started here (`ray start --head` starts one; or give HOST:PORT)") from None
+            first = text.splitlines()[0] if text else type(err).__name__
+            hint = "" if os.environ.get("RAY_AUTH_MODE") else " (a cluster with token authentication also needs RAY_AUTH_MODE=token and its token)"
+            raise UserError(f"ray_address={self.address}: cannot join the Ray cluster: {first}{hint}") from None
+        self._owned = True
+
+
+def _import_ray():
+    try:
+        import ray
+    except ImportError:
+        raise UserError("executor=ray needs Ray, which is not installed: pip install 'ballpit[ray]'") from None
+    return ray
+
+
+def _check_reachable(address: str, timeout_s: float = 5.0) -> None:
+    """Refuse an address nothing answers at, at once (ray.init would retry it for minutes)."""
+    rest = address.split("://", 1)[1] if "://" in address else address
+    host, sep, port = rest.rpartition(":")
+    host = host.strip("[]")
+    if not sep or not host or not port.isdigit():
+        raise UserError(f"ray_address={address}: expected auto, HOST:PORT or ray://HOST:PORT")
+    try:
+        socket.create_connection((host, int(port)), timeout=timeout_s).close()
+    except OSError as err:
+        raise UserError(f"ray_address={address}: no Ray cluster reachable there ({err.strerror or err})") from None
+
+
+def _ray_result(ray, ref) -> EpisodeSummary:
+    """A task's summary; an error raised in the worker is raised here as itself (a UserError stays
+    one line), with Ray's error, which holds the remote traceback, as its cause."""
+    try:
+        return ray.get(ref)
+    except ray.exceptions.RayTaskError as err:
+        if isinstance(err.cause, BaseException):
+            raise err.cause from err
+        raise
+
+
+def _ray_work(job: Job) -> EpisodeSummary:
+    spec, path = job
+    if not path.parent.is_dir():
+        raise UserError(f"{path.parent} is not there on Ray node {socket.gethostname()}: "
+                        "--out must be on a filesystem every node mounts at the same path")
+    return _work(job)
 
 
 def _ray_worker_class():
@@ -110,19 +221,33 @@ def _ray_worker_class():
     @ray.remote(num_cpus=1)
     class Worker:
         def __init__(self, config_json: str) -> None:
-            _init_worker(config_json)
+            # An error here would kill the actor and reach the driver as a bare "actor died";
+            # kept, it is raised by the first episode, as itself.
+            self.error: BaseException | None = None
+            try:
+                _init_worker(config_json)
+            except Exception as err:  # noqa: BLE001 - re-raised by run()
+                self.error = err
 
         def run(self, job: Job) -> EpisodeSummary:
-            return _work(job)
+            if self.error is not None:
+                raise self.error
+            return _ray_work(job)
 
     return Worker
 
 
-def make_executor(kind: str, workers: int, ray_address: str | None = None, resources: Resources | None = None) -> Executor:
-    if kind == "serial" or (kind == "process" and workers <= 1):
-        return SerialExecutor(resources)
-    if kind == "process":
-        return ProcessExecutor(workers)
+def make_executor(kind: str, workers: int | None = None, ray_address: str | None = None, resources: Resources | None = None) -> Executor:
+    """`workers` None: one per core here (process), one per CPU of the Ray cluster (ray)."""
+    if kind not in ("serial", "process", "ray"):
+        raise UserError(f"unknown executor {kind!r}: serial, process or ray")
+    if workers is not None and workers < 1:
+        raise UserError(f"workers={workers}: at least 1")
+    if ray_address is not None and kind != "ray":
+        raise UserError(f"ray_address is for executor=ray (executor is {kind})")
     if kind == "ray":
         return RayExecutor(ray_address, workers)
-    raise UserError(f"unknown executor {kind!r}: serial, process or ray")
+    workers = workers or os.cpu_count() or 1
+    if kind == "serial" or workers == 1:
+        return SerialExecutor(resources)
+    return ProcessExecutor(workers)
