@@ -5,7 +5,8 @@
 
 Reference: candidates one after another (`optimize.minimise_reference`, torch.optim.Adam),
 1000 random query points in the paper's box, 20 initialisations x 500 iterations. Stage:
-`predict_grasp` at the default `GraspingConfig`, demo encoding included. Both run on one torch
+`predict_grasp` at the default `GraspingConfig`: the first call (demo encoding included) and
+the median of the rest (the demos' descriptors kept, as in a run). Both run on one torch
 thread (the stage's default) with the same occupancy network: the shipped weights (`--weights`).
 For accuracy the sweep scores every setting's chosen pose by the *reference* energy (1000
 points) and by its distance to the true handle grasp, so settings are compared on the same
@@ -122,11 +123,16 @@ def compare(model: LNDF, repeats: int, seed: int) -> None:
     demos = demo_set()
     cloud, truth = mug_scene(np.random.default_rng(seed))
     ref_time, ref_pose = reference_grasp(model, cloud, demos, seed)
-    runs = [stage_grasp(model, cloud, demos, GraspingConfig(), seed + i) for i in range(repeats)]
-    fast_time = statistics.median(t for t, _ in runs)
+    # The stage keeps the demos' target descriptors between calls with the same model, demos
+    # and query points (as in a run, where every episode shares them): the first call encodes
+    # the demos, the others do not.
+    runs = [stage_grasp(model, cloud, demos, GraspingConfig(), seed + i) for i in range(max(2, repeats))]
+    first_time = runs[0][0]
+    fast_time = statistics.median(t for t, _ in runs[1:])
     fast_pose = runs[0][1]
     print(f"reference (one by one, 20 x 500, 1000 pts): {ref_time:8.2f} s")
-    print(f"stage default (median of {repeats}):          {fast_time:8.3f} s")
+    print(f"stage default, first call (demos encoded):   {first_time:8.3f} s")
+    print(f"stage default (median of {len(runs) - 1} more calls):     {fast_time:8.3f} s")
     print(f"ratio:                                       {ref_time / fast_time:8.1f} x")
     for name, pose in (("reference", ref_pose), ("stage", fast_pose)):
         print(f"{name:9s}: reference energy {reference_energy(model, cloud, demos, pose):.4f}, "

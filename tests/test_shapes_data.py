@@ -5,8 +5,12 @@ import pytest
 from scipy.spatial import cKDTree
 
 from ballpit.datasets.containers import CLASSES
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
 from ballpit.datasets.shapes_data import (
     ShapesSettings,
+    balanced_queries,
     build_shapes,
     load_shapes,
     make_sample,
@@ -86,6 +90,32 @@ def test_loading_fewer_points_keeps_both_query_halves(tmp_path):
     assert cut.cloud.shape == (100, 3) and np.array_equal(cut.cloud, full.cloud[:100])
     assert np.array_equal(cut.points[:25], full.points[:25])  # near the surface
     assert np.array_equal(cut.points[25:], full.points[200:225])  # uniform in the box
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.integers(2, 300).flatmap(lambda m: st.tuples(
+    st.lists(st.booleans(), min_size=m, max_size=m), st.integers(1, m))))
+def test_balanced_queries_take_up_to_half_occupied_then_empty(case):
+    labels, count = case
+    occupancy = np.array(labels, dtype=np.float32)
+    rows = balanced_queries(occupancy, count)
+    assert len(rows) == count and len(np.unique(rows)) == count and np.all(np.diff(rows) > 0)
+    occupied, empty = int(occupancy.sum()), int(len(occupancy) - occupancy.sum())
+    taken = int(occupancy[rows].sum())
+    # Half occupied when the sample has enough of both; otherwise as many as possible of the
+    # scarcer kind and the rest of the other.
+    want = min(occupied, count // 2)
+    assert taken == max(want, count - empty)
+
+
+def test_balanced_loading_raises_the_occupied_share(tmp_path):
+    build_shapes(tmp_path, count=2, seed=0, settings=SMALL)
+    plain = load_shapes(tmp_path, query_points=200)
+    balanced = load_shapes(tmp_path, query_points=200, balanced=True)
+    for a, b in zip(plain, balanced):
+        assert b.points.shape == (200, 3) and np.array_equal(a.cloud, b.cloud)
+        assert b.occupancy.mean() > a.occupancy.mean()
+        assert set(map(tuple, b.points.tolist())) <= set(map(tuple, np.concatenate([s.points for s in load_shapes(tmp_path)]).tolist()))
 
 
 def test_an_empty_directory_is_refused(tmp_path):

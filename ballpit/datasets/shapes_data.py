@@ -222,17 +222,28 @@ def build_shapes(
         return list(pool.map(_build_shard, jobs))
 
 
-def load_shapes(data_dir: Path, cloud_points: int | None = None, query_points: int | None = None) -> list[OccupancySample]:
+def load_shapes(
+    data_dir: Path, cloud_points: int | None = None, query_points: int | None = None, balanced: bool = False
+) -> list[OccupancySample]:
     """Every sample of the shards in `data_dir`, in sample order, optionally cut to fewer cloud
     and query points: a cloud is in random order and each half of the queries (near, uniform)
-    is i.i.d., so prefixes are fair subsamples."""
+    is i.i.d., so prefixes are fair subsamples.
+
+    `balanced` (with `query_points`): up to half of each sample's queries occupied, as L-NDF
+    samples its occupancy (750 occupied + 750 empty); the rest empty, drawn alternately from
+    the near and uniform halves. About 18 % of the stored samples are occupied, so without it
+    thin parts (handles) weigh little in the loss."""
     samples = []
     for path in sorted(data_dir.glob("shard-*[0-9].npz")):
         with np.load(path) as shard:
             cloud, points, occupancy = shard["cloud"], shard["points"], shard["occupancy"]
         if cloud_points is not None:
             cloud = cloud[:, :cloud_points]
-        if query_points is not None:
+        if query_points is not None and balanced:
+            rows = [balanced_queries(o, query_points) for o in occupancy]
+            points = np.stack([pts[r] for pts, r in zip(points, rows)])
+            occupancy = np.stack([o[r] for o, r in zip(occupancy, rows)])
+        elif query_points is not None:
             half = points.shape[1] // 2
             keep = np.r_[0 : query_points // 2, half : half + query_points - query_points // 2]
             points, occupancy = points[:, keep], occupancy[:, keep]
@@ -240,3 +251,22 @@ def load_shapes(data_dir: Path, cloud_points: int | None = None, query_points: i
     if not samples:
         raise ValueError(f"no shards in {data_dir} (build them with `ballpit datasets shapes`)")
     return samples
+
+
+def balanced_queries(occupancy: np.ndarray, count: int) -> np.ndarray:
+    """Indices (sorted) of `count` of a sample's queries: its first min(occupied, count // 2)
+    occupied ones, then empty ones in the order near 0, uniform 0, near 1, uniform 1, ...
+    (the stored order is i.i.d. within each half, so these are fair subsamples)."""
+    m = len(occupancy)
+    if count > m:
+        raise ValueError(f"{count} queries asked of a sample with {m}")
+    half = m // 2
+    interleaved = np.stack([np.arange(half), np.arange(half, 2 * half)], 1).reshape(-1)
+    interleaved = np.r_[interleaved, np.arange(2 * half, m)]
+    occupied = interleaved[occupancy[interleaved] > 0.5]
+    empty = interleaved[occupancy[interleaved] <= 0.5]
+    take = min(len(occupied), count // 2)
+    chosen = np.r_[occupied[:take], empty[: count - take]]
+    if len(chosen) < count:  # fewer empties than needed: top up with more occupied ones
+        chosen = np.r_[chosen, occupied[take : take + count - len(chosen)]]
+    return np.sort(chosen)

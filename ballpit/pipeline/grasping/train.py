@@ -196,7 +196,12 @@ def _checkpoint(model: LNDF, optimiser: torch.optim.Optimizer, step: int, histor
 # thread of this shared 2-core machine. A higher rate than ConvONet's 1e-4, decayed, because
 # the budget allows thousands of steps, not hundreds of thousands.
 SHIPPED_RECIPE = TrainSettings(steps=2400, batch_size=8, learning_rate=1e-3, final_lr_fraction=0.05, num_threads=1)
-SHIPPED_QUERY_POINTS = 1024  # of each sample's 2048: half the decoder cost, same balance
+SHIPPED_QUERY_POINTS = 1024  # of each sample's 2048: half the decoder cost
+# Balanced queries (up to half occupied: about 35 % in practice, against 18 % stored) with 5000
+# steps were tried and lost (weights README): on 15 train instances per class the lift test fell
+# from 93 / 87 / 80 % to 87 / 27 / 33 % (mug / basket / bowl), the contrastive loss ended higher
+# (5.52 against 5.34). The shipped recipe keeps the stored balance.
+SHIPPED_BALANCED = False
 # Descriptors from every decoder block, the contrastive term acting on all of them: on train-split
 # instances this lifted 17 of 24 handles against 12 with the last block only (README there).
 SHIPPED_MODEL = LNDFConfig(descriptor_layers=(0, 1, 2, 3))
@@ -209,12 +214,14 @@ def train_lndf(
     model_config: LNDFConfig = SHIPPED_MODEL,
     cloud_points: int | None = None,
     query_points: int | None = SHIPPED_QUERY_POINTS,
+    balanced: bool = SHIPPED_BALANCED,
 ) -> str:
     """Train an occupancy network on the shards in `data_dir` (`ballpit.datasets.shapes_data`),
     checkpointing into and resuming from `out_dir`; write `out_dir/lndf.safetensors` and
     `out_dir/losses.png`, and return the weights' content hash. `cloud_points` / `query_points`
-    train on that many of each sample's points (None: all)."""
-    dataset = load_shapes(data_dir, cloud_points, query_points)
+    train on that many of each sample's points (None: all); `balanced`: up to half of those
+    queries occupied (`load_shapes`)."""
+    dataset = load_shapes(data_dir, cloud_points, query_points, balanced)
     with torch.random.fork_rng():
         torch.manual_seed(settings.seed)  # the initial weights are part of the recipe
         model = LNDF(model_config)
