@@ -66,6 +66,8 @@ class FeasibilityConfig(Section):
     max_collision_points: int = Field(0, ge=0)
     floor_tolerance: float = Field(0.005, ge=0.0)  # m below the cloud's lowest point
     min_points_between: int = Field(20, ge=0)
+    # The part of the fingers' length (grasp-frame z) that the points between must lie in.
+    between_z: tuple[float, float] = (-0.044, 0.014)
     robot_base_xy: tuple[float, float] = (0.0, 0.0)
     max_approach_up: float = Field(0.5, ge=-1.0, le=1.0)
     max_approach_toward_base: float = Field(0.5, ge=-1.0, le=1.0)

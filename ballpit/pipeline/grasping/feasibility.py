@@ -65,7 +65,7 @@ def check(cloud: torch.Tensor, rotations: torch.Tensor, translations: torch.Tens
     corners = torch.cat(corners)  # (C, 3) in the grasp frame
     world_z = (corners @ rotations.transpose(1, 2) + translations.unsqueeze(1))[..., 2]  # (B, C)
     below_floor = (world_z.min(-1).values - cloud[:, 2].min()).clamp(max=0.0)
-    w, y0, (z0, z1) = config.finger_half_width, config.finger_y[0], config.finger_z
+    w, y0, (z0, z1) = config.finger_half_width, config.finger_y[0], config.between_z
     between_lo, between_hi = local.new_tensor((-w, -y0, z0)), local.new_tensor((w, y0, z1))
     between = ((local >= between_lo) & (local <= between_hi)).all(-1).sum(-1)
     reachable = approach_ok(rotations, translations, config)
