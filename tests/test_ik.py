@@ -61,6 +61,21 @@ def test_forward_kinematics_matches_pybullet(arm, bullet):
         np.testing.assert_allclose(pose[:3, :3], Rotation.from_quat(state[5]).as_matrix(), atol=1e-6)
 
 
+def test_numpy_chain_matches_pytorch_kinematics(arm):
+    # The IK runs on the numpy chain; pytorch-kinematics (float32 origins) is the reference.
+    q = _random_joints(arm, 40, seed=8, margin=0.0)
+    jac, pose = arm.jacobian_np(q)
+    ref_jac, ref_pose = arm.jacobian_reference(torch.as_tensor(q))
+    np.testing.assert_allclose(pose, ref_pose.numpy(), atol=1e-6)
+    np.testing.assert_allclose(jac, ref_jac.numpy(), atol=1e-6)
+    np.testing.assert_array_equal(arm.forward_np(q), pose)
+    np.testing.assert_array_equal(arm.forward_np(q[0]), pose[0])
+    # and the geometric Jacobian is the derivative of that FK
+    dq = 1e-6
+    moved = arm.forward_np(q + dq * np.eye(7)[2])
+    np.testing.assert_allclose((moved[:, :3, 3] - pose[:, :3, 3]) / dq, jac[:, :3, 2], atol=1e-5)
+
+
 def test_ik_reaches_random_reachable_poses(arm):
     configs = _random_joints(arm, 12, seed=2)
     targets = arm.forward_np(configs)

@@ -272,3 +272,42 @@ def test_plan_tracks_in_pybullet_position_control(arm):
     assert np.abs(measured - plan.arm_positions).max() < 0.01
     hands, planned = arm.forward_np(measured), arm.forward_np(plan.arm_positions)
     assert np.linalg.norm(hands[:, :3, 3] - planned[:, :3, 3], axis=1).max() < 5e-3
+
+
+def _top_hand(position, yaw_deg: float) -> Pose:
+    """panda_hand pointing straight down at `position`, turned by `yaw_deg` about the vertical."""
+    return Pose(position, Rotation.from_euler("zx", [yaw_deg, 180.0], degrees=True).as_quat())
+
+
+def test_a_grasp_the_wrist_cannot_reach_from_home_is_turned_first(arm):
+    # Turned 135 deg, the hand needs joint 7 past its limit from the home posture: IK only finds a
+    # far, twisted posture, and the joint-space move there sweeps the hand below the pre-grasp.
+    grasp = _grasp_for_hand(_top_hand([0.5, 0.1, 0.2], 135.0))
+    plan = plan_episode(grasp, READY, PIT, QUICK, container_position=CONTAINER, arm=arm)
+    assert plan.ok and plan.events[0].kind == "pour_variant" and "turned" in plan.events[0].message
+    rows = [i for i, s in enumerate(plan.states) if s == "pregrasp"]
+    hands = arm.forward_np(plan.arm_positions[rows])
+    end = plan.keyframe("pregrasp").hand_pose.matrix()
+    assert ((hands[:, :3, 3] - end[:3, 3]) @ end[:3, 2]).max() < 0.01  # never past the pre-grasp pose
+    plain = plan_episode(grasp, READY, PIT, QUICK.model_copy(update={"try_turned_grasp": False}),
+                         container_position=CONTAINER, arm=arm)
+    assert abs(plain.keyframe("pregrasp").joints - READY).max() > abs(plan.keyframe("pregrasp").joints - READY).max()
+
+
+@settings(max_examples=4, deadline=None)
+@given(yaw=st.floats(-180.0, 180.0))
+def test_a_hanging_container_is_poured_near_the_closing_direction(arm, yaw):
+    # A basket held by the top of its arch: the grasp point 12 cm above the container point.
+    grasp = _grasp_for_hand(_top_hand(CONTAINER + [0.0, 0.0, 0.22], yaw))
+    plan = plan_episode(grasp, READY, PIT, QUICK, container_position=CONTAINER, arm=arm)
+    assert plan.ok, [e.message for e in plan.events]
+    pit = arm.forward_np(plan.keyframe("pit").joints)
+    angle = np.deg2rad(QUICK.hanging_grip_deg)
+    assert abs(pit[:3, 1] @ plan.pour_axis) == pytest.approx(np.cos(angle), abs=1e-3)  # fingers close near the axis
+    rows = [i for i, s in enumerate(plan.states) if s in ("lift", "move_to_pit")]
+    grasped = arm.forward_np(plan.keyframe("grasp").joints)[:3, :3]
+    carry = arm.forward_np(plan.arm_positions[rows])[:, :3, :3] @ grasped.T
+    assert np.rad2deg(np.arccos(np.clip(carry[:, 2, 2], -1.0, 1.0))).max() < 2.0  # upright on the way
+    # the wrist had room for the turn: the move to the pit is short, no restart far away
+    start, end = plan.keyframe("lift").joints, plan.keyframe("pit").joints
+    assert np.abs(end - start)[1:6].max() < 1.0

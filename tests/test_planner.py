@@ -169,3 +169,55 @@ def test_kinematics_section_composes_into_the_root_config():
     assert config.kinematics.hand_offset == (0.0, 0.0, -0.1)
     overridden = config.override(["kinematics.pour_angle_deg=90", "kinematics.durations.settle_s=2"])
     assert overridden.kinematics.pour_angle_deg == 90.0 and overridden.kinematics.durations.settle_s == 2.0
+
+
+def _top_grasp(position, yaw: float) -> np.ndarray:
+    """A hand pointing straight down at `position`, turned by `yaw` about the vertical."""
+    out = np.eye(4)
+    out[:3, :3] = Rotation.from_euler("zx", [yaw, np.pi]).as_matrix()
+    out[:3, 3] = position
+    return out
+
+
+def _hanging_grasp(yaw: float) -> np.ndarray:
+    """A basket held by the top of its arch: the grasp point 12 cm straight above the container
+    point, the hand 10 cm above that."""
+    return _top_grasp(CONTAINER + np.array([0.0, 0.0, 0.22]), yaw)
+
+
+@settings(max_examples=30, deadline=None)
+@given(yaw=st.floats(-np.pi, np.pi), half_turns=st.sampled_from([-1, 0, 1]), grip=st.floats(-90.0, 90.0))
+def test_a_hanging_container_is_turned_to_a_set_angle_between_closing_direction_and_pour_axis(yaw, half_turns, grip):
+    config = KinematicsConfig(hanging_grip_deg=grip)
+    script = build_pour_script(_hanging_grasp(yaw), PIT, config, CONTAINER, half_turns)
+    hands = script.hands
+    assert script.hanging
+    np.testing.assert_allclose(script.pour_axis, [0.0, 1.0, 0.0], atol=1e-12)  # still the base frame's x
+    closing = hands["pit"][:3, 1]
+    assert abs(closing[2]) < 1e-9
+    assert abs(closing @ script.pour_axis) == pytest.approx(np.cos(np.deg2rad(grip)), abs=1e-9)
+    # carried rigidly, upright, its point on the pivot; the half turns change only the grip turn
+    carry = hands["pit"] @ np.linalg.inv(hands["grasp"])
+    assert carry[2, 2] == pytest.approx(1.0)
+    np.testing.assert_allclose(carry[:3, :3] @ CONTAINER + carry[:3, 3], script.pivot, atol=1e-9)
+    plain = build_pour_script(_hanging_grasp(yaw), PIT, config, CONTAINER)
+    assert abs(plain.grip_turn) <= np.pi / 2 + np.arctan2(config.pour_lead, 0.55)  # the least turn, up to the lead
+    assert script.grip_turn == pytest.approx(plain.grip_turn + half_turns * np.pi)
+    np.testing.assert_allclose(script.pivot, plain.pivot, atol=1e-12)
+    move = next(s for s in script.segments if s.state == "move_to_pit")
+    assert move.wrist_turn == pytest.approx(-script.grip_turn)  # the hand points down: joint 7 turns it
+
+
+def test_only_a_container_hanging_under_the_hand_gets_a_grip_turn():
+    config = KinematicsConfig()
+    beside = _top_grasp(CONTAINER + np.array([0.07, 0.0, 0.15]), 0.4)  # a mug's handle, beside the opening
+    below = _top_grasp(CONTAINER + np.array([0.0, 0.0, 0.05]), 0.4)  # grasp point under the container point
+    for grasp, container in ((beside, CONTAINER), (below, CONTAINER), (_hanging_grasp(0.4), None)):
+        script = build_pour_script(grasp, PIT, config, container)
+        assert not script.hanging and script.grip_turn == 0.0
+    off = build_pour_script(_hanging_grasp(0.4), PIT, KinematicsConfig(hanging_grip_deg=None), CONTAINER)
+    assert off.hanging and off.grip_turn == 0.0
+    untouched = build_pour_script(_hanging_grasp(0.4), PIT, KinematicsConfig(hanging_radius=0.0), CONTAINER)
+    assert not untouched.hanging
+    for name, hand in off.hands.items():
+        np.testing.assert_allclose(hand, untouched.hands[name], atol=1e-12)

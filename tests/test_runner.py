@@ -17,7 +17,8 @@ from ballpit.log import topics
 from ballpit.log.reader import EpisodeReader
 from ballpit.record.executors import SerialExecutor
 from ballpit.record.run import eval_specs, finished, record_run
-from ballpit.record.runner import run_episode
+from ballpit.log import types as t
+from ballpit.record.runner import opening_height, pour_point, run_episode
 
 from conftest import tiny_resources
 
@@ -110,3 +111,29 @@ def test_a_run_dir_refuses_another_config(tmp_path, config, resources, run_dir):
     shutil.copytree(run_dir, out)
     with pytest.raises(UserError, match="another config"):
         record_run(out, config.override(["world.num_balls=2"]), eval_specs("mug", 2, seed=3), progress=False, resources=resources)
+
+
+def _basket_cloud(arch: bool) -> np.ndarray:
+    """Points on a 14 x 10 x 8 cm open box at (0.5, 0, 0), with (or without) a 2 cm wide arch
+    rising 9 cm over its opening along y, turned 0.5 rad about the vertical."""
+    rng = np.random.default_rng(0)
+    a, b = rng.uniform(size=(2, 1500))
+    x_walls = [np.column_stack([np.full(1500, s * 0.07), -0.05 + 0.1 * a, 0.08 * b]) for s in (-1, 1)]
+    y_walls = [np.column_stack([-0.07 + 0.14 * a, np.full(1500, s * 0.05), 0.08 * b]) for s in (-1, 1)]
+    floor = np.column_stack([-0.07 + 0.14 * a, -0.05 + 0.1 * b, np.zeros(1500)])
+    parts = [*x_walls, *y_walls, floor]
+    if arch:
+        theta = rng.uniform(0.0, np.pi, 3000)
+        across = rng.uniform(-0.01, 0.01, 3000)
+        parts.append(np.column_stack([across, -0.05 * np.cos(theta), 0.08 + 0.09 * np.sin(theta)]))
+    c, s = np.cos(0.5), np.sin(0.5)
+    return np.concatenate(parts) @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]).T + [0.5, 0.0, 0.0]
+
+
+def test_the_pour_point_is_at_the_opening_not_on_a_handle_over_it():
+    for arch in (False, True):
+        cloud = _basket_cloud(arch)
+        assert cloud[:, 2].max() == pytest.approx(0.17 if arch else 0.08, abs=2e-3)
+        assert opening_height(cloud) == pytest.approx(0.08, abs=6e-3)  # the rim, not the arch's top
+        point = pour_point(t.PointCloud(cloud.astype(np.float32)))
+        np.testing.assert_allclose(point[:2], [0.5, 0.0], atol=5e-3)

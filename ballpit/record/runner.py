@@ -20,6 +20,7 @@ from typing import Any, Callable
 
 import numpy as np
 import trimesh
+from scipy.spatial import ConvexHull, QhullError
 from scipy.spatial.transform import Rotation
 
 from ballpit.config import Config
@@ -97,13 +98,41 @@ def ground_truth_grasps(container: Container, world_from_object: np.ndarray, tar
     )
 
 
+# The opening is found in horizontal slices of the cloud this thick (m): the highest slice whose
+# footprint (convex hull area) is at least OPENING_AREA_FRACTION of the largest slice's is the
+# rim. A handle over the opening (a basket's arch) is a thin strip: its slices are far smaller.
+OPENING_SLICE_M = 0.005
+OPENING_AREA_FRACTION = 0.5
+
+
+def _footprint_area(xy: np.ndarray) -> float:
+    if len(xy) < 3:
+        return 0.0
+    try:
+        return float(ConvexHull(xy).volume)  # in 2-D, the hull's "volume" is its area
+    except QhullError:  # all points on a line: no area
+        return 0.0
+
+
+def opening_height(xyz: np.ndarray) -> float:
+    """The height (world z) of a container's opening from its cloud (N, 3): the top of the
+    highest slice as wide as the body (see OPENING_SLICE_M), so that a handle arching over the
+    opening is not taken for its rim. Without a handle above the rim it is the cloud's top."""
+    z = xyz[:, 2]
+    bins = np.floor((z - z.min()) / OPENING_SLICE_M).astype(np.int64)
+    areas = np.array([_footprint_area(xyz[bins == b, :2]) for b in range(int(bins.max()) + 1)])
+    wide = np.flatnonzero(areas >= OPENING_AREA_FRACTION * areas.max())
+    return float(z[bins == wide.max()].max())
+
+
 def pour_point(cloud: t.PointCloud) -> np.ndarray:
     """The point of the container to bring over the pit and pour about: the centre of its
-    opening, estimated from the perceived cloud (the middle of its footprint, at its top).
-    Pivoting about the opening keeps it over the pit as the container tilts, so the balls
-    leave from above the pit's centre."""
-    lo, hi = cloud.xyz.min(axis=0).astype(np.float64), cloud.xyz.max(axis=0).astype(np.float64)
-    return np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, hi[2]])
+    opening, estimated from the perceived cloud (the middle of its footprint, at the height of
+    its rim, `opening_height`). Pivoting about the opening keeps it over the pit as the
+    container tilts, so the balls leave from above the pit's centre."""
+    xyz = cloud.xyz.astype(np.float64)
+    lo, hi = xyz.min(axis=0), xyz.max(axis=0)
+    return np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, opening_height(xyz)])
 
 
 def surface_samples(container: Container, world_from_object: np.ndarray, seed: int) -> np.ndarray:

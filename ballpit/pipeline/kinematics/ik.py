@@ -12,6 +12,10 @@ and reports, for the joints it started from, the residual (mm, deg), the manipul
 sqrt(det J J^T) and the smallest singular value of J, plus which joints the step clipped.
 `solve_ik` iterates steps until the tolerance is met. Every row of a batch is independent, which
 is how the planner tries several initial guesses for one target at once.
+
+The arithmetic is numpy (`PandaArm.jacobian_np`): a plan takes thousands of steps on one or a few
+configurations, where torch's per-operation overhead dominated. The torch functions (`ik_step`,
+`pose_error`, `rotation_log`) keep their torch interface on top of the same code.
 """
 
 from __future__ import annotations
@@ -71,41 +75,58 @@ class IKResult:
     iterations: np.ndarray
 
 
+def _rotation_log(rot: np.ndarray) -> np.ndarray:
+    """`rotation_log` in numpy: (B, 3, 3) -> (B, 3)."""
+    antisym = (rot - rot.transpose(0, 2, 1)) / 2
+    skew = np.stack([antisym[:, 2, 1], antisym[:, 0, 2], antisym[:, 1, 0]], axis=1)  # sin(angle) axis
+    sin = np.linalg.norm(skew, axis=1)
+    cos = (np.trace(rot, axis1=1, axis2=2) - 1.0) / 2.0
+    angle = np.arctan2(sin, cos)
+    small = sin < 1e-7
+    scale = np.where(small, 1.0, angle / np.where(small, 1.0, sin))
+    out = skew * scale[:, None]
+    # Near pi the skew part vanishes; the axis is then the largest column of (R + I), up to sign.
+    flip = small & (cos < 0)
+    if flip.any():
+        sym = rot[flip] + np.eye(3)
+        column = np.take_along_axis(sym, np.linalg.norm(sym, axis=1).argmax(axis=1)[:, None, None], axis=2)[:, :, 0]
+        norm = np.maximum(np.linalg.norm(column, axis=1, keepdims=True), 1e-12)
+        out[flip] = column / norm * angle[flip, None]
+    return out
+
+
 def rotation_log(rot: torch.Tensor) -> torch.Tensor:
     """Rotation vectors (B, 3) of rotation matrices (B, 3, 3), exact up to and including pi."""
-    antisym = (rot - rot.transpose(1, 2)) / 2
-    skew = torch.stack([antisym[:, 2, 1], antisym[:, 0, 2], antisym[:, 1, 0]], dim=1)  # sin(angle) axis
-    sin = skew.norm(dim=1)
-    cos = (rot.diagonal(dim1=1, dim2=2).sum(dim=1) - 1.0) / 2.0
-    angle = torch.atan2(sin, cos)
-    small = sin < 1e-7
-    scale = torch.where(small, torch.ones_like(sin), angle / torch.where(small, torch.ones_like(sin), sin))
-    # Near pi the skew part vanishes; the axis is then the largest column of (R + I), up to sign.
-    sym = rot + torch.eye(3, dtype=rot.dtype)
-    column = sym.gather(2, sym.norm(dim=1).argmax(dim=1).view(-1, 1, 1).expand(-1, 3, 1)).squeeze(2)
-    flipped = column / column.norm(dim=1, keepdim=True).clamp(min=1e-12) * angle.unsqueeze(1)
-    return torch.where((small & (cos < 0)).unsqueeze(1), flipped, skew * scale.unsqueeze(1))
+    return torch.from_numpy(_rotation_log(rot.detach().cpu().numpy().astype(np.float64)))
+
+
+def _pose_error(current: np.ndarray, target: np.ndarray) -> np.ndarray:
+    dp = target[:, :3, 3] - current[:, :3, 3]
+    dr = _rotation_log(target[:, :3, :3] @ current[:, :3, :3].transpose(0, 2, 1))
+    return np.concatenate([dp, dr], axis=1)
 
 
 def pose_error(current: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """World-frame error (B, 6) from `current` to `target` poses (B, 4, 4): position, then the
     rotation vector of target R current R^T (matching the Jacobian's angular rows)."""
-    dp = target[:, :3, 3] - current[:, :3, 3]
-    dr = rotation_log(target[:, :3, :3] @ current[:, :3, :3].transpose(1, 2))
-    return torch.cat([dp, dr], dim=1)
+    return torch.from_numpy(_pose_error(current.detach().cpu().numpy(), target.detach().cpu().numpy()))
 
 
-def manipulability(jac: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Yoshikawa's sqrt(det J J^T) and the smallest singular value, per row of (B, 6, 7)."""
-    sigma = torch.linalg.svdvals(jac)
-    return sigma.prod(dim=1), sigma[:, -1]
+def manipulability(jac: torch.Tensor | np.ndarray) -> tuple[torch.Tensor, torch.Tensor] | tuple[np.ndarray, np.ndarray]:
+    """Yoshikawa's sqrt(det J J^T) and the smallest singular value, per row of (B, 6, 7);
+    torch in, torch out, numpy in, numpy out."""
+    if isinstance(jac, torch.Tensor):
+        prod, low = manipulability(jac.detach().cpu().numpy())
+        return torch.from_numpy(prod), torch.from_numpy(low)
+    sigma = np.linalg.svd(jac, compute_uv=False)
+    return sigma.prod(axis=1), sigma[:, -1]
 
 
 # Singular values below this are treated as zero when projecting onto the null space.
 _RANK_EPS = 1e-9
 
 
-def _damped_step(jac: torch.Tensor, error: torch.Tensor, posture_pull: torch.Tensor, damping: float):
+def _damped_step(jac: np.ndarray, error: np.ndarray, posture_pull: np.ndarray, damping: float):
     """DLS task step plus the posture pull projected onto the null space, from one SVD.
 
     With J = U S V^T: J^T (J J^T + d^2 I)^-1 = V diag(s / (s^2 + d^2)) U^T, and the exact null
@@ -113,20 +134,53 @@ def _damped_step(jac: torch.Tensor, error: torch.Tensor, posture_pull: torch.Ten
     (not damped) because a damped one would let the posture pull leak into the task and leave a
     steady-state error of a few millimetres.
     """
-    u, sigma, vh = torch.linalg.svd(jac, full_matrices=False)  # (B,6,6), (B,6), (B,6,7)
+    u, sigma, vh = np.linalg.svd(jac, full_matrices=False)  # (B,6,6), (B,6), (B,6,7)
     gain = sigma / (sigma**2 + damping**2)
-    task = vh.transpose(1, 2) @ (gain.unsqueeze(2) * (u.transpose(1, 2) @ error.unsqueeze(2)))
-    v_rank = vh * (sigma > _RANK_EPS).unsqueeze(2)
-    pull = posture_pull.unsqueeze(2)
-    null = pull - v_rank.transpose(1, 2) @ (v_rank @ pull)
-    return (task + null).squeeze(2), sigma
+    task = np.einsum("bji,bj->bi", vh, gain * np.einsum("bji,bj->bi", u, error))
+    v_rank = vh * (sigma > _RANK_EPS)[:, :, None]
+    null = posture_pull - np.einsum("bji,bj->bi", v_rank, np.einsum("bji,bi->bj", v_rank, posture_pull))
+    return task + null, sigma
 
 
-def _limit_step(dq: torch.Tensor, max_step: torch.Tensor) -> torch.Tensor:
+def _limit_step(dq: np.ndarray, max_step: np.ndarray) -> np.ndarray:
     # Uniform scaling keeps the direction of the step, so the hand keeps moving along the
     # commanded twist instead of veering off when one joint saturates.
-    ratio = (dq.abs() / max_step).amax(dim=1, keepdim=True)
-    return dq / torch.clamp(ratio, min=1.0)
+    ratio = (np.abs(dq) / max_step).max(axis=1, keepdims=True)
+    return dq / np.maximum(ratio, 1.0)
+
+
+@dataclass(frozen=True, eq=False)
+class _Step:
+    """`IKStep` in numpy."""
+
+    joints: np.ndarray
+    position_error_mm: np.ndarray
+    rotation_error_deg: np.ndarray
+    sigma: np.ndarray
+    limit_hits: np.ndarray
+
+
+def _ik_step(arm: PandaArm, q: np.ndarray, target: np.ndarray, posture: np.ndarray, options: IKOptions,
+             lower: np.ndarray, upper: np.ndarray) -> _Step:
+    jac, pose = arm.jacobian_np(q)
+    error = _pose_error(pose, target)
+    dq, sigma = _damped_step(jac, error, options.posture_gain * (posture - q), options.damping)
+    dq = _limit_step(dq, np.asarray(options.max_step, dtype=np.float64))
+    wanted = q + dq
+    clipped = np.minimum(np.maximum(wanted, lower), upper)
+    return _Step(
+        joints=clipped,
+        position_error_mm=np.linalg.norm(error[:, :3], axis=1) * 1e3,
+        rotation_error_deg=np.rad2deg(np.linalg.norm(error[:, 3:], axis=1)),
+        sigma=sigma,
+        limit_hits=clipped != wanted,
+    )
+
+
+def _converged(step: _Step, options: IKOptions) -> np.ndarray:
+    return (step.position_error_mm <= options.position_tolerance_mm) & (
+        step.rotation_error_deg <= options.rotation_tolerance_deg
+    )
 
 
 def ik_step(
@@ -142,20 +196,19 @@ def ik_step(
 
     `posture` (7,) or (B, 7) is pulled towards in the null space; `lower`/`upper` (7,) are the
     joint bounds the result is clipped to (the URDF limits, possibly shrunk by a margin).
+    (Computed in numpy, as `solve_ik` iterates it; torch in and out.)
     """
-    jac, pose = arm.jacobian(q)
-    error = pose_error(pose, target)
-    dq, sigma = _damped_step(jac, error, options.posture_gain * (posture - q), options.damping)
-    dq = _limit_step(dq, torch.as_tensor(options.max_step, dtype=q.dtype))
-    wanted = q + dq
-    clipped = torch.minimum(torch.maximum(wanted, lower), upper)
+    def np64(x):
+        return x.detach().cpu().numpy().astype(np.float64) if isinstance(x, torch.Tensor) else np.asarray(x, np.float64)
+
+    step = _ik_step(arm, np64(q), np64(target), np64(posture), options, np64(lower), np64(upper))
     return IKStep(
-        joints=clipped,
-        position_error_mm=error[:, :3].norm(dim=1) * 1e3,
-        rotation_error_deg=torch.rad2deg(error[:, 3:].norm(dim=1)),
-        manipulability=sigma.prod(dim=1),
-        min_singular_value=sigma[:, -1],
-        limit_hits=clipped != wanted,
+        joints=torch.from_numpy(step.joints),
+        position_error_mm=torch.from_numpy(step.position_error_mm),
+        rotation_error_deg=torch.from_numpy(step.rotation_error_deg),
+        manipulability=torch.from_numpy(step.sigma.prod(axis=1)),
+        min_singular_value=torch.from_numpy(step.sigma[:, -1].copy()),
+        limit_hits=torch.from_numpy(step.limit_hits),
     )
 
 
@@ -174,31 +227,31 @@ def solve_ik(
     The last evaluation is never applied, so the reported residual is that of the returned joints.
     Bounds default to the URDF limits.
     """
-    q = torch.as_tensor(np.asarray(seed, dtype=np.float64).reshape(-1, arm.dof)).clone()
-    goal = torch.as_tensor(np.asarray(target, dtype=np.float64).reshape(-1, 4, 4))
-    rest = torch.as_tensor(np.asarray(posture, dtype=np.float64))
-    lo = torch.as_tensor(arm.lower if lower is None else lower, dtype=torch.float64)
-    hi = torch.as_tensor(arm.upper if upper is None else upper, dtype=torch.float64)
-    hits = torch.zeros_like(q, dtype=torch.bool)
-    iterations = torch.zeros(q.shape[0], dtype=torch.int64)
+    q = np.array(seed, dtype=np.float64).reshape(-1, arm.dof)
+    goal = np.asarray(target, dtype=np.float64).reshape(-1, 4, 4)
+    rest = np.asarray(posture, dtype=np.float64)
+    lo = np.asarray(arm.lower if lower is None else lower, dtype=np.float64)
+    hi = np.asarray(arm.upper if upper is None else upper, dtype=np.float64)
+    hits = np.zeros(q.shape, dtype=bool)
+    iterations = np.zeros(q.shape[0], dtype=np.int64)
     for it in range(options.max_iterations + 1):
-        step = ik_step(arm, q, goal, rest, options, lo, hi)
-        done = step.converged(options)
+        step = _ik_step(arm, q, goal, rest, options, lo, hi)
+        done = _converged(step, options)
         if it == options.max_iterations or bool(done.all()):
             break
         moving = ~done
-        q = torch.where(moving.unsqueeze(1), step.joints, q)
-        hits |= step.limit_hits & moving.unsqueeze(1)
-        iterations += moving.long()
+        q = np.where(moving[:, None], step.joints, q)
+        hits |= step.limit_hits & moving[:, None]
+        iterations += moving
     return IKResult(
-        joints=q.numpy(),
-        position_error_mm=step.position_error_mm.numpy(),
-        rotation_error_deg=step.rotation_error_deg.numpy(),
-        manipulability=step.manipulability.numpy(),
-        min_singular_value=step.min_singular_value.numpy(),
-        converged=done.numpy(),
-        limit_hits=hits.numpy(),
-        iterations=iterations.numpy(),
+        joints=q,
+        position_error_mm=step.position_error_mm,
+        rotation_error_deg=step.rotation_error_deg,
+        manipulability=step.sigma.prod(axis=1),
+        min_singular_value=step.sigma[:, -1].copy(),
+        converged=done,
+        limit_hits=hits,
+        iterations=iterations,
     )
 
 

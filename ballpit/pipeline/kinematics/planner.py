@@ -26,8 +26,22 @@ Frames (all `world_from_*` 4x4 matrices):
   through its handle, the way a hand pours from a mug.
 - `level`: the end of unpour, the reverse rotation, back at `pit`.
 Return is a joint-space move back to the joints of `lift` (above the pick-up place, container
-still held); home one to the home joints. The gripper stays closed after `close`: the paper does
-not put the container down, and the success check only looks at the balls.
+still held); home one to the home joints.
+
+A container that hangs under the hand (`hangs_under_hand`: grasped above its opening's centre, as
+a basket by the top of its arch) is also turned about the vertical through the container point
+on the way to the pit, by the grip turn, so that the fingers' closing direction lies
+`hanging_grip_deg` (15) off the base frame's x, the default pour axis. Its weight (0.2-0.6 N m of
+torque about the grip at 90 degrees for the baskets) then loads the grip mostly about the closing
+direction, which stays nearly horizontal. Measured in simulation (true arch grasp, oracle cloud,
+50 baskets): not turned, so poured at whatever angle to the closing direction the grasp's yaw
+gives, the arch turns between the pads (median 55 degrees), the fingers slide to one side, and
+23 of 50 baskets never tip past 100 degrees, the ball still inside; turned to 15 degrees, they
+stay within 7 degrees of the hand
+(median; 22 at most) and every ball leaves during the pour. Exactly 0 is worse again: the ball
+rolls out in the plane of the arch and comes to rest on the arch and the fingers (8 of 50). The
+closing direction is a line, so the turn is taken modulo a half turn; the stage picks the one
+its wrist (joint 7) has room for.
 """
 
 from __future__ import annotations
@@ -102,9 +116,9 @@ class Segment:
     (`path` applied to the hand pose at the segment's start, ending at keyframe `goal`).
     `gripper_width` (m) is the opening commanded by the segment's end, ramped linearly.
     `done` says, in words, what is true when it ends: the reason of the next transition.
-    `base_turn` (rad) lets the stage seed the goal's IK with the start joints, joint 1 turned by it;
-    `seed_from_home` seeds it with the home joints instead, for the first reach, whose start
-    (the episode's initial joints) can be anything."""
+    `base_turn` (rad) lets the stage seed the goal's IK with the start joints, joint 1 turned by it
+    (and joint 7 by `wrist_turn`); `seed_from_home` seeds it with the home joints instead, for the
+    first reach, whose start (the episode's initial joints) can be anything."""
 
     state: str
     motion: Literal["hold", "joint", "cartesian"]
@@ -114,6 +128,7 @@ class Segment:
     done: str
     path: RigidMotion | None = None
     base_turn: float = 0.0
+    wrist_turn: float = 0.0
     seed_from_home: bool = False
 
 
@@ -127,6 +142,8 @@ class PourScript:
     segments: tuple[Segment, ...]
     pivot: np.ndarray
     pour_axis: np.ndarray
+    hanging: bool = False  # the container hangs under the hand (see `hangs_under_hand`)
+    grip_turn: float = 0.0  # rad about world z added on the way to the pit (`hanging_grip_deg`)
 
 
 def _bearing(point: np.ndarray) -> float:
@@ -157,11 +174,34 @@ def _pour_axis(config: KinematicsConfig, grasp_point: np.ndarray, pivot: np.ndar
     return axis / np.linalg.norm(axis)
 
 
-def _transport(lifted: np.ndarray, pivot: np.ndarray) -> np.ndarray:
+def _transport(lifted: np.ndarray, pivot: np.ndarray, extra_turn: float = 0.0) -> np.ndarray:
     """World transform taking the lifted container point to the pivot, turned about world z by
-    the change in bearing from the robot base."""
-    turn = _bearing(pivot) - _bearing(lifted)
+    the change in bearing from the robot base (plus `extra_turn`, rad)."""
+    turn = _bearing(pivot) - _bearing(lifted) + extra_turn
     return translation(pivot) @ rotation_about(np.array([0.0, 0.0, 1.0]), turn, np.zeros(3)) @ translation(-lifted)
+
+
+def hangs_under_hand(grasp_point: np.ndarray, container: np.ndarray, config: KinematicsConfig) -> bool:
+    """Whether the container hangs under the hand: its grasp point lies above the container
+    point (the opening's centre) and within `config.hanging_radius` of it horizontally, as a
+    basket held by the top of its arch. The grip then carries the whole turning load of the pour,
+    and a parallel-jaw grip resists it unequally about different axes (see `hanging_grip_deg`)."""
+    offset = np.asarray(grasp_point, dtype=np.float64) - np.asarray(container, dtype=np.float64)
+    return bool(offset[2] > 0.0 and np.hypot(offset[0], offset[1]) <= config.hanging_radius)
+
+
+def _grip_turn(config: KinematicsConfig, hand: np.ndarray, above: np.ndarray) -> float:
+    """The turn about world z (rad, within +-pi/2) that brings the fingers' closing direction of
+    the hand pose `hand` over the pit `hanging_grip_deg` off the base frame's x axis (the
+    horizontal direction from the robot base to the pit); 0 when the closing direction is
+    (nearly) vertical and no turn about z changes it."""
+    closing = _horizontal_unit(hand[:3, 1])
+    radial = _horizontal_unit(above)
+    if config.hanging_grip_deg is None or closing is None or radial is None:
+        return 0.0
+    target = _bearing(radial) + np.deg2rad(config.hanging_grip_deg)
+    # A line, not a direction: the closing direction and its opposite are the same grip.
+    return float((target - _bearing(closing) + np.pi / 2) % np.pi - np.pi / 2)
 
 
 def _tip_direction(axis: np.ndarray, angle_deg: float) -> np.ndarray:
@@ -179,9 +219,13 @@ def hand_keyframes(
     container: np.ndarray,
     pit_position: np.ndarray,
     config: KinematicsConfig,
-) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
-    """Hand keyframes by name, the pour pivot and the pour axis (world), from the grasp pose
-    (world_from_hand) and the world points of the grasp and of the container."""
+    hanging: bool = False,
+    grip_half_turns: int = 0,
+) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, float]:
+    """Hand keyframes by name, the pour pivot, the pour axis (world) and the grip turn (rad,
+    about world z on the way to the pit), from the grasp pose (world_from_hand) and the world
+    points of the grasp and of the container; `hanging` says whether the container hangs under
+    the hand (`hangs_under_hand`), `grip_half_turns` as in `build_pour_script`."""
     lift = translation(np.array([0.0, 0.0, config.lift_height]))
     hands = {
         "pregrasp": grasp @ translation(np.array([0.0, 0.0, -config.pregrasp_distance])),
@@ -189,15 +233,26 @@ def hand_keyframes(
         "lift": lift @ grasp,
     }
     above = pit_position + np.array([0.0, 0.0, config.pour_height])
+    lifted = _apply(lift, container)
+    turned = hanging and config.hanging_grip_deg is not None
+    grip_turn = 0.0
+    if turned:
+        grip_turn = _grip_turn(config, _transport(lifted, above) @ lift @ grasp, above) + grip_half_turns * np.pi
+    angle = config.pour_angle_deg
     # The axis is read with the container above the pit; the pivot is then set back against
     # the way the opening tips, and the container poured about that same axis through it.
-    axis = _pour_axis(config, _apply(_transport(_apply(lift, container), above) @ lift, grasp_point), above)
-    pivot = above - config.pour_lead * _tip_direction(axis, config.pour_angle_deg)
-    carry = _transport(_apply(lift, container), pivot) @ lift
+    over_pit = _transport(lifted, above, grip_turn) @ lift
+    axis = _pour_axis(config, _apply(over_pit, grasp_point), above)
+    pivot = above - config.pour_lead * _tip_direction(axis, angle)
+    if turned:
+        # Turned for the bearing of `above`, not of the pivot set back from it, so that the
+        # closing direction lies exactly along the axis read there.
+        grip_turn -= _bearing(pivot) - _bearing(above)
+    carry = _transport(lifted, pivot, grip_turn) @ lift
     hands["pit"] = carry @ grasp
-    hands["pour"] = rotation_about(axis, np.deg2rad(config.pour_angle_deg), pivot) @ hands["pit"]
+    hands["pour"] = rotation_about(axis, np.deg2rad(angle), pivot) @ hands["pit"]
     hands["level"] = hands["pit"]
-    return hands, pivot, axis
+    return hands, pivot, axis, grip_turn
 
 
 @dataclass(frozen=True, eq=False)
@@ -235,26 +290,36 @@ def build_pour_script(
     ball_pit_position: np.ndarray,
     config: KinematicsConfig,
     container_position: np.ndarray | None = None,
+    grip_half_turns: int = 0,
 ) -> PourScript:
     """The keyframes and segments of one pour.
 
     `grasp_pose` is world_from_hand (4, 4) at the grasp; `container_position` (3,) the point of
     the held container that is brought over the pit and pivoted about (its centre, e.g. from the
     point cloud), by default the grasp point; `ball_pit_position` (3,) the pit's base position.
+    `grip_half_turns` adds that many half turns (pi) to the grip turn of a hanging container: the
+    closing direction is a line, so each is as good an alignment, and the stage picks the one
+    its wrist has room for.
     """
     grasp = np.asarray(grasp_pose, dtype=np.float64)
     grasp_point = _apply(grasp, -np.asarray(config.hand_offset, dtype=np.float64))
     container = grasp_point if container_position is None else np.asarray(container_position, dtype=np.float64)
+    hanging = container_position is not None and hangs_under_hand(grasp_point, container, config)
     pit = np.asarray(ball_pit_position, dtype=np.float64)
-    hands, pivot, axis = hand_keyframes(grasp, grasp_point, container, pit, config)
-    return PourScript(hands, _segments(config, hands, pivot, axis), pivot, axis)
+    hands, pivot, axis, grip_turn = hand_keyframes(grasp, grasp_point, container, pit, config, hanging,
+                                                   grip_half_turns)
+    segments = _segments(config, hands, pivot, axis, grip_turn)
+    return PourScript(hands, segments, pivot, axis, hanging, grip_turn)
 
 
-def _segments(config: KinematicsConfig, hands: dict[str, np.ndarray], pivot: np.ndarray, axis: np.ndarray):
+def _segments(config: KinematicsConfig, hands: dict[str, np.ndarray], pivot: np.ndarray, axis: np.ndarray,
+              grip_turn: float = 0.0):
     d = config.durations
-    # The transport is a pure turn about world z: R_pit = Rz(turn) R_lift.
+    # The transport is a pure turn about world z: R_pit = Rz(turn) R_lift; the grip turn is
+    # left to the wrist (joint 7, whose axis is the hand's z) in the IK seed, the rest to the base.
     turn_matrix = hands["pit"][:3, :3] @ hands["lift"][:3, :3].T
     turn = float(np.arctan2(turn_matrix[1, 0], turn_matrix[0, 0]))
+    wrist = grip_turn * float(hands["lift"][2, 2])
     opened, closed = config.gripper_open_width, config.gripper_closed_width
     angle = np.deg2rad(config.pour_angle_deg)
     approach = RigidMotion.straight(hands["grasp"][:3, 3] - hands["pregrasp"][:3, 3])
@@ -268,7 +333,8 @@ def _segments(config: KinematicsConfig, hands: dict[str, np.ndarray], pivot: np.
         Segment("grasp", "cartesian", "grasp", d.grasp_s, opened, "at the grasp pose", approach),
         Segment("close", "hold", "grasp", d.close_s, closed, "gripper closed"),
         Segment("lift", "cartesian", "lift", d.lift_s, closed, f"lifted {config.lift_height:g} m", lift),
-        Segment("move_to_pit", "joint", "pit", d.move_to_pit_s, closed, "over the ball pit", base_turn=turn),
+        Segment("move_to_pit", "joint", "pit", d.move_to_pit_s, closed, "over the ball pit",
+                base_turn=turn - grip_turn, wrist_turn=wrist),
         Segment("pour", "cartesian", "pour", d.pour_s, closed, "tilted", tilt),
         Segment("pour", "hold", "pour", d.pour_hold_s, closed, f"poured (held {d.pour_hold_s:g} s)"),
         Segment("unpour", "cartesian", "level", d.unpour_s, closed, "tilted back", untilt),

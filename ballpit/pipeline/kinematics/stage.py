@@ -16,10 +16,9 @@ a controller that runs faster than the plan.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
-import torch
 from scipy.spatial.transform import Rotation
 
 from ballpit.log import events as kinds
@@ -194,7 +193,9 @@ def _joint_goal(ctx: _Context, seg: Segment, q: np.ndarray, solved: dict[str, np
     if seg.goal == "return":
         return solved["lift"]
     home = np.asarray(ctx.config.home_joints, dtype=np.float64)
-    start = home if seg.seed_from_home else q + np.eye(len(q))[0] * seg.base_turn
+    turns = np.zeros(len(q))
+    turns[0], turns[6] = seg.base_turn, seg.wrist_turn
+    start = home if seg.seed_from_home else q + turns
     return solve_ik_restarts(
         ctx.arm,
         ctx.script.hands[seg.goal],
@@ -308,7 +309,10 @@ def plan_episode(
 
     The pour as given is planned first; if it has errors, the equivalent variants of
     `planner.pour_variants` (turned grasp, reversed pour) are tried in turn, and the first without
-    errors is returned, with a "pour_variant" info event naming it. Never raises for an
+    errors is returned, with a "pour_variant" info event naming it. Variants whose pre-grasp IK
+    converges straight from the home joints go first (`_reaches_from_home`): a first reach that
+    needs the random restarts ends in a far, twisted posture, and the joint-space move there
+    sweeps the hand well below the pre-grasp pose, into the container. Never raises for an
     unreachable pose: the plan with the fewest errors is still complete and executable (IK keeps
     its best effort), and each failure is an "ik_not_converged" error event.
     """
@@ -316,9 +320,14 @@ def plan_episode(
     q = _validate(arm, grasp_pose, initial_joints)
     best: KinematicsPlan | None = None
     world_from_hand = grasp_pose.matrix() @ translation(np.asarray(config.hand_offset, dtype=np.float64))
-    for variant in pour_variants(world_from_hand, config):
-        script = build_pour_script(variant.grasp, ball_pit_position, variant.config, container_position)
-        plan = _assemble(_context(arm, variant.config, script), q)
+    variants = pour_variants(world_from_hand, config)
+    # stable: the given order among those that reach from home, then among those that do not
+    variants.sort(key=lambda variant: not _reaches_from_home(arm, variant))
+    for variant in variants:
+        def rescript(half_turns: int, variant=variant) -> PourScript:
+            return build_pour_script(variant.grasp, ball_pit_position, variant.config, container_position, half_turns)
+
+        plan = _assemble(_context(arm, variant.config, rescript(0)), q, rescript)
         if variant.label:
             plan.events.insert(0, Event(kinds.POUR_VARIANT, f"planned with the {variant.label}", "info"))
         if plan.ok:
@@ -327,12 +336,38 @@ def plan_episode(
     return best
 
 
+def _reaches_from_home(arm: PandaArm, variant) -> bool:
+    """Whether the variant's pre-grasp pose is solved by IK from the home joints alone (seeded
+    there, without restarts): the first reach then stays near the home posture."""
+    config = variant.config
+    pregrasp = variant.grasp @ translation(np.array([0.0, 0.0, -config.pregrasp_distance]))
+    margin = config.joint_limit_margin
+    home = np.asarray(config.home_joints, dtype=np.float64)
+    result = solve_ik(arm, pregrasp, home, home, _keyframe_options(config), arm.lower + margin, arm.upper - margin)
+    return bool(result.converged[0])
+
+
 def _errors(plan: KinematicsPlan) -> int:
     return sum(e.severity == "error" for e in plan.events)
 
 
-def _assemble(ctx: _Context, q0: np.ndarray) -> KinematicsPlan:
-    """Run the script's segments in order from the initial joints, the first sample."""
+def _with_wrist_room(ctx: _Context, index: int, q: np.ndarray, rescript) -> _Context:
+    """For a hanging container, the script whose grip turn (the plain one or a half turn more or
+    less: equally good alignments) needs the least turn of the wrist left inside joint 7's limits
+    by the seed of segment `index` (the move to the pit) from the joints `q`; `ctx` as it is when
+    none is inside, or the container does not hang."""
+    if not ctx.script.hanging or ctx.config.hanging_grip_deg is None:
+        return ctx
+    scripts = sorted((rescript(k) for k in (0, 1, -1)), key=lambda script: abs(script.grip_turn))
+    for script in scripts:
+        if ctx.lower[6] <= q[6] + script.segments[index].wrist_turn <= ctx.upper[6]:
+            return replace(ctx, script=script)
+    return ctx
+
+
+def _assemble(ctx: _Context, q0: np.ndarray, rescript=None) -> KinematicsPlan:
+    """Run the script's segments in order from the initial joints, the first sample.
+    `rescript(half_turns)` rebuilds the script with another grip turn (`_with_wrist_room`)."""
     width = ctx.config.gripper_open_width
     chunks = [_Samples(q0[None], np.array([width]), np.full(1, np.nan), np.full(1, np.nan))]
     states = ["initial"]
@@ -340,7 +375,11 @@ def _assemble(ctx: _Context, q0: np.ndarray) -> KinematicsPlan:
     keyframes = [_keyframe(ctx, "initial", "initial", 0.0, q0)]
     solved = {"initial": q0}
     q, previous = q0, None
-    for seg in ctx.script.segments:
+    for index in range(len(ctx.script.segments)):
+        seg = ctx.script.segments[index]
+        if seg.state == "move_to_pit" and rescript is not None:
+            ctx = _with_wrist_room(ctx, index, q, rescript)
+            seg = ctx.script.segments[index]
         if previous is not None and seg.state != previous.state:
             reason = _transition_reason(ctx, previous, keyframes[-1])
             transitions.append(PlannerTransition(previous.state, seg.state, reason, (len(states) - 1) * ctx.dt))
@@ -417,8 +456,8 @@ def _ik_events(ctx: _Context, keyframes: list[Keyframe], times, pos_err, rot_err
 
 
 def _manipulability(arm: PandaArm, joints: np.ndarray) -> np.ndarray:
-    jac, _ = arm.jacobian(torch.as_tensor(joints))
-    return manipulability(jac)[0].numpy()
+    jac, _ = arm.jacobian_np(joints)
+    return manipulability(jac)[0]
 
 
 def _finish(ctx: _Context, chunks: list[_Samples], states, transitions, keyframes) -> KinematicsPlan:
