@@ -339,3 +339,19 @@ def test_serve_web_viewer_answers_on_localhost(tmp_path, episode, mesh_cache):
     with pytest.raises(OSError):  # URLError and refused connections: the server is gone, not just its wrapper
         urllib.request.urlopen(f"http://127.0.0.1:{web_port}/", timeout=2)
     assert not result.rrd.exists()  # the temporary .rrd went with the viewer
+
+
+def test_the_chosen_candidate_is_the_one_at_the_logged_pose_not_the_lowest_energy():
+    from types import SimpleNamespace
+
+    from ballpit.log import topics
+    from ballpit.replay.view import _chosen_candidate
+
+    positions = np.array([[0.5, 0.0, 0.1], [0.6, 0.0, 0.1], [0.7, 0.0, 0.1]])
+    candidates = t.PoseSet("grasp_candidates", positions, np.tile([0, 0, 0, 1.0], (3, 1)),
+                           {"energy": np.array([0.01, 0.02, 0.03]), "feasible": np.array([0.0, 1.0, 1.0])})
+    by_topic = {topics.GRASP_CANDIDATES: [SimpleNamespace(value=candidates)],
+                topics.GRASP_POSE: [SimpleNamespace(value=t.Pose(positions[1], [0, 0, 0, 1.0]))]}
+    last = candidates.values["energy"]
+    assert _chosen_candidate(by_topic, last) == 1  # the lowest energy was infeasible
+    assert _chosen_candidate({}, last) == 0  # an old log without the pose: the lowest energy

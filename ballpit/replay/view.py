@@ -18,7 +18,8 @@ number of logs share one recording. Under a prefix:
     world/cameras/<cam>/mask|gt_mask   SegmentationImage (predicted, ground truth) + AnnotationContext
     world/cameras/<cam>/detections     Boxes2D labelled with label and score
     world/perception/cloud             Points3D, the merged cloud (per camera: camera_clouds/<cam>)
-    world/grasp/candidates             LineStrips3D, a gripper outline per candidate, coloured by energy
+    world/grasp/candidates             LineStrips3D, a gripper outline per candidate, coloured by energy,
+                                       labelled with it and "infeasible" where the gripper check failed
     world/grasp/ground_truth           LineStrips3D of the ground-truth grasps
     world/grasp/pose[/gripper]         Transform3D of the chosen grasp and its gripper outline
     world/grasp/pose/query_frame/points  Points3D, the query points at the chosen grasp
@@ -488,6 +489,9 @@ def _log_pose_set(rec: rr.RecordingStream, entity: str, messages: list[LoggedMes
         energy = poses.values.get(colored_by) if colored_by else None
         colors = energy_colors(energy) if energy is not None else [[160, 160, 160]]
         labels = [f"#{i} {e:.4f}" for i, e in enumerate(energy)] if energy is not None else None
+        feasible = poses.values.get("feasible")
+        if labels is not None and feasible is not None:  # the open-gripper verdict (grasping.feasibility)
+            labels = [label + ("" if ok == 1.0 else " infeasible") for label, ok in zip(labels, feasible)]
         _at(rec, m.time)
         outlines = gripper_outlines(poses.positions, poses.quaternions, hand_offset)
         rec.log(entity, rr.LineStrips3D(outlines, colors=colors, labels=labels, radii=0.0015, show_labels=False))
@@ -569,6 +573,15 @@ def _log_event_plots(rec: rr.RecordingStream, root: str, events: list[t.Event]) 
         _scalars(rec, entity, _sim_time(s for s, _ in samples), np.array([v for _, v in samples]))
 
 
+def _chosen_candidate(by_topic: dict[str, list[LoggedMessage]], last: np.ndarray) -> int:
+    """Index of the chosen candidate: the one at the logged grasp pose (the stage ranks by
+    energy among the candidates its gripper check passes), else the lowest final energy."""
+    candidates, pose = by_topic.get(topics.GRASP_CANDIDATES), by_topic.get(topics.GRASP_POSE)
+    if candidates and pose and len(candidates[-1].value.positions) == len(last):
+        return int(np.argmin(np.linalg.norm(candidates[-1].value.positions - pose[-1].value.position, axis=1)))
+    return int(np.nanargmin(last)) if np.isfinite(last).any() else -1
+
+
 def _log_energies(rec: rr.RecordingStream, root: str, by_topic: dict[str, list[LoggedMessage]]) -> None:
     """Each candidate's energy per optimiser iteration (iterations x candidates), on `step`;
     a pruned candidate's curve ends where its energies turn NaN."""
@@ -580,8 +593,7 @@ def _log_energies(rec: rr.RecordingStream, root: str, by_topic: dict[str, list[L
     finite = np.isfinite(energies)
     last = np.array([energies[finite[:, k], k][-1] if finite[:, k].any() else np.nan for k in range(energies.shape[1])])
     colors = energy_colors(last)
-    # The stage chooses the candidate with the lowest final energy.
-    winner = int(np.nanargmin(last)) if finite.any() else -1
+    winner = _chosen_candidate(by_topic, last)
     for k in np.flatnonzero(finite.any(axis=0)):
         rows = np.flatnonzero(finite[:, k])
         entity = f"{root}/{k:02d}"
