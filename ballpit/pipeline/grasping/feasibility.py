@@ -51,20 +51,28 @@ def gripper_boxes(config: FeasibilityConfig) -> list[Box]:
     return fingers + [config.palm_box]
 
 
+def _in_grasp_frames(cloud: torch.Tensor, rotations: torch.Tensor, translations: torch.Tensor) -> torch.Tensor:
+    """The (N, 3) cloud in each of B grasp frames: (B, N, 3)."""
+    return (cloud.unsqueeze(0) - translations.unsqueeze(1)) @ rotations
+
+
+def _corner_heights(rotations: torch.Tensor, translations: torch.Tensor, config: FeasibilityConfig) -> torch.Tensor:
+    """World z (B, C) of every corner of the gripper's boxes, in each of B grasp frames."""
+    corners = torch.tensor(
+        [[(lo, hi)[k >> i & 1][i] for i in range(3)] for lo, hi in gripper_boxes(config) for k in range(8)],
+        dtype=rotations.dtype,
+    )
+    return (corners @ rotations.transpose(1, 2) + translations.unsqueeze(1))[..., 2]
+
+
 def check(cloud: torch.Tensor, rotations: torch.Tensor, translations: torch.Tensor, config: FeasibilityConfig) -> Feasibility:
     """Judge B candidate grasp frames (B, 3, 3), (B, 3) against the (N, 3) cloud."""
-    # Cloud points in every candidate's grasp frame: (B, N, 3).
-    local = (cloud.unsqueeze(0) - translations.unsqueeze(1)) @ rotations
+    local = _in_grasp_frames(cloud, rotations, translations)
     collisions = torch.zeros(len(rotations), dtype=torch.long)
-    corners = []
     for lo, hi in gripper_boxes(config):
-        lo_t, hi_t = local.new_tensor(lo), local.new_tensor(hi)
-        collisions += ((local >= lo_t) & (local <= hi_t)).all(-1).sum(-1)
-        box = torch.stack(torch.meshgrid(*[torch.stack([lo_t[i], hi_t[i]]) for i in range(3)], indexing="ij"), -1)
-        corners.append(box.reshape(8, 3))
-    corners = torch.cat(corners)  # (C, 3) in the grasp frame
-    world_z = (corners @ rotations.transpose(1, 2) + translations.unsqueeze(1))[..., 2]  # (B, C)
-    below_floor = (world_z.min(-1).values - cloud[:, 2].min()).clamp(max=0.0)
+        collisions += ((local >= local.new_tensor(lo)) & (local <= local.new_tensor(hi))).all(-1).sum(-1)
+    heights = _corner_heights(rotations, translations, config)
+    below_floor = (heights.min(-1).values - cloud[:, 2].min()).clamp(max=0.0)
     w, y0, (z0, z1) = config.finger_half_width, config.finger_y[0], config.between_z
     between_lo, between_hi = local.new_tensor((-w, -y0, z0)), local.new_tensor((w, y0, z1))
     between = ((local >= between_lo) & (local <= between_hi)).all(-1).sum(-1)
@@ -92,15 +100,10 @@ def collision_penalty(cloud: torch.Tensor, rotations: torch.Tensor, translations
     below the floor estimate: the sum over cloud points of each point's depth inside the finger
     and palm boxes (distance to the nearest face, 0 outside), plus the sum over the boxes'
     corners of their depth below the cloud's lowest point. Zero for a clear pose."""
-    local = (cloud.unsqueeze(0) - translations.unsqueeze(1)) @ rotations
+    local = _in_grasp_frames(cloud, rotations, translations)
     total = local.new_zeros(len(rotations))
-    corners = []
     for lo, hi in gripper_boxes(config):
-        lo_t, hi_t = local.new_tensor(lo), local.new_tensor(hi)
-        depth = torch.minimum(local - lo_t, hi_t - local).min(-1).values  # > 0 inside
+        depth = torch.minimum(local - local.new_tensor(lo), local.new_tensor(hi) - local).min(-1).values  # > 0 inside
         total = total + depth.clamp(min=0.0).sum(-1)
-        box = torch.stack(torch.meshgrid(*[torch.stack([lo_t[i], hi_t[i]]) for i in range(3)], indexing="ij"), -1)
-        corners.append(box.reshape(8, 3))
-    corners = torch.cat(corners)
-    world_z = (corners @ rotations.transpose(1, 2) + translations.unsqueeze(1))[..., 2]
-    return total + (cloud[:, 2].min() - world_z).clamp(min=0.0).sum(-1)
+    heights = _corner_heights(rotations, translations, config)
+    return total + (cloud[:, 2].min() - heights).clamp(min=0.0).sum(-1)
