@@ -149,15 +149,26 @@ def test_query_points_live_in_the_grasp_frame(model):
     np.testing.assert_allclose(expected.numpy(), result.descriptors, atol=2e-5)
 
 
-def test_every_candidate_carries_the_gripper_verdict_and_the_winner_is_feasible_if_any_is(model):
-    result = _predict(model, config=CONFIG.model_copy(update={"num_inits": 12}))
+def test_every_candidate_carries_the_gripper_verdict_and_the_winner_is_the_best_feasible(model):
+    """The reach test alone decides here (the other criteria relaxed), so some candidates pass
+    and some fail; on this sparse synthetic cloud, with the default criteria, none passes and
+    the lowest energy wins."""
+    reach_only = CONFIG.feasibility.model_copy(update={
+        "max_collision_points": 10_000, "min_points_between": 0, "floor_tolerance": 1.0})
+    result = _predict(model, config=CONFIG.model_copy(update={"num_inits": 24, "feasibility": reach_only}))
     values = result.candidates.values
     for key in ("feasible", "collision_points", "points_between", "below_floor", "reachable"):
-        assert values[key].shape == (12,)
-    if values["feasible"].any():
-        assert values["feasible"][result.winner] == 1.0
-        feasible = values["feasible"] == 1.0
-        assert values["energy"][result.winner] == values["energy"][feasible & (values["iterations"] == values["iterations"].max())].min()
+        assert values[key].shape == (24,)
+    np.testing.assert_array_equal(values["feasible"], values["reachable"])
+    assert 0 < values["feasible"].sum() < 24  # both kinds present: the ranking is exercised
+    feasible = values["feasible"] == 1.0
+    assert feasible[result.winner]
+    assert values["energy"][result.winner] == values["energy"][feasible].min()
+    assert values["energy"][result.winner] > values["energy"].min()  # a lower-energy one was out of reach
+
+    strict = _predict(model, config=CONFIG.model_copy(update={"num_inits": 24}))
+    assert not strict.candidates.values["feasible"].any()
+    assert strict.winner == int(np.argmin(strict.candidates.values["energy"]))
 
 
 def test_the_paper_method_is_one_config_away(model):
