@@ -11,7 +11,8 @@ from hypothesis import strategies as st
 
 from ballpit.pipeline.grasping import feasibility
 from ballpit.pipeline.grasping.config import FeasibilityConfig
-from ballpit.pipeline.grasping.optimize import Schedule, initial_poses, minimise
+from ballpit.pipeline.grasping.optimize import Schedule, initial_poses, minimise, screen_initial_poses
+from ballpit.pipeline.grasping.rotations import random_rotations
 
 CFG = FeasibilityConfig()
 
@@ -136,6 +137,63 @@ def test_the_winner_is_the_best_feasible_candidate_and_infeasible_ones_are_prune
     assert torch.isnan(trace.energies[-1, :2]).all() and torch.isfinite(trace.energies[-1, 2:]).all()
     plain = minimise(energy, r, t, Schedule(iterations=5, learning_rate=1e-3, prune_at=(1,)))
     assert plain.winner == 0  # without feasibility, energy alone decides
+
+
+def test_a_descent_that_leaves_the_feasible_set_keeps_its_feasible_pose():
+    # The energy pulls every candidate toward x = 0, but only x > 0.5 is feasible: the last poses
+    # are all infeasible, so the chosen pose is the best feasible one taken at a check point
+    # (start, pruning, end), not the lowest final energy.
+    def energy(rotations, translations):
+        return translations[:, 0].abs()
+
+    def feasible(rotations, translations):
+        return translations[:, 0] > 0.5
+
+    r = torch.eye(3).repeat(3, 1, 1)
+    t = torch.tensor([[0.58, 0, 0], [0.3, 0, 0], [0.9, 0, 0]])
+    trace = minimise(energy, r, t, Schedule(iterations=45, learning_rate=1e-2, prune_at=(5,)), feasible)
+    assert trace.winner == 0 and trace.at[0].item() == 5  # candidate 0 at the pruning iteration
+    assert trace.translations[0, 0].item() == pytest.approx(0.53, abs=1e-4)
+    assert trace.result_energies[0].item() == pytest.approx(trace.energies[5, 0].item())
+    assert trace.energies[-1, 0].item() < 0.5 and trace.energies[-1, 2].item() < 0.5  # both slid out
+    assert trace.feasible.tolist() == [True, False, True]  # 1 was never feasible, and was pruned
+    assert trace.translations[1, 0].item() == pytest.approx(0.25, abs=1e-4) and trace.at[1].item() == 5
+    # With no feasible pose at all, the lowest final energy wins (as without a check).
+    never = minimise(energy, r, t, Schedule(iterations=45, learning_rate=1e-2), lambda r_, t_: t_[:, 0] > 5)
+    assert never.winner == int(never.energies[-1].argmin()) and not never.feasible.any()
+    assert (never.at == 45).all()
+
+
+def test_screening_starts_from_the_best_feasible_samples_and_fills_up_in_drawn_order():
+    r = torch.eye(3).repeat(6, 1, 1)
+    t = torch.tensor([[0.1, 0, 0], [0.9, 0, 0], [0.7, 0, 0], [0.2, 0, 0], [0.6, 0, 0], [0.3, 0, 0]])
+    calls = []
+
+    def energy(rotations, translations):
+        calls.append(len(translations))
+        return translations[:, 0]
+
+    def feasible(rotations, translations):
+        return translations[:, 0] > 0.5
+
+    _, picked = screen_initial_poses(2, r, t, energy, feasible)
+    assert picked[:, 0].tolist() == pytest.approx([0.6, 0.7])  # feasible, lowest energy first
+    assert sum(calls) == 3  # only the feasible samples were scored
+    _, filled = screen_initial_poses(5, r, t, energy, feasible)
+    assert filled[:, 0].tolist() == pytest.approx([0.6, 0.7, 0.9, 0.1, 0.2])
+    _, plain = screen_initial_poses(2, r, t, energy)
+    assert plain[:, 0].tolist() == pytest.approx([0.1, 0.2])
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.integers(1, 300))
+def test_the_batched_verdict_equals_the_full_check(seed, num):
+    g = torch.Generator().manual_seed(seed)
+    cloud = plate()
+    rotations = random_rotations(num, g).float()
+    translations = cloud[torch.randint(len(cloud), (num,), generator=g)] + 0.01 * torch.randn(num, 3, generator=g)
+    full = feasibility.check(cloud, rotations, translations, CFG).feasible
+    assert torch.equal(feasibility.feasible(cloud, rotations, translations, CFG, chunk=64), full)
 
 
 def test_translations_are_kept_inside_the_bounds():

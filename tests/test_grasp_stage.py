@@ -13,7 +13,8 @@ from ballpit.pipeline.grasping.stage import GraspDemo, demo_target_descriptors, 
 from ballpit.pipeline.grasping.synthetic import make_dataset, mug, surface_points
 from ballpit.pipeline.grasping.train import TrainSettings, train
 
-CONFIG = GraspingConfig(num_inits=6, iterations=30, num_query_points=60, query_shape="box", prune_at=())
+# No screening (init_samples=0) unless a test asks for it: the descent from random starts.
+CONFIG = GraspingConfig(num_inits=6, iterations=30, num_query_points=60, query_shape="box", prune_at=(), init_samples=0)
 
 
 @pytest.fixture(autouse=True)
@@ -72,10 +73,23 @@ def test_result_holds_every_candidate_at_every_iteration(model):
     assert result.energies.shape == (CONFIG.iterations + 1, k)
     assert len(result.candidates.positions) == len(result.initial_candidates.positions) == k
     assert result.descriptors.shape == result.target_descriptors.shape == (q, d)
-    final = result.candidates.values["energy"]
-    assert result.winner == int(np.argmin(final)) and np.array_equal(final, result.energies[-1])
+    values = result.candidates.values
+    # Each candidate's result is its best feasible pose at a check point, else its last: its
+    # logged energy is the one at the logged iteration, and the winner is the best feasible.
+    at = values["at"].astype(int)
+    assert np.array_equal(values["energy"], result.energies[at, np.arange(k)].astype(np.float64))
+    feasible = values["feasible"] == 1.0
+    assert np.array_equal(at[~feasible], values["iterations"][~feasible].astype(int))
+    ranked = np.where(feasible, values["energy"], np.inf) if feasible.any() else result.energies[-1]
+    assert result.winner == int(np.nanargmin(ranked)) and values["chosen"][result.winner] == 1.0
+    assert values["chosen"].sum() == 1.0
     assert result.grasp_pose == result.candidates.pose(result.winner)
-    assert final.min() < result.energies[0].min()  # the descent lowered the best energy
+    # Energy alone (the gripper check off): the results are the last poses, the lowest wins.
+    plain = _predict(model, config=CONFIG.model_copy(update={"feasibility": CONFIG.feasibility.model_copy(
+        update={"enabled": False})}))
+    final = plain.candidates.values["energy"]
+    assert plain.winner == int(np.argmin(final)) and np.array_equal(final, plain.energies[-1])
+    assert final.min() < plain.energies[0].min()  # the descent lowered the best energy
 
 
 def test_descriptors_at_the_chosen_pose_are_those_of_a_demo_made_there(model):
@@ -169,6 +183,26 @@ def test_every_candidate_carries_the_gripper_verdict_and_the_winner_is_the_best_
     strict = _predict(model, config=CONFIG.model_copy(update={"num_inits": 24}))
     assert not strict.candidates.values["feasible"].any()
     assert strict.winner == int(np.argmin(strict.candidates.values["energy"]))
+
+
+def test_screening_starts_the_descent_from_the_best_feasible_of_many_samples(model):
+    from ballpit.pipeline.grasping import feasibility
+    from ballpit.pipeline.grasping.optimize import initial_poses
+
+    reach_only = CONFIG.feasibility.model_copy(update={
+        "max_collision_points": 10_000, "min_points_between": 0, "floor_tolerance": 1.0})
+    config = CONFIG.model_copy(update={"num_inits": 8, "init_samples": 200, "feasibility": reach_only})
+    result = _predict(model, config=config)
+    start = result.initial_candidates
+    rotations = torch.from_numpy(np.stack([Pose(p, q).matrix()[:3, :3] for p, q in zip(start.positions, start.quaternions)]))
+    translations = torch.from_numpy(start.positions)
+    assert feasibility.approach_ok(rotations, translations, reach_only).all()  # all 8 starts can be reached
+    # ... while random starts (the same generator, unscreened) often cannot.
+    r, t = initial_poses(200, torch.from_numpy(_mug_cloud(yaw=0.7)), torch.Generator().manual_seed(0), "cloud")
+    assert not feasibility.approach_ok(r.double(), t.double(), reach_only).all()
+    # The starts are cloud points, and the screened run is as reproducible as any.
+    assert torch.cdist(translations.float(), torch.from_numpy(_mug_cloud(yaw=0.7))).min(1).values.max() < 1e-6
+    assert _predict(model, config=config).grasp_pose == result.grasp_pose
 
 
 def test_the_paper_method_is_one_config_away(model):

@@ -40,7 +40,7 @@ def test_resim_with_the_grasp_of_another_log(tmp_path, resources):
     original = tmp_path / "original.mcap"
     run_episode(spec, Config().override(SHORT), resources, original)
     rerun = tmp_path / "rerun.mcap"
-    rerun_stage(original, "grasping", ["iterations=3", "num_inits=2"], rerun, resources=resources)
+    rerun_stage(original, "grasping", ["iterations=3", "num_inits=2", "init_samples=0"], rerun, resources=resources)
     report = resim(original, [], tmp_path / "fixed.mcap", grasp_from=rerun, resources=resources)
     fixed = EpisodeReader(tmp_path / "fixed.mcap")
     assert fixed.last(topics.GRASP_POSE) == EpisodeReader(rerun).last(topics.GRASP_POSE)

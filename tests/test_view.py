@@ -355,3 +355,7 @@ def test_the_chosen_candidate_is_the_one_at_the_logged_pose_not_the_lowest_energ
     last = candidates.values["energy"]
     assert _chosen_candidate(by_topic, last) == 1  # the lowest energy was infeasible
     assert _chosen_candidate({}, last) == 0  # an old log without the pose: the lowest energy
+    # Since candidates are marked, the mark decides (a kept pose need not be the nearest).
+    marked = t.PoseSet("grasp_candidates", positions, candidates.quaternions,
+                       {**candidates.values, "chosen": np.array([0.0, 0.0, 1.0])})
+    assert _chosen_candidate({**by_topic, topics.GRASP_CANDIDATES: [SimpleNamespace(value=marked)]}, last) == 2

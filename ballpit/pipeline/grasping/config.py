@@ -71,16 +71,23 @@ class FeasibilityConfig(Section):
     robot_base_xy: tuple[float, float] = (0.0, 0.0)
     max_approach_up: float = Field(0.5, ge=-1.0, le=1.0)
     max_approach_toward_base: float = Field(0.5, ge=-1.0, le=1.0)
+    # The descent judges its candidates at the start, at pruning, at the end and every this
+    # many iterations (0: never in between); each keeps its best feasible pose, and the stage
+    # returns the best of those (`optimize.minimise`).
+    check_every: int = Field(25, ge=0)
 
 
 class GraspingConfig(Section):
     """Energy minimisation over grasp poses (L-NDF), plus the query points' box.
 
-    Defaults differ from the paper's 20 inits x 500 iterations x 1000 random points: 200
-    iterations, 150 lattice points and successive halving (20 -> 10 -> 5 -> 3 candidates at
-    iterations 25, 50, 100) reached the same paper-energy of the chosen grasp on the benchmark
-    scenes at a fraction of the cost (`benchmarks/grasp_speed.py --sweep`). Set
-    `iterations=500 num_query_points=1000 query_shape=box prune_at=[]` for the paper's method.
+    Defaults differ from the paper's 20 inits x 500 iterations x 1000 random points, each change
+    measured (`benchmarks/grasp_accuracy.py --split train`, `benchmarks/grasp_speed.py`):
+    1000 random poses at observed points are screened (one energy and gripper check each) and the
+    40 best feasible ones descended for 100 iterations with successive halving (40 -> 20 -> 10 ->
+    5 at iterations 10, 25, 50) on 150 lattice points; every candidate keeps its best feasible
+    pose. Set `init_samples=0 num_inits=20 init_translations=bbox iterations=500
+    num_query_points=1000 query_shape=box prune_at=[]` and `feasibility.enabled=false
+    translation_margin=null` for the paper's method.
     """
 
     num_inits: int = Field(40, ge=1, le=1024)
@@ -89,7 +96,11 @@ class GraspingConfig(Section):
     # "bbox" most candidates never reach the surface (measured: 1-2 of 20 ended with anything
     # between the fingers); "cloud" starts every candidate on it.
     init_translations: Literal["bbox", "cloud"] = "cloud"
-    iterations: int = Field(200, ge=1, le=10000)
+    # Screening: draw this many random poses (as above), score each once (energy, and the
+    # gripper check when enabled) and start the descent from the `num_inits` best; 0 starts it
+    # from `num_inits` random poses (L-NDF).
+    init_samples: int = Field(1000, ge=0, le=100000)
+    iterations: int = Field(100, ge=1, le=10000)
     learning_rate: float = Field(1e-2, gt=0.0)
     energy: Literal["l1", "cosine"] = "l1"
     num_query_points: int = Field(150, ge=3)
@@ -98,7 +109,7 @@ class GraspingConfig(Section):
     query_shape: Literal["box", "grid"] = "grid"  # a lattice in the box, or uniform random in it
     query_seed: int = 0  # of the random box points (they are fixed for a config, like demos)
     # Successive halving: the iterations at which the worse half of the candidates is dropped.
-    prune_at: tuple[int, ...] = (10, 25, 50, 100)
+    prune_at: tuple[int, ...] = (10, 25, 50)
     # Early stopping: stop once no candidate improved by more than the tolerance (energy units)
     # over `early_stop_patience` iterations; 0 disables it.
     early_stop_tol: float = Field(0.0, ge=0.0)

@@ -2,8 +2,9 @@
 
 L-NDF ranks candidates by descriptor energy alone, so a pose whose query points look like the
 demos' can still put a finger through the container wall, the palm under the floor, or close on
-air. The stage uses this check to rank candidates (an infeasible candidate is pruned before any
-feasible one, and the winner is the feasible candidate of lowest energy), never to move them.
+air. The stage uses this check to choose poses, never to move them: it screens many random
+poses for the descent's starts, prunes infeasible candidates before feasible ones, and returns
+the lowest-energy feasible pose any candidate took at a check point (`optimize.minimise`).
 Everything here comes from the stage's own inputs: the partial cloud and the poses.
 
 In the grasp frame (x across the fingers' width, y the closing direction, z the approach, origin
@@ -84,6 +85,16 @@ def check(cloud: torch.Tensor, rotations: torch.Tensor, translations: torch.Tens
         & reachable
     )
     return Feasibility(collisions, below_floor, between, reachable, feasible)
+
+
+def feasible(cloud: torch.Tensor, rotations: torch.Tensor, translations: torch.Tensor, config: FeasibilityConfig,
+             chunk: int = 256) -> torch.Tensor:
+    """(B,) `check(...).feasible`, cheaper for many poses: the cloud is only tested against the
+    poses the arm can approach, `chunk` at a time."""
+    verdict = approach_ok(rotations, translations, config)
+    for rows in verdict.nonzero()[:, 0].split(chunk):
+        verdict[rows] = check(cloud, rotations[rows], translations[rows], config).feasible
+    return verdict
 
 
 def approach_ok(rotations: torch.Tensor, translations: torch.Tensor, config: FeasibilityConfig) -> torch.Tensor:

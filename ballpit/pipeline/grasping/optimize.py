@@ -56,6 +56,9 @@ class Schedule:
     early_stop_patience: int = 20
     # Box (lo, hi), each (3,), that the translations are projected into after every step.
     bounds: tuple[torch.Tensor, torch.Tensor] | None = None
+    # With a feasibility function, poses are also judged every `check_every` iterations (0:
+    # only at the start, at pruning and at the end).
+    check_every: int = 0
 
 
 @dataclass(frozen=True)
@@ -63,11 +66,13 @@ class Trace:
     """What the descent did, for every candidate (indexed as the initial poses were given).
 
     `energies` (T + 1, K): the energy at each iteration, row T after the last step; NaN once a
-    candidate was pruned. `rotations` (K, 3, 3) and `translations` (K, 3): each candidate's last
-    pose (where it was pruned, or where the descent stopped). `winner`: index of the live
-    candidate with the lowest final energy among the feasible ones (among all when none is, or
-    when no feasibility was given). `feasible` (K,): each last pose's verdict (all True without
-    a feasibility function).
+    candidate was pruned. `rotations` (K, 3, 3) and `translations` (K, 3): each candidate's
+    result: without a feasibility function its last pose (where it was pruned, or where the
+    descent stopped); with one, the lowest-energy feasible pose it took at a check point, or its
+    last pose if it never was feasible there. `at` (K,): the iteration of that pose, and
+    `result_energies` (K,) its energy. `winner`: the candidate whose result is chosen (see
+    `minimise`). `feasible` (K,): each result's verdict (all True without a feasibility
+    function).
     """
 
     energies: torch.Tensor
@@ -75,6 +80,8 @@ class Trace:
     translations: torch.Tensor
     winner: int
     feasible: torch.Tensor | None = None
+    at: torch.Tensor | None = None
+    result_energies: torch.Tensor | None = None
 
     @property
     def iterations_run(self) -> int:
@@ -98,6 +105,37 @@ def initial_poses(
     return rotations, lo + u * (hi - lo)
 
 
+def screen_initial_poses(
+    num: int,
+    rotations: torch.Tensor,
+    translations: torch.Tensor,
+    energy_fn: EnergyFn,
+    feasible_fn: FeasibleFn | None = None,
+    chunk: int = 256,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The `num` most promising of S sampled poses (S, 3, 3), (S, 3), as initial candidates.
+
+    Without `feasible_fn`: the `num` lowest energies (one evaluation per sample, no gradient, in
+    chunks of `chunk` poses). With it: the feasible samples by energy (only they are evaluated),
+    then, if fewer than `num` are feasible, infeasible ones in the order they were drawn. Stable
+    sorts: ties resolve by sample index. The descent then spends its decoder calls on poses that
+    already hold something, instead of on the air that most random poses start in."""
+    with torch.no_grad():
+        if feasible_fn is None:
+            scored = torch.arange(len(rotations))
+        else:
+            scored = feasible_fn(rotations, translations).nonzero()[:, 0]
+        energy = torch.cat([energy_fn(rotations[i], translations[i]) for i in scored.split(chunk)]) \
+            if len(scored) else torch.empty(0, dtype=translations.dtype)
+        order = scored[torch.sort(energy, stable=True).indices]
+        if len(order) < num:
+            rest = torch.ones(len(rotations), dtype=torch.bool)
+            rest[scored] = False
+            order = torch.cat([order, rest.nonzero()[:, 0]])
+    keep = order[:num]
+    return rotations[keep].clone(), translations[keep].clone()
+
+
 def minimise(
     energy_fn: EnergyFn,
     init_rotations: torch.Tensor,
@@ -108,7 +146,11 @@ def minimise(
     """Descend all candidates together; return every candidate's energies and final pose.
 
     With `feasible_fn`, pruning drops infeasible candidates before feasible ones (by energy
-    within each group) and the winner is the best feasible candidate."""
+    within each group), and every candidate keeps the lowest-energy feasible pose it took at a
+    check point (its start, each pruning iteration, every `check_every` iterations, its end).
+    The winner is the candidate with the best of those, so a descent that slides a feasible
+    start into the container or off the handle cannot lose it. Only when no candidate was ever
+    feasible does the lowest final energy win."""
     k = init_translations.shape[0]
     dtype = init_translations.dtype
     alive = torch.arange(k)
@@ -119,6 +161,7 @@ def minimise(
     last_r, last_t = r0.clone(), init_translations.detach().clone()
     best = torch.full((k,), math.inf, dtype=dtype)
     best_at = torch.zeros(k, dtype=torch.long)
+    kept = _KeptPoses(k, r0, dtype)
     step = 0
     for step in range(schedule.iterations):
         energy, grad = _energy_and_grad(energy_fn, r0[alive], x)
@@ -126,11 +169,16 @@ def minimise(
         improved = energy.detach() < best[alive] - schedule.early_stop_tol
         best[alive] = torch.minimum(best[alive], energy.detach())
         best_at[alive] = torch.where(improved, step, best_at[alive])
-        if step in schedule.prune_at and len(alive) > schedule.min_candidates:
-            infeasible = None
-            if feasible_fn is not None:
-                with torch.no_grad():
-                    infeasible = ~feasible_fn(*_poses(r0[alive], x))
+        pruning = step in schedule.prune_at and len(alive) > schedule.min_candidates
+        infeasible = None
+        checking = step == 0 or (schedule.check_every > 0 and step % schedule.check_every == 0)
+        if feasible_fn is not None and (pruning or checking):
+            with torch.no_grad():
+                poses = _poses(r0[alive], x)
+                feasible_now = feasible_fn(*poses)
+            kept.offer(alive, *poses, energy.detach(), feasible_now, step)
+            infeasible = ~feasible_now
+        if pruning:
             keep = _better_half(energy.detach(), schedule.min_candidates, infeasible)
             with torch.no_grad():
                 last_r[alive], last_t[alive] = _poses(r0[alive], x)
@@ -147,13 +195,40 @@ def minimise(
     history = history[: step + 2]
     history[-1, alive] = final
     last_r[alive], last_t[alive] = rotations, translations
+    end = history.shape[0] - 1
+    last_row = end - torch.isfinite(history).flip(0).to(torch.uint8).argmax(0)
+    last_e = history[last_row, torch.arange(k)]
     if feasible_fn is None:
-        return Trace(history, last_r, last_t, int(alive[final.argmin()]), torch.ones(k, dtype=torch.bool))
+        return Trace(history, last_r, last_t, int(alive[final.argmin()]), torch.ones(k, dtype=torch.bool),
+                     last_row, last_e)
     with torch.no_grad():
-        feasible = feasible_fn(last_r, last_t)
-    ranked = torch.where(feasible[alive], final, math.inf)
-    winner = alive[ranked.argmin()] if torch.isfinite(ranked).any() else alive[final.argmin()]
-    return Trace(history, last_r, last_t, int(winner), feasible)
+        kept.offer(alive, rotations, translations, final, feasible_fn(rotations, translations), end)
+    if not torch.isfinite(kept.energy).any():  # never feasible: the lowest final energy, as without
+        return Trace(history, last_r, last_t, int(alive[final.argmin()]), torch.zeros(k, dtype=torch.bool),
+                     last_row, last_e)
+    has = torch.isfinite(kept.energy)
+    rot = torch.where(has[:, None, None], kept.rotations, last_r)
+    trans = torch.where(has[:, None], kept.translations, last_t)
+    return Trace(history, rot, trans, int(kept.energy.argmin()), has, torch.where(has, kept.at, last_row),
+                 torch.where(has, kept.energy, last_e))
+
+
+class _KeptPoses:
+    """Per candidate, the lowest-energy feasible pose offered so far (energy inf: none yet)."""
+
+    def __init__(self, k: int, r0: torch.Tensor, dtype: torch.dtype) -> None:
+        self.energy = torch.full((k,), math.inf, dtype=dtype)
+        self.rotations = r0.clone()
+        self.translations = torch.zeros(k, 3, dtype=dtype)
+        self.at = torch.full((k,), -1, dtype=torch.long)
+
+    def offer(self, rows, rotations, translations, energy, feasible, step: int) -> None:
+        better = feasible & (energy < self.energy[rows])
+        idx = rows[better]
+        self.energy[idx] = energy[better]
+        self.rotations[idx] = rotations[better].detach()
+        self.translations[idx] = translations[better].detach()
+        self.at[idx] = step
 
 
 def _poses(r0: torch.Tensor, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -250,7 +325,8 @@ def minimise_reference(
             r, t = _poses(r0, x)
             history[iterations, i] = energy_fn(r, t)[0]
         rotations[i], translations[i] = r[0], t[0]
-    return Trace(history, rotations, translations, int(history[-1].argmin()))
+    return Trace(history, rotations, translations, int(history[-1].argmin()), torch.ones(k, dtype=torch.bool),
+                 torch.full((k,), iterations), history[-1].clone())
 
 
 def descriptor_energy(

@@ -34,6 +34,7 @@ from ballpit.pipeline.grasping.optimize import (
     initial_poses,
     minimise,
     pose_descriptors,
+    screen_initial_poses,
     torch_threads,
 )
 from ballpit.pipeline.grasping.rotations import matrix_to_quaternion
@@ -65,8 +66,10 @@ class GraspResult:
     """What the stage decided and how.
 
     `energies` (T + 1, K): every candidate's energy at every iteration (NaN after it was pruned).
-    `candidates` / `initial_candidates`: each candidate's last / first `world_from_grasp` pose,
-    values "energy" (its last finite energy) and "iterations" (how long it was descended).
+    `candidates`: each candidate's result `world_from_grasp` (its best feasible pose at a check
+    point, else its last; `optimize.minimise`), values "energy" and "at" (the energy and
+    iteration of that pose), "iterations" (how long it was descended), the gripper verdict and
+    "chosen" (1 for the winner); `initial_candidates`: the poses the descent started from.
     `descriptors` and `target_descriptors` (Q, D): at the chosen pose, and the demos' mean.
     """
 
@@ -99,14 +102,19 @@ def predict_grasp(
         with torch.no_grad():
             grid = model.encode(points.unsqueeze(0))
         generator = torch.Generator().manual_seed(seed)
-        r_init, t_init = initial_poses(config.num_inits, points, generator, config.init_translations)
         energy_fn = descriptor_energy(model, grid, q, target, config.energy)
         feasible_fn = None
         if config.feasibility.enabled and config.feasibility.collision_weight > 0:
             energy_fn = _with_collision_penalty(energy_fn, points, config)
         if config.feasibility.enabled:
             def feasible_fn(rotations: torch.Tensor, translations: torch.Tensor) -> torch.Tensor:
-                return feasibility.check(points, rotations, translations, config.feasibility).feasible
+                return feasibility.feasible(points, rotations, translations, config.feasibility)
+        if config.init_samples > 0:
+            r_init, t_init = initial_poses(max(config.init_samples, config.num_inits), points, generator,
+                                           config.init_translations)
+            r_init, t_init = screen_initial_poses(config.num_inits, r_init, t_init, energy_fn, feasible_fn)
+        else:
+            r_init, t_init = initial_poses(config.num_inits, points, generator, config.init_translations)
         trace = minimise(energy_fn, r_init, t_init, _schedule(config, points), feasible_fn)
         with torch.no_grad():
             w = trace.winner
@@ -183,6 +191,7 @@ def _schedule(config: GraspingConfig, cloud: torch.Tensor) -> Schedule:
         early_stop_tol=config.early_stop_tol,
         early_stop_patience=config.early_stop_patience,
         bounds=bounds,
+        check_every=config.feasibility.check_every,
     )
 
 
@@ -218,16 +227,21 @@ def _result(
     finite = np.isfinite(energies)
     last_row = finite.shape[0] - 1 - np.argmax(finite[::-1], axis=0)  # last finite row per column
     values = {
-        "energy": energies[last_row, np.arange(energies.shape[1])].astype(np.float64),
+        # Each candidate's result (its best feasible pose at a check point, else its last; see
+        # `optimize.minimise`): its energy, the iteration it was taken at, and how long the
+        # candidate was descended in all.
+        "energy": trace.result_energies.double().numpy(),
+        "at": trace.at.double().numpy(),
         "iterations": last_row.astype(np.float64),
-        # The open gripper against the cloud at each last pose (whether or not the config
-        # ranked by it): 1/0 verdict, cloud points inside the gripper, points between the
-        # fingers, deepest corner below the floor estimate (m), approach the arm can take (1/0).
+        # The open gripper against the cloud at each result (whether or not the config ranked
+        # by it): 1/0 verdict, cloud points inside the gripper, points between the fingers,
+        # deepest corner below the floor estimate (m), approach the arm can take (1/0).
         "feasible": verdict.feasible.double().numpy(),
         "collision_points": verdict.collisions.double().numpy(),
         "points_between": verdict.between.double().numpy(),
         "below_floor": verdict.below_floor.double().numpy(),
         "reachable": verdict.reachable.double().numpy(),
+        "chosen": (np.arange(energies.shape[1]) == trace.winner).astype(np.float64),
     }
     candidates = _pose_set("grasp_candidates", trace.rotations, trace.translations, frame_id, values)
     initial = _pose_set("grasp_initial_candidates", r_init, t_init, frame_id, {})
