@@ -85,9 +85,35 @@ def test_scene_drops_balls_apart_above_the_container(cls, seed, num_balls, yaw_l
     if num_balls > 1:
         d = np.linalg.norm(scene.ball_positions[:, None] - scene.ball_positions[None], axis=-1)
         assert d[np.triu_indices(num_balls, 1)].min() >= 2 * cfg.ball_radius
-    assert (scene.ball_positions[:, 2] > container.height + cfg.ball_radius).all()
+    if scene.ball_start == "drop":
+        assert (scene.ball_positions[:, 2] > container.height + cfg.ball_radius).all()
+    else:  # only where no fall from above clears the handle
+        assert scene.ball_start == "inside" and cls == "basket"
     again = plan_scene(cfg, container, seed)
     assert np.array_equal(again.ball_positions, scene.ball_positions)
+
+
+# A small round basket under a wide arch (eval split, found by an evaluation at seed 8): no
+# ball of the default radius can fall into it from above without touching the arch.
+NARROW_BASKET = 1526230
+
+
+@pytest.mark.parametrize("num_balls", [1, 3])
+def test_balls_start_inside_a_basket_that_no_fall_from_above_can_enter(num_balls):
+    container = make_container("basket", NARROW_BASKET)
+    cfg = WorldConfig(num_balls=num_balls)
+    scene = plan_scene(cfg, container, 388083658)
+    assert scene.ball_start == "inside"
+    local = (scene.ball_positions - scene.container_position) @ np.array(
+        [[np.cos(scene.container_yaw), -np.sin(scene.container_yaw), 0.0],
+         [np.sin(scene.container_yaw), np.cos(scene.container_yaw), 0.0], [0.0, 0.0, 1.0]])
+    assert (local[:, 2] < container.rim_height).all()
+    with World.build(cfg, container, 388083658) as world:
+        assert world.min_distance() > -1e-4, "nothing interpenetrates at the start"
+        world.settle(max_s=3.0)
+        assert world.balls_in_container().all()
+    # Containers that balls can fall into keep the drop (and their scenes, bit for bit).
+    assert plan_scene(cfg, make_container("basket", 2), 5).ball_start == "drop"
 
 
 def test_outcome_counts_balls_in_the_ball_pit():

@@ -73,7 +73,7 @@ class EpisodeSummary:
     path: Path | None = None
 
 
-def _card(spec: EpisodeSpec, container: Container, yaw: float, num_balls: int) -> t.EpisodeCard:
+def _card(spec: EpisodeSpec, container: Container, yaw: float, num_balls: int, ball_start: str = "drop") -> t.EpisodeCard:
     return t.EpisodeCard(
         episode_id=spec.episode_id,
         kind=spec.kind,
@@ -82,7 +82,7 @@ def _card(spec: EpisodeSpec, container: Container, yaw: float, num_balls: int) -
         seed=spec.seed,
         yaw=float(yaw),
         num_balls=num_balls,
-        extra=(("instance_index", str(spec.instance)),),
+        extra=(("instance_index", str(spec.instance)), ("ball_start", ball_start)),
     )
 
 
@@ -352,7 +352,7 @@ def run_episode(
     ep_config = spec.config_for(config)
     container = container_for(ep_config.world, spec.seed)
     scene = plan_scene(ep_config.world, container, spec.seed)
-    card = _card(spec, container, scene.container_yaw, ep_config.world.num_balls)
+    card = _card(spec, container, scene.container_yaw, ep_config.world.num_balls, scene.ball_start)
     log = EpisodeWriter(out, card, ep_config.to_json()) if out is not None else NullWriter()
     with log:
         log.metadata("models", resources.metadata())

@@ -58,6 +58,9 @@ class Scene:
     container_yaw: float
     container_position: np.ndarray
     ball_positions: np.ndarray  # (N, 3)
+    # "drop": the balls fall from above the container into its opening; "inside": no fall from
+    # above clears the handle (a narrow basket under a wide arch), so they start in the cavity.
+    ball_start: str = "drop"
 
     def container_pose(self) -> Pose:
         quat = Rotation.from_euler("z", self.container_yaw).as_quat()
@@ -89,18 +92,38 @@ def _drop_candidates(rng: np.random.Generator, container: Container, radius: flo
     return xy[ok]
 
 
-def _ball_starts(rng: np.random.Generator, config: WorldConfig, container: Container) -> np.ndarray:
-    """Start positions (object frame) of the balls: over the opening, at random heights above the
-    container's top, at least a diameter plus 2 mm apart."""
+def _cavity_candidates(rng: np.random.Generator, container: Container, radius: float, count: int) -> np.ndarray:
+    """Ball centres (object frame, xy only) where a ball fits in the cavity, clear of every
+    piece from 2 mm above the cavity's floor up to the rim."""
+    margin = radius + 0.001
+    lo, hi = container.cavity.vertices.min(axis=0), container.cavity.vertices.max(axis=0)
+    xy = rng.uniform(lo[:2], hi[:2], size=(count, 2))
+    ok = np.ones(count, dtype=bool)
+    for z in (lo[2] + margin + 1e-4, container.rim_height - margin - 1e-4):
+        ok &= container.cavity.contains(np.column_stack([xy, np.full(count, z)]), margin=-margin)
+    ok &= ~shapes.column_hits(container.pieces, xy, (lo[2] + margin + 0.001, container.rim_height), margin)
+    return xy[ok]
+
+
+def _ball_starts(rng: np.random.Generator, config: WorldConfig, container: Container) -> tuple[np.ndarray, str]:
+    """Start positions (object frame) of the balls and how they start: over the opening, at
+    random heights above the container's top ("drop"), or, where no fall from above clears the
+    handle, at random heights inside the cavity ("inside"); at least a diameter plus 2 mm apart."""
     r = config.ball_radius
     if config.num_balls == 0:
-        return np.zeros((0, 3))
+        return np.zeros((0, 3)), "drop"
     candidates = _drop_candidates(rng, container, r, 4096)
-    if len(candidates) == 0:
-        raise ValueError(f"{container.name}: no place to drop a ball of radius {r} m into its opening")
-    placed: list[np.ndarray] = []
     lo, hi = config.ball_drop_height_range
     base = max(container.height, container.rim_height) + r
+    start = "drop"
+    if len(candidates) == 0:
+        candidates = _cavity_candidates(rng, container, r, 4096)
+        floor = float(container.cavity.vertices[:, 2].min())
+        # From just above the floor to just below the rim, raised as for drops when crowded.
+        start, base, lo, hi = "inside", floor + r + 0.002, 0.0, max(0.0, container.rim_height - floor - 2 * r - 0.004)
+    if len(candidates) == 0:
+        raise ValueError(f"{container.name}: no place for a ball of radius {r} m in its opening or its cavity")
+    placed: list[np.ndarray] = []
     for k in range(config.num_balls):
         # Raise the height window a little after each failed sweep, so many balls always fit.
         for attempt in range(10_000):
@@ -112,7 +135,7 @@ def _ball_starts(rng: np.random.Generator, config: WorldConfig, container: Conta
                 break
         else:
             raise ValueError(f"cannot place ball {k + 1} of {config.num_balls}")
-    return np.array(placed).reshape(-1, 3)
+    return np.array(placed).reshape(-1, 3), start
 
 
 def plan_scene(config: WorldConfig, container: Container, seed: int) -> Scene:
@@ -123,8 +146,9 @@ def plan_scene(config: WorldConfig, container: Container, seed: int) -> Scene:
     bottom = min(float(piece.vertices[:, 2].min()) - collision_margin(piece) for piece in container.pieces)
     position = np.array(config.container_position, dtype=np.float64) + [0.0, 0.0, -bottom]
     pose = Pose(position, Rotation.from_euler("z", yaw).as_quat()).matrix()
-    balls = shapes.apply(pose, _ball_starts(rng, config, container))
-    return Scene(seed=seed, container_yaw=yaw, container_position=position, ball_positions=balls)
+    starts, how = _ball_starts(rng, config, container)
+    return Scene(seed=seed, container_yaw=yaw, container_position=position,
+                 ball_positions=shapes.apply(pose, starts), ball_start=how)
 
 
 def collision_margin(piece: shapes.ConvexPiece) -> float:
