@@ -82,7 +82,7 @@ class GraspingConfig(Section):
 
     Defaults differ from the paper's 20 inits x 500 iterations x 1000 random points, each change
     measured (`benchmarks/grasp_accuracy.py --split train`, `benchmarks/grasp_speed.py`):
-    1000 random poses at observed points are screened (one energy and gripper check each) and the
+    2000 random poses at observed points are screened (one energy and gripper check each) and the
     40 best feasible ones descended for 100 iterations with successive halving (40 -> 20 -> 10 ->
     5 at iterations 10, 25, 50) on 150 lattice points; every candidate keeps its best feasible
     pose. Set `init_samples=0 num_inits=20 init_translations=bbox iterations=500
@@ -99,7 +99,7 @@ class GraspingConfig(Section):
     # Screening: draw this many random poses (as above), score each once (energy, and the
     # gripper check when enabled) and start the descent from the `num_inits` best; 0 starts it
     # from `num_inits` random poses (L-NDF).
-    init_samples: int = Field(1000, ge=0, le=100000)
+    init_samples: int = Field(2000, ge=0, le=100000)
     iterations: int = Field(100, ge=1, le=10000)
     learning_rate: float = Field(1e-2, gt=0.0)
     energy: Literal["l1", "cosine"] = "l1"
