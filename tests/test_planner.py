@@ -208,11 +208,24 @@ def test_a_hanging_container_is_turned_to_a_set_angle_between_closing_direction_
     assert move.wrist_turn == pytest.approx(-script.grip_turn)  # the hand points down: joint 7 turns it
 
 
+def test_a_basket_held_by_the_side_of_its_arch_hangs_and_a_grasp_level_with_the_rim_does_not():
+    from ballpit.pipeline.kinematics.planner import hangs_under_hand
+
+    config = KinematicsConfig()
+    assert hangs_under_hand(CONTAINER + [0.0, 0.04, 0.05], CONTAINER, config)  # the arch's side
+    assert hangs_under_hand(CONTAINER + [0.0, 0.0, 0.12], CONTAINER, config)  # its top
+    assert not hangs_under_hand(CONTAINER + [0.0, 0.04, 0.01], CONTAINER, config)  # about level: a tab
+    assert not hangs_under_hand(CONTAINER + [0.085, 0.0, 0.05], CONTAINER, config)  # too far out
+    assert not hangs_under_hand(CONTAINER + [0.0, 0.04, 0.05], CONTAINER, KinematicsConfig(hanging_height=0.06))
+
+
 def test_only_a_container_hanging_under_the_hand_gets_a_grip_turn():
     config = KinematicsConfig()
-    beside = _top_grasp(CONTAINER + np.array([0.07, 0.0, 0.15]), 0.4)  # a mug's handle, beside the opening
+    beside = _top_grasp(CONTAINER + np.array([0.09, 0.0, 0.15]), 0.4)  # beside the opening, above it
     below = _top_grasp(CONTAINER + np.array([0.0, 0.0, 0.05]), 0.4)  # grasp point under the container point
-    for grasp, container in ((beside, CONTAINER), (below, CONTAINER), (_hanging_grasp(0.4), None)):
+    # A mug's handle: beside the opening and below its rim (both measured on logs).
+    handle = _top_grasp(CONTAINER + np.array([0.045, 0.0, 0.1 - 0.012]), 0.4)
+    for grasp, container in ((beside, CONTAINER), (below, CONTAINER), (handle, CONTAINER), (_hanging_grasp(0.4), None)):
         script = build_pour_script(grasp, PIT, config, container)
         assert not script.hanging and script.grip_turn == 0.0
     off = build_pour_script(_hanging_grasp(0.4), PIT, KinematicsConfig(hanging_grip_deg=None), CONTAINER)

@@ -76,15 +76,19 @@ class KinematicsConfig(Section):
     pour_angle_deg: float = Field(120.0, ge=0.0, le=180.0)
     pour_axis: Vec3 = (1.0, 0.0, 0.0)
     pour_axis_frame: Literal["world", "base", "handle"] = "base"
-    # A container hanging under the hand (its grasp point above the container point and within
-    # `hanging_radius` m of it horizontally: a basket held by the top of its arch) leaves the whole
-    # turning load of the pour to the grip. It is turned about the vertical on the way to the pit
+    # A container hanging under the hand (its grasp point at least `hanging_height` m above the
+    # container point and within `hanging_radius` m of it horizontally: a basket held by its arch,
+    # at the top or on a side) leaves the whole turning load of the pour to the grip. It is turned about the vertical on the way to the pit
     # so that the fingers' closing direction lies `hanging_grip_deg` off the base frame's x (the
     # horizontal from the robot base to the pit), which is the pour axis by default; None leaves
     # it as it comes. Near 0 the grip holds best; exactly 0 rolls the balls out in the plane of
     # an arch over the opening, onto it (see `ballpit.pipeline.kinematics.planner`).
-    # 0 m: nothing counts as hanging.
-    hanging_radius: float = Field(0.015, ge=0.0, le=0.2)
+    # 0 m: nothing counts as hanging. Measured on logs: baskets' grasp points lie 38-89 mm above
+    # the container point and up to 62 mm beside it (the grasp stage takes the arch's side as
+    # often as its top); mugs' and bowls' lie 3-40 mm below it. 0.015 m (the arch's top only)
+    # poured 69 of 80 train-split baskets, 0.08 m 73 of 80.
+    hanging_radius: float = Field(0.08, ge=0.0, le=0.2)
+    hanging_height: float = Field(0.02, ge=0.0, le=0.5)
     hanging_grip_deg: float | None = Field(15.0, ge=-90.0, le=90.0)
     # Equivalent variants tried, in turn, when the pour as given does not plan without errors.
     try_turned_grasp: bool = True  # the grasp turned 180 deg about its approach axis

@@ -182,12 +182,14 @@ def _transport(lifted: np.ndarray, pivot: np.ndarray, extra_turn: float = 0.0) -
 
 
 def hangs_under_hand(grasp_point: np.ndarray, container: np.ndarray, config: KinematicsConfig) -> bool:
-    """Whether the container hangs under the hand: its grasp point lies above the container
-    point (the opening's centre) and within `config.hanging_radius` of it horizontally, as a
-    basket held by the top of its arch. The grip then carries the whole turning load of the pour,
-    and a parallel-jaw grip resists it unequally about different axes (see `hanging_grip_deg`)."""
+    """Whether the container hangs under the hand: its grasp point lies at least
+    `config.hanging_height` above the container point (the opening's centre) and within
+    `config.hanging_radius` of it horizontally, as a basket held by its arch (a mug's or a
+    bowl's handle lies beside the opening and below its rim). The grip then carries the whole
+    turning load of the pour, and a parallel-jaw grip resists it unequally about different axes
+    (see `hanging_grip_deg`)."""
     offset = np.asarray(grasp_point, dtype=np.float64) - np.asarray(container, dtype=np.float64)
-    return bool(offset[2] > 0.0 and np.hypot(offset[0], offset[1]) <= config.hanging_radius)
+    return bool(offset[2] >= config.hanging_height and np.hypot(offset[0], offset[1]) <= config.hanging_radius)
 
 
 def _grip_turn(config: KinematicsConfig, hand: np.ndarray, above: np.ndarray) -> float:
