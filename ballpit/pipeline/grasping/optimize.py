@@ -143,7 +143,7 @@ def minimise(
     schedule: Schedule,
     feasible_fn: FeasibleFn | None = None,
 ) -> Trace:
-    """Descend all candidates together; return every candidate's energies and final pose.
+    """Descend all candidates together; return every candidate's energies and result pose.
 
     With `feasible_fn`, pruning drops infeasible candidates before feasible ones (by energy
     within each group), and every candidate keeps the lowest-energy feasible pose it took at a
