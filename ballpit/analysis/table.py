@@ -120,7 +120,7 @@ def _chosen_candidate(found: Found) -> dict[str, float]:
     out = {"grasp_feasible": float("nan"), "grasp_feasible_candidates": float("nan")}
     if pose is None or candidates is None or "feasible" not in candidates.values or not len(candidates.positions):
         return out
-    chosen = _chosen_index(candidates, pose)
+    chosen = t.chosen_candidate(candidates, pose)
     feasible = np.asarray(candidates.values["feasible"])
     return {"grasp_feasible": float(feasible[chosen]), "grasp_feasible_candidates": float(np.sum(feasible == 1.0))}
 
@@ -132,17 +132,9 @@ def _chosen_grasp(found: Found) -> tuple[float, float, float]:
     candidates = _last(found, topics.GRASP_CANDIDATES)
     energy = float("nan")
     if pose is not None and candidates is not None and "energy" in candidates.values and len(candidates.positions):
-        energy = float(candidates.values["energy"][_chosen_index(candidates, pose)])
+        energy = float(candidates.values["energy"][t.chosen_candidate(candidates, pose)])
     return energy, distance, angle
 
-
-def _chosen_index(candidates, pose) -> int:
-    """The chosen candidate: the one marked "chosen", or in logs made before candidates were
-    marked, the one at the logged grasp pose (the chosen pose is a candidate's, bit for bit)."""
-    marked = np.asarray(candidates.values.get("chosen", []))
-    if len(marked) == len(candidates.positions) and marked.max() == 1.0:
-        return int(np.argmax(marked))
-    return int(np.argmin(np.linalg.norm(candidates.positions - pose.position, axis=1)))
 
 
 def signals_of(found: Found) -> EpisodeSignals:

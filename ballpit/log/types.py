@@ -189,6 +189,18 @@ class PoseSet:
         return Pose(self.positions[i], self.quaternions[i], self.frame_id)
 
 
+def chosen_candidate(candidates: PoseSet, pose: Pose | None = None) -> int | None:
+    """Index of the grasp candidate the stage chose: the one its "chosen" value marks, or, in
+    logs made before candidates were marked, the one at the logged grasp `pose` (the chosen pose
+    is a candidate's, bit for bit); None when neither tells."""
+    marked = np.asarray(candidates.values.get("chosen", []))
+    if len(marked) and len(marked) == len(candidates.positions) and marked.max() == 1.0:
+        return int(np.argmax(marked))
+    if pose is not None and len(candidates.positions):
+        return int(np.argmin(np.linalg.norm(candidates.positions - pose.position, axis=1)))
+    return None
+
+
 @dataclass(eq=False)
 class JointState:
     """Joint names and their positions, velocities and efforts at one instant."""

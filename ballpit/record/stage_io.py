@@ -87,6 +87,7 @@ def read_grasp(log: Any) -> GraspResult | None:
         return None
     initial = log.last(topics.GRASP_INITIAL_CANDIDATES, candidates)
     energy = candidates.values.get("energy", np.zeros(len(candidates.positions)))
+    chosen = t.chosen_candidate(candidates, pose)
     return GraspResult(
         grasp_pose=pose,
         candidates=candidates,
@@ -94,16 +95,5 @@ def read_grasp(log: Any) -> GraspResult | None:
         energies=log.last(topics.GRASP_ENERGIES).data,
         descriptors=log.last(topics.GRASP_DESCRIPTORS).data,
         target_descriptors=log.last(topics.GRASP_TARGET_DESCRIPTORS).data,
-        winner=_winner(candidates, pose, energy),
+        winner=chosen if chosen is not None else (int(np.nanargmin(energy)) if len(energy) else 0),
     )
-
-
-def _winner(candidates: t.PoseSet, pose: t.Pose, energy: np.ndarray) -> int:
-    """The chosen candidate: marked "chosen" (logs since the stage kept feasible poses), else
-    the one at the logged pose, else the lowest energy."""
-    chosen = candidates.values.get("chosen")
-    if chosen is not None and len(chosen) and np.max(chosen) == 1.0:
-        return int(np.argmax(chosen))
-    if len(candidates.positions):
-        return int(np.argmin(np.linalg.norm(candidates.positions - pose.position, axis=1)))
-    return int(np.nanargmin(energy)) if len(energy) else 0

@@ -578,11 +578,10 @@ def _chosen_candidate(by_topic: dict[str, list[LoggedMessage]], last: np.ndarray
     pose (the stage ranks by energy among the candidates its gripper check passes), else the
     lowest final energy."""
     candidates, pose = by_topic.get(topics.GRASP_CANDIDATES), by_topic.get(topics.GRASP_POSE)
-    chosen = candidates[-1].value.values.get("chosen") if candidates else None
-    if chosen is not None and len(chosen) == len(last) and np.max(chosen) == 1.0:
-        return int(np.argmax(chosen))
-    if candidates and pose and len(candidates[-1].value.positions) == len(last):
-        return int(np.argmin(np.linalg.norm(candidates[-1].value.positions - pose[-1].value.position, axis=1)))
+    if candidates and len(candidates[-1].value.positions) == len(last):
+        chosen = t.chosen_candidate(candidates[-1].value, pose[-1].value if pose else None)
+        if chosen is not None:
+            return chosen
     return int(np.nanargmin(last)) if np.isfinite(last).any() else -1
 
 
