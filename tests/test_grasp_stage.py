@@ -197,9 +197,10 @@ def test_screening_starts_the_descent_from_the_best_feasible_of_many_samples(mod
     rotations = torch.from_numpy(np.stack([Pose(p, q).matrix()[:3, :3] for p, q in zip(start.positions, start.quaternions)]))
     translations = torch.from_numpy(start.positions)
     assert feasibility.approach_ok(rotations, translations, reach_only).all()  # all 8 starts can be reached
-    # ... while random starts (the same generator, unscreened) often cannot.
+    # ... while the first 8 of the same draws, unscreened (what the descent would start from
+    # without screening), cannot all be.
     r, t = initial_poses(200, torch.from_numpy(_mug_cloud(yaw=0.7)), torch.Generator().manual_seed(0), "cloud")
-    assert not feasibility.approach_ok(r.double(), t.double(), reach_only).all()
+    assert not feasibility.approach_ok(r[:8].double(), t[:8].double(), reach_only).all()
     # The starts are cloud points, and the screened run is as reproducible as any.
     assert torch.cdist(translations.float(), torch.from_numpy(_mug_cloud(yaw=0.7))).min(1).values.max() < 1e-6
     assert _predict(model, config=config).grasp_pose == result.grasp_pose

@@ -78,31 +78,34 @@ class Contact:
     distance: float
 
 
-def _drop_candidates(rng: np.random.Generator, container: Container, radius: float, count: int) -> np.ndarray:
-    """Ball centres (object frame, xy only) over the opening whose fall is clear of the walls
-    and handle, and that land inside the cavity with a margin."""
-    margin = radius + 0.003
+def _clear_spots(rng: np.random.Generator, container: Container, count: int, margin: float,
+                 heights: tuple[float, ...], column: tuple[float, float]) -> np.ndarray:
+    """`count` random xy (object frame) over the cavity's box, kept where a point at each of
+    `heights` lies at least `margin` inside the cavity and the vertical `column` (z range) over
+    it keeps `margin` from every piece."""
     lo, hi = container.cavity.vertices.min(axis=0), container.cavity.vertices.max(axis=0)
     xy = rng.uniform(lo[:2], hi[:2], size=(count, 2))
-    rim = container.rim_height
-    below_rim = np.column_stack([xy, np.full(count, rim - margin - 1e-4)])
-    ok = container.cavity.contains(below_rim, margin=-margin)
-    # The fall column from the rim up past the handle must not touch any piece.
-    ok &= ~shapes.column_hits(container.pieces, xy, (rim - radius, container.height + 2 * radius), margin)
+    ok = np.ones(count, dtype=bool)
+    for z in heights:
+        ok &= container.cavity.contains(np.column_stack([xy, np.full(count, z)]), margin=-margin)
+    ok &= ~shapes.column_hits(container.pieces, xy, column, margin)
     return xy[ok]
+
+
+def _drop_candidates(rng: np.random.Generator, container: Container, radius: float, count: int) -> np.ndarray:
+    """Ball centres (object frame, xy only) over the opening whose fall is clear of the walls
+    and handle (from the rim up past the handle), and that land inside the cavity with a margin."""
+    margin, rim = radius + 0.003, container.rim_height
+    return _clear_spots(rng, container, count, margin, (rim - margin - 1e-4,),
+                        (rim - radius, container.height + 2 * radius))
 
 
 def _cavity_candidates(rng: np.random.Generator, container: Container, radius: float, count: int) -> np.ndarray:
     """Ball centres (object frame, xy only) where a ball fits in the cavity, clear of every
     piece from 2 mm above the cavity's floor up to the rim."""
-    margin = radius + 0.001
-    lo, hi = container.cavity.vertices.min(axis=0), container.cavity.vertices.max(axis=0)
-    xy = rng.uniform(lo[:2], hi[:2], size=(count, 2))
-    ok = np.ones(count, dtype=bool)
-    for z in (lo[2] + margin + 1e-4, container.rim_height - margin - 1e-4):
-        ok &= container.cavity.contains(np.column_stack([xy, np.full(count, z)]), margin=-margin)
-    ok &= ~shapes.column_hits(container.pieces, xy, (lo[2] + margin + 0.001, container.rim_height), margin)
-    return xy[ok]
+    margin, floor, rim = radius + 0.001, float(container.cavity.vertices[:, 2].min()), container.rim_height
+    return _clear_spots(rng, container, count, margin, (floor + margin + 1e-4, rim - margin - 1e-4),
+                        (floor + margin + 0.001, rim))
 
 
 def _ball_starts(rng: np.random.Generator, config: WorldConfig, container: Container) -> tuple[np.ndarray, str]:
