@@ -35,7 +35,7 @@ def record_one(out: Path) -> Path:
     from ballpit.pipeline.grasping.config import LNDFConfig
     from ballpit.pipeline.grasping.model import LNDF
     from ballpit.pipeline.grasping.query_points import query_points_from_config
-    from ballpit.pipeline.kinematics.robot import PandaArm
+    from ballpit.pipeline.robot import PandaArm
     from ballpit.record.resources import Resources, grasp_demos
     from ballpit.record.run import eval_specs
     from ballpit.record.runner import run_episode

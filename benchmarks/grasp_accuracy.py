@@ -47,11 +47,12 @@ from ballpit.pipeline.grasping.model import load_model
 from ballpit.pipeline.grasping.query_points import query_points_from_config
 from ballpit.pipeline.grasping.stage import predict_grasp
 from ballpit.pipeline.kinematics.ik import IKOptions, solve_ik_restarts
-from ballpit.pipeline.kinematics.robot import PandaArm
+from ballpit.pipeline.robot import PandaArm
 from ballpit.pipeline.perception.stage import perceive
 from ballpit.record.demonstrator import move_hand, observe
 from ballpit.record.resources import DEFAULT_WEIGHTS, demos_path, grasp_demos
-from ballpit.record.world import FINGER_LINKS, HAND_LINK, World
+from ballpit.pipeline.robot import FINGER_LINKS, HAND_LINK
+from ballpit.record.world import World
 
 CLASSES = ("mug", "basket", "bowl")
 CLOUDS = ("oracle", "perception")

@@ -85,7 +85,7 @@ def tiny_resources(seed: int, overrides: list[str]):
     from ballpit.pipeline.grasping.config import LNDFConfig
     from ballpit.pipeline.grasping.model import LNDF
     from ballpit.pipeline.grasping.query_points import query_points_from_config
-    from ballpit.pipeline.kinematics.robot import PandaArm
+    from ballpit.pipeline.robot import PandaArm
     from ballpit.record.resources import Resources, grasp_demos
 
     torch.manual_seed(seed)

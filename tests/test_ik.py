@@ -3,14 +3,15 @@
 import numpy as np
 import pybullet
 import pytest
+import pytorch_kinematics as pk
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from ballpit.pipeline.kinematics.config import READY_JOINTS
-from ballpit.pipeline.kinematics.ik import IKOptions, ik_step, pose_error, rotation_log, solve_ik, solve_ik_restarts
-from ballpit.pipeline.kinematics.robot import ARM_JOINTS, HAND_LINK, PandaArm, panda_urdf_path
+from ballpit.pipeline.kinematics.ik import IKOptions, ik_step, manipulability, pose_error, rotation_log, solve_ik, solve_ik_restarts
+from ballpit.pipeline.robot import ARM_JOINTS, HAND_LINK, PandaArm, panda_urdf_path
 
 READY = np.array(READY_JOINTS)
 
@@ -37,7 +38,7 @@ def _random_joints(arm: PandaArm, count: int, seed: int, margin: float = 0.05) -
 
 def _residual(arm: PandaArm, q: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Position (mm) and rotation (deg) error, computed independently of the solver."""
-    reached = arm.forward_np(q)
+    reached = arm.forward(q)
     dp = np.linalg.norm(reached[:, :3, 3] - target[:, :3, 3], axis=1) * 1e3
     rel = np.einsum("bij,bkj->bik", target[:, :3, :3], reached[:, :3, :3])
     return dp, np.rad2deg(Rotation.from_matrix(rel).magnitude())
@@ -52,7 +53,7 @@ def test_arm_reads_the_urdf_limits(arm):
 def test_forward_kinematics_matches_pybullet(arm, bullet):
     client, robot, joints, hand = bullet
     configs = _random_joints(arm, 25, seed=1, margin=0.0)
-    ours = arm.forward_np(configs)
+    ours = arm.forward(configs)
     for q, pose in zip(configs, ours, strict=True):
         for j, value in zip(joints, q, strict=True):
             pybullet.resetJointState(robot, j, value, physicsClientId=client)
@@ -61,24 +62,33 @@ def test_forward_kinematics_matches_pybullet(arm, bullet):
         np.testing.assert_allclose(pose[:3, :3], Rotation.from_quat(state[5]).as_matrix(), atol=1e-6)
 
 
+def test_arm_limits_are_the_urdf_ones_pytorch_kinematics_reads(arm):
+    chain = pk.build_serial_chain_from_urdf(panda_urdf_path().read_bytes(), HAND_LINK)
+    lower, upper = chain.get_joint_limits()
+    np.testing.assert_array_equal(arm.lower, lower)
+    np.testing.assert_array_equal(arm.upper, upper)
+    np.testing.assert_array_equal(arm.max_velocity, chain.get_joint_velocity_limits()[1])
+
+
 def test_numpy_chain_matches_pytorch_kinematics(arm):
     # The IK runs on the numpy chain; pytorch-kinematics (float32 origins) is the reference.
     q = _random_joints(arm, 40, seed=8, margin=0.0)
-    jac, pose = arm.jacobian_np(q)
-    ref_jac, ref_pose = arm.jacobian_reference(torch.as_tensor(q))
+    jac, pose = arm.jacobian(q)
+    chain = pk.build_serial_chain_from_urdf(panda_urdf_path().read_bytes(), HAND_LINK).to(dtype=torch.float64)
+    ref_jac, ref_pose = chain.jacobian(torch.as_tensor(q), ret_eef_pose=True)
     np.testing.assert_allclose(pose, ref_pose.numpy(), atol=1e-6)
     np.testing.assert_allclose(jac, ref_jac.numpy(), atol=1e-6)
-    np.testing.assert_array_equal(arm.forward_np(q), pose)
-    np.testing.assert_array_equal(arm.forward_np(q[0]), pose[0])
+    np.testing.assert_array_equal(arm.forward(q), pose)
+    np.testing.assert_array_equal(arm.forward(q[0]), pose[0])
     # and the geometric Jacobian is the derivative of that FK
     dq = 1e-6
-    moved = arm.forward_np(q + dq * np.eye(7)[2])
+    moved = arm.forward(q + dq * np.eye(7)[2])
     np.testing.assert_allclose((moved[:, :3, 3] - pose[:, :3, 3]) / dq, jac[:, :3, 2], atol=1e-5)
 
 
 def test_ik_reaches_random_reachable_poses(arm):
     configs = _random_joints(arm, 12, seed=2)
-    targets = arm.forward_np(configs)
+    targets = arm.forward(configs)
     options = IKOptions(position_tolerance_mm=0.1, rotation_tolerance_deg=0.1)
     solved = np.vstack([solve_ik_restarts(arm, t, READY, READY, options, 8, i).joints for i, t in enumerate(targets)])
     dp, dr = _residual(arm, solved, targets)
@@ -87,7 +97,7 @@ def test_ik_reaches_random_reachable_poses(arm):
 
 
 def test_restarts_are_deterministic_and_rescue_a_bad_seed(arm):
-    target = arm.forward_np(_random_joints(arm, 1, seed=7)[0])
+    target = arm.forward(_random_joints(arm, 1, seed=7)[0])
     bad_seed = np.array([2.5, 1.5, -2.5, -0.2, 2.5, 3.5, -2.5])
     options = IKOptions(max_iterations=60)
     assert not solve_ik(arm, target, bad_seed, READY, options).converged[0]
@@ -100,7 +110,7 @@ def test_restarts_are_deterministic_and_rescue_a_bad_seed(arm):
 def test_batched_solve_converges_from_nearby_seeds_like_single_rows(arm):
     configs = _random_joints(arm, 16, seed=3)
     seeds = configs + np.random.default_rng(4).uniform(-0.2, 0.2, configs.shape)
-    targets = arm.forward_np(configs)
+    targets = arm.forward(configs)
     batch = solve_ik(arm, targets, seeds, READY, IKOptions())
     assert batch.converged.mean() >= 0.9
     dp, dr = _residual(arm, batch.joints, targets)
@@ -122,41 +132,40 @@ def test_unreachable_target_stays_inside_limits(arm):
 def test_bounds_clip_the_solution_and_are_reported_as_hits(arm):
     wanted = READY + np.array([0.3, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
     lower, upper = READY - 0.05, READY + 0.05
-    result = solve_ik(arm, arm.forward_np(wanted), READY, READY, IKOptions(posture_gain=0.0), lower, upper)
+    result = solve_ik(arm, arm.forward(wanted), READY, READY, IKOptions(posture_gain=0.0), lower, upper)
     assert not result.converged[0]
     assert np.all(result.joints >= lower) and np.all(result.joints <= upper)
     assert result.limit_hits[0, 0] and result.joints[0, 0] == pytest.approx(upper[0])
 
 
 def test_step_reports_manipulability_and_smallest_singular_value(arm):
-    q = torch.as_tensor(_random_joints(arm, 5, seed=5))
-    jac, pose = arm.jacobian(q)
-    lo, hi = torch.as_tensor(arm.lower), torch.as_tensor(arm.upper)
-    step = ik_step(arm, q, pose, torch.as_tensor(READY), IKOptions(), lo, hi)
-    j = jac.numpy()
-    np.testing.assert_allclose(step.manipulability.numpy(), np.sqrt(np.linalg.det(j @ j.transpose(0, 2, 1))), rtol=1e-9)
-    np.testing.assert_allclose(step.min_singular_value.numpy(), np.linalg.svd(j, compute_uv=False)[:, -1], rtol=1e-9)
-    assert step.position_error_mm.abs().max() < 1e-9 and step.rotation_error_deg.abs().max() < 1e-6
+    q = _random_joints(arm, 5, seed=5)
+    j, pose = arm.jacobian(q)
+    step = ik_step(arm, q, pose, READY, IKOptions(), arm.lower, arm.upper)
+    product, smallest = manipulability(j)
+    np.testing.assert_allclose(product, np.sqrt(np.linalg.det(j @ j.transpose(0, 2, 1))), rtol=1e-9)
+    np.testing.assert_allclose(step.sigma.prod(axis=1), product, rtol=1e-12)
+    np.testing.assert_allclose(smallest, np.linalg.svd(j, compute_uv=False)[:, -1], rtol=1e-9)
+    assert np.abs(step.position_error_mm).max() < 1e-9 and np.abs(step.rotation_error_deg).max() < 1e-6
 
 
 def test_posture_moves_only_in_the_null_space(arm):
-    q = torch.as_tensor(_random_joints(arm, 6, seed=6))
+    q = _random_joints(arm, 6, seed=6)
     jac, pose = arm.jacobian(q)
-    lo, hi = torch.as_tensor(arm.lower - 1.0), torch.as_tensor(arm.upper + 1.0)
-    step = ik_step(arm, q, pose, torch.as_tensor(READY), IKOptions(posture_gain=0.5, max_step=10.0), lo, hi)
-    dq = (step.joints - q).unsqueeze(2)
-    assert (dq.norm(dim=1) > 1e-3).all()  # the posture does pull the joints ...
-    assert (jac @ dq).norm(dim=1).max() < 1e-9  # ... without moving the hand
+    step = ik_step(arm, q, pose, READY, IKOptions(posture_gain=0.5, max_step=10.0), arm.lower - 1.0, arm.upper + 1.0)
+    dq = (step.joints - q)[:, :, None]
+    assert (np.linalg.norm(dq, axis=1) > 1e-3).all()  # the posture does pull the joints ...
+    assert np.linalg.norm(jac @ dq, axis=1).max() < 1e-9  # ... without moving the hand
 
 
 @settings(max_examples=25, deadline=None)
 @given(seed=st.integers(0, 2**31), max_step=st.floats(1e-3, 0.5), offset=st.floats(0.01, 0.5))
 def test_step_respects_velocity_and_position_limits(arm, seed, max_step, offset):
-    q = torch.as_tensor(_random_joints(arm, 4, seed=seed, margin=0.0))
+    q = _random_joints(arm, 4, seed=seed, margin=0.0)
     target = arm.forward(q + offset)
-    lo, hi = torch.as_tensor(arm.lower), torch.as_tensor(arm.upper)
-    step = ik_step(arm, q, target, torch.as_tensor(READY), IKOptions(max_step=max_step), lo, hi)
-    assert ((step.joints - q).abs() <= max_step + 1e-12).all()
+    lo, hi = arm.lower, arm.upper
+    step = ik_step(arm, q, target, READY, IKOptions(max_step=max_step), lo, hi)
+    assert (np.abs(step.joints - q) <= max_step + 1e-12).all()
     assert ((step.joints >= lo) & (step.joints <= hi)).all()
     at_bound = (step.joints == lo) | (step.joints == hi)
     assert (step.limit_hits <= at_bound).all()
@@ -169,15 +178,15 @@ def test_rotation_log_inverts_the_exponential(rotvec, angle):
     if np.linalg.norm(axis) < 1e-3:
         axis = np.array([1.0, 0.0, 0.0])
     vector = axis / np.linalg.norm(axis) * angle
-    matrix = torch.as_tensor(Rotation.from_rotvec(vector).as_matrix()[None])
-    back = rotation_log(matrix).numpy()[0]
-    np.testing.assert_allclose(Rotation.from_rotvec(back).as_matrix(), matrix[0].numpy(), atol=1e-7)
+    matrix = Rotation.from_rotvec(vector).as_matrix()[None]
+    back = rotation_log(matrix)[0]
+    np.testing.assert_allclose(Rotation.from_rotvec(back).as_matrix(), matrix[0], atol=1e-7)
     assert np.linalg.norm(back) == pytest.approx(angle, abs=1e-7)
 
 
 def test_pose_error_is_zero_at_the_target_and_signed_towards_it(arm):
-    pose = arm.forward(torch.as_tensor(READY[None]))
-    moved = pose.clone()
-    moved[:, :3, 3] += torch.tensor([0.01, -0.02, 0.03], dtype=torch.float64)
-    assert pose_error(pose, pose).abs().max() == 0.0
-    np.testing.assert_allclose(pose_error(pose, moved)[0, :3].numpy(), [0.01, -0.02, 0.03], atol=1e-15)
+    pose = arm.forward(READY[None])
+    moved = pose.copy()
+    moved[:, :3, 3] += [0.01, -0.02, 0.03]
+    assert np.abs(pose_error(pose, pose)).max() == 0.0
+    np.testing.assert_allclose(pose_error(pose, moved)[0, :3], [0.01, -0.02, 0.03], atol=1e-15)

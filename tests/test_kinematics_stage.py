@@ -10,7 +10,7 @@ from scipy.spatial.transform import Rotation
 from ballpit.log.types import Pose
 from ballpit.pipeline.kinematics.config import READY_JOINTS, KinematicsConfig
 from ballpit.pipeline.kinematics.planner import STATES
-from ballpit.pipeline.kinematics.robot import ARM_JOINTS, FINGER_JOINTS, PandaArm, panda_urdf_path
+from ballpit.pipeline.robot import ARM_JOINTS, FINGER_JOINTS, PandaArm, panda_urdf_path
 from ballpit.pipeline.kinematics.stage import plan_episode
 
 PIT = np.array([0.0, 0.55, 0.0])
@@ -83,7 +83,7 @@ def test_keyframes_are_where_the_joints_put_the_hand(typical, arm):
     grasp, config, plan = typical
     np.testing.assert_allclose(plan.keyframe("grasp").hand_pose.matrix(), _hand_of(grasp), atol=1e-9)
     for keyframe in plan.keyframes:
-        reached = arm.forward_np(keyframe.joints)
+        reached = arm.forward(keyframe.joints)
         assert np.linalg.norm(reached[:3, 3] - keyframe.hand_pose.position) < 1e-3
         k = round(keyframe.stamp * config.trajectory_rate_hz)
         np.testing.assert_array_equal(plan.arm_positions[k], keyframe.joints)
@@ -117,7 +117,7 @@ def test_approach_and_lift_are_straight_lines(typical, arm):
     for state, start, end in (("grasp", "pregrasp", "grasp"), ("lift", "grasp", "lift")):
         a, b = plan.keyframe(start).hand_pose, plan.keyframe(end).hand_pose
         rows = [i for i, s in enumerate(plan.states) if s == state]
-        hands = arm.forward_np(plan.arm_positions[rows])
+        hands = arm.forward(plan.arm_positions[rows])
         direction = (b.position - a.position) / np.linalg.norm(b.position - a.position)
         offsets = hands[:, :3, 3] - a.position
         off_line = offsets - np.outer(offsets @ direction, direction)
@@ -128,8 +128,8 @@ def test_approach_and_lift_are_straight_lines(typical, arm):
 
 def test_pour_turns_the_held_container_over_the_pit(typical, arm):
     _, config, plan = typical
-    grasp_hand = arm.forward_np(plan.keyframe("grasp").joints)
-    poured = arm.forward_np(plan.keyframe("pour").joints)
+    grasp_hand = arm.forward(plan.keyframe("grasp").joints)
+    poured = arm.forward(plan.keyframe("pour").joints)
     carry = poured @ np.linalg.inv(grasp_hand)
     np.testing.assert_allclose(carry[:3, :3] @ CONTAINER + carry[:3, 3], plan.pour_pivot, atol=2e-3)
     above = PIT + np.array([0.0, 0.0, config.pour_height])
@@ -144,8 +144,8 @@ def test_container_stays_upright_on_the_way_to_the_pit(typical, arm):
     # move is nearly a pure base rotation and does not spill the balls early.
     _, _, plan = typical
     rows = [i for i, s in enumerate(plan.states) if s in ("lift", "move_to_pit")]
-    grasped = arm.forward_np(plan.keyframe("grasp").joints)[:3, :3]
-    carry = arm.forward_np(plan.arm_positions[rows])[:, :3, :3] @ grasped.T
+    grasped = arm.forward(plan.keyframe("grasp").joints)[:3, :3]
+    carry = arm.forward(plan.arm_positions[rows])[:, :3, :3] @ grasped.T
     assert np.rad2deg(np.arccos(np.clip(carry[:, 2, 2], -1.0, 1.0))).max() < 2.0
 
 
@@ -270,7 +270,7 @@ def test_plan_tracks_in_pybullet_position_control(arm):
     plan = plan_episode(_down_grasp(), READY, PIT, config, container_position=CONTAINER, arm=arm)
     measured = _execute_in_pybullet(plan, steps_per_sample=round(240 / config.trajectory_rate_hz))
     assert np.abs(measured - plan.arm_positions).max() < 0.01
-    hands, planned = arm.forward_np(measured), arm.forward_np(plan.arm_positions)
+    hands, planned = arm.forward(measured), arm.forward(plan.arm_positions)
     assert np.linalg.norm(hands[:, :3, 3] - planned[:, :3, 3], axis=1).max() < 5e-3
 
 
@@ -286,7 +286,7 @@ def test_a_grasp_the_wrist_cannot_reach_from_home_is_turned_first(arm):
     plan = plan_episode(grasp, READY, PIT, QUICK, container_position=CONTAINER, arm=arm)
     assert plan.ok and plan.events[0].kind == "pour_variant" and "turned" in plan.events[0].message
     rows = [i for i, s in enumerate(plan.states) if s == "pregrasp"]
-    hands = arm.forward_np(plan.arm_positions[rows])
+    hands = arm.forward(plan.arm_positions[rows])
     end = plan.keyframe("pregrasp").hand_pose.matrix()
     assert ((hands[:, :3, 3] - end[:3, 3]) @ end[:3, 2]).max() < 0.01  # never past the pre-grasp pose
     plain = plan_episode(grasp, READY, PIT, QUICK.model_copy(update={"try_turned_grasp": False}),
@@ -301,12 +301,12 @@ def test_a_hanging_container_is_poured_near_the_closing_direction(arm, yaw):
     grasp = _grasp_for_hand(_top_hand(CONTAINER + [0.0, 0.0, 0.22], yaw))
     plan = plan_episode(grasp, READY, PIT, QUICK, container_position=CONTAINER, arm=arm)
     assert plan.ok, [e.message for e in plan.events]
-    pit = arm.forward_np(plan.keyframe("pit").joints)
+    pit = arm.forward(plan.keyframe("pit").joints)
     angle = np.deg2rad(QUICK.hanging_grip_deg)
     assert abs(pit[:3, 1] @ plan.pour_axis) == pytest.approx(np.cos(angle), abs=1e-3)  # fingers close near the axis
     rows = [i for i, s in enumerate(plan.states) if s in ("lift", "move_to_pit")]
-    grasped = arm.forward_np(plan.keyframe("grasp").joints)[:3, :3]
-    carry = arm.forward_np(plan.arm_positions[rows])[:, :3, :3] @ grasped.T
+    grasped = arm.forward(plan.keyframe("grasp").joints)[:3, :3]
+    carry = arm.forward(plan.arm_positions[rows])[:, :3, :3] @ grasped.T
     assert np.rad2deg(np.arccos(np.clip(carry[:, 2, 2], -1.0, 1.0))).max() < 2.0  # upright on the way
     # the wrist had room for the turn: the move to the pit is short, no restart far away
     start, end = plan.keyframe("lift").joints, plan.keyframe("pit").joints

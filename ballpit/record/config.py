@@ -5,12 +5,10 @@ from typing import Literal
 from pydantic import Field
 
 from ballpit.configbase import Section
+from ballpit.pipeline.robot import READY
 
 Vec3 = tuple[float, float, float]
 Vec7 = tuple[float, float, float, float, float, float, float]
-
-# The Panda's usual "ready" pose: hand 0.3 m in front of the base, 0.6 m up, pointing down.
-PANDA_READY: Vec7 = (0.0, -0.785398, 0.0, -2.356194, 0.0, 1.570796, 0.785398)
 
 
 class WorldConfig(Section):
@@ -53,7 +51,7 @@ class WorldConfig(Section):
     friction_static: float = Field(1.2, ge=0.0)
     friction_dynamic: float = Field(0.8, ge=0.0)
     lateral_friction: Literal["dynamic", "static"] = "dynamic"
-    robot_home: Vec7 = PANDA_READY
+    robot_home: Vec7 = READY
     gripper_force: float = Field(40.0, gt=0.0, le=140.0)
 
 

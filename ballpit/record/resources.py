@@ -18,7 +18,7 @@ from ballpit.errors import UserError
 from ballpit.pipeline.grasping.model import LNDF, load_model
 from ballpit.pipeline.grasping.query_points import query_points_from_config
 from ballpit.pipeline.grasping.stage import GraspDemo
-from ballpit.pipeline.kinematics.robot import PandaArm
+from ballpit.pipeline.robot import PandaArm
 from ballpit.pipeline.perception.backends.grounded_sam import GroundedSamModels, load_models
 
 WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "assets" / "weights"

@@ -32,7 +32,7 @@ from ballpit.log import types as t
 from ballpit.log.versions import code_revision
 from ballpit.log.writer import EpisodeWriter, NullWriter
 from ballpit.pipeline.grasping.stage import predict_grasp
-from ballpit.pipeline.kinematics.robot import panda_urdf_path
+from ballpit.pipeline.robot import panda_urdf_path
 from ballpit.pipeline.kinematics.stage import KinematicsPlan, plan_episode
 from ballpit.pipeline.perception import quality
 from ballpit.pipeline.perception.stage import perceive

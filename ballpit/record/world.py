@@ -30,14 +30,9 @@ from ballpit.datasets.containers import Container
 from ballpit.datasets.external import load_external
 from ballpit.datasets.splits import split_container
 from ballpit.log.types import EpisodeOutcome, JointState, JointTrajectory, Pose, PoseSet
+from ballpit.pipeline.robot import ARM_JOINTS, FINGER_JOINTS, FINGER_LINKS, HAND_LINK, JOINTS, MAX_FINGER_TRAVEL, panda_urdf_path
 from ballpit.record.config import WorldConfig
 
-ARM_JOINTS = tuple(f"panda_joint{i}" for i in range(1, 8))
-FINGER_JOINTS = ("panda_finger_joint1", "panda_finger_joint2")
-JOINTS = ARM_JOINTS + FINGER_JOINTS
-HAND_LINK = "panda_hand"
-FINGER_LINKS = ("panda_leftfinger", "panda_rightfinger")
-MAX_FINGER_OPENING = 0.04  # per finger: the Panda hand opens 8 cm
 # Bodies that are not "objects" get this coefficient; PyBullet multiplies the two of a contact.
 NEUTRAL_FRICTION = 1.0
 # A body is at rest below these speeds (m/s, rad/s).
@@ -236,7 +231,7 @@ class World:
 
     def _load_robot(self) -> None:
         c = self.client
-        self.robot = robot = p.loadURDF("franka_panda/panda.urdf", (0, 0, 0), useFixedBase=True, physicsClientId=c)
+        self.robot = robot = p.loadURDF(str(panda_urdf_path()), (0, 0, 0), useFixedBase=True, physicsClientId=c)
         names = {p.getJointInfo(robot, j, physicsClientId=c)[1].decode(): j
                  for j in range(p.getNumJoints(robot, physicsClientId=c))}
         links = {p.getJointInfo(robot, j, physicsClientId=c)[12].decode(): j
@@ -256,7 +251,7 @@ class World:
         for j, q in zip(self.arm_joints, self.config.robot_home):
             p.resetJointState(robot, j, q, physicsClientId=c)
         for j in self.finger_joints:
-            p.resetJointState(robot, j, MAX_FINGER_OPENING, physicsClientId=c)
+            p.resetJointState(robot, j, MAX_FINGER_TRAVEL, physicsClientId=c)
         self.command_arm(np.array(self.config.robot_home))
         self.open_gripper()
 
@@ -391,7 +386,7 @@ class World:
     def command_gripper(self, width: float, force: float | None = None) -> None:
         """Drive the fingers to an opening `width` (0 to 0.08 m), each pushing with at most
         `force` newtons (default `gripper_force`)."""
-        target = float(np.clip(width / 2, 0.0, MAX_FINGER_OPENING))
+        target = float(np.clip(width / 2, 0.0, MAX_FINGER_TRAVEL))
         f = self.config.gripper_force if force is None else force
         p.setJointMotorControlArray(self.robot, self.finger_joints, p.POSITION_CONTROL,
                                     targetPositions=[target, target], forces=[f, f], physicsClientId=self.client)
@@ -429,7 +424,7 @@ class World:
                                values[:, :, 1].copy(), values[:, :, 2].copy(), stamp=self.time)
 
     def _joint_targets(self, positions: np.ndarray) -> list[list[float]]:
-        fingers = np.clip(positions[:, 7:], 0.0, MAX_FINGER_OPENING)
+        fingers = np.clip(positions[:, 7:], 0.0, MAX_FINGER_TRAVEL)
         return np.hstack([positions[:, :7], fingers]).tolist()
 
     def _joint_forces(self, gripper_force: float | None) -> list[float]:
@@ -437,7 +432,7 @@ class World:
         return [*self._arm_forces, f, f]
 
     def open_gripper(self) -> None:
-        self.command_gripper(2 * MAX_FINGER_OPENING)
+        self.command_gripper(2 * MAX_FINGER_TRAVEL)
 
     def close_gripper(self) -> None:
         self.command_gripper(0.0)

@@ -64,7 +64,8 @@ from ballpit.log import topics
 from ballpit.log import types as t
 from ballpit.log.reader import EpisodeReader, LoggedMessage
 from ballpit.replay.blueprint import EpisodeEntities, Layout, view_blueprint
-from ballpit.replay.robot_model import link_meshes, matrix_to_quaternion, panda_model, panda_urdf_path, quaternion_to_matrix
+from ballpit.pipeline.robot import FINGERTIP_Z, MAX_FINGER_TRAVEL, PALM_Z, matrix_to_quaternion, panda_model, panda_urdf_path, quaternion_to_matrix
+from ballpit.replay.robot_meshes import link_meshes
 
 ViewMode = Literal["save", "serve", "spawn"]
 SIM_TIME = "sim_time"
@@ -76,7 +77,6 @@ PALETTE = np.array([
     [31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 103, 189], [140, 86, 75],
     [227, 119, 194], [127, 127, 127], [188, 189, 34], [23, 190, 207],
 ], dtype=np.uint8)
-GRIPPER_PALM_Z, GRIPPER_TIP_Z, GRIPPER_HALF_WIDTH = 0.0584, 0.1034, 0.04  # panda_hand frame, m
 
 
 @dataclass
@@ -465,7 +465,7 @@ def gripper_outlines(positions: np.ndarray, quaternions: np.ndarray, hand_offset
     """(N, 7, 3): for each world_from_grasp pose (the grasp stage's end-effector frame, with the
     panda_hand at `hand_offset` in it), one strip from the left fingertip down to the palm,
     along the stem to the hand origin and back, and out to the right fingertip."""
-    y, palm, tip = GRIPPER_HALF_WIDTH, GRIPPER_PALM_Z, GRIPPER_TIP_Z
+    y, palm, tip = MAX_FINGER_TRAVEL, PALM_Z, FINGERTIP_Z  # panda_hand frame, open gripper
     local = np.array([[0, y, tip], [0, y, palm], [0, 0, palm], [0, 0, 0], [0, 0, palm], [0, -y, palm], [0, -y, tip]])
     local = local + np.asarray(hand_offset, dtype=np.float64)
     rotations = quaternion_to_matrix(np.asarray(quaternions).reshape(-1, 4))

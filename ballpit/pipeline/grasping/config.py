@@ -6,6 +6,7 @@ from typing import Literal
 from pydantic import Field
 
 from ballpit.configbase import Section
+from ballpit.pipeline.robot import MAX_FINGER_TRAVEL
 
 
 class LNDFConfig(Section):
@@ -55,7 +56,7 @@ class FeasibilityConfig(Section):
 
     enabled: bool = True
     finger_half_width: float = Field(0.011, gt=0.0)
-    finger_y: tuple[float, float] = (0.040, 0.066)  # inner and outer face of a finger, |y|
+    finger_y: tuple[float, float] = (MAX_FINGER_TRAVEL, 0.066)  # inner (open) and outer face of a finger, |y|
     finger_z: tuple[float, float] = (-0.044, 0.014)
     palm_box: tuple[Vec3, Vec3] = ((-0.033, -0.104, -0.128), (0.033, 0.104, -0.032))
     # Weight of `feasibility.collision_penalty` (per metre of summed depth) added to the

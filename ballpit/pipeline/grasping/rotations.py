@@ -102,8 +102,3 @@ def random_rotations(n: int, generator: torch.Generator, dtype=torch.float64) ->
     """(n, 3, 3) rotations uniform on SO(3) (Haar): normalised 4-D Gaussians are uniform on S^3."""
     q = torch.randn(n, 4, generator=generator, dtype=dtype)
     return quaternion_to_matrix(q)
-
-
-def rotation_angle(r: torch.Tensor) -> torch.Tensor:
-    """(..., 3, 3) -> (...) rotation angle in [0, pi]."""
-    return matrix_to_axis_angle(r).norm(dim=-1)

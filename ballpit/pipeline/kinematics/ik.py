@@ -13,9 +13,8 @@ sqrt(det J J^T) and the smallest singular value of J, plus which joints the step
 `solve_ik` iterates steps until the tolerance is met. Every row of a batch is independent, which
 is how the planner tries several initial guesses for one target at once.
 
-The arithmetic is numpy (`PandaArm.jacobian_np`): a plan takes thousands of steps on one or a few
-configurations, where torch's per-operation overhead dominated. The torch functions (`ik_step`,
-`pose_error`, `rotation_log`) keep their torch interface on top of the same code.
+The arithmetic is numpy (`PandaArm.jacobian`): a plan takes thousands of steps on one or a few
+configurations, where torch's per-operation overhead dominated.
 """
 
 from __future__ import annotations
@@ -23,9 +22,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 
-from ballpit.pipeline.kinematics.robot import PandaArm
+from ballpit.pipeline.robot import PandaArm
 
 
 @dataclass(frozen=True, eq=False)
@@ -39,24 +37,6 @@ class IKOptions:
     rotation_tolerance_deg: float = 1.0
     max_iterations: int = 200
     max_step: float | np.ndarray = 0.2
-
-
-@dataclass(frozen=True, eq=False)
-class IKStep:
-    """One batched step: `joints` (B, 7) after the step; the rest describe the joints it
-    started from, except `limit_hits` (B, 7), the joints that the step clipped at a limit."""
-
-    joints: torch.Tensor
-    position_error_mm: torch.Tensor
-    rotation_error_deg: torch.Tensor
-    manipulability: torch.Tensor
-    min_singular_value: torch.Tensor
-    limit_hits: torch.Tensor
-
-    def converged(self, options: IKOptions) -> torch.Tensor:
-        return (self.position_error_mm <= options.position_tolerance_mm) & (
-            self.rotation_error_deg <= options.rotation_tolerance_deg
-        )
 
 
 @dataclass(frozen=True, eq=False)
@@ -75,8 +55,8 @@ class IKResult:
     iterations: np.ndarray
 
 
-def _rotation_log(rot: np.ndarray) -> np.ndarray:
-    """`rotation_log` in numpy: (B, 3, 3) -> (B, 3)."""
+def rotation_log(rot: np.ndarray) -> np.ndarray:
+    """Rotation vectors (B, 3) of rotation matrices (B, 3, 3), exact up to and including pi."""
     antisym = (rot - rot.transpose(0, 2, 1)) / 2
     skew = np.stack([antisym[:, 2, 1], antisym[:, 0, 2], antisym[:, 1, 0]], axis=1)  # sin(angle) axis
     sin = np.linalg.norm(skew, axis=1)
@@ -95,29 +75,16 @@ def _rotation_log(rot: np.ndarray) -> np.ndarray:
     return out
 
 
-def rotation_log(rot: torch.Tensor) -> torch.Tensor:
-    """Rotation vectors (B, 3) of rotation matrices (B, 3, 3), exact up to and including pi."""
-    return torch.from_numpy(_rotation_log(rot.detach().cpu().numpy().astype(np.float64)))
-
-
-def _pose_error(current: np.ndarray, target: np.ndarray) -> np.ndarray:
+def pose_error(current: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """World-frame error (B, 6) from `current` to `target` poses (B, 4, 4): position, then the
+    rotation vector of target R current R^T (matching the Jacobian's angular rows)."""
     dp = target[:, :3, 3] - current[:, :3, 3]
-    dr = _rotation_log(target[:, :3, :3] @ current[:, :3, :3].transpose(0, 2, 1))
+    dr = rotation_log(target[:, :3, :3] @ current[:, :3, :3].transpose(0, 2, 1))
     return np.concatenate([dp, dr], axis=1)
 
 
-def pose_error(current: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """World-frame error (B, 6) from `current` to `target` poses (B, 4, 4): position, then the
-    rotation vector of target R current R^T (matching the Jacobian's angular rows)."""
-    return torch.from_numpy(_pose_error(current.detach().cpu().numpy(), target.detach().cpu().numpy()))
-
-
-def manipulability(jac: torch.Tensor | np.ndarray) -> tuple[torch.Tensor, torch.Tensor] | tuple[np.ndarray, np.ndarray]:
-    """Yoshikawa's sqrt(det J J^T) and the smallest singular value, per row of (B, 6, 7);
-    torch in, torch out, numpy in, numpy out."""
-    if isinstance(jac, torch.Tensor):
-        prod, low = manipulability(jac.detach().cpu().numpy())
-        return torch.from_numpy(prod), torch.from_numpy(low)
+def manipulability(jac: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Yoshikawa's sqrt(det J J^T) and the smallest singular value, per row of (B, 6, 7)."""
     sigma = np.linalg.svd(jac, compute_uv=False)
     return sigma.prod(axis=1), sigma[:, -1]
 
@@ -150,8 +117,10 @@ def _limit_step(dq: np.ndarray, max_step: np.ndarray) -> np.ndarray:
 
 
 @dataclass(frozen=True, eq=False)
-class _Step:
-    """`IKStep` in numpy."""
+class IKStep:
+    """One batched step: `joints` (B, 7) after the step; the residual and the singular values of
+    J (`sigma`, (B, 6)) describe the joints it started from; `limit_hits` (B, 7) are the joints
+    that the step clipped at a limit."""
 
     joints: np.ndarray
     position_error_mm: np.ndarray
@@ -160,15 +129,20 @@ class _Step:
     limit_hits: np.ndarray
 
 
-def _ik_step(arm: PandaArm, q: np.ndarray, target: np.ndarray, posture: np.ndarray, options: IKOptions,
-             lower: np.ndarray, upper: np.ndarray) -> _Step:
-    jac, pose = arm.jacobian_np(q)
-    error = _pose_error(pose, target)
+def ik_step(arm: PandaArm, q: np.ndarray, target: np.ndarray, posture: np.ndarray, options: IKOptions,
+            lower: np.ndarray, upper: np.ndarray) -> IKStep:
+    """One damped-least-squares step for joints (B, 7) towards hand targets (B, 4, 4).
+
+    `posture` (7,) or (B, 7) is pulled towards in the null space; `lower`/`upper` (7,) are the
+    joint bounds the result is clipped to (the URDF limits, possibly shrunk by a margin).
+    """
+    jac, pose = arm.jacobian(q)
+    error = pose_error(pose, target)
     dq, sigma = _damped_step(jac, error, options.posture_gain * (posture - q), options.damping)
     dq = _limit_step(dq, np.asarray(options.max_step, dtype=np.float64))
     wanted = q + dq
     clipped = np.minimum(np.maximum(wanted, lower), upper)
-    return _Step(
+    return IKStep(
         joints=clipped,
         position_error_mm=np.linalg.norm(error[:, :3], axis=1) * 1e3,
         rotation_error_deg=np.rad2deg(np.linalg.norm(error[:, 3:], axis=1)),
@@ -177,38 +151,9 @@ def _ik_step(arm: PandaArm, q: np.ndarray, target: np.ndarray, posture: np.ndarr
     )
 
 
-def _converged(step: _Step, options: IKOptions) -> np.ndarray:
+def _converged(step: IKStep, options: IKOptions) -> np.ndarray:
     return (step.position_error_mm <= options.position_tolerance_mm) & (
         step.rotation_error_deg <= options.rotation_tolerance_deg
-    )
-
-
-def ik_step(
-    arm: PandaArm,
-    q: torch.Tensor,
-    target: torch.Tensor,
-    posture: torch.Tensor,
-    options: IKOptions,
-    lower: torch.Tensor,
-    upper: torch.Tensor,
-) -> IKStep:
-    """One damped-least-squares step for joints (B, 7) towards hand targets (B, 4, 4).
-
-    `posture` (7,) or (B, 7) is pulled towards in the null space; `lower`/`upper` (7,) are the
-    joint bounds the result is clipped to (the URDF limits, possibly shrunk by a margin).
-    (Computed in numpy, as `solve_ik` iterates it; torch in and out.)
-    """
-    def np64(x):
-        return x.detach().cpu().numpy().astype(np.float64) if isinstance(x, torch.Tensor) else np.asarray(x, np.float64)
-
-    step = _ik_step(arm, np64(q), np64(target), np64(posture), options, np64(lower), np64(upper))
-    return IKStep(
-        joints=torch.from_numpy(step.joints),
-        position_error_mm=torch.from_numpy(step.position_error_mm),
-        rotation_error_deg=torch.from_numpy(step.rotation_error_deg),
-        manipulability=torch.from_numpy(step.sigma.prod(axis=1)),
-        min_singular_value=torch.from_numpy(step.sigma[:, -1].copy()),
-        limit_hits=torch.from_numpy(step.limit_hits),
     )
 
 
@@ -235,7 +180,7 @@ def solve_ik(
     hits = np.zeros(q.shape, dtype=bool)
     iterations = np.zeros(q.shape[0], dtype=np.int64)
     for it in range(options.max_iterations + 1):
-        step = _ik_step(arm, q, goal, rest, options, lo, hi)
+        step = ik_step(arm, q, goal, rest, options, lo, hi)
         done = _converged(step, options)
         if it == options.max_iterations or bool(done.all()):
             break

@@ -26,7 +26,7 @@ from ballpit.log.types import Event, JointTrajectory, PlannerTransition, Pose
 from ballpit.pipeline.kinematics.config import KinematicsConfig
 from ballpit.pipeline.kinematics.ik import IKOptions, manipulability, solve_ik, solve_ik_restarts
 from ballpit.pipeline.kinematics.planner import PourScript, Segment, build_pour_script, pour_variants, translation
-from ballpit.pipeline.kinematics.robot import ARM_JOINTS, FINGER_JOINTS, PandaArm, gripper_width_to_fingers
+from ballpit.pipeline.robot import ARM_JOINTS, FINGER_JOINTS, PandaArm, gripper_width_to_fingers
 
 # A joint is "at its limit" when it is this close (rad) to the bound IK clips to.
 _AT_LIMIT = 1e-6
@@ -246,7 +246,7 @@ def _run_segment(ctx: _Context, seg: Segment, previous_goal: str, q: np.ndarray,
 
 
 def _keyframe(ctx: _Context, name: str, state: str, stamp: float, q: np.ndarray) -> Keyframe:
-    reached = ctx.arm.forward_np(q)
+    reached = ctx.arm.forward(q)
     target = ctx.script.hands.get(name, reached)
     dp = np.linalg.norm(target[:3, 3] - reached[:3, 3]) * 1e3
     dr = float(np.rad2deg(Rotation.from_matrix(target[:3, :3] @ reached[:3, :3].T).magnitude()))
@@ -456,7 +456,7 @@ def _ik_events(ctx: _Context, keyframes: list[Keyframe], times, pos_err, rot_err
 
 
 def _manipulability(arm: PandaArm, joints: np.ndarray) -> np.ndarray:
-    jac, _ = arm.jacobian_np(joints)
+    jac, _ = arm.jacobian(joints)
     return manipulability(jac)[0]
 
 
