@@ -208,7 +208,7 @@ def datasets_shapes(
 ) -> None:
     """Build the occupancy training set from the container library's train split: partial
     clouds seen as the world's cameras see them, and occupancy samples near the surface."""
-    from ballpit.datasets.shapes_data import build_shapes
+    from ballpit.training.shapes import build_shapes
 
     try:
         shards = build_shapes(out, count, seed, workers)
@@ -226,7 +226,7 @@ def train_lndf_cmd(
     """Train the L-NDF occupancy network (BCE + rotation-contrastive); resumable."""
     from dataclasses import replace
 
-    from ballpit.pipeline.grasping.train import SHIPPED_RECIPE, train_lndf
+    from ballpit.training.lndf import SHIPPED_RECIPE, train_lndf
 
     if not (data / "manifest.json").exists():
         raise UserError(f"{data}: no training shapes here: make them with `ballpit datasets shapes --out {data}`")

@@ -12,7 +12,7 @@ For accuracy the sweep scores every setting's chosen pose by the *reference* ene
 points) and by its distance to the true handle grasp, so settings are compared on the same
 footing; `benchmarks/grasp_accuracy.py` measures accuracy in the world.
 
-Scenes are procedural mugs (`grasping.synthetic.mug`) in random yaw, seen from one random side
+Scenes are procedural mugs (`training.synthetic.mug`) in random yaw, seen from one random side
 above; demos are 10 other mugs grasped at the handle.
 """
 
@@ -38,7 +38,7 @@ from ballpit.pipeline.grasping.optimize import (
 )
 from ballpit.pipeline.grasping.query_points import box_query_points, query_points_from_config
 from ballpit.pipeline.grasping.stage import GraspDemo, demo_target_descriptors, predict_grasp
-from ballpit.pipeline.grasping.synthetic import mug, partial_cloud, surface_points
+from ballpit.training.synthetic import mug, partial_cloud, surface_points
 from ballpit.record.resources import DEFAULT_WEIGHTS
 
 PAPER = GraspingConfig(num_inits=20, iterations=500, num_query_points=1000, query_shape="box", prune_at=())

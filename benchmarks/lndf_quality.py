@@ -4,7 +4,7 @@
     python benchmarks/lndf_quality.py --weights runs/x/lndf.safetensors --png out.png
 
 Instances are the eval split's mugs, baskets and bowls (never trained on), each in random yaw at
-the world's container position, seen as the training data is (`shapes_data.perceived_cloud`:
+the world's container position, seen as the training data is (`training.shapes.perceived_cloud`:
 the world's three cameras, ray-cast at their resolution). Per class, means of:
 
 - occupancy IoU over uniform points in the container's padded box (logit > 0 against
@@ -32,7 +32,7 @@ from scipy.spatial import cKDTree
 from skimage.measure import marching_cubes
 
 from ballpit.datasets.containers import Container
-from ballpit.datasets.shapes_data import (
+from ballpit.training.shapes import (
     ShapesSettings,
     jittered_cameras,
     perceived_cloud,

@@ -7,8 +7,8 @@ import torch
 from ballpit.pipeline.grasping.config import LNDFConfig
 from ballpit.pipeline.grasping.model import LNDF, _local_max, _scatter_mean, content_hash, load_model, save_model
 from ballpit.pipeline.grasping.optimize import torch_threads
-from ballpit.pipeline.grasping.synthetic import make_dataset
-from ballpit.pipeline.grasping.train import (
+from ballpit.training.synthetic import make_dataset
+from ballpit.training.lndf import (
     TrainSettings,
     learning_rate_at,
     make_batch,
@@ -139,7 +139,7 @@ def test_the_cosine_schedule_decays_to_its_final_fraction():
 
 
 def test_train_lndf_writes_weights_that_load_and_a_loss_curve(tmp_path):
-    from ballpit.datasets.shapes_data import ShapesSettings, build_shapes
+    from ballpit.training.shapes import ShapesSettings, build_shapes
 
     build_shapes(tmp_path / "data", count=4, seed=0, settings=ShapesSettings(cloud_points=200, query_points=200))
     settings = TrainSettings(steps=3, batch_size=2, learning_rate=1e-3, progress=False, num_threads=1)

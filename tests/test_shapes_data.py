@@ -8,7 +8,7 @@ from ballpit.datasets.containers import CLASSES
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ballpit.datasets.shapes_data import (
+from ballpit.training.shapes import (
     ShapesSettings,
     balanced_queries,
     build_shapes,

@@ -12,7 +12,8 @@ from hypothesis import strategies as st
 from ballpit.datasets.containers import CLASSES, make_container
 from ballpit.record.config import WorldConfig
 from ballpit.datasets.splits import split_seed
-from ballpit.record.world import World, container_for, plan_scene
+from ballpit.record.scene import container_for, plan_scene
+from ballpit.record.world import World
 
 MAX_TILT = np.deg2rad(2.0)
 

@@ -2,6 +2,7 @@
 
 from typing import Literal
 
+import numpy as np
 from pydantic import Field
 
 from ballpit.configbase import Section
@@ -14,7 +15,7 @@ Vec7 = tuple[float, float, float, float, float, float, float]
 class WorldConfig(Section):
     """The PyBullet scene: robot at the origin, a container, balls and a ball pit.
 
-    The container (`ballpit.record.world.container_for`) is instance number `object_instance` of
+    The container (`ballpit.record.scene.container_for`) is instance number `object_instance` of
     `object_class` in `object_split` (None: the episode seed is the number), or, when set, the
     external mesh `object_mesh` (OBJ, STL or URDF) scaled by `object_scale` (external meshes only),
     turned upright by `object_upright_rpy_deg`, with an optional handle grasp frame
@@ -53,6 +54,19 @@ class WorldConfig(Section):
     lateral_friction: Literal["dynamic", "static"] = "dynamic"
     robot_home: Vec7 = READY
     gripper_force: float = Field(40.0, gt=0.0, le=140.0)
+
+
+def ball_pit_boxes(size: Vec3, wall: float) -> tuple[np.ndarray, np.ndarray]:
+    """(centres, half sizes) (5, 3) of the ball pit's floor and four walls in the pit frame
+    (origin at the floor's centre), for a pit of outer `size` with walls `wall` thick: what the
+    world builds the pit from and the view draws."""
+    sx, sy, sz = size
+    t = wall
+    centres = [(0.0, 0.0, t / 2), (sx / 2 - t / 2, 0.0, sz / 2), (-sx / 2 + t / 2, 0.0, sz / 2),
+               (0.0, sy / 2 - t / 2, sz / 2), (0.0, -sy / 2 + t / 2, sz / 2)]
+    halves = [(sx / 2, sy / 2, t / 2), (t / 2, sy / 2, sz / 2), (t / 2, sy / 2, sz / 2),
+              (sx / 2 - t, t / 2, sz / 2), (sx / 2 - t, t / 2, sz / 2)]
+    return np.array(centres, dtype=np.float64), np.array(halves, dtype=np.float64)
 
 
 class CameraConfig(Section):

@@ -42,7 +42,8 @@ from ballpit.record.monitor import EpisodeMonitor, Observation
 from ballpit.record.oracle import ground_truth_grasp
 from ballpit.record.resources import Resources
 from ballpit.record.stages import StageRun, run_stage
-from ballpit.record.world import World, container_for, plan_scene
+from ballpit.record.scene import container_for, plan_scene
+from ballpit.record.world import World
 
 OBJECTS_RATE_HZ = 30.0  # object poses, contacts and the monitor: enough to see any event
 SURFACE_SAMPLES = 60_000  # about 1 mm apart on a mug: well under the 5 mm precision tolerance

@@ -65,6 +65,7 @@ from ballpit.log import types as t
 from ballpit.log.reader import EpisodeReader, LoggedMessage
 from ballpit.replay.blueprint import EpisodeEntities, Layout, view_blueprint
 from ballpit.pipeline.robot import FINGERTIP_Z, MAX_FINGER_TRAVEL, PALM_Z, matrix_to_quaternion, panda_model, panda_urdf_path, quaternion_to_matrix
+from ballpit.record.config import ball_pit_boxes
 from ballpit.replay.robot_meshes import link_meshes
 
 ViewMode = Literal["save", "serve", "spawn"]
@@ -360,23 +361,11 @@ def _log_contacts(rec: rr.RecordingStream, entity: str, plots: str, messages: li
     _scalars(rec, f"{plots}/max_normal_force", index, np.array([f.max(initial=0.0) for f in forces]))
 
 
-def ball_pit_boxes(world: dict) -> tuple[np.ndarray, np.ndarray] | None:
-    """(centres, half sizes) (5, 3) of the pit's floor and four walls in the pit frame, the same
-    boxes `ballpit.record.world` builds the pit from; None without a pit in the config."""
-    if "ball_pit_size" not in world:
-        return None
-    sx, sy, sz = world["ball_pit_size"]
-    w = world.get("ball_pit_wall", 0.01)
-    centres = [(0, 0, w / 2), (sx / 2 - w / 2, 0, sz / 2), (-sx / 2 + w / 2, 0, sz / 2), (0, sy / 2 - w / 2, sz / 2), (0, -sy / 2 + w / 2, sz / 2)]
-    halves = [(sx / 2, sy / 2, w / 2), (w / 2, sy / 2, sz / 2), (w / 2, sy / 2, sz / 2), (sx / 2 - w, w / 2, sz / 2), (sx / 2 - w, w / 2, sz / 2)]
-    return np.array(centres, dtype=np.float64), np.array(halves, dtype=np.float64)
-
-
 def _log_ball_pit(rec: rr.RecordingStream, entity: str, config: dict) -> None:
     world = config.get("world", {})
-    boxes = ball_pit_boxes(world)
-    if boxes is None:
+    if "ball_pit_size" not in world:
         return
+    boxes = ball_pit_boxes(world["ball_pit_size"], world.get("ball_pit_wall", 0.01))
     rec.log(entity, rr.Transform3D(translation=world.get("ball_pit_position", (0, 0, 0))), static=True)
     rec.log(entity, rr.Boxes3D(centers=boxes[0], half_sizes=boxes[1], colors=[[77, 77, 90]], fill_mode="solid"), static=True)
 

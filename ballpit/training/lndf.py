@@ -3,7 +3,7 @@
     sha256 = train_lndf(Path("data/shapes"), Path("runs/lndf"))   # the shipped recipe
     history = train(model, dataset, TrainSettings(steps=6000), Path("runs/lndf"))
 
-`train_lndf` is the entry point: shards of `ballpit.datasets.shapes_data` in, a weights file,
+`train_lndf` is the entry point: shards of `ballpit.training.shapes` in, a weights file,
 `losses.csv` and `losses.png` out.
 
 `dataset` is any sequence of `OccupancySample` (partial cloud, query points, occupancy labels),
@@ -34,12 +34,12 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from ballpit.datasets.shapes_data import load_shapes
+from ballpit.training.shapes import load_shapes
 from ballpit.pipeline.grasping.config import LNDFConfig
 from ballpit.pipeline.grasping.model import LNDF, FeatureGrid, save_model
 from ballpit.pipeline.grasping.optimize import torch_threads
 from ballpit.pipeline.grasping.rotations import random_rotations
-from ballpit.pipeline.grasping.synthetic import OccupancySample
+from ballpit.training.synthetic import OccupancySample
 
 _DISTANCE_FLOOR = 0.002  # metres, L-NDF's offset in the contrastive target
 
@@ -216,7 +216,7 @@ def train_lndf(
     query_points: int | None = SHIPPED_QUERY_POINTS,
     balanced: bool = SHIPPED_BALANCED,
 ) -> str:
-    """Train an occupancy network on the shards in `data_dir` (`ballpit.datasets.shapes_data`),
+    """Train an occupancy network on the shards in `data_dir` (`ballpit.training.shapes`),
     checkpointing into and resuming from `out_dir`; write `out_dir/lndf.safetensors` and
     `out_dir/losses.png`, and return the weights' content hash. `cloud_points` / `query_points`
     train on that many of each sample's points (None: all); `balanced`: up to half of those

@@ -32,7 +32,7 @@ import open3d as o3d
 
 from ballpit.datasets.containers import CLASSES, Container
 from ballpit.datasets.splits import split_container
-from ballpit.pipeline.grasping.synthetic import OccupancySample
+from ballpit.training.synthetic import OccupancySample
 from ballpit.record.config import CameraConfig, CamerasConfig, WorldConfig
 from ballpit.record.cameras import extrinsics, intrinsics
 
