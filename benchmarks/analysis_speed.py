@@ -34,9 +34,7 @@ def record_one(out: Path) -> Path:
     from ballpit.datasets.demos import DemoSet, default_demo_path
     from ballpit.pipeline.grasping.config import LNDFConfig
     from ballpit.pipeline.grasping.model import LNDF
-    from ballpit.pipeline.grasping.query_points import query_points_from_config
-    from ballpit.pipeline.robot import PandaArm
-    from ballpit.record.resources import Resources, grasp_demos
+    from ballpit.stages.resources import GraspResources, KinematicsResources, Resources, grasp_demos
     from ballpit.record.run import eval_specs
     from ballpit.record.runner import run_episode
 
@@ -44,7 +42,8 @@ def record_one(out: Path) -> Path:
     torch.manual_seed(0)
     model = LNDF(LNDFConfig(resolution=16, unet_levels=2)).eval()
     demos = grasp_demos(DemoSet.load(default_demo_path()))
-    resources = Resources(model, "random-init", demos, "shipped", query_points_from_config(config.grasping), PandaArm.load())
+    resources = Resources(config, grasping=GraspResources(model, "random-init", demos, "shipped"),
+                          kinematics=KinematicsResources.load())
     start = time.perf_counter()
     run_episode(eval_specs("mug", 1, seed=0)[0], config, resources, out)
     print(f"recorded one {config.episode.duration_s:g}-s episode in {time.perf_counter() - start:.0f} s")

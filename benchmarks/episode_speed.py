@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/episode_speed.py [--episodes 3] [--classes mug basket bowl] [key=value ...]
 
 Runs the same episodes (shipped weights and demos, default config unless overridden) twice,
-interleaved (alternating which goes first): once without a log (`NullWriter`) and once with
+interleaved (alternating which goes first): once without a log (`EpisodeWriter(None, ...)`) and once with
 the default logging, and prints
 the median wall time per stage and per episode, and the cost of logging as a ratio.
 Floors (issue 6): one episode at most 15 s; logging at most 10 % on top.
@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 
 from ballpit.config import Config
-from ballpit.record.resources import Resources
+from ballpit.stages.resources import Resources
 from ballpit.record.run import eval_specs
 from ballpit.record.runner import run_episode
 

@@ -22,7 +22,8 @@ Each predicted grasp frame is scored two ways:
 - geometrically: the distance between the grasp origin and the nearest ground-truth handle
   frame's, and the rotation angle to the closest of that frame's symmetric equivalents.
 
-The stage time is measured around every `predict_grasp` call (demo encoding included).
+The stage time is measured around every `predict_grasp` call (the demos' target descriptors are
+computed once, as in a run).
 """
 
 from __future__ import annotations
@@ -45,12 +46,12 @@ from ballpit.datasets.splits import split_container
 from ballpit.log.types import PointCloud
 from ballpit.pipeline.grasping.model import load_model
 from ballpit.pipeline.grasping.query_points import query_points_from_config
-from ballpit.pipeline.grasping.stage import predict_grasp
+from ballpit.pipeline.grasping.stage import demo_targets, predict_grasp
 from ballpit.pipeline.kinematics.ik import IKOptions, solve_ik_restarts
 from ballpit.pipeline.robot import PandaArm
 from ballpit.pipeline.perception.stage import perceive
 from ballpit.record.demonstrator import move_hand, observe
-from ballpit.record.resources import DEFAULT_WEIGHTS, demos_path, grasp_demos
+from ballpit.stages.resources import DEFAULT_WEIGHTS, demos_path, grasp_demos
 from ballpit.pipeline.robot import FINGER_LINKS, HAND_LINK
 from ballpit.record.world import World
 
@@ -170,7 +171,7 @@ def run_instance(
             trials.append(Trial(object_class, index, kind, False, "perception failed", np.nan, np.nan, np.nan))
             continue
         start = time.perf_counter()
-        result = predict_grasp(cloud, resources["demos"], resources["query_points"], resources["model"],
+        result = predict_grasp(cloud, resources["targets"], resources["query_points"], resources["model"],
                                config.grasping, stage_seed)
         elapsed = time.perf_counter() - start
         grasp = result.grasp_pose.matrix()
@@ -230,10 +231,12 @@ def main() -> None:
     model, sha = load_model(args.weights)
     if args.descriptor_layers:  # a read-out choice, not a weight: the same network serves any
         model.cfg = model.cfg.model_copy(update={"descriptor_layers": tuple(args.descriptor_layers)})
+    query_points = query_points_from_config(config.grasping)
+    demos = grasp_demos(DemoSet.load(demos_path(config.grasping.demos)))
     resources = {
         "model": model,
-        "demos": grasp_demos(DemoSet.load(demos_path(config.grasping.demos))),
-        "query_points": query_points_from_config(config.grasping),
+        "targets": demo_targets(model, demos, query_points, config.grasping),
+        "query_points": query_points,
         "arm": PandaArm.load(),
     }
     print(f"weights {args.weights} sha256 {sha[:16]}, {args.per_class} {args.split} instances per class", flush=True)

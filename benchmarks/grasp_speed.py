@@ -5,8 +5,8 @@
 
 Reference: candidates one after another (`optimize.minimise_reference`, torch.optim.Adam),
 1000 random query points in the paper's box, 20 initialisations x 500 iterations. Stage:
-`predict_grasp` at the default `GraspingConfig`: the first call (demo encoding included) and
-the median of the rest (the demos' descriptors kept, as in a run). Both run on one torch
+`predict_grasp` at the default `GraspingConfig`, given the demos' target descriptors, which a
+run computes once (`demo_targets`, timed on its own: the first episode of a worker pays it). Both run on one torch
 thread (the stage's default) with the same occupancy network: the shipped weights (`--weights`).
 For accuracy the sweep scores every setting's chosen pose by the *reference* energy (1000
 points) and by its distance to the true handle grasp, so settings are compared on the same
@@ -37,9 +37,9 @@ from ballpit.pipeline.grasping.optimize import (
     torch_threads,
 )
 from ballpit.pipeline.grasping.query_points import box_query_points, query_points_from_config
-from ballpit.pipeline.grasping.stage import GraspDemo, demo_target_descriptors, predict_grasp
+from ballpit.pipeline.grasping.stage import GraspDemo, demo_targets, predict_grasp
 from ballpit.training.synthetic import mug, partial_cloud, surface_points
-from ballpit.record.resources import DEFAULT_WEIGHTS
+from ballpit.stages.resources import DEFAULT_WEIGHTS
 
 PAPER = GraspingConfig(num_inits=20, iterations=500, num_query_points=1000, query_shape="box", prune_at=())
 SWEEP = {
@@ -80,7 +80,7 @@ def reference_grasp(model: LNDF, cloud: np.ndarray, demos: list[GraspDemo], seed
     q = torch.from_numpy(box_query_points(1000, PAPER.query_box_min, PAPER.query_box_max, seed=0))
     start = time.perf_counter()
     model.requires_grad_(False)
-    target = demo_target_descriptors(model, demos, q)
+    target = torch.from_numpy(demo_targets(model, demos, q.numpy(), PAPER))
     points = torch.from_numpy(cloud)
     with torch.no_grad():
         grid = model.encode(points[None])
@@ -94,18 +94,24 @@ def reference_grasp(model: LNDF, cloud: np.ndarray, demos: list[GraspDemo], seed
     return elapsed, pose
 
 
-def stage_grasp(model: LNDF, cloud: np.ndarray, demos: list[GraspDemo], config: GraspingConfig, seed: int) -> tuple[float, np.ndarray]:
+def stage_grasp(model: LNDF, cloud: np.ndarray, targets: np.ndarray, config: GraspingConfig, seed: int) -> tuple[float, np.ndarray]:
     query_points = query_points_from_config(config)
     start = time.perf_counter()
-    result = predict_grasp(PointCloud(cloud), demos, query_points, model, config, seed)
+    result = predict_grasp(PointCloud(cloud), targets, query_points, model, config, seed)
     return time.perf_counter() - start, result.grasp_pose.matrix()
+
+
+def timed_targets(model: LNDF, demos: list[GraspDemo], config: GraspingConfig) -> tuple[float, np.ndarray]:
+    start = time.perf_counter()
+    targets = demo_targets(model, demos, query_points_from_config(config), config)
+    return time.perf_counter() - start, targets
 
 
 def reference_energy(model: LNDF, cloud: np.ndarray, demos: list[GraspDemo], pose: np.ndarray) -> float:
     """The paper's energy (1000 random points) of a world_from_grasp pose: the common yardstick."""
     q = torch.from_numpy(box_query_points(1000, PAPER.query_box_min, PAPER.query_box_max, seed=12345))
+    target = torch.from_numpy(demo_targets(model, demos, q.numpy(), PAPER))
     with torch.no_grad():
-        target = demo_target_descriptors(model, demos, q)
         grid = model.encode(torch.from_numpy(cloud)[None])
         r = torch.from_numpy(pose[:3, :3]).float()
         t = torch.from_numpy(pose[:3, 3]).float()
@@ -123,16 +129,15 @@ def compare(model: LNDF, repeats: int, seed: int) -> None:
     demos = demo_set()
     cloud, truth = mug_scene(np.random.default_rng(seed))
     ref_time, ref_pose = reference_grasp(model, cloud, demos, seed)
-    # The stage keeps the demos' target descriptors between calls with the same model, demos
-    # and query points (as in a run, where every episode shares them): the first call encodes
-    # the demos, the others do not.
-    runs = [stage_grasp(model, cloud, demos, GraspingConfig(), seed + i) for i in range(max(2, repeats))]
-    first_time = runs[0][0]
-    fast_time = statistics.median(t for t, _ in runs[1:])
+    # A run computes the demos' target descriptors once (`GraspResources.targets`) and every
+    # episode's stage call reuses them.
+    targets_time, targets = timed_targets(model, demos, GraspingConfig())
+    runs = [stage_grasp(model, cloud, targets, GraspingConfig(), seed + i) for i in range(max(1, repeats))]
+    fast_time = statistics.median(t for t, _ in runs)
     fast_pose = runs[0][1]
     print(f"reference (one by one, 20 x 500, 1000 pts): {ref_time:8.2f} s")
-    print(f"stage default, first call (demos encoded):   {first_time:8.3f} s")
-    print(f"stage default (median of {len(runs) - 1} more calls):     {fast_time:8.3f} s")
+    print(f"demo targets, once per run (10 encodings):   {targets_time:8.3f} s")
+    print(f"stage default (median of {len(runs)} calls):        {fast_time:8.3f} s")
     print(f"ratio:                                       {ref_time / fast_time:8.1f} x")
     for name, pose in (("reference", ref_pose), ("stage", fast_pose)):
         print(f"{name:9s}: reference energy {reference_energy(model, cloud, demos, pose):.4f}, "
@@ -146,8 +151,9 @@ def sweep(model: LNDF, scenes: int, seed: int) -> None:
     print(f"{'setting':40s} {'median s':>9s} {'ref energy':>11s} {'handle err mm':>14s}", flush=True)
     for name, config in SWEEP.items():
         times, energies, errors = [], [], []
+        _, targets = timed_targets(model, demos, config)
         for i, (cloud, truth) in enumerate(clouds):
-            elapsed, pose = stage_grasp(model, cloud, demos, config, seed + i)
+            elapsed, pose = stage_grasp(model, cloud, targets, config, seed + i)
             times.append(elapsed)
             energies.append(reference_energy(model, cloud, demos, pose))
             errors.append(handle_error(pose, truth) * 1000)

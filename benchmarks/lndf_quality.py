@@ -43,7 +43,7 @@ from ballpit.training.shapes import (
 from ballpit.datasets.splits import split_container
 from ballpit.pipeline.grasping.model import LNDF, load_model
 from ballpit.pipeline.grasping.optimize import torch_threads
-from ballpit.record.resources import DEFAULT_WEIGHTS
+from ballpit.stages.resources import DEFAULT_WEIGHTS
 
 CLASSES = ("mug", "basket", "bowl")
 F_THRESHOLD = 0.005  # metres

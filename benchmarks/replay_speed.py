@@ -67,7 +67,7 @@ def bench_rerun(tmp: Path, repeat: int) -> None:
     from ballpit.config import Config
     from ballpit.log import topics
     from ballpit.log.reader import EpisodeReader
-    from ballpit.record.resources import Resources
+    from ballpit.stages.resources import Resources
     from ballpit.record.run import eval_specs
     from ballpit.record.runner import run_episode
     from ballpit.replay.rerun import rerun_stage

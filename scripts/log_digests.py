@@ -14,7 +14,10 @@ must come back identical; its verdict is printed beside the digest.
 
 `--check FILE` exits 1 when any digest or re-run verdict differs from the file's. A change meant
 to change behaviour says which episodes changed and why in its commit and note, and rewrites
-the file with `--write`.
+the file with `--write`. To see what changed, keep the logs of both versions (`--keep DIR`, run
+once in a worktree of the old commit) and compare them topic by topic:
+
+    .venv/bin/python scripts/log_digests.py --compare OLD_DIR NEW_DIR
 """
 
 from __future__ import annotations
@@ -31,7 +34,7 @@ from mcap.reader import make_reader
 from ballpit.config import Config
 from ballpit.log import topics
 from ballpit.log.proto import ballpit_pb2 as pb
-from ballpit.record.resources import Resources
+from ballpit.stages.resources import Resources
 from ballpit.record.run import eval_specs
 from ballpit.record.runner import run_episode
 from ballpit.replay.rerun import rerun_stage
@@ -90,11 +93,43 @@ def log_digest(path: Path) -> str:
     return h.hexdigest()
 
 
-def digests(cases: tuple[Case, ...] = EPISODES) -> list[str]:
+def _payloads(path: Path) -> dict[str, list[tuple[int, bytes]]]:
+    """Per topic (and per metadata record, as "metadata:NAME"), what `log_digest` covers."""
+    out: dict[str, list[tuple[int, bytes]]] = {}
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        for meta in reader.iter_metadata():
+            if meta.name not in UNDIGESTED_METADATA:
+                out[f"metadata:{meta.name}"] = [(0, repr(sorted(meta.metadata.items())).encode())]
+        for _schema, channel, msg in reader.iter_messages(log_time_order=False):
+            data = msg.data
+            if topics.spec_for(channel.topic).pattern == "/stage/{name}":
+                data = _stage_payload(data)
+            out.setdefault(channel.topic, []).append((msg.log_time, data))
+    return out
+
+
+def compare(old_dir: Path, new_dir: Path) -> int:
+    """Print, per episode, the topics whose messages differ between two `--keep` directories."""
+    differ = 0
+    for old in sorted(old_dir.glob("*.mcap")):
+        if old.name.count(".") > 1:  # a re-run's derived log
+            continue
+        new = new_dir / old.name
+        a, b = _payloads(old), _payloads(new)
+        changed = sorted(k for k in a.keys() | b.keys() if a.get(k) != b.get(k))
+        differ += bool(changed)
+        print(f"{old.stem:<15} {'same' if not changed else 'differs on ' + ', '.join(changed)}")
+    return 1 if differ else 0
+
+
+def digests(cases: tuple[Case, ...] = EPISODES, keep: Path | None = None) -> list[str]:
     """One line per episode: label, log digest, and the re-run verdict of each stage."""
     lines = []
     resources = Resources.load(Config())
-    with tempfile.TemporaryDirectory(prefix="ballpit-digests-") as tmp:
+    with tempfile.TemporaryDirectory(prefix="ballpit-digests-") as scratch:
+        tmp = keep or Path(scratch)
+        tmp.mkdir(parents=True, exist_ok=True)
         for case in cases:
             config = Config().override(case.overrides)
             spec = eval_specs(case.object_class, case.index + 1, case.seed)[case.index]
@@ -120,8 +155,13 @@ def main() -> int:
     group = parser.add_mutually_exclusive_group()
     group.add_argument("--check", type=Path, help="compare with the digests in this file; exit 1 on any difference")
     group.add_argument("--write", type=Path, help="write the digests to this file")
+    group.add_argument("--compare", type=Path, nargs=2, metavar=("OLD", "NEW"),
+                       help="compare the logs kept in two directories topic by topic, record nothing")
+    parser.add_argument("--keep", type=Path, help="keep the logs in this (new or empty) directory")
     args = parser.parse_args()
-    lines = digests()
+    if args.compare:
+        return compare(*args.compare)
+    lines = digests(keep=args.keep)
     if args.write:
         args.write.write_text("\n".join(lines) + "\n")
         print(f"wrote {args.write}")

@@ -78,18 +78,16 @@ def episode_file(tmp_path, rng):
 
 def tiny_resources(seed: int, overrides: list[str]):
     """Resources for real episodes in tests: a small randomly initialised L-NDF (the tests check
-    plumbing, not grasp accuracy), the shipped demos, and query points from `overrides`."""
+    plumbing, not grasp accuracy) and the shipped demos, for the config of `overrides`."""
     import torch
 
     from ballpit.datasets.demos import DemoSet, default_demo_path
     from ballpit.pipeline.grasping.config import LNDFConfig
     from ballpit.pipeline.grasping.model import LNDF
-    from ballpit.pipeline.grasping.query_points import query_points_from_config
-    from ballpit.pipeline.robot import PandaArm
-    from ballpit.record.resources import Resources, grasp_demos
+    from ballpit.stages.resources import GraspResources, KinematicsResources, Resources, grasp_demos
 
     torch.manual_seed(seed)
     model = LNDF(LNDFConfig(resolution=16, unet_levels=2)).eval()
-    grasping = Config().override(overrides).grasping
     demos = grasp_demos(DemoSet.load(default_demo_path()))
-    return Resources(model, "random-init", demos, "shipped", query_points_from_config(grasping), PandaArm.load())
+    grasping = GraspResources(model, "random-init", demos, "shipped")
+    return Resources(Config().override(overrides), grasping=grasping, kinematics=KinematicsResources.load())

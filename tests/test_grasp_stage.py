@@ -9,7 +9,7 @@ from ballpit.pipeline.grasping.config import GraspingConfig, LNDFConfig
 from ballpit.pipeline.grasping.model import LNDF
 from ballpit.pipeline.grasping.optimize import torch_threads
 from ballpit.pipeline.grasping.query_points import box_query_points, grid_query_points, query_points_from_config
-from ballpit.pipeline.grasping.stage import GraspDemo, demo_target_descriptors, demos_from_arrays, predict_grasp
+from ballpit.pipeline.grasping.stage import GraspDemo, demo_targets, demos_from_arrays, predict_grasp
 from ballpit.training.synthetic import make_dataset, mug, surface_points
 from ballpit.training.lndf import TrainSettings, train
 
@@ -57,7 +57,8 @@ def _demos():
 
 def _predict(model, seed=0, config=CONFIG, cloud=None):
     cloud = PointCloud(_mug_cloud(yaw=0.7) if cloud is None else cloud)
-    return predict_grasp(cloud, _demos(), query_points_from_config(config), model, config, seed)
+    q = query_points_from_config(config)
+    return predict_grasp(cloud, demo_targets(model, _demos(), q, config), q, model, config, seed)
 
 
 def test_same_inputs_and_seed_give_the_same_grasp_bit_for_bit(model):
@@ -96,9 +97,9 @@ def test_descriptors_at_the_chosen_pose_are_those_of_a_demo_made_there(model):
     """Demo grasps and results are the same frame: the one the query points live in."""
     cloud = _mug_cloud(yaw=0.7)
     result = _predict(model, cloud=cloud)
-    q = torch.from_numpy(query_points_from_config(CONFIG))
-    again = demo_target_descriptors(model, [GraspDemo(cloud, result.grasp_pose.matrix())], q)
-    np.testing.assert_allclose(again.numpy(), result.descriptors, atol=2e-5)
+    q = query_points_from_config(CONFIG)
+    again = demo_targets(model, [GraspDemo(cloud, result.grasp_pose.matrix())], q, CONFIG)
+    np.testing.assert_allclose(again, result.descriptors, atol=2e-5)
 
 
 def test_a_demo_on_the_same_cloud_has_zero_energy_at_its_own_pose(model):
@@ -106,11 +107,11 @@ def test_a_demo_on_the_same_cloud_has_zero_energy_at_its_own_pose(model):
     config = CONFIG.model_copy(update={"num_inits": 1, "iterations": 1, "learning_rate": 1e-9})
     demo = GraspDemo(cloud, _handle_grasp())
     grasp = Pose.from_matrix(_handle_grasp())
-    result = predict_grasp(PointCloud(cloud), [demo], query_points_from_config(config), model, config, 0)
+    q = query_points_from_config(config)
+    result = predict_grasp(PointCloud(cloud), demo_targets(model, [demo], q, config), q, model, config, 0)
     assert result.energies[0, 0] > 1e-3  # a random start is far from the demo...
-    q = torch.from_numpy(query_points_from_config(config))
-    at_demo = demo_target_descriptors(model, [GraspDemo(cloud, grasp.matrix())], q)
-    assert np.abs(at_demo.numpy() - result.target_descriptors).max() < 1e-6  # ...the demo pose is not
+    at_demo = demo_targets(model, [GraspDemo(cloud, grasp.matrix())], q, config)
+    assert np.abs(at_demo - result.target_descriptors).max() < 1e-6  # ...the demo pose is not
 
 
 def test_successive_halving_and_early_stopping_are_honoured(model):
@@ -135,8 +136,13 @@ def test_the_model_comes_out_as_it_went_in(model):
 def test_inputs_are_checked(model):
     with pytest.raises(ValueError, match="2 demo clouds but 1 grasp poses"):
         demos_from_arrays([_mug_cloud(), _mug_cloud()], _handle_grasp()[None])
+    q = query_points_from_config(CONFIG)
     with pytest.raises(ValueError, match="at least one demo"):
-        predict_grasp(PointCloud(_mug_cloud()), [], query_points_from_config(CONFIG), model, CONFIG, 0)
+        demo_targets(model, [], q, CONFIG)
+    with pytest.raises(ValueError, match="non-empty cloud"):
+        predict_grasp(PointCloud(np.zeros((0, 3), np.float32)), demo_targets(model, _demos(), q, CONFIG), q, model, CONFIG, 0)
+    with pytest.raises(ValueError, match="target descriptors for"):
+        predict_grasp(PointCloud(_mug_cloud()), demo_targets(model, _demos(), q[:5], CONFIG), q, model, CONFIG, 0)
 
 
 def test_query_points_fill_the_configured_box():
@@ -214,24 +220,3 @@ def test_the_paper_method_is_one_config_away(model):
     energies = result.candidates.values["energy"]
     assert result.winner == int(np.argmin(energies))
     assert _predict(model, config=paper).grasp_pose == result.grasp_pose
-
-
-def test_demo_targets_are_reused_only_for_the_same_model_demos_and_points(model):
-    demos = _demos()
-    q = torch.from_numpy(query_points_from_config(CONFIG))
-    with torch.no_grad():
-        first = demo_target_descriptors(model, demos, q)
-        assert torch.equal(demo_target_descriptors(model, demos, q), first)
-        other = demo_target_descriptors(model, demos[:1], q)  # other demos: recomputed
-        assert not torch.equal(other, first)
-        assert torch.equal(demo_target_descriptors(model, demos, q + 0.001), demo_target_descriptors(model, demos, q + 0.001))
-        assert not torch.equal(demo_target_descriptors(model, demos, q + 0.001), first)
-        saved = [p.detach().clone() for p in model.parameters()]
-        try:
-            for p in model.parameters():  # weights changed in place: recomputed
-                p.mul_(1.1)
-            assert not torch.equal(demo_target_descriptors(model, demos, q), first)
-        finally:
-            for p, v in zip(model.parameters(), saved):
-                p.copy_(v)
-        assert torch.equal(demo_target_descriptors(model, demos, q), first)

@@ -11,7 +11,7 @@ from ballpit.log.types import Pose
 from ballpit.pipeline.kinematics.config import READY_JOINTS, KinematicsConfig
 from ballpit.pipeline.kinematics.planner import STATES
 from ballpit.pipeline.robot import ARM_JOINTS, FINGER_JOINTS, PandaArm, panda_urdf_path
-from ballpit.pipeline.kinematics.stage import plan_episode
+from ballpit.pipeline.kinematics.stage import plan_pour
 
 PIT = np.array([0.0, 0.55, 0.0])
 CONTAINER = np.array([0.5, 0.0, 0.05])
@@ -68,7 +68,7 @@ def arm() -> PandaArm:
 def typical(request, arm):
     grasp = _down_grasp() if request.param == "down" else _side_grasp()
     config = KinematicsConfig()
-    return grasp, config, plan_episode(grasp, READY, PIT, config, container_position=CONTAINER, arm=arm)
+    return grasp, config, plan_pour(grasp, READY, PIT, config, container_position=CONTAINER, arm=arm)
 
 
 def test_typical_grasps_reach_every_keyframe(typical):
@@ -179,7 +179,7 @@ def test_sample_interpolates_between_grid_points(typical):
 def test_unreachable_grasp_is_an_event_not_a_crash(arm):
     config = QUICK.model_copy(update={"ik_restarts": 2, "try_turned_grasp": False, "try_reversed_pour": False})
     far = Pose([1.6, 0.0, 0.3], _down_grasp().quaternion)
-    plan = plan_episode(far, READY, PIT, config, arm=arm)
+    plan = plan_pour(far, READY, PIT, config, arm=arm)
     assert not plan.ok
     failed = [e for e in plan.events if e.kind == "ik_not_converged" and e.severity == "error"]
     assert failed and "pregrasp" in failed[0].message
@@ -189,8 +189,8 @@ def test_unreachable_grasp_is_an_event_not_a_crash(arm):
 
 
 def test_plans_are_deterministic(arm):
-    a = plan_episode(_down_grasp(), READY, PIT, QUICK, container_position=CONTAINER, arm=arm)
-    b = plan_episode(_down_grasp(), READY, PIT, QUICK, container_position=CONTAINER, arm=arm)
+    a = plan_pour(_down_grasp(), READY, PIT, QUICK, container_position=CONTAINER, arm=arm)
+    b = plan_pour(_down_grasp(), READY, PIT, QUICK, container_position=CONTAINER, arm=arm)
     np.testing.assert_array_equal(a.trajectory.positions, b.trajectory.positions)
     np.testing.assert_array_equal(a.manipulability, b.manipulability)
     assert a.events == b.events and a.transitions == b.transitions and a.states == b.states
@@ -200,7 +200,7 @@ def test_low_manipulability_and_joint_limits_become_warnings(arm):
     config = QUICK.model_copy(update={"manipulability_threshold": 1.0})
     start = READY.copy()
     start[6] = arm.upper[6] - config.joint_limit_margin
-    plan = plan_episode(_down_grasp(), start, PIT, config, container_position=CONTAINER, arm=arm)
+    plan = plan_pour(_down_grasp(), start, PIT, config, container_position=CONTAINER, arm=arm)
     kinds = {e.kind: e for e in plan.events}
     assert kinds["singularity"].severity == "warning" and kinds["singularity"].stamp == 0.0
     assert "panda_joint7 at its upper limit" in kinds["joint_limit"].message
@@ -211,26 +211,26 @@ def test_low_manipulability_and_joint_limits_become_warnings(arm):
 @settings(max_examples=4, deadline=None)
 @given(yaw=st.floats(-np.pi, np.pi))
 def test_handle_grasps_all_around_the_container_plan_without_errors(arm, yaw):
-    plan = plan_episode(_handle_grasp(yaw), READY, PIT, QUICK, container_position=CONTAINER, arm=arm)
+    plan = plan_pour(_handle_grasp(yaw), READY, PIT, QUICK, container_position=CONTAINER, arm=arm)
     assert plan.ok, [e.message for e in plan.events]
 
 
 def test_any_initial_joints_reach_the_same_pregrasp(arm):
     # The first reach is solved from the home joints, so where the arm starts does not matter.
     start = np.array([2.0, 1.0, -2.0, -0.5, 2.0, 3.0, -2.0])
-    plan = plan_episode(_down_grasp(), start, PIT, QUICK, container_position=CONTAINER, arm=arm)
-    reference = plan_episode(_down_grasp(), READY, PIT, QUICK, container_position=CONTAINER, arm=arm)
+    plan = plan_pour(_down_grasp(), start, PIT, QUICK, container_position=CONTAINER, arm=arm)
+    reference = plan_pour(_down_grasp(), READY, PIT, QUICK, container_position=CONTAINER, arm=arm)
     assert plan.ok
     np.testing.assert_array_equal(plan.keyframe("pregrasp").joints, reference.keyframe("pregrasp").joints)
 
 
 def test_inputs_are_validated(arm):
     with pytest.raises(ValueError, match="7 finite"):
-        plan_episode(_down_grasp(), READY[:6], PIT, QUICK, arm=arm)
+        plan_pour(_down_grasp(), READY[:6], PIT, QUICK, arm=arm)
     with pytest.raises(ValueError, match="outside"):
-        plan_episode(_down_grasp(), READY + np.array([0, 0, 0, 3.0, 0, 0, 0]), PIT, QUICK, arm=arm)
+        plan_pour(_down_grasp(), READY + np.array([0, 0, 0, 3.0, 0, 0, 0]), PIT, QUICK, arm=arm)
     with pytest.raises(ValueError, match="world frame"):
-        plan_episode(Pose([0.5, 0, 0.1], [0, 0, 0, 1], "camera"), READY, PIT, QUICK, arm=arm)
+        plan_pour(Pose([0.5, 0, 0.1], [0, 0, 0, 1], "camera"), READY, PIT, QUICK, arm=arm)
 
 
 def _execute_in_pybullet(plan, steps_per_sample: int) -> np.ndarray:
@@ -267,7 +267,7 @@ def _execute_in_pybullet(plan, steps_per_sample: int) -> np.ndarray:
 @pytest.mark.slow
 def test_plan_tracks_in_pybullet_position_control(arm):
     config = KinematicsConfig()
-    plan = plan_episode(_down_grasp(), READY, PIT, config, container_position=CONTAINER, arm=arm)
+    plan = plan_pour(_down_grasp(), READY, PIT, config, container_position=CONTAINER, arm=arm)
     measured = _execute_in_pybullet(plan, steps_per_sample=round(240 / config.trajectory_rate_hz))
     assert np.abs(measured - plan.arm_positions).max() < 0.01
     hands, planned = arm.forward(measured), arm.forward(plan.arm_positions)
@@ -283,13 +283,13 @@ def test_a_grasp_the_wrist_cannot_reach_from_home_is_turned_first(arm):
     # Turned 135 deg, the hand needs joint 7 past its limit from the home posture: IK only finds a
     # far, twisted posture, and the joint-space move there sweeps the hand below the pre-grasp.
     grasp = _grasp_for_hand(_top_hand([0.5, 0.1, 0.2], 135.0))
-    plan = plan_episode(grasp, READY, PIT, QUICK, container_position=CONTAINER, arm=arm)
+    plan = plan_pour(grasp, READY, PIT, QUICK, container_position=CONTAINER, arm=arm)
     assert plan.ok and plan.events[0].kind == "pour_variant" and "turned" in plan.events[0].message
     rows = [i for i, s in enumerate(plan.states) if s == "pregrasp"]
     hands = arm.forward(plan.arm_positions[rows])
     end = plan.keyframe("pregrasp").hand_pose.matrix()
     assert ((hands[:, :3, 3] - end[:3, 3]) @ end[:3, 2]).max() < 0.01  # never past the pre-grasp pose
-    plain = plan_episode(grasp, READY, PIT, QUICK.model_copy(update={"try_turned_grasp": False}),
+    plain = plan_pour(grasp, READY, PIT, QUICK.model_copy(update={"try_turned_grasp": False}),
                          container_position=CONTAINER, arm=arm)
     assert abs(plain.keyframe("pregrasp").joints - READY).max() > abs(plan.keyframe("pregrasp").joints - READY).max()
 
@@ -299,7 +299,7 @@ def test_a_grasp_the_wrist_cannot_reach_from_home_is_turned_first(arm):
 def test_a_hanging_container_is_poured_near_the_closing_direction(arm, yaw):
     # A basket held by the top of its arch: the grasp point 12 cm above the container point.
     grasp = _grasp_for_hand(_top_hand(CONTAINER + [0.0, 0.0, 0.22], yaw))
-    plan = plan_episode(grasp, READY, PIT, QUICK, container_position=CONTAINER, arm=arm)
+    plan = plan_pour(grasp, READY, PIT, QUICK, container_position=CONTAINER, arm=arm)
     assert plan.ok, [e.message for e in plan.events]
     pit = arm.forward(plan.keyframe("pit").joints)
     angle = np.deg2rad(QUICK.hanging_grip_deg)

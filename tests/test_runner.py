@@ -18,7 +18,8 @@ from ballpit.log.reader import EpisodeReader
 from ballpit.record.executors import SerialExecutor
 from ballpit.record.run import eval_specs, finished, record_run
 from ballpit.log import types as t
-from ballpit.record.runner import opening_height, pour_point, run_episode
+from ballpit.pipeline.kinematics.pour_point import opening_height, pour_point
+from ballpit.record.runner import run_episode
 
 from conftest import tiny_resources
 

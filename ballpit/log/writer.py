@@ -9,6 +9,12 @@ Messages go into zstd chunks; `stage_boundary()` closes the chunk in flight and 
 file, so a process killed later leaves a file whose completed chunks the reader can recover.
 The file starts with metadata records (episode card, resolved config, package versions, code
 revision) written before any chunk, so even a file cut short says what it was.
+
+A writer also remembers the last value written on each topic and the last capture of each
+camera (`last`, `camera_frames`, as a reader has them): the stages gather their inputs from the
+log they are writing, the same way replay gathers them from a log it reads. With `path=None`
+it writes no file and only remembers (logging off, for benchmarks). It is an
+`ballpit.log.protocol.EpisodeLog`.
 """
 
 from __future__ import annotations
@@ -53,11 +59,12 @@ class _JointBlock:
 
 
 class EpisodeWriter:
-    """Writes typed values to an episode log. Refuses to overwrite an existing file."""
+    """Writes typed values to an episode log (see the module docstring). Refuses to overwrite an
+    existing file; `path=None` writes nothing and keeps only the memory of what was written."""
 
     def __init__(
         self,
-        path: str | Path,
+        path: str | Path | None,
         card: t.EpisodeCard,
         config_json: str,
         *,
@@ -66,7 +73,19 @@ class EpisodeWriter:
         compression: str = "zstd",
         joint_block_size: int = JOINT_BLOCK_SIZE,
     ) -> None:
-        self.path = Path(path)
+        self.path = Path(path) if path is not None else None
+        self.card = card
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, tuple[int, dict[str, str], type]] = {}
+        self._closed = False
+        self._joint_blocks: dict[str, _JointBlock] = {}
+        self._joint_block_size = joint_block_size
+        self._last: dict[str, Any] = {}
+        self._frames: dict[str, t.CameraFrame] = {}
+        self.bytes_payload = 0
+        self._mcap: Writer | None = None
+        if self.path is None:
+            return
         if self.path.exists() and not overwrite:
             raise UserError(f"{self.path} exists already: choose another path or remove it first")
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -74,13 +93,6 @@ class EpisodeWriter:
         self._file = open(self.path, "wb")  # noqa: SIM115 (closed in close())
         self._mcap = Writer(self._file, chunk_size=chunk_size, compression=comp)
         self._mcap.start(profile=PROFILE, library=f"ballpit {package_versions().get('ballpit', '?')}")
-        self._schemas: dict[str, int] = {}
-        self._channels: dict[str, tuple[int, dict[str, str], type]] = {}
-        self._closed = False
-        self._joint_blocks: dict[str, _JointBlock] = {}
-        self._joint_block_size = joint_block_size
-        self.bytes_payload = 0
-        self.card = card
         self._mcap.add_metadata("episode", card_to_metadata(card))
         self._mcap.add_metadata("config", {"json": config_json})
         self._mcap.add_metadata("versions", package_versions())
@@ -89,7 +101,7 @@ class EpisodeWriter:
 
     # -- channels ---------------------------------------------------------------------------
 
-    def _channel(self, topic: str, value: Any, c: codec.Codec) -> int:
+    def _channel(self, mcap: Writer, topic: str, value: Any, c: codec.Codec) -> int:
         meta = c.channel_metadata(value)
         known = self._channels.get(topic)
         if known is not None:
@@ -104,9 +116,9 @@ class EpisodeWriter:
         schema_id = self._schemas.get(c.schema_name)
         if schema_id is None:
             fds = build_file_descriptor_set(c.message_class).SerializeToString()
-            schema_id = self._mcap.register_schema(c.schema_name, "protobuf", fds)
+            schema_id = mcap.register_schema(c.schema_name, "protobuf", fds)
             self._schemas[c.schema_name] = schema_id
-        channel_id = self._mcap.register_channel(topic, "protobuf", schema_id, meta)
+        channel_id = mcap.register_channel(topic, "protobuf", schema_id, meta)
         self._channels[topic] = (channel_id, meta, type(value))
         return channel_id
 
@@ -116,16 +128,22 @@ class EpisodeWriter:
         """Log `value` on `topic` at sim time `stamp` (default: the value's own stamp)."""
         if self._closed:
             raise RuntimeError(f"{self.path} is closed")
+        self._last[topic] = value
+        if self._mcap is None:
+            return
         c = codec.codec_for_value(value)
         when = stamp if stamp is not None else getattr(value, "stamp", 0.0)
         msg = c.encode(value, {"stamp": when, "topic": topic})
         data = msg.SerializeToString()
         self.bytes_payload += len(data)
         ns = codec.to_ns(when)
-        self._mcap.add_message(self._channel(topic, value, c), log_time=ns, data=data, publish_time=ns)
+        self._mcap.add_message(self._channel(self._mcap, topic, value, c), log_time=ns, data=data, publish_time=ns)
 
     def camera_frame(self, frame: t.CameraFrame) -> None:
         """Log a capture as its rgb, depth, calibration, extrinsics (on /tf) and gt mask."""
+        self._frames[frame.name] = frame
+        if self._mcap is None:
+            return
         name, s = frame.name, frame.stamp
         optical = topics.camera_frame_id(name)
         self.write(topics.camera_rgb(name), t.Image(optical, frame.rgb, s))
@@ -152,6 +170,8 @@ class EpisodeWriter:
         """
         if topic not in _JOINT_KINDS:
             raise ValueError(f"joint samples go to {sorted(_JOINT_KINDS)}, not {topic}")
+        if self._mcap is None:
+            return
         block = self._joint_blocks.get(topic)
         layout = (list(names), velocities is not None, efforts is not None)
         if block is not None and block.layout != layout:
@@ -192,21 +212,38 @@ class EpisodeWriter:
 
     def attach(self, name: str, data: bytes, media_type: str = "application/octet-stream", stamp: float = 0.0) -> None:
         """Store a file that replay needs to stand alone (object mesh, robot description)."""
+        if self._mcap is None:
+            return
         ns = codec.to_ns(stamp)
         self._mcap.add_attachment(create_time=ns, log_time=ns, name=name, media_type=media_type, data=bytes(data))
 
     def metadata(self, name: str, data: dict[str, str]) -> None:
-        self._mcap.add_metadata(name, {str(k): str(v) for k, v in data.items()})
+        if self._mcap is not None:
+            self._mcap.add_metadata(name, {str(k): str(v) for k, v in data.items()})
 
     def stage_boundary(self) -> None:
         """Write buffered joint blocks, close the chunk in flight, flush the file to the OS."""
-        self._flush_joint_blocks()
-        self._mcap.flush()
+        if self._mcap is not None:
+            self._flush_joint_blocks()
+            self._mcap.flush()
+
+    # -- what was written -------------------------------------------------------------------
+
+    def last(self, topic: str, default: Any = None) -> Any:
+        """The last value written on `topic` (the object itself), or `default`."""
+        return self._last.get(topic, default)
+
+    def camera_frames(self) -> list[t.CameraFrame]:
+        """The last capture of each camera, in the order the cameras were first logged."""
+        return list(self._frames.values())
 
     def close(self) -> None:
-        if not self._closed:
+        if self._closed:
+            return
+        if self._mcap is not None:
             self._flush_joint_blocks()
-            self._closed = True
+        self._closed = True
+        if self._mcap is not None:
             self._mcap.finish()
             self._file.close()
 
@@ -215,34 +252,3 @@ class EpisodeWriter:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-
-class NullWriter:
-    """Stands in for an `EpisodeWriter` when logging is off (benchmarks): accepts and drops all."""
-
-    def write(self, topic: str, value: Any, stamp: float | None = None) -> None:
-        pass
-
-    def camera_frame(self, frame: t.CameraFrame) -> None:
-        pass
-
-    def joint_sample(self, topic: str, names: list[str], stamp: float, positions, velocities=None, efforts=None) -> None:
-        pass
-
-    def attach(self, name: str, data: bytes, media_type: str = "", stamp: float = 0.0) -> None:
-        pass
-
-    def metadata(self, name: str, data: dict[str, str]) -> None:
-        pass
-
-    def stage_boundary(self) -> None:
-        pass
-
-    def close(self) -> None:
-        pass
-
-    def __enter__(self) -> NullWriter:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        pass

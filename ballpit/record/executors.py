@@ -22,7 +22,7 @@ from ballpit.config import Config
 from ballpit.errors import UserError
 
 if TYPE_CHECKING:  # the runner and the resources import torch and the models: only where episodes run
-    from ballpit.record.resources import Resources
+    from ballpit.stages.resources import Resources
     from ballpit.record.runner import EpisodeSpec, EpisodeSummary
 
 Job = tuple["EpisodeSpec", Path]
@@ -40,7 +40,7 @@ class SerialExecutor:
     def run(self, config: Config, jobs: list[Job]) -> Iterator[EpisodeSummary]:
         if not jobs:
             return
-        from ballpit.record.resources import Resources
+        from ballpit.stages.resources import Resources
         from ballpit.record.runner import run_episode
 
         resources = self.resources or Resources.load(config)
@@ -54,7 +54,7 @@ _WORKER: dict[str, object] = {}
 def _init_worker(config_json: str) -> None:
     import torch
 
-    from ballpit.record.resources import Resources
+    from ballpit.stages.resources import Resources
 
     # One intra-op thread per worker: the pool already has a worker per core, and torch's
     # default (a thread per core in every worker) oversubscribed the cores (measured: 6 episodes

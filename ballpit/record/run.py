@@ -26,7 +26,7 @@ from ballpit.errors import UserError
 from ballpit.log import topics
 from ballpit.log.reader import EpisodeReader
 from ballpit.log.recover import recover
-from ballpit.record.resources import Resources
+from ballpit.stages.resources import Resources
 from ballpit.record.executors import Executor, SerialExecutor
 from ballpit.record.runner import EpisodeSpec
 

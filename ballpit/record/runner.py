@@ -2,8 +2,9 @@
 
     summary = run_episode(spec, config, resources, out=Path("runs/x/ep.mcap"))
 
-Every stage goes through `ballpit.record.stages.run_stage` (inputs digest, config, outputs,
-wall time, status, a chunk flushed after it). The simulation is the only impure part; what it
+The stages run in the order of `ballpit.stages.table.PIPELINE`, each through
+`ballpit.stages.call.call_stage` (inputs gathered from what the log holds so far, inputs digest,
+config, outputs, wall time, status, a chunk flushed after it). The simulation is the only impure part; what it
 did (initial scene, joints at sim rate, object poses, contacts, what the monitor saw, the
 outcome) is logged beside the stage outputs. A stage that fails ends the episode early with
 the outcome it has (the balls are not in the pit), recorded as such.
@@ -14,36 +15,35 @@ from __future__ import annotations
 import json
 import time
 import traceback
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import trimesh
-from scipy.spatial import ConvexHull, QhullError
 from scipy.spatial.transform import Rotation
 
 from ballpit.config import Config
 from ballpit.datasets.containers import Container
 from ballpit.log import events as ev
 from ballpit.log import topics
-from ballpit.log.codec import from_ns, to_ns
 from ballpit.log import types as t
+from ballpit.log.codec import from_ns, to_ns
+from ballpit.log.protocol import EpisodeLog
 from ballpit.log.versions import code_revision
-from ballpit.log.writer import EpisodeWriter, NullWriter
-from ballpit.pipeline.grasping.stage import predict_grasp
-from ballpit.pipeline.robot import panda_urdf_path
-from ballpit.pipeline.kinematics.stage import KinematicsPlan, plan_episode
+from ballpit.log.writer import EpisodeWriter
+from ballpit.pipeline.kinematics.stage import KinematicsPlan
 from ballpit.pipeline.perception import quality
-from ballpit.pipeline.perception.stage import perceive
-from ballpit.record import stage_io
+from ballpit.pipeline.perception.stage import PerceptionResult
+from ballpit.pipeline.robot import panda_urdf_path
 from ballpit.record.cameras import capture
 from ballpit.record.monitor import EpisodeMonitor, Observation
-from ballpit.record.oracle import ground_truth_grasp
-from ballpit.record.resources import Resources
-from ballpit.record.stages import StageRun, run_stage
-from ballpit.record.scene import container_for, plan_scene
+from ballpit.record.scene import Scene, container_for, plan_scene
 from ballpit.record.world import World
+from ballpit.stages.call import StageRun, call_stage
+from ballpit.stages.resources import Resources
+from ballpit.stages.table import PIPELINE, StageName, stage_for
 
 OBJECTS_RATE_HZ = 30.0  # object poses, contacts and the monitor: enough to see any event
 SURFACE_SAMPLES = 60_000  # about 1 mm apart on a mug: well under the 5 mm precision tolerance
@@ -99,43 +99,6 @@ def ground_truth_grasps(container: Container, world_from_object: np.ndarray, tar
     )
 
 
-# The opening is found in horizontal slices of the cloud this thick (m): the highest slice whose
-# footprint (convex hull area) is at least OPENING_AREA_FRACTION of the largest slice's is the
-# rim. A handle over the opening (a basket's arch) is a thin strip: its slices are far smaller.
-OPENING_SLICE_M = 0.005
-OPENING_AREA_FRACTION = 0.5
-
-
-def _footprint_area(xy: np.ndarray) -> float:
-    if len(xy) < 3:
-        return 0.0
-    try:
-        return float(ConvexHull(xy).volume)  # in 2-D, the hull's "volume" is its area
-    except QhullError:  # all points on a line: no area
-        return 0.0
-
-
-def opening_height(xyz: np.ndarray) -> float:
-    """The height (world z) of a container's opening from its cloud (N, 3): the top of the
-    highest slice as wide as the body (see OPENING_SLICE_M), so that a handle arching over the
-    opening is not taken for its rim. Without a handle above the rim it is the cloud's top."""
-    z = xyz[:, 2]
-    bins = np.floor((z - z.min()) / OPENING_SLICE_M).astype(np.int64)
-    areas = np.array([_footprint_area(xyz[bins == b, :2]) for b in range(int(bins.max()) + 1)])
-    wide = np.flatnonzero(areas >= OPENING_AREA_FRACTION * areas.max())
-    return float(z[bins == wide.max()].max())
-
-
-def pour_point(cloud: t.PointCloud) -> np.ndarray:
-    """The point of the container to bring over the pit and pour about: the centre of its
-    opening, estimated from the perceived cloud (the middle of its footprint, at the height of
-    its rim, `opening_height`). Pivoting about the opening keeps it over the pit as the
-    container tilts, so the balls leave from above the pit's centre."""
-    xyz = cloud.xyz.astype(np.float64)
-    lo, hi = xyz.min(axis=0), xyz.max(axis=0)
-    return np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, opening_height(xyz)])
-
-
 def surface_samples(container: Container, world_from_object: np.ndarray, seed: int) -> np.ndarray:
     """(M, 3) points on the container's true surface, in the world: the truth of cloud precision."""
     mesh = container.visual_mesh()
@@ -146,8 +109,8 @@ def surface_samples(container: Container, world_from_object: np.ndarray, seed: i
 class _Episode:
     """The state of one episode while it runs (one method per phase)."""
 
-    def __init__(self, spec: EpisodeSpec, config: Config, container: Container, scene, resources: Resources, log,
-                 replacements: dict[str, Callable[..., Any]]) -> None:
+    def __init__(self, spec: EpisodeSpec, config: Config, container: Container, scene: Scene, resources: Resources,
+                 log: EpisodeLog, replacements: dict[str, Callable[..., Any]]) -> None:
         self.spec, self.config, self.res, self.log = spec, config, resources, log
         self.replacements = replacements
         self.container, self.scene = container, scene
@@ -181,23 +144,20 @@ class _Episode:
         gt.stamp = self.world.time
         return gt
 
-    def perception(self) -> StageRun:
-        cfg = self.config.perception
-        prompt = cfg.prompts.get(self.spec.object_class, self.spec.object_class)
-        run = run_stage(
-            self.log, "perception", self.replacements.get("perception", perceive), {"frames": self.frames}, cfg,
-            stamp=self.now(),
-            scalars={"prompt": prompt, "seed": self.spec.seed, "target_body_id": self.world.container_body},
-            references=self.res.perception_references(), call_extra={"models": self.res.gsam},
-            failed=lambda r: "" if r.ok else r.reason, log_outputs=stage_io.log_perception,
-        )
-        if run.output is not None:
+    def call(self, name: StageName) -> StageRun:
+        """Run pipeline stage `name` on what the log holds so far (`ballpit.stages.call`)."""
+        stage = stage_for(name, self.config)
+        world = {"target_body_id": self.world.container_body, "initial_joints": self.world.joint_state().positions[:7]}
+        run = call_stage(self.log, stage, self.config, self.res, world, stamp=self.now(),
+                         function=self.replacements.get(name))
+        self.stage_times[name] = run.record.wall_time_s
+        if name == "perception" and run.output is not None:
             self._log_quality(run.output)
             for warning in run.output.warnings:
                 self.log.write(topics.EVENTS, t.Event(ev.PERCEPTION_WARNING, warning, "warning", (), self.world.time))
         return run
 
-    def _log_quality(self, result) -> None:
+    def _log_quality(self, result: PerceptionResult) -> None:
         body = self.world.container_body
         ious = quality.mask_ious(result.masks, self.frames, body)
         surface = surface_samples(self.container, self.resting.matrix(), self.spec.seed)
@@ -206,36 +166,6 @@ class _Episode:
         self.log.write(topics.PERCEPTION_QUALITY, t.Tensor("mask_iou", np.array([ious.get(f.name, np.nan) for f in self.frames]), stamp))
         self.log.write(topics.PERCEPTION_QUALITY, t.Tensor("cloud_precision", np.array(quality.cloud_precision(result.cloud.xyz, surface)), stamp))
         self.log.write(topics.PERCEPTION_QUALITY, t.Tensor("cloud_coverage", np.array(quality.cloud_coverage(result.cloud.xyz, visible)), stamp))
-
-    def grasping(self, cloud: t.PointCloud) -> StageRun:
-        if self.config.episode.grasp == "ground_truth":
-            return run_stage(
-                self.log, "grasping", ground_truth_grasp, {"ground_truth": self._ground_truth()}, self.config.grasping,
-                stamp=self.now(), references={"method": "ground_truth"}, log_outputs=stage_io.log_grasp,
-            )
-        self.log.write(topics.GRASP_QUERY_POINTS, t.PointCloud(self.res.query_points, frame_id="grasp", stamp=self.world.time))
-        return run_stage(
-            self.log, "grasping", self.replacements.get("grasping", predict_grasp),
-            {"cloud": cloud, "demos": self.res.demos, "query_points": self.res.query_points},
-            self.config.grasping, stamp=self.now(), scalars={"seed": self.spec.seed},
-            references=self.res.grasp_references(), call_extra={"model": self.res.model},
-            log_outputs=stage_io.log_grasp,
-        )
-
-    def kinematics(self, grasp_pose: t.Pose, cloud: t.PointCloud) -> StageRun:
-        start = self.now()
-        return run_stage(
-            self.log, "kinematics", self.replacements.get("kinematics", plan_episode), {"grasp_pose": grasp_pose},
-            self.config.kinematics, stamp=start,
-            scalars={
-                "initial_joints": self.world.joint_state().positions[:7],
-                "ball_pit_position": np.asarray(self.config.world.ball_pit_position, dtype=np.float64),
-                "container_position": pour_point(cloud),
-            },
-            call_extra={"arm": self.res.arm},
-            failed=lambda plan: "" if plan.ok else "; ".join(e.message for e in plan.events if e.severity == "error"),
-            log_outputs=lambda log, plan, stamp: stage_io.log_kinematics(log, plan, stamp, start),
-        )
 
     def execute(self, plan: KinematicsPlan) -> None:
         """Run the plan in the world until the episode's duration, logging at sim rate."""
@@ -310,24 +240,16 @@ class _Episode:
 
 def _run(ep: _Episode) -> t.EpisodeOutcome:
     ep.start()
-    perception = ep.perception()
-    ep.stage_times["perception"] = perception.record.wall_time_s
-    if not perception.ok:
-        return ep.finish(f"perception {perception.record.status}: {perception.record.error.splitlines()[0]}")
-    grasp = ep.grasping(perception.output.sample)
-    ep.stage_times["grasping"] = grasp.record.wall_time_s
-    if not grasp.ok:
-        return ep.finish(f"grasping {grasp.record.status}: {grasp.record.error.splitlines()[0]}")
-    kin = ep.kinematics(grasp.output.grasp_pose, perception.output.cloud)
-    ep.stage_times["kinematics"] = kin.record.wall_time_s
-    if kin.output is None:
-        return ep.finish(f"kinematics error: {kin.record.error.splitlines()[0]}")
-    # A plan with IK errors still runs: what the robot does with it is worth seeing in the log.
-    ep.execute(kin.output)
+    run = None
+    for name in PIPELINE:
+        run = ep.call(name)
+        if run.output is None or (not run.ok and stage_for(name, ep.config).stops_episode_on_failure):
+            return ep.finish(f"{name} {run.record.status}: {run.reason}")
+    ep.execute(run.output)
     return ep.finish()
 
 
-def _crashed(log, stamp: float, err: Exception) -> t.EpisodeOutcome:
+def _crashed(log: EpisodeLog, stamp: float, err: Exception) -> t.EpisodeOutcome:
     message = f"{type(err).__name__}: {err}"
     log.write(topics.EVENTS, t.Event(ev.CRASH, f"{message}\n{traceback.format_exc(limit=12)}", "error", (), stamp))
     outcome = t.EpisodeOutcome(False, 0, 0, "", f"crashed: {message}", stamp)
@@ -354,7 +276,7 @@ def run_episode(
     container = container_for(ep_config.world, spec.seed)
     scene = plan_scene(ep_config.world, container, spec.seed)
     card = _card(spec, container, scene.container_yaw, ep_config.world.num_balls, scene.ball_start)
-    log = EpisodeWriter(out, card, ep_config.to_json()) if out is not None else NullWriter()
+    log = EpisodeWriter(out, card, ep_config.to_json())  # out None: logging off
     with log:
         log.metadata("models", resources.metadata())
         for name, record in (metadata or {}).items():

@@ -12,64 +12,24 @@ outputs with the recorded ones topic by topic.
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
 import multiprocessing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from ballpit.config import Config, apply_overrides, build_config
 from ballpit.errors import UserError
-from ballpit.log import events as ev
 from ballpit.log import topics
 from ballpit.log import types as t
 from ballpit.log.reader import EpisodeReader
 from ballpit.log.versions import code_revision
 from ballpit.log.writer import EpisodeWriter
-from ballpit.pipeline.grasping.stage import predict_grasp
-from ballpit.pipeline.kinematics.stage import plan_episode
-from ballpit.pipeline.perception.stage import perceive
-from ballpit.record import stage_io
-from ballpit.record.oracle import ground_truth_grasp
-from ballpit.record.resources import Resources
-from ballpit.record.stages import StageRun, from_jsonable, inputs_digest, run_stage
 from ballpit.replay.diff import TopicDiff, diff_topics
-
-
-@dataclass(frozen=True)
-class StageSpec:
-    """What replay needs to know about a stage."""
-
-    name: str
-    function: Callable[..., Any]
-    config_section: str
-    outputs: tuple[str, ...]  # topics (patterns with {name} for per-camera ones)
-    failed: Callable[[Any], str]
-    log_outputs: Callable[[Any, Any, float], None]
-
-
-STAGES: dict[str, StageSpec] = {
-    "perception": StageSpec(
-        "perception", perceive, "perception",
-        (topics.PERCEPTION_CLOUD, topics.PERCEPTION_SAMPLE, topics.PERCEPTION_OUTLIERS,
-         "/perception/{name}/mask", "/perception/{name}/detections", "/perception/{name}/cloud"),
-        lambda r: "" if r.ok else r.reason, stage_io.log_perception,
-    ),
-    "grasping": StageSpec(
-        "grasping", predict_grasp, "grasping",
-        (topics.GRASP_POSE, topics.GRASP_CANDIDATES, topics.GRASP_INITIAL_CANDIDATES, topics.GRASP_ENERGIES,
-         topics.GRASP_DESCRIPTORS, topics.GRASP_TARGET_DESCRIPTORS),
-        lambda r: "", stage_io.log_grasp,
-    ),
-    "kinematics": StageSpec(
-        "kinematics", plan_episode, "kinematics",
-        (topics.KINEMATICS_PLAN, topics.KINEMATICS_KEYFRAMES, topics.KINEMATICS_DIAGNOSTICS, topics.EVENTS),
-        lambda plan: "" if plan.ok else "; ".join(e.message for e in plan.events if e.severity == "error"),
-        None,  # set per call: the plan's start time comes from the record
-    ),
-}
+from ballpit.stages.call import call_stage, recorded_scalars
+from ballpit.stages.resources import Resources
+from ballpit.stages.table import STAGES, MissingInput, Stage, stage_for
 
 
 @dataclass
@@ -96,43 +56,44 @@ def file_sha256(path: Path) -> str:
 def _stage_overrides(stage: str, overrides: list[str]) -> list[str]:
     """Overrides of a stage re-run may omit the stage's section: `iterations=50` means
     `grasping.iterations=50`."""
-    section = STAGES[stage].config_section
+    section = STAGES[stage].section  # type: ignore[index]
     return [o if o.split("=", 1)[0].startswith(f"{section}.") else f"{section}.{o}" for o in overrides]
 
 
-def _recorded(log: EpisodeReader, stage: str) -> tuple[t.StageRecord, dict[str, Any]]:
+def _recorded(log: EpisodeReader, stage: str) -> t.StageRecord:
     record = log.last(topics.stage(stage))
     if record is None:
         raise UserError(f"{log.path} has no record of the {stage} stage: nothing to re-run")
-    return record, json.loads(record.config_json)
+    return record
 
 
-def _inputs(log: EpisodeReader, stage: str) -> dict[str, Any]:
-    """The stage's data inputs, as the recorder passed them."""
-    if stage == "perception":
-        return {"frames": log.camera_frames()}
-    if stage == "grasping":
-        cloud, query = log.last(topics.PERCEPTION_SAMPLE), log.last(topics.GRASP_QUERY_POINTS)
-        if cloud is None or query is None:
-            raise UserError(f"{log.path} lacks the grasp stage's input cloud or query points")
-        return {"cloud": cloud, "query_points": query.xyz}
-    pose = log.last(topics.GRASP_POSE)
-    if pose is None:
-        raise UserError(f"{log.path} has no grasp pose: the kinematics stage cannot be re-run")
-    return {"grasp_pose": pose}
-
-
-def _version_warnings(log: EpisodeReader, resources: Resources | None, references: dict[str, str]) -> list[str]:
+def _version_warnings(log: EpisodeReader, record: t.StageRecord, references: dict[str, str]) -> list[str]:
     out = []
     recorded = log.metadata.get("code", {}).get("revision", "unknown")
     current = code_revision()["revision"]
     if recorded != current:
         out.append(f"recorded with code {recorded[:12]}, re-running with {current[:12]}")
-    if resources is not None:
-        for key, value in resources.metadata().items():
-            if key in references and references[key] != value:
-                out.append(f"recorded with {key} {references[key][:12]}, re-running with {value[:12]}")
+    before = json.loads(record.config_json).get("references", {})
+    for key, value in references.items():
+        if key in before and before[key] != value:
+            out.append(f"recorded with {key} {before[key][:12]}, re-running with {value[:12]}")
     return out
+
+
+def copy_inputs(log: EpisodeReader, out: EpisodeWriter, stage: Stage) -> None:
+    """Write what `stage` reads from a log, as `log` recorded it, into `out` (and the ground-truth
+    grasps, which the analysis compares any grasp with), so that `out` stands alone: the stage
+    gathers its inputs from it as it did live, and `out` can be re-run itself."""
+    if stage.reads_frames:
+        for frame in log.camera_frames():
+            out.camera_frame(frame)
+    for topic in dict.fromkeys((*stage.input_topics, topics.GRASP_GROUND_TRUTH)):
+        value = log.last(topic)
+        if value is None and topic in stage.input_topics:
+            raise MissingInput(f"{log.path} has no {topic}: the {stage.name} stage has no input there")
+        if value is not None:
+            out.write(topic, value)
+    out.stage_boundary()
 
 
 def episode_config(log: EpisodeReader, overrides: list[str]) -> Config:
@@ -156,79 +117,30 @@ def rerun_stage(
         raise UserError(f"unknown stage {stage!r}: one of {', '.join(STAGES)}")
     source, out = Path(source), Path(out)
     log = EpisodeReader(source)
-    record, recorded_config = _recorded(log, stage)
-    spec = STAGES[stage]
+    record = _recorded(log, stage)
     full = _stage_overrides(stage, overrides)
     config = episode_config(log, full)
-    stage_config = getattr(config, spec.config_section)
-    references = recorded_config.get("references", {})
-    scalars = from_jsonable(recorded_config.get("inputs", {}))
-    oracle = stage == "grasping" and references.get("method") == "ground_truth"
-    inputs = {"ground_truth": log.last(topics.GRASP_GROUND_TRUTH)} if oracle else _inputs(log, stage)
-    if not oracle and (stage != "perception" or config.perception.backend == "grounded_sam"):
-        resources = resources or Resources.load(config)
-    call_extra = {} if oracle else _call_extra(stage, resources)
-    if stage == "grasping" and not oracle:
-        inputs["demos"] = resources.demos
-    if oracle:
-        spec = dataclasses.replace(spec, function=ground_truth_grasp)
-    warnings = _version_warnings(log, resources, references)
-    matches = inputs_digest({**inputs, **scalars}, references) == record.inputs_digest
-    if not matches:
-        warnings.append("the rebuilt inputs differ from the recorded ones (digest mismatch)")
-    run = _write_derived(log, source, out, spec, full, config, stage_config, inputs, scalars, references, call_extra, record)
-    diffs = diff_topics(log, EpisodeReader(out), spec.outputs, _keep)
-    return RerunReport(stage, source, out, list(overrides), run.record.status, record.status, matches, warnings, diffs)
-
-
-def _keep(topic: str, value: Any) -> bool:
-    """On /events only the plan's own events are the kinematics stage's output (the rest are
-    what the monitor saw while the plan executed)."""
-    return topic != topics.EVENTS or value.kind in ev.PLANNED
-
-
-def _call_extra(stage: str, resources: Resources | None) -> dict[str, Any]:
-    if stage == "perception":
-        return {"models": resources.gsam if resources else None}
-    if stage == "grasping":
-        return {"model": resources.model}
-    return {"arm": resources.arm}
-
-
-def _write_derived(log, source, out, spec, overrides, config, stage_config, inputs, scalars, references, call_extra, record) -> StageRun:
-    stage = spec.name
-    card = log.card
-    with EpisodeWriter(out, card, config.to_json()) as w:
+    spec = stage_for(stage, config)
+    scalars = recorded_scalars(record)
+    missing = [name for name in spec.world_inputs if name not in scalars]
+    if missing:
+        raise UserError(f"{source}: its {stage} record lacks the input {missing[0]!r}: it cannot be re-run")
+    resources = resources or Resources(config)
+    with EpisodeWriter(out, log.card, config.to_json()) as w:
         w.metadata("provenance", {
             "source": str(source), "source_sha256": file_sha256(source), "stage": stage,
-            "overrides": json.dumps(overrides), "kind": "rerun",
+            "overrides": json.dumps(full), "kind": "rerun",
         })
         for name, data in log.attachments.items():
             w.attach(name, data)
-        _write_inputs(w, log, stage, inputs, record.stamp)
-        log_outputs = spec.log_outputs
-        if stage == "kinematics":
-            log_outputs = lambda lg, plan, stamp: stage_io.log_kinematics(lg, plan, stamp, record.stamp)  # noqa: E731
-        return run_stage(
-            w, stage, spec.function, inputs, stage_config, stamp=record.stamp, references=references,
-            scalars=scalars, call_extra=call_extra, failed=spec.failed, log_outputs=log_outputs,
-        )
-
-
-def _write_inputs(w: EpisodeWriter, log: EpisodeReader, stage: str, inputs: dict[str, Any], stamp: float) -> None:
-    """The inputs the re-run used, so the derived log stands alone (and can be re-run itself)."""
-    if stage == "perception":
-        for frame in inputs["frames"]:
-            w.camera_frame(frame)
-    elif stage == "grasping" and "cloud" in inputs:
-        w.write(topics.PERCEPTION_SAMPLE, inputs["cloud"])
-        w.write(topics.GRASP_QUERY_POINTS, log.last(topics.GRASP_QUERY_POINTS))
-    else:
-        w.write(topics.GRASP_POSE, inputs["grasp_pose"], stamp)
-    truth = log.last(topics.GRASP_GROUND_TRUTH)
-    if truth is not None:
-        w.write(topics.GRASP_GROUND_TRUTH, truth)
-    w.stage_boundary()
+        copy_inputs(log, w, spec)
+        run = call_stage(w, spec, config, resources, {k: scalars[k] for k in spec.world_inputs}, stamp=record.stamp)
+    warnings = _version_warnings(log, record, spec.references(resources))
+    matches = run.record.inputs_digest == record.inputs_digest
+    if not matches:
+        warnings.append("the rebuilt inputs differ from the recorded ones (digest mismatch)")
+    diffs = diff_topics(log, EpisodeReader(out), spec.outputs, spec.compares)
+    return RerunReport(stage, source, out, list(overrides), run.record.status, record.status, matches, warnings, diffs)
 
 
 def report_lines(report: RerunReport) -> list[str]:

@@ -20,10 +20,10 @@ import numpy as np
 from ballpit.errors import UserError
 from ballpit.log import topics
 from ballpit.log.reader import EpisodeReader
-from ballpit.record import stage_io
-from ballpit.record.resources import Resources
 from ballpit.record.runner import EpisodeSpec, run_episode
 from ballpit.replay.rerun import episode_config, file_sha256
+from ballpit.stages import outputs
+from ballpit.stages.resources import Resources
 
 
 @dataclass
@@ -78,7 +78,7 @@ def resim(
     resources = resources or Resources.load(config)
     replacements, provenance = {}, {"source": str(source), "source_sha256": file_sha256(source), "overrides": " ".join(overrides), "kind": "resim"}
     if grasp_from is not None:
-        grasp = stage_io.read_grasp(EpisodeReader(grasp_from))
+        grasp = outputs.read_grasp(EpisodeReader(grasp_from))
         if grasp is None:
             raise UserError(f"{grasp_from} has no grasp to take")
         replacements["grasping"] = lambda **_: grasp

@@ -1,10 +1,12 @@
 """The grasp stage: partial cloud + mug-handle demos -> grasp pose, by L-NDF energy minimisation.
 
-    result = predict_grasp(cloud, demos, query_points, model, config, seed)
+    targets = demo_targets(model, demos, query_points, config)     # once per model, demos and points
+    result = predict_grasp(cloud, targets, query_points, model, config, seed)
 
 A pure function: the model comes in already loaded, the query points come in already made
-(`query_points.query_points_from_config`), randomness comes from `seed` only, and nothing is
-read or written. Poses in and out are grasp frames, `world_from_grasp`: the panda_hand's axes
+(`query_points.query_points_from_config`), the demos come in as their mean descriptors at the
+query points (`demo_targets`, computed once and reused by the caller: it encodes every demo),
+randomness comes from `seed` only, and nothing is read or written. Poses in and out are grasp frames, `world_from_grasp`: the panda_hand's axes
 (closing along y, approach along +z) with the origin between the fingertips, the end-effector
 frame of L-NDF's descriptor. The query points live in that frame, so the optimiser's rotations
 turn about the fingertips rather than the wrist; the kinematics stage puts the panda_hand at
@@ -14,8 +16,6 @@ The stage record (timing, input digest) is the recorder's job: it wraps this cal
 """
 
 from __future__ import annotations
-
-import weakref
 
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -84,20 +84,21 @@ class GraspResult:
 
 def predict_grasp(
     cloud: PointCloud,
-    demos: Sequence[GraspDemo],
+    target_descriptors: np.ndarray,
     query_points: np.ndarray,
     model: LNDF,
     config: GraspingConfig,
     seed: int,
 ) -> GraspResult:
-    """Find the grasp on `cloud` whose query-point descriptors best match the demos'."""
+    """Find the grasp on `cloud` whose query-point descriptors best match `target_descriptors`
+    (Q, D), the demos' mean at the `query_points` (Q, 3) (`demo_targets`)."""
     if len(cloud) == 0:
         raise ValueError("the grasp stage needs a non-empty cloud")
-    if not demos:
-        raise ValueError("the grasp stage needs at least one demo")
+    if len(target_descriptors) != len(query_points):
+        raise ValueError(f"{len(target_descriptors)} target descriptors for {len(query_points)} query points")
     with torch_threads(config.num_threads), _frozen(model):
         q = torch.from_numpy(np.asarray(query_points, dtype=np.float32))
-        target = demo_target_descriptors(model, demos, q)
+        target = torch.from_numpy(np.asarray(target_descriptors, dtype=np.float32))
         points = torch.from_numpy(np.asarray(cloud.xyz, dtype=np.float32))
         with torch.no_grad():
             grid = model.encode(points.unsqueeze(0))
@@ -123,46 +124,21 @@ def predict_grasp(
     return _result(trace, r_init, t_init, chosen, target, cloud.frame_id, verdict)
 
 
-def demo_target_descriptors(
-    model: LNDF, demos: Sequence[GraspDemo], query_points: torch.Tensor
-) -> torch.Tensor:
-    """(Q, D): the mean over demos of the descriptors at each demo's grasp query points.
-
-    The last result is kept and returned again for the same model (same object, weights not
-    modified since: torch's per-tensor version counters, and the same read-out), the same demo
-    objects and equal query points: an episode run encodes the ten demos once, not per
-    episode. Anything else recomputes, so the function stays a pure one of its inputs."""
-    key = (
-        tuple(p._version for p in model.parameters()),
-        tuple(model.cfg.descriptor_layers),
-        query_points.detach().numpy().tobytes(),
-    )
-    cached = _TARGET_CACHE.get("last")
-    if cached is not None:
-        model_ref, cached_demos, cached_key, value = cached
-        if model_ref() is model and cached_key == key and len(cached_demos) == len(demos) and all(
-            a is b for a, b in zip(cached_demos, demos)
-        ):
-            return value.clone()
-    value = _demo_target_descriptors(model, demos, query_points)
-    _TARGET_CACHE["last"] = (weakref.ref(model), tuple(demos), key, value.clone())
-    return value
-
-
-_TARGET_CACHE: dict = {}
-
-
-def _demo_target_descriptors(
-    model: LNDF, demos: Sequence[GraspDemo], query_points: torch.Tensor
-) -> torch.Tensor:
-    total = None
-    with torch.no_grad():
+def demo_targets(model: LNDF, demos: Sequence[GraspDemo], query_points: np.ndarray, config: GraspingConfig) -> np.ndarray:
+    """(Q, D) float32: the mean over `demos` of the descriptors at each demo's grasp query points,
+    the target of `predict_grasp`. Costs one encoding per demo: compute it once per model, demo
+    set and query points (`ballpit.stages.resources` does)."""
+    if not demos:
+        raise ValueError("the grasp stage needs at least one demo")
+    with torch_threads(config.num_threads), _frozen(model), torch.no_grad():
+        q = torch.from_numpy(np.asarray(query_points, dtype=np.float32))
+        total = None
         for demo in demos:
             pose = torch.from_numpy(demo.world_from_grasp.astype(np.float32))
             grid = model.encode(torch.from_numpy(demo.cloud).unsqueeze(0))
-            d = pose_descriptors(model, grid, query_points, pose[None, :3, :3], pose[None, :3, 3])[0]
+            d = pose_descriptors(model, grid, q, pose[None, :3, :3], pose[None, :3, 3])[0]
             total = d if total is None else total + d
-    return total / len(demos)
+        return (total / len(demos)).numpy()
 
 
 def _with_collision_penalty(energy_fn, points: torch.Tensor, config: GraspingConfig):

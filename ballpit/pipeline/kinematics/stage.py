@@ -1,4 +1,4 @@
-"""The kinematics stage: grasp pose + initial joints + config -> a timed, executable pour plan.
+"""The kinematics stage: grasp pose + container cloud + initial joints -> a timed, executable pour plan.
 
 `plan_episode` is a pure function (no simulator, no global state, deterministic): it scripts the
 pour (`planner.build_pour_script`), solves the joint keyframes with damped-least-squares IK, tracks
@@ -22,9 +22,10 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from ballpit.log import events as kinds
-from ballpit.log.types import Event, JointTrajectory, PlannerTransition, Pose
+from ballpit.log.types import Event, JointTrajectory, PlannerTransition, PointCloud, Pose
 from ballpit.pipeline.kinematics.config import KinematicsConfig
 from ballpit.pipeline.kinematics.ik import IKOptions, manipulability, solve_ik, solve_ik_restarts
+from ballpit.pipeline.kinematics.pour_point import pour_point
 from ballpit.pipeline.kinematics.planner import PourScript, Segment, build_pour_script, pour_variants, translation
 from ballpit.pipeline.robot import ARM_JOINTS, FINGER_JOINTS, PandaArm, gripper_width_to_fingers
 
@@ -287,12 +288,28 @@ def _context(arm: PandaArm, config: KinematicsConfig, script: PourScript) -> _Co
 
 def plan_episode(
     grasp_pose: Pose,
+    cloud: PointCloud,
     initial_joints: np.ndarray,
     ball_pit_position: np.ndarray,
     config: KinematicsConfig,
     *,
+    arm: PandaArm,
+) -> KinematicsPlan:
+    """The stage: plan the pour of the container seen as `cloud` (world frame), held at
+    `grasp_pose`, pivoting about the centre of its opening (`pour_point.pour_point`); see
+    `plan_pour` for the rest."""
+    return plan_pour(grasp_pose, initial_joints, ball_pit_position, config, arm=arm,
+                     container_position=pour_point(cloud))
+
+
+def plan_pour(
+    grasp_pose: Pose,
+    initial_joints: np.ndarray,
+    ball_pit_position: np.ndarray,
+    config: KinematicsConfig,
+    *,
+    arm: PandaArm,
     container_position: np.ndarray | None = None,
-    arm: PandaArm | None = None,
 ) -> KinematicsPlan:
     """Plan the whole pour for one episode.
 
@@ -305,7 +322,7 @@ def plan_episode(
         `config.pour_height` above it.
     container_position: (3,) the held container's point brought over the pit and pivoted about
         (e.g. the centroid of its cloud, or its resting position); by default the grasp point.
-    arm: the kinematic model; loaded from `pybullet_data` when not given (pass one to reuse it).
+    arm: the kinematic model (`PandaArm.load()`, loaded once by the caller).
 
     The pour as given is planned first; if it has errors, the equivalent variants of
     `planner.pour_variants` (turned grasp, reversed pour) are tried in turn, and the first without
@@ -316,7 +333,6 @@ def plan_episode(
     unreachable pose: the plan with the fewest errors is still complete and executable (IK keeps
     its best effort), and each failure is an "ik_not_converged" error event.
     """
-    arm = arm or PandaArm.load()
     q = _validate(arm, grasp_pose, initial_joints)
     best: KinematicsPlan | None = None
     world_from_hand = grasp_pose.matrix() @ translation(np.asarray(config.hand_offset, dtype=np.float64))

@@ -1,4 +1,4 @@
-"""How each stage's outputs go into the log, in one place for the recorder and for replay.
+"""How each stage's outputs go into the log, and how a log's outputs come back as a result.
 
 A stage result is logged on the topics of `ballpit.log.topics`; replay re-runs a stage and
 writes its new outputs with the same functions, so a recorded and a re-run log read the same.
@@ -6,18 +6,17 @@ writes its new outputs with the same functions, so a recorded and a re-run log r
 
 from __future__ import annotations
 
-from typing import Any
-
 import numpy as np
 
 from ballpit.log import topics
 from ballpit.log import types as t
+from ballpit.log.protocol import EpisodeLog, EpisodeSource
 from ballpit.pipeline.grasping.stage import GraspResult
 from ballpit.pipeline.kinematics.stage import KinematicsPlan
 from ballpit.pipeline.perception.stage import PerceptionResult
 
 
-def log_perception(log: Any, result: PerceptionResult, stamp: float) -> None:
+def log_perception(log: EpisodeLog, result: PerceptionResult, stamp: float) -> None:
     for dets in result.detections:
         log.write(topics.perception_detections(dets.camera), t.Detections(dets.camera, dets.detections, stamp))
     for mask in result.masks:
@@ -36,7 +35,7 @@ def _stamped(cloud: t.PointCloud, stamp: float) -> t.PointCloud:
     return t.PointCloud(cloud.xyz, cloud.rgb, cloud.fields, cloud.frame_id, stamp)
 
 
-def log_grasp(log: Any, result: GraspResult, stamp: float) -> None:
+def log_grasp(log: EpisodeLog, result: GraspResult, stamp: float) -> None:
     log.write(topics.GRASP_INITIAL_CANDIDATES, _restamp_set(result.initial_candidates, stamp))
     log.write(topics.GRASP_CANDIDATES, _restamp_set(result.candidates, stamp))
     log.write(topics.GRASP_ENERGIES, t.Tensor("energies", np.asarray(result.energies), stamp))
@@ -49,9 +48,10 @@ def _restamp_set(poses: t.PoseSet, stamp: float) -> t.PoseSet:
     return t.PoseSet(poses.name, poses.positions, poses.quaternions, poses.values, poses.frame_id, stamp)
 
 
-def log_kinematics(log: Any, plan: KinematicsPlan, stamp: float, start: float) -> None:
-    """The plan, its keyframes and diagnostics. Plan times are shifted by `start`, the sim time
-    the plan begins at, so every logged time is sim time."""
+def log_kinematics(log: EpisodeLog, plan: KinematicsPlan, stamp: float) -> None:
+    """The plan, its keyframes and diagnostics. The plan starts at `stamp`: its times are shifted
+    by it, so every logged time is sim time."""
+    start = stamp
     traj = plan.trajectory
     log.write(
         topics.KINEMATICS_PLAN,
@@ -79,7 +79,7 @@ def log_kinematics(log: Any, plan: KinematicsPlan, stamp: float, start: float) -
         log.write(topics.EVENTS, t.Event(event.kind, event.message, event.severity, event.values, event.stamp + start))
 
 
-def read_grasp(log: Any) -> GraspResult | None:
+def read_grasp(log: EpisodeSource) -> GraspResult | None:
     """The grasp stage's result as a log recorded it (None when it has none)."""
     pose = log.last(topics.GRASP_POSE)
     candidates = log.last(topics.GRASP_CANDIDATES)

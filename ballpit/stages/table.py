@@ -1,0 +1,211 @@
+"""The stage table: everything the recorder and replay need to know about each pipeline stage.
+
+    for name in PIPELINE:
+        stage = stage_for(name, config)        # the grasping stage is the oracle's when configured
+        run = call_stage(log, stage, config, resources, world, stamp=t)
+
+Per stage: the pure function it calls; how its inputs are gathered from a log (the same way live,
+from the log being written, and in replay, from the inputs copied out of a recorded log); which
+of its scalar inputs the simulator supplies at call time; the resources it is passed (models,
+named by hash); its failure rule; how its inputs and outputs are logged; and which topics a
+derived log copies in and which replay compares. Adding a stage is adding an entry here.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+
+from ballpit.config import Config
+from ballpit.errors import UserError
+from ballpit.log import events as ev
+from ballpit.log import topics
+from ballpit.log import types as t
+from ballpit.log.protocol import EpisodeLog, EpisodeSource
+from ballpit.pipeline.grasping.ground_truth import ground_truth_grasp
+from ballpit.pipeline.grasping.stage import predict_grasp
+from ballpit.pipeline.kinematics.stage import KinematicsPlan, plan_episode
+from ballpit.pipeline.perception.stage import PerceptionResult, perceive
+from ballpit.stages import outputs
+from ballpit.stages.resources import Resources
+
+StageName = Literal["perception", "grasping", "kinematics"]
+PIPELINE: tuple[StageName, ...] = ("perception", "grasping", "kinematics")
+
+
+class MissingInput(UserError):
+    """A log lacks what a stage needs as input."""
+
+
+@dataclass(frozen=True)
+class Gathered:
+    """A stage's inputs: `data` (arrays and typed values) and `scalars` (small values, also kept
+    in the stage record). Both are digested and passed to the stage by keyword."""
+
+    data: dict[str, Any]
+    scalars: dict[str, Any] = field(default_factory=dict)
+
+
+def _none(*_: Any) -> dict[str, Any]:
+    return {}
+
+
+def _no_inputs_logged(log: EpisodeLog, gathered: Gathered, stamp: float) -> None:
+    return None
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One pipeline stage (see the module docstring)."""
+
+    name: StageName
+    section: str  # its config section, which it is passed as `config`
+    function: Callable[..., Any]
+    gather: Callable[[EpisodeSource, Resources, Config], Gathered]
+    log_outputs: Callable[[EpisodeLog, Any, float], None]
+    outputs: tuple[str, ...]  # topics (patterns with {name} for per-camera ones) replay compares
+    input_topics: tuple[str, ...] = ()  # topics a derived log copies from its source
+    reads_frames: bool = False  # the camera captures are an input too
+    world_inputs: tuple[str, ...] = ()  # scalars the simulator supplies at call time
+    references: Callable[[Resources], dict[str, str]] = _none
+    extra: Callable[[Resources], dict[str, Any]] = _none  # passed, not digested (loaded models)
+    failed: Callable[[Any], str] = lambda output: ""
+    stops_episode_on_failure: bool = True
+    log_inputs: Callable[[EpisodeLog, Gathered, float], None] = _no_inputs_logged
+    compares: Callable[[str, Any], bool] = lambda topic, value: True  # which outputs replay diffs
+
+
+def required(log: EpisodeSource, topic: str, stage: str) -> Any:
+    value = log.last(topic)
+    if value is None:
+        raise MissingInput(f"no {topic} in the log: the {stage} stage has no input there")
+    return value
+
+
+# -- perception -------------------------------------------------------------------------------
+
+
+def _gather_perception(log: EpisodeSource, resources: Resources, config: Config) -> Gathered:
+    frames = log.camera_frames()
+    if not frames:
+        raise MissingInput("no camera frames in the log: the perception stage has no input there")
+    card = log.card
+    prompt = config.perception.prompts.get(card.object_class, card.object_class)
+    return Gathered({"frames": frames}, {"prompt": prompt, "seed": card.seed})
+
+
+def _perception_failed(result: PerceptionResult) -> str:
+    return "" if result.ok else result.reason
+
+
+PERCEPTION = Stage(
+    name="perception",
+    section="perception",
+    function=perceive,
+    gather=_gather_perception,
+    reads_frames=True,
+    world_inputs=("target_body_id",),  # the oracle backend's container in the ground-truth masks
+    references=lambda r: r.perception.references(),
+    extra=lambda r: {"models": r.perception.models},
+    failed=_perception_failed,
+    log_outputs=outputs.log_perception,
+    outputs=(topics.PERCEPTION_CLOUD, topics.PERCEPTION_SAMPLE, topics.PERCEPTION_OUTLIERS,
+             "/perception/{name}/mask", "/perception/{name}/detections", "/perception/{name}/cloud"),
+)
+
+
+# -- grasping ---------------------------------------------------------------------------------
+
+
+def _gather_grasping(log: EpisodeSource, resources: Resources, config: Config) -> Gathered:
+    grasp = resources.grasping
+    return Gathered(
+        {"cloud": required(log, topics.PERCEPTION_SAMPLE, "grasping"),
+         "target_descriptors": grasp.targets(config.grasping),
+         "query_points": grasp.query_points(config.grasping)},
+        {"seed": log.card.seed},
+    )
+
+
+def _log_query_points(log: EpisodeLog, gathered: Gathered, stamp: float) -> None:
+    log.write(topics.GRASP_QUERY_POINTS, t.PointCloud(gathered.data["query_points"], frame_id="grasp", stamp=stamp))
+
+
+GRASP_OUTPUTS = (topics.GRASP_POSE, topics.GRASP_CANDIDATES, topics.GRASP_INITIAL_CANDIDATES, topics.GRASP_ENERGIES,
+                 topics.GRASP_DESCRIPTORS, topics.GRASP_TARGET_DESCRIPTORS)
+
+GRASPING = Stage(
+    name="grasping",
+    section="grasping",
+    function=predict_grasp,
+    gather=_gather_grasping,
+    input_topics=(topics.PERCEPTION_SAMPLE,),
+    references=lambda r: r.grasping.references(),
+    extra=lambda r: {"model": r.grasping.model},
+    log_inputs=_log_query_points,
+    log_outputs=outputs.log_grasp,
+    outputs=GRASP_OUTPUTS,
+)
+
+# The oracle in the grasping stage's place (`episode.grasp=ground_truth`): the container's true
+# handle grasp, logged on /grasp/ground_truth before perception ran.
+GROUND_TRUTH_GRASPING = Stage(
+    name="grasping",
+    section="grasping",
+    function=ground_truth_grasp,
+    gather=lambda log, resources, config: Gathered({"ground_truth": required(log, topics.GRASP_GROUND_TRUTH, "grasping")}),
+    input_topics=(topics.GRASP_GROUND_TRUTH,),
+    references=lambda r: {"method": "ground_truth"},
+    log_outputs=outputs.log_grasp,
+    outputs=GRASP_OUTPUTS,
+)
+
+
+# -- kinematics -------------------------------------------------------------------------------
+
+
+def _gather_kinematics(log: EpisodeSource, resources: Resources, config: Config) -> Gathered:
+    return Gathered(
+        {"grasp_pose": required(log, topics.GRASP_POSE, "kinematics"),
+         "cloud": required(log, topics.PERCEPTION_CLOUD, "kinematics")},
+        {"ball_pit_position": np.asarray(config.world.ball_pit_position, dtype=np.float64)},
+    )
+
+
+def _kinematics_failed(plan: KinematicsPlan) -> str:
+    return "" if plan.ok else "; ".join(e.message for e in plan.events if e.severity == "error")
+
+
+KINEMATICS = Stage(
+    name="kinematics",
+    section="kinematics",
+    function=plan_episode,
+    gather=_gather_kinematics,
+    input_topics=(topics.GRASP_POSE, topics.PERCEPTION_CLOUD),
+    world_inputs=("initial_joints",),  # the arm's joints when the plan starts
+    extra=lambda r: {"arm": r.kinematics.arm},
+    failed=_kinematics_failed,
+    # A plan with IK errors still runs: what the robot does with it is worth seeing in the log.
+    stops_episode_on_failure=False,
+    log_outputs=outputs.log_kinematics,
+    outputs=(topics.KINEMATICS_PLAN, topics.KINEMATICS_KEYFRAMES, topics.KINEMATICS_DIAGNOSTICS, topics.EVENTS),
+    # On /events only the plan's own events are this stage's output (the rest are what the
+    # monitor saw while the plan executed).
+    compares=lambda topic, value: topic != topics.EVENTS or value.kind in ev.PLANNED,
+)
+
+
+STAGES: dict[StageName, Stage] = {s.name: s for s in (PERCEPTION, GRASPING, KINEMATICS)}
+
+
+def stage_for(name: str, config: Config) -> Stage:
+    """The stage `name` as `config` runs it (the grasping stage is the oracle's with
+    `episode.grasp=ground_truth`)."""
+    if name not in STAGES:
+        raise UserError(f"unknown stage {name!r}: one of {', '.join(STAGES)}")
+    if name == "grasping" and config.episode.grasp == "ground_truth":
+        return GROUND_TRUTH_GRASPING
+    return STAGES[name]  # type: ignore[index]
