@@ -9,7 +9,7 @@ from __future__ import annotations
 import os
 import sys
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 
@@ -34,8 +34,8 @@ app.add_typer(datasets_app, name="datasets")
 app.add_typer(train_app, name="train")
 app.add_typer(config_app, name="config")
 
-ConfigFiles = Annotated[Optional[list[Path]], typer.Option("--config", "-c", help="YAML config file (repeatable).")]
-Overrides = Annotated[Optional[list[str]], typer.Argument(help="key=value overrides, e.g. world.num_balls=7")]
+ConfigFiles = Annotated[list[Path] | None, typer.Option("--config", "-c", help="YAML config file (repeatable).")]
+Overrides = Annotated[list[str] | None, typer.Argument(help="key=value overrides, e.g. world.num_balls=7")]
 
 
 MAIN_CLASSES = ("mug", "basket", "bowl")
@@ -51,7 +51,6 @@ def main_job(
     """The main job: one evaluation episode per class on the embedded defaults, then where the logs are."""
     from ballpit.config import load_config
     from ballpit.record.run import eval_specs, record_run
-
     from ballpit.replay.view import build_view
 
     cfg = load_config(config or [], overrides or [])
@@ -116,7 +115,7 @@ def record_demos_cmd(
 @analysis_app.command("table")
 def analysis_table(
     run: Annotated[Path, typer.Argument(help="A run directory (or one episode log).")],
-    out: Annotated[Optional[Path], typer.Option("--out", help="Write the table (.parquet or .csv).")] = None,
+    out: Annotated[Path | None, typer.Option("--out", help="Write the table (.parquet or .csv).")] = None,
     workers: Annotated[int, typer.Option(min=1, help="Processes reading the logs.")] = 1,
 ) -> None:
     """One row per episode: outcome, failure mode, stage times, perception and grasp quality."""
@@ -171,7 +170,7 @@ def _split_evaluation_args(args: list[str]) -> tuple[dict[str, str], list[str]]:
 
 @app.command("evaluate", context_settings={"allow_extra_args": True})
 def evaluate(
-    args: Annotated[Optional[list[str]], typer.Argument(help="classes=mug,basket,bowl episodes=100 seed=0 executor=process|ray|serial workers=N ray_address=ADDR, and config key=value overrides.")] = None,
+    args: Annotated[list[str] | None, typer.Argument(help="classes=mug,basket,bowl episodes=100 seed=0 executor=process|ray|serial workers=N ray_address=ADDR, and config key=value overrides.")] = None,
     out: Annotated[Path, typer.Option("--out", help="Run directory (resumed when it exists).")] = Path("runs/evaluation"),
 ) -> None:
     """The paper's protocol: held-out instances, random yaw, balls dropped from random heights,
@@ -221,7 +220,7 @@ def datasets_shapes(
 def train_lndf_cmd(
     data: Annotated[Path, typer.Option("--data", help="Shards made by `ballpit datasets shapes`.")] = Path("runs/shapes-seed0"),
     out: Annotated[Path, typer.Option("--out", help="Checkpoints, losses and the weights (resumed when it exists).")] = Path("runs/lndf"),
-    steps: Annotated[Optional[int], typer.Option(min=1, help="Training steps (default: the shipped recipe's).")] = None,
+    steps: Annotated[int | None, typer.Option(min=1, help="Training steps (default: the shipped recipe's).")] = None,
 ) -> None:
     """Train the L-NDF occupancy network (BCE + rotation-contrastive); resumable."""
     from dataclasses import replace
@@ -287,7 +286,7 @@ def replay_recover(
 @replay_app.command("view")
 def replay_view(
     paths: Annotated[list[Path], typer.Argument(help="One or more episode logs (an episode and its re-run, or many failures).")],
-    save: Annotated[Optional[Path], typer.Option("--save", help="Write the Rerun recording (.rrd) here.")] = None,
+    save: Annotated[Path | None, typer.Option("--save", help="Write the Rerun recording (.rrd) here.")] = None,
     serve_web: Annotated[bool, typer.Option("--serve-web", help="Serve the web viewer on 127.0.0.1 until Ctrl-C.")] = False,
     spawn: Annotated[bool, typer.Option("--spawn", help="Open the native Rerun viewer.")] = False,
     layout: Annotated[str, typer.Option(help="auto, single, side_by_side or tabs.")] = "auto",
@@ -322,7 +321,7 @@ def replay_rerun(
     stage: Annotated[str, typer.Argument(help="perception, grasping or kinematics.")],
     source: Annotated[Path, typer.Argument(help="An episode log, or a run directory (with --failed or --all).")],
     overrides: Overrides = None,
-    out: Annotated[Optional[Path], typer.Option("--out", help="Derived log (one episode) or directory (a run).")] = None,
+    out: Annotated[Path | None, typer.Option("--out", help="Derived log (one episode) or directory (a run).")] = None,
     failed: Annotated[bool, typer.Option("--failed", help="With a run directory: re-run the failed episodes.")] = False,
     all_: Annotated[bool, typer.Option("--all", help="With a run directory: re-run every episode.")] = False,
     workers: Annotated[int, typer.Option(min=1, help="Parallel processes for a run.")] = 1,
@@ -356,7 +355,7 @@ def replay_resim(
     source: Annotated[Path, typer.Argument(help="An episode log.")],
     overrides: Overrides = None,
     out: Annotated[Path, typer.Option("--out", help="The re-simulated episode's log (must not exist).")] = ...,
-    grasp_from: Annotated[Optional[Path], typer.Option("--grasp-from", help="Take the grasp from this log (e.g. a re-run).")] = None,
+    grasp_from: Annotated[Path | None, typer.Option("--grasp-from", help="Take the grasp from this log (e.g. a re-run).")] = None,
 ) -> None:
     """Re-simulate an episode from its log (same scene), optionally re-configured or with another
     log's grasp, and compare outcome and joint trajectory with the original."""

@@ -34,9 +34,9 @@ def record_one(out: Path) -> Path:
     from ballpit.datasets.demos import DemoSet, default_demo_path
     from ballpit.pipeline.grasping.config import LNDFConfig
     from ballpit.pipeline.grasping.model import LNDF
-    from ballpit.stages.resources import GraspResources, KinematicsResources, Resources, grasp_demos
     from ballpit.record.run import eval_specs
     from ballpit.record.runner import run_episode
+    from ballpit.stages.resources import GraspResources, KinematicsResources, Resources, grasp_demos
 
     config = Config()
     torch.manual_seed(0)
@@ -96,8 +96,8 @@ def main() -> None:
               f"{args.count * episode.stat().st_size / 1e9:.2f} GB), {os.cpu_count()} cores")
         for workers in args.workers:
             evict(paths)
-            cold = timed(lambda: episode_table(run, workers=workers))
-            warm = timed(lambda: episode_table(run, workers=workers))
+            cold = timed(lambda workers=workers: episode_table(run, workers=workers))
+            warm = timed(lambda workers=workers: episode_table(run, workers=workers))
             print(f"episode_table workers={workers}: cold {verdict(cold)}, warm {warm:6.2f} s")
         evict(paths)
         command = [str(Path(sys.executable).with_name("ballpit")), "analysis", "table", str(run), "--out", f"{tmp}/table.parquet"]

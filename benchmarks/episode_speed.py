@@ -18,9 +18,9 @@ import time
 from pathlib import Path
 
 from ballpit.config import Config
-from ballpit.stages.resources import Resources
 from ballpit.record.run import eval_specs
 from ballpit.record.runner import run_episode
+from ballpit.stages.resources import Resources
 
 STAGES = ("perception", "grasping", "kinematics", "execution")
 

@@ -48,12 +48,11 @@ from ballpit.pipeline.grasping.model import load_model
 from ballpit.pipeline.grasping.query_points import query_points_from_config
 from ballpit.pipeline.grasping.stage import demo_targets, predict_grasp
 from ballpit.pipeline.kinematics.ik import IKOptions, solve_ik_restarts
-from ballpit.pipeline.robot import PandaArm
 from ballpit.pipeline.perception.stage import perceive
+from ballpit.pipeline.robot import FINGER_LINKS, HAND_LINK, PandaArm
 from ballpit.record.demonstrator import move_hand, observe
-from ballpit.stages.resources import DEFAULT_WEIGHTS, demos_path, grasp_demos
-from ballpit.pipeline.robot import FINGER_LINKS, HAND_LINK
 from ballpit.record.world import World
+from ballpit.stages.resources import DEFAULT_WEIGHTS, demos_path, grasp_demos
 
 CLASSES = ("mug", "basket", "bowl")
 CLOUDS = ("oracle", "perception")
@@ -184,8 +183,8 @@ def run_instance(
 def summary(trials: list[Trial]) -> str:
     """Per class and cloud: physical success rate, median / 90th-percentile geometric errors,
     failure reasons, median stage time."""
-    lines = [f"{'class':8s} {'cloud':11s} {'n':>3s} {'lifted':>7s} {'dist mm (med/p90)':>18s} "
-             f"{'angle deg (med/p90)':>20s} {'stage s':>8s}  failures"]
+    lines = [(f"{'class':8s} {'cloud':11s} {'n':>3s} {'lifted':>7s} {'dist mm (med/p90)':>18s} "
+             f"{'angle deg (med/p90)':>20s} {'stage s':>8s}  failures")]
     for object_class in dict.fromkeys(t.object_class for t in trials):
         for kind in ("oracle", "perception"):
             rows = [t for t in trials if t.object_class == object_class and t.cloud == kind]

@@ -38,8 +38,8 @@ from ballpit.pipeline.grasping.optimize import (
 )
 from ballpit.pipeline.grasping.query_points import box_query_points, query_points_from_config
 from ballpit.pipeline.grasping.stage import GraspDemo, demo_targets, predict_grasp
-from ballpit.training.synthetic import mug, partial_cloud, surface_points
 from ballpit.stages.resources import DEFAULT_WEIGHTS
+from ballpit.training.synthetic import mug, partial_cloud, surface_points
 
 PAPER = GraspingConfig(num_inits=20, iterations=500, num_query_points=1000, query_shape="box", prune_at=())
 SWEEP = {

@@ -32,6 +32,10 @@ from scipy.spatial import cKDTree
 from skimage.measure import marching_cubes
 
 from ballpit.datasets.containers import Container
+from ballpit.datasets.splits import split_container
+from ballpit.pipeline.grasping.model import LNDF, load_model
+from ballpit.pipeline.grasping.optimize import torch_threads
+from ballpit.stages.resources import DEFAULT_WEIGHTS
 from ballpit.training.shapes import (
     ShapesSettings,
     jittered_cameras,
@@ -40,10 +44,6 @@ from ballpit.training.shapes import (
     surface_samples,
     transform,
 )
-from ballpit.datasets.splits import split_container
-from ballpit.pipeline.grasping.model import LNDF, load_model
-from ballpit.pipeline.grasping.optimize import torch_threads
-from ballpit.stages.resources import DEFAULT_WEIGHTS
 
 CLASSES = ("mug", "basket", "bowl")
 F_THRESHOLD = 0.005  # metres

@@ -29,9 +29,9 @@ import numpy as np
 
 # One episode generator serves the view's tests and this benchmark, so both measure the same shape.
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-from view_fixtures import write_view_episode  # noqa: E402
-
 from ballpit.replay.view import build_view  # noqa: E402
+
+from view_fixtures import write_view_episode  # noqa: E402
 
 VIEW_BUDGET_S = 5.0
 
@@ -67,10 +67,10 @@ def bench_rerun(tmp: Path, repeat: int) -> None:
     from ballpit.config import Config
     from ballpit.log import topics
     from ballpit.log.reader import EpisodeReader
-    from ballpit.stages.resources import Resources
     from ballpit.record.run import eval_specs
     from ballpit.record.runner import run_episode
     from ballpit.replay.rerun import rerun_stage
+    from ballpit.stages.resources import Resources
 
     config = Config()
     resources = Resources.load(config)

@@ -22,7 +22,6 @@ then run through `World.follow` in stretches of one look interval.
 from __future__ import annotations
 
 import argparse
-import statistics
 import time
 from collections.abc import Callable
 
@@ -81,7 +80,7 @@ def bench_build(repeat: int, _duration: float) -> list[tuple[str, str]]:
         clocks = []
         for seed in range(repeat):
             _build_and_close(cls, seed)  # warm-up fills the collision-mesh cache for this instance
-            clocks.append(_timed(lambda: _build_and_close(cls, seed)))
+            clocks.append(_timed(lambda cls=cls, seed=seed: _build_and_close(cls, seed)))
         rows.append((f"build {cls}", _per(_median(clocks), 1, 1e3, "ms")))
     return rows
 
@@ -91,7 +90,7 @@ def bench_sim(_repeat: int, duration: float) -> list[tuple[str, str]]:
     for balls in (1, 7):
         with World.build(WorldConfig(num_balls=balls), make_container("mug", 0), 0) as world:
             steps = round(duration * world.config.time_step_hz)
-            clock = _timed(lambda: world.step(steps))
+            clock = _timed(lambda world=world, steps=steps: world.step(steps))
         rows.append((f"{duration:g} s sim, {balls} ball(s)",
                      f"{_per(clock, 1, 1, 's')}  (x{duration / clock.wall:.1f} real time)"))
     return rows
@@ -104,7 +103,7 @@ def bench_render(repeat: int, _duration: float) -> list[tuple[str, str]]:
         world.settle()
         for width, height in ((640, 480), (320, 240)):
             camera = front.model_copy(update={"width": width, "height": height})
-            clocks = [_timed(lambda: render(world, camera)) for _ in range(repeat)]
+            clocks = [_timed(lambda camera=camera: render(world, camera)) for _ in range(repeat)]
             rows.append((f"render {width}x{height}", _per(_median(clocks), 1, 1e3, "ms per frame")))
     return rows
 

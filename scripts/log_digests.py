@@ -34,10 +34,10 @@ from mcap.reader import make_reader
 from ballpit.config import Config
 from ballpit.log import topics
 from ballpit.log.proto import ballpit_pb2 as pb
-from ballpit.stages.resources import Resources
 from ballpit.record.run import eval_specs
 from ballpit.record.runner import run_episode
 from ballpit.replay.rerun import rerun_stage
+from ballpit.stages.resources import Resources
 
 # Metadata that says when and by which checkout a log was made, not what happened in it.
 UNDIGESTED_METADATA = {"code", "versions"}

@@ -22,13 +22,13 @@ MISSED = (event(ev.GRASP_MISSED, 8.8, "error"),)
 IK_AT_GRASP = (event(ev.IK_NOT_CONVERGED, 5.917, "error", "IK did not reach the grasp keyframe"), *MISSED)
 # (class, failure or None) in recording order: mug 7 of 10, basket 1 of 4
 PLAN = [("mug", None)] * 7 + [
-    ("mug", dict(events=MISSED, balls_in_pit=0)),
-    ("mug", dict(events=(), balls_in_pit=0)),  # poured, but the ball stayed in the container
-    ("mug", dict(killed=True)),
+    ("mug", {"events": MISSED, "balls_in_pit": 0}),
+    ("mug", {"events": (), "balls_in_pit": 0}),  # poured, but the ball stayed in the container
+    ("mug", {"killed": True}),
     ("basket", None),
-    ("basket", dict(events=IK_AT_GRASP, balls_in_pit=0)),
-    ("basket", dict(events=MISSED, balls_in_pit=0)),
-    ("basket", dict(events=MISSED, balls_in_pit=0)),
+    ("basket", {"events": IK_AT_GRASP, "balls_in_pit": 0}),
+    ("basket", {"events": MISSED, "balls_in_pit": 0}),
+    ("basket", {"events": MISSED, "balls_in_pit": 0}),
 ]
 
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 import pytest
-from conftest import make_card, make_frame
 from test_analysis_failures import WEIGHTS, Episode, case, event, write_episode
 from typer.testing import CliRunner
 
@@ -17,6 +16,8 @@ from ballpit.log import events as ev
 from ballpit.log import types as t
 from ballpit.log.versions import code_revision
 from ballpit.log.writer import EpisodeWriter
+
+from conftest import make_card, make_frame
 
 COLUMNS = [
     "episode_id", "kind", "object_class", "object_instance", "seed", "yaw", "num_balls",

@@ -35,7 +35,7 @@ def test_info_complete(episode_file):
     assert proc.returncode == 0, proc.stderr
     assert "status    complete" in proc.stdout
     assert "ep-0000" in proc.stdout
-    line = next(l for l in proc.stdout.splitlines() if l.startswith("/robot/joint_state"))
+    line = next(row for row in proc.stdout.splitlines() if row.startswith("/robot/joint_state"))
     assert line.split()[1] == "4"  # 200 samples in blocks of 60
 
 

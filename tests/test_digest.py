@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
+import hypothesis.extra.numpy as hnp
 import numpy as np
 from hypothesis import given
 from hypothesis import strategies as st
-import hypothesis.extra.numpy as hnp
 
 from ballpit.config import Config
 from ballpit.log import types as t

@@ -25,7 +25,7 @@ from ballpit.log.reader import EpisodeReader
 from ballpit.pipeline.grasping.config import LNDFConfig
 from ballpit.pipeline.grasping.model import LNDF, save_model
 from ballpit.record.executors import ProcessExecutor, RayExecutor, SerialExecutor, make_executor
-from ballpit.record.run import eval_specs, episode_path, record_run
+from ballpit.record.run import episode_path, eval_specs, record_run
 
 BALLPIT = str(Path(sys.executable).with_name("ballpit"))
 SPECS = eval_specs("mug", 1, seed=5) + eval_specs("bowl", 1, seed=5)

@@ -7,7 +7,6 @@ import torch
 from ballpit.pipeline.grasping.config import LNDFConfig
 from ballpit.pipeline.grasping.model import LNDF, _local_max, _scatter_mean, content_hash, load_model, save_model
 from ballpit.pipeline.grasping.optimize import torch_threads
-from ballpit.training.synthetic import make_dataset
 from ballpit.training.lndf import (
     TrainSettings,
     learning_rate_at,
@@ -16,6 +15,8 @@ from ballpit.training.lndf import (
     train,
     train_lndf,
 )
+from ballpit.training.synthetic import make_dataset
+
 
 @pytest.fixture(autouse=True)
 def one_thread():
@@ -24,8 +25,8 @@ def one_thread():
         yield
 
 
-TINY = dict(resolution=16, latent_dim=8, encoder_hidden=8, encoder_blocks=2, unet_levels=2,
-            unet_channels=8, decoder_hidden=16, decoder_blocks=3)
+TINY = {"resolution": 16, "latent_dim": 8, "encoder_hidden": 8, "encoder_blocks": 2, "unet_levels": 2,
+            "unet_channels": 8, "decoder_hidden": 16, "decoder_blocks": 3}
 
 
 def _model(seed=0, **overrides) -> LNDF:
@@ -118,7 +119,7 @@ def test_training_lowers_the_occupancy_loss(shapes, tmp_path):
 
 
 def test_resumed_training_equals_uninterrupted_training(shapes, tmp_path):
-    settings = dict(batch_size=2, learning_rate=1e-3, checkpoint_every=3, progress=False, num_threads=1)
+    settings = {"batch_size": 2, "learning_rate": 1e-3, "checkpoint_every": 3, "progress": False, "num_threads": 1}
     straight = _model()
     train(straight, shapes, TrainSettings(steps=6, **settings), tmp_path / "straight")
     resumed = _model()

@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from ballpit.pipeline.grasping.optimize import torch_threads, Schedule, initial_poses, minimise, minimise_reference
+from ballpit.pipeline.grasping.optimize import Schedule, initial_poses, minimise, minimise_reference, torch_threads
 from ballpit.pipeline.grasping.rotations import (
     axis_angle_to_matrix,
     matrix_to_axis_angle,
@@ -17,6 +17,7 @@ from ballpit.pipeline.grasping.rotations import (
     quaternion_to_matrix,
     random_rotations,
 )
+
 
 @pytest.fixture(autouse=True)
 def one_thread():

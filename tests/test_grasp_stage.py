@@ -10,8 +10,8 @@ from ballpit.pipeline.grasping.model import LNDF
 from ballpit.pipeline.grasping.optimize import torch_threads
 from ballpit.pipeline.grasping.query_points import box_query_points, grid_query_points, query_points_from_config
 from ballpit.pipeline.grasping.stage import GraspDemo, demo_targets, demos_from_arrays, predict_grasp
-from ballpit.training.synthetic import make_dataset, mug, surface_points
 from ballpit.training.lndf import TrainSettings, train
+from ballpit.training.synthetic import make_dataset, mug, surface_points
 
 # No screening (init_samples=0) unless a test asks for it: the descent from random starts.
 CONFIG = GraspingConfig(num_inits=6, iterations=30, num_query_points=60, query_shape="box", prune_at=(), init_samples=0)

@@ -10,7 +10,15 @@ from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from ballpit.pipeline.kinematics.config import READY_JOINTS
-from ballpit.pipeline.kinematics.ik import IKOptions, ik_step, manipulability, pose_error, rotation_log, solve_ik, solve_ik_restarts
+from ballpit.pipeline.kinematics.ik import (
+    IKOptions,
+    ik_step,
+    manipulability,
+    pose_error,
+    rotation_log,
+    solve_ik,
+    solve_ik_restarts,
+)
 from ballpit.pipeline.robot import ARM_JOINTS, HAND_LINK, PandaArm, panda_urdf_path
 
 READY = np.array(READY_JOINTS)

@@ -10,8 +10,8 @@ from scipy.spatial.transform import Rotation
 from ballpit.log.types import Pose
 from ballpit.pipeline.kinematics.config import READY_JOINTS, KinematicsConfig
 from ballpit.pipeline.kinematics.planner import STATES
-from ballpit.pipeline.robot import ARM_JOINTS, FINGER_JOINTS, PandaArm, panda_urdf_path
 from ballpit.pipeline.kinematics.stage import plan_pour
+from ballpit.pipeline.robot import ARM_JOINTS, FINGER_JOINTS, PandaArm, panda_urdf_path
 
 PIT = np.array([0.0, 0.55, 0.0])
 CONTAINER = np.array([0.5, 0.0, 0.05])

@@ -23,7 +23,7 @@ from ballpit.pipeline.perception.config import GeometricConfig, PerceptionConfig
 from ballpit.pipeline.perception.crop import crop_camera
 from ballpit.pipeline.perception.geometry import deproject, world_image
 from ballpit.pipeline.perception.stage import perceive
-from ballpit.record.config import CamerasConfig, CameraConfig
+from ballpit.record.config import CameraConfig, CamerasConfig
 
 WIDTH, HEIGHT = 320, 240
 TRAY_CENTRE = np.array([0.5, 0.0, 0.0])

@@ -14,11 +14,11 @@ import pytest
 from ballpit.analysis.table import episode_table
 from ballpit.config import Config
 from ballpit.log import topics
+from ballpit.log import types as t
 from ballpit.log.reader import EpisodeReader
+from ballpit.pipeline.kinematics.pour_point import opening_height, pour_point
 from ballpit.record.executors import SerialExecutor
 from ballpit.record.run import eval_specs, finished, record_run
-from ballpit.log import types as t
-from ballpit.pipeline.kinematics.pour_point import opening_height, pour_point
 from ballpit.record.runner import run_episode
 
 from conftest import tiny_resources

@@ -2,12 +2,12 @@
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy.spatial import cKDTree
 
 from ballpit.datasets.containers import CLASSES
-from hypothesis import given, settings
-from hypothesis import strategies as st
-
+from ballpit.datasets.splits import split_container
 from ballpit.training.shapes import (
     ShapesSettings,
     balanced_queries,
@@ -19,7 +19,6 @@ from ballpit.training.shapes import (
     surface_samples,
     transform,
 )
-from ballpit.datasets.splits import split_container
 
 SMALL = ShapesSettings(cloud_points=300, query_points=400, shard_size=2)
 

@@ -20,7 +20,12 @@ from rerun.chunk import RrdReader
 
 from ballpit.log import types as t
 from ballpit.log.reader import EpisodeReader
-from ballpit.pipeline.robot import FINGERTIP_Z, MAX_FINGER_TRAVEL, PALM_Z, matrix_to_quaternion, panda_model, panda_urdf_path, quaternion_to_matrix
+from ballpit.pipeline.robot import (
+    matrix_to_quaternion,
+    panda_model,
+    panda_urdf_path,
+    quaternion_to_matrix,
+)
 from ballpit.replay.robot_meshes import link_meshes
 from ballpit.replay.view import build_view, energy_colors, free_port, mask_class_ids, tensor_series, unique_labels
 

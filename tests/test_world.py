@@ -10,8 +10,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from ballpit.datasets.containers import CLASSES, make_container
-from ballpit.record.config import WorldConfig
 from ballpit.datasets.splits import split_seed
+from ballpit.record.config import WorldConfig
 from ballpit.record.scene import container_for, plan_scene
 from ballpit.record.world import World
 

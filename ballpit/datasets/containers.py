@@ -199,8 +199,8 @@ def _mug(rng: np.random.Generator) -> _Shape:
     pieces += shapes.strip_chain(_c_handle_path(x0, depth + wall / 2 - thick / 2, z_top, z_bottom),
                                  np.array([0.0, 1.0, 0.0]), thick, width)
     handle = top_down_frame(np.array([radius + FINGER_CLEARANCE, 0.0, z_top]), np.array([0.0, 1.0, 0.0]), "handle")
-    params = dict(radius=radius, height=height, wall=wall, floor=floor, handle_thickness=thick,
-                  handle_width=width, handle_depth=depth, handle_top=z_top, handle_bottom=z_bottom)
+    params = {"radius": radius, "height": height, "wall": wall, "floor": floor, "handle_thickness": thick,
+                  "handle_width": width, "handle_depth": depth, "handle_top": z_top, "handle_bottom": z_bottom}
     grasps = {"handle": (handle,), "rim": round_rim_grasps(radius - wall / 2, height, avoid_x=True)}
     return _Shape(pieces, cavity, grasps, params)
 
@@ -248,13 +248,13 @@ def _basket(rng: np.random.Generator) -> _Shape:
         half_x, half_y = rng.uniform(0.055, 0.085), rng.uniform(0.045, 0.07)
         pieces, cavity, wall, floor = _box_body(rng, half_x, half_y, height)
         rim = _box_rim_grasps(half_x, half_y, wall, height)
-        params = dict(round=0.0, half_x=half_x, half_y=half_y)
+        params = {"round": 0.0, "half_x": half_x, "half_y": half_y}
     else:
         radius = rng.uniform(0.05, 0.075)
         pieces, cavity, wall, floor = _round_body(rng, radius, radius, height)
         half_y = radius - wall
         rim = round_rim_grasps(radius - wall / 2, height, avoid_x=False)
-        params = dict(round=1.0, radius=radius)
+        params = {"round": 1.0, "radius": radius}
     thick = rng.uniform(0.006, 0.010)
     width = rng.uniform(0.015, 0.030)
     rise = rng.uniform(0.07, 0.12)
@@ -281,8 +281,8 @@ def _bowl(rng: np.random.Generator) -> _Shape:
     pieces += shapes.strip_chain(path, np.array([0.0, 1.0, 0.0]), thick, width)
     grasp_x = r_top + max(FINGER_CLEARANCE, 0.6 * length)
     handle = top_down_frame(np.array([grasp_x, 0.0, z]), np.array([0.0, 1.0, 0.0]), "handle")
-    params = dict(radius_top=r_top, radius_bottom=r_bottom, height=height, wall=wall, floor=floor,
-                  handle_thickness=thick, handle_width=width, handle_length=length)
+    params = {"radius_top": r_top, "radius_bottom": r_bottom, "height": height, "wall": wall, "floor": floor,
+                  "handle_thickness": thick, "handle_width": width, "handle_length": length}
     grasps = {"handle": (handle,), "rim": round_rim_grasps(r_top - wall / 2, height, avoid_x=True)}
     return _Shape(pieces, cavity, grasps, params)
 
@@ -292,7 +292,7 @@ def _cup(rng: np.random.Generator) -> _Shape:
     r_top = r_bottom * rng.uniform(1.0, 1.25)
     height = rng.uniform(0.07, 0.13)
     pieces, cavity, wall, floor = _round_body(rng, r_bottom, r_top, height)
-    params = dict(radius_top=r_top, radius_bottom=r_bottom, height=height, wall=wall, floor=floor)
+    params = {"radius_top": r_top, "radius_bottom": r_bottom, "height": height, "wall": wall, "floor": floor}
     return _Shape(pieces, cavity, {"rim": round_rim_grasps(r_top - wall / 2, height, avoid_x=False)}, params)
 
 
@@ -305,7 +305,7 @@ def _bottle(rng: np.random.Generator) -> _Shape:
     pieces, cavity, wall, floor = _round_body(rng, radius, radius, shoulder)
     pieces += shapes.ring((radius - wall, neck - wall), (radius, neck), (shoulder, shoulder + cone), WALL_SEGMENTS)
     pieces += shapes.ring((neck - wall, neck - wall), (neck, neck), (shoulder + cone, top), WALL_SEGMENTS)
-    params = dict(radius=radius, neck=neck, shoulder=shoulder, height=top, wall=wall, floor=floor)
+    params = {"radius": radius, "neck": neck, "shoulder": shoulder, "height": top, "wall": wall, "floor": floor}
     return _Shape(pieces, cavity, {"rim": round_rim_grasps(neck - wall / 2, top, avoid_x=False)}, params)
 
 
@@ -313,7 +313,7 @@ def _open_box(rng: np.random.Generator) -> _Shape:
     half_x, half_y = rng.uniform(0.04, 0.08), rng.uniform(0.04, 0.08)
     height = rng.uniform(0.05, 0.10)
     pieces, cavity, wall, floor = _box_body(rng, half_x, half_y, height)
-    params = dict(half_x=half_x, half_y=half_y, height=height, wall=wall, floor=floor)
+    params = {"half_x": half_x, "half_y": half_y, "height": height, "wall": wall, "floor": floor}
     return _Shape(pieces, cavity, {"rim": _box_rim_grasps(half_x, half_y, wall, height)}, params)
 
 

@@ -18,7 +18,6 @@ import trimesh
 from scipy.optimize import linprog
 from scipy.spatial import ConvexHull, HalfspaceIntersection
 
-
 # Relative tolerance for recognising a piece as a box (see `ConvexPiece.as_box`).
 BOX_TOLERANCE = 1e-9
 

@@ -22,8 +22,8 @@ from ballpit.config import Config
 from ballpit.errors import UserError
 
 if TYPE_CHECKING:  # the runner and the resources import torch and the models: only where episodes run
-    from ballpit.stages.resources import Resources
     from ballpit.record.runner import EpisodeSpec, EpisodeSummary
+    from ballpit.stages.resources import Resources
 
 Job = tuple["EpisodeSpec", Path]
 
@@ -40,8 +40,8 @@ class SerialExecutor:
     def run(self, config: Config, jobs: list[Job]) -> Iterator[EpisodeSummary]:
         if not jobs:
             return
-        from ballpit.stages.resources import Resources
         from ballpit.record.runner import run_episode
+        from ballpit.stages.resources import Resources
 
         resources = self.resources or Resources.load(config)
         for spec, path in jobs:

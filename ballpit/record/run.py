@@ -26,9 +26,9 @@ from ballpit.errors import UserError
 from ballpit.log import topics
 from ballpit.log.reader import EpisodeReader
 from ballpit.log.recover import recover
-from ballpit.stages.resources import Resources
 from ballpit.record.executors import Executor, SerialExecutor
 from ballpit.record.runner import EpisodeSpec
+from ballpit.stages.resources import Resources
 
 CLASS_IDS = {"mug": 0, "basket": 1, "bowl": 2, "cup": 3, "bottle": 4, "box": 5}
 INSTANCES = 1_000_000  # instances per class in the eval split

@@ -143,11 +143,11 @@ class World:
     def _load_ball_pit(self) -> int:
         centres, halves = ball_pit_boxes(self.config.ball_pit_size, self.config.ball_pit_wall)
         boxes = list(zip(centres.tolist(), halves.tolist()))
-        kw = dict(
-            halfExtents=[h for _, h in boxes],
-            collisionFramePositions=[c for c, _ in boxes],
-            physicsClientId=self.client,
-        )
+        kw = {
+            "halfExtents": [h for _, h in boxes],
+            "collisionFramePositions": [c for c, _ in boxes],
+            "physicsClientId": self.client,
+        }
         shape = p.createCollisionShapeArray([p.GEOM_BOX] * len(boxes), **kw)
         visual = p.createVisualShapeArray([p.GEOM_BOX] * len(boxes), visualFramePositions=kw["collisionFramePositions"],
                                           halfExtents=kw["halfExtents"], physicsClientId=self.client)

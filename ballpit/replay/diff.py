@@ -10,8 +10,9 @@ from __future__ import annotations
 
 import dataclasses
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -85,9 +86,9 @@ def _compare(a: Any, b: Any, path: str, out: TopicDiff) -> bool:
         return all(results)
     if isinstance(a, dict) and isinstance(b, dict):
         keys = set(a) | set(b)
-        return all([_compare(a.get(k), b.get(k), f"{path}[{k}]", out) for k in sorted(keys)])
+        return all(_compare(a.get(k), b.get(k), f"{path}[{k}]", out) for k in sorted(keys))
     if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)) and len(a) == len(b):
-        return all([_compare(x, y, f"{path}[{i}]", out) for i, (x, y) in enumerate(zip(a, b))])
+        return all(_compare(x, y, f"{path}[{i}]", out) for i, (x, y) in enumerate(zip(a, b)))
     if a != b:
         out.changed.append(path or "value")
         return False

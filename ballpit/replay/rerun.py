@@ -17,7 +17,6 @@ import json
 import multiprocessing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 from ballpit.config import Config, apply_overrides, build_config
 from ballpit.errors import UserError

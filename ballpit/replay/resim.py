@@ -45,8 +45,8 @@ class ResimReport:
         traj = "identical" if self.same_trajectory else f"differs (max {self.joint_max_abs_diff:.3g} rad)"
         return [
             f"re-simulated {self.source} -> {self.out}",
-            f"  outcome: {verdict(self.original_success)} -> {verdict(self.success)} ({change}); "
-            f"balls in pit {self.original_balls_in_pit} -> {self.balls_in_pit}",
+            (f"  outcome: {verdict(self.original_success)} -> {verdict(self.success)} ({change}); "
+            f"balls in pit {self.original_balls_in_pit} -> {self.balls_in_pit}"),
             f"  measured joint trajectory: {traj}",
         ]
 

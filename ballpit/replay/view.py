@@ -63,9 +63,17 @@ from ballpit.errors import LogFormatError, UserError
 from ballpit.log import topics
 from ballpit.log import types as t
 from ballpit.log.reader import EpisodeReader, LoggedMessage
-from ballpit.replay.blueprint import EpisodeEntities, Layout, view_blueprint
-from ballpit.pipeline.robot import FINGERTIP_Z, MAX_FINGER_TRAVEL, PALM_Z, matrix_to_quaternion, panda_model, panda_urdf_path, quaternion_to_matrix
+from ballpit.pipeline.robot import (
+    FINGERTIP_Z,
+    MAX_FINGER_TRAVEL,
+    PALM_Z,
+    matrix_to_quaternion,
+    panda_model,
+    panda_urdf_path,
+    quaternion_to_matrix,
+)
 from ballpit.record.config import ball_pit_boxes
+from ballpit.replay.blueprint import EpisodeEntities, Layout, view_blueprint
 from ballpit.replay.robot_meshes import link_meshes
 
 ViewMode = Literal["save", "serve", "spawn"]
@@ -695,7 +703,7 @@ def serve_web(rrd: Path, *, web_port: int = 9090, grpc_port: int = 9876, timeout
     command = [sys.executable, "-m", "rerun", "--serve-web", "--bind", "127.0.0.1",
                "--web-viewer-port", str(web_port), "--port", str(grpc_port), str(rrd)]
     # stderr goes to a file: a pipe nobody drains would fill up and stall a long-running server.
-    stderr = tempfile.TemporaryFile()
+    stderr = tempfile.TemporaryFile()  # noqa: SIM115 (the viewer's lifetime: WebViewer.close closes it)
     process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=stderr, start_new_session=True)
     proxy = quote(f"rerun+http://127.0.0.1:{grpc_port}/proxy", safe="")
     viewer = WebViewer(process, f"http://127.0.0.1:{web_port}/?url={proxy}", rrd, stderr, tmp)

@@ -34,11 +34,11 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from ballpit.training.shapes import load_shapes
 from ballpit.pipeline.grasping.config import LNDFConfig
 from ballpit.pipeline.grasping.model import LNDF, FeatureGrid, save_model
 from ballpit.pipeline.grasping.optimize import torch_threads
 from ballpit.pipeline.grasping.rotations import random_rotations
+from ballpit.training.shapes import load_shapes
 from ballpit.training.synthetic import OccupancySample
 
 _DISTANCE_FLOOR = 0.002  # metres, L-NDF's offset in the contrastive target

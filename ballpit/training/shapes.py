@@ -32,9 +32,9 @@ import open3d as o3d
 
 from ballpit.datasets.containers import CLASSES, Container
 from ballpit.datasets.splits import split_container
-from ballpit.training.synthetic import OccupancySample
-from ballpit.record.config import CameraConfig, CamerasConfig, WorldConfig
 from ballpit.record.cameras import extrinsics, intrinsics
+from ballpit.record.config import CameraConfig, CamerasConfig, WorldConfig
+from ballpit.training.synthetic import OccupancySample
 
 
 @dataclass(frozen=True)

@@ -25,8 +25,8 @@ from ballpit.log import events as kinds
 from ballpit.log.types import Event, JointTrajectory, PlannerTransition, PointCloud, Pose
 from ballpit.pipeline.kinematics.config import KinematicsConfig
 from ballpit.pipeline.kinematics.ik import IKOptions, manipulability, solve_ik, solve_ik_restarts
-from ballpit.pipeline.kinematics.pour_point import pour_point
 from ballpit.pipeline.kinematics.planner import PourScript, Segment, build_pour_script, pour_variants, translation
+from ballpit.pipeline.kinematics.pour_point import pour_point
 from ballpit.pipeline.robot import ARM_JOINTS, FINGER_JOINTS, PandaArm, gripper_width_to_fingers
 
 # A joint is "at its limit" when it is this close (rad) to the bound IK clips to.
