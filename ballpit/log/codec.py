@@ -12,7 +12,7 @@ channel carries (proto3 scalars have no presence).
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -78,7 +78,7 @@ def _opt_array(msg: Message, field: str) -> np.ndarray | None:
 
 # --- images -----------------------------------------------------------------------------------
 
-_IMAGE_ENCODINGS = {  # (dtype, channels) -> foxglove encoding
+_IMAGE_ENCODINGS: dict[tuple[np.dtype[Any], int], str] = {  # (dtype, channels) -> foxglove encoding
     (np.dtype(np.uint8), 3): "rgb8",
     (np.dtype(np.uint8), 1): "mono8",
     (np.dtype(np.uint16), 1): "16UC1",
@@ -151,7 +151,7 @@ def _fill_pose(dst: Any, pose: t.Pose) -> None:
 
 def _read_pose(src: Any, frame_id: str) -> t.Pose:
     p, q = src.position, src.orientation
-    return t.Pose([p.x, p.y, p.z], [q.x, q.y, q.z, q.w], frame_id)
+    return t.Pose(np.array([p.x, p.y, p.z]), np.array([q.x, q.y, q.z, q.w]), frame_id)
 
 
 def _encode_pose(v: t.Pose, ctx: dict) -> PoseInFrame:
@@ -182,14 +182,14 @@ def _decode_transforms(msg: FrameTransforms, meta: dict) -> t.Transforms:
     for tf in msg.transforms:
         r, p = tf.rotation, tf.translation
         children.append(tf.child_frame_id)
-        poses.append(t.Pose([p.x, p.y, p.z], [r.x, r.y, r.z, r.w], tf.parent_frame_id))
+        poses.append(t.Pose(np.array([p.x, p.y, p.z]), np.array([r.x, r.y, r.z, r.w]), tf.parent_frame_id))
         stamp = _stamp(tf)
     return t.Transforms(children=children, poses=poses, stamp=stamp)
 
 
 # --- point clouds -----------------------------------------------------------------------------
 
-_NUMERIC = {
+_NUMERIC: dict[np.dtype[Any], int] = {
     np.dtype(np.uint8): PackedElementField.UINT8,
     np.dtype(np.int8): PackedElementField.INT8,
     np.dtype(np.uint16): PackedElementField.UINT16,
@@ -207,7 +207,7 @@ def _cloud_columns(v: t.PointCloud) -> list[tuple[str, np.ndarray]]:
     """The cloud as named 1-D columns; an (N, k) field `f` becomes columns `f[0]` .. `f[k-1]`."""
     n = len(v)
     xyz = np.asarray(v.xyz, dtype=np.float32).reshape(n, 3)
-    cols = [("x", xyz[:, 0]), ("y", xyz[:, 1]), ("z", xyz[:, 2])]
+    cols: list[tuple[str, np.ndarray]] = [("x", xyz[:, 0]), ("y", xyz[:, 1]), ("z", xyz[:, 2])]
     if v.rgb is not None:
         rgb = np.asarray(v.rgb, dtype=np.uint8).reshape(n, 3)
         cols += [(name, rgb[:, i]) for i, name in enumerate(_RGB_FIELDS)]
@@ -232,22 +232,24 @@ def _encode_cloud(v: t.PointCloud, ctx: dict) -> FoxPointCloud:
         packed[name] = col
     msg = FoxPointCloud(frame_id=v.frame_id, point_stride=dtype.itemsize)
     msg.pose.orientation.w = 1.0
+    offsets: Mapping[str, tuple[Any, ...]] = dtype.fields or {}
     for name, _ in cols:
-        msg.fields.add(name=name, offset=dtype.fields[name][1], type=_NUMERIC[dtype[name].newbyteorder("=")])
+        msg.fields.add(name=name, offset=offsets[name][1], type=_NUMERIC[dtype[name].newbyteorder("=")])
     msg.data = packed.tobytes()
     _set_stamp(msg, v.stamp)
     return msg
 
 
 def _decode_cloud(msg: FoxPointCloud, meta: dict) -> t.PointCloud:
-    spec = {
-        "names": [f.name for f in msg.fields],
+    names = [f.name for f in msg.fields]
+    layout = np.dtype({
+        "names": names,
         "formats": [_NUMERIC_DTYPES[f.type].newbyteorder("<") for f in msg.fields],
         "offsets": [f.offset for f in msg.fields],
         "itemsize": msg.point_stride,
-    }
-    packed = np.frombuffer(msg.data, dtype=np.dtype(spec)) if msg.point_stride else np.empty(0, np.dtype(spec))
-    col = {name: packed[name].astype(packed.dtype[name].newbyteorder("=")) for name in spec["names"]}
+    })
+    packed = np.frombuffer(msg.data, dtype=layout) if msg.point_stride else np.empty(0, layout)
+    col = {name: packed[name].astype(layout[name].newbyteorder("=")) for name in names}
     xyz = np.stack([col.pop("x"), col.pop("y"), col.pop("z")], axis=1)
     rgb = np.stack([col.pop(c) for c in _RGB_FIELDS], axis=1) if "red" in col else None
     fields: dict[str, np.ndarray] = {}
@@ -258,7 +260,7 @@ def _decode_cloud(msg: FoxPointCloud, meta: dict) -> t.PointCloud:
             fields[name] = col.pop(name)
             continue
         base = name[: name.index("[")]
-        parts = []
+        parts: list[np.ndarray] = []
         while f"{base}[{len(parts)}]" in col:
             parts.append(col.pop(f"{base}[{len(parts)}]"))
         fields[base] = np.stack(parts, axis=1)

@@ -99,6 +99,12 @@ class CameraFrame:
     stamp: float = 0.0
     gt_mask: np.ndarray | None = None  # (H, W) int32
 
+    def body_mask(self, body_id: int) -> np.ndarray:
+        """(H, W) bool: where the ground-truth mask shows body `body_id`."""
+        if self.gt_mask is None:
+            raise ValueError(f"camera {self.name} has no ground-truth mask")
+        return np.asarray(self.gt_mask == body_id)
+
 
 @dataclass(eq=False)
 class Image:

@@ -149,8 +149,11 @@ class Joint:
         axis = np.array(_floats(axis_element.get("xyz") if axis_element is not None else None, "1 0 0"))
         norm = np.linalg.norm(axis)
         limit = element.find("limit")
-        limits = {k: float(limit.get(k)) for k in ("lower", "upper", "velocity", "effort")
-                  if limit is not None and limit.get(k) is not None}
+        limits = {}
+        for key in ("lower", "upper", "velocity", "effort"):
+            text = limit.get(key) if limit is not None else None
+            if text is not None:
+                limits[key] = float(text)
         return Joint(
             name=element.get("name", ""),
             kind=element.get("type", "fixed"),  # type: ignore[arg-type]

@@ -55,7 +55,7 @@ def file_sha256(path: Path) -> str:
 def _stage_overrides(stage: str, overrides: list[str]) -> list[str]:
     """Overrides of a stage re-run may omit the stage's section: `iterations=50` means
     `grasping.iterations=50`."""
-    section = STAGES[stage].section  # type: ignore[index]
+    section = STAGES[stage].section
     return [o if o.split("=", 1)[0].startswith(f"{section}.") else f"{section}.{o}" for o in overrides]
 
 

@@ -198,7 +198,7 @@ KINEMATICS = Stage(
 )
 
 
-STAGES: dict[StageName, Stage] = {s.name: s for s in (PERCEPTION, GRASPING, KINEMATICS)}
+STAGES: dict[str, Stage] = {s.name: s for s in (PERCEPTION, GRASPING, KINEMATICS)}
 
 
 def stage_for(name: str, config: Config) -> Stage:
@@ -208,4 +208,4 @@ def stage_for(name: str, config: Config) -> Stage:
         raise UserError(f"unknown stage {name!r}: one of {', '.join(STAGES)}")
     if name == "grasping" and config.episode.grasp == "ground_truth":
         return GROUND_TRUTH_GRASPING
-    return STAGES[name]  # type: ignore[index]
+    return STAGES[name]

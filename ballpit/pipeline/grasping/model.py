@@ -89,7 +89,10 @@ class LocalPointNet(nn.Module):
         indices = self.cell_indices(p)
         net = self.blocks[0](self.fc_pos(p))
         for block in self.blocks[1:]:
-            pooled = sum(_local_max(net, idx, self._num_cells()) for idx in indices)
+            maxima = [_local_max(net, idx, self._num_cells()) for idx in indices]
+            pooled = maxima[0]
+            for more in maxima[1:]:
+                pooled = pooled + more
             net = block(torch.cat([net, pooled], dim=-1))
         c = self.fc_c(net)
         grids = [_scatter_mean(c, idx, self._num_cells()) for idx in indices]

@@ -79,9 +79,9 @@ class Trace:
     rotations: torch.Tensor
     translations: torch.Tensor
     winner: int
-    feasible: torch.Tensor | None = None
-    at: torch.Tensor | None = None
-    result_energies: torch.Tensor | None = None
+    feasible: torch.Tensor
+    at: torch.Tensor
+    result_energies: torch.Tensor
 
     @property
     def iterations_run(self) -> int:

@@ -132,12 +132,12 @@ def demo_targets(model: LNDF, demos: Sequence[GraspDemo], query_points: np.ndarr
         raise ValueError("the grasp stage needs at least one demo")
     with torch_threads(config.num_threads), _frozen(model), torch.no_grad():
         q = torch.from_numpy(np.asarray(query_points, dtype=np.float32))
-        total = None
-        for demo in demos:
+        total = torch.zeros(())
+        for k, demo in enumerate(demos):
             pose = torch.from_numpy(demo.world_from_grasp.astype(np.float32))
             grid = model.encode(torch.from_numpy(demo.cloud).unsqueeze(0))
             d = pose_descriptors(model, grid, q, pose[None, :3, :3], pose[None, :3, 3])[0]
-            total = d if total is None else total + d
+            total = d if k == 0 else total + d
         return (total / len(demos)).numpy()
 
 

@@ -25,7 +25,7 @@ from ballpit.log import events as kinds
 from ballpit.log.types import Event, JointTrajectory, PlannerTransition, PointCloud, Pose
 from ballpit.pipeline.kinematics.config import KinematicsConfig
 from ballpit.pipeline.kinematics.ik import IKOptions, manipulability, solve_ik, solve_ik_restarts
-from ballpit.pipeline.kinematics.planner import PourScript, Segment, build_pour_script, pour_variants, translation
+from ballpit.pipeline.kinematics.planner import PourScript, RigidMotion, Segment, build_pour_script, pour_variants, translation
 from ballpit.pipeline.kinematics.pour_point import pour_point
 from ballpit.pipeline.robot import ARM_JOINTS, FINGER_JOINTS, PandaArm, gripper_width_to_fingers
 
@@ -103,7 +103,9 @@ class KinematicsPlan:
         weights = np.array([1.0 - w, w])
         state = self.states[k if w > 0.0 else k - 1]
         positions = weights @ self.trajectory.positions[k - 1 : k + 1]
-        return PlanSample(positions, weights @ self.trajectory.velocities[k - 1 : k + 1], state)
+        velocities = self.trajectory.velocities
+        assert velocities is not None  # a plan always carries them (`_finish`)
+        return PlanSample(positions, weights @ velocities[k - 1 : k + 1], state)
 
 
 @dataclass(frozen=True, eq=False)
@@ -220,8 +222,14 @@ def _joint_move(ctx: _Context, seg: Segment, q: np.ndarray, width: float, solved
     return _Samples((1.0 - s) * q + s * target, _ramp(width, seg.gripper_width, n), nan, nan)
 
 
+def _path(seg: Segment) -> RigidMotion:
+    if seg.path is None:
+        raise ValueError(f"segment {seg.state} moves along a Cartesian path but has none")
+    return seg.path
+
+
 def _path_duration(ctx: _Context, seg: Segment, start: np.ndarray) -> float:
-    length, angle = seg.path.hand_travel(start)
+    length, angle = _path(seg).hand_travel(start)
     fastest = _QUINTIC_PEAK * max(length / ctx.config.max_linear_speed, angle / ctx.config.max_angular_speed)
     return max(seg.min_duration, fastest)
 
@@ -232,7 +240,7 @@ def _cartesian_move(ctx: _Context, seg: Segment, q: np.ndarray, width: float, st
     posture = np.asarray(ctx.config.home_joints)
     joints, pos_err, rot_err = np.empty((n, len(q))), np.empty(n), np.empty(n)
     for k, s in enumerate(_quintic(np.arange(1, n + 1) / max(n, 1))):
-        result = solve_ik(ctx.arm, seg.path.at(s) @ start, q, posture, options, ctx.lower, ctx.upper)
+        result = solve_ik(ctx.arm, _path(seg).at(s) @ start, q, posture, options, ctx.lower, ctx.upper)
         q = result.joints[0]
         joints[k], pos_err[k], rot_err[k] = q, result.position_error_mm[0], result.rotation_error_deg[0]
     return _Samples(joints, _ramp(width, seg.gripper_width, n), pos_err, rot_err)
@@ -349,6 +357,7 @@ def plan_pour(
         if plan.ok:
             return plan
         best = best if best is not None and _errors(best) <= _errors(plan) else plan
+    assert best is not None  # pour_variants gives at least the pour as given
     return best
 
 

@@ -32,7 +32,7 @@ def mask_iou(predicted: np.ndarray, truth: np.ndarray) -> float:
 
 def mask_ious(masks: list[Mask], frames: list[CameraFrame], target_body_id: int) -> dict[str, float]:
     """Per camera: IoU of the predicted container mask against the simulator's."""
-    truth = {frame.name: frame.gt_mask == target_body_id for frame in frames}
+    truth = {frame.name: frame.body_mask(target_body_id) for frame in frames}
     return {mask.camera: mask_iou(mask.labels > 0, truth[mask.camera]) for mask in masks}
 
 
@@ -53,7 +53,7 @@ def cloud_precision(points: np.ndarray, surface: Surface, tolerance: float = TOL
 
 def visible_surface(frames: list[CameraFrame], target_body_id: int) -> np.ndarray:
     """(M, 3) world points of the container that the cameras truly saw (its gt-mask pixels)."""
-    return np.concatenate([deproject(frame, frame.gt_mask == target_body_id)[0] for frame in frames])
+    return np.concatenate([deproject(frame, frame.body_mask(target_body_id))[0] for frame in frames])
 
 
 def cloud_coverage(points: np.ndarray, visible: np.ndarray, tolerance: float = TOLERANCE) -> float:

@@ -141,7 +141,8 @@ def merge(clouds: list[PointCloud], stamp: float) -> PointCloud:
 
 def _select(cloud: PointCloud, index: np.ndarray) -> PointCloud:
     fields = {name: values[index] for name, values in cloud.fields.items()}
-    return PointCloud(cloud.xyz[index], cloud.rgb[index], fields, cloud.frame_id, cloud.stamp)
+    rgb = cloud.rgb[index] if cloud.rgb is not None else None
+    return PointCloud(cloud.xyz[index], rgb, fields, cloud.frame_id, cloud.stamp)
 
 
 def voxel_thin(cloud: PointCloud, voxel_size: float) -> PointCloud:

@@ -23,7 +23,7 @@ def segment(frames: list[CameraFrame], target_body_id: int | None) -> list[Camer
         raise PerceptionFailure(f"the oracle backend needs gt_mask, missing in camera(s) {', '.join(missing)}")
     out = []
     for frame in frames:
-        mask = frame.gt_mask == target_body_id
+        mask = frame.body_mask(target_body_id)
         out.append(CameraSegmentation(mask, [Detection(mask_box(mask), LABEL, 1.0)] if mask.any() else []))
     if not any(seg.mask.any() for seg in out):
         raise PerceptionFailure(f"body {target_body_id} is not visible in any camera")
