@@ -26,8 +26,13 @@ from ballpit.pipeline.robot import (
     panda_urdf_path,
     quaternion_to_matrix,
 )
-from ballpit.replay.robot_meshes import link_meshes
-from ballpit.replay.view import build_view, energy_colors, free_port, mask_class_ids, tensor_series, unique_labels
+from ballpit.replay.view import build_view
+from ballpit.replay.view.columns import energy_colors
+from ballpit.replay.view.plots import tensor_series
+from ballpit.replay.view.recording import unique_labels
+from ballpit.replay.view.robot_meshes import link_meshes
+from ballpit.replay.view.scene import mask_class_ids
+from ballpit.replay.view.server import free_port
 
 from view_fixtures import CAMERAS, ViewEpisode, write_view_episode
 
@@ -351,7 +356,7 @@ def test_the_chosen_candidate_is_the_one_at_the_logged_pose_not_the_lowest_energ
     from types import SimpleNamespace
 
     from ballpit.log import topics
-    from ballpit.replay.view import _chosen_candidate
+    from ballpit.replay.view.plots import _chosen_candidate
 
     positions = np.array([[0.5, 0.0, 0.1], [0.6, 0.0, 0.1], [0.7, 0.0, 0.1]])
     candidates = t.PoseSet("grasp_candidates", positions, np.tile([0, 0, 0, 1.0], (3, 1)),

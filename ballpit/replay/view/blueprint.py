@@ -1,6 +1,8 @@
 """The Rerun blueprint of `ballpit replay view`: one function per layout, from entity paths only.
 
-Every episode's entities live under its own prefix (see `ballpit.replay.view`), so one layout
+`EpisodeEntities` names every entity path of an episode; the loggers write there and the layout
+shows it, so the two cannot drift apart. Every episode's entities live under its own prefix
+(see `ballpit.replay.view`), so one layout
 function, given a prefix, lays out one episode; two episodes go side by side (an episode and its
 re-run or re-simulation), more go into one tab each (the failures of a run). The layout depends
 only on the prefixes and camera names, so it can be sent before any data is logged.
@@ -18,6 +20,9 @@ Layout = Literal["auto", "single", "side_by_side", "tabs"]
 
 # The children of a camera entity that are images: the 3-D view shows the camera's frustum only.
 CAMERA_IMAGES = ("rgb", "depth", "mask", "gt_mask", "detections")
+# Plots under `<prefix>/plots/`: joints and grasp energies have a view each, the rest share one.
+PLOT_GROUPS = ("joints", "kinematics", "events", "contacts", "perception", "grasp_energy")
+SHARED_PLOTS = ("kinematics", "events", "contacts", "perception")
 
 
 @dataclass(frozen=True)
@@ -32,12 +37,42 @@ class EpisodeEntities:
     def world(self) -> str:
         return f"{self.prefix}/world"
 
+    @property
+    def robot(self) -> str:
+        return f"{self.world}/robot"
+
+    @property
+    def objects(self) -> str:
+        return f"{self.world}/objects"
+
+    @property
+    def contacts(self) -> str:
+        return f"{self.world}/contacts"
+
+    @property
+    def ball_pit(self) -> str:
+        return f"{self.world}/ball_pit"
+
+    @property
+    def perception(self) -> str:
+        return f"{self.world}/perception"
+
+    @property
+    def grasp(self) -> str:
+        return f"{self.world}/grasp"
+
     def camera(self, name: str) -> str:
         return f"{self.world}/cameras/{name}"
 
     @property
     def plots(self) -> str:
         return f"{self.prefix}/plots"
+
+    def plot(self, group: str) -> str:
+        """A group of plots: one of `PLOT_GROUPS`."""
+        if group not in PLOT_GROUPS:
+            raise ValueError(f"unknown plot group {group!r}")
+        return f"{self.plots}/{group}"
 
     @property
     def log(self) -> str:
@@ -69,14 +104,14 @@ def camera_views(ep: EpisodeEntities, title: str) -> list[rrb.Spatial2DView]:
 
 def plot_views(ep: EpisodeEntities, title: str) -> list[rrb.TimeSeriesView]:
     return [
-        rrb.TimeSeriesView(origin=f"{ep.plots}/joints", name=f"{title}joints: commanded vs measured"),
+        rrb.TimeSeriesView(origin=ep.plot("joints"), name=f"{title}joints: commanded vs measured"),
         rrb.TimeSeriesView(
             origin=ep.plots,
-            contents=[f"+ {ep.plots}/{part}/**" for part in ("kinematics", "events", "contacts", "perception")],
+            contents=[f"+ {ep.plot(group)}/**" for group in SHARED_PLOTS],
             name=f"{title}IK residual, manipulability, contacts, events",
         ),
         # Energies are indexed by optimiser iteration only: they show on the `step` timeline.
-        rrb.TimeSeriesView(origin=f"{ep.plots}/grasp_energy", name=f"{title}grasp energy per candidate (timeline: step)"),
+        rrb.TimeSeriesView(origin=ep.plot("grasp_energy"), name=f"{title}grasp energy per candidate (timeline: step)"),
     ]
 
 

@@ -1,0 +1,51 @@
+"""`ballpit datasets shapes` and `ballpit train lndf`: the occupancy network's data and training."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from ballpit.errors import UserError
+
+datasets_app = typer.Typer(help="Data sets: the occupancy training shapes.", no_args_is_help=True)
+train_app = typer.Typer(help="Train models: the L-NDF occupancy network.", no_args_is_help=True)
+
+
+@datasets_app.command("shapes")
+def datasets_shapes(
+    out: Annotated[Path, typer.Option("--out", help="Directory for the shards (resumed when it exists).")] = Path("runs/shapes-seed0"),
+    count: Annotated[int, typer.Option(min=1, help="Samples (partial cloud + occupancy queries) to make.")] = 3250,
+    seed: Annotated[int, typer.Option(min=0, help="Seed of the data set.")] = 0,
+    workers: Annotated[int, typer.Option(min=1, help="Processes.")] = 1,
+) -> None:
+    """Build the occupancy training set from the container library's train split: partial
+    clouds seen as the world's cameras see them, and occupancy samples near the surface."""
+    from ballpit.training.shapes import build_shapes
+
+    try:
+        shards = build_shapes(out, count, seed, workers)
+    except ValueError as err:
+        raise UserError(str(err)) from None
+    typer.echo(f"{out}: {count} samples in {len(shards)} shards")
+
+
+@train_app.command("lndf")
+def train_lndf_cmd(
+    data: Annotated[Path, typer.Option("--data", help="Shards made by `ballpit datasets shapes`.")] = Path("runs/shapes-seed0"),
+    out: Annotated[Path, typer.Option("--out", help="Checkpoints, losses and the weights (resumed when it exists).")] = Path("runs/lndf"),
+    steps: Annotated[int | None, typer.Option(min=1, help="Training steps (default: the shipped recipe's).")] = None,
+) -> None:
+    """Train the L-NDF occupancy network (BCE + rotation-contrastive); resumable."""
+    from dataclasses import replace
+
+    from ballpit.training.lndf import SHIPPED_RECIPE, train_lndf
+
+    if not (data / "manifest.json").exists():
+        raise UserError(f"{data}: no training shapes here: make them with `ballpit datasets shapes --out {data}`")
+    settings = SHIPPED_RECIPE if steps is None else replace(SHIPPED_RECIPE, steps=steps)
+    digest = train_lndf(data, out, settings)
+    typer.echo(f"{out / 'lndf.safetensors'}: sha256 {digest} (use it with grasping.weights={out / 'lndf.safetensors'})")
+
+

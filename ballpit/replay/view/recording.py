@@ -1,0 +1,150 @@
+"""Building one Rerun recording of episode logs, with its blueprint (`build_view`)."""
+
+from __future__ import annotations
+
+import re
+import tempfile
+import time
+from collections import defaultdict
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import rerun as rr
+
+from ballpit.errors import LogFormatError, UserError
+from ballpit.log import topics
+from ballpit.log.reader import EpisodeReader, LoggedMessage
+from ballpit.replay.view.blueprint import EpisodeEntities, Layout, view_blueprint
+from ballpit.replay.view.columns import episode_id_of, safe_name
+from ballpit.replay.view.plots import log_energies, log_event_plots, log_joint_plots, log_tensor_plots
+from ballpit.replay.view.robot import home_series, initial_state, joint_series, log_robot
+from ballpit.replay.view.scene import log_ball_pit, log_camera, log_clouds, log_contacts, log_grasp, log_objects
+from ballpit.replay.view.server import WebViewer, serve_web
+from ballpit.replay.view.text import log_text, outcome_markdown
+
+ViewMode = Literal["save", "serve", "spawn"]
+
+
+@dataclass
+class ViewResult:
+    """What `build_view` made: the .rrd, where each episode went, and how long it took."""
+
+    rrd: Path | None
+    episodes: list[EpisodeEntities]
+    seconds: float
+    viewer: WebViewer | None = None
+
+
+def build_view(
+    paths: Sequence[Path],
+    out_rrd: Path | None = None,
+    mode: ViewMode = "save",
+    *,
+    labels: Sequence[str] | None = None,
+    layout: Layout = "auto",
+    web_port: int = 9090,
+    grpc_port: int = 9876,
+    cache_dir: Path | None = None,
+) -> ViewResult:
+    """Build one Rerun recording of the episode logs `paths`, with its blueprint.
+
+    mode "save" writes `out_rrd` (required); "serve" also serves it with the web viewer on
+    127.0.0.1 (`result.viewer.url`; a temporary .rrd when `out_rrd` is None, removed by
+    `viewer.close()`); "spawn" streams to a native viewer started on `grpc_port` (and writes
+    `out_rrd` when given). `labels` name the episodes' entity prefixes (default: episode ids, made
+    unique). Logs cut short are read in recovery mode and say so in their outcome document.
+    """
+    if mode not in ("save", "serve", "spawn"):
+        raise ValueError(f"mode must be save, serve or spawn, not {mode!r}")
+    if mode == "save" and out_rrd is None:
+        raise UserError("saving a view needs an output path (--save OUT.rrd)")
+    start = time.perf_counter()
+    logs = [EpisodeReader(p, recover=True) for p in paths]
+    episodes = [EpisodeEntities(label, f"/{label}", _cameras(log)) for label, log in zip(_labels(logs, labels), logs)]
+    tmp = tempfile.TemporaryDirectory(prefix="ballpit-view-") if mode == "serve" and out_rrd is None else None
+    rrd = Path(tmp.name) / "view.rrd" if tmp is not None else out_rrd
+    rec = rr.RecordingStream("ballpit")
+    # Wall-clock and call-count timelines say nothing about an episode: sim_time and step do.
+    rec.set_log_time_enabled(False)
+    rec.set_log_tick_enabled(False)
+    rec.set_sinks(*_sinks(mode, rrd, grpc_port), default_blueprint=view_blueprint(episodes, layout))
+    rec.send_recording_name(", ".join(ep.label for ep in episodes))
+    for log, ep in zip(logs, episodes):
+        log_episode(rec, log, ep, cache_dir=cache_dir)
+    rec.flush()
+    rec.disconnect()
+    result = ViewResult(rrd, episodes, time.perf_counter() - start)
+    if mode == "serve":
+        result.viewer = serve_web(rrd, web_port=web_port, grpc_port=grpc_port, tmp=tmp)
+    return result
+
+
+def _sinks(mode: ViewMode, rrd: Path | None, grpc_port: int) -> list:
+    """A file sink for the .rrd; for "spawn" also a native viewer, started here, to stream to."""
+    sinks: list = [rr.FileSink(str(rrd))] if rrd is not None else []
+    if mode == "spawn":
+        rr.spawn(port=grpc_port, connect=False)
+        sinks.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{grpc_port}/proxy"))
+    return sinks
+
+
+def _labels(logs: Sequence[EpisodeReader], given: Sequence[str] | None) -> list[str]:
+    if given is None:
+        return unique_labels(logs)
+    labels = [safe_name(label) for label in given]
+    if len(labels) != len(logs) or len(set(labels)) != len(labels):
+        raise UserError(f"need one distinct label per log: {len(logs)} logs, labels {list(given)}")
+    return labels
+
+
+def unique_labels(logs: Sequence[EpisodeReader]) -> list[str]:
+    """Entity-path-safe labels: the episode id, or the file name where ids repeat (an episode
+    and its re-run share an id), with a counter as a last resort."""
+    ids = [safe_name(episode_id_of(log)) for log in logs]
+    labels = [i if ids.count(i) == 1 else f"{i}_{safe_name(log.path.stem)}" for i, log in zip(ids, logs)]
+    seen: dict[str, int] = defaultdict(int)
+    out = []
+    for label in labels:
+        seen[label] += 1
+        out.append(label if labels.count(label) == 1 else f"{label}_{seen[label]}")
+    return out
+
+
+def _cameras(log: EpisodeReader) -> tuple[str, ...]:
+    rgb = re.compile(r"^/camera/([^/]+)/rgb$")
+    return tuple(m.group(1) for name in log.topic_names() if (m := rgb.match(name)))
+
+
+def log_episode(rec: rr.RecordingStream, log: EpisodeReader, ep: EpisodeEntities, *, cache_dir: Path | None = None) -> None:
+    """Log everything one episode log holds under `ep.prefix`."""
+    by_topic: dict[str, list[LoggedMessage]] = defaultdict(list)
+    for m in log.messages():
+        by_topic[m.topic].append(m)
+    config = _config(log)
+    rec.log(ep.world, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+    joints = {kind: joint_series(by_topic.get(topic, [])) for kind, topic in (
+        ("commanded", topics.JOINT_COMMAND), ("measured", topics.JOINT_STATE), ("planned", topics.KINEMATICS_PLAN))}
+    robot = joints["measured"] or joints["commanded"] or initial_state(by_topic) or home_series(config)
+    log_robot(rec, ep.robot, robot, cache_dir)
+    log_objects(rec, ep.objects, by_topic.get(topics.OBJECTS, []), log.attachments, config)
+    log_contacts(rec, ep.contacts, ep.plot("contacts"), by_topic.get(topics.CONTACTS, []))
+    log_ball_pit(rec, ep.ball_pit, config)
+    for camera in ep.cameras:
+        log_camera(rec, ep.camera(camera), camera, by_topic)
+    log_clouds(rec, ep.perception, by_topic)
+    log_grasp(rec, ep.grasp, by_topic, config)
+    log_joint_plots(rec, ep.plot("joints"), joints)
+    log_tensor_plots(rec, ep.plots, by_topic, joints["planned"])  # under plots/kinematics, plots/perception
+    log_event_plots(rec, ep.plot("events"), [m.value for m in by_topic.get(topics.EVENTS, [])])
+    log_energies(rec, ep.plot("grasp_energy"), by_topic)
+    log_text(rec, ep.log, by_topic)
+    rec.log(ep.outcome, rr.TextDocument(outcome_markdown(log, by_topic), media_type=rr.MediaType.MARKDOWN), static=True)
+
+
+def _config(log: EpisodeReader) -> dict:
+    try:
+        return log.config
+    except LogFormatError:
+        return {}
