@@ -69,9 +69,9 @@ def test_batch_rerun_in_parallel(episodes, tmp_path, monkeypatch):
     # Worker processes load resources themselves; a random-init model has no file, so the batch
     # runs the perception stage (geometric backend needs no weights).
     results = rerun_batch(list(episodes.values()), "perception", [], tmp_path / "batch", workers=2)
-    assert len(results) == 3 and all(identical for _, identical, _, _ in results)
+    assert len(results) == 3 and all(r.identical for r in results)
     changed = rerun_batch(list(episodes.values()), "perception", ["num_points=512"], tmp_path / "batch2", workers=2)
-    assert all(not identical for _, identical, _, _ in changed)
+    assert all(not r.identical and r.status == "ok" for r in changed)
 
 
 def test_cli_rerun_errors_are_one_line(episodes, tmp_path):

@@ -107,9 +107,10 @@ def replay_rerun(
             table = episode_table(paths)
             paths = [Path(p) for p in table.loc[~table["success"], "path"]]
         results = rerun_batch(paths, stage, overrides or [], out or source / f"rerun-{stage}", workers)
-        for path, identical, status, change in results:
+        for item in results:
+            path, identical, status, change = item.source, item.identical, item.status, item.change
             typer.echo(f"{'identical' if identical else 'CHANGED  '} {status:<7} {path}  {change}")
-        changed = sum(not r[1] for r in results)
+        changed = sum(not r.identical for r in results)
         typer.echo(f"\n{changed} of {len(results)} re-runs changed their outputs")
         return
     if out is None:

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, get_args
 
 import numpy as np
 from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
@@ -407,9 +407,16 @@ def _encode_event(v: t.Event, ctx: dict) -> pb.Event:
     return msg
 
 
+def _one_of(value: str, allowed: tuple[str, ...], what: str) -> Any:
+    if value not in allowed:
+        raise ValueError(f"{what} {value!r} is not one of {', '.join(allowed)}")
+    return value
+
+
 def _decode_event(msg: pb.Event, meta: dict) -> t.Event:
     values = tuple((kv.key, kv.value) for kv in msg.values)
-    return t.Event(kind=msg.kind, message=msg.message, severity=msg.severity, values=values, stamp=_stamp(msg))
+    severity = _one_of(msg.severity, get_args(t.Severity), "event severity")
+    return t.Event(kind=msg.kind, message=msg.message, severity=severity, values=values, stamp=_stamp(msg))
 
 
 def _encode_stage(v: t.StageRecord, ctx: dict) -> pb.StageRecord:
@@ -429,7 +436,7 @@ def _encode_stage(v: t.StageRecord, ctx: dict) -> pb.StageRecord:
 def _decode_stage(msg: pb.StageRecord, meta: dict) -> t.StageRecord:
     return t.StageRecord(
         stage=msg.stage,
-        status=msg.status,
+        status=_one_of(msg.status, get_args(t.StageStatus), "stage status"),
         inputs_digest=msg.inputs_digest,
         config_json=msg.config_json,
         wall_time_s=msg.wall_time_s,

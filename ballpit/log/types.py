@@ -14,8 +14,14 @@ Conventions, used everywhere in the project:
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
+
+# How a stage call ended: its result is usable, its result says it failed, or it raised.
+StageStatus = Literal["ok", "failed", "error"]
+# How much an event matters: for the record, worth a look, or the episode cannot succeed.
+Severity = Literal["info", "warning", "error"]
 
 
 def _f64(x, shape: tuple[int, ...]) -> np.ndarray:
@@ -252,7 +258,7 @@ class Event:
 
     kind: str
     message: str
-    severity: str = "warning"  # "info" | "warning" | "error"
+    severity: Severity = "warning"
     values: tuple[tuple[str, float], ...] = ()
     stamp: float = 0.0
 
@@ -273,7 +279,7 @@ class StageRecord:
     """What a stage did: its config, a digest of its inputs, its wall time and its status."""
 
     stage: str
-    status: str  # "ok" | "failed"
+    status: StageStatus
     inputs_digest: str
     config_json: str
     wall_time_s: float

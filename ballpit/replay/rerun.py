@@ -152,18 +152,30 @@ def report_lines(report: RerunReport) -> list[str]:
     return lines
 
 
-def _rerun_one(args: tuple[Path, str, list[str], Path]) -> tuple[str, bool, str, str]:
+@dataclass(frozen=True)
+class BatchItem:
+    """One log of a batch re-run: the new stage status (or "error" when the re-run could not be
+    made, with the reason in `change`), whether the outputs are identical, and what changed."""
+
+    source: str
+    identical: bool
+    status: str
+    change: str
+
+
+def _rerun_one(args: tuple[Path, str, list[str], Path]) -> BatchItem:
     source, stage, overrides, out = args
     try:
         report = rerun_stage(source, stage, overrides, out)
     except UserError as err:
-        return str(source), False, "error", str(err)
-    return str(source), report.identical, report.status, "; ".join(d.summary() for d in report.diffs if not d.identical)
+        return BatchItem(str(source), False, "error", str(err))
+    return BatchItem(str(source), report.identical, report.status,
+                     "; ".join(d.summary() for d in report.diffs if not d.identical))
 
 
-def rerun_batch(sources: list[Path], stage: str, overrides: list[str], out_dir: Path, workers: int = 1) -> list[tuple[str, bool, str, str]]:
-    """Re-run `stage` on many logs (in parallel processes); one (source, identical, status,
-    what changed) per log. Each derived log goes to `out_dir/<name>.<stage>.mcap`."""
+def rerun_batch(sources: list[Path], stage: str, overrides: list[str], out_dir: Path, workers: int = 1) -> list[BatchItem]:
+    """Re-run `stage` on many logs (in parallel processes), one item per log. Each derived log
+    goes to `out_dir/<name>.<stage>.mcap`."""
     from concurrent.futures import ProcessPoolExecutor
 
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -29,7 +29,7 @@ from ballpit.config import Config
 from ballpit.log import topics
 from ballpit.log.digest import digest
 from ballpit.log.protocol import EpisodeLog
-from ballpit.log.types import StageRecord
+from ballpit.log.types import StageRecord, StageStatus
 from ballpit.log.versions import code_revision
 from ballpit.stages.resources import Resources
 from ballpit.stages.table import Stage
@@ -111,7 +111,8 @@ def call_stage(
     stage.log_inputs(log, gathered, stamp)
     dig = inputs_digest({**gathered.data, **scalars}, references)
     start = time.perf_counter()
-    output, status, error = None, "ok", ""
+    output, error = None, ""
+    status: StageStatus = "ok"
     try:
         output = (function or stage.function)(**gathered.data, **scalars, config=section, **stage.extra(resources))
         reason = stage.failed(output)
