@@ -1,5 +1,7 @@
 """The grasp stage end to end, with a small occupancy network trained here for a few steps."""
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -117,9 +119,16 @@ def test_a_demo_on_the_same_cloud_has_zero_energy_at_its_own_pose(model):
 def test_successive_halving_and_early_stopping_are_honoured(model):
     config = CONFIG.model_copy(update={"prune_at": (10, 20), "iterations": 200, "early_stop_tol": 1e-3, "early_stop_patience": 5})
     result = _predict(model, config=config)
-    assert result.energies.shape[0] < 201
-    alive_at_end = np.isfinite(result.energies[-1]).sum()
-    assert alive_at_end in (2, 3, 6)  # pruned twice, once, or stopped before the first pruning
+    last_step = result.energies.shape[0] - 2  # row k is the energy before step k; the last row after the last step
+    assert last_step < 199  # stopped early
+    # Every pruning iteration the descent reached halved the candidates (rounding up), none other did.
+    expected = config.num_inits
+    for step in config.prune_at:
+        if step <= last_step:
+            expected = math.ceil(expected / 2)
+    alive = np.isfinite(result.energies).sum(axis=1)
+    assert alive[-1] == expected
+    assert list(np.flatnonzero(np.diff(alive))) == [s for s in config.prune_at if s <= last_step]
     assert np.isfinite(result.energies[-1, result.winner])
 
 

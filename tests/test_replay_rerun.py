@@ -82,3 +82,16 @@ def test_cli_rerun_errors_are_one_line(episodes, tmp_path):
     assert proc.returncode == 2 and "unknown config key" in proc.stderr
     proc = subprocess.run([ballpit, "replay", "rerun", "perception", str(episodes["mug"]), "--out", str(tmp_path / "z.mcap")], capture_output=True, text=True)
     assert proc.returncode == 0 and "identical to the recorded outputs" in proc.stdout, proc.stderr
+
+
+def test_every_stage_of_a_ground_truth_grasp_episode_reruns_bit_exact(resources, tmp_path):
+    # The oracle grasp is the grasping stage's variant in the table: its re-run gathers the
+    # ground-truth frames from the log like any other input (it used to raise KeyError).
+    overrides = [*SHORT, "episode.grasp=ground_truth"]
+    source = tmp_path / "gt.mcap"
+    run_episode(eval_specs("basket", 1, seed=11)[0], Config().override(overrides), resources, source)
+    for stage in ("perception", "grasping", "kinematics"):
+        report = rerun_stage(source, stage, [], tmp_path / f"gt.{stage}.mcap", resources=resources)
+        assert report.inputs_match and report.identical, (stage, [d.summary() for d in report.diffs if not d.identical])
+    record = EpisodeReader(tmp_path / "gt.grasping.mcap").last(topics.stage("grasping"))
+    assert '"method": "ground_truth"' in record.config_json

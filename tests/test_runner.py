@@ -13,6 +13,7 @@ import pytest
 
 from ballpit.analysis.table import episode_table
 from ballpit.config import Config
+from ballpit.log import events as ev
 from ballpit.log import topics
 from ballpit.log import types as t
 from ballpit.log.reader import EpisodeReader
@@ -20,6 +21,7 @@ from ballpit.pipeline.kinematics.pour_point import opening_height, pour_point
 from ballpit.record.executors import SerialExecutor
 from ballpit.record.run import eval_specs, finished, record_run
 from ballpit.record.runner import run_episode
+from ballpit.stages.table import PIPELINE
 
 from conftest import tiny_resources
 
@@ -43,21 +45,27 @@ def run_dir(tmp_path_factory, config, resources):
     return out
 
 
-def test_every_stage_is_recorded(run_dir):
+def test_every_stage_is_recorded(run_dir, config):
     log = EpisodeReader(next((run_dir / "episodes").glob("*.mcap")))
     names = set(log.topic_names())
-    for stage in ("perception", "grasping", "kinematics"):
+    for stage in PIPELINE:
         record = log.last(topics.stage(stage))
-        assert record.status in ("ok", "failed") and len(record.inputs_digest) == 64 and record.wall_time_s > 0
+        assert len(record.inputs_digest) == 64 and record.wall_time_s > 0
+    assert log.last(topics.stage("perception")).status == "ok"
+    assert log.last(topics.stage("grasping")).status == "ok"
+    # The kinematics record is "failed" exactly when its plan had an error event.
+    planned_errors = [e for e in log.values(topics.EVENTS) if e.kind in ev.PLANNED and e.severity == "error"]
+    assert log.last(topics.stage("kinematics")).status == ("failed" if planned_errors else "ok")
     for topic in (topics.PERCEPTION_CLOUD, topics.PERCEPTION_SAMPLE, topics.GRASP_CANDIDATES, topics.GRASP_ENERGIES,
                   topics.GRASP_POSE, topics.KINEMATICS_PLAN, topics.JOINT_STATE, topics.JOINT_COMMAND,
                   topics.PLANNER_STATE, topics.OBJECTS, topics.FINAL_STATE, topics.OUTCOME, topics.GRASP_GROUND_TRUTH):
         assert topic in names, topic
-    assert log.last(topics.OUTCOME).stamp == pytest.approx(8.0)
+    assert log.last(topics.OUTCOME).stamp == pytest.approx(config.episode.duration_s)
     assert set(log.metadata["models"]) >= {"lndf_weights_sha256", "demos_sha256"}
     assert "object/mesh.obj" in log.attachments and b"<robot" in log.attachments["robot/panda.urdf"]
     samples = sum(len(b.times) for b in log.values(topics.JOINT_STATE))
-    assert samples > 0.9 * (8.0 - log.last(topics.stage("kinematics")).stamp) * 240
+    steps = (config.episode.duration_s - log.last(topics.stage("kinematics")).stamp) * config.world.time_step_hz
+    assert samples == pytest.approx(steps / config.episode.joint_log_decimation, abs=1)
 
 
 def test_run_index_and_table(run_dir):
