@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from ballpit.pipeline.kinematics.config import READY_JOINTS
+from ballpit.pipeline import robot
 from ballpit.pipeline.kinematics.ik import (
     IKOptions,
     ik_step,
@@ -21,7 +21,7 @@ from ballpit.pipeline.kinematics.ik import (
 )
 from ballpit.pipeline.robot import ARM_JOINTS, HAND_LINK, PandaArm, panda_urdf_path
 
-READY = np.array(READY_JOINTS)
+READY = np.array(robot.READY)
 
 
 @pytest.fixture(scope="module")

@@ -8,14 +8,15 @@ from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from ballpit.log.types import Pose
-from ballpit.pipeline.kinematics.config import READY_JOINTS, KinematicsConfig
+from ballpit.pipeline import robot
+from ballpit.pipeline.kinematics.config import KinematicsConfig
 from ballpit.pipeline.kinematics.planner import STATES
 from ballpit.pipeline.kinematics.stage import plan_pour
 from ballpit.pipeline.robot import ARM_JOINTS, FINGER_JOINTS, PandaArm, panda_urdf_path
 
 PIT = np.array([0.0, 0.55, 0.0])
 CONTAINER = np.array([0.5, 0.0, 0.05])
-READY = np.array(READY_JOINTS)
+READY = np.array(robot.READY)
 KEYFRAMES = ["initial", "pregrasp", "grasp", "lift", "pit", "pour", "level", "return", "home"]
 # A coarser trajectory for the tests that only need some plan: a third of the tracking work.
 QUICK = KinematicsConfig(trajectory_rate_hz=20.0)

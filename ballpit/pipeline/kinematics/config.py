@@ -15,12 +15,9 @@ from typing import Literal
 from pydantic import Field, field_validator
 
 from ballpit.configbase import Section
+from ballpit.pipeline.robot import READY, Joints7
 
 Vec3 = tuple[float, float, float]
-Joints7 = tuple[float, float, float, float, float, float, float]
-
-# The Panda's usual "ready" configuration: elbow up, hand pointing down, mid-range joints.
-READY_JOINTS: Joints7 = (0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785)
 
 
 class StateDurations(Section):
@@ -49,7 +46,7 @@ class KinematicsConfig(Section):
     joint_limit_margin: float = Field(0.02, ge=0.0, le=0.2)  # rad kept clear of each URDF limit
     posture_gain: float = Field(0.05, ge=0.0, le=1.0)  # null-space pull per keyframe iteration
     tracking_posture_gain: float = Field(0.5, ge=0.0, le=10.0)  # 1/s, along Cartesian paths
-    home_joints: Joints7 = READY_JOINTS  # the posture of the null-space term and the home state
+    home_joints: Joints7 = READY  # the posture of the null-space term and the home state
     ik_position_tolerance_mm: float = Field(1.0, gt=0.0)
     ik_rotation_tolerance_deg: float = Field(1.0, gt=0.0)
     ik_max_iterations: int = Field(200, ge=1, le=10000)
