@@ -120,3 +120,22 @@ def test_balanced_loading_raises_the_occupied_share(tmp_path):
 def test_an_empty_directory_is_refused(tmp_path):
     with pytest.raises(ValueError, match="no shards"):
         load_shapes(tmp_path)
+
+
+def test_shards_are_the_same_bytes_whenever_they_are_built(tmp_path, monkeypatch):
+    """Zip members carry no build time (numpy's savez stamps the clock's), so the data set's hash
+    names its samples: a build "a day later" gives the same hash."""
+    import time
+    import zipfile
+
+    from ballpit.training.shapes import shapes_sha256
+
+    build_shapes(tmp_path / "now", count=2, seed=0, settings=SMALL)
+    later = time.time() + 86_400
+    monkeypatch.setattr(time, "time", lambda: later)
+    build_shapes(tmp_path / "later", count=2, seed=0, settings=SMALL)
+    assert shapes_sha256(tmp_path / "now") == shapes_sha256(tmp_path / "later")
+    with zipfile.ZipFile(tmp_path / "now" / "shard-00000.npz") as archive:
+        assert {info.date_time for info in archive.infolist()} == {(1980, 1, 1, 0, 0, 0)}
+    build_shapes(tmp_path / "other", count=2, seed=1, settings=SMALL)
+    assert shapes_sha256(tmp_path / "other") != shapes_sha256(tmp_path / "now")

@@ -22,13 +22,15 @@ def datasets_shapes(
 ) -> None:
     """Build the occupancy training set from the container library's train split: partial
     clouds seen as the world's cameras see them, and occupancy samples near the surface."""
-    from ballpit.training.shapes import build_shapes
+    from ballpit.training.shapes import build_shapes, shapes_sha256
 
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out} is a file: give a directory for the shards")
     try:
-        shards = build_shapes(out, count, seed, workers)
+        shards = build_shapes(out, count, seed, workers, progress=True)
     except ValueError as err:
         raise UserError(str(err)) from None
-    typer.echo(f"{out}: {count} samples in {len(shards)} shards")
+    typer.echo(f"{out}: {count} samples in {len(shards)} shard{'s' if len(shards) != 1 else ''}, sha256 {shapes_sha256(out)}")
 
 
 @train_app.command("lndf")

@@ -13,7 +13,6 @@ fixed order, so the same demo set always gives the same bytes.
 
 from __future__ import annotations
 
-import io
 import json
 import zipfile
 from dataclasses import dataclass, field
@@ -22,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from ballpit.datasets.npz import write_npz
 from ballpit.errors import UserError
 
 FORMAT_VERSION = 1
@@ -73,15 +73,8 @@ class DemoSet:
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         entries = {"header": np.frombuffer(json.dumps(self.header(), sort_keys=True).encode(), dtype=np.uint8)}
-        entries.update({name: np.ascontiguousarray(getattr(self, name)) for name in _ARRAYS})
-        with zipfile.ZipFile(path, "w") as archive:
-            for name, array in entries.items():
-                buffer = io.BytesIO()
-                np.lib.format.write_array(buffer, array, allow_pickle=False)
-                info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
-                info.compress_type = zipfile.ZIP_DEFLATED
-                archive.writestr(info, buffer.getvalue())
-        return path
+        entries.update({name: getattr(self, name) for name in _ARRAYS})
+        return write_npz(path, entries, compress=True)
 
     @staticmethod
     def load(path: str | Path) -> DemoSet:

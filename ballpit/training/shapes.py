@@ -16,21 +16,25 @@ an episode's container (at the world's container position, random yaw, a small t
   because the walls are a few millimetres thin), half uniform in the box around the container,
   labelled by `Container.occupancy`.
 
-All arrays are in the world frame. Shards are `.npz` files of `shard_size` samples each.
+All arrays are in the world frame. Shards are `.npz` files of `shard_size` samples each, written
+with fixed zip metadata, so that a build's bytes, and `shapes_sha256` of them, name the data set.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
-from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 import open3d as o3d
+from tqdm import tqdm
 
 from ballpit.datasets.containers import CLASSES, Container
+from ballpit.datasets.npz import write_npz
 from ballpit.datasets.splits import split_container
 from ballpit.record.cameras import extrinsics, intrinsics
 from ballpit.record.config import CameraConfig, CamerasConfig, WorldConfig
@@ -186,40 +190,69 @@ def surface_samples(container: Container, count: int, rng: np.random.Generator) 
     return np.concatenate(found)[:count]
 
 
-def _build_shard(args: tuple[Path, int, int, int, ShapesSettings]) -> Path:
+def _build_shard(args: tuple[Path, int, int, int, ShapesSettings], on_sample: Callable[[], object] | None = None) -> Path:
     out_dir, seed, start, stop, settings = args
-    path = out_dir / f"shard-{start // settings.shard_size:05d}.npz"
+    path = shard_path(out_dir, start // settings.shard_size)
     if path.exists():  # shards are deterministic: an existing one is already right
         return path
-    samples = [make_sample(seed, i, settings) for i in range(start, stop)]
-    tmp = path.with_suffix(".tmp.npz")
-    np.savez(
-        tmp,
-        cloud=np.stack([s.cloud for s in samples]),
-        points=np.stack([s.points for s in samples]),
-        occupancy=np.stack([s.occupancy for s in samples]),
-    )
-    tmp.replace(path)  # a crash mid-write leaves no half shard behind
+    samples = []
+    for i in range(start, stop):
+        samples.append(make_sample(seed, i, settings))
+        if on_sample is not None:
+            on_sample()
+    write_npz(path, {
+        "cloud": np.stack([s.cloud for s in samples]),
+        "points": np.stack([s.points for s in samples]),
+        "occupancy": np.stack([s.occupancy for s in samples]),
+    })
     return path
 
 
+def shard_path(out_dir: Path, k: int) -> Path:
+    return out_dir / f"shard-{k:05d}.npz"
+
+
 def build_shapes(
-    out_dir: Path, count: int, seed: int = 0, workers: int = 1, settings: ShapesSettings = ShapesSettings()
+    out_dir: Path,
+    count: int,
+    seed: int = 0,
+    workers: int = 1,
+    settings: ShapesSettings = ShapesSettings(),
+    *,
+    progress: bool = False,
 ) -> list[Path]:
     """Write samples [0, count) of data set `seed` as shards in `out_dir` (resumable: finished
-    shards are kept); return the shard paths in order."""
-    out_dir.mkdir(parents=True, exist_ok=True)
+    shards are kept); return the shard paths in order. `progress` shows a bar of samples."""
     manifest = {"seed": seed, "count": count, "settings": asdict(settings)}
     manifest_path = out_dir / "manifest.json"
     if manifest_path.exists() and json.loads(manifest_path.read_text()) != json.loads(json.dumps(manifest)):
         raise ValueError(f"{out_dir} holds a different data set ({manifest_path}); use another directory")
+    out_dir.mkdir(parents=True, exist_ok=True)
     manifest_path.write_text(json.dumps(manifest, indent=2))
     size = settings.shard_size
     jobs = [(out_dir, seed, s, min(s + size, count), settings) for s in range(0, count, size)]
-    if workers <= 1:
-        return [_build_shard(job) for job in jobs]
-    with ProcessPoolExecutor(workers) as pool:
-        return list(pool.map(_build_shard, jobs))
+    done = sum(stop - start for _, _, start, stop, _ in jobs if shard_path(out_dir, start // size).exists())
+    with tqdm(total=count, initial=done, desc=f"shapes {out_dir.name}", unit="sample", disable=not progress) as bar:
+        if workers <= 1:
+            return [_build_shard(job, lambda: bar.update(1)) for job in jobs]
+        with ProcessPoolExecutor(workers) as pool:
+            futures = {pool.submit(_build_shard, job): job for job in jobs}
+            for future in as_completed(futures):
+                _, _, start, stop, _ = futures[future]
+                future.result()
+                bar.update(stop - start)
+        return [f.result() for f in futures]
+
+
+def shapes_sha256(out_dir: Path) -> str:
+    """The data set's hash: sha256 of its shard files concatenated in order (the shards are
+    the same bytes whenever the same samples are built, `ballpit.datasets.npz`)."""
+    h = hashlib.sha256()
+    for path in sorted(out_dir.glob("shard-*[0-9].npz")):
+        with open(path, "rb") as f:
+            while block := f.read(1 << 20):
+                h.update(block)
+    return h.hexdigest()
 
 
 def load_shapes(
