@@ -18,3 +18,12 @@ class ConfigError(UserError):
 
 class LogFormatError(UserError):
     """A file that is not an episode log of ours, or that cannot be read."""
+
+
+class CorruptLogError(LogFormatError):
+    """A log whose bytes were changed: a checksum fails or a record cannot be read. `damage`
+    lists the damaged parts (`ballpit.log.integrity.Damage`)."""
+
+    def __init__(self, message: str, damage: list | None = None) -> None:
+        super().__init__(message)
+        self.damage = list(damage or [])

@@ -21,7 +21,7 @@ from conftest import make_card, make_frame
 
 COLUMNS = [
     "episode_id", "kind", "object_class", "object_instance", "seed", "yaw", "num_balls",
-    "success", "failure_mode", "secondary", "evidence", "warnings", "balls_total", "balls_in_pit", "complete",
+    "success", "failure_mode", "secondary", "evidence", "warnings", "balls_total", "balls_in_pit", "complete", "recovered",
     "status_perception", "time_perception_s", "status_grasping", "time_grasping_s", "status_kinematics", "time_kinematics_s",
     "mask_iou", "cloud_precision", "cloud_coverage", "grasp_energy", "grasp_feasible", "grasp_feasible_candidates",
     "grasp_distance_mm", "grasp_angle_deg", "ik_position_error_max_mm", "ik_rotation_error_max_deg", "manipulability_min",
@@ -40,7 +40,7 @@ def test_every_column_is_there_and_right(tmp_path):
     assert (row["object_class"], row["object_instance"], row["seed"], row["yaw"], row["num_balls"]) == ("mug", "mug-7", 11, 0.35, 1)
     assert row["success"] and row["failure_mode"] == "" and row["secondary"] == f.IK_NOT_CONVERGED and row["evidence"] == ""
     assert row["warnings"] == "contact_before_grasp,ik_not_converged"
-    assert (row["balls_total"], row["balls_in_pit"], row["complete"]) == (1, 1, True)
+    assert (row["balls_total"], row["balls_in_pit"], row["complete"], row["recovered"]) == (1, 1, True, False)
     assert [row[f"status_{s}"] for s in ("perception", "grasping", "kinematics")] == ["ok"] * 3
     assert [row[f"time_{s}_s"] for s in ("perception", "grasping", "kinematics")] == [0.4, 1.8, 2.5]
     assert row["mask_iou"] == pytest.approx(0.94)  # the camera without the container (NaN) is left out

@@ -147,8 +147,9 @@ def plot_failures(modes: pd.DataFrame, path: Path) -> None:
 def _provenance(table: pd.DataFrame, run_dir: Path) -> str:
     revisions = ", ".join(f"`{r[:12]}`" for r in dict.fromkeys(table["code_revision"]) if r) or "unknown"
     weights = ", ".join(f"`{w[:12]}`" for w in dict.fromkeys(table["weights_sha256"]) if w) or "unknown"
-    cut = int((~table["complete"]).sum())
+    cut, recovered = int((~table["complete"]).sum()), int(table["recovered"].sum())
     note = f"; {cut} log(s) cut short, read in recovery mode" if cut else ""
+    note += f"; {recovered} log(s) rewritten by `ballpit replay recover`" if recovered else ""
     return f"{len(table)} episodes from `{run_dir}`; code {revisions}; L-NDF weights {weights}{note}."
 
 

@@ -7,12 +7,14 @@ Only the small topics the table needs are decoded (outcome, events, planner tran
 records, perception quality, grasp candidates, pose and ground truth, kinematics diagnostics,
 final state): never an image, a cloud or the joints at sim rate, so hundreds of logs take
 seconds. A log cut short is read in recovery mode and flagged (`complete` is False); its missing
-outcome makes it `timeout_or_crash`.
+outcome makes it `timeout_or_crash`. A log that `ballpit replay recover` rewrote is complete but
+flagged `recovered` (what it dropped is in its `recovered` metadata); a damaged log is refused
+(`ballpit.errors.CorruptLogError`), never read as if it were whole.
 
 Columns, in order:
     episode_id, kind, object_class, object_instance, seed, yaw, num_balls   the episode card
     success, failure_mode, secondary, evidence, warnings                   `failures.classify`
-    balls_total, balls_in_pit, complete                                   outcome, file state
+    balls_total, balls_in_pit, complete, recovered                        outcome, file state
     status_<stage>, time_<stage>_s         per stage record: status and wall time (seconds);
                                            perception, grasping, kinematics, then any other
     mask_iou, cloud_precision, cloud_coverage      perception against the ground truth
@@ -239,6 +241,7 @@ def episode_row(path: str | Path, thresholds: Thresholds = Thresholds()) -> dict
         **_card_columns(log.card),
         **_verdict_columns(signals, thresholds),
         "complete": log.complete,
+        "recovered": log.recovered is not None,
         **_stage_columns(found),
         **_measure_columns(found, signals),
         **_final_columns(found, signals),

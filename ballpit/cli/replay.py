@@ -21,8 +21,10 @@ def replay_info(path: Annotated[Path, typer.Argument(help="An episode log (.mcap
     log = EpisodeReader(path, recover=True)
     card = log.card
     typer.echo(f"file      {path}")
-    status = "complete" if log.complete else f"TRUNCATED (recovered what precedes: {log.recovery_note})"
+    status = "complete" if log.complete else f"TRUNCATED (read what precedes: {log.recovery_note})"
     typer.echo(f"status    {status}")
+    if log.recovered is not None:
+        typer.echo(f"recovered {recovered_line(log.recovered)}")
     typer.echo(f"episode   {card.episode_id} ({card.kind})")
     typer.echo(f"object    {card.object_class} / {card.object_instance}, yaw {card.yaw:.3f} rad, {card.num_balls} ball(s)")
     typer.echo(f"seed      {card.seed}")
@@ -38,6 +40,13 @@ def replay_info(path: Annotated[Path, typer.Argument(help="An episode log (.mcap
         typer.echo(f"{i.topic:<{width}}  {i.count:>7}  {i.start:>9.3f}  {i.end:>9.3f}  {i.schema}")
 
 
+def recovered_line(note: dict) -> str:
+    """What `replay recover` did to make a file, in one line."""
+    dropped = note.get("dropped") or []
+    what = f"; dropped {len(dropped)} damaged part(s): {', '.join(d['what'] for d in dropped)}" if dropped else ""
+    return f"from {note.get('source', '?')} ({note.get('state', '?')}{what})"
+
+
 @app.command("recover")
 def replay_recover(
     broken: Annotated[Path, typer.Argument(help="A log cut short (the writer was killed).")],
@@ -47,7 +56,9 @@ def replay_recover(
     from ballpit.log.recover import recover
 
     report = recover(broken, fixed)
-    state = "was truncated" if report.was_truncated else "was complete already"
+    for damage in report.dropped:
+        typer.echo(f"dropped: {damage.describe()}")
+    state = {"damaged": "was damaged", "cut short": f"was {report.stopped_by}", "intact": "was complete and intact"}[report.state]
     typer.echo(f"{fixed}: {report.messages} messages, {report.metadata} metadata, {report.attachments} attachments ({broken} {state})")
 
 

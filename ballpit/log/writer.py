@@ -91,7 +91,9 @@ class EpisodeWriter:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}[compression]
         self._file = open(self.path, "wb")  # noqa: SIM115 (closed in close())
-        self._mcap = Writer(self._file, chunk_size=chunk_size, compression=comp)
+        # enable_data_crcs: the DataEnd record carries a CRC of the whole data section, the one
+        # check that covers the header and metadata records (ballpit.log.integrity)
+        self._mcap = Writer(self._file, chunk_size=chunk_size, compression=comp, enable_data_crcs=True)
         self._mcap.start(profile=PROFILE, library=f"ballpit {package_versions().get('ballpit', '?')}")
         self._mcap.add_metadata("episode", card_to_metadata(card))
         self._mcap.add_metadata("config", {"json": config_json})
