@@ -46,9 +46,12 @@ class Config(Section):
         world = data.get("world") or {}
         world = world.model_dump() if isinstance(world, BaseModel) else world
         perception = data.get("perception") or {}
-        if isinstance(perception, BaseModel):
+        if isinstance(perception, BaseModel) or not isinstance(world, dict) or not isinstance(perception, dict):
+            return data  # a section given as something else: validation says so
+        geometric = perception.get("geometric") or {}
+        if not isinstance(geometric, dict):
             return data
-        geometric = dict(perception.get("geometric") or {})
+        geometric = dict(geometric)
         follows = {"expected_position": "container_position", "ball_radius": "ball_radius"}
         changed = {k: world[w] for k, w in follows.items() if k not in geometric and w in world}
         if not changed:
@@ -73,6 +76,8 @@ def _format_error(err: ValidationError) -> str:
     kind = first["type"]
     if kind == "extra_forbidden":
         return f"unknown config key '{key}'"
+    if kind == "model_type":
+        return f"config key '{key}' is a section, not a value: set its keys ({key}.NAME=VALUE)"
     given = first.get("input")
     given_text = f" (got {given!r})" if not isinstance(given, dict) else ""
     return f"config key '{key}': {first['msg'].lower()}{given_text}"
@@ -86,7 +91,8 @@ def build_config(data: dict[str, Any] | None = None) -> Config:
         raise ConfigError(_format_error(err)) from None
 
 
-def _parse_value(text: str) -> Any:
+def parse_value(text: str) -> Any:
+    """An override's value as YAML reads it (`7`, `0.5`, `true`, `[0.5, 0, 0]`; else the text)."""
     try:
         return yaml.safe_load(text) if text.strip() else ""
     except yaml.YAMLError:
@@ -110,7 +116,7 @@ def apply_overrides(data: dict[str, Any], overrides: Iterable[str]) -> dict[str,
             elif not isinstance(child, dict):
                 raise ConfigError(f"config key '{'.'.join(parts[: i + 1])}' has no sub-keys")
             node = child
-        node[parts[-1]] = _parse_value(value)
+        node[parts[-1]] = parse_value(value)
     return out
 
 

@@ -6,10 +6,39 @@ pydantic models so that types and ranges are checked when a config is built, and
 resolved config serialises to JSON for the episode log.
 """
 
-from pydantic import BaseModel, ConfigDict
+import types
+import typing
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, ValidationInfo, field_validator
+
+
+def _numeric(annotation: Any) -> bool:
+    """Whether a field of this type holds numbers (int or float, optional or in a tuple) and not
+    booleans."""
+    if annotation in (int, float):
+        return True
+    args = typing.get_args(annotation)
+    if typing.get_origin(annotation) in (typing.Union, types.UnionType):
+        return bool not in args and any(_numeric(a) for a in args)
+    if typing.get_origin(annotation) is tuple:
+        return bool(args) and all(_numeric(a) for a in args if a is not Ellipsis)
+    return False
 
 
 class Section(BaseModel):
     """A config section. Fields carry their defaults and ranges (`Field(ge=..., le=...)`)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
+
+    @field_validator("*", mode="before")
+    @classmethod
+    def _no_booleans_for_numbers(cls, value: Any, info: ValidationInfo) -> Any:
+        """pydantic takes `true` for 1 in a number field: `world.num_balls=true` is a mistake,
+        not one ball."""
+        if info.field_name is None or not _numeric(cls.model_fields[info.field_name].annotation):
+            return value
+        items = value if isinstance(value, (list, tuple)) else (value,)
+        if any(isinstance(v, bool) for v in items):
+            raise ValueError("a boolean is not a number")
+        return value

@@ -7,13 +7,17 @@ status 2; anything else is a bug and keeps its traceback.
 
 from __future__ import annotations
 
-import os
 import sys
 
 import typer
 
 from ballpit.cli import analysis, config, record, replay, training
 from ballpit.errors import UserError
+from ballpit.record.quiet import import_pybullet_quietly
+
+# The base of click's errors (bad or missing parameters, unknown commands), as the click that this
+# typer uses has it (typer 0.29 carries its own copy of click, and does not export the base).
+_CLICK_ERROR = next(c for c in typer.BadParameter.__mro__ if c.__name__ == "ClickException")
 
 app = typer.Typer(
     help="Record, replay and analyse a Ballpit-NDF pouring pipeline (PyBullet + MCAP + Rerun).",
@@ -31,26 +35,31 @@ app.add_typer(training.train_app, name="train")
 app.add_typer(config.app, name="config")
 
 
-def _import_pybullet_quietly() -> None:
-    """pybullet prints its build time on stderr when imported; import it once with stderr
-    closed, so that the command's stderr holds only what it has to say."""
-    saved, devnull = os.dup(2), os.open(os.devnull, os.O_WRONLY)
-    os.dup2(devnull, 2)
-    try:
-        import pybullet  # noqa: F401
-    finally:
-        os.dup2(saved, 2)
-        os.close(saved)
-        os.close(devnull)
-
-
 def main(argv: list[str] | None = None) -> None:
-    _import_pybullet_quietly()
+    import_pybullet_quietly()
     try:
-        app(args=argv, prog_name="ballpit", standalone_mode=True)
+        # Not standalone: click's own errors (a bad flag value, a missing option) come here, to be
+        # said on one line like every other error, instead of in a usage box.
+        code = app(args=argv, prog_name="ballpit", standalone_mode=False)
+    except _CLICK_ERROR as err:
+        ctx = getattr(err, "ctx", None)
+        if type(err).__name__ == "NoArgsIsHelpError" and ctx is not None:
+            typer.echo(ctx.get_help())  # `ballpit record` alone: its help, as always
+            sys.exit(2)
+        where = f" (see `{ctx.command_path} --help`)" if ctx is not None else ""
+        message = " ".join(err.format_message().split()).rstrip(".")
+        typer.echo(f"ballpit: error: {message}{where}", err=True)
+        sys.exit(err.exit_code)
+    except typer.Abort:
+        typer.echo("ballpit: aborted", err=True)
+        sys.exit(1)
     except UserError as err:
         typer.echo(f"ballpit: error: {err}", err=True)
         sys.exit(err.exit_code)
+    if code == 130:
+        typer.echo("ballpit: interrupted", err=True)
+    if code:
+        sys.exit(code)
 
 
 if __name__ == "__main__":
