@@ -1,4 +1,12 @@
-"""`ballpit main`, `ballpit record ...` and `ballpit evaluate`: commands that record episodes."""
+"""`ballpit main`, `ballpit record ...` and `ballpit evaluate`: commands that record episodes.
+
+One style for all of them: what to run as flags (`--object`/`--classes`, `--episodes`, `--seed`,
+`--workers`, `--out`), how as YAML files (`-c`, in order) and then `key=value` overrides. A flag
+and a config key that say the same thing must agree. `evaluate` also takes its settings as bare
+words (`classes=mug episodes=100 seed=0 workers=2`), as it always has; a word and a flag for the
+same setting must agree too. Everything that can be checked is checked before the run directory
+is made (`ballpit.record.run.record_run`).
+"""
 
 from __future__ import annotations
 
@@ -7,14 +15,28 @@ from typing import Annotated
 
 import typer
 
-from ballpit.cli.common import ConfigFiles, Overrides
+from ballpit.cli.common import ConfigFiles, Overrides, given_keys, refuse_disagreement, refuse_keys
 from ballpit.errors import UserError
 
 app = typer.Typer(help="Record episodes: evaluations and scripted demonstrations.", no_args_is_help=True)
 
 
 MAIN_CLASSES = ("mug", "basket", "bowl")
+PER_EPISODE = ("world.object_class", "world.object_instance")  # what a run sets for each of its episodes
 
+
+def _run_config(config: list[Path], overrides: list[str]):
+    """The config of a run: each episode sets its own container, so config keys that would say
+    otherwise are refused rather than silently overridden."""
+    from ballpit.config import load_config
+
+    refuse_keys(given_keys(config, overrides), PER_EPISODE, "is set per episode by the run (--object / --classes)")
+    return load_config(config, overrides)
+
+
+def _say_plan(plan) -> None:
+    if plan.note():
+        typer.echo(plan.note(), err=True)
 
 
 def main_job(
@@ -24,18 +46,17 @@ def main_job(
     config: ConfigFiles = None,
 ) -> None:
     """The main job: one evaluation episode per class on the embedded defaults, then where the logs are."""
-    from ballpit.config import load_config
     from ballpit.record.run import eval_specs, record_run
     from ballpit.replay.view import build_view
 
-    cfg = load_config(config or [], overrides or [])
+    cfg = _run_config(config or [], overrides or [])
     specs = [s for cls in MAIN_CLASSES for s in eval_specs(cls, 1, seed)]
-    index = record_run(out, cfg, specs)
+    index = record_run(out, cfg, specs, on_plan=_say_plan)
     _print_outcomes(out, index)
     logs = [out / p for p in index["path"]]
     rrd = out / "main.rrd"
     if rrd.exists():
-        rrd.unlink()  # derived from the logs, rebuilt every time
+        rrd.unlink()  # derived from the run's logs, like its index: rebuilt every time
     build_view(logs, rrd, "save")
     typer.echo(f"Rerun recording of the {len(logs)} episodes: {rrd}  (open it with: rerun {rrd})")
 
@@ -47,7 +68,7 @@ def _print_outcomes(out: Path, index) -> None:
     for row in table.itertuples():
         verdict = "success" if row.success else f"FAILED ({row.failure_mode})"
         typer.echo(f"{row.episode_id:<28} {row.object_class:<7} {verdict:<34} {row.path}")
-    typer.echo(f"\n{int(table['success'].sum())}/{len(table)} succeeded; index: {out / 'index.parquet'}")
+    typer.echo(f"\n{int(table['success'].sum()) if len(table) else 0}/{len(table)} succeeded; index: {out / 'index.parquet'}")
     if len(table):
         first = table.iloc[0]["path"]
         typer.echo(f"inspect one in Rerun:  ballpit replay view {first} --save {Path(first).with_suffix('.rrd')}")
@@ -63,18 +84,17 @@ def record_eval(
     config: ConfigFiles = None,
 ) -> None:
     """Record evaluation episodes on held-out instances; resumes an interrupted run."""
-    from ballpit.config import load_config
     from ballpit.record.run import eval_specs, record_run
 
-    cfg = load_config(config or [], overrides or [])
-    index = record_run(out, cfg, eval_specs(object_class, episodes, seed))
+    cfg = _run_config(config or [], overrides or [])
+    index = record_run(out, cfg, eval_specs(object_class, episodes, seed), on_plan=_say_plan)
     _print_outcomes(out, index)
 
 
 @app.command("demos")
 def record_demos_cmd(
-    n: Annotated[int, typer.Option("--n", min=1, help="How many demonstrations to keep.")] = 10,
-    out: Annotated[Path, typer.Option("--out", help="Directory for the demo logs and the demo set.")] = Path("runs/demos"),
+    n: Annotated[int | None, typer.Option("--n", min=1, help="How many demonstrations to keep (demo.num_demos; default 10).")] = None,
+    out: Annotated[Path, typer.Option("--out", help="Directory for the demo logs and the demo set (must not hold either).")] = Path("runs/demos"),
     overrides: Overrides = None,
     config: ConfigFiles = None,
 ) -> None:
@@ -82,7 +102,11 @@ def record_demos_cmd(
     from ballpit.config import load_config
     from ballpit.record.demos import record_demos
 
-    cfg = load_config(config or [], [f"demo.num_demos={n}", *(overrides or [])])
+    overrides = overrides or []
+    if n is not None:
+        refuse_disagreement(given_keys(config or [], overrides), "demo.num_demos", n, f"--n {n}")
+        overrides = [*overrides, f"demo.num_demos={n}"]
+    cfg = load_config(config or [], overrides)
     path, kept, attempts = record_demos(out, cfg)
     typer.echo(f"{kept} of {attempts} attempts held; demo set: {path} (use it with grasping.demos={path})")
 
@@ -104,32 +128,56 @@ def _split_evaluation_args(args: list[str]) -> tuple[dict[str, str], list[str]]:
     return settings, overrides
 
 
+def _setting(words: dict[str, str], key: str, flag: str, given, kind: type = str):
+    """An evaluation setting from its flag or its bare word (they must agree; None: neither)."""
+    if key not in words:
+        return given
+    word = words[key]
+    try:
+        value = kind(word)
+    except ValueError:
+        raise UserError(f"{key}={word}: expected a whole number") from None
+    if given is not None and given != value:
+        raise UserError(f"{flag} {given} and {key}={word} disagree: give one of them")
+    return value
+
+
 def evaluate(
-    args: Annotated[list[str] | None, typer.Argument(help="classes=mug,basket,bowl episodes=100 seed=0 executor=process|ray|serial workers=N ray_address=ADDR, and config key=value overrides.")] = None,
+    args: Annotated[list[str] | None, typer.Argument(help="Config key=value overrides; evaluation settings may also be given as "
+                                                          "classes=... episodes=... seed=... executor=... workers=... ray_address=...")] = None,
     out: Annotated[Path, typer.Option("--out", help="Run directory (resumed when it exists).")] = Path("runs/evaluation"),
+    classes: Annotated[str | None, typer.Option("--classes", help="Comma-separated classes (default mug,basket,bowl).")] = None,
+    episodes: Annotated[int | None, typer.Option("--episodes", help="Episodes per class (default 100).")] = None,
+    seed: Annotated[int | None, typer.Option("--seed", help="Seed of the run (default 0).")] = None,
+    executor: Annotated[str | None, typer.Option("--executor", help="process (default), serial or ray.")] = None,
+    workers: Annotated[int | None, typer.Option("--workers", help="Parallel workers (default: one per core / Ray CPU).")] = None,
+    ray_address: Annotated[str | None, typer.Option("--ray-address", help="A Ray cluster to join (auto, HOST:PORT, ray://HOST:PORT).")] = None,
+    config: ConfigFiles = None,
 ) -> None:
     """The paper's protocol: held-out instances, random yaw, balls dropped from random heights,
-    40 s, per class; in parallel, resumable, with the report at the end."""
-    from ballpit.config import load_config
+    40 s, per class; in parallel, resumable, with the report (in OUT/report) at the end."""
     from ballpit.record.executors import make_executor
 
-    settings, overrides = _split_evaluation_args(args or [])
-    classes = [c for c in settings.get("classes", "mug,basket,bowl").split(",") if c]
-    try:
-        episodes, seed = int(settings.get("episodes", 100)), int(settings.get("seed", 0))
-        workers = int(settings["workers"]) if "workers" in settings else None  # the executor's default
-    except ValueError as err:
-        raise UserError(f"evaluation setting: {err}") from None
-    cfg = load_config([], overrides)
+    words, overrides = _split_evaluation_args(args or [])
+    class_list = [c for c in (_setting(words, "classes", "--classes", classes) or "mug,basket,bowl").split(",") if c]
+    n = _setting(words, "episodes", "--episodes", episodes, int)
+    run_seed = _setting(words, "seed", "--seed", seed, int)
+    kind = _setting(words, "executor", "--executor", executor) or "process"
+    ray = _setting(words, "ray_address", "--ray-address", ray_address)
+    workers = _setting(words, "workers", "--workers", workers, int)  # None: the executor's default
+    n, run_seed = 100 if n is None else n, 0 if run_seed is None else run_seed
+    if not class_list:
+        raise UserError("classes: name at least one class")
+    cfg = _run_config(config or [], overrides)
+    from ballpit.record.run import eval_specs
+
+    specs = [s for cls in class_list for s in eval_specs(cls, n, run_seed)]
     # before the heavy imports below: a wrong executor setting is refused at once
-    executor = make_executor(settings.get("executor", "process"), workers, settings.get("ray_address"))
+    run_executor = make_executor(kind, workers, ray)
 
     from ballpit.analysis.report import write_report
-    from ballpit.record.run import eval_specs, record_run
+    from ballpit.record.run import record_run
 
-    specs = [s for cls in classes for s in eval_specs(cls, episodes, seed)]
-    index = record_run(out, cfg, specs, executor=executor)
-    typer.echo(f"{int(index['success'].sum())}/{len(index)} succeeded")
-    typer.echo(f"report: {write_report(out, out / 'report')}")
-
-
+    index = record_run(out, cfg, specs, executor=run_executor, on_plan=_say_plan)
+    typer.echo(f"{int(index['success'].sum()) if len(index) else 0}/{len(index)} succeeded")
+    typer.echo(f"report: {write_report(out, out / 'report', overwrite=True)}")

@@ -84,7 +84,8 @@ class DemoSet:
                 header = json.loads(bytes(data["header"]).decode())
                 arrays = {name: data[name] for name in _ARRAYS}
         except (OSError, KeyError, ValueError, zipfile.BadZipFile) as err:
-            raise DemoSetError(f"{path} is not a readable demo set: {err}") from None
+            raise DemoSetError(f"{path} is not a demo set ({_what_it_is(path, err)}): a demo set is the .npz file "
+                               "`ballpit record demos --out DIR` writes (DIR/mug_handle.npz)") from None
         if header.get("format") != "ballpit.demoset" or header.get("version") != FORMAT_VERSION:
             raise DemoSetError(f"{path}: unsupported demo set format {header.get('format')} v{header.get('version')}")
         return DemoSet(
@@ -95,6 +96,21 @@ class DemoSet:
             meta=header["meta"],
             **arrays,
         )
+
+
+def _what_it_is(path: Path, err: Exception) -> str:
+    """What a file that failed to load as a demo set is, in words (numpy's own message about
+    pickles says nothing useful here)."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(8)
+    except OSError as exc:
+        return f"unreadable: {exc.strerror or exc}"
+    if head.startswith(b"\x89MCAP"):
+        return "it is an MCAP file, an episode log"
+    if not head.startswith(b"PK"):
+        return "it is not an .npz archive"
+    return f"an .npz archive without the demo set's arrays: {err}" if isinstance(err, KeyError) else f"a damaged .npz archive: {err}"
 
 
 def default_demo_path(target: str = "handle", object_class: str = "mug") -> Path:

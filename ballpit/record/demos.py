@@ -41,9 +41,14 @@ def log_demo(path: Path, result: DemoResult, config: Config) -> None:
 def record_demos(out: Path, config: Config, progress: bool = True) -> tuple[Path, int, int]:
     """Record demonstrations into `out`; returns (demo set path, kept, attempted)."""
     out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out} is a file: give a directory for the demos")
     demo_set_path = out / f"{config.demo.object_class}_{config.demo.target}.npz"
     if demo_set_path.exists():
         raise UserError(f"{demo_set_path} exists already: choose another --out")
+    earlier = sorted((out / "episodes").glob("demo-*.mcap")) if (out / "episodes").is_dir() else []
+    if earlier:
+        raise UserError(f"{out / 'episodes'} holds the logs of an earlier recording ({earlier[0].name}, ...): choose another --out")
     (out / "episodes").mkdir(parents=True, exist_ok=True)
     kept: list[DemoResult] = []
     attempts = 0

@@ -2,6 +2,7 @@
 
     runs/NAME/
       run.json              the run's resolved config and episode list: a resumed run must match
+                            (the same episodes, or more of them: `plan_run`)
       episodes/<id>.mcap    one log per episode
       episodes/<id>.broken-<k>.mcap   what an interrupted episode had left, recovered and kept
       index.parquet         one row per finished episode: card, outcome, stage times
@@ -14,7 +15,8 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import asdict
+from collections.abc import Callable, Iterable
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -22,22 +24,29 @@ import pandas as pd
 from tqdm import tqdm
 
 from ballpit.config import Config
+from ballpit.datasets.splits import SPLIT_CLASSES
 from ballpit.errors import UserError
 from ballpit.log import topics
 from ballpit.log.reader import EpisodeReader
 from ballpit.log.recover import recover
 from ballpit.record.executors import Executor, SerialExecutor
 from ballpit.record.runner import EpisodeSpec
+from ballpit.stages.preflight import check_files
 from ballpit.stages.resources import Resources
 
 CLASS_IDS = {"mug": 0, "basket": 1, "bowl": 2, "cup": 3, "bottle": 4, "box": 5}
 INSTANCES = 1_000_000  # instances per class in the eval split
+SPEC_FIELDS = tuple(f.name for f in fields(EpisodeSpec))
 
 
 def eval_specs(object_class: str, episodes: int, seed: int, kind: str = "eval") -> list[EpisodeSpec]:
     """The episodes of an evaluation: held-out instances, each with its own derived seed."""
     if object_class not in CLASS_IDS:
         raise UserError(f"unknown object class {object_class!r} (known: {', '.join(CLASS_IDS)})")
+    if episodes < 1:
+        raise UserError(f"episodes={episodes}: a run has at least 1 episode")
+    if seed < 0:
+        raise UserError(f"seed={seed}: a seed is a whole number from 0 up")
     specs = []
     for i in range(episodes):
         derived = np.random.SeedSequence([seed, CLASS_IDS[object_class], i]).generate_state(2)
@@ -53,28 +62,101 @@ def eval_specs(object_class: str, episodes: int, seed: int, kind: str = "eval") 
     return specs
 
 
+def check_classes(config: Config, classes: Iterable[str]) -> None:
+    """Each class is one the world can build in its split (`world.object_split`) and, with the
+    grounded_sam backend, has a prompt: refused before anything runs."""
+    if config.world.object_mesh:
+        return  # an external mesh is the container whatever the class says
+    split = config.world.object_split
+    for name in dict.fromkeys(classes):
+        if name not in SPLIT_CLASSES[split]:
+            hint = "; world.object_split=train records training instances of it" if name in SPLIT_CLASSES["train"] else ""
+            raise UserError(f"class {name!r} has no instances in the {split} split, which has {', '.join(SPLIT_CLASSES[split])}{hint}")
+        if config.perception.backend == "grounded_sam":
+            config.perception.prompt(name)
+
+
 def _run_record(config: Config, specs: list[EpisodeSpec]) -> dict:
     return {"config": json.loads(config.to_json()), "episodes": [asdict(s) for s in specs]}
 
 
-def prepare_run_dir(out: Path, config: Config, specs: list[EpisodeSpec]) -> None:
-    """Create the run directory, or check that an existing one is this same run."""
-    record = _run_record(config, specs)
+def read_run_record(path: Path) -> dict:
+    """An existing run.json, checked to be one: {"config": {...}, "episodes": [spec, ...]}."""
+    fix = "remove it (the command that made the run writes it again) or choose another --out"
+    try:
+        record = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise UserError(f"{path} is unreadable ({err}): {fix}") from None
+    if not isinstance(record, dict) or not isinstance(record.get("config"), dict) or not isinstance(record.get("episodes"), list):
+        raise UserError(f"{path} is not a run record (no config and episode list): {fix}")
+    for entry in record["episodes"]:
+        if not isinstance(entry, dict) or set(entry) != set(SPEC_FIELDS):
+            raise UserError(f"{path} is not a run record (an episode entry without {', '.join(SPEC_FIELDS)}): {fix}")
+    return record
+
+
+@dataclass(frozen=True)
+class RunPlan:
+    """What a run directory will hold: every episode of the run (its run.json), and how many of
+    them this command added to an existing run."""
+
+    specs: list[EpisodeSpec]
+    added: int
+    existing: int
+
+    def note(self) -> str:
+        """What resuming does, in words ("" for a new run or a plain resumption)."""
+        if self.existing and self.added:
+            return f"the run planned {self.existing} episodes; it now plans {self.existing + self.added} (the {self.added} new ones are recorded)"
+        return ""
+
+
+def _has_logs(out: Path) -> bool:
+    return any((out / "episodes").glob("*.mcap")) if (out / "episodes").is_dir() else False
+
+
+def plan_run(out: Path, config: Config, specs: list[EpisodeSpec]) -> RunPlan:
+    """The run `out` will hold when it records `specs`; refuses (`UserError`) a directory that
+    holds another run. Writes nothing.
+
+    A new directory (or one with a run.json but no episode log yet: nothing recorded can disagree)
+    gets `specs`. An existing run is resumed with the same config and the same episodes, or
+    extended with more of them (more episodes, more classes); fewer or other episodes than it
+    holds are refused, so that its run.json and its index always describe every log in it."""
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out} is a file: give a directory for the run")
     path = out / "run.json"
-    if path.exists():
-        try:
-            old = json.loads(path.read_text())
-        except (OSError, json.JSONDecodeError) as err:
-            raise UserError(f"{path} is unreadable ({err}): remove it or choose another --out") from None
-        if old["config"] != record["config"]:
-            raise UserError(f"{out} holds a run with another config: choose another --out")
-        known = {e["episode_id"]: e for e in old["episodes"]}
-        clash = [s.episode_id for s in specs if s.episode_id in known and known[s.episode_id] != asdict(s)]
-        if clash:
-            raise UserError(f"{out}: episode {clash[0]} was planned differently in the existing run")
-        record["episodes"] = old["episodes"] + [asdict(s) for s in specs if s.episode_id not in known]
+    if not path.exists():
+        return RunPlan(list(specs), len(specs), 0)
+    old = read_run_record(path)
+    if not _has_logs(out):
+        return RunPlan(list(specs), len(specs), 0)
+    if old["config"] != json.loads(config.to_json()):
+        raise UserError(f"{out} holds a run with another config: choose another --out (or `ballpit config show` both to compare)")
+    planned = [EpisodeSpec(**e) for e in old["episodes"]]
+    known = {s.episode_id: s for s in planned}
+    asked = {s.episode_id for s in specs}
+    clash = [s.episode_id for s in specs if s.episode_id in known and known[s.episode_id] != s]
+    if clash:
+        raise UserError(f"{out}: episode {clash[0]} was planned differently in the existing run")
+    missing = [s.episode_id for s in planned if s.episode_id not in asked]
+    if missing:
+        other = [s.episode_id for s in specs if s.episode_id not in known]
+        what = f"other episodes ({other[0]}, ...) than the {len(planned)} it holds" if other else f"{len(specs)} of its {len(planned)} episodes"
+        raise UserError(f"{out} holds a run of {len(planned)} episodes ({planned[0].episode_id} ... {planned[-1].episode_id}); "
+                        f"this command asks for {what}: resume it with the same classes, episodes and seed (or more episodes), "
+                        "or choose another --out")
+    added = [s for s in specs if s.episode_id not in known]
+    return RunPlan(planned + added, len(added), len(planned))
+
+
+def prepare_run_dir(out: Path, config: Config, specs: list[EpisodeSpec]) -> RunPlan:
+    """Create the run directory, or check that an existing one is this same run (`plan_run`),
+    and write its run.json."""
+    plan = plan_run(out, config, specs)
     (out / "episodes").mkdir(parents=True, exist_ok=True)
-    _write_atomic(path, json.dumps(record, indent=1).encode())
+    _write_atomic(out / "run.json", json.dumps(_run_record(config, plan.specs), indent=1).encode())
+    return plan
 
 
 def _write_atomic(path: Path, data: bytes) -> None:
@@ -143,12 +225,23 @@ def record_run(
     progress: bool = True,
     executor: Executor | None = None,
     resources: Resources | None = None,
+    on_plan: Callable[[RunPlan], None] | None = None,
 ) -> pd.DataFrame:
-    """Record every episode of `specs` not yet finished in `out`; returns the run's index.
+    """Record every episode of the run in `out` not yet finished (`specs`, and those an existing
+    run already planned); returns the run's index.
 
-    The index is rewritten after every episode, so an interrupted run loses nothing finished."""
+    Everything that can be checked first is (`check_classes`, the files the config names unless
+    `resources` are given, `plan_run`) before anything is written. `on_plan` hears what the run
+    will hold. The index is rewritten after every episode, so an interrupted run loses nothing
+    finished, and it lists every finished episode of the run."""
     out = Path(out)
-    prepare_run_dir(out, config, specs)
+    check_classes(config, [s.object_class for s in specs])
+    if resources is None:
+        check_files(config)
+    plan = prepare_run_dir(out, config, specs)
+    if on_plan is not None:
+        on_plan(plan)
+    specs = plan.specs
     rows = {s.episode_id: index_row(p) for s in specs if finished(p := episode_path(out, s))}
     todo = [s for s in specs if s.episode_id not in rows]
     for spec in todo:

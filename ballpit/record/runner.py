@@ -42,8 +42,9 @@ from ballpit.record.monitor import EpisodeMonitor, Observation
 from ballpit.record.scene import Scene, container_for, plan_scene
 from ballpit.record.world import World
 from ballpit.stages.call import StageRun, call_stage
+from ballpit.stages.names import PIPELINE, StageName
 from ballpit.stages.resources import Resources
-from ballpit.stages.table import PIPELINE, StageName, stage_for
+from ballpit.stages.table import stage_for
 
 OBJECTS_RATE_HZ = 30.0  # object poses, contacts and the monitor: enough to see any event
 SURFACE_SAMPLES = 60_000  # about 1 mm apart on a mug: well under the 5 mm precision tolerance

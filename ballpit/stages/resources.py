@@ -14,13 +14,11 @@ from __future__ import annotations
 
 import hashlib
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
 from ballpit.config import Config
-from ballpit.datasets.demos import DemoSet, default_demo_path
-from ballpit.errors import UserError
+from ballpit.datasets.demos import DemoSet
 from ballpit.pipeline.grasping.config import GraspingConfig
 from ballpit.pipeline.grasping.model import LNDF, load_model
 from ballpit.pipeline.grasping.query_points import query_points_from_config
@@ -28,25 +26,9 @@ from ballpit.pipeline.grasping.stage import GraspDemo, demo_targets
 from ballpit.pipeline.perception.backends.grounded_sam import GroundedSamModels, load_models
 from ballpit.pipeline.perception.config import PerceptionConfig
 from ballpit.pipeline.robot import PandaArm
+from ballpit.stages.preflight import DEFAULT_WEIGHTS, demos_path, weights_path
 
-WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "assets" / "weights"
-DEFAULT_WEIGHTS = WEIGHTS_DIR / "lndf.safetensors"
-
-
-def weights_path(name: str) -> Path:
-    path = DEFAULT_WEIGHTS if name == "default" else Path(name)
-    if not path.is_file():
-        hint = " (the package ships none yet: train them with `ballpit train lndf`)" if name == "default" else ""
-        raise UserError(f"grasping.weights: no weights file at {path}{hint}")
-    return path
-
-
-def demos_path(name: str) -> Path:
-    path = default_demo_path() if name == "default" else Path(name)
-    if not path.is_file():
-        raise UserError(f"grasping.demos: no demo set at {path}")
-    return path
-
+__all__ = ["DEFAULT_WEIGHTS", "Resources", "demos_path", "grasp_demos", "weights_path"]
 
 def grasp_demos(demo_set: DemoSet) -> list[GraspDemo]:
     """The demo set as the grasp stage takes it: clouds and world_from_grasp frames."""

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 
@@ -30,10 +30,8 @@ from ballpit.pipeline.grasping.stage import predict_grasp
 from ballpit.pipeline.kinematics.stage import KinematicsPlan, plan_episode
 from ballpit.pipeline.perception.stage import PerceptionResult, perceive
 from ballpit.stages import outputs
+from ballpit.stages.names import StageName
 from ballpit.stages.resources import Resources
-
-StageName = Literal["perception", "grasping", "kinematics"]
-PIPELINE: tuple[StageName, ...] = ("perception", "grasping", "kinematics")
 
 
 class MissingInput(UserError):

@@ -1,0 +1,98 @@
+"""What can be checked of a config before anything runs or is written: the files it names.
+
+    check_files(config)       # weights, demos, object mesh, detector, segmenter
+
+A command that runs episodes calls it (and `ballpit.record.run.check_classes`) before it creates its run directory, so a wrong path
+or class is refused in a second with one line, and leaves nothing behind (not minutes later, when
+the first episode loads it, with a run.json that then refuses the corrected command). Only
+what a file is (there, of the right kind, with the header it should have) is checked here, fast:
+no model is built and nothing is imported that a command would not import anyway.
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+from pathlib import Path
+
+from ballpit.config import Config
+from ballpit.datasets.demos import DemoSet, DemoSetError, default_demo_path
+from ballpit.errors import ConfigError, UserError
+from ballpit.pipeline.grasping.config import LNDFConfig
+
+WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "assets" / "weights"
+DEFAULT_WEIGHTS = WEIGHTS_DIR / "lndf.safetensors"
+MESH_SUFFIXES = (".obj", ".stl", ".urdf")
+_MAX_SAFETENSORS_HEADER = 100 * 1024 * 1024  # the format's own limit
+
+
+def weights_path(name: str) -> Path:
+    """The weights file `grasping.weights` names ("default": the shipped one)."""
+    path = DEFAULT_WEIGHTS if name == "default" else Path(name)
+    if not path.is_file():
+        hint = " (the package ships none yet: train them with `ballpit train lndf`)" if name == "default" else ""
+        raise UserError(f"grasping.weights: no weights file at {path}{hint}")
+    return path
+
+
+def demos_path(name: str) -> Path:
+    """The demo set `grasping.demos` names ("default": the shipped mug-handle demos)."""
+    path = default_demo_path() if name == "default" else Path(name)
+    if not path.is_file():
+        raise UserError(f"grasping.demos: no demo set at {path} (`ballpit record demos --out DIR` makes one: DIR/mug_handle.npz)")
+    return path
+
+
+def check_weights(path: Path) -> None:
+    """A safetensors file whose metadata holds an L-NDF architecture (what `save_model` writes)."""
+    why = ""
+    with open(path, "rb") as f:
+        head = f.read(8)
+        size = struct.unpack("<Q", head)[0] if len(head) == 8 else -1
+        if not 2 <= size <= min(_MAX_SAFETENSORS_HEADER, path.stat().st_size - 8):
+            why = "it is not a safetensors file"
+        else:
+            try:
+                header = json.loads(f.read(size))
+                architecture = header["__metadata__"]["lndf_config"]
+                LNDFConfig.model_validate_json(architecture)
+            except (ValueError, KeyError, TypeError):
+                why = "it is a safetensors file without an L-NDF architecture in its metadata"
+    if why:
+        raise UserError(f"grasping.weights: {path}: {why} (`ballpit train lndf` writes weights of ours)")
+
+
+def check_files(config: Config) -> None:
+    """Every file the config names is there and of its kind; raises `UserError` naming the key."""
+    check_weights(weights_path(config.grasping.weights))
+    try:
+        DemoSet.load(demos_path(config.grasping.demos))
+    except DemoSetError as err:
+        raise DemoSetError(f"grasping.demos: {err}") from None
+    mesh = config.world.object_mesh
+    if mesh:
+        path = Path(mesh)
+        if not path.is_file():
+            raise ConfigError(f"world.object_mesh: no mesh file at {path}")
+        if path.suffix.lower() not in MESH_SUFFIXES:
+            raise ConfigError(f"world.object_mesh: {path} is not a mesh of a kind we read ({', '.join(MESH_SUFFIXES)})")
+    if config.perception.backend == "grounded_sam":
+        for key, name in (("detector", config.perception.detector), ("segmenter", config.perception.segmenter)):
+            _check_model(f"perception.{key}", name, config.perception.allow_download)
+
+
+def _check_model(key: str, name: str, allow_download: bool) -> None:
+    """A local model directory (with its config.json), or a model id in the Hugging Face cache
+    (or one that may be downloaded)."""
+    path = Path(name).expanduser()
+    if path.exists() or name.startswith((".", "/", "~")) or name.count("/") > 1:
+        if not (path / "config.json").is_file():
+            raise ConfigError(f"{key}: {path} is not a model directory (no config.json in it)")
+        return
+    if allow_download:
+        return
+    from huggingface_hub import try_to_load_from_cache
+
+    if not isinstance(try_to_load_from_cache(name, "config.json"), str):
+        raise ConfigError(f"{key}: model '{name}' is not in the local Hugging Face cache: fetch it with `hf download {name}`, "
+                          f"or save it to a directory and set {key}=DIR, or set perception.allow_download=true")
