@@ -176,11 +176,22 @@ def render_report(table: pd.DataFrame, run_dir: Path, out_dir: Path) -> Path:
     return path
 
 
-def write_report(run_dir: str | Path, out_dir: str | Path, *, workers: int = 1) -> Path:
+def check_report_dir(out_dir: Path, *, overwrite: bool = False) -> None:
+    """Refuse an `out_dir` that is a file, or that holds a report already (unless `overwrite`)."""
+    if out_dir.exists() and not out_dir.is_dir():
+        raise UserError(f"--out {out_dir} is a file: give a directory for the report")
+    held = [n for n in ("report.md", SUCCESS_PLOT, FAILURE_PLOT) if (out_dir / n).exists()]
+    if held and not overwrite:
+        raise UserError(f"{out_dir / held[0]} exists already: choose another --out, or --force to overwrite the report")
+
+
+def write_report(run_dir: str | Path, out_dir: str | Path, *, workers: int = 1, overwrite: bool = False) -> Path:
     """Read every episode of `run_dir` (`episode_table`) and write its report into `out_dir`;
-    returns the path of report.md. `workers` > 1 reads the logs in that many processes."""
-    run_dir = Path(run_dir)
+    returns the path of report.md. `workers` > 1 reads the logs in that many processes. A
+    directory that holds a report already is refused unless `overwrite`."""
+    run_dir, out_dir = Path(run_dir), Path(out_dir)
+    check_report_dir(out_dir, overwrite=overwrite)
     table = episode_table(run_dir, workers=workers)
     if table.empty:
         raise UserError(f"{run_dir}: no episode logs (*.mcap) to report on")
-    return render_report(table, run_dir, Path(out_dir))
+    return render_report(table, run_dir, out_dir)

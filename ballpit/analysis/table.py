@@ -46,6 +46,7 @@ import pandas as pd
 from scipy.spatial.transform import Rotation
 
 from ballpit.analysis.failures import EpisodeSignals, Thresholds, classify, warnings_of
+from ballpit.errors import UserError
 from ballpit.log import events as ev
 from ballpit.log import topics
 from ballpit.log import types as t
@@ -260,7 +261,13 @@ def log_paths(run: str | Path | Iterable[str | Path]) -> list[Path]:
         return [root]
     index = root / "index.parquet"
     if index.exists():
-        return [root / p for p in pd.read_parquet(index, columns=["path"])["path"]]
+        try:
+            listed = pd.read_parquet(index, columns=["path"])["path"]
+        except (OSError, ValueError, KeyError) as err:  # pyarrow's ArrowInvalid is a ValueError
+            first = str(err).splitlines()[0] if str(err) else type(err).__name__
+            raise UserError(f"{index} is damaged ({first}): resuming the run with the command that made it rewrites it; "
+                            f"or remove it to read every log in {root}") from None
+        return [root / p for p in listed]
     return sorted(p for p in root.rglob("*.mcap") if ".broken-" not in p.name)
 
 

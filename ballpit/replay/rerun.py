@@ -54,9 +54,19 @@ def file_sha256(path: Path) -> str:
 
 def _stage_overrides(stage: str, overrides: list[str]) -> list[str]:
     """Overrides of a stage re-run may omit the stage's section: `iterations=50` means
-    `grasping.iterations=50`."""
+    `grasping.iterations=50`. Another section's keys are refused: a re-run changes only its stage."""
     section = STAGES[stage].section
-    return [o if o.split("=", 1)[0].startswith(f"{section}.") else f"{section}.{o}" for o in overrides]
+    out = []
+    for item in overrides:
+        head = item.split("=", 1)[0].strip().split(".")[0]
+        if head == section:
+            out.append(item)
+        elif head in Config.model_fields:
+            raise UserError(f"{item}: a {stage} re-run changes only {section}.* settings; {head}.* is the episode's "
+                            "(`ballpit replay resim` re-simulates it with other settings)")
+        else:
+            out.append(f"{section}.{item}")
+    return out
 
 
 def _recorded(log: EpisodeReader, stage: str) -> t.StageRecord:

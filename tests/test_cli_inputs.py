@@ -1,0 +1,350 @@
+"""Bad inputs at the command line: one line, exit status 2, and nothing written or overwritten.
+
+The commands run in this process through `ballpit.cli.main` (argument parsing, the error line, the
+exit status: all of the command line but a fresh interpreter), so that dozens of refusals cost
+one import of the pipeline; the few claims about a fresh process (no models loaded before a
+refusal) run the `ballpit` executable. Each refusal is checked to leave the directories it was
+pointed at as they were (`snapshot`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+
+from ballpit.cli import main
+from ballpit.log.reader import EpisodeReader
+from ballpit.pipeline.grasping.config import LNDFConfig
+from ballpit.pipeline.grasping.model import LNDF, save_model
+from ballpit.record.run import eval_specs
+
+from conftest import write_episode
+
+BALLPIT = str(Path(sys.executable).with_name("ballpit"))
+
+
+class Result:
+    def __init__(self, code: int, out: str, err: str) -> None:
+        self.code, self.out, self.err = code, out, err
+
+
+@pytest.fixture
+def cli(capsys):
+    """Run `ballpit ARGS` in this process: exit status, stdout, stderr."""
+
+    def run(*args) -> Result:
+        capsys.readouterr()
+        try:
+            main([str(a) for a in args])
+            code = 0
+        except SystemExit as stop:
+            code = stop.code if isinstance(stop.code, int) else 1
+        captured = capsys.readouterr()
+        return Result(code, captured.out, captured.err)
+
+    return run
+
+
+def refused(result: Result, *needles: str) -> None:
+    """One line on stderr naming the problem, status 2, no traceback."""
+    assert result.code == 2, (result.out, result.err)
+    lines = [line for line in result.err.strip().splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("ballpit: error: "), result.err
+    for needle in needles:
+        assert needle in result.err, result.err
+
+
+def snapshot(*roots: Path) -> dict[str, str]:
+    """Every file under `roots` (or the root itself) with the sha256 of its bytes."""
+    out = {}
+    for root in roots:
+        if root.is_file():
+            out[str(root)] = hashlib.sha256(root.read_bytes()).hexdigest()
+        elif root.is_dir():
+            out.update({str(p): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(root.rglob("*")) if p.is_file()})
+            out.update({str(p): "dir" for p in root.rglob("*") if p.is_dir()})
+        else:
+            out[str(root)] = "absent"
+    return out
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory) -> list[str]:
+    """Overrides for short real episodes with a small random-init L-NDF saved to a file."""
+    torch.manual_seed(3)
+    weights = tmp_path_factory.mktemp("weights") / "tiny.safetensors"
+    save_model(LNDF(LNDFConfig(resolution=16, unet_levels=2)), weights)
+    return ["episode.duration_s=2", "grasping.iterations=10", "grasping.num_query_points=100", f"grasping.weights={weights}"]
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory, tiny) -> Path:
+    """A run of two mug episodes, recorded through the command line."""
+    out = tmp_path_factory.mktemp("runs") / "mug2"
+    proc = subprocess.run([BALLPIT, "record", "eval", "--object", "mug", "--episodes", "2", "--seed", "3", "--out", str(out), *tiny],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    return out
+
+
+@pytest.fixture
+def run_copy(recorded, tmp_path) -> Path:
+    out = tmp_path / "run"
+    shutil.copytree(recorded, out)
+    return out
+
+
+# -- where the output goes ------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("command", [
+    ["record", "eval", "--object", "mug", "--out"],
+    ["evaluate", "classes=mug", "episodes=1", "--out"],
+    ["main", "--out"],
+])
+def test_out_naming_a_file_is_refused(cli, tmp_path, command):
+    existing = tmp_path / "notes.txt"
+    existing.write_text("mine")
+    before = snapshot(tmp_path)
+    refused(cli(*command, existing), "is a file")
+    assert snapshot(tmp_path) == before
+
+
+@pytest.mark.parametrize("words,message", [
+    (["episodes=0"], "episodes=0: a run has at least 1 episode"),
+    (["episodes=-1"], "episodes=-1"),
+    (["seed=-1"], "seed=-1: a seed is a whole number from 0 up"),
+    (["--episodes", "0"], "episodes=0"),
+    (["episodes=two"], "episodes=two: expected a whole number"),
+    (["classes=cup"], "class 'cup' has no instances in the eval split"),
+    (["classes=teapot"], "unknown object class 'teapot'"),
+    (["world.num_balls=true"], "a boolean is not a number"),
+    (["world.object_class=bowl"], "world.object_class is set per episode"),
+    (["--episodes", "2", "episodes=3"], "--episodes 2 and episodes=3 disagree"),
+    (["--seed", "1", "seed=2"], "--seed 1 and seed=2 disagree"),
+])
+def test_evaluate_refuses_bad_settings_before_making_anything(cli, tmp_path, words, message):
+    out = tmp_path / "run"
+    classes = [] if words[0].startswith("classes") else ["classes=mug"]
+    refused(cli("evaluate", *classes, *words, "--out", out), message)
+    assert not out.exists()
+
+
+def test_record_eval_refuses_a_training_class_at_once(cli, tmp_path):
+    refused(cli("record", "eval", "--object", "cup", "--out", tmp_path / "run"), "no instances in the eval split", "world.object_split=train")
+    assert not (tmp_path / "run").exists()
+
+
+def test_record_eval_episodes_0_is_one_line(cli, tmp_path):
+    refused(cli("record", "eval", "--object", "mug", "--episodes", "0", "--out", tmp_path / "run"), "--episodes", "record eval --help")
+
+
+@pytest.mark.parametrize("content", ["{}", "[]", "null", "not json"])
+def test_a_run_json_that_is_no_run_record_is_refused(cli, run_copy, content):
+    (run_copy / "run.json").write_text(content)
+    before = snapshot(run_copy)
+    refused(cli("record", "eval", "--object", "mug", "--episodes", "2", "--seed", "3", "--out", run_copy), "run.json is ")
+    assert snapshot(run_copy) == before
+
+
+@pytest.mark.parametrize("command", [["analysis", "table", "{run}"], ["analysis", "report", "{run}", "--out", "{tmp}/report"],
+                                     ["replay", "rerun", "grasping", "{run}", "--all"]])
+def test_a_garbage_index_is_named(cli, run_copy, tmp_path, command):
+    (run_copy / "index.parquet").write_bytes(np.random.default_rng(0).bytes(500))
+    before = snapshot(run_copy)
+    refused(cli(*(a.format(run=run_copy, tmp=tmp_path) for a in command)), "index.parquet is damaged")
+    assert snapshot(run_copy) == before and not (tmp_path / "report").exists()
+
+
+# -- nothing overwritten ----------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("suffix", [".parquet", ".csv"])
+def test_analysis_table_out_refuses_an_existing_file_and_summarises(cli, recorded, tmp_path, suffix):
+    out = tmp_path / f"table{suffix}"
+    out.write_text("mine")
+    refused(cli("analysis", "table", recorded, "--out", out), "exists already", "--force")
+    assert out.read_text() == "mine"
+    done = cli("analysis", "table", recorded, "--out", out, "--force")
+    assert done.code == 0, done.err
+    table = pd.read_parquet(out) if suffix == ".parquet" else pd.read_csv(out)
+    assert len(table) == 2
+    # a summary, not the rows
+    assert done.out.splitlines()[0].startswith("2 episodes, ") and "mug " in done.out and f"table: {out}" in done.out
+    assert not any(episode in done.out for episode in table["episode_id"])
+
+
+def test_analysis_report_refuses_a_file_and_a_report_dir(cli, recorded, tmp_path):
+    existing = tmp_path / "notes.md"
+    existing.write_text("mine")
+    refused(cli("analysis", "report", recorded, "--out", existing), "is a file")
+    report = tmp_path / "report"
+    assert cli("analysis", "report", recorded, "--out", report).code == 0
+    before = snapshot(report)
+    refused(cli("analysis", "report", recorded, "--out", report), "report.md exists already", "--force")
+    assert snapshot(report) == before
+    assert cli("analysis", "report", recorded, "--out", report, "--force").code == 0
+
+
+def test_replay_view_save_refuses_an_existing_recording(cli, recorded, tmp_path):
+    log = next((recorded / "episodes").glob("*.mcap"))
+    rrd = tmp_path / "ep.rrd"
+    rrd.write_bytes(b"an older recording")
+    refused(cli("replay", "view", log, "--save", rrd), "exists already", "--force")
+    assert rrd.read_bytes() == b"an older recording"
+    refused(cli("replay", "view", log, tmp_path / "missing.mcap", "--save", rrd, "--force"), "no such file")
+    assert rrd.read_bytes() == b"an older recording"  # --force, but a log was missing: nothing replaced
+    assert cli("replay", "view", log, "--save", rrd, "--force").code == 0
+    assert rrd.read_bytes() != b"an older recording"
+
+
+def test_rerun_and_resim_refuse_an_existing_out(cli, recorded, tmp_path):
+    log = next((recorded / "episodes").glob("*.mcap"))
+    existing = tmp_path / "new.mcap"
+    existing.write_bytes(b"mine")
+    refused(cli("replay", "rerun", "grasping", log, "--out", existing), "exists already")
+    refused(cli("replay", "resim", log, "--out", existing), "exists already")
+    assert existing.read_bytes() == b"mine"
+
+
+# -- a run's records ----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("args,message", [
+    (["--object", "mug", "--episodes", "2", "--seed", "4"], "asks for other episodes (eval-mug-s4-0000, ...) than the 2 it holds"),
+    (["--object", "mug", "--episodes", "1", "--seed", "3"], "asks for 1 of its 2 episodes"),
+    (["--object", "bowl", "--episodes", "2", "--seed", "3"], "asks for other episodes (eval-bowl-s3-0000, ...)"),
+    (["--object", "mug", "--episodes", "2", "--seed", "3", "world.num_balls=2"], "holds a run with another config"),
+])
+def test_a_resumed_run_must_be_the_same_run(cli, run_copy, tiny, args, message):
+    before = snapshot(run_copy)
+    refused(cli("record", "eval", *args, "--out", run_copy, *tiny), message)
+    assert snapshot(run_copy) == before
+
+
+def test_a_run_extended_with_more_episodes_says_so_and_indexes_every_log(cli, run_copy, tiny):
+    result = cli("record", "eval", "--object", "mug", "--episodes", "3", "--seed", "3", "--out", run_copy, *tiny)
+    assert result.code == 0, result.err
+    assert "the run planned 2 episodes; it now plans 3" in result.err
+    index = pd.read_parquet(run_copy / "index.parquet")
+    planned = [s.episode_id for s in eval_specs("mug", 3, 3)]
+    assert list(index["episode_id"]) == planned
+    assert [e["episode_id"] for e in json.loads((run_copy / "run.json").read_text())["episodes"]] == planned
+    assert sorted(p.stem for p in (run_copy / "episodes").glob("*.mcap")) == planned
+
+
+def test_a_wrong_path_leaves_an_existing_run_as_it_was(cli, run_copy, tiny, tmp_path):
+    """A corrected command is not locked out: the wrong one wrote nothing."""
+    before = snapshot(run_copy)
+    for wrong in ("grasping.demos=/nonexistent/demos.npz", f"grasping.weights={tmp_path / 'missing.safetensors'}",
+                  f"grasping.weights={run_copy / 'run.json'}", "world.object_mesh=/nonexistent/cup.obj"):
+        refused(cli("record", "eval", "--object", "mug", "--episodes", "2", "--seed", "3", "--out", run_copy, *tiny, wrong))
+        assert snapshot(run_copy) == before, wrong
+
+
+def test_a_batch_rerun_counts_errors_as_errors(cli, tmp_path, rng):
+    """Logs the kinematics stage never ran on: every re-run fails, none is "changed", status 1."""
+    run = tmp_path / "logs"
+    run.mkdir()
+    for name in ("a", "b"):
+        write_episode(run / f"{name}.mcap", rng)
+    result = cli("replay", "rerun", "kinematics", run, "--all")
+    assert result.code == 1
+    assert "0 of 0 re-runs changed their outputs; 2 of 2 could not be made" in result.out
+    assert result.out.count("ERROR") == 2 and "CHANGED" not in result.out
+    refused(cli("replay", "rerun", "nosuch", run, "--all"), "unknown stage 'nosuch'")
+
+
+# -- messages that say what is wrong with what was typed -------------------------------------------
+
+
+def test_messages_name_what_was_typed(cli, recorded, tmp_path):
+    log = next((recorded / "episodes").glob("*.mcap"))
+    refused(cli("replay", "rerun", "grasping", log, "world.num_balls=-1", "--out", tmp_path / "x.mcap"),
+            "a grasping re-run changes only grasping.* settings; world.* is the episode's")
+    refused(cli("replay", "info", recorded), "is a directory: give an episode log")
+    refused(cli("analysis", "report", log, "--out", tmp_path / "r"), "is a file, not a run directory")
+    refused(cli("analysis", "report", recorded), "Missing option '--out'")
+    assert not (tmp_path / "x.mcap").exists() and not (tmp_path / "r").exists()
+
+
+@pytest.mark.parametrize("command", [
+    ["replay", "resim", "/nonexistent/ep.mcap", "--out", "{tmp}/x.mcap"],
+    ["replay", "rerun", "grasping", "/nonexistent/ep.mcap", "--out", "{tmp}/x.mcap"],
+])
+def test_rerun_and_resim_refuse_a_missing_file_before_loading_models(tmp_path, command):
+    code = ("import sys\nfrom ballpit.cli import main\ntry:\n    main(sys.argv[1:])\nexcept SystemExit as e:\n"
+            "    print('torch' in sys.modules, e.code)")
+    proc = subprocess.run([sys.executable, "-c", code, *(a.format(tmp=tmp_path) for a in command)], capture_output=True, text=True, timeout=120)
+    assert proc.stdout.split() == ["False", "2"], (proc.stdout, proc.stderr)
+    assert "no such file" in proc.stderr
+
+
+# -- config and files ----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("override,message", [
+    ("world=3", "config key 'world' is a section, not a value"),
+    ("world.num_balls=true", "config key 'world.num_balls': value error, a boolean is not a number"),
+    ("world.container_position=[true,0,0]", "a boolean is not a number"),
+    ("grasping.weights=/nonexistent/w.safetensors", "grasping.weights: no weights file at"),
+    ("grasping.demos=/nonexistent/d.npz", "grasping.demos: no demo set at"),
+    ("world.object_mesh=/nonexistent/cup.obj", "world.object_mesh: no mesh file at"),
+    ("perception.backend=grounded_sam perception.detector=./no-such-model-dir", "perception.detector: no-such-model-dir is not a model directory"),
+])
+def test_config_show_refuses_bad_values_and_missing_files(cli, override, message):
+    refused(cli("config", "show", *override.split()), message)
+
+
+def test_files_of_the_wrong_kind_are_named(cli, recorded, tmp_path):
+    log = next((recorded / "episodes").glob("*.mcap"))
+    refused(cli("config", "show", f"grasping.demos={log}"), "grasping.demos:", "is an MCAP file, an episode log",
+            "a demo set is the .npz file `ballpit record demos --out DIR` writes")
+    refused(cli("config", "show", f"grasping.weights={log}"), "grasping.weights:", "not a safetensors file")
+    mesh = tmp_path / "cup.ply"
+    mesh.write_text("ply")
+    refused(cli("config", "show", f"world.object_mesh={mesh}"), "not a mesh of a kind we read")
+
+
+def test_a_flag_and_an_override_that_disagree_are_refused(cli, tmp_path):
+    refused(cli("record", "demos", "--n", "2", "demo.num_demos=3", "--out", tmp_path / "demos"), "--n 2 and demo.num_demos=3 disagree")
+    yaml_file = tmp_path / "demos.yaml"
+    yaml_file.write_text("demo:\n  num_demos: 3\n")
+    refused(cli("record", "demos", "--n", "2", "-c", yaml_file, "--out", tmp_path / "demos"), f"--n 2 and {yaml_file} disagree")
+    assert not (tmp_path / "demos").exists()
+    # agreeing ones are fine: this one is refused for its --out, a file, not for the flags
+    existing = tmp_path / "notes.txt"
+    existing.write_text("mine")
+    refused(cli("record", "demos", "--n", "3", "demo.num_demos=3", "--out", existing), "is a file")
+    refused(cli("evaluate", "--workers", "2", "workers=2", "--episodes", "1", "--out", existing), "is a file")
+
+
+def test_evaluate_takes_config_files_and_flags(cli, tmp_path, tiny):
+    """The documented style (flags, -c, overrides) and the bare words record the same run."""
+    settings = tmp_path / "short.yaml"
+    settings.write_text("world:\n  num_balls: 2\n")
+    flags = cli("evaluate", "--classes", "mug", "--episodes", "1", "--seed", "5", "--executor", "serial",
+                "-c", settings, *tiny, "--out", tmp_path / "flags")
+    assert flags.code == 0, flags.err
+    words = cli("evaluate", "classes=mug", "episodes=1", "seed=5", "executor=serial", "world.num_balls=2", *tiny, "--out", tmp_path / "words")
+    assert words.code == 0, words.err
+    a, b = (json.loads((tmp_path / d / "run.json").read_text()) for d in ("flags", "words"))
+    assert a == b and a["config"]["world"]["num_balls"] == 2
+    assert (tmp_path / "flags" / "report" / "report.md").exists()
+
+
+def test_reader_refuses_a_misspelt_topic(episode_file):
+    log = EpisodeReader(episode_file)
+    with pytest.raises(ValueError, match=r"unknown topic '/grasp/poses' \(did you mean /grasp/pose\?\)"):
+        log.values("/grasp/poses")
+    assert log.values("/kinematics/plan") == []  # a topic this log does not hold: nothing, quietly
+    assert log.last("/grasp/pose") is not None
