@@ -1,7 +1,8 @@
 """Differences between the values two logs hold on the same topics.
 
 For each topic: identical or not (bit for bit, arrays by dtype, shape and bytes), the largest
-absolute difference of every array field, for poses the distance (mm) and angle (deg), for
+absolute difference of every array field (of quaternion fields, the largest rotation between
+them in degrees: q and -q are the same rotation), for poses the distance (mm) and angle (deg), for
 grasp candidates whether their ranking by energy changed, for events which kinds appeared or
 went away.
 """
@@ -28,6 +29,7 @@ class TopicDiff:
     identical: bool
     counts: tuple[int, int]
     max_abs: dict[str, float] = field(default_factory=dict)  # array field -> max |a - b|
+    max_deg: dict[str, float] = field(default_factory=dict)  # quaternion field -> largest rotation between a and b
     changed: list[str] = field(default_factory=list)  # non-array fields that differ
     pose_mm: float | None = None
     pose_deg: float | None = None
@@ -42,6 +44,7 @@ class TopicDiff:
         if self.pose_mm is not None:
             parts.append(f"pose moved {self.pose_mm:.2f} mm, {self.pose_deg:.2f} deg")
         parts += [f"{k} max |diff| {v:.3g}" for k, v in self.max_abs.items() if v != 0.0]
+        parts += [f"{k} rotated up to {v:.3g} deg" for k, v in self.max_deg.items()]
         parts += [k if " shape " in k else f"{k} changed" for k in self.changed]
         parts += self.notes
         return f"{self.topic}: " + ("; ".join(parts) if parts else "differs")
@@ -51,6 +54,19 @@ def pose_difference(a: t.Pose, b: t.Pose) -> tuple[float, float]:
     mm = float(np.linalg.norm(a.position - b.position) * 1000.0)
     deg = float(np.degrees((Rotation.from_quat(a.quaternion).inv() * Rotation.from_quat(b.quaternion)).magnitude()))
     return mm, deg
+
+
+def rotation_angles_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Angle (deg) of the rotation between quaternions a and b, row by row (..., 4): the sign of
+    a quaternion does not change its rotation, so it is compared as |<a, b>|."""
+    a, b = np.asarray(a, np.float64).reshape(-1, 4), np.asarray(b, np.float64).reshape(-1, 4)
+    norms = np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1)
+    cos_half = np.clip(np.abs(np.sum(a * b, axis=1)) / np.where(norms > 0, norms, 1.0), 0.0, 1.0)
+    return np.degrees(2.0 * np.arccos(cos_half))
+
+
+def _is_quaternion_field(path: str, a: np.ndarray) -> bool:
+    return path.rsplit(".", 1)[-1] in ("quaternion", "quaternions") and a.ndim >= 1 and a.shape[-1] == 4
 
 
 def _same_array(a: np.ndarray, b: np.ndarray) -> bool:
@@ -78,6 +94,8 @@ def _compare(a: Any, b: Any, path: str, out: TopicDiff) -> bool:
             return True
         if a.shape != b.shape:
             out.changed.append(f"{path} shape {a.shape} -> {b.shape}")
+        elif _is_quaternion_field(path, a) and a.size:
+            out.max_deg[path] = max(out.max_deg.get(path, 0.0), float(np.max(rotation_angles_deg(a, b))))
         else:
             out.max_abs[path] = max(out.max_abs.get(path, 0.0), _max_abs(a, b))
         return False
