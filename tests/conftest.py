@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import hashlib
 import os
 import tempfile
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -91,3 +93,53 @@ def tiny_resources(seed: int, overrides: list[str]):
     demos = grasp_demos(DemoSet.load(default_demo_path()))
     grasping = GraspResources(model, "random-init", demos, "shipped")
     return Resources(Config().override(overrides), grasping=grasping, kinematics=KinematicsResources.load())
+
+
+# -- the command line, in this process ------------------------------------------------------------
+
+
+class Result:
+    def __init__(self, code: int, out: str, err: str) -> None:
+        self.code, self.out, self.err = code, out, err
+
+
+@pytest.fixture
+def cli(capsys):
+    """Run `ballpit ARGS` in this process (all of the command line but a fresh interpreter):
+    exit status, stdout, stderr."""
+    from ballpit.cli import main
+
+    def run(*args) -> Result:
+        capsys.readouterr()
+        try:
+            main([str(a) for a in args])
+            code = 0
+        except SystemExit as stop:
+            code = stop.code if isinstance(stop.code, int) else 1
+        captured = capsys.readouterr()
+        return Result(code, captured.out, captured.err)
+
+    return run
+
+
+def refused(result: Result, *needles: str) -> None:
+    """One line on stderr naming the problem, status 2, no traceback."""
+    assert result.code == 2, (result.out, result.err)
+    lines = [line for line in result.err.strip().splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("ballpit: error: "), result.err
+    for needle in needles:
+        assert needle in result.err, result.err
+
+
+def snapshot(*roots: Path) -> dict[str, str]:
+    """Every file under `roots` (or the root itself) with the sha256 of its bytes."""
+    out = {}
+    for root in roots:
+        if root.is_file():
+            out[str(root)] = hashlib.sha256(root.read_bytes()).hexdigest()
+        elif root.is_dir():
+            out.update({str(p): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(root.rglob("*")) if p.is_file()})
+            out.update({str(p): "dir" for p in root.rglob("*") if p.is_dir()})
+        else:
+            out[str(root)] = "absent"
+    return out

@@ -36,18 +36,25 @@ def datasets_shapes(
 @train_app.command("lndf")
 def train_lndf_cmd(
     data: Annotated[Path, typer.Option("--data", help="Shards made by `ballpit datasets shapes`.")] = Path("runs/shapes-seed0"),
-    out: Annotated[Path, typer.Option("--out", help="Checkpoints, losses and the weights (resumed when it exists).")] = Path("runs/lndf"),
+    out: Annotated[Path, typer.Option("--out", help="Checkpoints, recipe, losses and the weights (resumed when it exists).")] = Path("runs/lndf"),
     steps: Annotated[int | None, typer.Option(min=1, help="Training steps (default: the shipped recipe's).")] = None,
+    checkpoint_every: Annotated[int | None, typer.Option(min=1, help="Steps between checkpoints (default: the shipped recipe's).")] = None,
 ) -> None:
-    """Train the L-NDF occupancy network (BCE + rotation-contrastive); resumable."""
+    """Train the L-NDF occupancy network (BCE + rotation-contrastive); resumable with the same
+    recipe. Ctrl-C stops after the step in flight, with a checkpoint."""
     from dataclasses import replace
-
-    from ballpit.training.lndf import SHIPPED_RECIPE, train_lndf
 
     if not (data / "manifest.json").exists():
         raise UserError(f"{data}: no training shapes here: make them with `ballpit datasets shapes --out {data}`")
-    settings = SHIPPED_RECIPE if steps is None else replace(SHIPPED_RECIPE, steps=steps)
-    digest = train_lndf(data, out, settings)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out} is a file: give a directory for the training")
+    from ballpit.training.lndf import SHIPPED_RECIPE, train_lndf
+
+    settings = replace(SHIPPED_RECIPE, steps=steps or SHIPPED_RECIPE.steps, checkpoint_every=checkpoint_every or SHIPPED_RECIPE.checkpoint_every)
+
+    def say_start(step: int) -> None:
+        if step:
+            typer.echo(f"resuming {out} from its checkpoint at step {step} of {settings.steps}", err=True)
+
+    digest = train_lndf(data, out, settings, on_start=say_start)
     typer.echo(f"{out / 'lndf.safetensors'}: sha256 {digest} (use it with grasping.weights={out / 'lndf.safetensors'})")
-
-

@@ -11,7 +11,13 @@ all with the same cloud and query-point counts so that they stack into batches. 
 its batch from a generator seeded by (seed, s), so a resumed run sees the same batches as an
 uninterrupted one. Every `checkpoint_every` steps, `checkpoint.pt` (model, optimiser, step,
 history) is replaced atomically and `losses.csv` rewritten; `train` resumes from the checkpoint
-in `out_dir` if there is one.
+in `out_dir` if there is one. Ctrl-C (SIGINT) stops training after the step in flight, with a
+checkpoint of it (`TrainingInterrupted`); a second Ctrl-C stops at once.
+
+`train_lndf` keeps the recipe (every setting that changes the result, and the data set's hash)
+in `out_dir/recipe.json` beside the checkpoint, as a run directory keeps its run.json: resuming
+with another recipe (another `steps`, whose learning-rate schedule depends on it, or other data)
+is refused, since the result would match neither.
 
 The contrastive term (L-NDF): for an anchor occupied point of each sample and 256 other occupied
 points, the cosine similarities between the anchor's descriptor on the cloud and the points'
@@ -22,26 +28,67 @@ descriptors on a randomly rotated copy are logits; the target distribution is pr
 from __future__ import annotations
 
 import csv
+import json
 import math
 import os
+import signal
+import sys
+import threading
 import time
-from collections.abc import Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
+from ballpit.errors import UserError
 from ballpit.pipeline.grasping.config import LNDFConfig
 from ballpit.pipeline.grasping.model import LNDF, FeatureGrid, save_model
 from ballpit.pipeline.grasping.optimize import torch_threads
 from ballpit.pipeline.grasping.rotations import random_rotations
-from ballpit.training.shapes import load_shapes
+from ballpit.training.shapes import load_shapes, shapes_sha256
 from ballpit.training.synthetic import OccupancySample
 
 _DISTANCE_FLOOR = 0.002  # metres, L-NDF's offset in the contrastive target
+RECIPE = "recipe.json"
+CHECKPOINT = "checkpoint.pt"
+
+
+class TrainingInterrupted(UserError):
+    """Training stopped by Ctrl-C, with a checkpoint written: the same command resumes it."""
+
+    exit_code = 130
+
+
+class _Stop:
+    requested = False
+
+
+@contextmanager
+def _stop_on_interrupt() -> Iterator[_Stop]:
+    """While training: the first SIGINT asks to stop after the step in flight (so that the
+    checkpoint is of whole steps), a second one stops at once."""
+    stop = _Stop()
+    if threading.current_thread() is not threading.main_thread():
+        yield stop
+        return
+
+    def handler(signum, frame) -> None:
+        if stop.requested:
+            raise KeyboardInterrupt
+        stop.requested = True
+        tqdm.write("stopping after this step, with a checkpoint (Ctrl-C again stops at once)", file=sys.stderr)
+
+    previous = signal.signal(signal.SIGINT, handler)
+    try:
+        yield stop
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 @dataclass(frozen=True)
@@ -137,15 +184,21 @@ def train_step(model: LNDF, optimiser: torch.optim.Optimizer, batch: Batch, sett
 
 
 def train(model: LNDF, dataset: Sequence[OccupancySample], settings: TrainSettings, out_dir: Path) -> list[dict[str, float]]:
-    """Train for `settings.steps` steps in total (resuming from `out_dir`); return the loss history."""
+    """Train for `settings.steps` steps in total (resuming from `out_dir`); return the loss history.
+    Raises `TrainingInterrupted` (after writing a checkpoint) when stopped with Ctrl-C."""
     out_dir.mkdir(parents=True, exist_ok=True)
     optimiser = torch.optim.Adam(model.parameters(), lr=settings.learning_rate)
     start, history = _resume(model, optimiser, out_dir)
     steps = tqdm(range(start, settings.steps), initial=start, total=settings.steps, disable=not settings.progress)
     # Wall time accumulates across resumptions: it is what a from-scratch run would have cost.
     clock = time.perf_counter() - (history[-1]["time_s"] if history else 0.0)
-    with torch_threads(settings.num_threads):
+    with torch_threads(settings.num_threads), _stop_on_interrupt() as stop:
         for step in steps:
+            if stop.requested:
+                steps.close()
+                _checkpoint(model, optimiser, step, history, out_dir)
+                raise TrainingInterrupted(f"interrupted at step {step} of {settings.steps}: checkpoint {out_dir / CHECKPOINT} "
+                                          "written; the same command resumes it")
             generator = torch.Generator().manual_seed(settings.seed * 1_000_003 + step)
             picks = torch.randint(len(dataset), (settings.batch_size,), generator=generator).tolist()
             for group in optimiser.param_groups:
@@ -164,8 +217,14 @@ def learning_rate_at(settings: TrainSettings, step: int) -> float:
     return settings.learning_rate * (f + (1.0 - f) * 0.5 * (1.0 + math.cos(math.pi * step / settings.steps)))
 
 
+def checkpoint_step(out_dir: Path) -> int | None:
+    """The step the checkpoint in `out_dir` was written after (None: no checkpoint)."""
+    path = out_dir / CHECKPOINT
+    return int(torch.load(path, weights_only=True)["step"]) if path.exists() else None
+
+
 def _resume(model: LNDF, optimiser: torch.optim.Optimizer, out_dir: Path) -> tuple[int, list[dict[str, float]]]:
-    path = out_dir / "checkpoint.pt"
+    path = out_dir / CHECKPOINT
     if not path.exists():
         return 0, []
     state = torch.load(path, weights_only=True)
@@ -183,9 +242,9 @@ def _checkpoint(model: LNDF, optimiser: torch.optim.Optimizer, step: int, histor
         "history_keys": keys,
         "history": [[row[k] for k in keys] for row in history],
     }
-    tmp = out_dir / "checkpoint.pt.tmp"
+    tmp = out_dir / f"{CHECKPOINT}.tmp"
     torch.save(state, tmp)
-    os.replace(tmp, out_dir / "checkpoint.pt")  # a crash mid-write leaves the old checkpoint
+    os.replace(tmp, out_dir / CHECKPOINT)  # a crash mid-write leaves the old checkpoint
     with open(out_dir / "losses.csv", "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=keys)
         writer.writeheader()
@@ -207,6 +266,59 @@ SHIPPED_BALANCED = False
 SHIPPED_MODEL = LNDFConfig(descriptor_layers=(0, 1, 2, 3))
 
 
+def recipe_of(
+    data_dir: Path, settings: TrainSettings, model_config: LNDFConfig, cloud_points: int | None, query_points: int | None, balanced: bool
+) -> dict:
+    """Everything that makes a training's result what it is: settings (not the progress bar or
+    the checkpoint interval), architecture, points per sample, and the data set (its manifest
+    and hash)."""
+    manifest = data_dir / "manifest.json"
+    return {
+        "settings": {k: v for k, v in asdict(settings).items() if k not in ("progress", "checkpoint_every")},
+        "model": model_config.model_dump(mode="json"),
+        "cloud_points": cloud_points,
+        "query_points": query_points,
+        "balanced": balanced,
+        "data": {"manifest": json.loads(manifest.read_text()) if manifest.exists() else None, "sha256": shapes_sha256(data_dir)},
+    }
+
+
+def _differences(old: Any, new: Any, prefix: str = "") -> list[str]:
+    if isinstance(old, dict) and isinstance(new, dict):
+        return [d for k in sorted(set(old) | set(new)) for d in _differences(old.get(k), new.get(k), f"{prefix}{k}.")]
+    return [] if old == new else [f"{prefix.rstrip('.')} {old} -> {new}"]
+
+
+def check_recipe(out_dir: Path, recipe: dict) -> None:
+    """Refuse to resume a training in `out_dir` made with another recipe (or a checkpoint that
+    has none)."""
+    path = out_dir / RECIPE
+    if path.exists():
+        try:
+            old = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError) as err:
+            raise UserError(f"{path} is unreadable ({err}): choose another --out") from None
+        changed = _differences(old, json.loads(json.dumps(recipe)))
+        if changed:
+            raise UserError(f"{out_dir} holds a training with another recipe ({'; '.join(changed[:3])}): resume it with the "
+                            "same settings and data, or choose another --out")
+        return
+    if (out_dir / CHECKPOINT).exists():
+        raise UserError(f"{out_dir} holds a checkpoint without its recipe ({RECIPE}), so a resumption cannot be checked: choose another --out")
+
+
+def _record_recipe(out_dir: Path, recipe: dict) -> None:
+    """Write a new training's recipe before its first step: a folder never holds a checkpoint
+    without it."""
+    path = out_dir / RECIPE
+    if path.exists():
+        return
+    out_dir.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(recipe, indent=1))
+    os.replace(tmp, path)
+
+
 def train_lndf(
     data_dir: Path,
     out_dir: Path,
@@ -215,13 +327,20 @@ def train_lndf(
     cloud_points: int | None = None,
     query_points: int | None = SHIPPED_QUERY_POINTS,
     balanced: bool = SHIPPED_BALANCED,
+    on_start: Callable[[int], None] | None = None,
 ) -> str:
     """Train an occupancy network on the shards in `data_dir` (`ballpit.training.shapes`),
-    checkpointing into and resuming from `out_dir`; write `out_dir/lndf.safetensors` and
-    `out_dir/losses.png`, and return the weights' content hash. `cloud_points` / `query_points`
-    train on that many of each sample's points (None: all); `balanced`: up to half of those
-    queries occupied (`load_shapes`)."""
+    checkpointing into and resuming from `out_dir` (with the same recipe only: `check_recipe`);
+    write `out_dir/lndf.safetensors` and `out_dir/losses.png`, and return the weights' content
+    hash. `cloud_points` / `query_points` train on that many of each sample's points (None: all);
+    `balanced`: up to half of those queries occupied (`load_shapes`). `on_start` hears the step
+    training starts from (0, or the checkpoint's)."""
+    recipe = recipe_of(data_dir, settings, model_config, cloud_points, query_points, balanced)
+    check_recipe(out_dir, recipe)
     dataset = load_shapes(data_dir, cloud_points, query_points, balanced)
+    _record_recipe(out_dir, recipe)
+    if on_start is not None:
+        on_start(checkpoint_step(out_dir) or 0)
     with torch.random.fork_rng():
         torch.manual_seed(settings.seed)  # the initial weights are part of the recipe
         model = LNDF(model_config)

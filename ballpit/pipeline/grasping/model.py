@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -276,6 +277,10 @@ def save_model(model: LNDF, path: str | Path) -> str:
     """
     state = {k: v.detach().contiguous() for k, v in model.state_dict().items()}
     save_file(state, str(path), metadata={"lndf_config": model.cfg.model_dump_json()})
+    # safetensors writes the file 0600; a weights file is an output like any other (umask's mode)
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(path, 0o666 & ~umask)
     return content_hash(path)
 
 
