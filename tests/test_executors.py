@@ -9,9 +9,11 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import signal
 import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -25,7 +27,7 @@ from ballpit.log.reader import EpisodeReader
 from ballpit.pipeline.grasping.config import LNDFConfig
 from ballpit.pipeline.grasping.model import LNDF, save_model
 from ballpit.record.executors import ProcessExecutor, RayExecutor, SerialExecutor, make_executor
-from ballpit.record.run import episode_path, eval_specs, record_run
+from ballpit.record.run import episode_path, eval_specs, finished, record_run
 
 BALLPIT = str(Path(sys.executable).with_name("ballpit"))
 SPECS = eval_specs("mug", 1, seed=5) + eval_specs("bowl", 1, seed=5)
@@ -87,10 +89,74 @@ def assert_same_logs(a: Path, b: Path, specs=SPECS) -> None:
 
 
 @pytest.mark.slow
-def test_process_pool_matches_serial(tmp_path, config, serial):
+def test_process_pool_matches_serial(tmp_path, config, serial, capfd):
+    capfd.readouterr()
     pooled = record_run(tmp_path / "pooled", config, SPECS, progress=False, executor=ProcessExecutor(2))
     assert list(pooled["episode_id"]) == [s.episode_id for s in SPECS]
     assert_same_logs(serial, tmp_path / "pooled")
+    assert "build time" not in capfd.readouterr().err  # the workers import PyBullet without its banner
+
+
+def _children(pid: int) -> list[int]:
+    """The processes whose parent is `pid` (from /proc)."""
+    found = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            found.append(int(stat.parent.name))
+    return found
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="finds the workers in /proc")
+def test_a_killed_multi_worker_evaluate_resumes_with_nothing_lost_or_doubled(tmp_path, overrides):
+    """SIGKILL to `evaluate workers=2` mid-run (no clean-up of any kind runs): its workers die
+    with it, and the same command then finishes the run: every episode once, the cut ones
+    recorded again exactly as they would have been, what they had left kept aside."""
+    import pandas as pd
+
+    out = tmp_path / "run"
+    specs = eval_specs("mug", 4, seed=5)
+    longer = [*overrides, "episode.duration_s=20"]  # an episode outlasts the 5 s a killed worker is given below
+    config = Config().override(longer)
+    command = [BALLPIT, "evaluate", "classes=mug", "episodes=4", "seed=5", "workers=2", *longer, "--out", str(out)]
+    proc = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 600
+    while not ((out / "index.parquet").exists() and len(list((out / "episodes").glob("*.mcap"))) >= 3):
+        assert proc.poll() is None and time.monotonic() < deadline, "the run ended before it could be killed"
+        time.sleep(0.2)
+    workers = _children(proc.pid)
+    assert len(workers) >= 2
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    deadline = time.monotonic() + 5  # the kernel kills them with their parent; an orphan would finish its episode first
+    while any(_alive(w) for w in workers):
+        assert time.monotonic() < deadline, f"orphaned workers: {[w for w in workers if _alive(w)]}"
+        time.sleep(0.2)
+    cut = [s for s in specs if not finished(episode_path(out, s))]
+    assert cut, "every episode had finished: the kill came too late to test anything"
+    resumed = subprocess.run(command, capture_output=True, text=True, timeout=900)
+    assert resumed.returncode == 0, resumed.stderr
+    index = pd.read_parquet(out / "index.parquet")
+    assert list(index["episode_id"]) == [s.episode_id for s in specs]  # all of them, once each
+    logs = sorted(p.stem for p in (out / "episodes").glob("*.mcap") if ".broken-" not in p.name)
+    assert logs == sorted(s.episode_id for s in specs) and all(finished(episode_path(out, s)) for s in specs)
+    kept = {p.name.split(".broken-")[0] for p in (out / "episodes").glob("*.broken-*")}
+    assert kept <= {s.episode_id for s in cut}
+    reference = tmp_path / "reference"
+    record_run(reference, config, cut[:1], progress=False, executor=SerialExecutor())
+    assert_same_logs(reference, out, cut[:1])
 
 
 def test_log_digest_sees_a_difference(tmp_path, serial):

@@ -9,10 +9,13 @@ directory says, which for Ray must be a path every worker can reach (a shared fi
 
 from __future__ import annotations
 
+import ctypes
 import logging
 import multiprocessing
 import os
+import signal
 import socket
+import sys
 from collections.abc import Iterator
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from pathlib import Path
@@ -20,6 +23,7 @@ from typing import TYPE_CHECKING, Protocol
 
 from ballpit.config import Config
 from ballpit.errors import UserError
+from ballpit.record.quiet import import_pybullet_quietly
 
 if TYPE_CHECKING:  # the runner and the resources import torch and the models: only where episodes run
     from ballpit.record.runner import EpisodeSpec, EpisodeSummary
@@ -51,7 +55,28 @@ class SerialExecutor:
 _WORKER: dict[str, object] = {}
 
 
+def _die_with_parent() -> None:
+    """A pool worker whose parent is killed (SIGKILL: no clean-up runs) must not live on and
+    finish its episode into a run directory that a resumed run is writing: on Linux the kernel
+    kills it with its parent (PR_SET_PDEATHSIG; the pool's workers are started by the thread
+    that submits, the main one, whose end is the process's). A worker whose parent is gone
+    already exits. Not for Ray's workers: their parent is Ray's, not the run's."""
+    if not sys.platform.startswith("linux"):
+        return
+    parent = os.getppid()
+    libc = ctypes.CDLL(None, use_errno=True)
+    libc.prctl(1, signal.SIGKILL, 0, 0, 0)  # 1 = PR_SET_PDEATHSIG
+    if os.getppid() != parent:  # the parent died before the call took effect
+        os._exit(1)
+
+
+def _init_pool_worker(config_json: str) -> None:
+    _die_with_parent()
+    _init_worker(config_json)
+
+
 def _init_worker(config_json: str) -> None:
+    import_pybullet_quietly()  # before anything imports it loudly
     import torch
 
     from ballpit.stages.resources import Resources
@@ -84,7 +109,7 @@ class ProcessExecutor:
             return
         # spawn, not fork: a forked child inherits torch's and PyBullet's threads mid-state and can hang
         context = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(self.workers, mp_context=context, initializer=_init_worker, initargs=(config.to_json(),)) as pool:
+        with ProcessPoolExecutor(self.workers, mp_context=context, initializer=_init_pool_worker, initargs=(config.to_json(),)) as pool:
             pending = {pool.submit(_work, job) for job in jobs}
             while pending:
                 done, pending = wait(pending, return_when=FIRST_COMPLETED)
