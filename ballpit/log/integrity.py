@@ -122,9 +122,10 @@ def _crc_of_range(f, start: int, end: int) -> int:
     return crc
 
 
-def check_complete(path: Path) -> None:
+def check_complete(path: Path) -> bool:
     """Check a file that ends in the MCAP magic: its summary CRC and its data-section CRC (when
-    the file has them). Raises `CorruptLogError` naming the damage."""
+    the file has them). Raises `CorruptLogError` naming the damage; returns whether the data
+    section had a CRC (then every byte of every chunk is checked already)."""
     data_end = check_summary(path) - _DATA_END_RECORD
     with open(path, "rb") as f:
         f.seek(data_end)
@@ -136,6 +137,7 @@ def check_complete(path: Path) -> None:
         if expected and _crc_of_range(f, 0, data_end) != expected:
             found = scan(path, keep_going=True)
             raise corrupt(path, found.damage or [_unexplained(data_end)])
+    return bool(expected)
 
 
 def check_summary(path: Path) -> int:

@@ -24,9 +24,11 @@ import difflib
 import json
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
+from io import BytesIO
 from pathlib import Path
 from typing import Any
 
+from mcap.data_stream import ReadDataStream
 from mcap.reader import make_reader
 from mcap.records import Attachment, Channel, Header, Message, Metadata, Schema
 
@@ -94,8 +96,12 @@ class EpisodeReader:
         self.complete = tail == MAGIC and size > 2 * len(MAGIC)
         self._scan: integrity.Scan | None = None
         self._cached_records: dict[str, list[Any]] = {}
+        # Chunk CRCs are checked as chunks are read, unless the data-section CRC covered every
+        # byte of them already (what the writer records since it has one: the check costs ~1 ms
+        # per MB of file, the chunks' ~1 ms per MB of their uncompressed records).
+        self._check_chunks = True
         if self.complete:
-            integrity.check_complete(self.path)
+            self._check_chunks = not integrity.check_complete(self.path)
             self._load_summary()
         else:
             if not recover:
@@ -129,6 +135,7 @@ class EpisodeReader:
             return
         self._schemas, self._channels = summary.schemas, summary.channels
         self._attachment_index = list(summary.attachment_indexes)
+        self._metadata_index = list(summary.metadata_indexes)
 
     def _check_ours(self) -> None:
         if self._header is None:
@@ -168,7 +175,7 @@ class EpisodeReader:
                     yield channel, msg
             return
         with open(self.path, "rb") as f:
-            reader = make_reader(f, validate_crcs=True)
+            reader = make_reader(f, validate_crcs=self._check_chunks)
             try:
                 for _schema, channel, msg in reader.iter_messages(topics=wanted, log_time_order=False):
                     yield channel, msg
@@ -212,8 +219,20 @@ class EpisodeReader:
             return list(self._scan.metadata if kind == "metadata" else self._scan.attachments)
         with open(self.path, "rb") as f:
             if kind == "metadata":
-                return list(make_reader(f).iter_metadata())
+                return [self._metadata_at(f, index.offset, index.length) for index in self._metadata_index]
             return [self._attachment_at(f, index.offset, index.length) for index in self._attachment_index]
+
+    def _metadata_at(self, f, offset: int, length: int) -> Metadata:
+        """The metadata record at `offset`, through the summary already read (the mcap reader
+        would read the summary again)."""
+        f.seek(offset)
+        raw = f.read(length)
+        try:
+            if raw[:1] != b"\x0c":
+                raise ValueError("not a metadata record")
+            return Metadata.read(ReadDataStream(BytesIO(raw[9:])))
+        except Exception:  # noqa: BLE001 - bytes that are not what the (checked) summary says
+            raise integrity.corrupt(self.path, [integrity.Damage("metadata", offset, offset + length, "is not where the summary says")]) from None
 
     def _attachment_at(self, f, offset: int, length: int) -> Attachment:
         """The attachment record at `offset`, its CRC checked (the mcap reader skips it)."""
