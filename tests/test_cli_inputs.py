@@ -210,6 +210,11 @@ def test_a_batch_rerun_counts_errors_as_errors(cli, tmp_path, rng):
     run.mkdir()
     for name in ("a", "b"):
         write_episode(run / f"{name}.mcap", rng)
+    (run / "rerun-kinematics").mkdir()
+    (run / "rerun-kinematics" / "a.kinematics.mcap").write_bytes(b"mine")
+    refused(cli("replay", "rerun", "kinematics", run, "--all"), "a.kinematics.mcap exists already")
+    assert (run / "rerun-kinematics" / "a.kinematics.mcap").read_bytes() == b"mine"
+    shutil.rmtree(run / "rerun-kinematics")
     result = cli("replay", "rerun", "kinematics", run, "--all")
     assert result.code == 1
     assert "0 of 0 re-runs changed their outputs; 2 of 2 could not be made" in result.out
@@ -279,6 +284,15 @@ def test_a_flag_and_an_override_that_disagree_are_refused(cli, tmp_path):
     existing.write_text("mine")
     refused(cli("record", "demos", "--n", "3", "demo.num_demos=3", "--out", existing), "is a file")
     refused(cli("evaluate", "--workers", "2", "workers=2", "--episodes", "1", "--out", existing), "is a file")
+
+
+def test_record_demos_refuses_the_logs_of_an_earlier_recording(cli, tmp_path, rng):
+    out = tmp_path / "demos"
+    (out / "episodes").mkdir(parents=True)
+    write_episode(out / "episodes" / "demo-0000-mug-demo-0.mcap", rng)
+    before = snapshot(out)
+    refused(cli("record", "demos", "--n", "1", "--out", out), "holds the logs of an earlier recording")
+    assert snapshot(out) == before
 
 
 def test_evaluate_takes_config_files_and_flags(cli, tmp_path, tiny):
