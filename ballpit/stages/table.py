@@ -30,6 +30,7 @@ from ballpit.pipeline.grasping.stage import predict_grasp
 from ballpit.pipeline.kinematics.stage import KinematicsPlan, plan_episode
 from ballpit.pipeline.perception.stage import PerceptionResult, perceive
 from ballpit.stages import outputs
+from ballpit.stages.names import PIPELINE as PIPELINE  # re-exported: the table's order of its stages
 from ballpit.stages.names import StageName
 from ballpit.stages.resources import Resources
 
