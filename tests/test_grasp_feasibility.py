@@ -196,6 +196,25 @@ def test_the_batched_verdict_equals_the_full_check(seed, num):
     assert torch.equal(feasibility.feasible(cloud, rotations, translations, CFG, chunk=64), full)
 
 
+def test_the_cascade_agrees_with_the_full_check_at_the_boxes_faces():
+    """`feasible` drops poses on a subsample of the cloud before the full check; poses whose
+    finger faces lie within a few roundings of cloud points are where a careless pre-check would
+    disagree. Top-down grasps straddling the plate, each finger face swept across the plate's
+    faces (|y| = 3 mm) in steps of 0.1 um, plus jittered ones: both verdicts occur."""
+    cloud = plate()
+    # A finger's inner face (|y| = finger_y[0] in the grasp frame) on the plate's near side.
+    offsets = [sign * (CFG.finger_y[0] - 0.003 + k * 1e-7) for sign in (1, -1) for k in range(-30, 31)]
+    g = torch.Generator().manual_seed(0)
+    jitter = (0.01 * torch.randn(200, 3, generator=g)).tolist()
+    positions = [(0.5, y, 0.10) for y in offsets] + [(0.5 + a, b, 0.10 + c) for a, b, c in jitter]
+    r = torch.cat([top_down(pos)[0] for pos in positions])
+    t = torch.tensor(positions, dtype=torch.float32)
+    full = feasibility.check(cloud, r, t, CFG).feasible
+    assert full.any() and not full.all()
+    assert torch.equal(feasibility.feasible(cloud, r, t, CFG, chunk=64), full)
+    assert torch.equal(feasibility.feasible(cloud, r, t, CFG, subsample=1), full)
+
+
 def test_translations_are_kept_inside_the_bounds():
     def energy(rotations, translations):
         return -translations[:, 0]  # runs off to +x for ever

@@ -88,13 +88,47 @@ def check(cloud: torch.Tensor, rotations: torch.Tensor, translations: torch.Tens
 
 
 def feasible(cloud: torch.Tensor, rotations: torch.Tensor, translations: torch.Tensor, config: FeasibilityConfig,
-             chunk: int = 256) -> torch.Tensor:
-    """(B,) `check(...).feasible`, cheaper for many poses: the cloud is only tested against the
-    poses the arm can approach, `chunk` at a time."""
+             chunk: int = 256, subsample: int = 8) -> torch.Tensor:
+    """(B,) `check(...).feasible`, the same verdicts, cheaper for many poses: each test runs only
+    on the poses that passed the cheaper ones before it. Reach (the pose alone), then the floor
+    (the boxes' corners), then collisions with every `subsample`-th cloud point, then `check` on
+    the full cloud, `chunk` poses at a time.
+
+    The subsample test only rejects, and only with certainty: a pose is dropped when more than
+    `max_collision_points` of its subsample points lie inside the boxes shrunk by `_rounding_margin`,
+    a bound on how far two evaluations of the same point's grasp-frame coordinates (any summation
+    order) can differ, so `check` would count those points as inside too."""
     verdict = approach_ok(rotations, translations, config)
-    for rows in verdict.nonzero()[:, 0].split(chunk):
-        verdict[rows] = check(cloud, rotations[rows], translations[rows], config).feasible
+    rows = verdict.nonzero()[:, 0]
+    if len(rows):
+        floor = cloud[:, 2].min()
+        clear = _corner_heights(rotations[rows], translations[rows], config).min(-1).values - floor >= -config.floor_tolerance
+        verdict[rows[~clear]] = False
+        rows = rows[clear]
+    sparse = cloud[::subsample]
+    if len(rows) and subsample > 1 and len(sparse):
+        margin = _rounding_margin(cloud, translations)
+        boxes = [(torch.tensor(lo, dtype=cloud.dtype) + margin, torch.tensor(hi, dtype=cloud.dtype) - margin)
+                 for lo, hi in gripper_boxes(config)]
+        survivors = []
+        for part in rows.split(chunk):
+            local = _in_grasp_frames(sparse, rotations[part], translations[part])
+            inside = sum(((local >= lo) & (local <= hi)).all(-1).sum(-1) for lo, hi in boxes)
+            keep = inside <= config.max_collision_points
+            verdict[part[~keep]] = False
+            survivors.append(part[keep])
+        rows = torch.cat(survivors)
+    for part in rows.split(chunk):
+        verdict[part] = check(cloud, rotations[part], translations[part], config).feasible
     return verdict
+
+
+def _rounding_margin(cloud: torch.Tensor, translations: torch.Tensor) -> torch.Tensor:
+    """An upper bound (m) on the difference between two float evaluations of a point's
+    grasp-frame coordinates `(p - t) @ R` (a 3-term dot product with |R| <= 1: each is within
+    about 3 units of rounding of |p - t| of the exact value), with a factor 4 to spare."""
+    scale = 1.0 + cloud.abs().max() + translations.abs().max()
+    return 16 * torch.finfo(cloud.dtype).eps * scale
 
 
 def approach_ok(rotations: torch.Tensor, translations: torch.Tensor, config: FeasibilityConfig) -> torch.Tensor:

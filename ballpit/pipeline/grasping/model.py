@@ -181,12 +181,17 @@ class LocalDecoder(nn.Module):
 
     def forward(self, p: torch.Tensor, c: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
         """(B, M, 3) points, (B, M, C) sampled features -> logits (B, M), block activations."""
+        activations = self.activations(p, c)
+        return self.fc_out(F.relu(activations[-1])).squeeze(-1), activations
+
+    def activations(self, p: torch.Tensor, c: torch.Tensor) -> list[torch.Tensor]:
+        """The blocks' activations (each (B, M, hidden)) without the occupancy read-out."""
         net = self.fc_p(p)
         activations = []
         for fc_c, block in zip(self.fc_c, self.blocks):
             net = block(net + fc_c(c))
             activations.append(net)
-        return self.fc_out(F.relu(net)).squeeze(-1), activations
+        return activations
 
 
 class LNDF(nn.Module):
@@ -234,9 +239,14 @@ class LNDF(nn.Module):
 
     def descriptors(self, grid: FeatureGrid, points: torch.Tensor) -> torch.Tensor:
         """(B, M, 3) world points -> (B, M, D) L2-normalised descriptors."""
-        _, activations = self.decode(grid, points)
-        chosen = torch.cat([activations[i] for i in self.cfg.descriptor_layers], dim=-1)
-        return F.normalize(chosen, dim=-1)
+        return F.normalize(self.descriptor_activations(grid, points), dim=-1)
+
+    def descriptor_activations(self, grid: FeatureGrid, points: torch.Tensor) -> torch.Tensor:
+        """(B, M, 3) world points -> (B, M, D) descriptors before their L2 normalisation (the
+        occupancy read-out is not computed)."""
+        p = self.normalise(points, grid.centre)
+        activations = self.decoder.activations(p, sample_features(grid, p))
+        return torch.cat([activations[i] for i in self.cfg.descriptor_layers], dim=-1)
 
 
 def sample_features(grid: FeatureGrid, p: torch.Tensor) -> torch.Tensor:
