@@ -2,6 +2,8 @@
 
     python benchmarks/grasp_speed.py              # reference once, stage median of --repeats
     python benchmarks/grasp_speed.py --sweep      # candidate optimiser settings, several scenes
+    python benchmarks/ab.py --baseline OLD_CHECKOUT -- grasp_speed.py --no-reference --repeats 8
+    python -m cProfile -s tottime benchmarks/grasp_speed.py --no-reference --repeats 5 | head -40   # where the time goes
 
 Reference: candidates one after another (`optimize.minimise_reference`, torch.optim.Adam),
 1000 random query points in the paper's box, 20 initialisations x 500 iterations. Stage:
@@ -19,6 +21,8 @@ above; demos are 10 other mugs grasped at the handle.
 from __future__ import annotations
 
 import argparse
+import json
+import math
 import statistics
 import time
 from pathlib import Path
@@ -125,23 +129,37 @@ def handle_error(pose: np.ndarray, truth: np.ndarray) -> float:
     return float(np.linalg.norm(pose[:3, 3] - truth[:3, 3]))
 
 
-def compare(model: LNDF, repeats: int, seed: int) -> None:
+def compare(model: LNDF, repeats: int, seed: int, reference: bool = True, json_path: Path | None = None) -> None:
     demos = demo_set()
     cloud, truth = mug_scene(np.random.default_rng(seed))
-    ref_time, ref_pose = reference_grasp(model, cloud, demos, seed)
+    ref_time, ref_pose = reference_grasp(model, cloud, demos, seed) if reference else (math.nan, None)
     # A run computes the demos' target descriptors once (`GraspResources.targets`) and every
     # episode's stage call reuses them.
     targets_time, targets = timed_targets(model, demos, GraspingConfig())
-    runs = [stage_grasp(model, cloud, targets, GraspingConfig(), seed + i) for i in range(max(1, repeats))]
-    fast_time = statistics.median(t for t, _ in runs)
+    stage_grasp(model, cloud, targets, GraspingConfig(), seed)  # the first call warms up torch
+    runs, cpu = [], []
+    for i in range(max(1, repeats)):
+        # Every call on another scene: a stage's time depends on the cloud.
+        scene, _ = mug_scene(np.random.default_rng(seed + 1000 + i)) if i else (cloud, truth)
+        start = time.process_time()
+        runs.append(stage_grasp(model, scene, targets, GraspingConfig(), seed + i))
+        cpu.append(time.process_time() - start)
+    fast_time, fast_cpu = statistics.median(t for t, _ in runs), statistics.median(cpu)
     fast_pose = runs[0][1]
-    print(f"reference (one by one, 20 x 500, 1000 pts): {ref_time:8.2f} s")
+    if reference:
+        print(f"reference (one by one, 20 x 500, 1000 pts): {ref_time:8.2f} s")
     print(f"demo targets, once per run (10 encodings):   {targets_time:8.3f} s")
-    print(f"stage default (median of {len(runs)} calls):        {fast_time:8.3f} s")
-    print(f"ratio:                                       {ref_time / fast_time:8.1f} x")
+    print(f"stage default (median of {len(runs)} calls):        {fast_time:8.3f} s wall, {fast_cpu:.3f} s CPU "
+          f"(aim 0.4 s: {fast_time / 0.4:.2f}x)")
+    if reference:
+        print(f"ratio:                                       {ref_time / fast_time:8.1f} x")
     for name, pose in (("reference", ref_pose), ("stage", fast_pose)):
-        print(f"{name:9s}: reference energy {reference_energy(model, cloud, demos, pose):.4f}, "
-              f"handle error {handle_error(pose, truth) * 1000:.1f} mm")
+        if pose is not None:
+            print(f"{name:9s}: reference energy {reference_energy(model, cloud, demos, pose):.4f}, "
+                  f"handle error {handle_error(pose, truth) * 1000:.1f} mm")
+    if json_path is not None:
+        json_path.write_text(json.dumps({"stage_s": fast_time, "stage_cpu_s": fast_cpu, "demo_targets_s": targets_time,
+                                         "reference_s": ref_time}))
 
 
 def sweep(model: LNDF, scenes: int, seed: int) -> None:
@@ -167,13 +185,15 @@ def main() -> None:
     parser.add_argument("--sweep", action="store_true", help="compare optimiser settings instead")
     parser.add_argument("--scenes", type=int, default=4)
     parser.add_argument("--weights", type=Path, default=DEFAULT_WEIGHTS)
+    parser.add_argument("--no-reference", action="store_true", help="skip the paper's method (38 s)")
+    parser.add_argument("--json", type=Path, help="write the figures here (benchmarks/ab.py reads them)")
     args = parser.parse_args()
     model, _ = load_model(args.weights)
     with torch_threads(1):
         if args.sweep:
             sweep(model, args.scenes, args.seed)
         else:
-            compare(model, args.repeats, args.seed)
+            compare(model, args.repeats, args.seed, not args.no_reference, args.json)
 
 
 if __name__ == "__main__":

@@ -1,6 +1,8 @@
 """Episode log throughput: write and read MB/s of raw payload, file size, compression ratio.
 
     .venv/bin/python benchmarks/log_throughput.py [--repeat 3]
+    python benchmarks/ab.py --baseline OLD_CHECKOUT -- log_throughput.py --repeat 5     # against other code
+    python -m cProfile -s tottime benchmarks/log_throughput.py --repeat 1 | head -40    # where the time goes
 
 A realistic episode: 3 cameras of 640x480 RGB + depth + instance mask (rendered-looking images:
 flat shaded regions, a floor plane, a container), a 20k-point cloud, a 1000x32 descriptor
@@ -11,6 +13,7 @@ in blocks by `EpisodeWriter.joint_sample`). Raw payload counts array bytes only,
 from __future__ import annotations
 
 import argparse
+import json
 import statistics
 import tempfile
 import time
@@ -79,6 +82,7 @@ def read_episode(path: Path) -> int:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--json", type=Path, help="write the figures here (benchmarks/ab.py reads them)")
     args = parser.parse_args()
     rng = np.random.default_rng(0)
     frames = [rendered_frame(rng, n) for n in ("left", "front", "right")]
@@ -103,8 +107,10 @@ def main() -> None:
     print(f"joint samples read {count}")
     print(f"raw payload        {mb:8.2f} MB")
     print(f"file size          {sizes[0] / 1e6:8.2f} MB  (compression ratio {payload / sizes[0]:.1f}x)")
-    print(f"write              {w:8.3f} s   {mb / w:8.1f} MB/s  (floor 100 MB/s: {mb / w / 100:.2f}x)")
+    print(f"write              {w:8.3f} s   {mb / w:8.1f} MB/s  (floor 200 MB/s: {mb / w / 200:.2f}x)")
     print(f"read + decode      {r:8.3f} s   {mb / r:8.1f} MB/s  (floor 200 MB/s: {mb / r / 200:.2f}x)")
+    if args.json is not None:
+        args.json.write_text(json.dumps({"write_mb_s": mb / w, "read_mb_s": mb / r, "file_mb": sizes[0] / 1e6}))
 
 
 if __name__ == "__main__":
