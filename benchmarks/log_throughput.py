@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import tempfile
 import time
@@ -55,7 +56,14 @@ def payload_bytes(frames, cloud, desc, joint_steps) -> int:
     return per_frame + cloud.xyz.nbytes + cloud.rgb.nbytes + desc.data.nbytes + joints
 
 
-def write_episode(path: Path, frames, cloud, desc, steps: int, rng) -> None:
+def joint_rows(steps: int, rng: np.random.Generator) -> list[tuple[float, np.ndarray, np.ndarray, np.ndarray]]:
+    """Per sim step (240 Hz): stamp, positions, velocities, efforts, as the runner has them
+    (made before the clock starts: the benchmark times the writer, not numpy)."""
+    q = np.cumsum(rng.normal(0, 1e-3, (steps, len(JOINTS))), axis=0)
+    return [(1.0 + k / 240, q[k], q[k] * 0.1, q[k] * 0.01) for k in range(steps)]
+
+
+def write_episode(path: Path, frames, cloud, desc, joints) -> None:
     with EpisodeWriter(path, t.EpisodeCard("bench", "bench", "mug", "mug-0", 0), Config().to_json()) as log:
         for f in frames:
             log.camera_frame(f)
@@ -63,11 +71,9 @@ def write_episode(path: Path, frames, cloud, desc, steps: int, rng) -> None:
         log.write(topics.PERCEPTION_CLOUD, cloud)
         log.write(topics.GRASP_DESCRIPTORS, desc)
         log.stage_boundary()
-        q = np.cumsum(rng.normal(0, 1e-3, (steps, len(JOINTS))), axis=0)
-        for k in range(steps):
-            stamp = 1.0 + k / 240
-            log.joint_sample(topics.JOINT_COMMAND, JOINTS, stamp, q[k])
-            log.joint_sample(topics.JOINT_STATE, JOINTS, stamp, q[k], q[k] * 0.1, q[k] * 0.01)
+        for stamp, q, dq, tau in joints:
+            log.joint_sample(topics.JOINT_COMMAND, JOINTS, stamp, q)
+            log.joint_sample(topics.JOINT_STATE, JOINTS, stamp, q, dq, tau)
 
 
 def read_episode(path: Path) -> int:
@@ -90,27 +96,33 @@ def main() -> None:
     desc = t.Tensor("descriptors", rng.normal(size=(1000, 32)).astype(np.float32), 0.7)
     steps = 40 * 240
     payload = payload_bytes(frames, cloud, desc, steps)
-    writes, reads, sizes = [], [], []
+    joints = joint_rows(steps, rng)
+    writes, reads, sizes, write_cpu, read_cpu = [], [], [], [], []
     with tempfile.TemporaryDirectory() as tmp:
         for i in range(args.repeat):
             path = Path(tmp) / f"episode{i}.mcap"
-            t0 = time.perf_counter()
-            write_episode(path, frames, cloud, desc, steps, rng)
+            t0, c0 = time.perf_counter(), time.process_time()
+            write_episode(path, frames, cloud, desc, joints)
             writes.append(time.perf_counter() - t0)
+            write_cpu.append(time.process_time() - c0)
             sizes.append(path.stat().st_size)
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             count = read_episode(path)
             reads.append(time.perf_counter() - t0)
+            read_cpu.append(time.process_time() - c0)
     w, r = statistics.median(writes), statistics.median(reads)
+    wc, rc = statistics.median(write_cpu), statistics.median(read_cpu)
     mb = payload / 1e6
     print(f"episode: 3 x {W}x{H} rgb+depth+mask, 20k-point cloud, 1000x32 descriptors, {steps} joint steps x 2 topics")
     print(f"joint samples read {count}")
     print(f"raw payload        {mb:8.2f} MB")
     print(f"file size          {sizes[0] / 1e6:8.2f} MB  (compression ratio {payload / sizes[0]:.1f}x)")
-    print(f"write              {w:8.3f} s   {mb / w:8.1f} MB/s  (floor 200 MB/s: {mb / w / 200:.2f}x)")
-    print(f"read + decode      {r:8.3f} s   {mb / r:8.1f} MB/s  (floor 200 MB/s: {mb / r / 200:.2f}x)")
+    print(f"write              {w:8.3f} s   {mb / w:8.1f} MB/s  (floor 200 MB/s: {mb / w / 200:.2f}x); CPU {mb / wc:.0f} MB/s")
+    print(f"read + decode      {r:8.3f} s   {mb / r:8.1f} MB/s  (floor 200 MB/s: {mb / r / 200:.2f}x); CPU {mb / rc:.0f} MB/s")
+    print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     if args.json is not None:
-        args.json.write_text(json.dumps({"write_mb_s": mb / w, "read_mb_s": mb / r, "file_mb": sizes[0] / 1e6}))
+        args.json.write_text(json.dumps({"write_mb_s": mb / w, "read_mb_s": mb / r, "write_cpu_mb_s": mb / wc,
+                                         "read_cpu_mb_s": mb / rc, "file_mb": sizes[0] / 1e6}))
 
 
 if __name__ == "__main__":

@@ -125,3 +125,39 @@ def test_not_mcap_and_not_ours(tmp_path):
         w.finish()
     with pytest.raises(LogFormatError, match="not a ballpit episode log"):
         EpisodeReader(other)
+
+
+@pytest.mark.parametrize("interval", [1.0, 0.5])
+def test_a_crash_during_execution_loses_at_most_a_chunk_interval(tmp_path, interval):
+    """Chunks close every `chunk_interval_s` of sim time, not only at stage boundaries: a file
+    left as it was on disk mid-execution (no close, as after a simulator crash) yields the
+    joints up to about one interval (plus one buffered joint block) before the crash."""
+    from ballpit.config import Config
+    from ballpit.log import topics
+    from ballpit.log import types as t
+    from ballpit.log.writer import EpisodeWriter
+
+    path = tmp_path / "crashed.mcap"
+    w = EpisodeWriter(path, make_card(), Config().to_json(), chunk_interval_s=interval)
+    names = [f"panda_joint{i}" for i in range(1, 8)]
+    rng = np.random.default_rng(0)
+    w.stage_boundary()
+    crash_at = 12.0
+    for k in range(int(crash_at * 240)):
+        stamp = 1.0 + k / 240
+        q = rng.normal(size=7)
+        w.joint_sample(topics.JOINT_STATE, names, stamp, q, q, q)
+        if k % 8 == 0:
+            w.write(topics.EVENTS, t.Event("tick", "", "info", (), stamp))
+    on_disk = tmp_path / "copy.mcap"
+    on_disk.write_bytes(path.read_bytes())  # what a crash would leave: the writer never closed
+    log = EpisodeReader(on_disk, recover=True)
+    assert log.truncated
+    last = max(m.time for m in log.messages(topics=[topics.JOINT_STATE]))
+    end = 1.0 + crash_at
+    block = 60 / 240
+    assert end - last <= interval + 2 * block, (end, last)
+    w.close()
+    with open(path, "rb") as f:
+        spans = [(c.message_end_time - c.message_start_time) / 1e9 for c in make_reader(f).get_summary().chunk_indexes]
+    assert len(spans) >= crash_at / interval - 1 and max(spans) <= interval + block

@@ -7,6 +7,9 @@
 
 Messages go into zstd chunks; `stage_boundary()` closes the chunk in flight and flushes the
 file, so a process killed later leaves a file whose completed chunks the reader can recover.
+Between boundaries a chunk is also closed once it spans `chunk_interval_s` of sim time (1 s) or
+`chunk_size` bytes (4 MB): a simulator crash in a long execution loses about a second of it, not
+all of it.
 The file starts with metadata records (episode card, resolved config, package versions, code
 revision) written before any chunk, so even a file cut short says what it was.
 
@@ -49,9 +52,14 @@ def card_to_metadata(card: t.EpisodeCard) -> dict[str, str]:
     return out
 
 
+DEFAULT_CHUNK_INTERVAL_S = 1.0
+
+
 @dataclass
 class _JointBlock:
-    layout: tuple[list[str], bool, bool]  # names, has velocities, has efforts
+    names: list[str]
+    has_velocities: bool
+    has_efforts: bool
     times: list[float] = field(default_factory=list)
     positions: list[np.ndarray] = field(default_factory=list)
     velocities: list[np.ndarray] = field(default_factory=list)
@@ -70,6 +78,7 @@ class EpisodeWriter:
         *,
         overwrite: bool = False,
         chunk_size: int = DEFAULT_CHUNK_SIZE,
+        chunk_interval_s: float | None = DEFAULT_CHUNK_INTERVAL_S,
         compression: str = "zstd",
         joint_block_size: int = JOINT_BLOCK_SIZE,
     ) -> None:
@@ -84,6 +93,9 @@ class EpisodeWriter:
         self._frames: dict[str, t.CameraFrame] = {}
         self.bytes_payload = 0
         self._mcap: Writer | None = None
+        # A chunk is closed once a message's log time is this far past the first of the chunk.
+        self._chunk_interval_ns = None if chunk_interval_s is None else codec.to_ns(chunk_interval_s)
+        self._chunk_start_ns: int | None = None
         if self.path is None:
             return
         if self.path.exists() and not overwrite:
@@ -138,6 +150,10 @@ class EpisodeWriter:
         self.bytes_payload += len(data)
         ns = codec.to_ns(when)
         self._mcap.add_message(self._channel(self._mcap, topic, value, c), log_time=ns, data=data, publish_time=ns)
+        if self._chunk_start_ns is None:
+            self._chunk_start_ns = ns
+        elif self._chunk_interval_ns is not None and ns - self._chunk_start_ns >= self._chunk_interval_ns:
+            self._close_chunk()
 
     def camera_frame(self, frame: t.CameraFrame) -> None:
         """Log a capture as its rgb, depth, calibration, extrinsics (on /tf) and gt mask."""
@@ -168,22 +184,23 @@ class EpisodeWriter:
         overhead dwarfs nine doubles), so samples go out as `JointTrajectory` blocks of
         `joint_block_size`, and at every stage boundary.
         """
-        if topic not in _JOINT_KINDS:
-            raise ValueError(f"joint samples go to {sorted(_JOINT_KINDS)}, not {topic}")
-        if self._mcap is None:
-            return
         block = self._joint_blocks.get(topic)
-        layout = (list(names), velocities is not None, efforts is not None)
-        if block is not None and block.layout != layout:
-            self._flush_joint_block(topic)
-            block = None
-        if block is None:
-            block = self._joint_blocks[topic] = _JointBlock(layout)
+        has_velocities, has_efforts = velocities is not None, efforts is not None
+        # Called at every sim step: the same names list, usually (`is` before `==`).
+        if (block is None or (names is not block.names and names != block.names)
+                or has_velocities is not block.has_velocities or has_efforts is not block.has_efforts):
+            if topic not in _JOINT_KINDS:
+                raise ValueError(f"joint samples go to {sorted(_JOINT_KINDS)}, not {topic}")
+            if self._mcap is None:
+                return
+            if block is not None:
+                self._flush_joint_block(topic)
+            block = self._joint_blocks[topic] = _JointBlock(list(names), has_velocities, has_efforts)
         block.times.append(stamp)
         block.positions.append(np.asarray(positions, dtype=np.float64))
-        if velocities is not None:
+        if has_velocities:
             block.velocities.append(np.asarray(velocities, dtype=np.float64))
-        if efforts is not None:
+        if has_efforts:
             block.efforts.append(np.asarray(efforts, dtype=np.float64))
         if len(block.times) >= self._joint_block_size:
             self._flush_joint_block(topic)
@@ -192,16 +209,17 @@ class EpisodeWriter:
         block = self._joint_blocks.pop(topic, None)
         if block is None or not block.times:
             return
-        names, has_vel, has_eff = block.layout
         self.write(
             topic,
             t.JointTrajectory(
                 kind=_JOINT_KINDS[topic],
-                names=names,
+                names=block.names,
                 times=np.array(block.times, dtype=np.float64),
-                positions=np.stack(block.positions),
-                velocities=np.stack(block.velocities) if has_vel else None,
-                efforts=np.stack(block.efforts) if has_eff else None,
+                # np.array, not np.stack: the same (n, joints) array, without np.stack's per-row
+                # Python overhead (this runs 80 times per second of execution).
+                positions=np.array(block.positions),
+                velocities=np.array(block.velocities) if block.has_velocities else None,
+                efforts=np.array(block.efforts) if block.has_efforts else None,
                 stamp=block.times[0],
             ),
         )
@@ -225,7 +243,13 @@ class EpisodeWriter:
         """Write buffered joint blocks, close the chunk in flight, flush the file to the OS."""
         if self._mcap is not None:
             self._flush_joint_blocks()
-            self._mcap.flush()
+            self._close_chunk()
+
+    def _close_chunk(self) -> None:
+        """Close the chunk in flight and flush the file to the OS."""
+        assert self._mcap is not None
+        self._mcap.flush()
+        self._chunk_start_ns = None
 
     # -- what was written -------------------------------------------------------------------
 
