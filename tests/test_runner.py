@@ -146,3 +146,38 @@ def test_the_pour_point_is_at_the_opening_not_on_a_handle_over_it():
         assert opening_height(cloud) == pytest.approx(0.08, abs=6e-3)  # the rim, not the arch's top
         point = pour_point(t.PointCloud(cloud.astype(np.float32)))
         np.testing.assert_allclose(point[:2], [0.5, 0.0], atol=5e-3)
+
+
+@pytest.mark.slow
+def test_an_episode_stopped_once_settled_ends_as_the_whole_duration_would(tmp_path, resources):
+    """`episode.stop_when_settled`: the same episode (true grasp, oracle perception) run to its
+    duration and stopped once the plan had ended and everything was at rest: the stop is logged,
+    and the outcome and where the balls lie are those of the whole run."""
+    base = Config().override(["episode.grasp=ground_truth", "perception.backend=oracle", "episode.duration_s=36"])
+    spec = eval_specs("mug", 1, seed=5)[0]
+    logs = {}
+    for stop in (False, True):
+        config = base.override([f"episode.stop_when_settled={str(stop).lower()}"])
+        run_episode(spec, config, resources, tmp_path / f"{stop}.mcap")
+        logs[stop] = EpisodeReader(tmp_path / f"{stop}.mcap")
+    full, stopped = logs[False], logs[True]
+    plan = stopped.last(topics.KINEMATICS_PLAN)
+    settled = [e for e in stopped.values(topics.EVENTS) if e.kind == "settled"]
+    would_have = [e for e in full.values(topics.EVENTS) if e.kind == "settled"]
+    assert len(settled) == 1 and len(would_have) == 1 and settled[0].stamp == would_have[0].stamp
+    values = dict(settled[0].values)
+    assert plan.times[-1] <= values["plan_end_s"] <= values["at_rest_since_s"] <= settled[0].stamp < 36.0
+    assert values["stopped"] == 1.0 and dict(would_have[0].values)["stopped"] == 0.0
+    assert '"stop_when_settled": true' in stopped.last(topics.stage("execution")).config_json
+    a, b = full.last(topics.OUTCOME), stopped.last(topics.OUTCOME)
+    assert a.stamp == pytest.approx(36.0) and b.stamp == pytest.approx(settled[0].stamp)
+    assert (a.success, a.balls_in_pit, a.balls_total) == (b.success, b.balls_in_pit, b.balls_total)
+    # The balls lie where they would have (the container may still creep in the hand by a few
+    # millimetres, below the rest speed: it cannot change what is in the pit).
+    final = [np.array([p.position for c, p in zip(f.children, f.poses) if c.startswith("ball")])
+             for f in (full.last(topics.FINAL_STATE), stopped.last(topics.FINAL_STATE))]
+    assert len(final[0]) == 1 and np.abs(final[0] - final[1]).max() < 1e-3
+    # Up to the stop, the two runs simulated the same steps: the same joint samples.
+    n = sum(len(block.times) for block in stopped.values(topics.JOINT_STATE))
+    joints = [np.concatenate([block.positions for block in log.values(topics.JOINT_STATE)]) for log in (full, stopped)]
+    assert np.array_equal(joints[0][:n], joints[1])

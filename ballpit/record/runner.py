@@ -36,11 +36,11 @@ from ballpit.log.writer import EpisodeWriter
 from ballpit.pipeline.kinematics.stage import KinematicsPlan
 from ballpit.pipeline.perception import quality
 from ballpit.pipeline.perception.stage import PerceptionResult
-from ballpit.pipeline.robot import panda_urdf_path
+from ballpit.pipeline.robot import FINGER_LINKS, panda_urdf_path
 from ballpit.record.cameras import capture
 from ballpit.record.monitor import EpisodeMonitor, Observation
 from ballpit.record.scene import Scene, container_for, plan_scene
-from ballpit.record.world import World
+from ballpit.record.world import Contact, World
 from ballpit.stages.call import StageRun, call_stage
 from ballpit.stages.resources import Resources
 from ballpit.stages.table import PIPELINE, StageName, stage_for
@@ -168,13 +168,17 @@ class _Episode:
         self.log.write(topics.PERCEPTION_QUALITY, t.Tensor("cloud_coverage", np.array(quality.cloud_coverage(result.cloud.xyz, visible)), stamp))
 
     def execute(self, plan: KinematicsPlan) -> None:
-        """Run the plan in the world until the episode's duration, logging at sim rate."""
+        """Run the plan in the world until the episode's duration, logging at sim rate; with
+        `episode.stop_when_settled`, stop earlier, once the plan has ended and everything has been
+        at rest for `episode.settled_window_s`. That moment is logged either way (a `settled`
+        event); the execution record's config says whether the episode stopped there."""
         w, log, cfg = self.world, self.log, self.config
         start, end = self.now(), cfg.episode.duration_s
         steps_per_look = max(1, round(cfg.world.time_step_hz / OBJECTS_RATE_HZ))
         decimation = cfg.episode.joint_log_decimation
         monitor = EpisodeMonitor(self.resting.position)
         transitions = {tr.state: tr for tr in plan.transitions}
+        plan_end, settled = start + plan.duration, _Settled(cfg.episode.settled_window_s)
         state, k, t0 = "", 0, time.perf_counter()
         while w.time < end - 1e-9:
             sample = plan.sample(w.time - start)
@@ -185,45 +189,68 @@ class _Episode:
             w.command_joints(sample.positions, velocities=sample.velocities)
             w.step()
             k += 1
+            measured = None
             if k % decimation == 0:
                 measured = w.joint_state()
                 log.joint_sample(topics.JOINT_COMMAND, measured.names, w.time, sample.positions)
                 log.joint_sample(topics.JOINT_STATE, measured.names, w.time, measured.positions, measured.velocities, measured.efforts)
             if k % steps_per_look == 0:
-                self._look(monitor, state, sample.positions)
+                if measured is None:
+                    measured = w.joint_state()
+                contacts = self._look(monitor, state, sample.positions, measured)
+                if not settled.reported and w.time >= plan_end and settled.still(w, measured, contacts):
+                    # Logged whether or not the episode stops here: a full-length log says where
+                    # it could have stopped (`scripts/settle_check.py` checks nothing changed after).
+                    stop = cfg.episode.stop_when_settled
+                    message = (f"settled at {w.time:.3f} s: the plan ended at {plan_end:.3f} s, and the arm, the balls "
+                               f"and the container (at rest or held) have been still since {settled.since:.3f} s; "
+                               + ("stopped" if stop else f"running on to {end:g} s"))
+                    log.write(topics.EVENTS, t.Event(ev.SETTLED, message, "info", (
+                        ("plan_end_s", plan_end), ("at_rest_since_s", settled.since), ("stopped", float(stop))), w.time))
+                    settled.reported = True
+                    if stop:
+                        break
         self.stage_times["execution"] = time.perf_counter() - t0
         # The simulation is not a pure stage (no inputs digest), but its wall time belongs with theirs.
+        record_config = {"duration_s": end, "joint_log_decimation": decimation,
+                         "stop_when_settled": cfg.episode.stop_when_settled, "settled_window_s": cfg.episode.settled_window_s}
         log.write(topics.stage("execution"), t.StageRecord(
-            "execution", "ok", "", json.dumps({"duration_s": end, "joint_log_decimation": decimation}),
+            "execution", "ok", "", json.dumps(record_config),
             self.stage_times["execution"], code_version=code_revision()["revision"], stamp=self.now(),
         ))
 
-    def _look(self, monitor: EpisodeMonitor, state: str, command: np.ndarray) -> None:
+    def _look(self, monitor: EpisodeMonitor, state: str, command: np.ndarray, measured: t.JointState) -> list[Contact]:
+        """Ground truth at the look rate: one query of each body's pose serves the monitor and
+        the log. Returns the gripper's contacts with the container."""
         w, log = self.world, self.log
         contacts = w.gripper_contacts()
-        measured = w.joint_state().positions
+        container = w.container_pose()
+        balls = w.ball_poses()
         obs = Observation(
             stamp=w.time,
             state=state,
-            container_position=w.container_pose().position,
+            container_position=container.position,
             robot_touches_container=bool(contacts),
-            balls_in_container=w.balls_in_container(),
-            balls_in_pit=w.balls_in_pit(),
-            tracking_error=float(np.max(np.abs(measured[:7] - command[:7]))),
+            balls_in_container=w.balls_in_container(container, balls.positions),
+            balls_in_pit=w.balls_in_pit(balls.positions),
+            tracking_error=float(np.max(np.abs(measured.positions[:7] - command[:7]))),
         )
         for event in monitor.observe(obs):
             log.write(topics.EVENTS, event)
-        log.write(topics.OBJECTS, self._objects())
+        log.write(topics.OBJECTS, self._objects(container, balls))
         if contacts:
             log.write(topics.CONTACTS, t.ContactSet(
                 [c.link for c in contacts], ["container"] * len(contacts),
                 np.array([c.position for c in contacts]), np.array([c.normal_force for c in contacts]), w.time,
             ))
+        return contacts
 
-    def _objects(self) -> t.Transforms:
-        balls = self.world.ball_poses()
+    def _objects(self, container: t.Pose | None = None, balls: t.PoseSet | None = None) -> t.Transforms:
+        """Poses of the container and the balls now (queried unless the caller has them)."""
+        container = container or self.world.container_pose()
+        balls = balls or self.world.ball_poses()
         names = ["object", *(f"ball/{i}" for i in range(len(balls.positions)))]
-        poses = [self.world.container_pose(), *(balls.pose(i) for i in range(len(balls.positions)))]
+        poses = [container, *(balls.pose(i) for i in range(len(balls.positions)))]
         return t.Transforms(names, poses, self.world.time)
 
     def finish(self, failure: str = "") -> t.EpisodeOutcome:
@@ -236,6 +263,29 @@ class _Episode:
             outcome = t.EpisodeOutcome(False, outcome.balls_total, outcome.balls_in_pit, "", f"{failure}; {outcome.details}", w.time)
         self.log.write(topics.OUTCOME, outcome)
         return outcome
+
+
+class _Settled:
+    """Whether the world has been settled for `window_s`, judged at each look; `since` is when
+    it settled. Settled: the arm and every ball at rest, and the container at rest or held
+    between both fingers. A container held in the closed gripper jitters in the solver's
+    contacts (measured: up to 0.065 rad/s and 1.5 mm/s, above the rest speeds) without going
+    anywhere while the arm is still; a ball in it jitters with it, and then the episode runs on."""
+
+    def __init__(self, window_s: float) -> None:
+        self.window_s = window_s
+        self.since: float | None = None
+        self.reported = False
+
+    def still(self, world: World, measured: t.JointState, contacts: list[Contact]) -> bool:
+        held = {c.link for c in contacts} >= set(FINGER_LINKS)
+        if not (world.arm_at_rest(measured) and world.at_rest(world.balls)
+                and (held or world.at_rest([world.container_body]))):
+            self.since = None
+            return False
+        if self.since is None:
+            self.since = world.time
+        return world.time - self.since >= self.window_s - 1e-9
 
 
 def _run(ep: _Episode) -> t.EpisodeOutcome:

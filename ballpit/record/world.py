@@ -29,7 +29,7 @@ from ballpit.datasets.cache import default_cache_dir, digest, write_once
 from ballpit.datasets.containers import Container
 from ballpit.log.types import EpisodeOutcome, JointState, JointTrajectory, Pose, PoseSet
 from ballpit.pipeline.robot import ARM_JOINTS, FINGER_JOINTS, FINGER_LINKS, HAND_LINK, JOINTS, MAX_FINGER_TRAVEL, panda_urdf_path
-from ballpit.record.config import WorldConfig, ball_pit_boxes
+from ballpit.record.config import WorldConfig, ball_pit_boxes, in_ball_pit
 from ballpit.record.scene import Scene, plan_scene
 
 # Bodies that are not "objects" get this coefficient; PyBullet multiplies the two of a contact.
@@ -236,12 +236,20 @@ class World:
     def dynamic_bodies(self) -> list[int]:
         return [self.container_body, *self.balls]
 
-    def at_rest(self) -> bool:
-        for body in self.dynamic_bodies():
+    def at_rest(self, bodies: list[int] | None = None) -> bool:
+        """The container and every ball (or the given bodies) move slower than REST_LINEAR and
+        turn slower than REST_ANGULAR."""
+        for body in self.dynamic_bodies() if bodies is None else bodies:
             linear, angular = p.getBaseVelocity(body, physicsClientId=self.client)
             if np.linalg.norm(linear) > REST_LINEAR or np.linalg.norm(angular) > REST_ANGULAR:
                 return False
         return True
+
+    def arm_at_rest(self, state: JointState | None = None) -> bool:
+        """Every arm joint turns slower than REST_ANGULAR (from `state`, a `joint_state()` of
+        now, when the caller has one)."""
+        v = np.abs((state or self.joint_state()).velocities[: len(ARM_JOINTS)])
+        return bool(np.all(v <= REST_ANGULAR))
 
     def settle(self, max_s: float = 3.0, min_s: float = 0.25) -> float:
         """Step until the container and the balls are at rest (checked every 10 steps after
@@ -275,7 +283,10 @@ class World:
         kinematics stage plans them (each finger half the gripper width): `command_arm` and
         `command_gripper` in one simulator call. With the plan's `velocities` (9,) as targets
         too, PyBullet's position controller tracks a moving target about 30x more closely."""
-        targets = self._joint_targets(np.asarray(positions, dtype=np.float64).reshape(1, 9))[0]
+        # `_joint_targets` for one row, in plain floats: this runs at every sim step. (Clipping
+        # a float with min/max gives exactly np.clip's value.)
+        targets = np.asarray(positions, dtype=np.float64).reshape(9).tolist()
+        targets[7:] = [min(max(v, 0.0), MAX_FINGER_TRAVEL) for v in targets[7:]]
         extra = {} if velocities is None else {"targetVelocities": np.asarray(velocities, dtype=np.float64).tolist()}
         p.setJointMotorControlArray(self.robot, self._joints, p.POSITION_CONTROL, targetPositions=targets,
                                     forces=self._joint_forces(gripper_force), physicsClientId=self.client, **extra)
@@ -397,19 +408,18 @@ class World:
         links = {contact.link for contact in self.gripper_contacts()}
         return all(name in links for name in FINGER_LINKS)
 
-    def balls_in_container(self) -> np.ndarray:
-        """For each ball, whether its centre lies in the container's cavity."""
-        object_from_world = np.linalg.inv(self.container_pose().matrix())
-        return self.container.in_cavity(shapes.apply(object_from_world, self.ball_positions()))
+    def balls_in_container(self, container: Pose | None = None, positions: np.ndarray | None = None) -> np.ndarray:
+        """For each ball, whether its centre lies in the container's cavity (from the
+        container's pose and the balls' positions now, unless the caller queried them already)."""
+        container = container or self.container_pose()
+        positions = self.ball_positions() if positions is None else positions
+        object_from_world = np.linalg.inv(container.matrix())
+        return self.container.in_cavity(shapes.apply(object_from_world, positions))
 
-    def balls_in_pit(self) -> np.ndarray:
+    def balls_in_pit(self, positions: np.ndarray | None = None) -> np.ndarray:
         """For each ball, whether its centre lies in the ball pit's interior (inside the walls,
-        above the floor, below the walls' top)."""
-        sx, sy, sz = self.config.ball_pit_size
-        t = self.config.ball_pit_wall
-        local = self.ball_positions() - np.array(self.config.ball_pit_position)
-        inside = (np.abs(local[:, 0]) < sx / 2 - t) & (np.abs(local[:, 1]) < sy / 2 - t)
-        return inside & (local[:, 2] > t) & (local[:, 2] < sz)
+        above the floor, below the walls' top); `positions` as `ball_positions()`."""
+        return in_ball_pit(self.ball_positions() if positions is None else positions, self.config)
 
     def outcome(self) -> EpisodeOutcome:
         """The episode's result now: success when every ball is inside the ball pit. The runner,

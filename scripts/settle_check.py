@@ -1,0 +1,97 @@
+"""Proof that `episode.stop_when_settled` cannot change an outcome, from full-length episode logs.
+
+    ballpit evaluate classes=mug,basket,bowl episodes=35 workers=2 episode.stop_when_settled=false --out runs/settle
+    .venv/bin/python scripts/settle_check.py runs/settle
+
+Every episode logs a `settled` event at the first look after its plan ended at which the
+container, the balls and the arm had been at rest for `episode.settled_window_s`; a stopping
+episode ends right there, having logged the same steps up to it. So from a log that ran on to
+its duration this script reads what the stopped episode would have ended with, the balls' poses
+that the look at the `settled` instant logged on `/sim/objects`, and checks, per episode, that
+
+- the balls in the pit (the outcome's success and count, by the world's own test
+  `record.config.in_ball_pit`) are the same there as at the end,
+- no event other than `settled` came after it (so the failure-mode classifier, which reads the
+  events and the outcome, sees the same), and
+- how far each ball and the container moved after it (printed; a container still in the hand
+  can creep a few millimetres below the rest speed).
+
+An episode that never settled (no `settled` event) ran its whole duration either way; it is
+counted, not checked. Exits 1 if any episode's outcome or events would differ.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from ballpit.analysis.table import log_paths
+from ballpit.config import Config
+from ballpit.log import topics
+from ballpit.log.reader import EpisodeReader
+from ballpit.record.config import in_ball_pit
+
+SETTLED = "settled"
+
+
+def check(path: Path) -> tuple[dict, list[str]]:
+    log = EpisodeReader(path)
+    config = Config.from_json(log.config_json).world
+    events = log.values(topics.EVENTS)
+    settled = [e for e in events if e.kind == SETTLED]
+    name = log.card.episode_id
+    if not settled:  # it never settled, so it ran its whole duration either way
+        return {"episode": name, "class": log.card.object_class}, []
+    at = settled[0].stamp
+    objects = {m.time: m.value for m in log.messages(topics=[topics.OBJECTS])}
+    then = objects.get(at)
+    final, outcome = log.last(topics.FINAL_STATE), log.last(topics.OUTCOME)
+    problems = []
+    if then is None:
+        return {"episode": name}, [f"{name}: no /sim/objects at the settled instant {at}"]
+    positions = {c: p.position for c, p in zip(then.children, then.poses)}
+    balls = [c for c in then.children if c.startswith("ball")]
+    in_pit_then = in_ball_pit(np.array([positions[c] for c in balls]).reshape(-1, 3), config)
+    would = (bool(len(balls) > 0 and in_pit_then.all()), int(in_pit_then.sum()))
+    if would != (outcome.success, outcome.balls_in_pit):
+        problems.append(f"{name}: at {at:.2f} s success, balls in pit {would}; at the end {(outcome.success, outcome.balls_in_pit)}")
+    later = [f"{e.kind}@{e.stamp:.2f}" for e in events if e.stamp > at and e.kind != SETTLED]
+    if later:
+        problems.append(f"{name}: events after the settled instant {at:.2f} s: {later}")
+    end_positions = {c: p.position for c, p in zip(final.children, final.poses)}
+    moved = {c: float(np.linalg.norm(end_positions[c] - positions[c])) for c in positions}
+    row = {"episode": name, "class": log.card.object_class, "settled_s": at, "end_s": outcome.stamp,
+           "success": outcome.success, "ball_moved_mm": 1000 * max((moved[c] for c in balls), default=0.0),
+           "container_moved_mm": 1000 * moved.get("object", 0.0)}
+    return row, problems
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("run", type=Path, help="a run directory (or one log) recorded with episode.stop_when_settled=false")
+    args = parser.parse_args()
+    rows, problems = [], []
+    for path in log_paths(args.run):
+        row, found = check(path)
+        rows.append(row)
+        problems += found
+    for line in problems:
+        print(line)
+    done = [r for r in rows if "settled_s" in r]
+    print(f"{len(rows)} episodes, {len(done)} settled before their end (the rest ran their whole duration); "
+          f"{len(problems)} would have ended otherwise")
+    for cls in sorted({r["class"] for r in done}):
+        mine = [r for r in done if r["class"] == cls]
+        saved = np.mean([r["end_s"] - r["settled_s"] for r in mine])
+        print(f"{cls:<8} {len(mine):4d} episodes, success {sum(r['success'] for r in mine):3d}, settled at "
+              f"{np.median([r['settled_s'] for r in mine]):.1f} s median (max {max(r['settled_s'] for r in mine):.1f}), "
+              f"{saved:.1f} s of sim saved on average; after it balls moved <= "
+              f"{max(r['ball_moved_mm'] for r in mine):.2f} mm, the container <= {max(r['container_moved_mm'] for r in mine):.2f} mm")
+    sys.exit(1 if problems else 0)
+
+
+if __name__ == "__main__":
+    main()
