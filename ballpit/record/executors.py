@@ -101,6 +101,15 @@ class RayExecutor:
     before anything is recorded, and let go of (left running) after the run. A Ray session this
     process already had is used as it is and left open. The workers write each log at the run
     directory's absolute path: on a cluster, a filesystem every node mounts at the same path.
+
+    Speed against the process pool (issue 20 saw the grasp stage take 2.5 s here against 0.9 s
+    there, on 2 cores): an actor does the same work on the same threads. Its tasks run on the
+    actor's main thread, with one torch intra-op thread (Ray sets OMP_NUM_THREADS=1 for a 1-CPU
+    actor, and `_init_worker` pins torch to one thread); the grasp stage's CPU time per call was
+    1.39 s in an actor against 1.17 s in a plain process, and Ray's own processes (raylet, GCS,
+    dashboard and runtime-env agents, 23 threads per actor) used 2.4 % of one core while idle
+    (measured on the shared 2-core machine at load 13-15, so both inflated). Threads are not
+    oversubscribed: a gap of 2.5x in wall time comes from what else the machine ran then.
     """
 
     def __init__(self, address: str | None = None, workers: int | None = None) -> None:
