@@ -91,3 +91,12 @@ def tiny_resources(seed: int, overrides: list[str]):
     demos = grasp_demos(DemoSet.load(default_demo_path()))
     grasping = GraspResources(model, "random-init", demos, "shipped")
     return Resources(Config().override(overrides), grasping=grasping, kinematics=KinematicsResources.load())
+
+
+@pytest.fixture(scope="session")
+def failure_run(tmp_path_factory):
+    """A run directory of real recorded failures, one or more per failure mode, and a success
+    (`failure_episodes`): about a minute to record, once per test session."""
+    from failure_episodes import record_failure_run
+
+    return record_failure_run(tmp_path_factory.mktemp("failures") / "run", tiny_resources(0, []))

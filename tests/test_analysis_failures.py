@@ -1,9 +1,16 @@
-"""The failure-mode classifier on constructed episode logs: one per mode (and per rule).
+"""The failure-mode classifier, on real recorded failures and on logs built with the real logging code.
 
-`write_episode` writes a log the way the runner does (card, stage records, perception quality,
-grasp candidates and ground truth, kinematics diagnostics, planner transitions as executed, the
-monitor's events, final state and outcome), by default a successful one-ball pour; each case
-changes what its failure changes. The table and report tests build their runs with it too.
+Every mode is tried on a real recorded failure (`failure_episodes`: the recorder, the world, the
+stages, a setting that fails the way the mode says). The finer points of the rules (which of two
+causes comes first, which kinematics events are relevant, near misses of a success) need
+episodes the simulator does not produce on demand; those are built by `write_episode` with the
+code the recorder uses: the stage wrapper (`stages.call.call_stage`) around a stage function
+that returns a prepared result (so the stage records, their statuses and failure rules and the
+outputs' topics are the recorder's), the outputs' log functions, a real kinematics plan (its
+states, transitions, keyframes and diagnostics) with the case's planned events, the monitor
+(`record.monitor.EpisodeMonitor`) watching a scripted course of the container and the balls (so
+the events are the monitor's), and the runner's quality, crash and outcome records. The table's
+and the report's tests build their runs with it too.
 """
 
 from __future__ import annotations
@@ -11,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import re
 from dataclasses import dataclass, field
+from functools import cache
 from pathlib import Path
 
 import numpy as np
@@ -19,133 +27,206 @@ from scipy.spatial.transform import Rotation
 
 from ballpit.analysis import failures as f
 from ballpit.analysis.table import episode_row, read_topics, signals_of
+from ballpit.config import Config
 from ballpit.log import events as ev
 from ballpit.log import topics
 from ballpit.log import types as t
 from ballpit.log.reader import EpisodeReader
 from ballpit.log.writer import EpisodeWriter
+from ballpit.pipeline.grasping.stage import GraspResult
+from ballpit.pipeline.kinematics.stage import KinematicsPlan, plan_pour
+from ballpit.pipeline.perception.stage import PerceptionResult
+from ballpit.record.monitor import EpisodeMonitor, Observation
+from ballpit.record.runner import OBJECTS_RATE_HZ, _crashed, log_quality
+from ballpit.stages.call import call_stage
+from ballpit.stages.table import STAGES
 
-# The executed planner transitions of a real 40-s mug episode.
-TIMELINE = (
-    ("initial", 0.417), ("settle", 0.921), ("pregrasp", 1.921), ("grasp", 4.421), ("close", 5.921),
-    ("lift", 6.921), ("move_to_pit", 8.796), ("pour", 11.796), ("unpour", 17.746), ("return", 22.696),
-    ("home", 25.696),
-)
-HANDLE = np.array([0.6, 0.1, 0.12])
+from conftest import make_frame, tiny_resources
+from failure_episodes import RECIPES
+
+HANDLE = np.array([0.55, 0.05, 0.12])  # the container's handle grasp point
 TOP_DOWN = Rotation.from_quat([1.0, 0.0, 0.0, 0.0])
+REST = np.array([0.5, 0.0, 0.05])  # where the container stands
 WEIGHTS = "ab" * 32
+STAGE_STAMP = 0.417  # the stages run after the settle, at this sim time
+LIFT_M = 0.2  # how far the container rises with the hand in a scripted lift
 
 
-def event(kind: str, stamp: float, severity: str = "warning", message: str = "") -> t.Event:
-    return t.Event(kind, message or f"{kind} seen", severity, (), stamp)
+@dataclass(frozen=True)
+class Planned:
+    """A kinematics event, at the end of planner state `state` (as the planner stamps them)."""
+
+    kind: str
+    state: str
+    severity: str = "warning"
+    message: str = ""
 
 
-POURED = (
-    event(ev.CONTAINER_LIFTED, 8.82, "info"),
-    event(ev.BALL_LEFT_CONTAINER, 14.78, "info"),
-    event(ev.BALL_IN_PIT, 14.92, "info"),
-)
-
-
-@dataclass
+@dataclass(frozen=True)
 class Episode:
-    """What a constructed log says. Stages run in order until one is not `ok` (a kinematics
-    plan that `failed` still executes, as in the runner); execution logs the transitions and
-    events before `end`."""
+    """What a built log says. Stages run in order until one does not end `ok` (a kinematics
+    plan that `failed` still executes, as in the runner); `statuses` "error" makes the stage
+    raise. The course of the execution is scripted for the monitor: `touch` and `push_mm` in
+    a state before the fingers close, whether the lift raises the container, the state it drops
+    out of the hand in, and per ball where it goes (`balls`: "pit", "outside" or "stays") and in
+    which state it leaves the container (`ball_out`, default "pour")."""
 
     episode_id: str = "eval-mug-0000"
     object_class: str = "mug"
     statuses: dict[str, str] = field(default_factory=lambda: {"perception": "ok", "grasping": "ok", "kinematics": "ok"})
-    error: str = ""  # the failed stage's error
-    stage_times: dict[str, float] = field(default_factory=lambda: {"perception": 0.4, "grasping": 1.8, "kinematics": 2.5})
+    error: str = ""  # the failed stage's reason, or what a raising stage raises
     mask_iou: tuple[float, ...] = (0.95, 0.93, np.nan)  # NaN: the container out of one camera's view
     cloud_precision: float = 0.98
     cloud_coverage: float = 0.97
     grasp_offset_mm: float = 5.0  # along x from the handle grasp
     grasp_turn_deg: float = 0.0  # about the approach axis
-    ik_error_mm: tuple[float, ...] = (0.1, 3.5, 0.2)
-    manipulability: tuple[float, ...] = (0.08, 0.03, 0.05)
-    events: tuple[t.Event, ...] = POURED
+    planned: tuple[Planned, ...] = ()
+    touch: str = ""
+    push_mm: float = 0.0
+    lift: bool = True
+    drop_in: str = ""
+    balls: tuple[str, ...] = ("pit",)
+    ball_out: str = "pour"
     end: float = 40.0
-    num_balls: int = 1
-    balls_in_pit: int = 1
-    crash: str = ""  # the episode raised after the stages (a `crash` event, like the runner's)
+    crash: str = ""  # the episode raised after the stages (the runner's crash record)
     killed: bool = False  # cut at the last stage boundary before the outcome, like a killed writer
 
 
-def _ran(ep: Episode) -> list[str]:
-    ran = []
-    for stage in ("perception", "grasping", "kinematics"):
-        ran.append(stage)
-        status = ep.statuses[stage]
-        if status == "error" or (status == "failed" and stage != "kinematics"):
-            break
-    return ran
+def case(**changes) -> Episode:
+    return dataclasses.replace(Episode(), **changes)
 
 
-def _write_stages(log: EpisodeWriter, ep: Episode, ran: list[str]) -> None:
-    stamp = 0.417
+@cache
+def _resources():
+    return tiny_resources(0, [])
+
+
+@cache
+def _plan() -> KinematicsPlan:
+    """A real plan of the pour, from the handle grasp (its states, transitions, keyframes and
+    diagnostics are the planner's); each case puts its own planned events on it."""
+    config, resources = Config(), _resources()
+    return plan_pour(t.Pose(HANDLE, TOP_DOWN.as_quat()), np.array(config.world.robot_home), np.asarray(config.world.ball_pit_position),
+                     config.kinematics, arm=resources.kinematics.arm, container_position=REST)
+
+
+def _state_end(plan: KinematicsPlan, state: str) -> float:
+    """Plan time of the last sample of `state`."""
+    return float(plan.trajectory.times[max(i for i, s in enumerate(plan.states) if s == state)])
+
+
+def _perception(ep: Episode) -> PerceptionResult:
+    rng = np.random.default_rng(0)
+    cloud = t.PointCloud(rng.uniform(REST - 0.04, REST + 0.04, (600, 3)).astype(np.float32))
+    status = ep.statuses["perception"]
+    return PerceptionResult("geometric", status="failed" if status == "failed" else "ok", reason=ep.error if status == "failed" else "",
+                            cloud=cloud, sample=cloud)
+
+
+def _grasp(ep: Episode) -> GraspResult:
+    chosen = HANDLE + [ep.grasp_offset_mm / 1000.0, 0.0, 0.0]
+    turn = (TOP_DOWN * Rotation.from_euler("z", ep.grasp_turn_deg, degrees=True)).as_quat()
+    # a pruned candidate with a lower energy than the chosen one: the table must not take the minimum
+    positions = np.stack([chosen + 0.05, chosen, chosen - 0.05])
+    candidates = t.PoseSet("grasp_candidates", positions, np.tile(turn, (3, 1)),
+                           {"energy": np.array([0.05, 0.02, 0.01]), "feasible": np.array([1.0, 1.0, 0.0]),
+                            "chosen": np.array([0.0, 1.0, 0.0])})
+    return GraspResult(t.Pose(chosen, turn), candidates, candidates, np.zeros((2, 3)), np.zeros((4, 8), np.float32),
+                       np.zeros((4, 8), np.float32), 1)
+
+
+def _kinematics(ep: Episode) -> KinematicsPlan:
+    plan = _plan()
+    events = [t.Event(p.kind, p.message or f"{p.kind} seen", p.severity, (), _state_end(plan, p.state)) for p in ep.planned]
+    return dataclasses.replace(plan, events=events)
+
+
+def _prepared(ep: Episode, stage: str, result):
+    def function(**_):
+        if ep.statuses[stage] == "error":
+            raise RuntimeError(ep.error)
+        return result
+
+    return function
+
+
+def _stages(log: EpisodeWriter, ep: Episode) -> KinematicsPlan | None:
+    """Run the three stages through the stage wrapper; the plan when the episode executes."""
+    config, resources = Config(), _resources()
     log.write(topics.GRASP_GROUND_TRUTH, t.PoseSet("ground_truth", np.stack([HANDLE, HANDLE]),
-                                                   np.array([[1.0, 0, 0, 0], [0, 1.0, 0, 0]])), stamp)
-    for stage in ran:
-        if stage == "perception" and ep.statuses[stage] == "ok":
-            for name, value in (("mask_iou", ep.mask_iou), ("cloud_precision", ep.cloud_precision), ("cloud_coverage", ep.cloud_coverage)):
-                log.write(topics.PERCEPTION_QUALITY, t.Tensor(name, np.array(value, dtype=np.float64)), stamp)
-        if stage == "grasping" and ep.statuses[stage] == "ok":
-            chosen = HANDLE + [ep.grasp_offset_mm / 1000.0, 0.0, 0.0]
-            turn = (TOP_DOWN * Rotation.from_euler("z", ep.grasp_turn_deg, degrees=True)).as_quat()
-            # a pruned candidate with a lower energy than the chosen one: the table must not take the minimum
-            positions = np.stack([chosen + 0.05, chosen, chosen - 0.05])
-            log.write(topics.GRASP_CANDIDATES, t.PoseSet("grasp_candidates", positions, np.tile(turn, (3, 1)),
-                                                         {"energy": np.array([0.05, 0.02, 0.01]),
-                                                          "feasible": np.array([1.0, 1.0, 0.0])}), stamp)
-            log.write(topics.GRASP_POSE, t.Pose(chosen, turn), stamp)
-        if stage == "kinematics" and ep.statuses[stage] != "error":
-            for name, values in (("position_error_mm", ep.ik_error_mm), ("rotation_error_deg", np.divide(ep.ik_error_mm, 10)),
-                                 ("manipulability", ep.manipulability)):
-                log.write(topics.KINEMATICS_DIAGNOSTICS, t.Tensor(name, np.array(values, dtype=np.float64)), stamp)
-        status = ep.statuses[stage]
-        error = ep.error if status != "ok" else ""
-        log.write(topics.stage(stage), t.StageRecord(stage, status, "0" * 64, "{}", ep.stage_times[stage], error, "rev"), stamp)
-        log.stage_boundary()
+                                                   np.array([[1.0, 0, 0, 0], [0, 1.0, 0, 0]]), stamp=STAGE_STAMP))
+    world = {"target_body_id": 3, "initial_joints": np.array(config.world.robot_home)}
+    results = {"perception": _perception(ep), "grasping": _grasp(ep), "kinematics": _kinematics(ep)}
+    run = None
+    for name in ("perception", "grasping", "kinematics"):
+        run = call_stage(log, STAGES[name], config, resources, world, stamp=STAGE_STAMP, function=_prepared(ep, name, results[name]))
+        if name == "perception" and run.output is not None:
+            log_quality(log, np.array(ep.mask_iou), ep.cloud_precision, ep.cloud_coverage, STAGE_STAMP)
+        if run.output is None or (not run.ok and STAGES[name].stops_episode_on_failure):
+            return None
+    return run.output
 
 
-def _write_execution(log: EpisodeWriter, ep: Episode) -> None:
-    previous = ""
-    for state, stamp in TIMELINE:
-        if stamp < ep.end:
-            log.write(topics.PLANNER_STATE, t.PlannerTransition(previous, state, "constructed", stamp))
-            previous = state
-    for e in ep.events:
-        if e.stamp < ep.end:
-            log.write(topics.EVENTS, e)
-    log.stage_boundary()
+def _execute(log: EpisodeWriter, ep: Episode, plan: KinematicsPlan) -> dict[int, bool]:
+    """The execution as the runner logs it: planner transitions at sim rate, and what the monitor
+    reports of the scripted course at its rate. Returns which balls ended in the pit."""
+    world_hz = Config().world.time_step_hz
+    steps = round(world_hz / OBJECTS_RATE_HZ)
+    monitor = EpisodeMonitor(REST.copy())
+    reasons = {tr.state: tr.reason for tr in plan.transitions}
+    spans = {s: (min(plan.trajectory.times[i] for i, x in enumerate(plan.states) if x == s), _state_end(plan, s)) for s in set(plan.states)}
+
+    def mid(state: str) -> float:
+        return STAGE_STAMP + sum(spans[state]) / 2 if state in spans else np.inf
+
+    dropped, pushed = mid(ep.drop_in), mid(ep.touch or "grasp")
+    leave = [mid(ep.ball_out) if fate != "stays" else np.inf for fate in ep.balls]
+    state, k, in_pit = "", 0, {}
+    while (now := STAGE_STAMP + k / world_hz) < ep.end - 1e-9:
+        sample = plan.sample(now - STAGE_STAMP)
+        if sample.state != state:
+            log.write(topics.PLANNER_STATE, t.PlannerTransition(state, sample.state, reasons.get(sample.state, ""), now))
+            state = sample.state
+        k += 1
+        if k % steps:
+            continue
+        start, stop = spans["lift"]
+        progress = np.clip((now - STAGE_STAMP - start) / (stop - start), 0.0, 1.0)
+        rise = LIFT_M * progress if ep.lift and now < dropped else 0.0
+        position = REST + [ep.push_mm / 1000.0 if now >= pushed else 0.0, 0.0, rise]
+        in_pit = {i: fate == "pit" and now >= leave[i] + 0.2 for i, fate in enumerate(ep.balls)}
+        observation = Observation(now, state, position, state == ep.touch, np.array([now < x for x in leave], dtype=bool),
+                                  np.array([in_pit[i] for i in range(len(ep.balls))], dtype=bool), 0.0)
+        for event in monitor.observe(observation):
+            log.write(topics.EVENTS, event)
+    return in_pit
 
 
-def _write_end(log: EpisodeWriter, ep: Episode, executed: bool) -> None:
-    balls = [f"ball/{i}" for i in range(ep.num_balls)]
-    in_pit = [t.Pose([0.1 + 0.01 * i, 0.5, 0.02], [0, 0, 0, 1.0]) for i in range(ep.num_balls)]
-    log.write(topics.FINAL_STATE, t.Transforms(["object", *balls], [t.Pose(HANDLE, [0, 0, 0, 1.0]), *in_pit]), ep.end)
+def _write_end(log: EpisodeWriter, ep: Episode, in_pit: dict[int, bool]) -> None:
     if ep.crash:
-        log.write(topics.EVENTS, t.Event(ev.CRASH, f"{ep.crash}\nTraceback ...", "error", (), ep.end))
-    total = 0 if ep.crash else ep.num_balls
-    in_pit_n = ep.balls_in_pit if executed and not ep.crash else 0
-    success = total > 0 and in_pit_n == total
-    log.write(topics.OUTCOME, t.EpisodeOutcome(success, total, in_pit_n, "", f"{in_pit_n} of {total} balls", ep.end))
+        _crashed(log, ep.end, RuntimeError(ep.crash))
+        return
+    balls = [f"ball/{i}" for i in range(len(ep.balls))]
+    poses = [t.Pose([0.0, 0.55 if in_pit.get(i) else 0.2, 0.02], [0, 0, 0, 1.0]) for i in range(len(ep.balls))]
+    log.write(topics.FINAL_STATE, t.Transforms(["object", *balls], [t.Pose(REST, [0, 0, 0, 1.0]), *poses], ep.end))
+    n, k = len(ep.balls), sum(in_pit.values())
+    log.write(topics.OUTCOME, t.EpisodeOutcome(n > 0 and k == n, n, k, "", f"{k} of {n} balls in the ball pit", ep.end))
 
 
 def write_episode(path: Path, ep: Episode = Episode()) -> Path:
     """Write `ep` as an episode log at `path`."""
-    card = t.EpisodeCard(ep.episode_id, "eval", ep.object_class, f"{ep.object_class}-7", 11, 0.35, ep.num_balls)
-    log = EpisodeWriter(path, card, "{}")
+    card = t.EpisodeCard(ep.episode_id, "eval", ep.object_class, f"{ep.object_class}-7", 11, 0.35, len(ep.balls))
+    rng = np.random.default_rng(1)
+    log = EpisodeWriter(path, card, Config().to_json())
     log.metadata("models", {"lndf_weights_sha256": WEIGHTS, "demos_sha256": "cd" * 32})
-    ran = _ran(ep)
-    _write_stages(log, ep, ran)
-    executed = ran == ["perception", "grasping", "kinematics"] and ep.statuses["kinematics"] != "error" and not ep.crash
-    if executed:
-        _write_execution(log, ep)
+    for camera in ("left", "front", "right"):
+        log.camera_frame(make_frame(rng, camera, stamp=STAGE_STAMP))
+    log.stage_boundary()
+    plan = _stages(log, ep)
+    in_pit = _execute(log, ep, plan) if plan is not None and not ep.crash else {}
+    log.stage_boundary()
     cut_at = path.stat().st_size  # everything before it is flushed: what a killed writer leaves
-    _write_end(log, ep, executed)
+    _write_end(log, ep, in_pit)
     log.close()
     if ep.killed:
         with open(path, "r+b") as fh:
@@ -153,58 +234,47 @@ def write_episode(path: Path, ep: Episode = Episode()) -> Path:
     return path
 
 
-def case(**changes) -> Episode:
-    return dataclasses.replace(Episode(), **changes)
-
-
-def _lost_ball(stamp: float) -> t.Event:
-    return event(ev.BALL_LEFT_CONTAINER, stamp, "warning")
-
+MISSED = {"lift": False, "balls": ("stays",)}  # the lift leaves the container (and its ball) on the floor: grasp_missed
+IK_POUR = Planned(ev.IK_NOT_CONVERGED, "pour", "error", "IK did not reach the pour keyframe")
 
 # name: (episode, primary, secondary, a phrase the evidence must contain)
-FAILURES = {
+CASES = {
     "killed": (case(killed=True), f.TIMEOUT_OR_CRASH, (), "no outcome"),
-    "stage_raised": (case(statuses={"perception": "ok", "grasping": "error", "kinematics": "ok"}, error="RuntimeError: boom\nTraceback"),
+    "stage_raised": (case(statuses={"perception": "ok", "grasping": "error", "kinematics": "ok"}, error="boom"),
                      f.TIMEOUT_OR_CRASH, (), "grasping stage raised: RuntimeError: boom"),
-    "crash_event": (case(crash="ValueError: bad scene"), f.TIMEOUT_OR_CRASH, (), "crashed: ValueError: bad scene"),
+    "crash_event": (case(crash="bad scene", end=12.0), f.TIMEOUT_OR_CRASH, (), "crashed: RuntimeError: bad scene"),
     "no_detection": (case(statuses={"perception": "failed", "grasping": "ok", "kinematics": "ok"}, error="no box for 'a coffee mug'"),
                      f.PERCEPTION, (), "perception failed: no box"),
-    "bad_crop": (case(cloud_precision=0.6, events=(event(ev.GRASP_MISSED, 8.8, "error"),), balls_in_pit=0),
-                 f.PERCEPTION, (f.GRASP_MISSED_HANDLE,), "cloud precision 0.60 < 0.9"),
-    "low_mask_iou": (case(mask_iou=(0.3, 0.5, 0.6), events=(event(ev.GRASP_MISSED, 8.8, "error"),), balls_in_pit=0),
-                     f.PERCEPTION, (f.GRASP_MISSED_HANDLE,), "mask IoU 0.47 < 0.7"),
-    "grasp_beside_handle": (case(grasp_offset_mm=80.0, events=(event(ev.GRASP_MISSED, 8.8, "error"),), balls_in_pit=0),
-                            f.GRASP_MISSED_HANDLE, (), "80 mm from the nearest handle grasp"),
+    "bad_crop": (case(cloud_precision=0.6, **MISSED), f.PERCEPTION, (f.GRASP_MISSED_HANDLE,), "cloud precision 0.60 < 0.9"),
+    "low_mask_iou": (case(mask_iou=(0.3, 0.5, 0.6), **MISSED), f.PERCEPTION, (f.GRASP_MISSED_HANDLE,), "mask IoU 0.47 < 0.7"),
+    "grasp_beside_handle": (case(grasp_offset_mm=80.0, **MISSED), f.GRASP_MISSED_HANDLE, (), "80 mm from the nearest handle grasp"),
     "joint_limit_in_pour": (
-        case(statuses={"perception": "ok", "grasping": "ok", "kinematics": "failed"}, balls_in_pit=0,
-             events=(POURED[0], event(ev.SINGULARITY, 14.1), event(ev.JOINT_LIMIT, 15.4),
-                     event(ev.IK_NOT_CONVERGED, 15.74, "error", "IK did not reach the pour keyframe"))),
-        f.SINGULARITY_OR_JOINT_LIMIT, (f.IK_NOT_CONVERGED, f.POUR_MISSED_PIT), "singularity seen (14.10 s), then IK did not reach the pour"),
+        case(statuses={"perception": "ok", "grasping": "ok", "kinematics": "failed"}, balls=("stays",),
+             planned=(Planned(ev.SINGULARITY, "pour"), Planned(ev.JOINT_LIMIT, "pour"), IK_POUR)),
+        f.SINGULARITY_OR_JOINT_LIMIT, (f.IK_NOT_CONVERGED, f.POUR_MISSED_PIT), "singularity seen"),
     "ik_at_grasp": (
         # the singularity is in another state, and the IK error on the way home came after the failure
-        case(statuses={"perception": "ok", "grasping": "ok", "kinematics": "failed"}, balls_in_pit=0,
-             events=(event(ev.SINGULARITY, 3.0), event(ev.IK_NOT_CONVERGED, 5.917, "error", "IK did not reach the grasp keyframe"),
-                     event(ev.GRASP_MISSED, 8.8, "error"), event(ev.IK_NOT_CONVERGED, 22.0, "error", "IK did not reach home"))),
-        f.IK_NOT_CONVERGED, (f.GRASP_MISSED_HANDLE,), "grasp keyframe (5.92 s)"),
+        case(planned=(Planned(ev.SINGULARITY, "pregrasp"), Planned(ev.IK_NOT_CONVERGED, "grasp", "error", "IK did not reach the grasp keyframe"),
+                      Planned(ev.IK_NOT_CONVERGED, "home", "error", "IK did not reach home")), **MISSED),
+        f.IK_NOT_CONVERGED, (f.GRASP_MISSED_HANDLE,), "IK did not reach the grasp keyframe"),
     "unreachable_and_pushed": (  # IK missed the grasp keyframe, so the hand pushed the container
-        case(events=(event(ev.CONTAINER_DISPLACED, 5.5), event(ev.IK_NOT_CONVERGED, 5.917, "error"), event(ev.GRASP_MISSED, 8.8, "error")),
-             balls_in_pit=0),
-        f.IK_NOT_CONVERGED, (f.KINEMATIC_COLLISION, f.GRASP_MISSED_HANDLE), "ik_not_converged seen (5.92 s)"),
+        case(push_mm=15.0, planned=(Planned(ev.IK_NOT_CONVERGED, "grasp", "error"),), **MISSED),
+        f.IK_NOT_CONVERGED, (f.KINEMATIC_COLLISION, f.GRASP_MISSED_HANDLE), "ik_not_converged seen"),
     "beside_handle_and_unreachable": (  # the grasp pose itself was wrong: the IK error follows from it
-        case(grasp_offset_mm=80.0, events=(event(ev.IK_NOT_CONVERGED, 5.917, "error"), event(ev.GRASP_MISSED, 8.8, "error")), balls_in_pit=0),
+        case(grasp_offset_mm=80.0, planned=(Planned(ev.IK_NOT_CONVERGED, "grasp", "error"),), **MISSED),
         f.GRASP_MISSED_HANDLE, (f.IK_NOT_CONVERGED,), "80 mm"),
-    "pushed_container": (case(events=(event(ev.CONTAINER_DISPLACED, 4.0), event(ev.GRASP_MISSED, 8.8, "error")), balls_in_pit=0),
-                         f.KINEMATIC_COLLISION, (f.GRASP_MISSED_HANDLE,), "container_displaced seen (4.00 s)"),
-    "bumped_then_slipped": (case(events=(event(ev.CONTACT_BEFORE_GRASP, 5.0), POURED[0], event(ev.GRASP_LOST, 9.5, "error")), balls_in_pit=0),
-                            f.KINEMATIC_COLLISION, (f.GRASP_SLIPPED,), "contact_before_grasp seen (5.00 s), then grasp_lost"),
-    "lift_failed": (case(events=(event(ev.GRASP_MISSED, 8.8, "error"),), balls_in_pit=0), f.GRASP_MISSED_HANDLE, (), "grasp_missed seen (8.80 s)"),
-    "slipped": (case(events=(POURED[0], event(ev.GRASP_LOST, 9.5, "error"), _lost_ball(9.6)), balls_in_pit=0),
-                f.GRASP_SLIPPED, (f.BALL_LOST_BEFORE_POUR,), "grasp_lost seen (9.50 s)"),
-    "ball_jumped_out": (case(events=(POURED[0], _lost_ball(10.0)), balls_in_pit=0), f.BALL_LOST_BEFORE_POUR, (), "(10.00 s)"),
-    "out_of_time": (case(end=8.0, events=(), balls_in_pit=0), f.TIMEOUT_OR_CRASH, (), "ended at 8.00 s during lift, before the pour"),
-    "pour_missed": (case(balls_in_pit=0, events=POURED[:2]), f.POUR_MISSED_PIT, (), "0 of 1 balls in the pit after the pour (1 left"),
-    "stayed_in_container": (case(num_balls=2, balls_in_pit=1, events=POURED), f.POUR_MISSED_PIT, (), "1 of 2 balls"),
-    "no_balls": (case(num_balls=0, balls_in_pit=0, events=POURED[:1]), f.UNEXPLAINED, (), "no rule matched"),
+    "pushed_container": (case(push_mm=15.0, **MISSED), f.KINEMATIC_COLLISION, (f.GRASP_MISSED_HANDLE,), "container moved 15 mm during grasp"),
+    "bumped_then_slipped": (case(touch="grasp", drop_in="move_to_pit", balls=("stays",)),
+                            f.KINEMATIC_COLLISION, (f.GRASP_SLIPPED,), "robot touched the container during grasp"),
+    "lift_failed": (case(**MISSED), f.GRASP_MISSED_HANDLE, (), "the lift raised the container 0 mm only"),
+    "slipped": (case(drop_in="move_to_pit", ball_out="move_to_pit", balls=("outside",)),
+                f.GRASP_SLIPPED, (f.BALL_LOST_BEFORE_POUR,), "container fell out of the hand during move_to_pit"),
+    "ball_jumped_out": (case(ball_out="move_to_pit", balls=("outside",)), f.BALL_LOST_BEFORE_POUR, (),
+                        "ball 0 left the container during move_to_pit"),
+    "out_of_time": (case(end=8.0), f.TIMEOUT_OR_CRASH, (), "ended at 8.00 s during lift, before the pour"),
+    "pour_missed": (case(balls=("outside",)), f.POUR_MISSED_PIT, (), "0 of 1 balls in the pit after the pour (1 left"),
+    "stayed_in_container": (case(balls=("pit", "stays")), f.POUR_MISSED_PIT, (), "1 of 2 balls"),
+    "no_balls": (case(balls=()), f.UNEXPLAINED, (), "no rule matched"),
 }
 
 
@@ -213,62 +283,108 @@ def classify_log(path: Path) -> f.Classification:
 
 
 @pytest.fixture(scope="module")
-def failure_logs(tmp_path_factory) -> dict[str, Path]:
+def built_logs(tmp_path_factory) -> dict[str, Path]:
     root = tmp_path_factory.mktemp("failures")
-    return {name: write_episode(root / f"{name}.mcap", ep) for name, (ep, *_) in FAILURES.items()}
+    return {name: write_episode(root / f"{name}.mcap", ep) for name, (ep, *_) in CASES.items()}
 
 
-@pytest.mark.parametrize("name", FAILURES)
-def test_each_failure_gets_its_mode(name, failure_logs):
-    _, primary, secondary, evidence = FAILURES[name]
-    verdict = classify_log(failure_logs[name])
-    assert (verdict.primary, verdict.secondary) == (primary, secondary)
+# -- real recorded failures ----------------------------------------------------------------------
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", [n for n, r in RECIPES.items() if r.mode])
+def test_a_real_failure_gets_its_mode(name, failure_run):
+    recipe = RECIPES[name]
+    verdict = classify_log(failure_run.paths[name])
+    assert verdict.primary == recipe.mode and recipe.evidence in verdict.evidence
+    assert verdict.primary not in verdict.secondary
+
+
+@pytest.mark.slow
+def test_every_mode_is_seen_on_a_real_failure_and_a_success_has_none(failure_run):
+    assert {r.mode for r in RECIPES.values() if r.mode} == set(f.MODES)
+    assert classify_log(failure_run.paths["poured"]) == f.Classification("", (), "")
+
+
+@pytest.mark.slow
+def test_the_moments_are_the_logs(failure_run):
+    """A verdict's moment is its cause's: the event the rule cites, the stage record, the end of
+    the pour; the failure shows at the first grasp or ball event."""
+    def events(name: str, kind: str) -> list[t.Event]:
+        return [e for e in EpisodeReader(failure_run.paths[name]).values(topics.EVENTS) if e.kind == kind]
+
+    slipped = classify_log(failure_run.paths["weak_grip_fast_carry"])
+    assert slipped.at == slipped.shown_at == events("weak_grip_fast_carry", ev.GRASP_LOST)[0].stamp
+    assert dict(slipped.values)["rise_m"] == dict(events("weak_grip_fast_carry", ev.GRASP_LOST)[0].values)["rise_m"]
+    above = classify_log(failure_run.paths["grasp_above_handle"])
+    grasp_stage = EpisodeReader(failure_run.paths["grasp_above_handle"]).last(topics.stage("grasping"))
+    assert above.at == grasp_stage.stamp and above.shown_at == events("grasp_above_handle", ev.GRASP_MISSED)[0].stamp
+    assert dict(above.values)["grasp_distance_mm"] == pytest.approx(80.0, abs=0.01)
+    stuck = classify_log(failure_run.paths["ik_cannot_step"])
+    assert stuck.at == events("ik_cannot_step", ev.IK_NOT_CONVERGED)[0].stamp
+    tipped = classify_log(failure_run.paths["pour_30_degrees"])
+    transitions = EpisodeReader(failure_run.paths["pour_30_degrees"]).values(topics.PLANNER_STATE)
+    assert tipped.at == next(tr.stamp for tr in transitions if tr.previous == "pour")
+
+
+# -- the rules' finer points, on built logs ------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", CASES)
+def test_each_case_gets_its_mode(name, built_logs):
+    _, primary, secondary, evidence = CASES[name]
+    verdict = classify_log(built_logs[name])
+    assert (verdict.primary, verdict.secondary) == (primary, secondary), verdict.evidence
     assert evidence in verdict.evidence
 
 
-@pytest.mark.parametrize("name", FAILURES)
-def test_a_failed_episode_has_exactly_one_primary_mode(name, failure_logs):
-    row = episode_row(failure_logs[name])
+@pytest.mark.parametrize("name", CASES)
+def test_a_failed_episode_has_exactly_one_primary_mode(name, built_logs):
+    row = episode_row(built_logs[name])
     assert not row["success"]
     assert row["failure_mode"] in f.MODES and row["failure_mode"] not in row["secondary"].split(",")
     assert row["evidence"]
 
 
-def test_every_mode_and_every_rule_is_proven_to_fire(failure_logs):
-    assert {primary for _, primary, _, _ in FAILURES.values()} == set(f.MODES)
+def test_every_mode_and_every_rule_is_proven_to_fire(built_logs):
+    assert {primary for _, primary, _, _ in CASES.values()} == set(f.MODES)
     first_rules = set()
-    for path in failure_logs.values():
+    for path in built_logs.values():
         signals = signals_of(read_topics(EpisodeReader(path, recover=True)))
         first_rules.add(next((i for i, rule in enumerate(f.RULES) if rule.check(signals, f.Thresholds()) is not None), None))
     assert first_rules == {*range(len(f.RULES)), None}
 
 
 def test_a_success_has_no_mode_but_lists_its_near_misses(tmp_path):
-    near_miss = event(ev.IK_NOT_CONVERGED, 15.74, "error", "IK did not reach the pour keyframe")
     clean = classify_log(write_episode(tmp_path / "clean.mcap"))
-    shaky = classify_log(write_episode(tmp_path / "shaky.mcap", case(events=(*POURED, near_miss))))
+    shaky = classify_log(write_episode(tmp_path / "shaky.mcap", case(planned=(IK_POUR,))))
     assert clean == f.Classification("", (), "")
-    assert shaky == f.Classification("", (f.IK_NOT_CONVERGED,), "")
+    assert (shaky.primary, shaky.secondary, shaky.evidence) == ("", (f.IK_NOT_CONVERGED,), "")
+    assert [mode for mode, _ in shaky.findings] == [f.IK_NOT_CONVERGED]
 
 
 def test_irrelevant_kinematics_is_not_a_secondary_signal(tmp_path):
-    home = event(ev.IK_NOT_CONVERGED, 23.0, "error", "IK did not reach home")
-    verdict = classify_log(write_episode(tmp_path / "ep.mcap", case(balls_in_pit=0, events=(*POURED[:2], home))))
-    assert verdict == f.Classification(f.POUR_MISSED_PIT, (), verdict.evidence)
+    home = Planned(ev.IK_NOT_CONVERGED, "home", "error", "IK did not reach home")
+    verdict = classify_log(write_episode(tmp_path / "ep.mcap", case(balls=("outside",), planned=(home,))))
+    assert (verdict.primary, verdict.secondary) == (f.POUR_MISSED_PIT, ())
 
 
 def test_thresholds_decide_perception():
     signals = f.EpisodeSignals(has_outcome=True, success=False, balls_total=1, cloud_coverage=0.4)
     assert f.classify(signals).primary == f.PERCEPTION
+    assert dict(f.classify(signals).values) == {"cloud_coverage": 0.4, "min_cloud_coverage": 0.5}
     assert f.classify(signals, f.Thresholds(min_cloud_coverage=0.3)).primary == f.UNEXPLAINED
 
 
-def test_state_at_follows_the_executed_transitions():
-    previous = ("", *(state for state, _ in TIMELINE[:-1]))
-    transitions = tuple(t.PlannerTransition(p, s, "", stamp) for p, (s, stamp) in zip(previous, TIMELINE))
-    signals = f.EpisodeSignals(True, False, transitions=transitions)
-    assert [signals.state_at(x) for x in (0.0, 5.917, 5.921, 40.0)] == ["", "grasp", "close", "home"]
-    assert (signals.pour_start, signals.pour_end) == (11.796, 17.746)
+def test_state_at_follows_the_executed_transitions(built_logs):
+    signals = signals_of(read_topics(EpisodeReader(built_logs["pour_missed"])))
+    first = signals.transitions[0]
+    close = next(tr for tr in signals.transitions if tr.state == "close")
+    assert signals.state_at(first.stamp - 1e-3) == "" and signals.state_at(first.stamp) == first.state
+    assert signals.state_at(close.stamp - 1e-3) == close.previous and signals.state_at(close.stamp) == "close"
+    assert signals.state_at(1e6) == signals.transitions[-1].state
+    assert signals.pour_start == next(tr.stamp for tr in signals.transitions if tr.state == f.POUR)
+    assert signals.pour_end == next(tr.stamp for tr in signals.transitions if tr.previous == f.POUR)
 
 
 def test_the_documented_rules_are_the_rules():

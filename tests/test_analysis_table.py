@@ -5,7 +5,6 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 import pytest
-from test_analysis_failures import WEIGHTS, Episode, case, event, write_episode
 from typer.testing import CliRunner
 
 from ballpit.analysis import failures as f
@@ -14,14 +13,16 @@ from ballpit.cli import app
 from ballpit.log import codec, topics
 from ballpit.log import events as ev
 from ballpit.log import types as t
+from ballpit.log.reader import EpisodeReader
 from ballpit.log.versions import code_revision
 from ballpit.log.writer import EpisodeWriter
 
 from conftest import make_card, make_frame
+from test_analysis_failures import IK_POUR, MISSED, WEIGHTS, _plan, case, write_episode
 
 COLUMNS = [
     "episode_id", "kind", "object_class", "object_instance", "seed", "yaw", "num_balls",
-    "success", "failure_mode", "secondary", "evidence", "warnings", "balls_total", "balls_in_pit", "complete",
+    "success", "failure_mode", "secondary", "evidence", "cause_time_s", "failure_time_s", "warnings", "balls_total", "balls_in_pit", "complete",
     "status_perception", "time_perception_s", "status_grasping", "time_grasping_s", "status_kinematics", "time_kinematics_s",
     "mask_iou", "cloud_precision", "cloud_coverage", "grasp_energy", "grasp_feasible", "grasp_feasible_candidates",
     "grasp_distance_mm", "grasp_angle_deg", "ik_position_error_max_mm", "ik_rotation_error_max_deg", "manipulability_min",
@@ -31,37 +32,48 @@ COLUMNS = [
 
 
 def test_every_column_is_there_and_right(tmp_path):
-    touched = event(ev.CONTACT_BEFORE_GRASP, 5.0)
-    near_miss = event(ev.IK_NOT_CONVERGED, 15.0, "error", "IK did not reach the pour keyframe")
-    ep = case(grasp_offset_mm=12.0, grasp_turn_deg=10.0, events=(touched, near_miss, *Episode().events))
-    row = episode_row(write_episode(tmp_path / "ep.mcap", ep))
+    # the fingers brush the container on the way in, and IK misses the pour keyframe: it still pours
+    path = write_episode(tmp_path / "ep.mcap", case(grasp_offset_mm=12.0, grasp_turn_deg=10.0, touch="grasp", planned=(IK_POUR,)))
+    row = episode_row(path)
+    log = EpisodeReader(path)
     assert list(row) == COLUMNS
     assert row["episode_id"] == "eval-mug-0000" and row["kind"] == "eval"
     assert (row["object_class"], row["object_instance"], row["seed"], row["yaw"], row["num_balls"]) == ("mug", "mug-7", 11, 0.35, 1)
     assert row["success"] and row["failure_mode"] == "" and row["secondary"] == f.IK_NOT_CONVERGED and row["evidence"] == ""
-    assert row["warnings"] == "contact_before_grasp,ik_not_converged"
+    assert np.isnan(row["cause_time_s"]) and np.isnan(row["failure_time_s"])
+    assert row["warnings"] == "ik_not_converged,contact_before_grasp"  # the plan's events are logged before execution's
     assert (row["balls_total"], row["balls_in_pit"], row["complete"]) == (1, 1, True)
-    assert [row[f"status_{s}"] for s in ("perception", "grasping", "kinematics")] == ["ok"] * 3
-    assert [row[f"time_{s}_s"] for s in ("perception", "grasping", "kinematics")] == [0.4, 1.8, 2.5]
+    assert [row[f"status_{s}"] for s in ("perception", "grasping", "kinematics")] == ["ok", "ok", "failed"]
+    assert [row[f"time_{s}_s"] for s in ("perception", "grasping", "kinematics")] == [
+        log.last(topics.stage(s)).wall_time_s for s in ("perception", "grasping", "kinematics")]
     assert row["mask_iou"] == pytest.approx(0.94)  # the camera without the container (NaN) is left out
     assert (row["cloud_precision"], row["cloud_coverage"]) == (0.98, 0.97)
     assert row["grasp_energy"] == 0.02  # the chosen candidate's, not the lowest
     assert (row["grasp_feasible"], row["grasp_feasible_candidates"]) == (1.0, 2.0)
     assert row["grasp_distance_mm"] == pytest.approx(12.0) and row["grasp_angle_deg"] == pytest.approx(10.0)
-    assert row["ik_position_error_max_mm"] == 3.5 and row["ik_rotation_error_max_deg"] == 0.35
-    assert row["manipulability_min"] == 0.03
+    plan = _plan()
+    assert row["ik_position_error_max_mm"] == np.nanmax(plan.position_error_mm) > 0
+    assert row["ik_rotation_error_max_deg"] == np.nanmax(plan.rotation_error_deg)
+    assert row["manipulability_min"] == np.min(plan.manipulability) > 0
     assert row["contact_events"] == 1
-    assert row["events"] == "contact_before_grasp,ik_not_converged,container_lifted,ball_left_container,ball_in_pit"
-    assert row["final_ball_positions"] == [[0.1, 0.5, 0.02]]
+    assert row["events"] == "ik_not_converged,contact_before_grasp,container_lifted,ball_left_container,ball_in_pit"
+    assert row["final_ball_positions"] == [[0.0, 0.55, 0.02]]
     assert row["code_revision"] == code_revision()["revision"] and row["weights_sha256"] == WEIGHTS
+
+
+def test_the_verdicts_moments(tmp_path):
+    row = episode_row(write_episode(tmp_path / "ep.mcap", case(drop_in="move_to_pit", balls=("stays",))))
+    lost = next(e for e in EpisodeReader(tmp_path / "ep.mcap").values(topics.EVENTS) if e.kind == ev.GRASP_LOST)
+    assert (row["failure_mode"], row["cause_time_s"], row["failure_time_s"]) == (f.GRASP_SLIPPED, lost.stamp, lost.stamp)
 
 
 def test_a_stage_that_never_ran_is_empty(tmp_path):
     ep = case(statuses={"perception": "failed", "grasping": "ok", "kinematics": "ok"}, error="no box")
     row = episode_row(write_episode(tmp_path / "ep.mcap", ep))
     assert (row["status_perception"], row["status_grasping"], row["failure_mode"]) == ("failed", "", f.PERCEPTION)
-    assert np.isnan(row["time_grasping_s"]) and np.isnan(row["grasp_distance_mm"]) and np.isnan(row["mask_iou"])
-    assert row["final_ball_positions"] == [[0.1, 0.5, 0.02]]
+    assert np.isnan(row["time_grasping_s"]) and np.isnan(row["grasp_distance_mm"]) and np.isnan(row["ik_position_error_max_mm"])
+    assert row["mask_iou"] == pytest.approx(0.94)  # the recorder measures a failed perception's masks too
+    assert row["final_ball_positions"] == [[0.0, 0.2, 0.02]]
 
 
 def test_a_cut_log_is_flagged(tmp_path):
@@ -94,7 +106,7 @@ def test_only_the_needed_topics_are_decoded(tmp_path, rng, monkeypatch):
 def run_dir(tmp_path):
     episodes = tmp_path / "run" / "episodes"
     episodes.mkdir(parents=True)
-    write_episode(episodes / "b.mcap", case(episode_id="b", balls_in_pit=0, events=(event(ev.GRASP_MISSED, 8.8, "error"),)))
+    write_episode(episodes / "b.mcap", case(episode_id="b", **MISSED))
     write_episode(episodes / "a.mcap", case(episode_id="a", object_class="bowl"))
     write_episode(episodes / "a.broken-0.mcap", case(episode_id="a", killed=True))
     return tmp_path / "run"

@@ -4,7 +4,9 @@ A failure shows late (the ball is not in the pit) but starts early (a bad crop, 
 the handle, a keyframe IK could not reach). The rules below are tried in this order, causes
 before the symptoms they produce, so the first rule that matches names the primary mode and
 every other rule that matches is a secondary signal. Each matching rule also says why (its
-evidence), in words taken from the log.
+`Finding`): the evidence in words taken from the log, the moment it happened (sim time) and the
+numbers it used. The report, the episode table and the Rerun view all classify with `classify`,
+so they tell the same story; an old log is classified by the rules of today.
 
 | # | mode | rule |
 |---|---|---|
@@ -29,6 +31,13 @@ is why rule 4 asks for the IK error they led to.
 
 Successful episodes get no primary mode; the rules they match are listed as their secondary
 signals (near misses: an IK error during the pour that the ball survived).
+
+The moment of a finding is when its cause happened: the stage record's stamp for a stage that
+raised or failed and for a grasp chosen beside the handle (the grasp stage's time), the event's
+stamp for an event rule (for a cause followed by a consequence, the cause's), the end of the
+episode for one that ran out of time, the end of the pour for a pour that missed; None when the
+log does not say (no outcome: the episode was cut short). `Classification.shown_at` is when the
+failure showed (the horizon above).
 """
 
 from __future__ import annotations
@@ -79,6 +88,8 @@ class EpisodeSignals:
     cloud_precision: float = math.nan
     cloud_coverage: float = math.nan
     grasp_distance_mm: float = math.nan  # chosen grasp to the nearest valid handle grasp
+    grasp_angle_deg: float = math.nan  # and the angle between the two
+    stage_stamp: dict[str, float] = field(default_factory=dict)  # sim time of each stage record
     events: tuple[Event, ...] = ()
     transitions: tuple[PlannerTransition, ...] = ()  # as executed, in sim time
 
@@ -101,19 +112,33 @@ class EpisodeSignals:
 
 
 @dataclass(frozen=True)
+class Finding:
+    """Why a rule matched: `evidence` in words, `at` the sim time of the cause (None when the log
+    does not say), `values` the numbers the rule used (name -> value)."""
+
+    evidence: str
+    at: float | None = None
+    values: tuple[tuple[str, float], ...] = ()
+
+
+@dataclass(frozen=True)
 class Classification:
     primary: str  # "" for a success
     secondary: tuple[str, ...]  # other modes whose rules matched, each once, in rule order
     evidence: str  # why the primary rule matched ("" for a success)
+    at: float | None = None  # when the primary cause happened (sim time; None: unknown or a success)
+    shown_at: float | None = None  # when the failure showed (`failure_time`; None for a success)
+    values: tuple[tuple[str, float], ...] = ()  # the numbers the primary rule used
+    findings: tuple[tuple[str, Finding], ...] = ()  # every matching rule's (mode, finding), in rule order
 
 
-Check = Callable[[EpisodeSignals, Thresholds], str | None]
+Check = Callable[[EpisodeSignals, Thresholds], Finding | None]
 
 
 @dataclass(frozen=True)
 class Rule:
     mode: str
-    check: Check  # the evidence when the rule matches, else None
+    check: Check  # the finding when the rule matches, else None
 
 
 def _first(events: tuple[Event, ...], kinds: set[str]) -> Event | None:
@@ -146,88 +171,104 @@ def _at(e: Event) -> str:
     return f"{e.message} ({e.stamp:.2f} s)"
 
 
-def _crash(s: EpisodeSignals, th: Thresholds) -> str | None:
+def _event(e: Event, evidence: str | None = None) -> Finding:
+    """A finding about event `e`: at its time, with the values it carries."""
+    return Finding(evidence or _at(e), e.stamp, e.values)
+
+
+def _crash(s: EpisodeSignals, th: Thresholds) -> Finding | None:
     if not s.has_outcome:
-        return "no outcome logged: the episode was killed or cut short"
+        return Finding("no outcome logged: the episode was killed or cut short")
     raised = [name for name, status in s.stage_status.items() if status == "error"]
     if raised:
-        return f"the {raised[0]} stage raised: {s.stage_error.get(raised[0], '')}"
+        return Finding(f"the {raised[0]} stage raised: {s.stage_error.get(raised[0], '')}", s.stage_stamp.get(raised[0]))
     crash = _first(s.events, {ev.CRASH})
-    return f"crashed: {crash.message.splitlines()[0]}" if crash else None
+    return _event(crash, f"crashed: {crash.message.splitlines()[0]}") if crash else None
 
 
-def _bad_crop(s: EpisodeSignals, th: Thresholds) -> str | None:
+def _bad_crop(s: EpisodeSignals, th: Thresholds) -> Finding | None:
+    at = s.stage_stamp.get("perception")
     if s.stage_status.get("perception") == "failed":
-        return f"perception failed: {s.stage_error.get('perception', '')}"
+        return Finding(f"perception failed: {s.stage_error.get('perception', '')}", at)
     # NaN (no ground truth, an empty cloud) compares False: no evidence either way.
-    low = [
-        f"{name} {value:.2f} < {limit:g}"
-        for name, value, limit in (
-            ("mask IoU", s.mask_iou, th.min_mask_iou),
-            ("cloud precision", s.cloud_precision, th.min_cloud_precision),
-            ("cloud coverage", s.cloud_coverage, th.min_cloud_coverage),
-        )
-        if value < limit
-    ]
-    return "bad crop: " + ", ".join(low) if low else None
+    checks = (
+        ("mask IoU", "mask_iou", s.mask_iou, th.min_mask_iou),
+        ("cloud precision", "cloud_precision", s.cloud_precision, th.min_cloud_precision),
+        ("cloud coverage", "cloud_coverage", s.cloud_coverage, th.min_cloud_coverage),
+    )
+    low = [(words, key, value, limit) for words, key, value, limit in checks if value < limit]
+    if not low:
+        return None
+    values = tuple(v for _, key, value, limit in low for v in ((key, value), (f"min_{key}", limit)))
+    return Finding("bad crop: " + ", ".join(f"{words} {value:.2f} < {limit:g}" for words, _, value, limit in low), at, values)
 
 
-def _grasp_off_handle(s: EpisodeSignals, th: Thresholds) -> str | None:
+def _grasp_off_handle(s: EpisodeSignals, th: Thresholds) -> Finding | None:
     if s.grasp_distance_mm > th.max_grasp_distance_mm:
-        return f"the chosen grasp is {s.grasp_distance_mm:.0f} mm from the nearest handle grasp"
+        return Finding(
+            f"the chosen grasp is {s.grasp_distance_mm:.0f} mm from the nearest handle grasp",
+            s.stage_stamp.get("grasping"),
+            (("grasp_distance_mm", s.grasp_distance_mm), ("grasp_angle_deg", s.grasp_angle_deg),
+             ("max_grasp_distance_mm", th.max_grasp_distance_mm)),
+        )
     return None
 
 
-def _out_of_reach(s: EpisodeSignals, th: Thresholds) -> str | None:
+def _out_of_reach(s: EpisodeSignals, th: Thresholds) -> Finding | None:
     for ik in _ik_errors(s):
         state = s.state_at(ik.stamp)
         limits = (e for e in s.events if e.kind in (ev.SINGULARITY, ev.JOINT_LIMIT) and e.stamp <= ik.stamp)
         cause = next((e for e in limits if s.state_at(e.stamp) == state), None)
         if cause is not None:
-            return f"{_at(cause)}, then {_at(ik)}"
+            return Finding(f"{_at(cause)}, then {_at(ik)}", ik.stamp, (*cause.values, *ik.values))
     return None
 
 
-def _ik_not_converged(s: EpisodeSignals, th: Thresholds) -> str | None:
+def _ik_not_converged(s: EpisodeSignals, th: Thresholds) -> Finding | None:
     errors = _ik_errors(s)
-    return _at(errors[0]) if errors else None
+    return _event(errors[0]) if errors else None
 
 
-def _collision(s: EpisodeSignals, th: Thresholds) -> str | None:
+def _collision(s: EpisodeSignals, th: Thresholds) -> Finding | None:
     displaced = _first(s.events, {ev.CONTAINER_DISPLACED})
     if displaced:
-        return _at(displaced)
+        return _event(displaced)
     touched = _first(s.events, {ev.CONTACT_BEFORE_GRASP})
     failed = _first(s.events, {ev.GRASP_MISSED, ev.GRASP_LOST})
-    return f"{_at(touched)}, then {_at(failed)}" if touched and failed else None
+    if touched and failed:
+        return Finding(f"{_at(touched)}, then {_at(failed)}", touched.stamp, (*touched.values, *failed.values))
+    return None
 
 
 def _event_rule(kind: str) -> Check:
-    def check(s: EpisodeSignals, th: Thresholds) -> str | None:
+    def check(s: EpisodeSignals, th: Thresholds) -> Finding | None:
         found = _first(s.events, {kind})
-        return _at(found) if found else None
+        return _event(found) if found else None
 
     return check
 
 
-def _ball_lost(s: EpisodeSignals, th: Thresholds) -> str | None:
+def _ball_lost(s: EpisodeSignals, th: Thresholds) -> Finding | None:
     lost = _lost_before_pour(s)
-    return _at(lost[0]) if lost else None
+    return _event(lost[0]) if lost else None
 
 
-def _out_of_time(s: EpisodeSignals, th: Thresholds) -> str | None:
+def _out_of_time(s: EpisodeSignals, th: Thresholds) -> Finding | None:
     if not s.has_outcome or s.success or not s.transitions or s.pour_end is not None:
         return None
-    return f"the episode ended at {s.end:.2f} s during {s.transitions[-1].state}, before the pour had finished"
+    return Finding(f"the episode ended at {s.end:.2f} s during {s.transitions[-1].state}, before the pour had finished", s.end)
 
 
-def _pour_missed(s: EpisodeSignals, th: Thresholds) -> str | None:
+def _pour_missed(s: EpisodeSignals, th: Thresholds) -> Finding | None:
     carried = s.balls_total - len(_lost_before_pour(s))
     if s.pour_end is None or s.balls_in_pit >= carried or _first(s.events, {ev.GRASP_MISSED, ev.GRASP_LOST}):
         return None
     poured = sum(e.kind == ev.BALL_LEFT_CONTAINER and e.stamp >= s.pour_start for e in s.events)
-    return (f"{s.balls_in_pit} of {s.balls_total} balls in the pit after the pour "
-            f"({poured} left the container during it)")
+    return Finding(
+        f"{s.balls_in_pit} of {s.balls_total} balls in the pit after the pour ({poured} left the container during it)",
+        s.pour_end,
+        (("balls_in_pit", float(s.balls_in_pit)), ("balls_carried", float(carried)), ("balls_poured_out", float(poured))),
+    )
 
 
 RULES: tuple[Rule, ...] = (
@@ -253,12 +294,16 @@ def warnings_of(s: EpisodeSignals) -> tuple[str, ...]:
 
 
 def classify(s: EpisodeSignals, thresholds: Thresholds = Thresholds()) -> Classification:
-    """The primary mode (the first rule that matches), the other matching modes, the evidence."""
-    matched = [(rule.mode, why) for rule in RULES if (why := rule.check(s, thresholds)) is not None]
+    """The primary mode (the first rule that matches), the other matching modes, the evidence,
+    its moment and numbers, and every matching rule's finding."""
+    matched = tuple((rule.mode, found) for rule in RULES if (found := rule.check(s, thresholds)) is not None)
     modes = tuple(dict.fromkeys(mode for mode, _ in matched))
     if s.has_outcome and s.success:
-        return Classification("", modes, "")
+        return Classification("", modes, "", findings=matched)
+    shown = failure_time(s)
+    shown_at = shown if math.isfinite(shown) else None
     if not matched:
-        return Classification(UNEXPLAINED, (), "failed, and no rule matched")
-    primary, evidence = matched[0]
-    return Classification(primary, tuple(m for m in modes if m != primary), evidence)
+        return Classification(UNEXPLAINED, (), "failed, and no rule matched", shown_at, shown_at)
+    primary, finding = matched[0]
+    return Classification(primary, tuple(m for m in modes if m != primary), finding.evidence, finding.at, shown_at,
+                          finding.values, matched)

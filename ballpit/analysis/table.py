@@ -11,7 +11,9 @@ outcome makes it `timeout_or_crash`.
 
 Columns, in order:
     episode_id, kind, object_class, object_instance, seed, yaw, num_balls   the episode card
-    success, failure_mode, secondary, evidence, warnings                   `failures.classify`
+    success, failure_mode, secondary, evidence, cause_time_s, failure_time_s, warnings
+                                           `failures.classify`: the primary cause's moment and
+                                           when the failure showed (sim s; NaN: unknown)
     balls_total, balls_in_pit, complete                                   outcome, file state
     status_<stage>, time_<stage>_s         per stage record: status and wall time (seconds);
                                            perception, grasping, kinematics, then any other
@@ -67,19 +69,26 @@ _CONTACT_KINDS = (ev.CONTACT_BEFORE_GRASP, ev.CONTAINER_DISPLACED)
 Found = dict[str, list[Any]]  # topic -> its decoded values, in log order
 
 
-def grasp_error(pose: t.Pose, truth: t.PoseSet) -> tuple[float, float]:
-    """Distance (mm) and angle (deg) to the nearest ground-truth grasp frame.
+def nearest_grasp(pose: t.Pose, truth: t.PoseSet) -> tuple[int, float, float]:
+    """The nearest ground-truth grasp frame to `pose`: its index, distance (mm) and angle (deg).
 
     `truth` lists every equivalent frame (the handle's symmetries included); nearest means the
-    smallest `mm / 10 + deg / 10` (1 cm weighs like 10 degrees).
+    smallest `mm / 10 + deg / 10` (1 cm weighs like 10 degrees). Index -1 and NaN when `truth`
+    is empty.
     """
     if len(truth.positions) == 0:
-        return float("nan"), float("nan")
+        return -1, float("nan"), float("nan")
     dist_mm = np.linalg.norm(truth.positions - pose.position, axis=1) * 1000.0
     rel = Rotation.from_quat(truth.quaternions).inv() * Rotation.from_quat(pose.quaternion)
     angle_deg = np.degrees(rel.magnitude())
     best = int(np.argmin(dist_mm / 10.0 + angle_deg / 10.0))
-    return float(dist_mm[best]), float(angle_deg[best])
+    return best, float(dist_mm[best]), float(angle_deg[best])
+
+
+def grasp_error(pose: t.Pose, truth: t.PoseSet) -> tuple[float, float]:
+    """Distance (mm) and angle (deg) to the nearest ground-truth grasp frame (`nearest_grasp`)."""
+    _, mm, deg = nearest_grasp(pose, truth)
+    return mm, deg
 
 
 def read_topics(log: EpisodeReader) -> Found:
@@ -142,6 +151,7 @@ def signals_of(found: Found) -> EpisodeSignals:
     outcome = _last(found, topics.OUTCOME)
     records = {s: _last(found, topics.stage(s)) for s in _stage_names(found)}
     records = {s: r for s, r in records.items() if r is not None}
+    _, distance, angle = _chosen_grasp(found)
     return EpisodeSignals(
         has_outcome=outcome is not None,
         success=bool(outcome is not None and outcome.success),
@@ -153,7 +163,9 @@ def signals_of(found: Found) -> EpisodeSignals:
         mask_iou=_reduce(_tensor(found, topics.PERCEPTION_QUALITY, "mask_iou"), np.mean),
         cloud_precision=_reduce(_tensor(found, topics.PERCEPTION_QUALITY, "cloud_precision"), np.mean),
         cloud_coverage=_reduce(_tensor(found, topics.PERCEPTION_QUALITY, "cloud_coverage"), np.mean),
-        grasp_distance_mm=_chosen_grasp(found)[1],
+        grasp_distance_mm=distance,
+        grasp_angle_deg=angle,
+        stage_stamp={s: r.stamp for s, r in records.items()},
         events=tuple(found.get(topics.EVENTS, [])),
         transitions=tuple(found.get(topics.PLANNER_STATE, [])),
     )
@@ -178,6 +190,8 @@ def _verdict_columns(s: EpisodeSignals, thresholds: Thresholds) -> dict[str, Any
         "failure_mode": verdict.primary,
         "secondary": ",".join(verdict.secondary),
         "evidence": verdict.evidence,
+        "cause_time_s": verdict.at if verdict.at is not None else float("nan"),
+        "failure_time_s": verdict.shown_at if verdict.shown_at is not None else float("nan"),
         "warnings": ",".join(warnings_of(s)),
         "balls_total": s.balls_total,
         "balls_in_pit": s.balls_in_pit,

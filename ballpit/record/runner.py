@@ -99,6 +99,14 @@ def ground_truth_grasps(container: Container, world_from_object: np.ndarray, tar
     )
 
 
+def log_quality(log: EpisodeLog, mask_iou: np.ndarray, cloud_precision: float, cloud_coverage: float, stamp: float) -> None:
+    """Perception against the ground truth, on /perception/quality: mask IoU per camera (NaN
+    where the container is out of view), cloud precision and coverage."""
+    log.write(topics.PERCEPTION_QUALITY, t.Tensor("mask_iou", np.asarray(mask_iou), stamp))
+    log.write(topics.PERCEPTION_QUALITY, t.Tensor("cloud_precision", np.array(cloud_precision), stamp))
+    log.write(topics.PERCEPTION_QUALITY, t.Tensor("cloud_coverage", np.array(cloud_coverage), stamp))
+
+
 def surface_samples(container: Container, world_from_object: np.ndarray, seed: int) -> np.ndarray:
     """(M, 3) points on the container's true surface, in the world: the truth of cloud precision."""
     mesh = container.visual_mesh()
@@ -162,10 +170,9 @@ class _Episode:
         ious = quality.mask_ious(result.masks, self.frames, body)
         surface = surface_samples(self.container, self.resting.matrix(), self.spec.seed)
         visible = quality.visible_surface(self.frames, body)
-        stamp = self.world.time
-        self.log.write(topics.PERCEPTION_QUALITY, t.Tensor("mask_iou", np.array([ious.get(f.name, np.nan) for f in self.frames]), stamp))
-        self.log.write(topics.PERCEPTION_QUALITY, t.Tensor("cloud_precision", np.array(quality.cloud_precision(result.cloud.xyz, surface)), stamp))
-        self.log.write(topics.PERCEPTION_QUALITY, t.Tensor("cloud_coverage", np.array(quality.cloud_coverage(result.cloud.xyz, visible)), stamp))
+        log_quality(self.log, np.array([ious.get(f.name, np.nan) for f in self.frames]),
+                    quality.cloud_precision(result.cloud.xyz, surface), quality.cloud_coverage(result.cloud.xyz, visible),
+                    self.world.time)
 
     def execute(self, plan: KinematicsPlan) -> None:
         """Run the plan in the world until the episode's duration, logging at sim rate."""

@@ -1,0 +1,121 @@
+"""Real recorded failures, one (or more) per failure mode, for the classifier's and the view's tests.
+
+Each recipe records one episode with the real recorder (`record.runner.run_episode`: the PyBullet
+world, the stages through the stage table, the monitor, the writer) and a setting that makes it
+fail the way its mode says: a pour tipped only 30 degrees leaves the ball in the mug, a grasp
+80 mm above the handle closes on air, a ball pit 1.3 m away is out of reach, and so on. The grasp
+comes from the ground-truth oracle (`episode.grasp=ground_truth`, shifted or turned where the
+recipe says) and perception from the simulator's masks (`perception.backend=oracle`), so that
+each failure is the recipe's and the episodes take seconds. Nothing is constructed by hand: the
+logs are what the recorder writes, so they cannot drift from it.
+
+    run = record_failure_run(tmp_dir / "run", resources)   # a run directory: episodes/, index.parquet
+    run.paths["pour_30_degrees"]                           # recipe name -> log path
+
+Each episode's id is `fail-<recipe>` (they share a container and seed, not an id). The run also
+holds one success (`poured`), so that choosing its failures has something to leave out.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from ballpit.analysis import failures as f
+from ballpit.config import Config
+from ballpit.log import types as t
+from ballpit.pipeline.grasping.ground_truth import ground_truth_grasp
+from ballpit.record.run import eval_specs, index_row, write_index
+from ballpit.record.runner import run_episode
+from ballpit.stages.resources import Resources
+
+ORACLES = ("episode.grasp=ground_truth", "perception.backend=oracle")
+
+
+def moved_grasp(offset=(0.0, 0.0, 0.0), turn_deg: float = 0.0, axis: str = "z") -> Callable[..., object]:
+    """The ground-truth grasp stage, its pose moved by `offset` (m, world) and turned `turn_deg`
+    about its own `axis`: a grasp stage that chose wrong, in a known way."""
+
+    def grasp(ground_truth, config):
+        result = ground_truth_grasp(ground_truth, config)
+        pose = result.grasp_pose
+        turned = Rotation.from_quat(pose.quaternion) * Rotation.from_euler(axis, turn_deg, degrees=True)
+        result.grasp_pose = t.Pose(pose.position + np.asarray(offset), turned.as_quat())
+        return result
+
+    return grasp
+
+
+def raising_grasp(ground_truth, config):
+    raise RuntimeError("the grasp stage crashed")
+
+
+@dataclass(frozen=True)
+class Recipe:
+    mode: str  # the primary failure mode the episode must get
+    evidence: str  # a phrase its evidence must contain
+    overrides: tuple[str, ...] = ()
+    grasp: Callable[..., object] | None = None  # in place of the grasp stage
+    object_class: str = "mug"
+    index: int = 0
+
+
+RECIPES: dict[str, Recipe] = {
+    "out_of_time": Recipe(f.TIMEOUT_OR_CRASH, "before the pour had finished", ("episode.duration_s=8",)),
+    "grasp_stage_raised": Recipe(f.TIMEOUT_OR_CRASH, "the grasping stage raised: RuntimeError: the grasp stage crashed",
+                                 ("episode.duration_s=8",), raising_grasp),
+    "too_few_points": Recipe(f.PERCEPTION, "perception failed: too few points", ("perception.min_points=1000000", "episode.duration_s=8")),
+    "grasp_above_handle": Recipe(f.GRASP_MISSED_HANDLE, "80 mm from the nearest handle grasp", ("episode.duration_s=12",),
+                                 moved_grasp((0.0, 0.0, 0.08))),
+    "pit_out_of_reach": Recipe(f.SINGULARITY_OR_JOINT_LIMIT, "then IK did not reach", ("world.ball_pit_position=[0,1.3,0]", "episode.duration_s=20")),
+    "ik_cannot_step": Recipe(f.IK_NOT_CONVERGED, "IK did not reach the pregrasp keyframe",
+                             ("kinematics.ik_max_iterations=1", "kinematics.ik_restarts=0", "kinematics.ik_max_step=0.001",
+                              "kinematics.tracking_iterations=1", "episode.duration_s=12")),
+    "grasp_too_low": Recipe(f.KINEMATIC_COLLISION, "container moved", ("episode.duration_s=12",), moved_grasp((0.0, 0.0, -0.03))),
+    "weak_grip_fast_carry": Recipe(f.GRASP_SLIPPED, "fell out of the hand",
+                                   ("world.gripper_force=2.5", "kinematics.durations.move_to_pit_s=0.5", "kinematics.max_joint_velocity=6",
+                                    "episode.duration_s=14")),
+    "held_on_its_side": Recipe(f.BALL_LOST_BEFORE_POUR, "ball 0 left the container during lift", ("episode.duration_s=14",),
+                               moved_grasp(turn_deg=90.0, axis="x")),
+    "pour_30_degrees": Recipe(f.POUR_MISSED_PIT, "0 of 1 balls in the pit after the pour", ("kinematics.pour_angle_deg=30", "episode.duration_s=20")),
+    "no_balls": Recipe(f.UNEXPLAINED, "no rule matched", ("world.num_balls=0", "episode.duration_s=20")),
+    "poured": Recipe("", "", ("episode.duration_s=20",)),  # a success: the same scene, nothing changed
+}
+# The first recipe of each mode: one real failure per mode.
+ONE_PER_MODE: dict[str, str] = {}
+for _name, _recipe in RECIPES.items():
+    if _recipe.mode:
+        ONE_PER_MODE.setdefault(_recipe.mode, _name)
+
+
+def recipe_config(recipe: Recipe) -> Config:
+    return Config().override([*ORACLES, *recipe.overrides])
+
+
+def record_failure(path: Path, name: str, resources: Resources, recipe: Recipe | None = None) -> Path:
+    """Record recipe `name` (or `recipe`, under that name) as episode `fail-<name>` at `path`."""
+    recipe = recipe or RECIPES[name]
+    spec = dataclasses.replace(eval_specs(recipe.object_class, recipe.index + 1, seed=5)[recipe.index], episode_id=f"fail-{name}")
+    replacements = {"grasping": recipe.grasp} if recipe.grasp is not None else {}
+    run_episode(spec, recipe_config(recipe), resources, path, replacements=replacements)
+    return path
+
+
+@dataclass(frozen=True)
+class FailureRun:
+    root: Path
+    paths: dict[str, Path]  # recipe name -> its log
+
+
+def record_failure_run(root: Path, resources: Resources, names=None) -> FailureRun:
+    """Record the recipes `names` (default: all) into a run directory: `episodes/fail-<name>.mcap`
+    and the index the recorder writes (`record.run.write_index`)."""
+    (root / "episodes").mkdir(parents=True, exist_ok=True)
+    paths = {name: record_failure(root / "episodes" / f"fail-{name}.mcap", name, resources) for name in (names or RECIPES)}
+    write_index(root, [index_row(p) for p in paths.values()])
+    return FailureRun(root, paths)
