@@ -5,30 +5,31 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pytest
 from PIL import Image
 from scipy.stats import binomtest
-from test_analysis_failures import case, event, write_episode
 
 from ballpit.analysis import failures as f
-from ballpit.analysis.report import failure_modes_by_class, stage_timing, success_by_class, write_report
+from ballpit.analysis.report import failure_modes_by_class, render_report, stage_timing, success_by_class, write_report
 from ballpit.analysis.stats import wilson_interval
 from ballpit.analysis.table import episode_table
 from ballpit.errors import UserError
 from ballpit.log import events as ev
 
-MISSED = (event(ev.GRASP_MISSED, 8.8, "error"),)
-IK_AT_GRASP = (event(ev.IK_NOT_CONVERGED, 5.917, "error", "IK did not reach the grasp keyframe"), *MISSED)
+from test_analysis_failures import MISSED, Planned, case, write_episode
+
+IK_AT_GRASP = {"planned": (Planned(ev.IK_NOT_CONVERGED, "grasp", "error", "IK did not reach the grasp keyframe"),), **MISSED}
 # (class, failure or None) in recording order: mug 7 of 10, basket 1 of 4
 PLAN = [("mug", None)] * 7 + [
-    ("mug", {"events": MISSED, "balls_in_pit": 0}),
-    ("mug", {"events": (), "balls_in_pit": 0}),  # poured, but the ball stayed in the container
+    ("mug", MISSED),
+    ("mug", {"balls": ("stays",)}),  # poured, but the ball stayed in the container
     ("mug", {"killed": True}),
     ("basket", None),
-    ("basket", {"events": IK_AT_GRASP, "balls_in_pit": 0}),
-    ("basket", {"events": MISSED, "balls_in_pit": 0}),
-    ("basket", {"events": MISSED, "balls_in_pit": 0}),
+    ("basket", IK_AT_GRASP),
+    ("basket", MISSED),
+    ("basket", MISSED),
 ]
 
 
@@ -38,16 +39,27 @@ def run_dir(tmp_path_factory) -> Path:
     (run / "episodes").mkdir(parents=True)
     paths = []
     for i, (cls, failure) in enumerate(PLAN):
-        times = {"perception": float(i + 1), "grasping": 2.0, "kinematics": 3.0}
-        ep = case(episode_id=f"eval-{cls}-{i:04d}", object_class=cls, stage_times=times, **(failure or {}))
+        ep = case(episode_id=f"eval-{cls}-{i:04d}", object_class=cls, **(failure or {}))
         paths.append(write_episode(run / "episodes" / f"{ep.episode_id}.mcap", ep).relative_to(run).as_posix())
     pd.DataFrame({"path": paths}).to_parquet(run / "index.parquet")  # the run's order: mug first
     return run
 
 
+def known_times(table: pd.DataFrame) -> pd.DataFrame:
+    """The run's table with stage times the timing figures can be checked against (the logs
+    hold the measured ones): perception 1..14 s, grasping 2 s, kinematics 3 s."""
+    return table.assign(time_perception_s=np.arange(1.0, len(table) + 1), time_grasping_s=2.0, time_kinematics_s=3.0)
+
+
 @pytest.fixture(scope="module")
 def report(run_dir, tmp_path_factory) -> Path:
-    return write_report(run_dir, tmp_path_factory.mktemp("report"))
+    return render_report(known_times(episode_table(run_dir)), run_dir, tmp_path_factory.mktemp("report"))
+
+
+def test_write_report_renders_the_runs_table(run_dir, tmp_path):
+    written = write_report(run_dir, tmp_path / "a")
+    rendered = render_report(episode_table(run_dir), run_dir, tmp_path / "b")
+    assert written.read_text() == rendered.read_text()
 
 
 def test_wilson_interval_matches_known_values():
@@ -73,7 +85,7 @@ def test_table_ii_numbers(run_dir):
 
 
 def test_failure_modes_and_timing(run_dir):
-    table = episode_table(run_dir)
+    table = known_times(episode_table(run_dir))
     modes = failure_modes_by_class(table)
     assert list(modes.columns) == [f.TIMEOUT_OR_CRASH, f.GRASP_MISSED_HANDLE, f.IK_NOT_CONVERGED, f.POUR_MISSED_PIT, "failures"]
     assert modes.loc["mug"].tolist() == [1, 1, 0, 1, 3]
@@ -99,10 +111,13 @@ def test_each_failure_links_its_replay(report, run_dir):
     assert len(lines) == len(failed) == 6
     for path in failed:
         line = next(line for line in lines if line.startswith(f"- [{path.stem}]("))
-        assert line.endswith(f"Replay: `ballpit replay view {path} --save {path.stem}.rrd`")
+        assert line.endswith(f"Replay: `ballpit replay view {run_dir} --episodes {path.stem} --save {path.stem}.rrd`")
         link = line.split("](", 1)[1].split(")", 1)[0]
         assert (report.parent / link).resolve() == path.resolve()
-    assert "**ik_not_converged**" in next(line for line in lines if "basket-0011" in line)
+    assert "**ik_not_converged** at " in next(line for line in lines if "basket-0011" in line)
+    text = report.read_text()
+    assert f"`ballpit replay view {run_dir} --failed --serve-web`" in text
+    assert f"`ballpit replay view {run_dir} --mode {f.IK_NOT_CONVERGED} --serve-web`" in text
 
 
 @pytest.mark.parametrize("name, size", [("success_by_class.png", (600, 400)), ("failure_modes_by_class.png", (700, 400))])

@@ -99,18 +99,30 @@ def _timing_section(timing: pd.DataFrame) -> str:
     return _markdown(["Stage", "Episodes", "Median (s)", "p90 (s)"], rows)
 
 
-def replay_command(path: str, episode_id: str) -> str:
-    """The command that opens an episode log in Rerun, saved to `<episode_id>.rrd`."""
-    return f"ballpit replay view {shlex.quote(path)} --save {shlex.quote(episode_id + '.rrd')}"
+def replay_command(run_dir: Path, episode_id: str) -> str:
+    """The command that opens one episode of a run in Rerun (with its verdict), saved to
+    `<episode_id>.rrd`."""
+    return f"ballpit replay view {shlex.quote(str(run_dir))} --episodes {shlex.quote(episode_id)} --save {shlex.quote(episode_id + '.rrd')}"
 
 
-def _failure_lines(table: pd.DataFrame, out_dir: Path) -> list[str]:
-    lines = []
-    for row in table[~table["success"]].itertuples():
+def replay_failures_command(run_dir: Path, mode: str | None = None) -> str:
+    """The command that opens a run's failures (of one mode) in one recording, a tab each."""
+    which = f"--mode {mode}" if mode else "--failed"
+    return f"ballpit replay view {shlex.quote(str(run_dir))} {which} --serve-web"
+
+
+def _failure_lines(table: pd.DataFrame, run_dir: Path, out_dir: Path) -> list[str]:
+    failed = table[~table["success"]]
+    if failed.empty:
+        return []
+    lines = [f"All of them in Rerun, a tab each: `{replay_failures_command(run_dir)}`; one mode: "
+             + ", ".join(f"`{replay_failures_command(run_dir, m)}`" for m in MODES if m in set(failed["failure_mode"])), ""]
+    for row in failed.itertuples():
         also = f" (also: {row.secondary.replace(',', ', ')})" if row.secondary else ""
+        when = f" at {row.cause_time_s:.2f} s" if np.isfinite(row.cause_time_s) else ""
         link = Path(os.path.relpath(Path(row.path).resolve(), out_dir.resolve())).as_posix()
         lines.append(f"- [{row.episode_id}]({link}) `{row.object_class}` {row.object_instance}: "
-                     f"**{row.failure_mode}**{also}: {row.evidence}. Replay: `{replay_command(row.path, row.episode_id)}`")
+                     f"**{row.failure_mode}**{when}{also}: {row.evidence}. Replay: `{replay_command(run_dir, row.episode_id)}`")
     return lines
 
 
@@ -158,7 +170,7 @@ def render_report(table: pd.DataFrame, run_dir: Path, out_dir: Path) -> Path:
     rates, modes, timing = success_by_class(table), failure_modes_by_class(table), stage_timing(table)
     plot_success(rates, out_dir / SUCCESS_PLOT)
     plot_failures(modes, out_dir / FAILURE_PLOT)
-    failures = _failure_lines(table, out_dir)
+    failures = _failure_lines(table, run_dir, out_dir)
     sections = [
         f"# Evaluation report: {run_dir.name}", _provenance(table, run_dir),
         "## Pouring results (Table II)", _table_ii(rates),
@@ -168,7 +180,7 @@ def render_report(table: pd.DataFrame, run_dir: Path, out_dir: Path) -> Path:
         "Primary modes (the earliest cause; the rules are in `ballpit.analysis.failures`).",
         _failure_section(modes), f"![failure modes by class]({FAILURE_PLOT})",
         "## Stage timing (wall clock)", _timing_section(timing),
-        f"## Failed episodes ({len(failures)})", "\n".join(failures) or "None.",
+        f"## Failed episodes ({int((~table['success']).sum())})", "\n".join(failures) or "None.",
     ]
     path = out_dir / "report.md"
     path.write_text("\n\n".join(sections) + "\n")

@@ -51,17 +51,51 @@ def replay_recover(
     typer.echo(f"{fixed}: {report.messages} messages, {report.metadata} metadata, {report.attachments} attachments ({broken} {state})")
 
 
+MAX_VIEWED = 24  # episodes in one recording unless --max-episodes says otherwise
+
+
+def _run_selection(paths: list[Path], failed: bool, all_: bool, episodes: str | None, mode: str | None,
+                   object_class: str | None, max_episodes: int) -> tuple[list[Path], str]:
+    """The logs `replay view` shows: the files given, or the episodes chosen from one run."""
+    from ballpit.analysis.select import select_episodes, selection
+
+    runs = [p for p in paths if p.is_dir()]
+    asked = failed or all_ or episodes is not None or mode is not None or object_class is not None
+    if not runs:
+        if asked:
+            raise UserError("--failed, --all, --episodes, --mode and --class choose episodes of a run directory")
+        return paths, ""
+    if len(paths) > 1:
+        raise UserError(f"{runs[0]} is a run directory: view one run's episodes (or give episode logs only)")
+    chosen = selection(failed, all_, episodes, mode, object_class)
+    table = select_episodes(runs[0], chosen)
+    if len(table) > max_episodes:
+        raise UserError(f"{len(table)} episodes of {runs[0]} selected ({chosen.describe()}): one recording shows at most "
+                        f"{max_episodes} (--max-episodes); narrow it with --mode, --class or --episodes")
+    return [Path(p) for p in table["path"]], f"{chosen.describe()} of {runs[0]}"
+
+
 @app.command("view")
 def replay_view(
-    paths: Annotated[list[Path], typer.Argument(help="One or more episode logs (an episode and its re-run, or many failures).")],
+    paths: Annotated[list[Path], typer.Argument(help="Episode logs (an episode and its re-run, or many failures), or one run directory.")],
     save: Annotated[Path | None, typer.Option("--save", help="Write the Rerun recording (.rrd) here.")] = None,
     serve_web: Annotated[bool, typer.Option("--serve-web", help="Serve the web viewer on 127.0.0.1 until Ctrl-C.")] = False,
     spawn: Annotated[bool, typer.Option("--spawn", help="Open the native Rerun viewer.")] = False,
     layout: Annotated[str, typer.Option(help="auto, single, side_by_side or tabs.")] = "auto",
-    web_port: Annotated[int, typer.Option(help="Port of the web viewer (with --serve-web).")] = 9090,
+    failed: Annotated[bool, typer.Option("--failed", help="With a run directory: its failed episodes.")] = False,
+    all_: Annotated[bool, typer.Option("--all", help="With a run directory: every episode.")] = False,
+    episodes: Annotated[str | None, typer.Option("--episodes", help="With a run directory: these episode ids (ID,ID,...).")] = None,
+    mode: Annotated[str | None, typer.Option("--mode", help="Only failures of this primary failure mode (alone: --failed too).")] = None,
+    object_class: Annotated[str | None, typer.Option("--class", help="Only episodes of this object class.")] = None,
+    max_episodes: Annotated[int, typer.Option(min=1, help="The most episodes one recording shows.")] = MAX_VIEWED,
+    web_port: Annotated[int | None, typer.Option(help="Port of the web viewer (with --serve-web; default: a free one).")] = None,
+    grpc_port: Annotated[int | None, typer.Option(help="Port of the viewer's gRPC proxy (default: a free one; 9876 with --spawn).")] = None,
 ) -> None:
-    """Build a Rerun recording of episode logs with a blueprint: cameras, 3-D scene, plots, text."""
+    """Build a Rerun recording of episode logs with a blueprint: cameras, 3-D scene, plots, text,
+    and the failure-mode verdict of each (marked on the timeline, its evidence drawn). A run's
+    episodes go one tab each, titled with the episode id and its verdict."""
     from ballpit.replay.view import build_view
+    from ballpit.replay.view.server import stop_on_signals
 
     if serve_web + spawn > 1:
         raise UserError("choose one of --serve-web and --spawn")
@@ -69,19 +103,19 @@ def replay_view(
         raise UserError("say where the view goes: --save OUT.rrd, --serve-web or --spawn")
     if layout not in ("auto", "single", "side_by_side", "tabs"):
         raise UserError(f"unknown layout {layout!r}: auto, single, side_by_side or tabs")
-    mode = "serve" if serve_web else "spawn" if spawn else "save"
-    result = build_view(paths, save, mode, layout=layout, web_port=web_port)  # type: ignore[arg-type]
-    names = ", ".join(e.prefix for e in result.episodes)
-    if result.rrd is not None and save is not None:
-        typer.echo(f"{result.rrd}: {len(result.episodes)} episode(s) ({names}) in {result.seconds:.2f} s")
-    if result.viewer is not None:
-        typer.echo(f"web viewer at {result.viewer.url} (Ctrl-C to stop)")
-        try:
-            result.viewer.wait()
-        except KeyboardInterrupt:
-            pass
-        finally:
-            result.viewer.close()
+    logs, chosen = _run_selection(paths, failed, all_, episodes, mode, object_class, max_episodes)
+    mode_ = "serve" if serve_web else "spawn" if spawn else "save"
+    with stop_on_signals():  # SIGTERM, SIGHUP: the web viewer is stopped and its files removed, as on Ctrl-C
+        result = build_view(logs, save, mode_, layout=layout, web_port=web_port, grpc_port=grpc_port)  # type: ignore[arg-type]
+        names = ", ".join(e.title for e in result.episodes)
+        if result.rrd is not None and save is not None:
+            typer.echo(f"{result.rrd}: {len(result.episodes)} episode(s) ({names}) in {result.seconds:.2f} s")
+        if chosen:
+            typer.echo(f"viewing {len(logs)} episode(s): {chosen}")
+        if result.viewer is not None:
+            with result.viewer as viewer:
+                typer.echo(f"web viewer at {viewer.url} (Ctrl-C to stop)")
+                viewer.wait()
 
 
 @app.command("rerun")
@@ -98,14 +132,11 @@ def replay_rerun(
     from ballpit.replay.rerun import report_lines, rerun_batch, rerun_stage
 
     if source.is_dir():
-        from ballpit.analysis.table import episode_table, log_paths
+        from ballpit.analysis.select import Selection, select_episodes
 
         if failed == all_:
             raise UserError("with a run directory, say which episodes: --failed or --all")
-        paths = log_paths(source)
-        if failed:
-            table = episode_table(paths)
-            paths = [Path(p) for p in table.loc[~table["success"], "path"]]
+        paths = [Path(p) for p in select_episodes(source, Selection("failed" if failed else "all"))["path"]]
         results = rerun_batch(paths, stage, overrides or [], out or source / f"rerun-{stage}", workers)
         for item in results:
             path, identical, status, change = item.source, item.identical, item.status, item.change

@@ -14,6 +14,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
 
+import rerun as rr
 import rerun.blueprint as rrb
 
 Layout = Literal["auto", "single", "side_by_side", "tabs"]
@@ -27,11 +28,19 @@ SHARED_PLOTS = ("kinematics", "events", "contacts", "perception")
 
 @dataclass(frozen=True)
 class EpisodeEntities:
-    """Where one episode was logged: `prefix` ("/<label>") and the cameras found in its log."""
+    """Where one episode was logged: `prefix` ("/<label>") and the cameras found in its log;
+    `verdict` titles its views ("success", or the failure mode and when it showed) and `marker`
+    is the sim time of its failure (None for a success)."""
 
     label: str
     prefix: str
     cameras: tuple[str, ...]
+    verdict: str = ""
+    marker: float | None = None
+
+    @property
+    def title(self) -> str:
+        return f"{self.label}: {self.verdict}" if self.verdict else self.label
 
     @property
     def world(self) -> str:
@@ -75,6 +84,21 @@ class EpisodeEntities:
         return f"{self.plots}/{group}"
 
     @property
+    def events(self) -> str:
+        """The events in the 3-D scene, each shown while it holds (`scene.log_events`)."""
+        return f"{self.world}/events"
+
+    @property
+    def verdict_entities(self) -> str:
+        """The evidence of the verdict (`verdict.log_verdict`)."""
+        return f"{self.world}/verdict"
+
+    @property
+    def failure(self) -> str:
+        """The failure's marked points on the timeline."""
+        return f"{self.prefix}/failure"
+
+    @property
     def log(self) -> str:
         return f"{self.prefix}/log"
 
@@ -116,27 +140,44 @@ def plot_views(ep: EpisodeEntities, title: str) -> list[rrb.TimeSeriesView]:
 
 
 def text_views(ep: EpisodeEntities, title: str) -> list[rrb.View]:
+    """The outcome and verdict, what went wrong (the marked points, warnings, errors and the
+    planner around the failure), and the whole text log."""
     return [
-        rrb.TextDocumentView(origin=ep.outcome, name=f"{title}outcome"),
-        rrb.TextLogView(origin=ep.log, name=f"{title}planner, events, stages"),
+        rrb.TextDocumentView(origin=ep.outcome, name=f"{title}outcome and verdict"),
+        rrb.TextLogView(origin=ep.prefix, contents=[f"+ {ep.failure}", f"+ {ep.log}/verdict"], name=f"{title}what went wrong"),
+        rrb.TextLogView(origin=ep.log, contents=[f"+ {ep.log}/**", f"- {ep.log}/verdict"], name=f"{title}planner, events, stages"),
     ]
 
 
 def episode_container(ep: EpisodeEntities, *, compact: bool = False, titled: bool = False) -> rrb.Container:
     """One episode's views. `compact` stacks them in one column (for a side-by-side comparison)."""
-    title = f"{ep.label}: " if titled else ""
+    title = f"{ep.title}: " if titled else ""
     scene = scene_view(ep, f"{title}scene")
     cameras = rrb.Grid(*camera_views(ep, title), grid_columns=3, name=f"{title}cameras")
     plots = rrb.Tabs(*plot_views(ep, title))
     text = rrb.Tabs(*text_views(ep, title))
     if compact:
-        return rrb.Vertical(rrb.Tabs(scene, cameras), plots, text, row_shares=[3, 2, 1.5], name=ep.label)
+        return rrb.Vertical(rrb.Tabs(scene, cameras), plots, text, row_shares=[3, 2, 1.5], name=ep.title)
     return rrb.Horizontal(
         rrb.Vertical(scene, plots, row_shares=[3, 2]),
         rrb.Vertical(cameras, text, row_shares=[3, 2]),
         column_shares=[3, 2],
-        name=ep.label,
+        name=ep.title,
     )
+
+
+# Seconds of sim time either side of a failure that the time panel selects.
+FAILURE_WINDOW_S = 1.0
+
+
+def time_panel(episodes: Sequence[EpisodeEntities]) -> rrb.TimePanel:
+    """The time panel on `sim_time`; one failed episode alone gets its failure selected on it."""
+    marker = episodes[0].marker if len(episodes) == 1 else None
+    if marker is None:
+        return rrb.TimePanel(timeline="sim_time")
+    window = rrb.components.AbsoluteTimeRange(
+        rr.encodings.TimeInt(seconds=max(0.0, marker - FAILURE_WINDOW_S)), rr.encodings.TimeInt(seconds=marker + FAILURE_WINDOW_S))
+    return rrb.TimePanel(timeline="sim_time", time_selection=window)
 
 
 def view_blueprint(episodes: Sequence[EpisodeEntities], layout: Layout = "auto") -> rrb.Blueprint:
@@ -153,4 +194,4 @@ def view_blueprint(episodes: Sequence[EpisodeEntities], layout: Layout = "auto")
         root = rrb.Horizontal(*(episode_container(ep, compact=True, titled=True) for ep in episodes))
     else:
         root = rrb.Tabs(*(episode_container(ep) for ep in episodes))
-    return rrb.Blueprint(root, rrb.TimePanel(timeline="sim_time"), collapse_panels=False)
+    return rrb.Blueprint(root, time_panel(episodes), collapse_panels=False)

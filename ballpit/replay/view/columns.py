@@ -9,6 +9,7 @@ import numpy as np
 import rerun as rr
 
 from ballpit.errors import LogFormatError
+from ballpit.log.codec import to_ns
 from ballpit.log.reader import EpisodeReader
 
 SIM_TIME = "sim_time"
@@ -23,12 +24,18 @@ PALETTE = np.array([
 ], dtype=np.uint8)
 
 
+def nanoseconds(seconds: float) -> np.timedelta64:
+    """Sim time as the log keeps it, in whole nanoseconds (`ballpit.log.codec.to_ns`): a float of
+    seconds handed to Rerun would be truncated, a nanosecond early half the time."""
+    return np.timedelta64(to_ns(seconds), "ns")
+
+
 def sim_time(seconds: Iterable[float]) -> rr.TimeColumn:
-    return rr.TimeColumn(SIM_TIME, duration=np.fromiter(seconds, dtype=np.float64))
+    return rr.TimeColumn(SIM_TIME, duration=np.array([to_ns(s) for s in seconds], dtype="timedelta64[ns]"))
 
 
 def at(rec: rr.RecordingStream, seconds: float) -> None:
-    rec.set_time(SIM_TIME, duration=seconds)
+    rec.set_time(SIM_TIME, duration=nanoseconds(seconds))
 
 
 def scalars(rec: rr.RecordingStream, entity: str, index: rr.TimeColumn, values: np.ndarray) -> None:

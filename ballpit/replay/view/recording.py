@@ -11,6 +11,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
+import numpy as np
 import rerun as rr
 
 from ballpit.errors import LogFormatError, UserError
@@ -20,9 +21,12 @@ from ballpit.replay.view.blueprint import EpisodeEntities, Layout, view_blueprin
 from ballpit.replay.view.columns import episode_id_of, safe_name
 from ballpit.replay.view.plots import log_energies, log_event_plots, log_joint_plots, log_tensor_plots
 from ballpit.replay.view.robot import home_series, initial_state, joint_series, log_robot
-from ballpit.replay.view.scene import log_ball_pit, log_camera, log_clouds, log_contacts, log_grasp, log_objects
+from ballpit.replay.view.scene import log_ball_pit, log_camera, log_clouds, log_contacts, log_events, log_grasp, log_objects
 from ballpit.replay.view.server import WebViewer, serve_web
 from ballpit.replay.view.text import log_text, outcome_markdown
+from ballpit.replay.view.verdict import Verdict, log_verdict, tracks, verdict_of
+
+CONTAINER_FALLBACK = (0.5, 0.0, 0.05)  # where events are drawn when the log has no container poses
 
 ViewMode = Literal["save", "serve", "spawn"]
 
@@ -44,16 +48,17 @@ def build_view(
     *,
     labels: Sequence[str] | None = None,
     layout: Layout = "auto",
-    web_port: int = 9090,
-    grpc_port: int = 9876,
+    web_port: int | None = None,
+    grpc_port: int | None = None,
     cache_dir: Path | None = None,
 ) -> ViewResult:
     """Build one Rerun recording of the episode logs `paths`, with its blueprint.
 
     mode "save" writes `out_rrd` (required); "serve" also serves it with the web viewer on
-    127.0.0.1 (`result.viewer.url`; a temporary .rrd when `out_rrd` is None, removed by
-    `viewer.close()`); "spawn" streams to a native viewer started on `grpc_port` (and writes
-    `out_rrd` when given). `labels` name the episodes' entity prefixes (default: episode ids, made
+    127.0.0.1 (`result.viewer.url`, at free ports unless `web_port` / `grpc_port` are given; a
+    temporary .rrd when `out_rrd` is None, removed by `viewer.close()`); "spawn" streams to a
+    native viewer started on `grpc_port` (default 9876, the native viewer's) and writes `out_rrd`
+    when given. `labels` name the episodes' entity prefixes (default: episode ids, made
     unique). Logs cut short are read in recovery mode and say so in their outcome document.
     """
     if mode not in ("save", "serve", "spawn"):
@@ -62,17 +67,19 @@ def build_view(
         raise UserError("saving a view needs an output path (--save OUT.rrd)")
     start = time.perf_counter()
     logs = [EpisodeReader(p, recover=True) for p in paths]
-    episodes = [EpisodeEntities(label, f"/{label}", _cameras(log)) for label, log in zip(_labels(logs, labels), logs)]
+    verdicts = [verdict_of(log) for log in logs]
+    episodes = [EpisodeEntities(label, f"/{label}", _cameras(log), v.headline(), v.marker)
+                for label, log, v in zip(_labels(logs, labels), logs, verdicts)]
     tmp = tempfile.TemporaryDirectory(prefix="ballpit-view-") if mode == "serve" and out_rrd is None else None
     rrd = Path(tmp.name) / "view.rrd" if tmp is not None else out_rrd
     rec = rr.RecordingStream("ballpit")
     # Wall-clock and call-count timelines say nothing about an episode: sim_time and step do.
     rec.set_log_time_enabled(False)
     rec.set_log_tick_enabled(False)
-    rec.set_sinks(*_sinks(mode, rrd, grpc_port), default_blueprint=view_blueprint(episodes, layout))
+    rec.set_sinks(*_sinks(mode, rrd, grpc_port or 9876), default_blueprint=view_blueprint(episodes, layout))
     rec.send_recording_name(", ".join(ep.label for ep in episodes))
-    for log, ep in zip(logs, episodes):
-        log_episode(rec, log, ep, cache_dir=cache_dir)
+    for log, ep, verdict in zip(logs, episodes, verdicts):
+        log_episode(rec, log, ep, verdict, cache_dir=cache_dir)
     rec.flush()
     rec.disconnect()
     result = ViewResult(rrd, episodes, time.perf_counter() - start)
@@ -117,8 +124,9 @@ def _cameras(log: EpisodeReader) -> tuple[str, ...]:
     return tuple(m.group(1) for name in log.topic_names() if (m := rgb.match(name)))
 
 
-def log_episode(rec: rr.RecordingStream, log: EpisodeReader, ep: EpisodeEntities, *, cache_dir: Path | None = None) -> None:
-    """Log everything one episode log holds under `ep.prefix`."""
+def log_episode(rec: rr.RecordingStream, log: EpisodeReader, ep: EpisodeEntities, verdict: Verdict, *,
+                cache_dir: Path | None = None) -> None:
+    """Log everything one episode log holds under `ep.prefix`, and the verdict on it."""
     by_topic: dict[str, list[LoggedMessage]] = defaultdict(list)
     for m in log.messages():
         by_topic[m.topic].append(m)
@@ -128,8 +136,13 @@ def log_episode(rec: rr.RecordingStream, log: EpisodeReader, ep: EpisodeEntities
         ("commanded", topics.JOINT_COMMAND), ("measured", topics.JOINT_STATE), ("planned", topics.KINEMATICS_PLAN))}
     robot = joints["measured"] or joints["commanded"] or initial_state(by_topic) or home_series(config)
     log_robot(rec, ep.robot, robot, cache_dir)
-    log_objects(rec, ep.objects, by_topic.get(topics.OBJECTS, []), log.attachments, config)
-    log_contacts(rec, ep.contacts, ep.plot("contacts"), by_topic.get(topics.CONTACTS, []))
+    objects = by_topic.get(topics.OBJECTS, [])
+    log_objects(rec, ep.objects, objects, log.attachments, config)
+    looks = [m.time for m in objects]
+    log_contacts(rec, ep.contacts, ep.plot("contacts"), by_topic.get(topics.CONTACTS, []), looks)
+    container = tracks(by_topic).get("object")
+    log_events(rec, ep.events, [m.value for m in by_topic.get(topics.EVENTS, [])],
+               lambda stamp: container.positions[container.index(stamp)] if container else np.array(CONTAINER_FALLBACK))
     log_ball_pit(rec, ep.ball_pit, config)
     for camera in ep.cameras:
         log_camera(rec, ep.camera(camera), camera, by_topic)
@@ -139,8 +152,10 @@ def log_episode(rec: rr.RecordingStream, log: EpisodeReader, ep: EpisodeEntities
     log_tensor_plots(rec, ep.plots, by_topic, joints["planned"])  # under plots/kinematics, plots/perception
     log_event_plots(rec, ep.plot("events"), [m.value for m in by_topic.get(topics.EVENTS, [])])
     log_energies(rec, ep.plot("grasp_energy"), by_topic)
-    log_text(rec, ep.log, by_topic)
-    rec.log(ep.outcome, rr.TextDocument(outcome_markdown(log, by_topic), media_type=rr.MediaType.MARKDOWN), static=True)
+    log_text(rec, ep.log, by_topic, verdict)
+    drawn = log_verdict(rec, ep, verdict, by_topic, config, joints)
+    rec.log(ep.outcome, rr.TextDocument(outcome_markdown(log, by_topic, verdict, drawn), media_type=rr.MediaType.MARKDOWN),
+            static=True)
 
 
 def _config(log: EpisodeReader) -> dict:

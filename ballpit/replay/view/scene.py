@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import re
 from collections import defaultdict
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -52,20 +53,50 @@ def log_objects(rec: rr.RecordingStream, root: str, messages: list[LoggedMessage
             rec.log(f"{root}/object/mesh", mesh, static=True)
 
 
-def log_contacts(rec: rr.RecordingStream, entity: str, plots: str, messages: list[LoggedMessage]) -> None:
-    """Gripper-object contacts as points (radius growing with the normal force) at every logged
-    instant, and the largest normal force as a plot: where the first bad contact shows."""
+def log_contacts(rec: rr.RecordingStream, entity: str, plots: str, messages: list[LoggedMessage],
+                 looks: list[float]) -> None:
+    """Gripper-object contacts as points (radius growing with the normal force) and the largest
+    normal force as a plot, at every instant the recorder looked (`looks`: the times of
+    /sim/objects, which the recorder logs at every look; /sim/contacts only when something
+    touched): a look without contacts is an empty row, so a contact shows only while it holds."""
     if not messages:
         return
-    sets = [m.value for m in messages]
-    index = sim_time(m.time for m in messages)
-    forces = [np.asarray(c.normal_forces, dtype=np.float64) for c in sets]
+    by_time = {m.time: m.value for m in messages}
+    times = sorted(set(looks) | set(by_time))
+    sets = [by_time.get(stamp) for stamp in times]
+    forces = [np.asarray(c.normal_forces, dtype=np.float64) if c is not None else np.zeros(0) for c in sets]
     radii = 0.003 + 0.0005 * np.sqrt(np.concatenate(forces))
-    labels = [f"{a} / {b}: {f:.1f} N" for c, f_set in zip(sets, forces) for a, b, f in zip(c.body_a, c.body_b, f_set)]
-    columns = rr.Points3D.columns(positions=np.concatenate([np.reshape(c.positions, (-1, 3)) for c in sets]),
-                                  radii=radii, labels=labels, colors=np.tile([255, 140, 0], (len(labels), 1)))
+    labels = [f"{a} / {b}: {f:.1f} N" for c, f_set in zip(sets, forces) if c is not None for a, b, f in zip(c.body_a, c.body_b, f_set)]
+    positions = [np.reshape(c.positions, (-1, 3)) for c in sets if c is not None]
+    columns = rr.Points3D.columns(positions=np.concatenate(positions), radii=radii, labels=labels,
+                                  colors=np.tile([255, 140, 0], (len(labels), 1)))
+    index = sim_time(times)
     rec.send_columns(entity, indexes=[index], columns=columns.partition([len(f) for f in forces]))
     scalars(rec, f"{plots}/max_normal_force", index, np.array([f.max(initial=0.0) for f in forces]))
+
+
+# An event is an instant; in the 3-D scene its label stays this long (sim s), then is cleared.
+EVENT_HOLD_S = 1.5
+SEVERITY_COLORS = {"info": [120, 200, 255], "warning": [255, 200, 0], "error": [255, 60, 60]}
+
+
+def log_events(rec: rr.RecordingStream, entity: str, events: list[t.Event], anchor: Callable[[float], np.ndarray]) -> None:
+    """Each event as a labelled point at `anchor(stamp)` (the container), from its stamp for
+    `EVENT_HOLD_S`: at every instant an event starts or ends, the row lists those that hold then
+    (an empty row once none does), so scrubbing shows only the events of that moment."""
+    if not events:
+        return
+    changes = sorted({e.stamp for e in events} | {e.stamp + EVENT_HOLD_S for e in events})
+    rows = [[e for e in events if e.stamp <= now < e.stamp + EVENT_HOLD_S] for now in changes]
+    positions = [anchor(e.stamp) + [0.0, 0.0, 0.06 + 0.03 * k] for row in rows for k, e in enumerate(row)]
+    columns = rr.Points3D.columns(
+        positions=np.array(positions).reshape(-1, 3),
+        labels=[f"{e.kind}: {e.message.splitlines()[0]}" for row in rows for e in row],
+        colors=np.array([SEVERITY_COLORS.get(e.severity, [255, 255, 255]) for row in rows for e in row], dtype=np.uint8).reshape(-1, 3),
+        radii=np.full(sum(len(r) for r in rows), 0.004),
+    )
+    rec.send_columns(entity, indexes=[sim_time(changes)], columns=columns.partition([len(r) for r in rows]))
+    rec.log(entity, rr.Points3D.from_fields(show_labels=True), static=True)
 
 
 def log_ball_pit(rec: rr.RecordingStream, entity: str, config: dict) -> None:
@@ -95,8 +126,8 @@ def log_camera(rec: rr.RecordingStream, entity: str, camera: str, by_topic: dict
     for m in by_topic.get(topics.camera_depth(camera), []):
         at(rec, m.time)
         rec.log(f"{entity}/depth", rr.DepthImage(np.nan_to_num(m.value.data, nan=0.0), meter=1.0))  # 0 = no hit
-    _log_masks(rec, f"{entity}/mask", by_topic.get(topics.perception_mask(camera), []))
-    _log_masks(rec, f"{entity}/gt_mask", by_topic.get(topics.camera_gt_mask(camera), []))
+    _log_masks(rec, f"{entity}/mask", by_topic.get(topics.perception_mask(camera), []), body_ids=False)
+    _log_masks(rec, f"{entity}/gt_mask", by_topic.get(topics.camera_gt_mask(camera), []), body_ids=True)
     for m in by_topic.get(topics.perception_detections(camera), []):
         found = m.value.detections
         at(rec, m.time)
@@ -109,24 +140,24 @@ def log_camera(rec: rr.RecordingStream, entity: str, camera: str, by_topic: dict
         ))
 
 
-def mask_class_ids(labels: np.ndarray) -> tuple[np.ndarray, int]:
+def mask_class_ids(labels: np.ndarray, body_ids: bool) -> tuple[np.ndarray, int]:
     """Mask labels as class ids with background 0, and the offset added to the labels.
 
-    Predicted masks are 0-background already; the simulator's ground truth holds body ids with
-    -1 for background (body 0 is real), so a mask with negative labels is shifted up by one.
+    Predicted masks are 0-background already; the simulator's ground truth (`body_ids`) holds
+    body ids with -1 where a ray hit nothing, and body 0 (the floor) is a body like any other,
+    so it is shifted up by one (whether or not any pixel is -1: with the floor in view, none is).
     """
-    labels = np.asarray(labels)
-    offset = 1 if labels.min(initial=0) < 0 else 0
-    return (labels + offset).astype(np.uint16), offset
+    offset = 1 if body_ids else 0
+    return (np.asarray(labels) + offset).astype(np.uint16), offset
 
 
-def _log_masks(rec: rr.RecordingStream, entity: str, messages: list[LoggedMessage]) -> None:
+def _log_masks(rec: rr.RecordingStream, entity: str, messages: list[LoggedMessage], *, body_ids: bool) -> None:
     if not messages:
         return
     names: dict[int, str] = {}
-    kind = "body" if messages[0].value.ground_truth else "instance"
+    kind = "body" if body_ids else "instance"
     for m in messages:
-        ids, offset = mask_class_ids(m.value.labels)
+        ids, offset = mask_class_ids(m.value.labels, body_ids)
         names.update({c: f"{kind} {c - offset}" for c in np.unique(ids).tolist() if c != 0})
         at(rec, m.time)
         rec.log(entity, rr.SegmentationImage(ids, opacity=0.5))

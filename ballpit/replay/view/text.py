@@ -3,6 +3,8 @@ document."""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import rerun as rr
 
 from ballpit.errors import LogFormatError
@@ -10,6 +12,7 @@ from ballpit.log import topics
 from ballpit.log import types as t
 from ballpit.log.reader import EpisodeReader, LoggedMessage
 from ballpit.replay.view.columns import episode_id_of, sim_time
+from ballpit.replay.view.verdict import Verdict
 
 LEVELS = {"info": "INFO", "warning": "WARN", "error": "ERROR"}
 
@@ -20,13 +23,13 @@ def _text_log(rec: rr.RecordingStream, entity: str, rows: list[tuple[float, str,
                          columns=rr.TextLog.columns(text=[r[1] for r in rows], level=[r[2] for r in rows]))
 
 
-def log_text(rec: rr.RecordingStream, root: str, by_topic: dict[str, list[LoggedMessage]]) -> None:
+def log_text(rec: rr.RecordingStream, root: str, by_topic: dict[str, list[LoggedMessage]], verdict: Verdict) -> None:
     planner = [(m.time, f"{m.value.previous or '-'} -> {m.value.state}: {m.value.reason}", "INFO")
                for m in by_topic.get(topics.PLANNER_STATE, [])]
     events = [(m.time, f"[{m.value.kind}] {m.value.message}", LEVELS.get(m.value.severity, "WARN"))
               for m in by_topic.get(topics.EVENTS, [])]
     stages = [(m.time, _stage_line(m.value), "INFO" if m.value.status == "ok" else "ERROR") for m in _stage_messages(by_topic)]
-    outcome = [(m.time, _outcome_line(m.value), "INFO" if m.value.success else "ERROR") for m in by_topic.get(topics.OUTCOME, [])]
+    outcome = [(m.time, _outcome_line(m.value, verdict), "INFO" if m.value.success else "ERROR") for m in by_topic.get(topics.OUTCOME, [])]
     for name, rows in (("planner", planner), ("events", events), ("stages", stages), ("outcome", outcome)):
         _text_log(rec, f"{root}/{name}", rows)
 
@@ -40,9 +43,9 @@ def _stage_line(record: t.StageRecord) -> str:
     return f"stage {record.stage} {record.status} in {record.wall_time_s:.3f} s (inputs {record.inputs_digest[:12]}){error}"
 
 
-def _outcome_line(outcome: t.EpisodeOutcome) -> str:
-    verdict = "success" if outcome.success else f"failure: {outcome.failure_mode or 'unclassified'}"
-    return f"{verdict}, {outcome.balls_in_pit}/{outcome.balls_total} balls in the pit"
+def _outcome_line(outcome: t.EpisodeOutcome, verdict: Verdict) -> str:
+    said = "success" if outcome.success else f"failure ({verdict.mode}: {verdict.classification.evidence})"
+    return f"{said}, {outcome.balls_in_pit}/{outcome.balls_total} balls in the pit"
 
 
 # The topics whose absence says which stage an episode never reached.
@@ -52,12 +55,17 @@ STAGE_OUTPUTS = (topics.PERCEPTION_CLOUD, topics.GRASP_CANDIDATES, topics.GRASP_
                  topics.JOINT_STATE, topics.OBJECTS, topics.OUTCOME)
 
 
-def outcome_markdown(log: EpisodeReader, by_topic: dict[str, list[LoggedMessage]]) -> str:
-    """The episode's card, outcome, failure mode, stage records and the stage outputs it lacks."""
+def outcome_markdown(log: EpisodeReader, by_topic: dict[str, list[LoggedMessage]], verdict: Verdict,
+                     drawn: Sequence[str] = ()) -> str:
+    """The verdict (the failure mode, its evidence and numbers, when it happened, what is drawn),
+    the episode's card, outcome, stage records and the stage outputs it lacks."""
     found = by_topic.get(topics.OUTCOME)
     outcome = found[-1].value if found else None
-    title = f"# {episode_id_of(log)}: {_outcome_line(outcome) if outcome else 'no outcome recorded'}"
-    lines = [title, "", *_card_lines(log), *_outcome_lines(outcome), *_stage_table([m.value for m in _stage_messages(by_topic)])]
+    title = f"# {episode_id_of(log)}: {'FAILED, ' if verdict.failed else ''}{verdict.headline()}"
+    if outcome is not None:
+        title += f" ({outcome.balls_in_pit} of {outcome.balls_total} balls in the pit)"
+    lines = [title, "", *_verdict_lines(verdict, drawn), *_card_lines(log), *_outcome_lines(outcome),
+             *_stage_table([m.value for m in _stage_messages(by_topic)])]
     missing = [name for name in STAGE_OUTPUTS if name not in by_topic]
     if missing:
         lines += ["", "## Not in this log", ""] + [f"- `{name}`" for name in missing]
@@ -77,10 +85,34 @@ def _card_lines(log: EpisodeReader) -> list[str]:
     ]
 
 
+def _number(value: float) -> str:
+    return f"{value:.4g}"
+
+
+def _verdict_lines(v: Verdict, drawn: Sequence[str]) -> list[str]:
+    """The classifier's verdict (`ballpit.analysis.failures`): the same words as the report's."""
+    c = v.classification
+    if not v.failed:
+        near = f" (near misses: {', '.join(c.secondary)})" if c.secondary else ""
+        return [f"**Verdict: success**{near}", ""]
+    when = [f"cause at {c.at:.2f} s"] if c.at is not None else []
+    when += [f"failure showed at {c.shown_at:.2f} s"] if c.shown_at is not None else []
+    lines = [f"**Verdict: {c.primary}**: {c.evidence}", ""]
+    if when:
+        lines.append(f"- when: {', '.join(when)} (marked on the timeline: entity `failure`)")
+    if c.values:
+        lines.append("- numbers: " + ", ".join(f"{name} {_number(value)}" for name, value in c.values))
+    also = [(mode, finding) for mode, finding in c.findings if mode != c.primary]
+    lines += [f"- also: {mode}: {finding.evidence}" for mode, finding in also]
+    if drawn:
+        lines.append("- drawn in the scene: " + ", ".join(f"`{path.split('/')[-1]}`" for path in drawn))
+    return [*lines, ""]
+
+
 def _outcome_lines(outcome: t.EpisodeOutcome | None) -> list[str]:
     if outcome is None:
         return []
-    lines = ["", "## Outcome", "", f"- success: {outcome.success}", f"- failure mode: {outcome.failure_mode or '-'}",
+    lines = ["", "## Outcome", "", f"- success: {outcome.success}",
              f"- balls in the pit: {outcome.balls_in_pit} of {outcome.balls_total}"]
     return lines + ([f"- details: {outcome.details}"] if outcome.details else [])
 
