@@ -28,6 +28,8 @@ Columns, in order:
     events                                 every event kind, comma-separated, in order
     final_ball_positions                   [[x, y, z], ...] in metres, one per ball
     code_version, code_revision, code_dirty, weights_sha256   what made the log
+    source_episode, reused_stages          a derived log's (a what-if's) source episode and the
+                                           stages it reused from it ("" for a recorded episode)
     path
 `secondary` and `warnings` are comma-separated; empty strings and NaN stand for "not logged".
 """
@@ -241,6 +243,8 @@ def _version_columns(meta: dict[str, dict[str, str]]) -> dict[str, Any]:
         "code_revision": code.get("revision", ""),
         "code_dirty": code.get("dirty", ""),
         "weights_sha256": meta.get("models", {}).get("lndf_weights_sha256", ""),
+        "source_episode": meta.get("provenance", {}).get("source_episode", ""),
+        "reused_stages": meta.get("provenance", {}).get("reused", ""),
     }
 
 

@@ -51,3 +51,53 @@ def analysis_report(
     typer.echo(f"report: {write_report(run, out, workers=workers)}")
 
 
+
+
+MAX_RECORDINGS = 20  # flipped pairs written as Rerun recordings, broken ones first
+
+
+@app.command("compare")
+def analysis_compare(
+    run_a: Annotated[Path, typer.Argument(help="Run A (e.g. the recorded evaluation).")],
+    run_b: Annotated[Path, typer.Argument(help="Run B (e.g. its what-if, or another evaluation with the same seeds).")],
+    out: Annotated[Path, typer.Option("--out", help="Directory for report.md, pairs.parquet, the plot and the recordings.")] = ...,
+    workers: Annotated[int, typer.Option(min=1, help="Processes reading the logs.")] = 1,
+    max_recordings: Annotated[int, typer.Option(min=0, help="Flipped pairs written as Rerun recordings (broken first).")] = MAX_RECORDINGS,
+) -> None:
+    """Pair two runs' episodes (by id, or by a what-if's source episode) and report per class what
+    B fixed and broke, the exact McNemar test, the paired change in success rate, failure modes
+    and stage times before and after, and a Rerun recording of each flipped pair side by side."""
+    from ballpit.analysis.compare import compare_runs, render_comparison
+
+    if (out / "report.md").exists():
+        raise UserError(f"{out} holds a comparison already: choose another --out")
+    result = compare_runs(run_a, run_b, workers=workers)
+    out.mkdir(parents=True, exist_ok=True)
+    result.pairs.to_parquet(out / "pairs.parquet", index=False)
+    recordings = _flipped_recordings(result, out / "flipped", max_recordings)
+    report = render_comparison(result, out, recordings)
+    for row in result.by_class.itertuples():
+        typer.echo(f"{row.object_class:<8} pairs {row.pairs:>4}  fixed {row.fixed:>3}  broken {row.broken:>3}  kept {row.kept:>4}  "
+                   f"still failing {row.still_failing:>3}  McNemar p {row.mcnemar_p:.3g}  change {100 * row.change:+.1f} % "
+                   f"[{100 * row.change_low:+.1f}, {100 * row.change_high:+.1f}]")
+    if len(result.only_a) or len(result.only_b):
+        typer.echo(f"only in A: {len(result.only_a)}, only in B: {len(result.only_b)} (listed in the report)")
+    typer.echo(f"report: {report}")
+
+
+def _flipped_recordings(result, out: Path, cap: int) -> list[str]:
+    """One side-by-side recording (A, B) per flipped pair, broken ones first, at most `cap`."""
+    from ballpit.replay.view import build_view
+
+    flipped = result.flipped
+    if flipped.empty or cap == 0:
+        return []
+    out.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for k, row in enumerate(flipped.head(cap).itertuples(), start=1):
+        rrd = out / f"{k:02d}-{row.flip}-{row.episode}.rrd"
+        build_view([Path(row.path_a), Path(row.path_b)], rrd, layout="side_by_side", labels=[f"A_{row.episode}", f"B_{row.episode}"])
+        paths.append(str(rrd))
+    if len(flipped) > cap:
+        typer.echo(f"{len(flipped)} pairs flipped: recordings of the first {cap} (--max-recordings)")
+    return paths

@@ -165,3 +165,52 @@ def replay_resim(
         typer.echo(line)
 
 
+
+
+WHATIF_SETTINGS = {"executor", "workers", "ray_address"}
+
+
+@app.command("whatif", context_settings={"allow_extra_args": True})
+def replay_whatif(
+    source: Annotated[Path, typer.Argument(help="A recorded run directory.")],
+    args: Annotated[list[str] | None, typer.Argument(help="key=value config overrides, and executor=process|ray|serial workers=N ray_address=ADDR.")] = None,
+    out: Annotated[Path, typer.Option("--out", help="The new run directory (resumed when it holds this same what-if).")] = ...,
+    failed: Annotated[bool, typer.Option("--failed", help="Only the source run's failed episodes.")] = False,
+    all_: Annotated[bool, typer.Option("--all", help="Every episode of the source run (the default).")] = False,
+    episodes: Annotated[str | None, typer.Option("--episodes", help="These episode ids (ID,ID,...).")] = None,
+    mode: Annotated[str | None, typer.Option("--mode", help="Only failures of this primary failure mode.")] = None,
+    object_class: Annotated[str | None, typer.Option("--class", help="Only episodes of this object class.")] = None,
+    grasp_from: Annotated[Path | None, typer.Option("--grasp-from", help="Take each episode's grasp from this run (same episode id).")] = None,
+    perception_from: Annotated[Path | None, typer.Option("--perception-from", help="Take each episode's perception from this run.")] = None,
+    rerun_from: Annotated[str | None, typer.Option("--from", help="Run the stages again from this one on, whatever the change touches.")] = None,
+    workers: Annotated[int | None, typer.Option(min=1, help="Parallel workers (the executor's default: one per core).")] = None,
+) -> None:
+    """Evaluate a recorded run again with a change: the stages the change does not touch are
+    reused from the logs, the others run again, every episode is re-simulated from its recorded
+    scene, checked against its source (identical, changed, or diverged), and written as a run."""
+    from ballpit.analysis.select import Selection, selection
+    from ballpit.record.executors import make_executor
+
+    settings: dict[str, str] = {}
+    overrides: list[str] = []
+    for arg in args or []:
+        key, sep, value = arg.partition("=")
+        if sep and key in WHATIF_SETTINGS:
+            settings[key] = value
+        elif sep and "." not in key:
+            raise UserError(f"unknown what-if setting {key!r} (known: {', '.join(sorted(WHATIF_SETTINGS))}); config keys have dots")
+        else:
+            overrides.append(arg)
+    chosen = selection(failed, all_, episodes, mode, object_class) if (failed or episodes or mode or all_) else Selection("all", object_class=object_class)
+    try:
+        count = int(settings["workers"]) if "workers" in settings else workers
+    except ValueError as err:
+        raise UserError(f"workers: {err}") from None
+    executor = make_executor(settings.get("executor", "process"), count, settings.get("ray_address"))
+    from ballpit.replay.whatif import summary_lines, whatif_run
+
+    takes = {stage: run for stage, run in (("grasping", grasp_from), ("perception", perception_from)) if run is not None}
+    index = whatif_run(source, overrides, out, chosen, takes=takes, rerun_from=rerun_from, executor=executor)
+    for line in summary_lines(index):
+        typer.echo(line)
+    typer.echo(f"run: {out} (index {out / 'index.parquet'}); compare: ballpit analysis compare {source} {out} --out {out / 'compare'}")

@@ -13,7 +13,7 @@ import logging
 import multiprocessing
 import os
 import socket
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from pathlib import Path
 from typing import TYPE_CHECKING, Protocol
@@ -26,26 +26,34 @@ if TYPE_CHECKING:  # the runner and the resources import torch and the models: o
     from ballpit.stages.resources import Resources
 
 Job = tuple["EpisodeSpec", Path]
+# What a worker does with a job: record the episode (`record_episode`), or another function of
+# the same signature at a module's top level (so that it pickles by name), e.g. a what-if.
+Task = Callable[["EpisodeSpec", Config, "Resources", Path], "EpisodeSummary"]
+
+
+def record_episode(spec: EpisodeSpec, config: Config, resources: Resources, path: Path) -> EpisodeSummary:
+    from ballpit.record.runner import run_episode
+
+    return run_episode(spec, config, resources, path)
 
 
 class Executor(Protocol):
-    def run(self, config: Config, jobs: list[Job]) -> Iterator[EpisodeSummary]:
-        """Run every job; yield each summary as its episode finishes (in any order)."""
+    def run(self, config: Config, jobs: list[Job], task: Task = record_episode) -> Iterator[EpisodeSummary]:
+        """Run `task` on every job; yield each summary as its episode finishes (in any order)."""
 
 
 class SerialExecutor:
     def __init__(self, resources: Resources | None = None) -> None:
         self.resources = resources
 
-    def run(self, config: Config, jobs: list[Job]) -> Iterator[EpisodeSummary]:
+    def run(self, config: Config, jobs: list[Job], task: Task = record_episode) -> Iterator[EpisodeSummary]:
         if not jobs:
             return
-        from ballpit.record.runner import run_episode
         from ballpit.stages.resources import Resources
 
         resources = self.resources or Resources.load(config)
         for spec, path in jobs:
-            yield run_episode(spec, config, resources, path)
+            yield task(spec, config, resources, path)
 
 
 _WORKER: dict[str, object] = {}
@@ -66,11 +74,9 @@ def _init_worker(config_json: str) -> None:
     _WORKER["config"], _WORKER["resources"] = config, Resources.load(config)
 
 
-def _work(job: Job) -> EpisodeSummary:
-    from ballpit.record.runner import run_episode
-
+def _work(job: Job, task: Task = record_episode) -> EpisodeSummary:
     spec, path = job
-    return run_episode(spec, _WORKER["config"], _WORKER["resources"], path)
+    return task(spec, _WORKER["config"], _WORKER["resources"], path)  # type: ignore[arg-type]
 
 
 class ProcessExecutor:
@@ -79,13 +85,13 @@ class ProcessExecutor:
     def __init__(self, workers: int) -> None:
         self.workers = workers
 
-    def run(self, config: Config, jobs: list[Job]) -> Iterator[EpisodeSummary]:
+    def run(self, config: Config, jobs: list[Job], task: Task = record_episode) -> Iterator[EpisodeSummary]:
         if not jobs:
             return
         # spawn, not fork: a forked child inherits torch's and PyBullet's threads mid-state and can hang
         context = multiprocessing.get_context("spawn")
         with ProcessPoolExecutor(self.workers, mp_context=context, initializer=_init_worker, initargs=(config.to_json(),)) as pool:
-            pending = {pool.submit(_work, job) for job in jobs}
+            pending = {pool.submit(_work, job, task) for job in jobs}
             while pending:
                 done, pending = wait(pending, return_when=FIRST_COMPLETED)
                 for future in done:
@@ -113,7 +119,7 @@ class RayExecutor:
         if self.address is not None:
             self._connect(ray)
 
-    def run(self, config: Config, jobs: list[Job]) -> Iterator[EpisodeSummary]:
+    def run(self, config: Config, jobs: list[Job], task: Task = record_episode) -> Iterator[EpisodeSummary]:
         ray = _import_ray()
         self._connect(ray)
         actors: list = []
@@ -128,7 +134,7 @@ class RayExecutor:
 
             def submit(actor) -> None:
                 spec, path = job = todo.pop()
-                running[actor.run.remote((spec, Path(path).absolute()))] = (actor, job)
+                running[actor.run.remote((spec, Path(path).absolute()), task)] = (actor, job)
 
             for actor in actors:
                 if todo:
@@ -206,12 +212,12 @@ def _ray_result(ray, ref) -> EpisodeSummary:
         raise
 
 
-def _ray_work(job: Job) -> EpisodeSummary:
+def _ray_work(job: Job, task: Task) -> EpisodeSummary:
     spec, path = job
     if not path.parent.is_dir():
         raise UserError(f"{path.parent} is not there on Ray node {socket.gethostname()}: "
                         "--out must be on a filesystem every node mounts at the same path")
-    return _work(job)
+    return _work(job, task)
 
 
 def _ray_worker_class():
@@ -229,10 +235,10 @@ def _ray_worker_class():
             except Exception as err:  # noqa: BLE001 - re-raised by run()
                 self.error = err
 
-        def run(self, job: Job) -> EpisodeSummary:
+        def run(self, job: Job, task: Task) -> EpisodeSummary:
             if self.error is not None:
                 raise self.error
-            return _ray_work(job)
+            return _ray_work(job, task)
 
     return Worker
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
 
@@ -26,7 +27,7 @@ from ballpit.errors import UserError
 from ballpit.log import topics
 from ballpit.log.reader import EpisodeReader
 from ballpit.log.recover import recover
-from ballpit.record.executors import Executor, SerialExecutor
+from ballpit.record.executors import Executor, SerialExecutor, Task, record_episode
 from ballpit.record.runner import EpisodeSpec
 from ballpit.stages.resources import Resources
 
@@ -53,13 +54,14 @@ def eval_specs(object_class: str, episodes: int, seed: int, kind: str = "eval") 
     return specs
 
 
-def _run_record(config: Config, specs: list[EpisodeSpec]) -> dict:
-    return {"config": json.loads(config.to_json()), "episodes": [asdict(s) for s in specs]}
+def _run_record(config: Config, specs: list[EpisodeSpec], extra: dict | None) -> dict:
+    return {"config": json.loads(config.to_json()), **(extra or {}), "episodes": [asdict(s) for s in specs]}
 
 
-def prepare_run_dir(out: Path, config: Config, specs: list[EpisodeSpec]) -> None:
-    """Create the run directory, or check that an existing one is this same run."""
-    record = _run_record(config, specs)
+def prepare_run_dir(out: Path, config: Config, specs: list[EpisodeSpec], extra: dict | None = None) -> None:
+    """Create the run directory, or check that an existing one is this same run. `extra` are
+    more records of run.json (a what-if's source and overrides) that a resumed run must match."""
+    record = _run_record(config, specs, extra)
     path = out / "run.json"
     if path.exists():
         try:
@@ -68,6 +70,9 @@ def prepare_run_dir(out: Path, config: Config, specs: list[EpisodeSpec]) -> None
             raise UserError(f"{path} is unreadable ({err}): remove it or choose another --out") from None
         if old["config"] != record["config"]:
             raise UserError(f"{out} holds a run with another config: choose another --out")
+        changed = [key for key in (extra or {}) if old.get(key) != record[key]]
+        if changed:
+            raise UserError(f"{out} holds a run with another {changed[0]}: choose another --out")
         known = {e["episode_id"]: e for e in old["episodes"]}
         clash = [s.episode_id for s in specs if s.episode_id in known and known[s.episode_id] != asdict(s)]
         if clash:
@@ -143,13 +148,18 @@ def record_run(
     progress: bool = True,
     executor: Executor | None = None,
     resources: Resources | None = None,
+    task: Task = record_episode,
+    row: Callable[[Path], dict] = index_row,
+    extra: dict | None = None,
 ) -> pd.DataFrame:
     """Record every episode of `specs` not yet finished in `out`; returns the run's index.
 
-    The index is rewritten after every episode, so an interrupted run loses nothing finished."""
+    `task` makes an episode's log (by default, records it); `row` makes its index row from the
+    log; `extra` goes into run.json. The index is rewritten after every episode, so an
+    interrupted run loses nothing finished."""
     out = Path(out)
-    prepare_run_dir(out, config, specs)
-    rows = {s.episode_id: index_row(p) for s in specs if finished(p := episode_path(out, s))}
+    prepare_run_dir(out, config, specs, extra)
+    rows = {s.episode_id: row(p) for s in specs if finished(p := episode_path(out, s))}
     todo = [s for s in specs if s.episode_id not in rows]
     for spec in todo:
         if episode_path(out, spec).exists():
@@ -157,8 +167,8 @@ def record_run(
     executor = executor or SerialExecutor(resources)
     successes = sum(r["success"] for r in rows.values())
     bar = tqdm(total=len(todo), desc=f"recording {out.name}", unit="episode", disable=not progress)
-    for summary in executor.run(config, [(s, episode_path(out, s)) for s in todo]):
-        rows[summary.spec.episode_id] = index_row(summary.path)
+    for summary in executor.run(config, [(s, episode_path(out, s)) for s in todo], task):
+        rows[summary.spec.episode_id] = row(summary.path)
         successes += int(summary.outcome.success)
         bar.update(1)
         bar.set_postfix_str(f"success {successes}/{len(rows)}")

@@ -114,13 +114,24 @@ def surface_samples(container: Container, world_from_object: np.ndarray, seed: i
     return points @ world_from_object[:3, :3].T + world_from_object[:3, 3]
 
 
+@dataclass(frozen=True, eq=False)
+class Recorded:
+    """What a re-simulation takes from the log it replays instead of measuring it again: the
+    camera captures (valid while the scene and the cameras are the recorded ones; rendering
+    them does not touch the physics) and perception's quality against the ground truth (valid
+    while perception's result is the recorded one)."""
+
+    frames: list[t.CameraFrame] | None = None
+    quality: list[t.Tensor] | None = None
+
+
 class _Episode:
     """The state of one episode while it runs (one method per phase)."""
 
     def __init__(self, spec: EpisodeSpec, config: Config, container: Container, scene: Scene, resources: Resources,
-                 log: EpisodeLog, replacements: dict[str, Callable[..., Any]]) -> None:
+                 log: EpisodeLog, replacements: dict[str, Callable[..., Any]], recorded: Recorded) -> None:
         self.spec, self.config, self.res, self.log = spec, config, resources, log
-        self.replacements = replacements
+        self.replacements, self.recorded = replacements, recorded
         self.container, self.scene = container, scene
         self.world = World(config.world, container, scene)
         self.stage_times: dict[str, float] = {}
@@ -142,7 +153,7 @@ class _Episode:
         self.resting = w.container_pose()
         self.log.write(topics.OBJECTS, self._objects())
         self.log.write(topics.GRASP_GROUND_TRUTH, self._ground_truth())
-        self.frames = capture(w, self.config.cameras)
+        self.frames = self.recorded.frames if self.recorded.frames is not None else capture(w, self.config.cameras)
         for frame in self.frames:
             self.log.camera_frame(frame)
         self.log.stage_boundary()
@@ -160,7 +171,11 @@ class _Episode:
                          function=self.replacements.get(name))
         self.stage_times[name] = run.record.wall_time_s
         if name == "perception" and run.output is not None:
-            self._log_quality(run.output)
+            if self.recorded.quality is not None:
+                for tensor in self.recorded.quality:
+                    self.log.write(topics.PERCEPTION_QUALITY, tensor)
+            else:
+                self._log_quality(run.output)
             for warning in run.output.warnings:
                 self.log.write(topics.EVENTS, t.Event(ev.PERCEPTION_WARNING, warning, "warning", (), self.world.time))
         return run
@@ -273,11 +288,13 @@ def run_episode(
     *,
     replacements: dict[str, Callable[..., Any]] | None = None,
     metadata: dict[str, dict[str, str]] | None = None,
+    recorded: Recorded | None = None,
 ) -> EpisodeSummary:
     """Run and record one episode to `out` (None: run without a log, for benchmarks).
 
     `replacements` swap a stage's function (same signature) for another, e.g. one returning the
-    grasp another log recorded (re-simulation); `metadata` adds records to the log."""
+    grasp another log recorded (re-simulation); `metadata` adds records to the log; `recorded`
+    gives the captures and quality a replayed log holds, to log instead of measuring again."""
     t0 = time.perf_counter()
     ep_config = spec.config_for(config)
     container = container_for(ep_config.world, spec.seed)
@@ -288,7 +305,7 @@ def run_episode(
         log.metadata("models", resources.metadata())
         for name, record in (metadata or {}).items():
             log.metadata(name, record)
-        ep = _Episode(spec, ep_config, container, scene, resources, log, replacements or {})
+        ep = _Episode(spec, ep_config, container, scene, resources, log, replacements or {}, recorded or Recorded())
         try:
             outcome = _run(ep)
         except Exception as err:  # noqa: BLE001 (one broken episode must not end a run: it is logged)

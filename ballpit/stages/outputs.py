@@ -2,17 +2,28 @@
 
 A stage result is logged on the topics of `ballpit.log.topics`; replay re-runs a stage and
 writes its new outputs with the same functions, so a recorded and a re-run log read the same.
+`read_perception` and `read_grasp` give back the result a log recorded, such that logging it
+again writes the same messages bit for bit (a what-if evaluation reuses them instead of running
+the stage again). A kinematics plan cannot be read back: the log keeps what it planned and what
+the robot did, not the plan's per-sample states, so replay plans again (it is cheap and
+deterministic) and compares.
 """
 
 from __future__ import annotations
 
+import json
+import re
+
 import numpy as np
 
+from ballpit.log import events as ev
 from ballpit.log import topics
 from ballpit.log import types as t
 from ballpit.log.protocol import EpisodeLog, EpisodeSource
+from ballpit.log.reader import EpisodeReader
 from ballpit.pipeline.grasping.stage import GraspResult
 from ballpit.pipeline.kinematics.stage import KinematicsPlan
+from ballpit.pipeline.perception.crop import OutlierStats
 from ballpit.pipeline.perception.stage import PerceptionResult
 
 
@@ -29,6 +40,48 @@ def log_perception(log: EpisodeLog, result: PerceptionResult, stamp: float) -> N
         log.write(topics.PERCEPTION_OUTLIERS, t.Tensor(tensor.name, tensor.data, stamp))
     log.write(topics.PERCEPTION_CLOUD, _stamped(result.cloud, stamp))
     log.write(topics.PERCEPTION_SAMPLE, _stamped(result.sample, stamp))
+
+
+_PER_CAMERA = re.compile(r"^/perception/([^/]+)/(detections|mask|cloud)$")
+
+
+def read_perception(log: EpisodeReader) -> PerceptionResult | None:
+    """The perception stage's result as `log` recorded it (None when the stage raised or never
+    ran): per camera its detections, mask and cloud in the order they were logged, the outlier
+    statistics, the merged cloud and its sample, the warnings the recorder logged, and the
+    status and reason of its record."""
+    record = log.last(topics.stage("perception"))
+    if record is None or record.status == "error":
+        return None
+    per_camera: dict[str, list] = {"detections": [], "mask": [], "cloud": []}
+    wanted = [n for n in log.topic_names() if _PER_CAMERA.match(n)]
+    for m in log.messages(wanted):  # in the order they were logged: the cameras'
+        per_camera[_PER_CAMERA.match(m.topic).group(2)].append(m.value)  # type: ignore[union-attr]
+    outliers = [_outlier_stats(tensor) for tensor in log.values(topics.PERCEPTION_OUTLIERS)]
+    empty = t.PointCloud(np.zeros((0, 3), np.float32))
+    config = json.loads(record.config_json).get("config", {})
+    masks = per_camera["mask"]
+    return PerceptionResult(
+        backend=config.get("backend", ""),
+        status="ok" if record.status == "ok" else "failed",
+        reason=record.error if record.status != "ok" else "",
+        ground_truth=bool(masks and masks[0].ground_truth),
+        warnings=[e.message for e in log.values(topics.EVENTS) if e.kind == ev.PERCEPTION_WARNING],
+        detections=per_camera["detections"],
+        masks=masks,
+        camera_clouds=per_camera["cloud"],
+        outliers=outliers,
+        cloud=log.last(topics.PERCEPTION_CLOUD, empty),
+        sample=log.last(topics.PERCEPTION_SAMPLE, empty),
+    )
+
+
+def _outlier_stats(tensor: t.Tensor) -> OutlierStats:
+    """The inverse of `OutlierStats.as_tensor`."""
+    row = np.asarray(tensor.data, dtype=np.float64)
+    mask_points, sor_input, sor_removed, crop_removed, kept = (int(x) for x in row[:5])
+    return OutlierStats(tensor.name.removeprefix("outliers/"), mask_points, sor_input, sor_removed, crop_removed, kept,
+                        row[5:8].copy(), row[8:11].copy())
 
 
 def _stamped(cloud: t.PointCloud, stamp: float) -> t.PointCloud:

@@ -7,8 +7,9 @@
 Per stage: the pure function it calls; how its inputs are gathered from a log (the same way live,
 from the log being written, and in replay, from the inputs copied out of a recorded log); which
 of its scalar inputs the simulator supplies at call time; the resources it is passed (models,
-named by hash); its failure rule; how its inputs and outputs are logged; and which topics a
-derived log copies in and which replay compares. Adding a stage is adding an entry here.
+named by hash); its failure rule; how its inputs and outputs are logged, and how a recorded
+result is read back (`read_outputs`, for a what-if that reuses it); and which topics a derived
+log copies in and which replay compares. Adding a stage is adding an entry here.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from ballpit.log import events as ev
 from ballpit.log import topics
 from ballpit.log import types as t
 from ballpit.log.protocol import EpisodeLog, EpisodeSource
+from ballpit.log.reader import EpisodeReader
 from ballpit.pipeline.grasping.ground_truth import ground_truth_grasp
 from ballpit.pipeline.grasping.stage import predict_grasp
 from ballpit.pipeline.kinematics.stage import KinematicsPlan, plan_episode
@@ -76,6 +78,9 @@ class Stage:
     stops_episode_on_failure: bool = True
     log_inputs: Callable[[EpisodeLog, Gathered, float], None] = _no_inputs_logged
     compares: Callable[[str, Any], bool] = lambda topic, value: True  # which outputs replay diffs
+    # The recorded result, such that logging it again writes the same messages (None: the log
+    # cannot give it back, the stage must run again; and None when the log has no result).
+    read_outputs: Callable[[EpisodeReader], Any] | None = None
 
 
 def required(log: EpisodeSource, topic: str, stage: str) -> Any:
@@ -112,6 +117,7 @@ PERCEPTION = Stage(
     extra=lambda r: {"models": r.perception.models},
     failed=_perception_failed,
     log_outputs=outputs.log_perception,
+    read_outputs=outputs.read_perception,
     outputs=(topics.PERCEPTION_CLOUD, topics.PERCEPTION_SAMPLE, topics.PERCEPTION_OUTLIERS,
              "/perception/{name}/mask", "/perception/{name}/detections", "/perception/{name}/cloud"),
 )
@@ -147,6 +153,7 @@ GRASPING = Stage(
     extra=lambda r: {"model": r.grasping.model},
     log_inputs=_log_query_points,
     log_outputs=outputs.log_grasp,
+    read_outputs=outputs.read_grasp,
     outputs=GRASP_OUTPUTS,
 )
 
@@ -160,6 +167,7 @@ GROUND_TRUTH_GRASPING = Stage(
     input_topics=(topics.GRASP_GROUND_TRUTH,),
     references=lambda r: {"method": "ground_truth"},
     log_outputs=outputs.log_grasp,
+    read_outputs=outputs.read_grasp,
     outputs=GRASP_OUTPUTS,
 )
 
@@ -191,6 +199,8 @@ KINEMATICS = Stage(
     # A plan with IK errors still runs: what the robot does with it is worth seeing in the log.
     stops_episode_on_failure=False,
     log_outputs=outputs.log_kinematics,
+    # No read_outputs: the log keeps the plan and what the robot did, not the plan's per-sample
+    # states that execution follows; a replay plans again (deterministic, 0.4 s) and compares.
     outputs=(topics.KINEMATICS_PLAN, topics.KINEMATICS_KEYFRAMES, topics.KINEMATICS_DIAGNOSTICS, topics.EVENTS),
     # On /events only the plan's own events are this stage's output (the rest are what the
     # monitor saw while the plan executed).

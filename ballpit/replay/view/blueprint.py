@@ -107,9 +107,16 @@ class EpisodeEntities:
         return f"{self.prefix}/outcome"
 
 
+# The 3-D view's eye (world frame, m): in front of the table, close enough that the container,
+# the grasp evidence and their labels read at 1920x1200, with the arm and the ball pit in view.
+EYE_POSITION = (1.25, -0.55, 0.75)
+EYE_TARGET = (0.3, 0.15, 0.1)
+
+
 def scene_view(ep: EpisodeEntities, title: str) -> rrb.Spatial3DView:
     hidden = [f"- {ep.camera(c)}/{child}" for c in ep.cameras for child in CAMERA_IMAGES]
-    return rrb.Spatial3DView(origin=ep.world, contents=[f"+ {ep.world}/**", *hidden], name=title)
+    eye = rrb.EyeControls3D(position=EYE_POSITION, look_target=EYE_TARGET, eye_up=(0.0, 0.0, 1.0))
+    return rrb.Spatial3DView(origin=ep.world, contents=[f"+ {ep.world}/**", *hidden], name=title, eye_controls=eye)
 
 
 def camera_views(ep: EpisodeEntities, title: str) -> list[rrb.Spatial2DView]:

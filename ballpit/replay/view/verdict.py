@@ -274,12 +274,12 @@ def _grasp_evidence(scene: _Scene) -> list[str]:
     handle = object_from_world @ truth.pose(index).matrix()
     root = "world/objects/object/verdict" if track is not None else "world/verdict"
     drawn = []
-    for name, matrix, color, label in (("chosen_grasp", chosen, RED, "chosen grasp"),
-                                       ("handle_grasp", handle, GREEN, "nearest handle grasp")):
+    # One label for the three (they lie within centimetres): the arrow's, naming the colours.
+    for name, matrix, color in (("chosen_grasp", chosen, RED), ("handle_grasp", handle, GREEN)):
         outline = gripper_outlines(matrix[:3, 3], t.Pose.from_matrix(matrix).quaternion, scene.hand_offset)
-        drawn.append(_strips(scene, f"{root}/{name}", stamp, list(outline), [label], [color]))
+        drawn.append(_strips(scene, f"{root}/{name}", stamp, list(outline), [], [color]))
     drawn.append(_arrow(scene, f"{root}/grasp_offset", stamp, chosen[:3, 3], handle[:3, 3],
-                        f"{mm:.0f} mm, {deg:.0f} deg from the handle grasp", WHITE))
+                        f"chosen grasp (red) {mm:.0f} mm, {deg:.0f} deg from the handle grasp (green)", WHITE))
     return [d for d in drawn if d]
 
 

@@ -1,0 +1,284 @@
+"""What-if evaluations: a recorded run again with a change, reusing everything the change does not touch.
+
+    index = whatif_run("runs/eval", ["kinematics.pour_angle_deg=140"], "runs/eval-pour140", Selection("failed"))
+
+For every chosen episode of the source run, the stages upstream of the first one the change
+touches are not run: their recorded outputs are read back from the episode's log
+(`Stage.read_outputs`) and logged again as they were, so a grasping change re-renders no camera
+and re-runs no perception. The stages from the first touched one on run again on what the new
+log holds (the recorded inputs, or the new outputs upstream), and the episode is re-simulated
+from its recorded scene (the card's seed and instance, as `replay resim`). Which stage a change
+touches is its config section (`perception.*`, `grasping.*` and `episode.grasp`, `kinematics.*`);
+a change of the scene or the cameras (`world.*`, `cameras.*`) re-runs everything and renders the
+cameras again; `episode.*` changes only the execution. `takes` put another run's outputs of a
+stage in its place (`--grasp-from RUN`: the grasp of the episode with the same id there), and the
+stages downstream run again. Kinematics always plans again when the episode executes: the log
+keeps the plan and what the robot did, not the plan's per-sample states.
+
+The new run is an ordinary run directory (`record.run`): run.json names the source run and the
+change, each log's `provenance` record names its source log, what was reused, taken and re-run,
+the index has the columns below, and an interrupted what-if resumes.
+
+Faithfulness is checked for every episode against its source (`compare_with_source`): whether
+each stage's outputs are bit for bit the recorded ones, the outcome and the measured joint
+trajectory the same. With nothing changed, every episode must come back identical; one whose
+stage outputs are all identical while its outcome or trajectory is not has `diverged` (the
+simulation did not reproduce its log), which the index flags and the summary counts.
+
+Index columns, after `record.run.index_row`'s: source_episode, source_path, reused, taken,
+rerun (comma-separated stage names), outputs_changed (the stages whose outputs differ from the
+source's), outcome_changed, same_trajectory, diverged.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from ballpit.analysis.select import Selection, select_episodes
+from ballpit.config import Config, apply_overrides, build_config
+from ballpit.errors import UserError
+from ballpit.log import topics
+from ballpit.log.reader import EpisodeReader
+from ballpit.record.executors import Executor
+from ballpit.record.run import index_row, record_run
+from ballpit.record.runner import EpisodeSpec, EpisodeSummary, Recorded, run_episode
+from ballpit.replay.diff import diff_topics
+from ballpit.replay.rerun import episode_config, file_sha256
+from ballpit.replay.resim import spec_of
+from ballpit.stages.resources import Resources
+from ballpit.stages.table import PIPELINE, stage_for
+
+SCENE = "scene"  # what a change of the world or the cameras touches: everything, from the captures on
+EXECUTION = "execution"  # what `episode.*` touches: the simulation only
+# Config sections and keys, and the first thing they touch.
+TOUCHES = {"world": SCENE, "cameras": SCENE, "perception": "perception", "grasping": "grasping", "kinematics": "kinematics"}
+KEY_TOUCHES = {"episode.grasp": "grasping"}
+
+
+def touched(overrides: Sequence[str]) -> set[str]:
+    """What the overrides touch: stage names, `SCENE`, `EXECUTION`."""
+    out = set()
+    for item in overrides:
+        key = item.partition("=")[0].strip()
+        section = key.split(".", 1)[0]
+        out.add(KEY_TOUCHES.get(key) or TOUCHES.get(section) or (EXECUTION if section == "episode" else SCENE))
+    return out
+
+
+def first_rerun(overrides: Sequence[str], takes: dict[str, Path], rerun_from: str | None) -> int:
+    """Index in `PIPELINE` of the first stage that runs again (len(PIPELINE): none; 0 and a
+    changed scene: everything). A stage taken from another run is not run, those after it are."""
+    hit = touched(overrides)
+    if SCENE in hit:
+        return 0
+    firsts = [PIPELINE.index(s) for s in hit if s in PIPELINE]
+    firsts += [PIPELINE.index(s) + 1 for s in takes]
+    if rerun_from is not None:
+        if rerun_from not in PIPELINE:
+            raise UserError(f"--from {rerun_from}: one of {', '.join(PIPELINE)}")
+        firsts.append(PIPELINE.index(rerun_from))
+    return min(firsts, default=len(PIPELINE))
+
+
+@dataclass(frozen=True)
+class WhatIf:
+    """The change and where every episode comes from (what each worker is given)."""
+
+    source_run: Path
+    sources: dict[str, Path]  # episode id -> its source log
+    overrides: tuple[str, ...] = ()
+    takes: dict[str, Path] = field(default_factory=dict)  # stage -> the run whose outputs it takes
+    rerun_from: str | None = None
+
+    @property
+    def first(self) -> int:
+        return first_rerun(self.overrides, self.takes, self.rerun_from)
+
+    @property
+    def scene_changed(self) -> bool:
+        return SCENE in touched(self.overrides)
+
+    @property
+    def execution_changed(self) -> bool:
+        """Whether the change can alter what the simulation does with the same stage outputs."""
+        return bool(touched(self.overrides) & {SCENE, EXECUTION})
+
+    def record(self) -> dict[str, Any]:
+        """run.json's `whatif` record."""
+        return {"source": str(self.source_run), "overrides": list(self.overrides),
+                "takes": {stage: str(run) for stage, run in sorted(self.takes.items())}, "from": self.rerun_from}
+
+
+def _taken_log(run: Path, episode_id: str, stage: str) -> EpisodeReader:
+    path = run / "episodes" / f"{episode_id}.mcap"
+    if not path.is_file():
+        raise UserError(f"--{stage}-from {run}: it has no episode {episode_id}")
+    return EpisodeReader(path)
+
+
+def _returning(result: Any):
+    """A stage function that returns `result` (a recorded one) whatever it is given."""
+    return lambda **_: result
+
+
+def whatif_episode(spec: EpisodeSpec, config: Config, resources: Resources, path: Path, *, plan: WhatIf) -> EpisodeSummary:
+    """Re-simulate one episode of the source run with the change (the executors' task)."""
+    source = plan.sources[spec.episode_id]
+    log = EpisodeReader(source)
+    ep_config = episode_config(log, list(plan.overrides))
+    first = plan.first
+    replacements: dict[str, Any] = {}
+    reused: list[str] = []
+    taken: dict[str, str] = {}
+    for index, name in enumerate(PIPELINE):
+        stage = stage_for(name, ep_config)
+        origin = None
+        if name in plan.takes:
+            origin = _taken_log(plan.takes[name], spec.episode_id, name)
+            taken[name] = str(origin.path)
+        elif index < first:
+            origin = log
+        result = stage.read_outputs(origin) if origin is not None and stage.read_outputs is not None else None
+        if result is None:
+            if name in taken:
+                raise UserError(f"{taken[name]} has no {name} result to take")
+            first = min(first, index)  # nothing to reuse (the stage raised, or cannot be read back): run it
+            continue
+        replacements[name] = _returning(result)
+        if name not in taken:
+            reused.append(name)
+    rerun = [name for name in PIPELINE if name not in replacements]
+    recorded = Recorded(
+        frames=None if plan.scene_changed else log.camera_frames(),
+        quality=log.values(topics.PERCEPTION_QUALITY) if "perception" in reused else None,
+    )
+    provenance = {
+        "kind": "whatif", "source": str(source), "source_sha256": file_sha256(source), "source_run": str(plan.source_run),
+        "source_episode": log.card.episode_id, "overrides": json.dumps(list(plan.overrides)), "reused": ",".join(reused),
+        "taken": json.dumps(taken), "rerun": ",".join(rerun), "execution_changed": str(plan.execution_changed).lower(),
+    }
+    return run_episode(spec_of(log), ep_config, resources, path, replacements=replacements,
+                       metadata={"provenance": provenance}, recorded=recorded)
+
+
+@dataclass(frozen=True)
+class Faithfulness:
+    """An episode against its source: which stages' outputs differ, the outcome, the trajectory."""
+
+    outputs_changed: tuple[str, ...]
+    outcome_changed: bool
+    same_trajectory: bool
+    diverged: bool
+
+
+def _joints(log: EpisodeReader) -> np.ndarray:
+    blocks = log.values(topics.JOINT_STATE)
+    return np.concatenate([b.positions for b in blocks]) if blocks else np.zeros((0, 0))
+
+
+def compare_with_source(path: Path) -> Faithfulness:
+    """`path` (a what-if episode) against the log its provenance names (see the module docstring)."""
+    new = EpisodeReader(path)
+    provenance = new.metadata.get("provenance", {})
+    if provenance.get("kind") != "whatif":
+        raise UserError(f"{path} is not a what-if episode (no whatif provenance)")
+    old = EpisodeReader(provenance["source"])
+    config = build_config(new.config)
+    changed = []
+    for name in PIPELINE:
+        stage = stage_for(name, config)
+        if not all(d.identical for d in diff_topics(old, new, stage.outputs, stage.compares)):
+            changed.append(name)
+    a, b = old.last(topics.OUTCOME), new.last(topics.OUTCOME)
+    outcome_changed = (a is None) != (b is None) or (a is not None and b is not None and
+                                                      (a.success, a.balls_in_pit) != (b.success, b.balls_in_pit))
+    ja, jb = _joints(old), _joints(new)
+    same = ja.shape == jb.shape and ja.tobytes() == jb.tobytes()
+    nothing_changed = not changed and provenance.get("execution_changed") != "true"
+    return Faithfulness(tuple(changed), outcome_changed, same, nothing_changed and (outcome_changed or not same))
+
+
+def whatif_row(path: Path) -> dict:
+    """The what-if run's index row: `record.run.index_row` and the faithfulness columns."""
+    provenance = EpisodeReader(path).metadata.get("provenance", {})
+    check = compare_with_source(path)
+    return {
+        **index_row(path),
+        "source_episode": provenance.get("source_episode", ""),
+        "source_path": provenance.get("source", ""),
+        "reused": provenance.get("reused", ""),
+        "taken": ",".join(json.loads(provenance.get("taken", "{}"))),
+        "rerun": provenance.get("rerun", ""),
+        "outputs_changed": ",".join(check.outputs_changed),
+        "outcome_changed": check.outcome_changed,
+        "same_trajectory": check.same_trajectory,
+        "diverged": check.diverged,
+    }
+
+
+def _source_config(run: Path) -> dict:
+    path = run / "run.json"
+    try:
+        record = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise UserError(f"{run}: no run.json: a what-if needs a recorded run directory") from None
+    except (OSError, json.JSONDecodeError) as err:
+        raise UserError(f"{path} is unreadable ({err})") from None
+    if not isinstance(record, dict) or not isinstance(record.get("config"), dict):
+        raise UserError(f"{path} holds no run config")
+    return record["config"]
+
+
+def whatif_run(
+    source_run: str | Path,
+    overrides: Sequence[str],
+    out: str | Path,
+    chosen: Selection = Selection("all"),
+    *,
+    takes: dict[str, Path] | None = None,
+    rerun_from: str | None = None,
+    executor: Executor | None = None,
+    resources: Resources | None = None,
+    progress: bool = True,
+) -> pd.DataFrame:
+    """Evaluate the chosen episodes of `source_run` again with `overrides` into the run
+    directory `out` (resumed when it holds this same what-if); returns its index."""
+    source_run, out = Path(source_run).resolve(), Path(out)
+    if out.resolve() == source_run:
+        raise UserError("--out must not be the source run")
+    config = build_config(apply_overrides(_source_config(source_run), overrides))
+    table = select_episodes(source_run, chosen)
+    sources = {row.episode_id: Path(row.path).resolve() for row in table.itertuples()}
+    takes = {stage: Path(run).resolve() for stage, run in (takes or {}).items()}
+    for stage, run in takes.items():
+        if not (run / "episodes").is_dir():
+            raise UserError(f"--{stage}-from {run}: no such run directory")
+    plan = WhatIf(source_run, sources, tuple(overrides), takes, rerun_from)
+    first_rerun(plan.overrides, takes, rerun_from)  # a bad --from is refused before anything runs
+    specs = [spec_of(EpisodeReader(path)) for path in sources.values()]
+    return record_run(out, config, specs, progress=progress, executor=executor, resources=resources,
+                      task=functools.partial(whatif_episode, plan=plan), row=whatif_row, extra={"whatif": plan.record()})
+
+
+def summary_lines(index: pd.DataFrame) -> list[str]:
+    """What `ballpit replay whatif` prints: how many reproduced, changed, diverged."""
+    n = len(index)
+    if not n:
+        return ["no episodes"]
+    same = ~index["outcome_changed"] & index["same_trajectory"] & (index["outputs_changed"] == "")
+    lines = [f"{int(same.sum())} of {n} episodes reproduced their source exactly (stage outputs, trajectory, outcome)",
+             f"{int(index['outcome_changed'].sum())} changed their outcome; success {int(index['success'].sum())}/{n}"]
+    diverged = index[index["diverged"]]
+    if len(diverged):
+        lines.append(f"DIVERGED: {len(diverged)} episode(s) re-simulated differently with the same stage outputs: "
+                     + ", ".join(diverged["episode_id"]))
+    return lines
+

@@ -1,0 +1,250 @@
+"""What-if evaluations and paired comparisons, on real small runs.
+
+A run of three real episodes (one per class, the oracle grasp and perception so that they take
+seconds) is evaluated again: with nothing changed it must come back bit for bit, reusing the
+stages it says it reuses (the stage functions and the cameras are made to fail if called);
+tipping the pour 30 degrees must break what poured, and tipping it back must fix it, which the
+comparison counts; the McNemar p-value is scipy's; a simulation that does not reproduce its log
+is flagged as diverged.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.stats import binomtest
+
+from ballpit.analysis.compare import compare_runs, compare_tables, render_comparison
+from ballpit.analysis.select import Selection
+from ballpit.analysis.stats import mcnemar_exact, paired_difference_interval
+from ballpit.analysis.table import episode_table
+from ballpit.config import Config
+from ballpit.errors import UserError
+from ballpit.log import topics
+from ballpit.log.reader import EpisodeReader
+from ballpit.record.run import eval_specs, record_run
+from ballpit.replay.diff import diff_topics
+from ballpit.replay.whatif import first_rerun, summary_lines, touched, whatif_run
+from ballpit.stages import table as stage_table
+from ballpit.stages.table import PIPELINE, stage_for
+
+from conftest import tiny_resources
+
+ORACLES = ["episode.grasp=ground_truth", "perception.backend=oracle", "episode.duration_s=20"]
+BALLPIT = str(Path(sys.executable).with_name("ballpit"))
+
+
+@pytest.fixture(scope="module")
+def resources():
+    return tiny_resources(0, ORACLES)
+
+
+@pytest.fixture(scope="module")
+def source(tmp_path_factory, resources) -> Path:
+    run = tmp_path_factory.mktemp("whatif") / "source"
+    specs = [s for cls in ("mug", "basket", "bowl") for s in eval_specs(cls, 1, seed=3)]
+    index = record_run(run, Config().override(ORACLES), specs, progress=False, resources=resources)
+    assert index["success"].all(), "the source run's episodes all pour (the oracle grasp)"
+    return run
+
+
+@pytest.fixture(scope="module")
+def tipped(source, resources, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("whatif") / "tipped"
+    whatif_run(source, ["kinematics.pour_angle_deg=30"], out, resources=resources, progress=False)
+    return out
+
+
+def _refuse(*_, **__):
+    raise AssertionError("called, though its result should have been reused")
+
+
+def test_what_a_change_touches():
+    assert touched(["kinematics.pour_angle_deg=30", "episode.duration_s=10"]) == {"kinematics", "execution"}
+    assert first_rerun(["grasping.iterations=5"], {}, None) == PIPELINE.index("grasping")
+    assert first_rerun(["episode.grasp=lndf"], {}, None) == PIPELINE.index("grasping")
+    assert first_rerun(["world.num_balls=3", "kinematics.lift_height=0.3"], {}, None) == 0  # a new scene: everything
+    assert first_rerun([], {"grasping": Path("x")}, None) == PIPELINE.index("kinematics")
+    assert first_rerun(["episode.duration_s=10"], {}, None) == len(PIPELINE)
+    with pytest.raises(UserError, match="--from nosuch"):
+        first_rerun([], {}, "nosuch")
+
+
+@pytest.mark.slow
+def test_nothing_changed_reproduces_every_episode_bit_for_bit_reusing_the_stages(source, resources, tmp_path, monkeypatch):
+    # the reused stages and the cameras must not run: if they do, the episode fails here
+    for name in ("perception", "grasping"):
+        monkeypatch.setitem(stage_table.STAGES, name, dataclasses.replace(stage_table.STAGES[name], function=_refuse))
+    monkeypatch.setattr(stage_table, "GROUND_TRUTH_GRASPING", dataclasses.replace(stage_table.GROUND_TRUTH_GRASPING, function=_refuse))
+    monkeypatch.setattr("ballpit.record.runner.capture", _refuse)
+    index = whatif_run(source, [], tmp_path / "same", resources=resources, progress=False)
+    assert len(index) == 3 and index["success"].all()
+    assert list(index["reused"]) == ["perception,grasping"] * 3 and list(index["rerun"]) == ["kinematics"] * 3
+    assert (index["outputs_changed"] == "").all() and not index["outcome_changed"].any()
+    assert index["same_trajectory"].all() and not index["diverged"].any()
+    assert summary_lines(index)[0] == "3 of 3 episodes reproduced their source exactly (stage outputs, trajectory, outcome)"
+    for row in index.itertuples():  # every topic but the stage records' wall times, bit for bit
+        old, new = EpisodeReader(row.source_path), EpisodeReader(tmp_path / "same" / row.path)
+        for name in PIPELINE:
+            stage = stage_for(name, Config().override(ORACLES))
+            assert all(d.identical for d in diff_topics(old, new, stage.outputs, stage.compares)), name
+        for topic in (topics.PERCEPTION_QUALITY, topics.OBJECTS, topics.CONTACTS, topics.EVENTS, topics.PLANNER_STATE,
+                      topics.JOINT_COMMAND, "/camera/left/rgb", "/tf"):
+            assert diff_topics(old, new, (topic,))[0].identical, topic
+        assert new.metadata["provenance"]["source"] == row.source_path
+
+
+@pytest.mark.slow
+def test_running_every_stage_again_reproduces_too(source, resources, tmp_path):
+    index = whatif_run(source, [], tmp_path / "again", Selection("episodes", ("eval-basket-s3-0000",)), rerun_from="perception",
+                       resources=resources, progress=False)
+    (row,) = index.itertuples()
+    assert (row.reused, row.rerun, row.outputs_changed, row.outcome_changed, row.same_trajectory, row.diverged) == (
+        "", "perception,grasping,kinematics", "", False, True, False)
+
+
+@pytest.mark.slow
+def test_a_change_known_to_break_shows_up_as_broken_and_its_reverse_as_fixed(source, tipped, resources, tmp_path):
+    broken = compare_runs(source, tipped)
+    overall = broken.by_class.set_index("object_class").loc["all"]
+    assert (overall["broken"], overall["fixed"], overall["kept"]) == (3, 0, 0)
+    assert overall["mcnemar_p"] == pytest.approx(binomtest(0, 3, 0.5).pvalue)
+    assert overall["change"] == -1.0 and overall["change_low"] == -1.0 < overall["change_high"] < 0
+    assert list(broken.flipped["flip"]) == ["broken"] * 3 and broken.pairs["scene_matches"].all()
+    assert set(pd.read_parquet(tipped / "index.parquet")["outputs_changed"]) == {"kinematics"}
+    fixed_run = tmp_path / "fixed"
+    whatif_run(tipped, ["kinematics.pour_angle_deg=120"], fixed_run, Selection("failed"), resources=resources, progress=False)
+    fixed = compare_runs(tipped, fixed_run)  # paired by the what-if's source episode
+    assert fixed.by_class.set_index("object_class").loc["all", ["fixed", "broken"]].tolist() == [3, 0]
+    assert fixed.modes.loc["pour_missed_pit"].tolist() == [3, 0]
+    text = render_comparison(fixed, tmp_path / "report").read_text()
+    assert "| all | 3 | 0 | 3 | 3 | 0 | 0 | 0 | 0.25 |" in text and "**fixed** `eval-mug-s3-0000`" in text
+
+
+@pytest.mark.slow
+def test_the_what_if_run_is_an_ordinary_resumable_run(source, tipped, resources, monkeypatch):
+    record = json.loads((tipped / "run.json").read_text())
+    assert record["whatif"] == {"source": str(source.resolve()), "overrides": ["kinematics.pour_angle_deg=30"], "takes": {}, "from": None}
+    assert record["config"]["kinematics"]["pour_angle_deg"] == 30
+    table = episode_table(tipped)  # every analysis command reads it
+    assert list(table["source_episode"]) == list(table["episode_id"]) and set(table["reused_stages"]) == {"perception,grasping"}
+    calls = []
+    monkeypatch.setattr("ballpit.replay.whatif.run_episode", lambda *a, **k: calls.append(a))
+    again = whatif_run(source, ["kinematics.pour_angle_deg=30"], tipped, resources=resources, progress=False)
+    assert calls == [] and len(again) == 3  # finished: nothing re-simulated
+    with pytest.raises(UserError, match="another config"):
+        whatif_run(source, ["kinematics.pour_angle_deg=31"], tipped, resources=resources, progress=False)
+
+
+@pytest.mark.slow
+def test_a_stage_taken_from_another_run(source, tipped, resources, tmp_path):
+    index = whatif_run(tipped, [], tmp_path / "taken", Selection("episodes", ("eval-mug-s3-0000",)), takes={"grasping": source},
+                       resources=resources, progress=False)
+    (row,) = index.itertuples()
+    assert (row.reused, row.taken, row.rerun) == ("perception", "grasping", "kinematics")
+    log = EpisodeReader(tmp_path / "taken" / row.path)
+    assert log.last(topics.GRASP_POSE) == EpisodeReader(source / "episodes" / "eval-mug-s3-0000.mcap").last(topics.GRASP_POSE)
+    assert json.loads(log.metadata["provenance"]["taken"])["grasping"].startswith(str(source.resolve()))
+
+
+@pytest.mark.slow
+def test_a_simulation_that_does_not_reproduce_its_log_is_flagged(source, resources, tmp_path, monkeypatch):
+    import pybullet as p
+
+    from ballpit.record.world import World
+
+    step = World.step
+
+    def nudged(self, n: int = 1):  # a simulator that is not deterministic: the same inputs, another trajectory
+        if self.time > 6.0 and not getattr(self, "_nudged", False):
+            self._nudged = True
+            p.applyExternalForce(self.container_body, -1, [0.0, 0.0, 2.0], [0.0, 0.0, 0.0], p.WORLD_FRAME, physicsClientId=self.client)
+        step(self, n)
+
+    monkeypatch.setattr(World, "step", nudged)
+    index = whatif_run(source, [], tmp_path / "nudged", Selection("episodes", ("eval-bowl-s3-0000",)), resources=resources,
+                       progress=False)
+    (row,) = index.itertuples()
+    assert row.outputs_changed == "" and not row.same_trajectory and row.diverged
+    assert summary_lines(index)[-1].startswith("DIVERGED: 1 episode(s)")
+
+
+@pytest.mark.slow
+def test_the_commands(source, tipped, tmp_path):
+    out = tmp_path / "cli-fixed"
+    proc = subprocess.run([BALLPIT, "replay", "whatif", str(tipped), "kinematics.pour_angle_deg=120", "--episodes", "eval-bowl-s3-0000",
+                           "--out", str(out), "executor=serial"], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    assert "1 changed their outcome; success 1/1" in proc.stdout
+    report = tmp_path / "cmp"
+    proc = subprocess.run([BALLPIT, "analysis", "compare", str(source), str(tipped), "--out", str(report)],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    assert "all      pairs    3  fixed   0  broken   3" in proc.stdout
+    assert (report / "report.md").exists() and (report / "comparison_by_class.png").exists()
+    assert sorted(p.name.split("-", 2)[1] for p in (report / "flipped").glob("*.rrd")) == ["broken"] * 3
+    pairs = pd.read_parquet(report / "pairs.parquet")
+    assert set(pairs["flip"]) == {"broken"}
+    proc = subprocess.run([BALLPIT, "analysis", "compare", str(source), str(tipped), "--out", str(report)],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 2 and "holds a comparison already" in proc.stderr
+
+
+# -- pairing and statistics ----------------------------------------------------------------------
+
+
+def _table(ids, classes, successes, source=None) -> pd.DataFrame:
+    n = len(ids)
+    return pd.DataFrame({"episode_id": ids, "object_class": classes, "success": successes, "failure_mode": ["" if s else "pour_missed_pit" for s in successes],
+                         "evidence": [""] * n, "object_instance": ["x"] * n, "seed": [1] * n, "yaw": [0.0] * n, "num_balls": [1] * n,
+                         "source_episode": source or [""] * n, "reused_stages": [""] * n, "time_grasping_s": [1.0] * n, "path": [""] * n})
+
+
+def test_pairs_by_source_episode_and_lists_the_unpaired(monkeypatch):
+    monkeypatch.setattr("ballpit.analysis.compare._world", lambda path: "{}")
+    a = _table(["e1", "e2", "e3"], ["mug", "mug", "bowl"], [True, False, False])
+    b = _table(["n1", "n2", "n4"], ["mug", "mug", "bowl"], [False, True, True], source=["e1", "e2", "e4"])
+    c = compare_tables(a, b, Path("A"), Path("B"))
+    assert list(c.pairs["episode"]) == ["e1", "e2"] and list(c.pairs["flip"]) == ["broken", "fixed"]
+    assert list(c.only_a["episode_id"]) == ["e3"] and list(c.only_b["episode_id"]) == ["n4"]
+    assert list(c.flipped["flip"]) == ["broken", "fixed"]  # broken first
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.integers(0, 60), st.integers(0, 60))
+def test_mcnemar_is_the_exact_binomial_test_of_scipy(fixed, broken):
+    expected = binomtest(min(fixed, broken), fixed + broken, 0.5).pvalue if fixed + broken else 1.0
+    assert mcnemar_exact(fixed, broken) == pytest.approx(expected, rel=1e-9, abs=1e-15)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.integers(0, 40), st.integers(0, 40), st.integers(0, 40), st.integers(0, 40))
+def test_the_paired_interval_holds_the_change_and_stays_in_range(both, only_a, only_b, neither):
+    n = both + only_a + only_b + neither
+    difference, low, high = paired_difference_interval(both, only_a, only_b, neither)
+    if n == 0:
+        assert math.isnan(difference)
+        return
+    assert difference == pytest.approx((only_b - only_a) / n)
+    assert -1.0 <= low <= difference + 1e-12 and difference - 1e-12 <= high <= 1.0
+
+
+def test_the_paired_interval_covers_the_true_change_about_95_percent_of_the_time():
+    rng = np.random.default_rng(0)
+    cells = np.array([0.7, 0.05, 0.15, 0.1])  # both, only A, only B, neither: the true change is +10 %
+    hits = 0
+    draws = rng.multinomial(60, cells, size=2000)
+    for both, only_a, only_b, neither in draws:
+        _, low, high = paired_difference_interval(int(both), int(only_a), int(only_b), int(neither))
+        hits += low <= 0.10 <= high
+    assert 0.93 <= hits / len(draws) <= 0.985
