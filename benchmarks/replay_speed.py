@@ -13,10 +13,10 @@ interpreter adds what a `ballpit replay view` command pays on top: the imports.
 failed: `ballpit replay view RUN --failed --save OUT.rrd` on a run of 300 episodes of which 12
 failed, as a fresh command (imports, choosing the failures from the run's index, classifying
 them, building the recording). The 12 failures are real recorded ones, each its own way
-(`tests/failure_episodes.py`: every failure mode, and a second pour that missed); the 288
-successes are one recorded success listed 288 times in the index, hard links to one log: choosing
-the failures reads the index and never opens a success's log, so their content does not enter the
-figure (the selection from the index is timed apart).
+(`tests/failure_episodes.make_failed_run`: every failure mode, and a second pour that missed);
+the 288 successes are copies of one recorded success under their own ids: choosing the failures
+reads the index and never opens a success's log, so their content does not enter the figure
+(the selection from the index is timed apart).
 
 rerun: records one real 40 s mug episode, re-runs its grasp stage offline `--repeat` times and
 compares the re-run's wall time with the stage's own time as recorded in it: the difference is
@@ -26,8 +26,6 @@ what reading and writing cost.
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import os
 import statistics
 import subprocess
 import sys
@@ -79,37 +77,15 @@ def _timed(command: list[str]) -> float:
     return time.perf_counter() - start
 
 
-def make_failed_run(root: Path, resources) -> int:
-    """A run directory of `RUN_SIZE` episodes, 12 of them failed (see the module docstring);
-    returns the number of failures."""
-    import pandas as pd
-
-    from ballpit.record.run import index_row, write_index
-
-    from failure_episodes import RECIPES, record_failure
-
-    episodes = root / "episodes"
-    episodes.mkdir(parents=True)
-    recipes = {name: r for name, r in RECIPES.items() if r.mode}
-    recipes["pour_30_degrees_second"] = dataclasses.replace(RECIPES["pour_30_degrees"], index=1)
-    rows = [index_row(record_failure(episodes / f"fail-{name}.mcap", name, resources, recipe)) for name, recipe in recipes.items()]
-    success = index_row(record_failure(episodes / "fail-poured.mcap", "poured", resources))
-    assert success["success"], "the recipe 'poured' must pour"
-    for i in range(RUN_SIZE - len(rows)):
-        name = f"ok-{i:04d}"
-        os.link(episodes / "fail-poured.mcap", episodes / f"{name}.mcap")
-        rows.append({**success, "episode_id": name, "path": f"episodes/{name}.mcap"})
-    write_index(root, rows)
-    return int((~pd.read_parquet(root / "index.parquet")["success"]).sum())
-
-
 def bench_failed(tmp: Path, repeat: int, resources, keep: Path | None) -> None:
     from ballpit.analysis.select import Selection, select_episodes
+
+    from failure_episodes import make_failed_run
 
     run = (keep or tmp) / "run300"
     if not (run / "index.parquet").exists():
         start = time.perf_counter()
-        failures = make_failed_run(run, resources)
+        failures = make_failed_run(run, resources, RUN_SIZE)
         print(f"recorded the run's {failures} failures and one success in {time.perf_counter() - start:.0f} s")
     start = time.perf_counter()
     chosen = select_episodes(run, Selection("failed"))

@@ -119,3 +119,51 @@ def record_failure_run(root: Path, resources: Resources, names=None) -> FailureR
     paths = {name: record_failure(root / "episodes" / f"fail-{name}.mcap", name, resources) for name in (names or RECIPES)}
     write_index(root, [index_row(p) for p in paths.values()])
     return FailureRun(root, paths)
+
+
+def copy_as(source: Path, out: Path, episode_id: str) -> Path:
+    """A copy of the log `source` as episode `episode_id`: every record as it is (raw, not
+    decoded), the card's id changed."""
+    from mcap.writer import CompressionType, Writer
+
+    from ballpit.log.reader import EpisodeReader
+
+    log = EpisodeReader(source)
+    with open(out, "wb") as f:
+        writer = Writer(f, compression=CompressionType.ZSTD)
+        writer.start(profile=log.header.profile, library=log.header.library)
+        for meta in log.metadata_records():
+            writer.add_metadata(meta.name, {**meta.metadata, "episode_id": episode_id} if meta.name == "episode" else dict(meta.metadata))
+        for att in log.attachment_records():
+            writer.add_attachment(att.create_time, att.log_time, att.name, att.media_type, att.data)
+        schemas = {sid: writer.register_schema(s.name, s.encoding, s.data) for sid, s in log.schemas.items()}
+        channels = {cid: writer.register_channel(c.topic, c.message_encoding, schemas.get(c.schema_id, 0), dict(c.metadata))
+                    for cid, c in log.channels.items()}
+        for channel, msg in log.raw_messages():
+            writer.add_message(channels[channel.id], msg.log_time, msg.data, msg.publish_time, msg.sequence)
+        writer.finish()
+    return out
+
+
+def make_failed_run(root: Path, resources: Resources, size: int = 300) -> int:
+    """A run directory of `size` episodes of which 12 failed, for the benchmarks: every failure
+    recipe, and a second pour that missed (on another mug), recorded; the rest copies of one
+    recorded success under their own ids (`copy_as`). run.json holds the default config (each
+    episode's own is in its log). Returns the number of failures."""
+    import json
+
+    import pandas as pd
+
+    from ballpit.config import Config
+
+    episodes = root / "episodes"
+    episodes.mkdir(parents=True)
+    recipes = {name: r for name, r in RECIPES.items() if r.mode}
+    recipes["pour_30_degrees_second"] = dataclasses.replace(RECIPES["pour_30_degrees"], index=1)
+    rows = [index_row(record_failure(episodes / f"fail-{name}.mcap", name, resources, recipe)) for name, recipe in recipes.items()]
+    poured = record_failure(root / "poured.mcap", "poured", resources)
+    rows += [index_row(copy_as(poured, episodes / f"ok-{i:04d}.mcap", f"ok-{i:04d}")) for i in range(size - len(rows))]
+    assert all(r["success"] for r in rows[len(recipes):]), "the recipe 'poured' must pour"
+    write_index(root, rows)
+    (root / "run.json").write_text(json.dumps({"config": json.loads(Config().to_json()), "episodes": []}))
+    return int((~pd.read_parquet(root / "index.parquet")["success"]).sum())

@@ -379,14 +379,15 @@ def test_the_recording_holds_the_reports_verdict_its_moment_and_its_evidence(mod
     for entity in (LABEL, *EVIDENCE[mode]):
         assert rrd.rows[f"{prefix}/{entity}"] >= 1, entity
     ((label,),) = [v for _, v in rrd.timed(f"{prefix}/{LABEL}", "Points3D:labels")]
-    assert label.startswith(f"{mode} at ") and row["evidence"] in label
+    moment = row["cause_time_s"] if np.isfinite(row["cause_time_s"]) else row["failure_time_s"]
+    assert label == f"FAILURE: {mode} at {moment:.2f} s"
 
 
 EVIDENCE_LABELS = {  # recipe -> (entity, a phrase its label must hold)
     "out_of_time": ("world/verdict/unfinished_plan", "the episode ended at 8.0 s"),
-    "grasp_above_handle": ("world/objects/object/verdict/grasp_offset", "80 mm, 0 deg from the handle grasp"),
-    "pit_out_of_reach": ("world/verdict/ik/offset", "IK "),
-    "ik_cannot_step": ("world/verdict/ik/offset", "IK "),
+    "grasp_above_handle": ("world/objects/object/verdict/grasp_offset", "chosen grasp (red) 80 mm, 0 deg from the handle grasp"),
+    "pit_out_of_reach": ("world/verdict/ik/offset", "IK: the hand (orange) "),
+    "ik_cannot_step": ("world/verdict/ik/offset", "IK: the hand (orange) "),
     "grasp_too_low": ("world/verdict/displacement", "container moved 12 mm during grasp"),
     "held_on_its_side": ("world/verdict/ball_paths", "ball 0: "),
     "pour_30_degrees": ("world/verdict/ball_paths", "ball 0: stayed in the container"),

@@ -72,6 +72,7 @@ def log_contacts(rec: rr.RecordingStream, entity: str, plots: str, messages: lis
                                   colors=np.tile([255, 140, 0], (len(labels), 1)))
     index = sim_time(times)
     rec.send_columns(entity, indexes=[index], columns=columns.partition([len(f) for f in forces]))
+    rec.log(entity, rr.Points3D.from_fields(show_labels=False), static=True)  # bodies and force on hover
     scalars(rec, f"{plots}/max_normal_force", index, np.array([f.max(initial=0.0) for f in forces]))
 
 
@@ -96,7 +97,8 @@ def log_events(rec: rr.RecordingStream, entity: str, events: list[t.Event], anch
         radii=np.full(sum(len(r) for r in rows), 0.004),
     )
     rec.send_columns(entity, indexes=[sim_time(changes)], columns=columns.partition([len(r) for r in rows]))
-    rec.log(entity, rr.Points3D.from_fields(show_labels=True), static=True)
+    # Their words show on hover (and in the text logs): written out, they would cover the evidence.
+    rec.log(entity, rr.Points3D.from_fields(show_labels=False), static=True)
 
 
 def log_ball_pit(rec: rr.RecordingStream, entity: str, config: dict) -> None:

@@ -299,14 +299,13 @@ def _ik_evidence(scene: _Scene) -> list[str]:
     error = keys.values.get("position_error_mm", np.full(len(stamps), np.nan))[k]
     angle = keys.values.get("rotation_error_deg", np.full(len(stamps), np.nan))[k]
     drawn = [_strips(scene, "world/verdict/ik/target", stamp,
-                     list(gripper_outlines(target.position, target.quaternion, (0.0, 0.0, 0.0))), ["keyframe target"], [MAGENTA])]
+                     list(gripper_outlines(target.position, target.quaternion, (0.0, 0.0, 0.0))), [], [MAGENTA])]
     if len(reached):
         at(scene.rec, stamp)
-        scene.rec.log(scene.entity("world/verdict/ik/reached"), rr.Points3D([reached[-1]], radii=0.008, colors=[ORANGE],
-                                                                           labels=["where the hand got"], show_labels=True))
+        scene.rec.log(scene.entity("world/verdict/ik/reached"), rr.Points3D([reached[-1]], radii=0.008, colors=[ORANGE]))
         drawn.append("world/verdict/ik/reached")
         drawn.append(_arrow(scene, "world/verdict/ik/offset", stamp, reached[-1], target.position,
-                            f"IK {error:.0f} mm, {angle:.0f} deg off at {stamp:.2f} s", MAGENTA))
+                            f"IK: the hand (orange) {error:.0f} mm, {angle:.0f} deg from the keyframe (magenta)", MAGENTA))
     return [d for d in drawn if d]
 
 
@@ -427,9 +426,10 @@ def _label(scene: _Scene) -> str | None:
         pose = _last(scene.by_topic, topics.GRASP_POSE)
         focus = pose.value.position if pose is not None else np.array(scene.config.get("world", {}).get("container_position", (0.5, 0, 0)))
     at(scene.rec, stamp)
-    text = f"{v.headline()}: {v.classification.evidence}"
+    # Short: the evidence, with its numbers, is in the outcome panel beside the scene and on the
+    # evidence drawn; a long label runs off the view.
     scene.rec.log(scene.entity(LABEL), rr.Points3D([np.asarray(focus) + [0.0, 0.0, LABEL_HEIGHT]], radii=0.006, colors=[RED],
-                                                  labels=[text], show_labels=True))
+                                                  labels=[f"FAILURE: {v.headline()}"], show_labels=True))
     return LABEL
 
 
