@@ -141,3 +141,23 @@ def diff_topics(
         b = [v for v in new.values(topic) if keep(topic, v)] if topic in new.topic_names() else []
         out.append(diff_topic(topic, a, b))
     return out
+
+
+def _raw(log: EpisodeReader, topic: str) -> list[tuple[int, bytes]]:
+    return [(m.log_time, bytes(m.data)) for _, m in log.raw_messages({topic})] if topic in log.topic_names() else []
+
+
+def topics_identical(
+    old: EpisodeReader,
+    new: EpisodeReader,
+    patterns: tuple[str, ...],
+    keep: Callable[[str, Any], bool] = lambda topic, value: True,
+) -> bool:
+    """Whether every topic matching `patterns` holds the same values in both logs (those `keep`
+    selects), as `diff_topics` would say, but first on the encoded bytes: messages identical in
+    time and bytes are identical values, and the values are decoded only where the bytes differ
+    (where `keep` may leave the difference out)."""
+    for topic in _expand(patterns, (old, new)):
+        if _raw(old, topic) != _raw(new, topic) and not diff_topics(old, new, (topic,), keep)[0].identical:
+            return False
+    return True

@@ -39,7 +39,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import pandas as pd
 
 from ballpit.analysis.select import Selection, select_episodes
@@ -50,7 +49,7 @@ from ballpit.log.reader import EpisodeReader
 from ballpit.record.executors import Executor
 from ballpit.record.run import index_row, record_run
 from ballpit.record.runner import EpisodeSpec, EpisodeSummary, Recorded, run_episode
-from ballpit.replay.diff import diff_topics
+from ballpit.replay.diff import topics_identical
 from ballpit.replay.rerun import episode_config, file_sha256
 from ballpit.replay.resim import spec_of
 from ballpit.stages.resources import Resources
@@ -157,7 +156,7 @@ def whatif_episode(spec: EpisodeSpec, config: Config, resources: Resources, path
             reused.append(name)
     rerun = [name for name in PIPELINE if name not in replacements]
     recorded = Recorded(
-        frames=None if plan.scene_changed else log.camera_frames(),
+        frames=None if plan.scene_changed else (log.camera_frames() or None),  # none recorded: render them
         quality=log.values(topics.PERCEPTION_QUALITY) if "perception" in reused else None,
     )
     provenance = {
@@ -179,11 +178,6 @@ class Faithfulness:
     diverged: bool
 
 
-def _joints(log: EpisodeReader) -> np.ndarray:
-    blocks = log.values(topics.JOINT_STATE)
-    return np.concatenate([b.positions for b in blocks]) if blocks else np.zeros((0, 0))
-
-
 def compare_with_source(path: Path) -> Faithfulness:
     """`path` (a what-if episode) against the log its provenance names (see the module docstring)."""
     new = EpisodeReader(path)
@@ -195,13 +189,12 @@ def compare_with_source(path: Path) -> Faithfulness:
     changed = []
     for name in PIPELINE:
         stage = stage_for(name, config)
-        if not all(d.identical for d in diff_topics(old, new, stage.outputs, stage.compares)):
+        if not topics_identical(old, new, stage.outputs, stage.compares):
             changed.append(name)
     a, b = old.last(topics.OUTCOME), new.last(topics.OUTCOME)
     outcome_changed = (a is None) != (b is None) or (a is not None and b is not None and
                                                       (a.success, a.balls_in_pit) != (b.success, b.balls_in_pit))
-    ja, jb = _joints(old), _joints(new)
-    same = ja.shape == jb.shape and ja.tobytes() == jb.tobytes()
+    same = topics_identical(old, new, (topics.JOINT_STATE,))  # the measured joints, every sample, bit for bit
     nothing_changed = not changed and provenance.get("execution_changed") != "true"
     return Faithfulness(tuple(changed), outcome_changed, same, nothing_changed and (outcome_changed or not same))
 
