@@ -8,8 +8,9 @@ failure mode) and copies of one recorded success under their own ids. Run B is A
 (`replay whatif A kinematics.pour_angle_deg=120 --failed`: 12 real re-simulations, the two pours
 that missed among them) plus the same 288 successes copied under the same ids: 300 pairs, the 12
 what-if episodes paired by their source episode. Timed: `compare_runs` in this process for each
-`--workers`, then the command in a fresh process (imports, both tables, the statistics, the plot,
-report.md, pairs.parquet and a side-by-side recording of each flipped pair).
+`--workers`, then the command in a fresh process with its default of one worker (imports, both
+tables, the statistics, the plot, report.md, pairs.parquet and a side-by-side recording of each
+flipped pair).
 """
 
 from __future__ import annotations
@@ -44,7 +45,8 @@ def make_runs(root: Path) -> tuple[Path, Path]:
     if not (b / "index.parquet").exists():
         resources = Resources.load(Config())
         start = time.perf_counter()
-        make_failed_run(a, resources)
+        if not (a / "index.parquet").exists():
+            make_failed_run(a, resources)
         whatif_run(a, ["kinematics.pour_angle_deg=120"], b, Selection("failed"), resources=resources, progress=False)
         rows = pd.read_parquet(b / "index.parquet").to_dict("records")
         for row in pd.read_parquet(a / "index.parquet").itertuples():
@@ -72,10 +74,9 @@ def main() -> None:
         out = Path(tmp) / "cmp"
         shutil.rmtree(out, ignore_errors=True)
         start = time.perf_counter()
-        subprocess.run([BALLPIT, "analysis", "compare", str(a), str(b), "--out", str(out), "--workers", str(max(args.workers))],
-                       check=True, stdout=subprocess.DEVNULL)
+        subprocess.run([BALLPIT, "analysis", "compare", str(a), str(b), "--out", str(out)], check=True, stdout=subprocess.DEVNULL)
         seconds = time.perf_counter() - start
-        print(f"ballpit analysis compare (fresh process, workers={max(args.workers)}): {seconds:6.2f} s "
+        print(f"ballpit analysis compare (fresh process, its default of one worker): {seconds:6.2f} s "
               f"(budget {BUDGET_S:g} s: {'ok' if seconds <= BUDGET_S else 'OVER'})")
 
 

@@ -124,6 +124,8 @@ def record_failure_run(root: Path, resources: Resources, names=None) -> FailureR
 def copy_as(source: Path, out: Path, episode_id: str) -> Path:
     """A copy of the log `source` as episode `episode_id`: every record as it is (raw, not
     decoded), the card's id changed."""
+    import json
+
     from mcap.writer import CompressionType, Writer
 
     from ballpit.log.reader import EpisodeReader
@@ -133,7 +135,8 @@ def copy_as(source: Path, out: Path, episode_id: str) -> Path:
         writer = Writer(f, compression=CompressionType.ZSTD)
         writer.start(profile=log.header.profile, library=log.header.library)
         for meta in log.metadata_records():
-            writer.add_metadata(meta.name, {**meta.metadata, "episode_id": episode_id} if meta.name == "episode" else dict(meta.metadata))
+            card = {**meta.metadata, "episode_id": json.dumps(episode_id)} if meta.name == "episode" else dict(meta.metadata)
+            writer.add_metadata(meta.name, card)  # the card's fields are JSON
         for att in log.attachment_records():
             writer.add_attachment(att.create_time, att.log_time, att.name, att.media_type, att.data)
         schemas = {sid: writer.register_schema(s.name, s.encoding, s.data) for sid, s in log.schemas.items()}

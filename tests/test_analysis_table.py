@@ -27,7 +27,7 @@ COLUMNS = [
     "mask_iou", "cloud_precision", "cloud_coverage", "grasp_energy", "grasp_feasible", "grasp_feasible_candidates",
     "grasp_distance_mm", "grasp_angle_deg", "ik_position_error_max_mm", "ik_rotation_error_max_deg", "manipulability_min",
     "contact_events", "events", "final_ball_positions",
-    "code_version", "code_revision", "code_dirty", "weights_sha256", "source_episode", "reused_stages", "path",
+    "code_version", "code_revision", "code_dirty", "weights_sha256", "world_sha256", "source_episode", "reused_stages", "path",
 ]
 
 

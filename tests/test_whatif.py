@@ -200,6 +200,18 @@ def test_the_commands(source, tipped, tmp_path):
     assert proc.returncode == 2 and "holds a comparison already" in proc.stderr
 
 
+@pytest.mark.slow
+def test_two_independent_evaluations_with_the_same_seeds_pair_and_say_their_scenes_matched(source, resources, tmp_path):
+    other = tmp_path / "other"  # another config, recorded afresh: the mug of the same seed only
+    record_run(other, Config().override([*ORACLES, "kinematics.pour_angle_deg=100"]), eval_specs("mug", 1, seed=3), progress=False,
+               resources=resources)
+    c = compare_runs(source, other)
+    assert list(c.pairs["episode"]) == ["eval-mug-s3-0000"] and c.pairs["scene_matches"].all()
+    assert sorted(c.only_a["episode_id"]) == ["eval-basket-s3-0000", "eval-bowl-s3-0000"] and c.only_b.empty
+    text = render_comparison(c, tmp_path / "report").read_text()
+    assert "Every pair's scene matched" in text and "## Only in A (2)" in text
+
+
 # -- pairing and statistics ----------------------------------------------------------------------
 
 
@@ -207,17 +219,20 @@ def _table(ids, classes, successes, source=None) -> pd.DataFrame:
     n = len(ids)
     return pd.DataFrame({"episode_id": ids, "object_class": classes, "success": successes, "failure_mode": ["" if s else "pour_missed_pit" for s in successes],
                          "evidence": [""] * n, "object_instance": ["x"] * n, "seed": [1] * n, "yaw": [0.0] * n, "num_balls": [1] * n,
+                         "world_sha256": ["w"] * n,
                          "source_episode": source or [""] * n, "reused_stages": [""] * n, "time_grasping_s": [1.0] * n, "path": [""] * n})
 
 
-def test_pairs_by_source_episode_and_lists_the_unpaired(monkeypatch):
-    monkeypatch.setattr("ballpit.analysis.compare._world", lambda path: "{}")
+def test_pairs_by_source_episode_and_lists_the_unpaired():
     a = _table(["e1", "e2", "e3"], ["mug", "mug", "bowl"], [True, False, False])
     b = _table(["n1", "n2", "n4"], ["mug", "mug", "bowl"], [False, True, True], source=["e1", "e2", "e4"])
     c = compare_tables(a, b, Path("A"), Path("B"))
     assert list(c.pairs["episode"]) == ["e1", "e2"] and list(c.pairs["flip"]) == ["broken", "fixed"]
     assert list(c.only_a["episode_id"]) == ["e3"] and list(c.only_b["episode_id"]) == ["n4"]
     assert list(c.flipped["flip"]) == ["broken", "fixed"]  # broken first
+    assert c.pairs["scene_matches"].all()
+    other = compare_tables(a, b.assign(world_sha256=["w", "v", "w"]), Path("A"), Path("B"))  # another world for e2
+    assert list(other.pairs["scene_matches"]) == [True, False]
 
 
 @settings(max_examples=200, deadline=None)

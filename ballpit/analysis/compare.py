@@ -18,7 +18,6 @@ checked per pair and reported.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -30,11 +29,10 @@ from ballpit.analysis.failures import MODES
 from ballpit.analysis.stats import mcnemar_exact, paired_difference_interval
 from ballpit.analysis.table import episode_table
 from ballpit.errors import UserError
-from ballpit.log.reader import EpisodeReader
 
 OVERALL = "all"
 PLOT = "comparison_by_class.png"
-SCENE = ("object_instance", "seed", "yaw", "num_balls")  # card fields a scene is drawn from
+SCENE = ("object_instance", "seed", "yaw", "num_balls", "world_sha256")  # what a scene is planned from
 FLIPS = ("fixed", "broken", "kept", "still_failing")
 
 
@@ -60,11 +58,6 @@ class Comparison:
         """The pairs whose outcome flipped, broken ones first."""
         flipped = self.pairs[self.pairs["flip"].isin(("broken", "fixed"))]
         return flipped.sort_values("flip", key=lambda s: s.map({"broken": 0, "fixed": 1}), kind="stable")
-
-
-def _world(path: str) -> str:
-    """The resolved world section a log's scene was planned from (canonical JSON)."""
-    return json.dumps(EpisodeReader(path, recover=True).config.get("world", {}), sort_keys=True)
 
 
 def _counts(pairs: pd.DataFrame, name: str) -> dict:
@@ -95,9 +88,8 @@ def compare_tables(a: pd.DataFrame, b: pd.DataFrame, run_a: Path, run_b: Path) -
     pairs = a.merge(b, on="pair_key", suffixes=("_a", "_b"))
     pairs = pairs.rename(columns={"pair_key": "episode", "object_class_a": "object_class"})
     pairs["flip"] = [flip(bool(x), bool(y)) for x, y in zip(pairs["success_a"], pairs["success_b"])]
-    same_card = np.logical_and.reduce([pairs[f"{c}_a"] == pairs[f"{c}_b"] for c in SCENE]) if len(pairs) else np.array([], bool)
-    same_world = [_world(x) == _world(y) for x, y in zip(pairs["path_a"], pairs["path_b"])]
-    pairs["scene_matches"] = np.asarray(same_card, bool) & np.asarray(same_world, bool)
+    same = np.logical_and.reduce([pairs[f"{c}_a"] == pairs[f"{c}_b"] for c in SCENE]) if len(pairs) else np.array([], bool)
+    pairs["scene_matches"] = np.asarray(same, bool)
     only_a = a[~a["pair_key"].isin(set(b["pair_key"]))][["episode_id", "object_class", "success", "path"]]
     only_b = b[~b["pair_key"].isin(set(a["pair_key"]))][["episode_id", "object_class", "success", "path"]]
     classes = list(dict.fromkeys(pairs["object_class"]))

@@ -28,6 +28,9 @@ Columns, in order:
     events                                 every event kind, comma-separated, in order
     final_ball_positions                   [[x, y, z], ...] in metres, one per ball
     code_version, code_revision, code_dirty, weights_sha256   what made the log
+    world_sha256                           the resolved world settings the scene was planned
+                                           from, hashed (with the card's instance, seed and yaw
+                                           they say whether two episodes had the same scene)
     source_episode, reused_stages          a derived log's (a what-if's) source episode and the
                                            stages it reused from it ("" for a recorded episode)
     path
@@ -36,6 +39,8 @@ Columns, in order:
 
 from __future__ import annotations
 
+import hashlib
+import json
 import multiprocessing
 from collections.abc import Iterable
 from concurrent.futures import ProcessPoolExecutor
@@ -236,6 +241,14 @@ def _final_columns(found: Found, s: EpisodeSignals) -> dict[str, Any]:
     }
 
 
+def _world_sha256(meta: dict[str, dict[str, str]]) -> str:
+    try:
+        world = json.loads(meta.get("config", {}).get("json", "{}")).get("world", {})
+    except json.JSONDecodeError:
+        return ""
+    return hashlib.sha256(json.dumps(world, sort_keys=True).encode()).hexdigest()
+
+
 def _version_columns(meta: dict[str, dict[str, str]]) -> dict[str, Any]:
     code = meta.get("code", {})
     return {
@@ -243,6 +256,7 @@ def _version_columns(meta: dict[str, dict[str, str]]) -> dict[str, Any]:
         "code_revision": code.get("revision", ""),
         "code_dirty": code.get("dirty", ""),
         "weights_sha256": meta.get("models", {}).get("lndf_weights_sha256", ""),
+        "world_sha256": _world_sha256(meta),
         "source_episode": meta.get("provenance", {}).get("source_episode", ""),
         "reused_stages": meta.get("provenance", {}).get("reused", ""),
     }

@@ -18,7 +18,8 @@ number of logs share one recording. Under a prefix:
     world/cameras/<cam>                Transform3D (world_from_camera) + Pinhole, per capture
     world/cameras/<cam>/rgb|depth      Image, DepthImage
     world/cameras/<cam>/mask|gt_mask   SegmentationImage (predicted, ground truth) + AnnotationContext
-    world/cameras/<cam>/detections     Boxes2D labelled with label and score
+    world/cameras/<cam>/detections     Boxes2D labelled with label and score (they hold with the capture
+                                       they were found in: its image is shown with them)
     world/perception/cloud             Points3D, the merged cloud (per camera: camera_clouds/<cam>)
     world/grasp/candidates             LineStrips3D, a gripper outline per candidate, coloured by energy,
                                        labelled with it and "infeasible" where the gripper check failed

@@ -31,7 +31,9 @@ def nanoseconds(seconds: float) -> np.timedelta64:
 
 
 def sim_time(seconds: Iterable[float]) -> rr.TimeColumn:
-    return rr.TimeColumn(SIM_TIME, duration=np.array([to_ns(s) for s in seconds], dtype="timedelta64[ns]"))
+    # `to_ns` for every element at once: the same product and the same round-half-to-even
+    ns = np.round(np.fromiter(seconds, dtype=np.float64) * 1e9).astype(np.int64)
+    return rr.TimeColumn(SIM_TIME, duration=ns.astype("timedelta64[ns]"))
 
 
 def at(rec: rr.RecordingStream, seconds: float) -> None:

@@ -20,7 +20,8 @@ from ballpit.log.reader import EpisodeReader, LoggedMessage
 from ballpit.replay.view.blueprint import EpisodeEntities, Layout, view_blueprint
 from ballpit.replay.view.columns import episode_id_of, safe_name
 from ballpit.replay.view.plots import log_energies, log_event_plots, log_joint_plots, log_tensor_plots
-from ballpit.replay.view.robot import home_series, initial_state, joint_series, log_robot
+from ballpit.replay.view.robot import home_series, initial_state, joint_series, log_robot, robot_meshes
+from ballpit.replay.view.robot_meshes import LinkMesh
 from ballpit.replay.view.scene import log_ball_pit, log_camera, log_clouds, log_contacts, log_events, log_grasp, log_objects
 from ballpit.replay.view.server import WebViewer, serve_web
 from ballpit.replay.view.text import log_text, outcome_markdown
@@ -78,8 +79,9 @@ def build_view(
     rec.set_log_tick_enabled(False)
     rec.set_sinks(*_sinks(mode, rrd, grpc_port or 9876), default_blueprint=view_blueprint(episodes, layout))
     rec.send_recording_name(", ".join(ep.label for ep in episodes))
+    meshes = robot_meshes(cache_dir)
     for log, ep, verdict in zip(logs, episodes, verdicts):
-        log_episode(rec, log, ep, verdict, cache_dir=cache_dir)
+        log_episode(rec, log, ep, verdict, meshes)
     rec.flush()
     rec.disconnect()
     result = ViewResult(rrd, episodes, time.perf_counter() - start)
@@ -124,8 +126,8 @@ def _cameras(log: EpisodeReader) -> tuple[str, ...]:
     return tuple(m.group(1) for name in log.topic_names() if (m := rgb.match(name)))
 
 
-def log_episode(rec: rr.RecordingStream, log: EpisodeReader, ep: EpisodeEntities, verdict: Verdict, *,
-                cache_dir: Path | None = None) -> None:
+def log_episode(rec: rr.RecordingStream, log: EpisodeReader, ep: EpisodeEntities, verdict: Verdict,
+                meshes: dict[str, LinkMesh]) -> None:
     """Log everything one episode log holds under `ep.prefix`, and the verdict on it."""
     by_topic: dict[str, list[LoggedMessage]] = defaultdict(list)
     for m in log.messages():
@@ -135,7 +137,7 @@ def log_episode(rec: rr.RecordingStream, log: EpisodeReader, ep: EpisodeEntities
     joints = {kind: joint_series(by_topic.get(topic, [])) for kind, topic in (
         ("commanded", topics.JOINT_COMMAND), ("measured", topics.JOINT_STATE), ("planned", topics.KINEMATICS_PLAN))}
     robot = joints["measured"] or joints["commanded"] or initial_state(by_topic) or home_series(config)
-    log_robot(rec, ep.robot, robot, cache_dir)
+    log_robot(rec, ep.robot, robot, meshes)
     objects = by_topic.get(topics.OBJECTS, [])
     log_objects(rec, ep.objects, objects, log.attachments, config)
     looks = [m.time for m in objects]

@@ -16,7 +16,7 @@ from ballpit.pipeline.robot import (
     panda_urdf_path,
 )
 from ballpit.replay.view.columns import sim_time
-from ballpit.replay.view.robot_meshes import link_meshes
+from ballpit.replay.view.robot_meshes import LinkMesh, link_meshes
 
 
 @dataclass(frozen=True, eq=False)
@@ -59,9 +59,14 @@ def home_series(config: dict) -> JointSeries:
     return JointSeries(names, np.zeros(1), np.asarray(home, dtype=np.float64).reshape(1, -1))
 
 
-def log_robot(rec: rr.RecordingStream, root: str, joints: JointSeries, cache_dir: Path | None) -> None:
+def robot_meshes(cache_dir: Path | None) -> dict[str, LinkMesh]:
+    """The Panda's link meshes (`robot_meshes.link_meshes`), loaded once per recording."""
+    return link_meshes(panda_urdf_path(), cache_dir)
+
+
+def log_robot(rec: rr.RecordingStream, root: str, joints: JointSeries, meshes: dict[str, LinkMesh]) -> None:
     """Link meshes once, static; link poses by FK at every joint sample."""
-    for link, mesh in link_meshes(panda_urdf_path(), cache_dir).items():
+    for link, mesh in meshes.items():
         rec.log(f"{root}/{link}", rr.Mesh3D(vertex_positions=mesh.vertices, triangle_indices=mesh.triangles,
                                            vertex_normals=mesh.normals, vertex_colors=mesh.colors), static=True)
     # A joint some block did not carry is drawn at zero rather than leaving its link behind.
