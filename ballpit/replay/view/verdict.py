@@ -46,7 +46,8 @@ from ballpit.replay.view.columns import at, sim_time
 from ballpit.replay.view.robot import JointSeries
 from ballpit.replay.view.scene import gripper_outlines
 
-RED, GREEN, ORANGE, MAGENTA, WHITE = [230, 40, 40], [40, 210, 80], [255, 150, 0], [230, 60, 230], [235, 235, 235]
+# A label is drawn in its entity's colour on a light grey plate: every colour here reads on it.
+RED, GREEN, ORANGE, MAGENTA, BLUE = [230, 40, 40], [30, 160, 60], [230, 120, 0], [200, 40, 200], [30, 70, 200]
 LABEL_HEIGHT = 0.35  # m above the container: the verdict's label clears the robot, the balls and the events' labels
 
 # Relative to the episode's prefix: what each mode draws besides `world/verdict/label`.
@@ -279,7 +280,7 @@ def _grasp_evidence(scene: _Scene) -> list[str]:
         outline = gripper_outlines(matrix[:3, 3], t.Pose.from_matrix(matrix).quaternion, scene.hand_offset)
         drawn.append(_strips(scene, f"{root}/{name}", stamp, list(outline), [], [color]))
     drawn.append(_arrow(scene, f"{root}/grasp_offset", stamp, chosen[:3, 3], handle[:3, 3],
-                        f"chosen grasp (red) {mm:.0f} mm, {deg:.0f} deg from the handle grasp (green)", WHITE))
+                        f"chosen grasp (red) {mm:.0f} mm, {deg:.0f} deg from the handle grasp (green)", BLUE))
     return [d for d in drawn if d]
 
 
