@@ -143,3 +143,12 @@ def snapshot(*roots: Path) -> dict[str, str]:
         else:
             out[str(root)] = "absent"
     return out
+
+
+@pytest.fixture(scope="session")
+def failure_run(tmp_path_factory):
+    """A run directory of real recorded failures, one or more per failure mode, and a success
+    (`failure_episodes`): about a minute to record, once per test session."""
+    from failure_episodes import record_failure_run
+
+    return record_failure_run(tmp_path_factory.mktemp("failures") / "run", tiny_resources(0, []))

@@ -13,7 +13,9 @@ flagged `recovered` (what it dropped is in its `recovered` metadata); a damaged 
 
 Columns, in order:
     episode_id, kind, object_class, object_instance, seed, yaw, num_balls   the episode card
-    success, failure_mode, secondary, evidence, warnings                   `failures.classify`
+    success, failure_mode, secondary, evidence, cause_time_s, failure_time_s, warnings
+                                           `failures.classify`: the primary cause's moment and
+                                           when the failure showed (sim s; NaN: unknown)
     balls_total, balls_in_pit, complete, recovered                        outcome, file state
     status_<stage>, time_<stage>_s         per stage record: status and wall time (seconds);
                                            perception, grasping, kinematics, then any other
@@ -28,12 +30,19 @@ Columns, in order:
     events                                 every event kind, comma-separated, in order
     final_ball_positions                   [[x, y, z], ...] in metres, one per ball
     code_version, code_revision, code_dirty, weights_sha256   what made the log
+    world_sha256                           the resolved world settings the scene was planned
+                                           from, hashed (with the card's instance, seed and yaw
+                                           they say whether two episodes had the same scene)
+    source_episode, reused_stages          a derived log's (a what-if's) source episode and the
+                                           stages it reused from it ("" for a recorded episode)
     path
 `secondary` and `warnings` are comma-separated; empty strings and NaN stand for "not logged".
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import multiprocessing
 from collections.abc import Iterable
 from concurrent.futures import ProcessPoolExecutor
@@ -70,19 +79,26 @@ _CONTACT_KINDS = (ev.CONTACT_BEFORE_GRASP, ev.CONTAINER_DISPLACED)
 Found = dict[str, list[Any]]  # topic -> its decoded values, in log order
 
 
-def grasp_error(pose: t.Pose, truth: t.PoseSet) -> tuple[float, float]:
-    """Distance (mm) and angle (deg) to the nearest ground-truth grasp frame.
+def nearest_grasp(pose: t.Pose, truth: t.PoseSet) -> tuple[int, float, float]:
+    """The nearest ground-truth grasp frame to `pose`: its index, distance (mm) and angle (deg).
 
     `truth` lists every equivalent frame (the handle's symmetries included); nearest means the
-    smallest `mm / 10 + deg / 10` (1 cm weighs like 10 degrees).
+    smallest `mm / 10 + deg / 10` (1 cm weighs like 10 degrees). Index -1 and NaN when `truth`
+    is empty.
     """
     if len(truth.positions) == 0:
-        return float("nan"), float("nan")
+        return -1, float("nan"), float("nan")
     dist_mm = np.linalg.norm(truth.positions - pose.position, axis=1) * 1000.0
     rel = Rotation.from_quat(truth.quaternions).inv() * Rotation.from_quat(pose.quaternion)
     angle_deg = np.degrees(rel.magnitude())
     best = int(np.argmin(dist_mm / 10.0 + angle_deg / 10.0))
-    return float(dist_mm[best]), float(angle_deg[best])
+    return best, float(dist_mm[best]), float(angle_deg[best])
+
+
+def grasp_error(pose: t.Pose, truth: t.PoseSet) -> tuple[float, float]:
+    """Distance (mm) and angle (deg) to the nearest ground-truth grasp frame (`nearest_grasp`)."""
+    _, mm, deg = nearest_grasp(pose, truth)
+    return mm, deg
 
 
 def read_topics(log: EpisodeReader) -> Found:
@@ -145,6 +161,7 @@ def signals_of(found: Found) -> EpisodeSignals:
     outcome = _last(found, topics.OUTCOME)
     records = {s: _last(found, topics.stage(s)) for s in _stage_names(found)}
     records = {s: r for s, r in records.items() if r is not None}
+    _, distance, angle = _chosen_grasp(found)
     return EpisodeSignals(
         has_outcome=outcome is not None,
         success=bool(outcome is not None and outcome.success),
@@ -156,7 +173,9 @@ def signals_of(found: Found) -> EpisodeSignals:
         mask_iou=_reduce(_tensor(found, topics.PERCEPTION_QUALITY, "mask_iou"), np.mean),
         cloud_precision=_reduce(_tensor(found, topics.PERCEPTION_QUALITY, "cloud_precision"), np.mean),
         cloud_coverage=_reduce(_tensor(found, topics.PERCEPTION_QUALITY, "cloud_coverage"), np.mean),
-        grasp_distance_mm=_chosen_grasp(found)[1],
+        grasp_distance_mm=distance,
+        grasp_angle_deg=angle,
+        stage_stamp={s: r.stamp for s, r in records.items()},
         events=tuple(found.get(topics.EVENTS, [])),
         transitions=tuple(found.get(topics.PLANNER_STATE, [])),
     )
@@ -181,6 +200,8 @@ def _verdict_columns(s: EpisodeSignals, thresholds: Thresholds) -> dict[str, Any
         "failure_mode": verdict.primary,
         "secondary": ",".join(verdict.secondary),
         "evidence": verdict.evidence,
+        "cause_time_s": verdict.at if verdict.at is not None else float("nan"),
+        "failure_time_s": verdict.shown_at if verdict.shown_at is not None else float("nan"),
         "warnings": ",".join(warnings_of(s)),
         "balls_total": s.balls_total,
         "balls_in_pit": s.balls_in_pit,
@@ -223,6 +244,14 @@ def _final_columns(found: Found, s: EpisodeSignals) -> dict[str, Any]:
     }
 
 
+def _world_sha256(meta: dict[str, dict[str, str]]) -> str:
+    try:
+        world = json.loads(meta.get("config", {}).get("json", "{}")).get("world", {})
+    except json.JSONDecodeError:
+        return ""
+    return hashlib.sha256(json.dumps(world, sort_keys=True).encode()).hexdigest()
+
+
 def _version_columns(meta: dict[str, dict[str, str]]) -> dict[str, Any]:
     code = meta.get("code", {})
     return {
@@ -230,6 +259,9 @@ def _version_columns(meta: dict[str, dict[str, str]]) -> dict[str, Any]:
         "code_revision": code.get("revision", ""),
         "code_dirty": code.get("dirty", ""),
         "weights_sha256": meta.get("models", {}).get("lndf_weights_sha256", ""),
+        "world_sha256": _world_sha256(meta),
+        "source_episode": meta.get("provenance", {}).get("source_episode", ""),
+        "reused_stages": meta.get("provenance", {}).get("reused", ""),
     }
 
 
@@ -261,14 +293,19 @@ def log_paths(run: str | Path | Iterable[str | Path]) -> list[Path]:
         return [root]
     index = root / "index.parquet"
     if index.exists():
-        try:
-            listed = pd.read_parquet(index, columns=["path"])["path"]
-        except (OSError, ValueError, KeyError) as err:  # pyarrow's ArrowInvalid is a ValueError
-            first = str(err).splitlines()[0] if str(err) else type(err).__name__
-            raise UserError(f"{index} is damaged ({first}): resuming the run with the command that made it rewrites it; "
-                            f"or remove it to read every log in {root}") from None
-        return [root / p for p in listed]
+        return [root / p for p in read_index(root, ["path"])["path"]]
     return sorted(p for p in root.rglob("*.mcap") if ".broken-" not in p.name)
+
+
+def read_index(run: Path, columns: list[str]) -> pd.DataFrame:
+    """`columns` of a run's index.parquet; a damaged or foreign one is named (`UserError`)."""
+    index = run / "index.parquet"
+    try:
+        return pd.read_parquet(index, columns=columns)
+    except (OSError, ValueError, KeyError) as err:  # pyarrow's ArrowInvalid is a ValueError
+        first = str(err).splitlines()[0] if str(err) else type(err).__name__
+        raise UserError(f"{index} is damaged ({first}): resuming the run with the command that made it rewrites it; "
+                        f"or remove it to read every log in {run}") from None
 
 
 def episode_table(

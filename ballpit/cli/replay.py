@@ -62,17 +62,50 @@ def replay_recover(
     typer.echo(f"{fixed}: {report.messages} messages, {report.metadata} metadata, {report.attachments} attachments ({broken} {state})")
 
 
+MAX_VIEWED = 24  # episodes in one recording unless --max-episodes says otherwise
+
+
+def _run_selection(paths: list[Path], failed: bool, all_: bool, episodes: str | None, mode: str | None,
+                   object_class: str | None, max_episodes: int) -> tuple[list[Path], str]:
+    """The logs `replay view` shows: the files given, or the episodes chosen from one run."""
+    from ballpit.analysis.select import select_episodes, selection
+
+    runs = [p for p in paths if p.is_dir()]
+    asked = failed or all_ or episodes is not None or mode is not None or object_class is not None
+    if not runs:
+        if asked:
+            raise UserError("--failed, --all, --episodes, --mode and --class choose episodes of a run directory")
+        return paths, ""
+    if len(paths) > 1:
+        raise UserError(f"{runs[0]} is a run directory: view one run's episodes (or give episode logs only)")
+    chosen = selection(failed, all_, episodes, mode, object_class)
+    table = select_episodes(runs[0], chosen)
+    if len(table) > max_episodes:
+        raise UserError(f"{len(table)} episodes of {runs[0]} selected ({chosen.describe()}): one recording shows at most "
+                        f"{max_episodes} (--max-episodes); narrow it with --mode, --class or --episodes")
+    return [Path(p) for p in table["path"]], f"{chosen.describe()} of {runs[0]}"
+
+
 @app.command("view")
 def replay_view(
-    paths: Annotated[list[Path], typer.Argument(help="One or more episode logs (an episode and its re-run, or many failures).")],
+    paths: Annotated[list[Path], typer.Argument(help="Episode logs (an episode and its re-run, or many failures), or one run directory.")],
     save: Annotated[Path | None, typer.Option("--save", help="Write the Rerun recording (.rrd) here (must not exist).")] = None,
     serve_web: Annotated[bool, typer.Option("--serve-web", help="Serve the web viewer on 127.0.0.1 until Ctrl-C.")] = False,
     spawn: Annotated[bool, typer.Option("--spawn", help="Open the native Rerun viewer.")] = False,
     layout: Annotated[str, typer.Option(help="auto, single, side_by_side or tabs.")] = "auto",
-    web_port: Annotated[int, typer.Option(help="Port of the web viewer (with --serve-web).")] = 9090,
+    failed: Annotated[bool, typer.Option("--failed", help="With a run directory: its failed episodes.")] = False,
+    all_: Annotated[bool, typer.Option("--all", help="With a run directory: every episode.")] = False,
+    episodes: Annotated[str | None, typer.Option("--episodes", help="With a run directory: these episode ids (ID,ID,...).")] = None,
+    mode: Annotated[str | None, typer.Option("--mode", help="Only failures of this primary failure mode (alone: --failed too).")] = None,
+    object_class: Annotated[str | None, typer.Option("--class", help="Only episodes of this object class.")] = None,
+    max_episodes: Annotated[int, typer.Option(min=1, help="The most episodes one recording shows.")] = MAX_VIEWED,
+    web_port: Annotated[int | None, typer.Option(help="Port of the web viewer (with --serve-web; default: a free one).")] = None,
+    grpc_port: Annotated[int | None, typer.Option(help="Port of the viewer's gRPC proxy (default: a free one; 9876 with --spawn).")] = None,
     force: Force = False,
 ) -> None:
-    """Build a Rerun recording of episode logs with a blueprint: cameras, 3-D scene, plots, text."""
+    """Build a Rerun recording of episode logs with a blueprint: cameras, 3-D scene, plots, text,
+    and the failure-mode verdict of each (marked on the timeline, its evidence drawn). A run's
+    episodes go one tab each, titled with the episode id and its verdict."""
     if serve_web + spawn > 1:
         raise UserError("choose one of --serve-web and --spawn")
     if not (save or serve_web or spawn):
@@ -83,24 +116,25 @@ def replay_view(
         _check_new_file(save, force, "--save")
     from ballpit.log.reader import EpisodeReader
     from ballpit.replay.view import build_view
+    from ballpit.replay.view.server import stop_on_signals
 
-    for path in paths:  # every log checked before anything is written
+    logs, chosen = _run_selection(paths, failed, all_, episodes, mode, object_class, max_episodes)
+    for path in logs:  # every log checked before anything is written
         EpisodeReader(path, recover=True)
     if save is not None and save.exists():
         save.unlink()  # --force: the old recording goes only once every log has been opened
-    mode = "serve" if serve_web else "spawn" if spawn else "save"
-    result = build_view(paths, save, mode, layout=layout, web_port=web_port)  # type: ignore[arg-type]
-    names = ", ".join(e.prefix for e in result.episodes)
-    if result.rrd is not None and save is not None:
-        typer.echo(f"{result.rrd}: {len(result.episodes)} episode(s) ({names}) in {result.seconds:.2f} s")
-    if result.viewer is not None:
-        typer.echo(f"web viewer at {result.viewer.url} (Ctrl-C to stop)")
-        try:
-            result.viewer.wait()
-        except KeyboardInterrupt:
-            pass
-        finally:
-            result.viewer.close()
+    mode_ = "serve" if serve_web else "spawn" if spawn else "save"
+    with stop_on_signals():  # SIGTERM, SIGHUP: the web viewer is stopped and its files removed, as on Ctrl-C
+        result = build_view(logs, save, mode_, layout=layout, web_port=web_port, grpc_port=grpc_port)  # type: ignore[arg-type]
+        names = ", ".join(e.title for e in result.episodes)
+        if result.rrd is not None and save is not None:
+            typer.echo(f"{result.rrd}: {len(result.episodes)} episode(s) ({names}) in {result.seconds:.2f} s")
+        if chosen:
+            typer.echo(f"viewing {len(logs)} episode(s): {chosen}")
+        if result.viewer is not None:
+            with result.viewer as viewer:
+                typer.echo(f"web viewer at {viewer.url} (Ctrl-C to stop)")
+                viewer.wait()
 
 
 def _check_new_file(path: Path, force: bool, flag: str) -> None:
@@ -132,17 +166,14 @@ def replay_rerun(
     With a run directory, exit status 1 says that some re-runs could not be made (each is listed)."""
     _check_stage(stage)
     if source.is_dir():
+        from ballpit.analysis.select import Selection, select_episodes
+        from ballpit.replay.rerun import rerun_batch
+
         if failed == all_:
             raise UserError("with a run directory, say which episodes: --failed or --all")
         if out is not None and out.exists() and not out.is_dir():
             raise UserError(f"--out {out} is a file: give a directory for the derived logs of a run")
-        from ballpit.analysis.table import episode_table, log_paths
-        from ballpit.replay.rerun import rerun_batch
-
-        paths = log_paths(source)
-        if failed:
-            table = episode_table(paths)
-            paths = [Path(p) for p in table.loc[~table["success"], "path"]]
+        paths = [Path(p) for p in select_episodes(source, Selection("failed" if failed else "all"))["path"]]
         results = rerun_batch(paths, stage, overrides or [], out or source / f"rerun-{stage}", workers)
         for item in results:
             verdict = "ERROR    " if item.status == "error" else "identical" if item.identical else "CHANGED  "
@@ -189,3 +220,54 @@ def replay_resim(
 
     for line in resim(source, overrides or [], out, grasp_from=grasp_from).lines():
         typer.echo(line)
+
+
+
+
+WHATIF_SETTINGS = {"executor", "workers", "ray_address"}
+
+
+@app.command("whatif", context_settings={"allow_extra_args": True})
+def replay_whatif(
+    source: Annotated[Path, typer.Argument(help="A recorded run directory.")],
+    args: Annotated[list[str] | None, typer.Argument(help="key=value config overrides, and executor=process|ray|serial workers=N ray_address=ADDR.")] = None,
+    out: Annotated[Path, typer.Option("--out", help="The new run directory (resumed when it holds this same what-if).")] = ...,
+    failed: Annotated[bool, typer.Option("--failed", help="Only the source run's failed episodes.")] = False,
+    all_: Annotated[bool, typer.Option("--all", help="Every episode of the source run (the default).")] = False,
+    episodes: Annotated[str | None, typer.Option("--episodes", help="These episode ids (ID,ID,...).")] = None,
+    mode: Annotated[str | None, typer.Option("--mode", help="Only failures of this primary failure mode.")] = None,
+    object_class: Annotated[str | None, typer.Option("--class", help="Only episodes of this object class.")] = None,
+    grasp_from: Annotated[Path | None, typer.Option("--grasp-from", help="Take each episode's grasp from this run (same episode id).")] = None,
+    perception_from: Annotated[Path | None, typer.Option("--perception-from", help="Take each episode's perception from this run.")] = None,
+    rerun_from: Annotated[str | None, typer.Option("--from", help="Run the stages again from this one on, whatever the change touches.")] = None,
+    workers: Annotated[int | None, typer.Option(min=1, help="Parallel workers (the executor's default: one per core).")] = None,
+) -> None:
+    """Evaluate a recorded run again with a change: the stages the change does not touch are
+    reused from the logs, the others run again, every episode is re-simulated from its recorded
+    scene, checked against its source (identical, changed, or diverged), and written as a run."""
+    from ballpit.analysis.select import Selection, selection
+    from ballpit.record.executors import make_executor
+
+    settings: dict[str, str] = {}
+    overrides: list[str] = []
+    for arg in args or []:
+        key, sep, value = arg.partition("=")
+        if sep and key in WHATIF_SETTINGS:
+            settings[key] = value
+        elif sep and "." not in key:
+            raise UserError(f"unknown what-if setting {key!r} (known: {', '.join(sorted(WHATIF_SETTINGS))}); config keys have dots")
+        else:
+            overrides.append(arg)
+    chosen = selection(failed, all_, episodes, mode, object_class) if (failed or episodes or mode or all_) else Selection("all", object_class=object_class)
+    try:
+        count = int(settings["workers"]) if "workers" in settings else workers
+    except ValueError as err:
+        raise UserError(f"workers: {err}") from None
+    executor = make_executor(settings.get("executor", "process"), count, settings.get("ray_address"))
+    from ballpit.replay.whatif import summary_lines, whatif_run
+
+    takes = {stage: run for stage, run in (("grasping", grasp_from), ("perception", perception_from)) if run is not None}
+    index = whatif_run(source, overrides, out, chosen, takes=takes, rerun_from=rerun_from, executor=executor)
+    for line in summary_lines(index):
+        typer.echo(line)
+    typer.echo(f"run: {out} (index {out / 'index.parquet'}); compare: ballpit analysis compare {source} {out} --out {out / 'compare'}")

@@ -29,7 +29,7 @@ from ballpit.errors import UserError
 from ballpit.log import topics
 from ballpit.log.reader import EpisodeReader
 from ballpit.log.recover import recover
-from ballpit.record.executors import Executor, SerialExecutor
+from ballpit.record.executors import Executor, SerialExecutor, Task, record_episode
 from ballpit.record.runner import EpisodeSpec
 from ballpit.stages.preflight import check_files
 from ballpit.stages.resources import Resources
@@ -76,8 +76,8 @@ def check_classes(config: Config, classes: Iterable[str]) -> None:
             config.perception.prompt(name)
 
 
-def _run_record(config: Config, specs: list[EpisodeSpec]) -> dict:
-    return {"config": json.loads(config.to_json()), "episodes": [asdict(s) for s in specs]}
+def _run_record(config: Config, specs: list[EpisodeSpec], extra: dict | None = None) -> dict:
+    return {"config": json.loads(config.to_json()), **(extra or {}), "episodes": [asdict(s) for s in specs]}
 
 
 def read_run_record(path: Path) -> dict:
@@ -115,14 +115,16 @@ def _has_logs(out: Path) -> bool:
     return any((out / "episodes").glob("*.mcap")) if (out / "episodes").is_dir() else False
 
 
-def plan_run(out: Path, config: Config, specs: list[EpisodeSpec]) -> RunPlan:
+def plan_run(out: Path, config: Config, specs: list[EpisodeSpec], extra: dict | None = None) -> RunPlan:
     """The run `out` will hold when it records `specs`; refuses (`UserError`) a directory that
     holds another run. Writes nothing.
 
     A new directory (or one with a run.json but no episode log yet: nothing recorded can disagree)
     gets `specs`. An existing run is resumed with the same config and the same episodes, or
     extended with more of them (more episodes, more classes); fewer or other episodes than it
-    holds are refused, so that its run.json and its index always describe every log in it."""
+    holds are refused, so that its run.json and its index always describe every log in it.
+    `extra` are more records of run.json (a what-if's source and overrides) that a resumed run
+    must match."""
     if out.exists() and not out.is_dir():
         raise UserError(f"--out {out} is a file: give a directory for the run")
     path = out / "run.json"
@@ -133,6 +135,9 @@ def plan_run(out: Path, config: Config, specs: list[EpisodeSpec]) -> RunPlan:
         return RunPlan(list(specs), len(specs), 0)
     if old["config"] != json.loads(config.to_json()):
         raise UserError(f"{out} holds a run with another config: choose another --out (or `ballpit config show` both to compare)")
+    changed = [key for key, value in (extra or {}).items() if old.get(key) != value]
+    if changed:
+        raise UserError(f"{out} holds a run with another {changed[0]}: choose another --out")
     planned = [EpisodeSpec(**e) for e in old["episodes"]]
     known = {s.episode_id: s for s in planned}
     asked = {s.episode_id for s in specs}
@@ -150,12 +155,12 @@ def plan_run(out: Path, config: Config, specs: list[EpisodeSpec]) -> RunPlan:
     return RunPlan(planned + added, len(added), len(planned))
 
 
-def prepare_run_dir(out: Path, config: Config, specs: list[EpisodeSpec]) -> RunPlan:
+def prepare_run_dir(out: Path, config: Config, specs: list[EpisodeSpec], extra: dict | None = None) -> RunPlan:
     """Create the run directory, or check that an existing one is this same run (`plan_run`),
-    and write its run.json."""
-    plan = plan_run(out, config, specs)
+    and write its run.json (with `extra`'s records)."""
+    plan = plan_run(out, config, specs, extra)
     (out / "episodes").mkdir(parents=True, exist_ok=True)
-    _write_atomic(out / "run.json", json.dumps(_run_record(config, plan.specs), indent=1).encode())
+    _write_atomic(out / "run.json", json.dumps(_run_record(config, plan.specs, extra), indent=1).encode())
     return plan
 
 
@@ -226,23 +231,27 @@ def record_run(
     executor: Executor | None = None,
     resources: Resources | None = None,
     on_plan: Callable[[RunPlan], None] | None = None,
+    task: Task = record_episode,
+    row: Callable[[Path], dict] = index_row,
+    extra: dict | None = None,
 ) -> pd.DataFrame:
     """Record every episode of the run in `out` not yet finished (`specs`, and those an existing
     run already planned); returns the run's index.
 
     Everything that can be checked first is (`check_classes`, the files the config names unless
     `resources` are given, `plan_run`) before anything is written. `on_plan` hears what the run
-    will hold. The index is rewritten after every episode, so an interrupted run loses nothing
+    will hold. `task` makes an episode's log (by default, records it); `row` makes its index row
+    from the log; `extra` goes into run.json. The index is rewritten after every episode, so an interrupted run loses nothing
     finished, and it lists every finished episode of the run."""
     out = Path(out)
     check_classes(config, [s.object_class for s in specs])
     if resources is None:
         check_files(config)
-    plan = prepare_run_dir(out, config, specs)
+    plan = prepare_run_dir(out, config, specs, extra)
     if on_plan is not None:
         on_plan(plan)
     specs = plan.specs
-    rows = {s.episode_id: index_row(p) for s in specs if finished(p := episode_path(out, s))}
+    rows = {s.episode_id: row(p) for s in specs if finished(p := episode_path(out, s))}
     todo = [s for s in specs if s.episode_id not in rows]
     for spec in todo:
         if episode_path(out, spec).exists():
@@ -250,8 +259,8 @@ def record_run(
     executor = executor or SerialExecutor(resources)
     successes = sum(r["success"] for r in rows.values())
     bar = tqdm(total=len(todo), desc=f"recording {out.name}", unit="episode", disable=not progress)
-    for summary in executor.run(config, [(s, episode_path(out, s)) for s in todo]):
-        rows[summary.spec.episode_id] = index_row(summary.path)
+    for summary in executor.run(config, [(s, episode_path(out, s)) for s in todo], task):
+        rows[summary.spec.episode_id] = row(summary.path)
         successes += int(summary.outcome.success)
         bar.update(1)
         bar.set_postfix_str(f"success {successes}/{len(rows)}")
