@@ -12,7 +12,7 @@ from scipy.stats import binomtest
 from test_analysis_failures import case, event, write_episode
 
 from ballpit.analysis import failures as f
-from ballpit.analysis.report import failure_modes_by_class, stage_timing, success_by_class, write_report
+from ballpit.analysis.report import failure_modes_by_class, grasp_accuracy, stage_timing, success_by_class, write_report
 from ballpit.analysis.stats import wilson_interval
 from ballpit.analysis.table import episode_table
 from ballpit.errors import UserError
@@ -83,6 +83,15 @@ def test_failure_modes_and_timing(run_dir):
     assert timing.loc["kinematics"].tolist() == [14, 3.0, 3.0]
 
 
+def test_grasp_accuracy_by_class_and_outcome(run_dir):
+    accuracy = grasp_accuracy(episode_table(run_dir)).set_index(["object_class", "outcome"])
+    assert accuracy.loc[("mug", "success"), ["episodes", "measured"]].tolist() == [7, 7]
+    # the constructed grasps lie 5 mm from the handle; the killed episode has a pose too
+    assert accuracy.loc[("mug", "success"), "distance_mm_median"] == pytest.approx(5.0, abs=1e-6)
+    assert accuracy.loc[("mug", "success"), "poured_fraction"] == 1.0
+    assert accuracy.loc[("basket", "failure"), "episodes"] == 3 and accuracy.loc[("basket", "failure"), "poured_fraction"] == 0.0
+
+
 def test_report_markdown(report, run_dir):
     text = report.read_text()
     assert report.name == "report.md"
@@ -91,6 +100,7 @@ def test_report_markdown(report, run_dir):
     assert f"| average | 14 | 8 | 57.1 | [{100 * lo:.1f}, {100 * hi:.1f}] |" in text
     assert "| `basket` | 0 | 2 | 1 | 0 | 3 |" in text
     assert "| perception | 14 | 7.50 | 12.70 |" in text
+    assert "| `mug` | success | 7 | 5.0 / 5.0 | 0.0 / 0.0 | 1.00 |" in text
 
 
 def test_each_failure_links_its_replay(report, run_dir):

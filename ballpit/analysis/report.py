@@ -6,7 +6,8 @@ the command that replays each failure in Rerun.
 `out_dir` receives `report.md` and the two plots it shows, `success_by_class.png` (success rate
 per class with its Wilson 95 % interval) and `failure_modes_by_class.png` (primary failure modes,
 stacked). Classes appear in the order of the run's episodes (`table.log_paths`). The summaries are also functions of
-the episode table (`success_by_class`, `failure_modes_by_class`, `stage_timing`), for notebooks.
+the episode table (`success_by_class`, `failure_modes_by_class`, `grasp_accuracy`, `stage_timing`), for
+notebooks.
 """
 
 from __future__ import annotations
@@ -61,6 +62,28 @@ def failure_modes_by_class(table: pd.DataFrame) -> pd.DataFrame:
     return counts.assign(failures=counts.sum(axis=1))
 
 
+def grasp_accuracy(table: pd.DataFrame) -> pd.DataFrame:
+    """Per class and outcome (successes, failures): episodes with a ground-truth handle grasp to
+    measure against, the median and 90th percentile of the chosen grasp's distance (mm) and angle
+    (deg) to the nearest one, and the mean fraction of the balls poured."""
+    rows = []
+    for cls in _classes(table):
+        for label, ok in (("success", True), ("failure", False)):
+            part = table[(table["object_class"] == cls) & (table["success"] == ok)]
+            measured = part.dropna(subset=["grasp_distance_mm"])
+            if not len(part):
+                continue
+            poured = (part["balls_in_pit"] / part["balls_total"].where(part["balls_total"] > 0)).mean()
+            row = {"object_class": cls, "outcome": label, "episodes": len(part), "measured": len(measured),
+                   "poured_fraction": float(poured)}
+            for column, name in (("grasp_distance_mm", "distance_mm"), ("grasp_angle_deg", "angle_deg")):
+                values = measured[column].dropna()
+                row[f"{name}_median"] = float(np.median(values)) if len(values) else float("nan")
+                row[f"{name}_p90"] = float(np.percentile(values, 90)) if len(values) else float("nan")
+            rows.append(row)
+    return pd.DataFrame(rows)
+
+
 def stage_timing(table: pd.DataFrame) -> pd.DataFrame:
     """Per stage: episodes that ran it, and the median and 90th percentile of its wall time (s)."""
     rows = []
@@ -92,6 +115,13 @@ def _failure_section(modes: pd.DataFrame) -> str:
     header = ["Object class", *(f"`{m}`" for m in modes.columns[:-1]), "failures"]
     rows = [(f"`{name}`", *(int(v) for v in counts)) for name, counts in modes.iterrows()]
     return _markdown(header, rows)
+
+
+def _grasp_section(accuracy: pd.DataFrame) -> str:
+    rows = [(f"`{r.object_class}`", r.outcome, r.episodes, f"{r.distance_mm_median:.1f} / {r.distance_mm_p90:.1f}",
+             f"{r.angle_deg_median:.1f} / {r.angle_deg_p90:.1f}", f"{r.poured_fraction:.2f}") for r in accuracy.itertuples()]
+    return _markdown(["Object class", "Outcome", "Episodes", "Grasp distance mm (median / p90)",
+                      "Grasp angle deg (median / p90)", "Balls poured (mean fraction)"], rows)
 
 
 def _timing_section(timing: pd.DataFrame) -> str:
@@ -167,6 +197,10 @@ def render_report(table: pd.DataFrame, run_dir: Path, out_dir: Path) -> Path:
         "## Failure modes by class",
         "Primary modes (the earliest cause; the rules are in `ballpit.analysis.failures`).",
         _failure_section(modes), f"![failure modes by class]({FAILURE_PLOT})",
+        "## Grasp accuracy",
+        ("The chosen grasp against the nearest ground-truth handle grasp (distance between their "
+        "origins, and the rotation to the nearest symmetric equivalent), by class and outcome."),
+        _grasp_section(grasp_accuracy(table)),
         "## Stage timing (wall clock)", _timing_section(timing),
         f"## Failed episodes ({len(failures)})", "\n".join(failures) or "None.",
     ]
