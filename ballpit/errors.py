@@ -1,4 +1,4 @@
-"""Errors a user can act on.
+"""Errors a user can act on, and the one error a scene can have.
 
 A `UserError` is anything caused by what the user gave us (a bad config key, a missing or corrupt
 file, an input a stage cannot work with). The CLI prints its message on one line and exits with
@@ -18,3 +18,9 @@ class ConfigError(UserError):
 
 class LogFormatError(UserError):
     """A file that is not an episode log of ours, or that cannot be read."""
+
+
+class SceneError(Exception):
+    """A scene that cannot be planned or built (a container mesh that does not decompose or has
+    no cavity, no place for a ball, a container that falls over while settling): not the user's
+    typo but one episode's failure, which the runner logs as `scene_invalid` and the run goes on."""

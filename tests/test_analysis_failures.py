@@ -71,6 +71,7 @@ class Episode:
     balls_in_pit: int = 1
     crash: str = ""  # the episode raised after the stages (a `crash` event, like the runner's)
     killed: bool = False  # cut at the last stage boundary before the outcome, like a killed writer
+    scene_invalid: str = ""  # the runner could not make the scene: no stages, its event and the outcome
 
 
 def _ran(ep: Episode) -> list[str]:
@@ -139,6 +140,11 @@ def write_episode(path: Path, ep: Episode = Episode()) -> Path:
     card = t.EpisodeCard(ep.episode_id, "eval", ep.object_class, f"{ep.object_class}-7", 11, 0.35, ep.num_balls)
     log = EpisodeWriter(path, card, "{}")
     log.metadata("models", {"lndf_weights_sha256": WEIGHTS, "demos_sha256": "cd" * 32})
+    if ep.scene_invalid:
+        log.write(topics.EVENTS, t.Event(ev.SCENE_INVALID, ep.scene_invalid, "error", (), 0.0))
+        log.write(topics.OUTCOME, t.EpisodeOutcome(False, ep.num_balls, 0, ev.SCENE_INVALID, "scene invalid", 0.0))
+        log.close()
+        return path
     ran = _ran(ep)
     _write_stages(log, ep, ran)
     executed = ran == ["perception", "grasping", "kinematics"] and ep.statuses["kinematics"] != "error" and not ep.crash
@@ -163,6 +169,8 @@ def _lost_ball(stamp: float) -> t.Event:
 
 # name: (episode, primary, secondary, a phrase the evidence must contain)
 FAILURES = {
+    "scene_invalid": (case(scene_invalid="mug-x: no place for a ball of radius 0.012 m in its opening or its cavity"),
+                      f.SCENE_INVALID, (), "scene invalid: mug-x: no place for a ball"),
     "killed": (case(killed=True), f.TIMEOUT_OR_CRASH, (), "no outcome"),
     "stage_raised": (case(statuses={"perception": "ok", "grasping": "error", "kinematics": "ok"}, error="RuntimeError: boom\nTraceback"),
                      f.TIMEOUT_OR_CRASH, (), "grasping stage raised: RuntimeError: boom"),

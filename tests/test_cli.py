@@ -21,7 +21,7 @@ def run(*args: str) -> subprocess.CompletedProcess:
     [
         [], ["main"], ["evaluate"], ["record"], ["record", "eval"], ["record", "demos"],
         ["replay"], ["replay", "info"], ["replay", "recover"], ["replay", "view"], ["replay", "rerun"], ["replay", "resim"],
-        ["analysis", "table"], ["analysis", "report"], ["datasets", "shapes"], ["train", "lndf"], ["config", "show"],
+        ["analysis", "table"], ["analysis", "report"], ["datasets", "shapes"], ["datasets", "inspect"], ["train", "lndf"], ["config", "show"],
     ],
 )
 def test_help(args):

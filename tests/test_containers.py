@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 from ballpit.datasets import shapes
 from ballpit.datasets.containers import CLASSES, EVAL_CLASSES, WALL_SEGMENTS, make_container, mass_properties
-from ballpit.datasets.external import ExternalMeshError, load_external
+from ballpit.datasets.external import ExternalMeshError, detect_up_axis, load_external, read_turned
 from ballpit.datasets.splits import SPLIT_CLASSES, SPLIT_SEEDS, split_container, split_of, split_seed
 
 classes = st.sampled_from(CLASSES)
@@ -133,22 +133,27 @@ MUG_URDF = Path(pybullet_data.getDataPath()) / "objects" / "mug.urdf"
 
 
 def test_external_urdf_mug_is_decomposed_and_cached(tmp_path):
-    k = load_external(MUG_URDF, cache_dir=tmp_path)
-    assert len(k.pieces) > 3 and len(list((tmp_path / "vhacd").glob("*.obj"))) == 1
+    # VHACD here for speed; CoACD, the default, in tests/test_external.py
+    k = load_external(MUG_URDF, decomposition="vhacd", cache_dir=tmp_path)
+    # one cache file for the up axis, one for the pieces and the cavity
+    assert len(k.pieces) > 3 and len(list((tmp_path / "external").glob("*.npz"))) == 2
     lo, hi = k.visual_mesh().bounds
     assert np.allclose([lo[2], (lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2], 0.0, atol=1e-9)
-    again = load_external(MUG_URDF, cache_dir=tmp_path)
+    again = load_external(MUG_URDF, decomposition="vhacd", cache_dir=tmp_path)
     assert all(np.array_equal(p.vertices, q.vertices) for p, q in zip(k.pieces, again.pieces))
+    assert np.array_equal(k.mass_properties.inertia, again.mass_properties.inertia)
     # The mug stays hollow: its axis is free above the floor, its wall is solid.
     axis = np.array([[0.0, -0.02, z] for z in (0.03, 0.06, 0.09)])
     assert not k.occupancy(axis).any() and k.in_cavity(axis).all()
 
 
 def test_external_scale_and_upright_rotation(tmp_path):
-    k = load_external(MUG_URDF, scale=2.0, upright_rpy_deg=(90.0, 0.0, 0.0), cache_dir=tmp_path)
-    lo, hi = k.visual_mesh().bounds
+    mesh = read_turned(MUG_URDF, scale=2.0, upright_rpy_deg=(90.0, 0.0, 0.0))
+    lo, hi = mesh.bounds
     # Rolled by 90 degrees about x, the mug's 0.1 m height lies along -y, doubled.
     assert np.isclose(hi[1] - lo[1], 0.2, atol=1e-6)
+    # and the world turns it back up: its opening faces -y once rolled
+    assert detect_up_axis(mesh, tmp_path)[0] == "-y"
 
 
 def test_external_rejects_what_it_cannot_read(tmp_path):

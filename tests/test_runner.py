@@ -146,3 +146,41 @@ def test_the_pour_point_is_at_the_opening_not_on_a_handle_over_it():
         assert opening_height(cloud) == pytest.approx(0.08, abs=6e-3)  # the rim, not the arch's top
         point = pour_point(t.PointCloud(cloud.astype(np.float32)))
         np.testing.assert_allclose(point[:2], [0.5, 0.0], atol=5e-3)
+
+
+def test_a_scene_that_cannot_be_made_is_that_episodes_logged_failure(tmp_path, config, resources):
+    import trimesh
+
+    brick = tmp_path / "brick.obj"  # solid: no cavity, so no place for a ball
+    brick.write_text(trimesh.exchange.obj.export_obj(trimesh.creation.box(extents=(0.08, 0.08, 0.06))))
+    bad = config.override([f"world.object_mesh={brick}", "world.decomposition=vhacd"])
+    index = record_run(tmp_path / "run", bad, eval_specs("mug", 2, seed=3), progress=False, resources=resources)
+    assert len(index) == 2 and not index["success"].any()
+    table = episode_table(tmp_path / "run")
+    assert (table["failure_mode"] == "scene_invalid").all()
+    assert table["evidence"].str.contains("no cavity that holds a ball").all()
+    log = EpisodeReader(tmp_path / "run" / index["path"][0])
+    assert log.complete and log.last(topics.OUTCOME).failure_mode == "scene_invalid"
+    assert [e.kind for e in log.values(topics.EVENTS)] == ["scene_invalid"]
+
+
+def test_a_container_that_falls_over_or_loses_its_ball_while_settling_is_no_scene():
+    import pybullet as p
+
+    from ballpit.datasets.containers import make_container
+    from ballpit.errors import SceneError
+    from ballpit.record.config import WorldConfig
+    from ballpit.record.runner import _check_settled
+    from ballpit.record.world import World
+
+    with World.build(WorldConfig(num_balls=1), make_container("mug", 2), 2) as world:
+        world.settle()
+        _check_settled(world)  # a procedural mug stands, its ball inside
+        p.resetBasePositionAndOrientation(world.balls[0], (0.9, 0.3, 0.02), (0, 0, 0, 1), physicsClientId=world.client)
+        with pytest.raises(SceneError, match="1 of 1 balls are not in the container"):
+            _check_settled(world)
+        position, _ = p.getBasePositionAndOrientation(world.container_body, physicsClientId=world.client)
+        p.resetBasePositionAndOrientation(world.container_body, position, p.getQuaternionFromEuler((1.5, 0, 0)),
+                                          physicsClientId=world.client)
+        with pytest.raises(SceneError, match=r"fell over while settling: tilted \d+ deg"):
+            _check_settled(world)

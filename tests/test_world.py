@@ -204,7 +204,8 @@ def test_container_for_follows_the_config(tmp_path):
     assert fixed.seed == split_seed("train", 3)
     mesh = Path(pybullet_data.getDataPath()) / "objects" / "mug.urdf"
     handle = (0.0, 0.07, 0.06, 1.0, 0.0, 0.0, 0.0)
-    external = container_for(WorldConfig(object_mesh=str(mesh), object_handle_frame=handle), 0, cache_dir=tmp_path)
+    external = container_for(WorldConfig(object_mesh=str(mesh), object_handle_frame=handle, decomposition="vhacd"), 0,
+                             cache_dir=tmp_path)
     assert external.seed == -1 and np.allclose(external.grasps["handle"][0].object_from_grasp[:3, 3], handle[:3])
     with World.build(WorldConfig(num_balls=1), external, 0, cache_dir=tmp_path) as world:
         assert world.min_distance() > -1e-4

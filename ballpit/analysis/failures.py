@@ -8,18 +8,19 @@ evidence), in words taken from the log.
 
 | # | mode | rule |
 |---|---|---|
-| 1 | `timeout_or_crash` | the episode did not end normally: no outcome was logged (the process was killed, e.g. by a wall-clock timeout), a stage raised (status `error`), or a `crash` event |
-| 2 | `perception` | bad crop: the perception stage failed, or against the ground truth the mean mask IoU is below `min_mask_iou`, the cloud precision below `min_cloud_precision` or the cloud coverage below `min_cloud_coverage` |
-| 3 | `grasp_missed_handle` | the chosen grasp pose is more than `max_grasp_distance_mm` from every valid handle grasp |
-| 4 | `singularity_or_joint_limit` | a relevant `ik_not_converged` error, preceded in the same planner state by a `singularity` or `joint_limit` event (the arm ran out of reach, so IK could not converge) |
-| 5 | `ik_not_converged` | a relevant `ik_not_converged` error: a keyframe the plan never reached |
-| 6 | `kinematic_collision` | the approach pushed the container (`container_displaced`), or touched it (`contact_before_grasp`) and the grasp then failed (`grasp_missed` or `grasp_lost`) |
-| 7 | `grasp_missed_handle` | the lift left the container on the floor (`grasp_missed`) |
-| 8 | `grasp_slipped` | the container left the hand after the lift (`grasp_lost`) |
-| 9 | `ball_lost_before_pour` | a ball left the container (`ball_left_container`) before the planner entered `pour` |
-| 10 | `timeout_or_crash` | out of time: the robot was executing its plan, but the episode's duration ended before the pour had finished |
-| 11 | `pour_missed_pit` | the pour finished with the container in the hand (no `grasp_missed` or `grasp_lost`) and fewer balls are in the pit than were still in the container when the pour began: they stayed in it or landed beside the pit |
-| 12 | `unexplained` | failed, and none of the above |
+| 1 | `scene_invalid` | the scene could not be made or did not settle into a pouring task (a `scene_invalid` event: a container mesh without usable collision pieces or cavity, no place for a ball, the container fell over or a ball was not in it once settled) |
+| 2 | `timeout_or_crash` | the episode did not end normally: no outcome was logged (the process was killed, e.g. by a wall-clock timeout), a stage raised (status `error`), or a `crash` event |
+| 3 | `perception` | bad crop: the perception stage failed, or against the ground truth the mean mask IoU is below `min_mask_iou`, the cloud precision below `min_cloud_precision` or the cloud coverage below `min_cloud_coverage` |
+| 4 | `grasp_missed_handle` | the chosen grasp pose is more than `max_grasp_distance_mm` from every valid handle grasp |
+| 5 | `singularity_or_joint_limit` | a relevant `ik_not_converged` error, preceded in the same planner state by a `singularity` or `joint_limit` event (the arm ran out of reach, so IK could not converge) |
+| 6 | `ik_not_converged` | a relevant `ik_not_converged` error: a keyframe the plan never reached |
+| 7 | `kinematic_collision` | the approach pushed the container (`container_displaced`), or touched it (`contact_before_grasp`) and the grasp then failed (`grasp_missed` or `grasp_lost`) |
+| 8 | `grasp_missed_handle` | the lift left the container on the floor (`grasp_missed`) |
+| 9 | `grasp_slipped` | the container left the hand after the lift (`grasp_lost`) |
+| 10 | `ball_lost_before_pour` | a ball left the container (`ball_left_container`) before the planner entered `pour` |
+| 11 | `timeout_or_crash` | out of time: the robot was executing its plan, but the episode's duration ended before the pour had finished |
+| 12 | `pour_missed_pit` | the pour finished with the container in the hand (no `grasp_missed` or `grasp_lost`) and fewer balls are in the pit than were still in the container when the pour began: they stayed in it or landed beside the pit |
+| 13 | `unexplained` | failed, and none of the above |
 
 Kinematics events are relevant when they happened no later than the failure showed (the first
 `grasp_missed`, `grasp_lost` or ball lost before the pour; else the end of the pour; else the
@@ -40,6 +41,7 @@ from dataclasses import dataclass, field
 from ballpit.log import events as ev
 from ballpit.log.types import Event, PlannerTransition
 
+SCENE_INVALID = ev.SCENE_INVALID
 TIMEOUT_OR_CRASH = "timeout_or_crash"
 PERCEPTION = "perception"
 GRASP_MISSED_HANDLE = "grasp_missed_handle"
@@ -146,6 +148,11 @@ def _at(e: Event) -> str:
     return f"{e.message} ({e.stamp:.2f} s)"
 
 
+def _scene_invalid(s: EpisodeSignals, th: Thresholds) -> str | None:
+    found = _first(s.events, {ev.SCENE_INVALID})
+    return f"scene invalid: {found.message}" if found else None
+
+
 def _crash(s: EpisodeSignals, th: Thresholds) -> str | None:
     if not s.has_outcome:
         return "no outcome logged: the episode was killed or cut short"
@@ -231,6 +238,7 @@ def _pour_missed(s: EpisodeSignals, th: Thresholds) -> str | None:
 
 
 RULES: tuple[Rule, ...] = (
+    Rule(SCENE_INVALID, _scene_invalid),
     Rule(TIMEOUT_OR_CRASH, _crash),
     Rule(PERCEPTION, _bad_crop),
     Rule(GRASP_MISSED_HANDLE, _grasp_off_handle),

@@ -47,10 +47,17 @@ def _print_outcomes(out: Path, index) -> None:
     for row in table.itertuples():
         verdict = "success" if row.success else f"FAILED ({row.failure_mode})"
         typer.echo(f"{row.episode_id:<28} {row.object_class:<7} {verdict:<34} {row.path}")
-    typer.echo(f"\n{int(table['success'].sum())}/{len(table)} succeeded; index: {out / 'index.parquet'}")
+    typer.echo(f"\n{_summary(table)}; index: {out / 'index.parquet'}")
     if len(table):
         first = table.iloc[0]["path"]
         typer.echo(f"inspect one in Rerun:  ballpit replay view {first} --save {Path(first).with_suffix('.rrd')}")
+
+
+def _summary(table) -> str:
+    """How many succeeded, and how many scenes could not be made (those are failures too)."""
+    line = f"{int(table['success'].sum())}/{len(table)} succeeded"
+    invalid = int((table["failure_mode"] == "scene_invalid").sum())
+    return line + (f" ({invalid} failed as scene_invalid: the scene could not be made)" if invalid else "")
 
 
 @app.command("eval")
@@ -124,12 +131,14 @@ def evaluate(
     # before the heavy imports below: a wrong executor setting is refused at once
     executor = make_executor(settings.get("executor", "process"), workers, settings.get("ray_address"))
 
-    from ballpit.analysis.report import write_report
+    from ballpit.analysis.report import render_report
+    from ballpit.analysis.table import episode_table
     from ballpit.record.run import eval_specs, record_run
 
     specs = [s for cls in classes for s in eval_specs(cls, episodes, seed)]
-    index = record_run(out, cfg, specs, executor=executor)
-    typer.echo(f"{int(index['success'].sum())}/{len(index)} succeeded")
-    typer.echo(f"report: {write_report(out, out / 'report')}")
+    record_run(out, cfg, specs, executor=executor)
+    table = episode_table(out)
+    typer.echo(_summary(table))
+    typer.echo(f"report: {render_report(table, out, out / 'report')}")
 
 

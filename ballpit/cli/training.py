@@ -1,4 +1,5 @@
-"""`ballpit datasets shapes` and `ballpit train lndf`: the occupancy network's data and training."""
+"""`ballpit datasets shapes`, `ballpit datasets inspect` and `ballpit train lndf`: the occupancy
+network's data and training, and a check of a container mesh someone brings."""
 
 from __future__ import annotations
 
@@ -7,9 +8,10 @@ from typing import Annotated
 
 import typer
 
+from ballpit.cli.common import ConfigFiles, Overrides
 from ballpit.errors import UserError
 
-datasets_app = typer.Typer(help="Data sets: the occupancy training shapes.", no_args_is_help=True)
+datasets_app = typer.Typer(help="Data sets: the occupancy training shapes; container meshes.", no_args_is_help=True)
 train_app = typer.Typer(help="Train models: the L-NDF occupancy network.", no_args_is_help=True)
 
 
@@ -29,6 +31,28 @@ def datasets_shapes(
     except ValueError as err:
         raise UserError(str(err)) from None
     typer.echo(f"{out}: {count} samples in {len(shards)} shards")
+
+
+@datasets_app.command("inspect")
+def datasets_inspect(
+    mesh: Annotated[str, typer.Argument(help="OBJ, STL or URDF file of a container.")],
+    overrides: Overrides = None,
+    save: Annotated[Path | None, typer.Option("--save", help="Rerun recording (.rrd) of the mesh, its pieces and cavity.")] = None,
+    config: ConfigFiles = None,
+) -> None:
+    """Load a container mesh as the world would (world.* keys apply) and report whether episodes
+    can run on it: pieces, cavity, rim, handle, upright after settling, a dropped ball inside."""
+    from ballpit.config import load_config
+    from ballpit.record.inspect import inspect_mesh, write_recording
+
+    if save is not None and save.exists():
+        raise UserError(f"{save} exists: choose another --save path")
+    cfg = load_config(config or [], [f"world.object_mesh={mesh}", *(overrides or [])])
+    report = inspect_mesh(cfg)
+    for line in report.lines():
+        typer.echo(line)
+    if save is not None:
+        typer.echo(f"Rerun recording: {write_recording(report, save)}  (open it with: rerun {save})")
 
 
 @train_app.command("lndf")

@@ -33,6 +33,7 @@ import numpy as np
 import trimesh
 
 from ballpit.datasets import shapes
+from ballpit.datasets.cavity import Cavity
 from ballpit.datasets.shapes import ConvexPiece
 
 EVAL_CLASSES = ("mug", "basket", "bowl")
@@ -76,21 +77,25 @@ class MassProperties:
 class Container:
     """One container instance: geometry, mass, grasp frames and the cavity balls belong in.
 
-    `pieces` are the convex collision pieces; `cavity` is the convex region a ball's centre must
-    lie in to count as inside the container; `grasps` maps a target name ("handle", "rim") to its
-    grasp frames; `params` the sampled dimensions (metres), for logs.
+    `pieces` are the convex collision pieces; `cavity` is the region a ball's centre must lie in
+    to count as inside the container (a convex piece for procedural containers, voxels found by
+    ray casts for meshes, `ballpit.datasets.cavity`); `grasps` maps a target name ("handle",
+    "rim") to its grasp frames; `params` the sampled dimensions (metres), for logs; `info` what
+    the episode card records about where the container came from (external meshes: the up axis,
+    the decomposition).
     """
 
     object_class: str
     seed: int
     name: str
     pieces: tuple[ConvexPiece, ...]
-    cavity: ConvexPiece
+    cavity: Cavity
     mass_properties: MassProperties
     grasps: dict[str, tuple[GraspFrame, ...]]
     params: dict[str, float]
     rgba: tuple[float, float, float, float] = (0.8, 0.8, 0.8, 1.0)
     visual: trimesh.Trimesh | None = None
+    info: tuple[tuple[str, str], ...] = ()
 
     def visual_mesh(self) -> trimesh.Trimesh:
         """The mesh to render: the given one, else the union (concatenation) of the pieces."""
@@ -112,7 +117,8 @@ class Container:
 
     @property
     def rim_height(self) -> float:
-        return float(self.cavity.vertices[:, 2].max())
+        """The top of the cavity."""
+        return float(self.cavity.bounds[1][2])
 
 
 @dataclass(frozen=True)

@@ -1,23 +1,44 @@
 """External meshes as containers: any OBJ or STL file, or a URDF (e.g. `pybullet_data`'s
-`objects/mug.urdf`), scaled, turned upright and convex-decomposed for collision.
+`objects/mug.urdf`), turned upright, scaled, convex-decomposed for collision, its cavity found.
 
-The mesh is rotated by `upright_rpy_deg` (roll, pitch, yaw about the fixed x, y, z axes, in that
-order), scaled, and moved so that the bottom centre of its bounding box is the object frame's
-origin. PyBullet's VHACD splits it into convex pieces, which become its collision geometry and its
-occupancy; the decomposition is cached under the cache directory (`ballpit.datasets.cache`),
-keyed by the mesh and every parameter, so it is computed once. Without a procedural generator to
-say where the cavity is, the cavity is taken to be the convex hull of the mesh above 10 % of its
-height: a ball counts as inside when its centre is within the object's outline. A handle frame (a
-4x4 EE pose in the object frame, see `ballpit.datasets.containers`) is optional.
+Meshes as scanned and modelled data sets store them are rarely what a simulator wants: walls that
+are single surfaces with no thickness, open tops, normals any way round, duplicate and internal
+faces, y up, sometimes millimetres. `load_external`:
+
+1. reads the mesh (a URDF's first visual mesh, with its scale), turns it by `upright_rpy_deg`
+   (roll, pitch, yaw about the fixed x, y, z axes, in that order) and scales it by `scale`;
+2. refuses, in one line, a mesh whose size says it is not in metres (`check_size`);
+3. turns its `up_axis` (of the turned mesh) to +z; "auto" takes the axis that gives the largest
+   cavity (`detect_up_axis`: upside down or on its side, a container holds nothing), and says so
+   in `Container.info`;
+4. moves it so that the bottom centre of its bounding box is the object frame's origin;
+5. splits it into convex pieces, its collision geometry and occupancy: CoACD by default (the
+   collision-aware decomposition ManiSkill and SAPIEN use; it repairs non-manifold input first, so
+   an open shell keeps its cavity), or PyBullet's VHACD (`decomposition="vhacd"`), which fills
+   the cavity of many open shells;
+6. finds the cavity from the mesh itself by ray casts, less what the pieces fill
+   (`ballpit.datasets.cavity`).
+
+The pieces and the cavity of step 5-6 and the up axis of step 3 are cached under the cache
+directory (`ballpit.datasets.cache`), keyed by the mesh and every parameter, so they are computed
+once and a second load only reads them. A handle frame (a 4x4 EE pose in the object frame, see
+`ballpit.datasets.containers`) is optional.
+
+A mesh that cannot be read, or whose size is wrong, is the user's to fix (`ExternalMeshError`,
+one line). A mesh that reads but makes no usable container (it does not decompose, it has no
+cavity) is a `ballpit.errors.SceneError`: an evaluation logs it as each episode's failure.
 """
 
 from __future__ import annotations
 
 import contextlib
+import io
 import os
 import sys
 import tempfile
+import time
 import xml.etree.ElementTree as ET
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -27,10 +48,37 @@ from scipy.spatial.transform import Rotation
 
 from ballpit.datasets import shapes
 from ballpit.datasets.cache import default_cache_dir, digest, write_once
-from ballpit.datasets.containers import Container, GraspFrame, mass_properties
-from ballpit.errors import UserError
+from ballpit.datasets.cavity import VoxelCavity, cavity_from_mesh
+from ballpit.datasets.containers import Container, GraspFrame, MassProperties, mass_properties
+from ballpit.errors import SceneError, UserError
 
 MESH_SUFFIXES = (".obj", ".stl")
+DECOMPOSITIONS = ("coacd", "vhacd")
+# Bumped whenever what the cache holds is computed differently.
+CACHE_VERSION = "2"
+# Accepted sizes (m) of a mesh's largest extent once scaled: a container a robot can grasp.
+MIN_SIZE, MAX_SIZE = 0.02, 1.0
+# The cavity's voxels: the largest extent over this many, within these bounds (m).
+CAVITY_VOXELS, CAVITY_VOXEL_RANGE = 120, (0.0015, 0.003)
+# Up-axis detection compares cavities on a coarser grid.
+DETECT_VOXELS = 40
+# The smallest cavity that holds anything: a ball of 1 cm radius (m^3).
+MIN_CAVITY = 4.0 / 3.0 * np.pi * 0.01**3
+# CoACD's search, smaller than its defaults (mcts_iterations 150, nodes 20, depth 3, resolution
+# 2000): about 3x faster on the corpus of `ballpit.datasets.corpus` (benchmarks/external_meshes.py)
+# for the same cavities.
+COACD_SEARCH = {"mcts_iterations": 60, "mcts_nodes": 10, "mcts_max_depth": 2, "resolution": 1000}
+
+# The rotation taking each axis to +z ("x" is "+x").
+_UP = {
+    "+z": Rotation.identity(),
+    "-z": Rotation.from_euler("x", 180, degrees=True),
+    "+y": Rotation.from_euler("x", 90, degrees=True),
+    "-y": Rotation.from_euler("x", -90, degrees=True),
+    "+x": Rotation.from_euler("y", -90, degrees=True),
+    "-x": Rotation.from_euler("y", 90, degrees=True),
+}
+UP_AXES = (*_UP, "x", "y", "z")
 
 
 class ExternalMeshError(UserError):
@@ -53,7 +101,7 @@ def _urdf_mesh(path: Path) -> tuple[Path, np.ndarray]:
 
 def _read_mesh(path: Path) -> trimesh.Trimesh:
     try:
-        mesh = trimesh.load(path, force="mesh")
+        mesh = trimesh.load(path, force="mesh", process=False)
     except (OSError, ValueError) as err:
         raise ExternalMeshError(f"cannot read mesh {path}: {err}") from None
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
@@ -61,8 +109,9 @@ def _read_mesh(path: Path) -> trimesh.Trimesh:
     return mesh
 
 
-def upright_mesh(path: str | Path, scale: float = 1.0, upright_rpy_deg=(0.0, 0.0, 0.0)) -> trimesh.Trimesh:
-    """The mesh of an OBJ, STL or URDF file in the object frame (see the module docstring)."""
+def read_turned(path: str | Path, scale: float = 1.0, upright_rpy_deg=(0.0, 0.0, 0.0)) -> trimesh.Trimesh:
+    """The mesh of an OBJ, STL or URDF file turned by `upright_rpy_deg` and scaled (steps 1-2 of
+    the module docstring), its faces as the file has them."""
     path = Path(path)
     file_scale = np.ones(3)
     if path.suffix.lower() == ".urdf":
@@ -70,16 +119,72 @@ def upright_mesh(path: str | Path, scale: float = 1.0, upright_rpy_deg=(0.0, 0.0
     if path.suffix.lower() not in MESH_SUFFIXES:
         raise ExternalMeshError(f"{path}: expected an OBJ, STL or URDF file")
     mesh = _read_mesh(path)
-    vertices = np.asarray(mesh.vertices) * file_scale
+    vertices = np.asarray(mesh.vertices, dtype=np.float64) * file_scale
     vertices = Rotation.from_euler("xyz", upright_rpy_deg, degrees=True).apply(vertices) * scale
-    lo, hi = vertices.min(axis=0), vertices.max(axis=0)
-    vertices = vertices - [(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, lo[2]]
+    check_size(path, vertices, scale)
     return trimesh.Trimesh(vertices, np.asarray(mesh.faces), process=False)
+
+
+def check_size(path: Path, vertices: np.ndarray, scale: float) -> None:
+    """Refuse a mesh whose largest extent is not that of a graspable container (MIN_SIZE to
+    MAX_SIZE metres), naming the scale that would make it one."""
+    size = float(np.ptp(vertices, axis=0).max())
+    if MIN_SIZE <= size <= MAX_SIZE:
+        return
+    units = {"millimetres": 1e-3, "centimetres": 1e-2, "inches": 0.0254, "decimetres": 0.1}
+    fits = [(name, factor) for name, factor in units.items() if 0.05 <= size * factor <= 0.5]
+    hint = f"its units look like {fits[0][0]}: try world.object_scale={scale * fits[0][1]:g}" if fits else \
+        "set world.object_scale so that it is a few centimetres to a metre across"
+    raise ExternalMeshError(f"{path} is {size:.4g} m across at world.object_scale={scale:g}; {hint}")
+
+
+def up_rotation(axis: str) -> Rotation:
+    """The rotation that turns `axis` ("+x", "-y", "z", ...) to +z."""
+    key = axis if axis[0] in "+-" else "+" + axis
+    if key not in _UP:
+        raise ExternalMeshError(f"world.object_up_axis: {axis!r} is none of {', '.join(UP_AXES)}, auto")
+    return _UP[key]
+
+
+def _turned(mesh: trimesh.Trimesh, rotation: Rotation) -> trimesh.Trimesh:
+    return trimesh.Trimesh(rotation.apply(np.asarray(mesh.vertices)), np.asarray(mesh.faces), process=False)
+
+
+def _centred(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
+    lo, hi = mesh.bounds
+    vertices = np.asarray(mesh.vertices) - [(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, lo[2]]
+    return trimesh.Trimesh(vertices, np.asarray(mesh.faces), process=False)
+
+
+def _mesh_key(mesh: trimesh.Trimesh, *parts: str) -> str:
+    return digest(np.ascontiguousarray(mesh.vertices, dtype=np.float64).tobytes(),
+                  np.ascontiguousarray(mesh.faces, dtype=np.int64).tobytes(), CACHE_VERSION, *parts)
+
+
+def detect_up_axis(mesh: trimesh.Trimesh, cache_dir: Path | None = None) -> tuple[str, dict[str, float]]:
+    """The axis of `mesh` that points up, and the cavity volume (m^3) it has with each axis up:
+    the axis with the largest cavity ("+z" when none holds a ball). Cached."""
+    out = (Path(cache_dir) if cache_dir else default_cache_dir()) / "external" / f"up-{_mesh_key(mesh)}.npz"
+    axes = tuple(_UP)
+    if out.exists():
+        volumes = dict(zip(axes, np.load(out)["volumes"].tolist()))
+    else:
+        voxel = float(np.ptp(mesh.vertices, axis=0).max()) / DETECT_VOXELS
+        volumes = {axis: cavity_from_mesh(_turned(mesh, _UP[axis]), voxel).volume for axis in axes}
+        write_once(out, _npz(volumes=np.array([volumes[a] for a in axes])))
+    best = max(axes, key=lambda axis: volumes[axis])  # ties: the first, +z
+    return (best if volumes[best] >= MIN_CAVITY else "+z"), volumes
+
+
+def _npz(**arrays: np.ndarray) -> bytes:
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    return buffer.getvalue()
 
 
 @contextlib.contextmanager
 def _quiet_stdout():
-    """Silence C-level writes to stdout (VHACD prints its usage and progress there)."""
+    """Silence C-level writes to stdout (VHACD and CoACD print their progress there)."""
     sys.stdout.flush()
     saved = os.dup(1)
     with open(os.devnull, "wb") as null:
@@ -91,18 +196,96 @@ def _quiet_stdout():
             os.close(saved)
 
 
-def convex_decomposition(mesh: trimesh.Trimesh, resolution: int, cache_dir: Path) -> list[shapes.ConvexPiece]:
-    """VHACD's convex pieces of `mesh`, computed once and cached."""
-    text = shapes.obj_text([mesh])
-    out = cache_dir / "vhacd" / f"{digest(text, str(resolution))}.obj"
-    if not out.exists():
-        with tempfile.TemporaryDirectory() as tmp:
-            source, result = Path(tmp, "in.obj"), Path(tmp, "out.obj")
-            source.write_text(text)
-            with _quiet_stdout():
-                p.vhacd(str(source), str(result), str(Path(tmp, "vhacd.log")), resolution=resolution)
-            write_once(out, result.read_bytes())
-    return [shapes.ConvexPiece.from_points(v) for v in shapes.obj_groups(out.read_text())]
+def _vhacd(mesh: trimesh.Trimesh, resolution: int) -> list[np.ndarray]:
+    with tempfile.TemporaryDirectory() as tmp:
+        source, result = Path(tmp, "in.obj"), Path(tmp, "out.obj")
+        source.write_text(shapes.obj_text([mesh]))
+        with _quiet_stdout():
+            p.vhacd(str(source), str(result), str(Path(tmp, "vhacd.log")), resolution=resolution)
+        return shapes.obj_groups(result.read_text()) if result.exists() else []
+
+
+def _coacd(mesh: trimesh.Trimesh, threshold: float) -> list[np.ndarray]:
+    import coacd  # a compiled extension: loaded only when a mesh is decomposed
+
+    coacd.set_log_level("error")
+    with _quiet_stdout():
+        parts = coacd.run_coacd(coacd.Mesh(np.asarray(mesh.vertices), np.asarray(mesh.faces)), threshold=threshold,
+                                seed=0, **COACD_SEARCH)
+    return [np.asarray(vertices, dtype=np.float64) for vertices, _ in parts]
+
+
+@dataclass(frozen=True, eq=False)
+class Decomposition:
+    """The derived geometry of a mesh: convex pieces, their mass properties at unit density, the
+    cavity, how long the decomposition took (s) and whether it was read from the cache."""
+
+    pieces: list[shapes.ConvexPiece]
+    unit_mass: MassProperties
+    cavity: VoxelCavity
+    seconds: float
+    cached: bool
+
+    def mass_properties(self, density: float) -> MassProperties:
+        m = self.unit_mass
+        return MassProperties(m.mass * density, m.com, m.inertia * density)
+
+
+def _concatenated(arrays: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    return np.concatenate(arrays), np.array([len(a) for a in arrays])
+
+
+def _split(values: np.ndarray, sizes: np.ndarray) -> list[np.ndarray]:
+    return np.split(values, np.cumsum(sizes)[:-1])
+
+
+def cavity_voxel(mesh: trimesh.Trimesh) -> float:
+    lo, hi = CAVITY_VOXEL_RANGE
+    return float(np.clip(float(np.ptp(mesh.vertices, axis=0).max()) / CAVITY_VOXELS, lo, hi))
+
+
+def decompose(mesh: trimesh.Trimesh, method: str = "coacd", *, coacd_threshold: float = 0.05,
+              vhacd_resolution: int = 100_000, cache_dir: Path | None = None) -> Decomposition:
+    """Convex pieces of `mesh` (object frame) by `method` and its cavity, computed once and
+    cached; raises `SceneError` when the method gives no pieces."""
+    if method not in DECOMPOSITIONS:
+        raise ExternalMeshError(f"world.decomposition: {method!r} is none of {', '.join(DECOMPOSITIONS)}")
+    setting = (f"coacd threshold={coacd_threshold:g} {sorted(COACD_SEARCH.items())}" if method == "coacd"
+               else f"vhacd resolution={vhacd_resolution}")
+    out = (Path(cache_dir) if cache_dir else default_cache_dir()) / "external" / f"{_mesh_key(mesh, setting)}.npz"
+    if out.exists():
+        data = np.load(out)
+        pieces = [shapes.ConvexPiece(v, h, f) for v, h, f in zip(
+            _split(data["vertices"], data["vertex_counts"]), _split(data["halfspaces"], data["halfspace_counts"]),
+            _split(data["faces"], data["face_counts"]))]
+        unit = MassProperties(float(data["mass"]), data["com"], data["inertia"])
+        return Decomposition(pieces, unit, VoxelCavity.from_arrays(data), float(data["seconds"]), True)
+    start = time.perf_counter()
+    groups = _coacd(mesh, coacd_threshold) if method == "coacd" else _vhacd(mesh, vhacd_resolution)
+    # With the hulls' faces kept, a load from the cache builds no hull (`ConvexPiece.with_faces`).
+    pieces = [shapes.ConvexPiece.from_points(g).with_faces() for g in groups if len(g) >= 4]
+    if not pieces:
+        raise SceneError(f"{method} made no convex pieces of the mesh")
+    seconds = time.perf_counter() - start
+    cavity = cavity_from_mesh(mesh, cavity_voxel(mesh), pieces)
+    unit = mass_properties(pieces, 1.0)
+    vertices, vertex_counts = _concatenated([piece.vertices for piece in pieces])
+    halfspaces, halfspace_counts = _concatenated([piece.halfspaces for piece in pieces])
+    faces, face_counts = _concatenated([piece.faces for piece in pieces])
+    write_once(out, _npz(vertices=vertices, vertex_counts=vertex_counts, halfspaces=halfspaces,
+                         halfspace_counts=halfspace_counts, faces=faces, face_counts=face_counts, mass=np.array(unit.mass),
+                         com=unit.com, inertia=unit.inertia, seconds=np.array(seconds), **cavity.arrays()))
+    return Decomposition(pieces, unit, cavity, seconds, False)
+
+
+def upright_mesh(path: str | Path, scale: float = 1.0, upright_rpy_deg=(0.0, 0.0, 0.0), up_axis: str = "auto",
+                 cache_dir: Path | None = None) -> tuple[trimesh.Trimesh, str, bool]:
+    """The mesh in the object frame (steps 1-4 of the module docstring), the axis of the turned
+    file that was taken as up, and whether it was detected."""
+    turned = read_turned(path, scale, upright_rpy_deg)
+    detected = up_axis == "auto"
+    axis = detect_up_axis(turned, cache_dir)[0] if detected else up_axis
+    return _centred(_turned(turned, up_rotation(axis))), axis, detected
 
 
 def load_external(
@@ -112,27 +295,36 @@ def load_external(
     object_class: str = "external",
     handle_frame: np.ndarray | None = None,
     density: float = 1000.0,
+    up_axis: str = "auto",
+    decomposition: str = "coacd",
+    coacd_threshold: float = 0.05,
     vhacd_resolution: int = 100_000,
     cache_dir: Path | None = None,
 ) -> Container:
     """A container from an external mesh (see the module docstring)."""
-    mesh = upright_mesh(path, scale, upright_rpy_deg)
-    pieces = convex_decomposition(mesh, vhacd_resolution, Path(cache_dir) if cache_dir else default_cache_dir())
-    height = float(mesh.vertices[:, 2].max())
-    # Cut the hull, not the vertex set: long wall triangles have no vertices in between.
-    cavity = shapes.clip_below(shapes.ConvexPiece.from_points(mesh.vertices), 0.1 * height)
+    mesh, axis, detected = upright_mesh(path, scale, upright_rpy_deg, up_axis, cache_dir)
+    parts = decompose(mesh, decomposition, coacd_threshold=coacd_threshold, vhacd_resolution=vhacd_resolution,
+                      cache_dir=cache_dir)
+    if parts.cavity.volume < MIN_CAVITY:
+        raise SceneError(f"{Path(path).name}: no cavity that holds a ball once decomposed by {decomposition} "
+                         f"({parts.cavity.volume * 1e6:.1f} ml): try `ballpit datasets inspect {path}`")
     grasps = {}
     if handle_frame is not None:
         grasps["handle"] = (GraspFrame("handle", np.asarray(handle_frame, dtype=np.float64)),)
-    key = digest(shapes.obj_text([mesh]))[:8]
+    height = float(mesh.vertices[:, 2].max())
+    key = _mesh_key(mesh)[:8]
+    info = (("mesh", str(path)), ("up_axis", f"{axis} ({'detected' if detected else 'given'})"),
+            ("decomposition", f"{decomposition}, {len(parts.pieces)} pieces"),
+            ("cavity_ml", f"{parts.cavity.volume * 1e6:.0f}"))
     return Container(
         object_class=object_class,
         seed=-1,
         name=f"{object_class}-{Path(path).stem}-{key}",
-        pieces=tuple(pieces),
-        cavity=cavity,
-        mass_properties=mass_properties(pieces, density),
+        pieces=tuple(parts.pieces),
+        cavity=parts.cavity,
+        mass_properties=parts.mass_properties(density),
         grasps=grasps,
         params={"scale": float(scale), "height": height},
         visual=mesh,
+        info=info,
     )

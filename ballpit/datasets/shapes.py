@@ -25,10 +25,12 @@ BOX_TOLERANCE = 1e-9
 @dataclass(frozen=True, eq=False)
 class ConvexPiece:
     """A convex polytope given by its vertices (K, 3); `halfspaces` (F, 4) rows (n, d) with
-    n . x + d <= 0 inside, n a unit outward normal."""
+    n . x + d <= 0 inside, n a unit outward normal; `faces` (T, 3), when known, the triangles of
+    its hull over `vertices`, wound outwards (else `mesh` computes the hull)."""
 
     vertices: np.ndarray
     halfspaces: np.ndarray
+    faces: np.ndarray | None = None
 
     @staticmethod
     def from_points(points: np.ndarray) -> ConvexPiece:
@@ -42,6 +44,11 @@ class ConvexPiece:
         points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         return (points @ self.halfspaces[:, :3].T + self.halfspaces[:, 3]).max(axis=1)
 
+    @property
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """The corners (lowest, highest) of the piece's axis-aligned box."""
+        return self.vertices.min(axis=0), self.vertices.max(axis=0)
+
     def contains(self, points: np.ndarray, margin: float = 0.0) -> np.ndarray:
         """True where a point lies inside the piece grown by `margin` along every face normal."""
         return self.signed_distance_bound(points) <= margin
@@ -53,7 +60,15 @@ class ConvexPiece:
 
     @cached_property
     def _mesh(self) -> trimesh.Trimesh:
+        if self.faces is not None:
+            return trimesh.Trimesh(self.vertices, self.faces, process=False)
         return trimesh.convex.convex_hull(self.vertices)
+
+    def with_faces(self) -> ConvexPiece:
+        """The same piece with its hull's vertices and faces stored, so that a copy rebuilt from
+        its arrays (a cache file) gives its mesh without computing a hull."""
+        hull = self.mesh()
+        return ConvexPiece(np.asarray(hull.vertices, dtype=np.float64), self.halfspaces, np.asarray(hull.faces))
 
     def as_box(self) -> tuple[np.ndarray, np.ndarray] | None:
         """`(frame, half_extents)` when the piece is a rectangular box in any orientation (`frame`

@@ -24,4 +24,5 @@ GRASP_LOST = "grasp_lost"  # the container left the hand after the lift
 BALL_LEFT_CONTAINER = "ball_left_container"  # a ball left the container (state tells when)
 BALL_IN_PIT = "ball_in_pit"
 TRACKING_ERROR = "tracking_error"  # measured joints far from the commanded ones
+SCENE_INVALID = "scene_invalid"  # the scene could not be made or settled into a pouring task
 CRASH = "crash"  # the episode raised outside any stage (a bug): the traceback is the message

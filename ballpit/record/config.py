@@ -17,9 +17,13 @@ class WorldConfig(Section):
 
     The container (`ballpit.record.scene.container_for`) is instance number `object_instance` of
     `object_class` in `object_split` (None: the episode seed is the number), or, when set, the
-    external mesh `object_mesh` (OBJ, STL or URDF) scaled by `object_scale` (external meshes only),
-    turned upright by `object_upright_rpy_deg`, with an optional handle grasp frame
-    `object_handle_frame` (x, y, z, qx, qy, qz, qw of the EE frame in the object frame).
+    external mesh `object_mesh` (OBJ, STL or URDF; `ballpit.datasets.external`), turned by
+    `object_upright_rpy_deg`, scaled by `object_scale`, then turned so that `object_up_axis` of the
+    turned mesh points up ("auto": the axis that gives it the largest cavity, recorded in the
+    episode card), with an optional handle grasp frame `object_handle_frame` (x, y, z, qx, qy, qz,
+    qw of the EE frame in the object frame). Its collision pieces come from `decomposition`:
+    CoACD (concavity `coacd_threshold`: smaller is finer and slower) or PyBullet's VHACD (voxel
+    `vhacd_resolution`); both are computed once per mesh and setting, and cached.
 
     Friction: PyBullet has one lateral coefficient per body and multiplies the two bodies'
     coefficients at a contact. The container gets `friction_dynamic` (or `friction_static` when
@@ -38,6 +42,10 @@ class WorldConfig(Section):
     object_mesh: str | None = None
     object_scale: float = Field(1.0, gt=0.0)
     object_upright_rpy_deg: Vec3 = (0.0, 0.0, 0.0)
+    object_up_axis: Literal["auto", "+x", "-x", "+y", "-y", "+z", "-z", "x", "y", "z"] = "auto"
+    decomposition: Literal["coacd", "vhacd"] = "coacd"
+    coacd_threshold: float = Field(0.05, ge=0.01, le=1.0)
+    vhacd_resolution: int = Field(100_000, ge=10_000, le=64_000_000)
     object_handle_frame: Vec7 | None = None
     container_position: Vec3 = (0.5, 0.0, 0.0)
     yaw_range_deg: tuple[float, float] = (-180.0, 180.0)

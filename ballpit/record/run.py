@@ -12,6 +12,7 @@ the log of the one that was cut (kept beside it, never deleted) and records it a
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 from dataclasses import asdict
@@ -22,12 +23,13 @@ import pandas as pd
 from tqdm import tqdm
 
 from ballpit.config import Config
-from ballpit.errors import UserError
+from ballpit.errors import SceneError, UserError
 from ballpit.log import topics
 from ballpit.log.reader import EpisodeReader
 from ballpit.log.recover import recover
 from ballpit.record.executors import Executor, SerialExecutor
 from ballpit.record.runner import EpisodeSpec
+from ballpit.record.scene import container_for
 from ballpit.stages.resources import Resources
 
 CLASS_IDS = {"mug": 0, "basket": 1, "bowl": 2, "cup": 3, "bottle": 4, "box": 5}
@@ -135,6 +137,15 @@ def write_index(out: Path, rows: list[dict]) -> pd.DataFrame:
     return frame
 
 
+def _prepare_container(config: Config) -> None:
+    """Read and decompose an external mesh once, here, before any worker: a mesh the user must
+    fix (unreadable, in millimetres) stops the run at once with one line, and the workers find
+    its pieces in the cache instead of each computing them."""
+    if config.world.object_mesh:
+        with contextlib.suppress(SceneError):  # no usable container: every episode logs that as its failure
+            container_for(config.world, 0)
+
+
 def record_run(
     out: Path,
     config: Config,
@@ -148,6 +159,7 @@ def record_run(
 
     The index is rewritten after every episode, so an interrupted run loses nothing finished."""
     out = Path(out)
+    _prepare_container(config)
     prepare_run_dir(out, config, specs)
     rows = {s.episode_id: index_row(p) for s in specs if finished(p := episode_path(out, s))}
     todo = [s for s in specs if s.episode_id not in rows]

@@ -26,6 +26,7 @@ from scipy.spatial.transform import Rotation
 
 from ballpit.config import Config
 from ballpit.datasets.containers import Container
+from ballpit.errors import SceneError
 from ballpit.log import events as ev
 from ballpit.log import topics
 from ballpit.log import types as t
@@ -47,6 +48,9 @@ from ballpit.stages.table import PIPELINE, StageName, stage_for
 
 OBJECTS_RATE_HZ = 30.0  # object poses, contacts and the monitor: enough to see any event
 SURFACE_SAMPLES = 60_000  # about 1 mm apart on a mug: well under the 5 mm precision tolerance
+# A container tilted more than this once the world has settled has fallen over (procedural ones
+# stand within a degree).
+MAX_SETTLED_TILT_DEG = 20.0
 
 
 @dataclass(frozen=True)
@@ -74,16 +78,17 @@ class EpisodeSummary:
     path: Path | None = None
 
 
-def _card(spec: EpisodeSpec, container: Container, yaw: float, num_balls: int, ball_start: str = "drop") -> t.EpisodeCard:
+def _card(spec: EpisodeSpec, instance: str, yaw: float, num_balls: int, ball_start: str = "drop",
+          info: tuple[tuple[str, str], ...] = ()) -> t.EpisodeCard:
     return t.EpisodeCard(
         episode_id=spec.episode_id,
         kind=spec.kind,
         object_class=spec.object_class,
-        object_instance=container.name,
+        object_instance=instance,
         seed=spec.seed,
         yaw=float(yaw),
         num_balls=num_balls,
-        extra=(("instance_index", str(spec.instance)), ("ball_start", ball_start)),
+        extra=(("instance_index", str(spec.instance)), ("ball_start", ball_start), *info),
     )
 
 
@@ -131,6 +136,7 @@ class _Episode:
         self.log.attach("robot/panda.urdf", panda_urdf_path().read_bytes(), "application/xml")
         self.log.write(topics.INITIAL_STATE, w.joint_state())
         w.settle()
+        _check_settled(w)
         self.resting = w.container_pose()
         self.log.write(topics.OBJECTS, self._objects())
         self.log.write(topics.GRASP_GROUND_TRUTH, self._ground_truth())
@@ -238,6 +244,17 @@ class _Episode:
         return outcome
 
 
+def _check_settled(world: World) -> None:
+    """Raise `SceneError` when the settled world is no pouring task: the container fell over, or
+    a ball is not in it."""
+    tilt = np.rad2deg(world.container_tilt())
+    if tilt > MAX_SETTLED_TILT_DEG:
+        raise SceneError(f"the container fell over while settling: tilted {tilt:.0f} deg")
+    inside = world.balls_in_container()
+    if not inside.all():
+        raise SceneError(f"{int((~inside).sum())} of {len(inside)} balls are not in the container once settled")
+
+
 def _run(ep: _Episode) -> t.EpisodeOutcome:
     ep.start()
     run = None
@@ -247,6 +264,14 @@ def _run(ep: _Episode) -> t.EpisodeOutcome:
             return ep.finish(f"{name} {run.record.status}: {run.reason}")
     ep.execute(run.output)
     return ep.finish()
+
+
+def _scene_invalid(log: EpisodeLog, stamp: float, err: SceneError, balls: int) -> t.EpisodeOutcome:
+    log.write(topics.EVENTS, t.Event(ev.SCENE_INVALID, str(err), "error", (), stamp))
+    outcome = t.EpisodeOutcome(False, balls, 0, ev.SCENE_INVALID, f"scene invalid: {err}", stamp)
+    log.stage_boundary()
+    log.write(topics.OUTCOME, outcome)
+    return outcome
 
 
 def _crashed(log: EpisodeLog, stamp: float, err: Exception) -> t.EpisodeOutcome:
@@ -273,21 +298,42 @@ def run_episode(
     grasp another log recorded (re-simulation); `metadata` adds records to the log."""
     t0 = time.perf_counter()
     ep_config = spec.config_for(config)
-    container = container_for(ep_config.world, spec.seed)
-    scene = plan_scene(ep_config.world, container, spec.seed)
-    card = _card(spec, container, scene.container_yaw, ep_config.world.num_balls, scene.ball_start)
+    balls = ep_config.world.num_balls
+    try:
+        container = container_for(ep_config.world, spec.seed)
+        scene = plan_scene(ep_config.world, container, spec.seed)
+    except SceneError as err:
+        with EpisodeWriter(out, _card(spec, _instance_name(ep_config, spec), 0.0, balls), ep_config.to_json()) as log:
+            _write_metadata(log, resources, metadata)
+            outcome = _scene_invalid(log, 0.0, err, balls)
+        return EpisodeSummary(spec, outcome, {}, time.perf_counter() - t0, out)
+    card = _card(spec, container.name, scene.container_yaw, balls, scene.ball_start, container.info)
     log = EpisodeWriter(out, card, ep_config.to_json())  # out None: logging off
     with log:
-        log.metadata("models", resources.metadata())
-        for name, record in (metadata or {}).items():
-            log.metadata(name, record)
-        ep = _Episode(spec, ep_config, container, scene, resources, log, replacements or {})
+        _write_metadata(log, resources, metadata)
+        ep: _Episode | None = None
         try:
+            ep = _Episode(spec, ep_config, container, scene, resources, log, replacements or {})
             outcome = _run(ep)
+        except SceneError as err:
+            outcome = _scene_invalid(log, ep.world.time if ep else 0.0, err, balls)
         except Exception as err:  # noqa: BLE001 (one broken episode must not end a run: it is logged)
-            outcome = _crashed(log, ep.world.time, err)
+            outcome = _crashed(log, ep.world.time if ep else 0.0, err)
         finally:
-            ep.world.close()
-    return EpisodeSummary(spec, outcome, ep.stage_times, time.perf_counter() - t0, out)
+            if ep is not None:
+                ep.world.close()
+    return EpisodeSummary(spec, outcome, ep.stage_times if ep else {}, time.perf_counter() - t0, out)
+
+
+def _write_metadata(log: EpisodeLog, resources: Resources, metadata: dict[str, dict[str, str]] | None) -> None:
+    log.metadata("models", resources.metadata())
+    for name, record in (metadata or {}).items():
+        log.metadata(name, record)
+
+
+def _instance_name(config: Config, spec: EpisodeSpec) -> str:
+    """What the card calls a container that could not be made."""
+    mesh = config.world.object_mesh
+    return f"{spec.object_class}-{Path(mesh).stem}" if mesh else f"{spec.object_class}-{spec.instance}"
 
 

@@ -21,6 +21,7 @@ from ballpit.datasets import shapes
 from ballpit.datasets.containers import Container
 from ballpit.datasets.external import load_external
 from ballpit.datasets.splits import split_container
+from ballpit.errors import SceneError
 from ballpit.log.types import Pose
 from ballpit.record.config import WorldConfig
 
@@ -53,7 +54,7 @@ def _clear_spots(rng: np.random.Generator, container: Container, count: int, mar
     """`count` random xy (object frame) over the cavity's box, kept where a point at each of
     `heights` lies at least `margin` inside the cavity and the vertical `column` (z range) over
     it keeps `margin` from every piece."""
-    lo, hi = container.cavity.vertices.min(axis=0), container.cavity.vertices.max(axis=0)
+    lo, hi = container.cavity.bounds
     xy = rng.uniform(lo[:2], hi[:2], size=(count, 2))
     ok = np.ones(count, dtype=bool)
     for z in heights:
@@ -73,7 +74,7 @@ def _drop_candidates(rng: np.random.Generator, container: Container, radius: flo
 def _cavity_candidates(rng: np.random.Generator, container: Container, radius: float, count: int) -> np.ndarray:
     """Ball centres (object frame, xy only) where a ball fits in the cavity, clear of every
     piece from 2 mm above the cavity's floor up to the rim."""
-    margin, floor, rim = radius + 0.001, float(container.cavity.vertices[:, 2].min()), container.rim_height
+    margin, floor, rim = radius + 0.001, float(container.cavity.bounds[0][2]), container.rim_height
     return _clear_spots(rng, container, count, margin, (floor + margin + 1e-4, rim - margin - 1e-4),
                         (floor + margin + 0.001, rim))
 
@@ -91,11 +92,11 @@ def _ball_starts(rng: np.random.Generator, config: WorldConfig, container: Conta
     start = "drop"
     if len(candidates) == 0:
         candidates = _cavity_candidates(rng, container, r, 4096)
-        floor = float(container.cavity.vertices[:, 2].min())
+        floor = float(container.cavity.bounds[0][2])
         # From just above the floor to just below the rim, raised as for drops when crowded.
         start, base, lo, hi = "inside", floor + r + 0.002, 0.0, max(0.0, container.rim_height - floor - 2 * r - 0.004)
     if len(candidates) == 0:
-        raise ValueError(f"{container.name}: no place for a ball of radius {r} m in its opening or its cavity")
+        raise SceneError(f"{container.name}: no place for a ball of radius {r} m in its opening or its cavity")
     placed: list[np.ndarray] = []
     for k in range(config.num_balls):
         # Raise the height window a little after each failed sweep, so many balls always fit.
@@ -107,7 +108,7 @@ def _ball_starts(rng: np.random.Generator, config: WorldConfig, container: Conta
                 placed.append(point)
                 break
         else:
-            raise ValueError(f"cannot place ball {k + 1} of {config.num_balls}")
+            raise SceneError(f"{container.name}: no place for ball {k + 1} of {config.num_balls} in its opening or its cavity")
     return np.array(placed).reshape(-1, 3), start
 
 
@@ -135,7 +136,9 @@ def container_for(config: WorldConfig, episode_seed: int, cache_dir: Path | None
         handle = config.object_handle_frame
         frame = None if handle is None else Pose(handle[:3], handle[3:]).matrix()
         return load_external(config.object_mesh, config.object_scale, config.object_upright_rpy_deg,
-                             handle_frame=frame, cache_dir=cache_dir)
+                             object_class=config.object_class, handle_frame=frame, up_axis=config.object_up_axis,
+                             decomposition=config.decomposition, coacd_threshold=config.coacd_threshold,
+                             vhacd_resolution=config.vhacd_resolution, cache_dir=cache_dir)
     index = episode_seed if config.object_instance is None else config.object_instance
     return split_container(config.object_split, config.object_class, index)
 

@@ -27,6 +27,7 @@ from scipy.spatial.transform import Rotation
 from ballpit.datasets import shapes
 from ballpit.datasets.cache import default_cache_dir, digest, write_once
 from ballpit.datasets.containers import Container
+from ballpit.errors import SceneError
 from ballpit.log.types import EpisodeOutcome, JointState, JointTrajectory, Pose, PoseSet
 from ballpit.pipeline.robot import ARM_JOINTS, FINGER_JOINTS, FINGER_LINKS, HAND_LINK, JOINTS, MAX_FINGER_TRAVEL, panda_urdf_path
 from ballpit.record.config import WorldConfig, ball_pit_boxes
@@ -183,7 +184,10 @@ class World:
 
     def _load_container(self) -> tuple[int, np.ndarray]:
         c, k = self.client, self.container
-        shape = self._container_collision_shape()
+        try:
+            shape = self._container_collision_shape()
+        except p.error as err:
+            raise SceneError(f"PyBullet could not build the collision shape of {k.name}: {err}") from None
         visual = self._mesh_file("visual", shapes.obj_text([k.visual_mesh()]))
         vis = p.createVisualShape(p.GEOM_MESH, fileName=visual, rgbaColor=k.rgba, physicsClientId=c)
         mp = k.mass_properties

@@ -1,0 +1,197 @@
+"""Containers from meshes a user brings: the cavity from ray casts, the up axis, units, the
+decomposition (CoACD and VHACD, cached), the real-style corpus, and `ballpit datasets inspect`."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from ballpit.datasets import external
+from ballpit.datasets.cavity import RayCaster, cavity_from_mesh
+from ballpit.datasets.containers import make_container
+from ballpit.datasets.corpus import SPECS, make_mesh, write_corpus
+from ballpit.datasets.external import ExternalMeshError, decompose, detect_up_axis, load_external, upright_mesh
+from ballpit.errors import SceneError
+from ballpit.record.config import WorldConfig
+from ballpit.record.world import World
+
+BALLPIT = str(Path(sys.executable).with_name("ballpit"))
+
+
+def open_cup(radius: float, height: float, segments: int = 24, handle: bool = False) -> trimesh.Trimesh:
+    """A single-surface cup: a wall with no thickness and a floor, open at the top; optionally a
+    closed box handle beside it (its inside is enclosed all round, but closed above)."""
+    theta = np.arange(segments) * 2 * np.pi / segments
+    ring = np.column_stack([radius * np.cos(theta), radius * np.sin(theta)])
+    vertices = np.vstack([np.column_stack([ring, np.zeros(segments)]), np.column_stack([ring, np.full(segments, height)]),
+                          [[0.0, 0.0, 0.0]]])
+    faces = []
+    for j in range(segments):
+        k = (j + 1) % segments
+        faces += [[j, k, segments + k], [j, segments + k, segments + j], [2 * segments, k, j]]
+    cup = trimesh.Trimesh(vertices, np.array(faces), process=False)
+    if not handle:
+        return cup
+    box = trimesh.creation.box(extents=(0.03, 0.02, 0.05))
+    box.apply_translation((radius + 0.02, 0.0, height / 2))
+    return trimesh.util.concatenate([cup, box])
+
+
+def save(mesh: trimesh.Trimesh, path: Path) -> Path:
+    path.write_text(trimesh.exchange.obj.export_obj(mesh, include_normals=False, include_texture=False))
+    return path
+
+
+@settings(max_examples=6, deadline=None)
+@given(st.floats(0.03, 0.07), st.floats(0.05, 0.12))
+def test_a_point_counted_in_the_cavity_of_an_open_shell_is_inside_it(radius, height):
+    cup = open_cup(radius, height, segments=64, handle=True)
+    voxel = 0.003
+    cavity = cavity_from_mesh(cup, voxel)
+    # Every point of every cavity voxel (corners included) lies inside the cup: within its
+    # inscribed radius (the 64-gon's chords), above the floor, below the rim.
+    corners = cavity.centres()[:, None, :] + voxel / 2 * np.array(
+        [[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
+    corners = corners.reshape(-1, 3)
+    assert (np.hypot(corners[:, 0], corners[:, 1]) <= radius * np.cos(np.pi / 64) + 1e-9).all()
+    assert (corners[:, 2] >= 0).all() and (corners[:, 2] <= height + 1e-9).all()
+    # and most of it is found: the inside less a voxel and a half all round
+    assert cavity.volume > np.pi * (radius - 1.5 * voxel) ** 2 * (height - 3 * voxel) * 0.85
+    # Nothing of the closed handle's inside counts, nor anything above the rim.
+    assert not cavity.contains(np.array([[radius + 0.02, 0.0, height / 2], [0.0, 0.0, height + 0.01]])).any()
+    assert np.isclose(cavity.bounds[1][2], height, atol=voxel + 1e-9)
+
+
+@pytest.mark.parametrize("object_class,seed", [("mug", 3), ("basket", 5), ("bowl", 8)])
+def test_the_ray_cast_cavity_of_a_procedural_container_lies_in_its_exact_cavity(object_class, seed):
+    k = make_container(object_class, seed)
+    cavity = cavity_from_mesh(k.visual_mesh(), 0.003, k.pieces)
+    inside = cavity.centres()
+    # a voxel's centre inside means its whole cube is: check the centres against the exact
+    # cavity grown by half a voxel's diagonal
+    assert k.cavity.contains(inside, margin=0.003 * np.sqrt(3) / 2 + 1e-9).all()
+    assert cavity.volume > 0.6 * k.cavity.mesh().volume
+    # a ball that fits by the voxel cavity (margin: its radius) fits by the exact one, to a voxel
+    fits = cavity.contains(inside, margin=-0.012)
+    assert fits.any() and k.cavity.contains(inside[fits], margin=-0.012 + 0.003).all()
+
+
+def test_the_up_axis_is_detected_and_can_be_given(tmp_path):
+    mesh, _, _, _ = make_mesh("mug-tall")  # y up, as ShapeNet stores meshes
+    assert detect_up_axis(mesh, tmp_path)[0] == "+y"
+    turned = trimesh.Trimesh(-np.asarray(mesh.vertices)[:, [1, 0, 2]], mesh.faces, process=False)  # now -x up
+    assert detect_up_axis(turned, tmp_path)[0] == "-x"
+    path = save(mesh, tmp_path / "mug.obj")
+    upright, axis, detected = upright_mesh(path, cache_dir=tmp_path)
+    assert (axis, detected) == ("+y", True)
+    assert np.ptp(upright.vertices[:, 2]) == pytest.approx(0.12 + 0.0009, abs=0.002)  # its height, lip included
+    given_axis = upright_mesh(path, up_axis="z", cache_dir=tmp_path)
+    assert given_axis[1:] == ("z", False) and np.ptp(given_axis[0].vertices[:, 2]) < 0.11
+    # The old way of turning a y-up mesh still works: the turned mesh is then detected z up.
+    assert upright_mesh(path, upright_rpy_deg=(90.0, 0.0, 0.0), cache_dir=tmp_path)[1] == "+z"
+
+
+def test_a_mesh_in_millimetres_is_refused_in_one_line(tmp_path):
+    big = save(open_cup(40.0, 90.0), tmp_path / "cup-mm.obj")
+    with pytest.raises(ExternalMeshError, match=r"millimetres: try world.object_scale=0.001"):
+        load_external(big, cache_dir=tmp_path)
+    proc = subprocess.run([BALLPIT, "datasets", "inspect", str(big)], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "millimetres" in proc.stderr
+    assert "Traceback" not in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+    assert load_external(big, scale=0.001, decomposition="vhacd", cache_dir=tmp_path).height == pytest.approx(0.09, abs=0.002)
+
+
+def test_a_decomposition_is_computed_once_and_its_cavity_lies_in_the_meshs(tmp_path):
+    path = save(open_cup(0.04, 0.08, segments=16), tmp_path / "cup.obj")
+    k = load_external(path, decomposition="vhacd", cache_dir=tmp_path)
+    mesh = k.visual_mesh()
+    alone = cavity_from_mesh(mesh, external.cavity_voxel(mesh))
+    assert alone.inside.shape == k.cavity.inside.shape and not (k.cavity.inside & ~alone.inside).any()
+    assert np.isclose(k.rim_height, 0.08, atol=external.cavity_voxel(mesh))
+    again = decompose(mesh, "vhacd", cache_dir=tmp_path)
+    assert again.cached and len(list((tmp_path / "external").glob("*.npz"))) == 2  # the pieces, the up axis
+    assert all(np.array_equal(a.vertices, b.vertices) and np.array_equal(a.faces, b.faces)
+               for a, b in zip(k.pieces, again.pieces))
+    assert np.array_equal(again.cavity.inside, k.cavity.inside)
+    assert np.array_equal(again.mass_properties(1000.0).inertia, k.mass_properties.inertia)
+
+
+@pytest.mark.slow
+def test_coacd_keeps_the_cavity_of_an_open_shell_and_it_holds_a_ball(tmp_path):
+    path = save(open_cup(0.04, 0.08, segments=16), tmp_path / "cup.obj")
+    k = load_external(path, coacd_threshold=0.2, cache_dir=tmp_path)
+    mesh = k.visual_mesh()
+    assert k.cavity.volume > 0.6 * cavity_from_mesh(mesh, external.cavity_voxel(mesh)).volume
+    assert dict(k.info)["decomposition"].startswith("coacd")
+    with World.build(WorldConfig(num_balls=1), k, 3, cache_dir=tmp_path) as world:
+        world.settle(max_s=3.0)
+        assert world.balls_in_container().all() and world.container_tilt() < 0.05
+
+
+def test_a_solid_mesh_has_no_cavity_and_is_a_scene_error(tmp_path):
+    box = save(trimesh.creation.box(extents=(0.08, 0.08, 0.06)), tmp_path / "brick.obj")
+    with pytest.raises(SceneError, match="no cavity"):
+        load_external(box, decomposition="vhacd", cache_dir=tmp_path)
+
+
+def test_the_corpus_is_real_style(tmp_path):
+    entries = write_corpus(tmp_path)
+    assert len(entries) == len(SPECS) + 1 and entries[-1].path.endswith("mug.urdf")
+    sizes = [e.size_m for e in entries[:-1]]
+    assert min(sizes) < 0.12 and max(sizes) >= 0.33 - 1e-9
+    assert {e.object_class for e in entries} == {"mug", "basket", "bowl"}
+    for entry in entries[:-1]:
+        raw = trimesh.load(entry.path, force="mesh", process=False)
+        merged = trimesh.Trimesh(raw.vertices, raw.faces)  # what a tool that repairs would see
+        assert not merged.is_watertight and not merged.is_winding_consistent
+        assert len(raw.vertices) == 3 * len(raw.faces)  # a triangle soup
+        # The handle frame is where the world's object frame puts the handle: on the mesh
+        # (the origin between the fingers, within the handle's half thickness of its surface).
+        mesh, axis, _ = upright_mesh(entry.path, cache_dir=tmp_path)
+        assert axis == "+y"
+        origin = np.array(entry.handle_frame[:3])
+        assert RayCaster(mesh).distance(origin[None])[0] < 0.008
+
+
+def test_inspect_reports_a_usable_mesh_and_writes_a_recording(tmp_path):
+    rrd = tmp_path / "mug.rrd"
+    proc = subprocess.run([BALLPIT, "datasets", "inspect", str(external_mug()), "world.decomposition=vhacd", "--save",
+                           str(rrd)], capture_output=True, text=True, timeout=300,
+                          env={**_env(), "BALLPIT_CACHE_DIR": str(tmp_path)})
+    assert proc.returncode == 0, proc.stderr
+    out = proc.stdout
+    assert "up axis     +z (detected)" in out and "pieces      " in out and "vhacd" in out
+    assert "ball        stays inside" in out and "settled     upright" in out and "verdict     usable" in out
+    assert "handle      beside the body" in out
+    assert rrd.stat().st_size > 10_000
+
+
+def external_mug() -> Path:
+    import pybullet_data
+
+    return Path(pybullet_data.getDataPath()) / "objects" / "mug.urdf"
+
+
+def _env() -> dict[str, str]:
+    import os
+
+    return dict(os.environ)
+
+
+def test_a_run_on_a_mesh_with_no_cavity_goes_on_and_counts_its_invalid_scenes(tmp_path):
+    brick = save(trimesh.creation.box(extents=(0.08, 0.08, 0.06)), tmp_path / "brick.obj")
+    out = tmp_path / "run"
+    proc = subprocess.run([BALLPIT, "record", "eval", "--object", "mug", "--episodes", "2", "--out", str(out),
+                           f"world.object_mesh={brick}", "world.decomposition=vhacd"], capture_output=True, text=True,
+                          timeout=300, env={**_env(), "BALLPIT_CACHE_DIR": str(tmp_path / "cache")})
+    assert proc.returncode == 0, proc.stderr
+    assert "Traceback" not in proc.stderr + proc.stdout
+    assert proc.stdout.count("FAILED (scene_invalid)") == 2
+    assert "0/2 succeeded (2 failed as scene_invalid: the scene could not be made)" in proc.stdout
