@@ -28,6 +28,7 @@ from scipy.spatial.transform import Rotation
 from ballpit.analysis import failures as f
 from ballpit.analysis.table import episode_row, read_topics, signals_of
 from ballpit.config import Config
+from ballpit.errors import SceneError
 from ballpit.log import events as ev
 from ballpit.log import topics
 from ballpit.log import types as t
@@ -37,7 +38,7 @@ from ballpit.pipeline.grasping.stage import GraspResult
 from ballpit.pipeline.kinematics.stage import KinematicsPlan, plan_pour
 from ballpit.pipeline.perception.stage import PerceptionResult
 from ballpit.record.monitor import EpisodeMonitor, Observation
-from ballpit.record.runner import OBJECTS_RATE_HZ, _crashed, log_quality
+from ballpit.record.runner import OBJECTS_RATE_HZ, _crashed, _scene_invalid, log_quality
 from ballpit.stages.call import call_stage
 from ballpit.stages.table import STAGES
 
@@ -90,6 +91,7 @@ class Episode:
     end: float = 40.0
     crash: str = ""  # the episode raised after the stages (the runner's crash record)
     killed: bool = False  # cut at the last stage boundary before the outcome, like a killed writer
+    scene_invalid: str = ""  # the runner could not make the scene: no stages, its event and the outcome
 
 
 def case(**changes) -> Episode:
@@ -219,6 +221,10 @@ def write_episode(path: Path, ep: Episode = Episode()) -> Path:
     rng = np.random.default_rng(1)
     log = EpisodeWriter(path, card, Config().to_json())
     log.metadata("models", {"lndf_weights_sha256": WEIGHTS, "demos_sha256": "cd" * 32})
+    if ep.scene_invalid:  # the runner's record of a scene it could not make: no stages ran
+        _scene_invalid(log, 0.0, SceneError(ep.scene_invalid), len(ep.balls))
+        log.close()
+        return path
     for camera in ("left", "front", "right"):
         log.camera_frame(make_frame(rng, camera, stamp=STAGE_STAMP))
     log.stage_boundary()
@@ -239,6 +245,8 @@ IK_POUR = Planned(ev.IK_NOT_CONVERGED, "pour", "error", "IK did not reach the po
 
 # name: (episode, primary, secondary, a phrase the evidence must contain)
 CASES = {
+    "scene_invalid": (case(scene_invalid="mug-x: no place for a ball of radius 0.012 m in its opening or its cavity"),
+                      f.SCENE_INVALID, (), "scene invalid: mug-x: no place for a ball"),
     "killed": (case(killed=True), f.TIMEOUT_OR_CRASH, (), "no outcome"),
     "stage_raised": (case(statuses={"perception": "ok", "grasping": "error", "kinematics": "ok"}, error="boom"),
                      f.TIMEOUT_OR_CRASH, (), "grasping stage raised: RuntimeError: boom"),

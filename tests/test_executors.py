@@ -238,11 +238,17 @@ def test_ray_worker_errors_reach_the_driver_as_themselves(ray, tmp_path, config,
         list(executor.run(config, [(SPECS[0], tmp_path / "elsewhere" / "episodes" / "x.mcap")]))
     assert "\n" not in str(err.value)
     assert not ray.is_initialized()
-    # in a worker's set-up: resources it cannot load
+    # in a worker's set-up: resources it cannot load (a run checks the files first, so the
+    # executor is driven directly here)
     broken = Config().override([*overrides, f"grasping.weights={tmp_path / 'missing.safetensors'}"])
+    (tmp_path / "run").mkdir()
     with pytest.raises(UserError, match="no weights file at"):
-        record_run(tmp_path / "run", broken, SPECS[:1], progress=False, executor=RayExecutor(ray_cluster, workers=1))
+        list(RayExecutor(ray_cluster, workers=1).run(broken, [(SPECS[0], tmp_path / "run" / "x.mcap")]))
     assert not ray.is_initialized() and _reachable(ray_cluster)
+    # a run refused by those checks lets go of the cluster its executor joined, and writes nothing
+    with pytest.raises(UserError, match="no weights file at"):
+        record_run(tmp_path / "refused", broken, SPECS[:1], progress=False, executor=RayExecutor(ray_cluster, workers=1))
+    assert not ray.is_initialized() and not (tmp_path / "refused").exists()
 
 
 def test_make_executor():

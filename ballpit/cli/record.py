@@ -68,10 +68,19 @@ def _print_outcomes(out: Path, index) -> None:
     for row in table.itertuples():
         verdict = "success" if row.success else f"FAILED ({row.failure_mode})"
         typer.echo(f"{row.episode_id:<28} {row.object_class:<7} {verdict:<34} {row.path}")
-    typer.echo(f"\n{int(table['success'].sum()) if len(table) else 0}/{len(table)} succeeded; index: {out / 'index.parquet'}")
+    typer.echo(f"\n{_summary(table)}; index: {out / 'index.parquet'}")
     if len(table):
         first = table.iloc[0]["path"]
         typer.echo(f"inspect one in Rerun:  ballpit replay view {first} --save {Path(first).with_suffix('.rrd')}")
+
+
+def _summary(table) -> str:
+    """How many succeeded, and how many scenes could not be made (those are failures too)."""
+    if table.empty:
+        return "0/0 succeeded"
+    line = f"{int(table['success'].sum())}/{len(table)} succeeded"
+    invalid = int((table["failure_mode"] == "scene_invalid").sum())
+    return line + (f" ({invalid} failed as scene_invalid: the scene could not be made)" if invalid else "")
 
 
 @app.command("eval")
@@ -175,9 +184,11 @@ def evaluate(
     # before the heavy imports below: a wrong executor setting is refused at once
     run_executor = make_executor(kind, workers, ray)
 
-    from ballpit.analysis.report import write_report
+    from ballpit.analysis.report import render_report
+    from ballpit.analysis.table import episode_table
     from ballpit.record.run import record_run
 
-    index = record_run(out, cfg, specs, executor=run_executor, on_plan=_say_plan)
-    typer.echo(f"{int(index['success'].sum()) if len(index) else 0}/{len(index)} succeeded")
-    typer.echo(f"report: {write_report(out, out / 'report', overwrite=True)}")
+    record_run(out, cfg, specs, executor=run_executor, on_plan=_say_plan)
+    table = episode_table(out)  # the report's table: failure modes, scene_invalid counted
+    typer.echo(_summary(table))
+    typer.echo(f"report: {render_report(table, out, out / 'report')}")

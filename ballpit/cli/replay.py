@@ -166,14 +166,16 @@ def replay_rerun(
     With a run directory, exit status 1 says that some re-runs could not be made (each is listed)."""
     _check_stage(stage)
     if source.is_dir():
-        from ballpit.analysis.select import Selection, select_episodes
-        from ballpit.replay.rerun import rerun_batch
-
         if failed == all_:
             raise UserError("with a run directory, say which episodes: --failed or --all")
         if out is not None and out.exists() and not out.is_dir():
             raise UserError(f"--out {out} is a file: give a directory for the derived logs of a run")
-        paths = [Path(p) for p in select_episodes(source, Selection("failed" if failed else "all"))["path"]]
+        from ballpit.analysis.select import Selection, select_episodes
+        from ballpit.analysis.table import log_paths
+        from ballpit.replay.rerun import rerun_batch
+
+        # --all reads no log here (each re-run opens its own); --failed reads the index or the logs
+        paths = [Path(p) for p in select_episodes(source, Selection("failed"))["path"]] if failed else log_paths(source)
         results = rerun_batch(paths, stage, overrides or [], out or source / f"rerun-{stage}", workers)
         for item in results:
             verdict = "ERROR    " if item.status == "error" else "identical" if item.identical else "CHANGED  "

@@ -191,6 +191,13 @@ class RayExecutor:
                 ray.shutdown()
                 self._owned = False
 
+    def close(self) -> None:
+        """Let go of the Ray session this executor opened (its constructor joins a cluster at
+        once), for a run refused before `run`; `run` closes it itself."""
+        if self._owned:
+            _import_ray().shutdown()
+            self._owned = False
+
     def _connect(self, ray) -> None:
         """Join the cluster at the address, or start a local instance, unless a session is open."""
         if ray.is_initialized():

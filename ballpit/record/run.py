@@ -13,6 +13,7 @@ the log of the one that was cut (kept beside it, never deleted) and records it a
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 from collections.abc import Callable, Iterable
@@ -25,12 +26,13 @@ from tqdm import tqdm
 
 from ballpit.config import Config
 from ballpit.datasets.splits import SPLIT_CLASSES
-from ballpit.errors import UserError
+from ballpit.errors import SceneError, UserError
 from ballpit.log import topics
 from ballpit.log.reader import EpisodeReader
 from ballpit.log.recover import recover
 from ballpit.record.executors import Executor, SerialExecutor, Task, record_episode
 from ballpit.record.runner import EpisodeSpec
+from ballpit.record.scene import container_for
 from ballpit.stages.preflight import check_files
 from ballpit.stages.resources import Resources
 
@@ -222,6 +224,15 @@ def write_index(out: Path, rows: list[dict]) -> pd.DataFrame:
     return frame
 
 
+def _prepare_container(config: Config) -> None:
+    """Read and decompose an external mesh once, here, before any worker: a mesh the user must
+    fix (unreadable, in millimetres) stops the run at once with one line, and the workers find
+    its pieces in the cache instead of each computing them."""
+    if config.world.object_mesh:
+        with contextlib.suppress(SceneError):  # no usable container: every episode logs that as its failure
+            container_for(config.world, 0)
+
+
 def record_run(
     out: Path,
     config: Config,
@@ -244,10 +255,17 @@ def record_run(
     from the log; `extra` goes into run.json. The index is rewritten after every episode, so an interrupted run loses nothing
     finished, and it lists every finished episode of the run."""
     out = Path(out)
-    check_classes(config, [s.object_class for s in specs])
-    if resources is None:
-        check_files(config)
-    plan = prepare_run_dir(out, config, specs, extra)
+    try:
+        check_classes(config, [s.object_class for s in specs])
+        if resources is None:
+            check_files(config)
+        _prepare_container(config)
+        plan = prepare_run_dir(out, config, specs, extra)
+    except BaseException:
+        close = getattr(executor, "close", None)  # a Ray executor holds a session from its constructor
+        if close is not None:
+            close()
+        raise
     if on_plan is not None:
         on_plan(plan)
     specs = plan.specs
