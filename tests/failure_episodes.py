@@ -63,6 +63,16 @@ class Recipe:
     grasp: Callable[..., object] | None = None  # in place of the grasp stage
     object_class: str = "mug"
     index: int = 0
+    mesh: Callable[[Path], Path] | None = None  # writes the container's mesh into a directory; world.object_mesh
+
+
+def brick(directory: Path) -> Path:
+    """A solid box 8 x 8 x 6 cm as a user's container mesh: no cavity, so no place for a ball."""
+    import trimesh
+
+    path = directory / "brick.obj"
+    path.write_text(trimesh.exchange.obj.export_obj(trimesh.creation.box(extents=(0.08, 0.08, 0.06))))
+    return path
 
 
 RECIPES: dict[str, Recipe] = {
@@ -84,6 +94,7 @@ RECIPES: dict[str, Recipe] = {
                                moved_grasp(turn_deg=90.0, axis="x")),
     "pour_30_degrees": Recipe(f.POUR_MISSED_PIT, "0 of 1 balls in the pit after the pour", ("kinematics.pour_angle_deg=30", "episode.duration_s=20")),
     "no_balls": Recipe(f.UNEXPLAINED, "no rule matched", ("world.num_balls=0", "episode.duration_s=20")),
+    "solid_container": Recipe(f.SCENE_INVALID, "no cavity that holds a ball", ("world.decomposition=vhacd",), mesh=brick),
     "poured": Recipe("", "", ("episode.duration_s=20",)),  # a success: the same scene, nothing changed
 }
 # The first recipe of each mode: one real failure per mode.
@@ -93,8 +104,10 @@ for _name, _recipe in RECIPES.items():
         ONE_PER_MODE.setdefault(_recipe.mode, _name)
 
 
-def recipe_config(recipe: Recipe) -> Config:
-    return Config().override([*ORACLES, *recipe.overrides])
+def recipe_config(recipe: Recipe, directory: Path | None = None) -> Config:
+    """The recipe's config; a recipe with a mesh writes it into `directory`."""
+    mesh = [f"world.object_mesh={recipe.mesh(directory)}"] if recipe.mesh is not None and directory is not None else []
+    return Config().override([*ORACLES, *recipe.overrides, *mesh])
 
 
 def record_failure(path: Path, name: str, resources: Resources, recipe: Recipe | None = None) -> Path:
@@ -102,7 +115,7 @@ def record_failure(path: Path, name: str, resources: Resources, recipe: Recipe |
     recipe = recipe or RECIPES[name]
     spec = dataclasses.replace(eval_specs(recipe.object_class, recipe.index + 1, seed=5)[recipe.index], episode_id=f"fail-{name}")
     replacements = {"grasping": recipe.grasp} if recipe.grasp is not None else {}
-    run_episode(spec, recipe_config(recipe), resources, path, replacements=replacements)
+    run_episode(spec, recipe_config(recipe, path.parent), resources, path, replacements=replacements)
     return path
 
 

@@ -18,7 +18,7 @@ from ballpit.log import topics
 from ballpit.log import types as t
 from ballpit.log.reader import EpisodeReader
 from ballpit.pipeline.kinematics.pour_point import opening_height, pour_point
-from ballpit.record.executors import SerialExecutor
+from ballpit.record.executors import SerialExecutor, record_episode
 from ballpit.record.run import eval_specs, finished, record_run
 from ballpit.record.runner import run_episode
 from ballpit.stages.table import PIPELINE
@@ -101,9 +101,9 @@ def test_resume_skips_finished_and_redoes_the_cut_one(tmp_path, config, resource
     calls = []
 
     class Counting(SerialExecutor):
-        def run(self, cfg, jobs):
+        def run(self, cfg, jobs, task=record_episode):
             calls.extend(spec.episode_id for spec, _ in jobs)
-            yield from super().run(cfg, jobs)
+            yield from super().run(cfg, jobs, task)
 
     index = record_run(out, config, eval_specs("mug", 2, seed=3), progress=False, executor=Counting(resources))
     assert calls == [cut.stem]

@@ -67,6 +67,7 @@ EVIDENCE: dict[str, tuple[str, ...]] = {
     f.BALL_LOST_BEFORE_POUR: _BALLS,
     f.POUR_MISSED_PIT: _BALLS,
     f.UNEXPLAINED: (),
+    f.SCENE_INVALID: (),  # no scene was made: the verdict's label says why
 }
 LABEL = "world/verdict/label"
 
@@ -416,6 +417,7 @@ DRAWERS = {
     f.BALL_LOST_BEFORE_POUR: (_ball_evidence,),
     f.POUR_MISSED_PIT: (_ball_evidence,),
     f.UNEXPLAINED: (),
+    f.SCENE_INVALID: (),
 }
 
 
