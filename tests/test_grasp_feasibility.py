@@ -79,6 +79,13 @@ def _random_rotation(a, b, c) -> torch.Tensor:
     return torch.tensor(Rotation.from_euler("zyx", [a, b, c]).as_matrix(), dtype=torch.float32)
 
 
+def _grown(config, d: float):
+    """`config` with the box between the fingers `d` (m) larger on every side."""
+    (y0, y1), (z0, z1) = config.finger_y, config.between_z
+    return config.model_copy(update={"finger_half_width": config.finger_half_width + d, "finger_y": (y0 + d, y1),
+                                     "between_z": (z0 - d, z1 + d)})
+
+
 @settings(max_examples=40, deadline=None)
 @given(
     st.floats(-math.pi, math.pi), st.floats(-1.5, 1.5), st.floats(-math.pi, math.pi),
@@ -93,7 +100,11 @@ def test_the_verdict_does_not_change_when_robot_scene_and_grasp_turn_together(a,
     before = feasibility.check(cloud, r, t, CFG)
     after = feasibility.check(cloud @ turn.T, turn @ r, t @ turn.T, CFG)
     assert after.collisions.item() == before.collisions.item()
-    assert after.between.item() == before.between.item()
+    # Points of the plate's grid that lie on the box between the fingers may fall either side of
+    # it after the turn's rounding: the count must lie between those of the box 10 um smaller and
+    # 10 um larger, evaluated before the turn.
+    inner, outer = (feasibility.check(cloud, r, t, _grown(CFG, d)).between.item() for d in (-1e-5, 1e-5))
+    assert inner <= after.between.item() <= outer and inner <= before.between.item() <= outer
     assert after.below_floor.item() == pytest.approx(before.below_floor.item(), abs=1e-5)
     # The reach test compares cosines with thresholds: allow disagreement only at the boundary.
     if after.reachable.item() != before.reachable.item():
