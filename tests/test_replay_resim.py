@@ -47,3 +47,16 @@ def test_resim_with_the_grasp_of_another_log(tmp_path, resources):
     assert fixed.last(topics.GRASP_POSE) != EpisodeReader(original).last(topics.GRASP_POSE)
     assert not report.same_trajectory
     assert fixed.metadata["provenance"]["grasp_from"] == str(rerun)
+
+
+def test_a_resim_that_runs_shorter_says_how_many_samples_each_has(tmp_path, resources):
+    """A re-simulation that ends earlier (here a shorter duration; in use, one that stops once
+    settled against one that ran on) compares the samples both have, and says the counts."""
+    spec = eval_specs("mug", 1, seed=21)[0]
+    original = tmp_path / "original.mcap"
+    run_episode(spec, Config().override(SHORT), resources, original)
+    report = resim(original, ["episode.duration_s=5"], tmp_path / "short.mcap", resources=resources)
+    old, new = report.joint_samples
+    assert old > new > 0 and not report.same_trajectory
+    assert report.joint_max_abs_diff == 0.0  # the same steps up to the earlier end
+    assert f"differs: {old} samples against {new}, max 0 rad over the first {new}" in report.lines()[-1]

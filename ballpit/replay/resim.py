@@ -34,8 +34,9 @@ class ResimReport:
     success: bool
     original_balls_in_pit: int
     balls_in_pit: int
-    joint_max_abs_diff: float  # rad, over the measured joints at every logged sample
+    joint_max_abs_diff: float  # rad, over the measured joints at every sample both logged
     same_trajectory: bool
+    joint_samples: tuple[int, int] = (0, 0)  # samples of the source's trajectory and the new one's
 
     def lines(self) -> list[str]:
         def verdict(ok: bool) -> str:
@@ -43,6 +44,10 @@ class ResimReport:
 
         change = "unchanged" if self.success == self.original_success else "CHANGED"
         traj = "identical" if self.same_trajectory else f"differs (max {self.joint_max_abs_diff:.3g} rad)"
+        if self.joint_samples[0] != self.joint_samples[1]:  # e.g. one stopped once settled, the other ran on
+            old, new = self.joint_samples
+            traj = (f"differs: {old} samples against {new}, max {self.joint_max_abs_diff:.3g} rad over the first "
+                    f"{min(old, new)}")
         return [
             f"re-simulated {self.source} -> {self.out}",
             (f"  outcome: {verdict(self.original_success)} -> {verdict(self.success)} ({change}); "
@@ -87,13 +92,11 @@ def resim(
     original = log.last(topics.OUTCOME)
     a, b = _joints(log), _joints(EpisodeReader(out))
     same = a.shape == b.shape and a.tobytes() == b.tobytes()
-    if a.shape != b.shape:
-        diff = float("inf")
-    else:
-        diff = float(np.max(np.abs(a - b))) if a.size else 0.0
+    n = min(len(a), len(b))
+    diff = float(np.max(np.abs(a[:n] - b[:n]))) if n and a.shape[1:] == b.shape[1:] else (0.0 if not n else float("inf"))
     return ResimReport(
         source, out,
         original.success if original else False, summary.outcome.success,
         original.balls_in_pit if original else 0, summary.outcome.balls_in_pit,
-        diff, same,
+        diff, same, (len(a), len(b)),
     )
