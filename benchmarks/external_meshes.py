@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ballpit.analysis.stats import wilson_interval
 from ballpit.config import Config
 from ballpit.datasets.cavity import cavity_from_mesh
 from ballpit.datasets.corpus import write_corpus
@@ -122,7 +123,8 @@ def main() -> None:
             total[0] += row["success"]
             total[1] += row["episodes"]
     for (method, cls), (ok, n) in sorted(by_class.items()):
-        print(f"{method} {cls}: {ok}/{n} poured ({100 * ok / n:.0f} %)")
+        low, high = wilson_interval(ok, n)
+        print(f"{method} {cls}: {ok}/{n} poured ({100 * ok / n:.0f} %, Wilson 95 % [{100 * low:.1f}, {100 * high:.1f}] %)")
     loads = [row["load_s"] for row in rows if "load_s" in row]
     if loads:
         print(f"second load: max {max(loads):.3f} s (floor 0.5 s)")
