@@ -3,6 +3,7 @@ decomposition (CoACD and VHACD, cached), the real-style corpus, and `ballpit dat
 
 from __future__ import annotations
 
+import dataclasses
 import subprocess
 import sys
 from pathlib import Path
@@ -19,7 +20,8 @@ from ballpit.datasets.containers import make_container
 from ballpit.datasets.corpus import SPECS, make_mesh, write_corpus
 from ballpit.datasets.external import ExternalMeshError, decompose, detect_up_axis, load_external, upright_mesh
 from ballpit.errors import SceneError
-from ballpit.record.config import WorldConfig
+from ballpit.record.cameras import capture
+from ballpit.record.config import CamerasConfig, WorldConfig
 from ballpit.record.world import World
 
 BALLPIT = str(Path(sys.executable).with_name("ballpit"))
@@ -133,6 +135,23 @@ def test_coacd_keeps_the_cavity_of_an_open_shell_and_it_holds_a_ball(tmp_path):
     with World.build(WorldConfig(num_balls=1), k, 3, cache_dir=tmp_path) as world:
         world.settle(max_s=3.0)
         assert world.balls_in_container().all() and world.container_tilt() < 0.05
+
+
+@pytest.mark.slow
+def test_a_single_surface_mesh_renders_the_same_whichever_way_its_faces_point(tmp_path):
+    # PyBullet's renderer culls back faces: drawn one side only, a wall with no thickness would
+    # show the cameras a different set of triangles (and holes) with its faces turned round.
+    path = save(open_cup(0.04, 0.08, segments=16), tmp_path / "cup.obj")
+    k = load_external(path, coacd_threshold=0.2, cache_dir=tmp_path)
+    mesh = k.visual_mesh()
+    turned = dataclasses.replace(k, visual=trimesh.Trimesh(mesh.vertices, np.asarray(mesh.faces)[:, ::-1], process=False))
+    masks = []
+    for container in (k, turned):
+        with World.build(WorldConfig(num_balls=1), container, 3, cache_dir=tmp_path) as world:
+            masks.append([frame.gt_mask == world.container_body for frame in capture(world, CamerasConfig())])
+    for as_given, turned_round in zip(*masks):
+        assert as_given.sum() > 500
+        assert (as_given & turned_round).sum() / (as_given | turned_round).sum() > 0.98
 
 
 def test_a_solid_mesh_has_no_cavity_and_is_a_scene_error(tmp_path):

@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 import pybullet as p
 import pybullet_data
+import trimesh
 from scipy.spatial.transform import Rotation
 
 from ballpit.datasets import shapes
@@ -188,7 +189,16 @@ class World:
             shape = self._container_collision_shape()
         except p.error as err:
             raise SceneError(f"PyBullet could not build the collision shape of {k.name}: {err}") from None
-        visual = self._mesh_file("visual", shapes.obj_text([k.visual_mesh()]))
+        mesh = k.visual_mesh()
+        if k.visual is not None:
+            # A given mesh may have single-surface walls and faces any way round, and PyBullet's
+            # renderer culls back faces: seen from one side, such a wall has holes wherever a
+            # triangle faces away (measured: one triangle, 365 pixels from its front, 0 from its
+            # back), and the cameras see through it. Each face twice, once each way round, draws
+            # it from both sides. (Procedural pieces are closed hulls, their back faces hidden.)
+            faces = np.asarray(mesh.faces)
+            mesh = trimesh.Trimesh(mesh.vertices, np.vstack([faces, faces[:, ::-1]]), process=False)
+        visual = self._mesh_file("visual", shapes.obj_text([mesh]))
         vis = p.createVisualShape(p.GEOM_MESH, fileName=visual, rgbaColor=k.rgba, physicsClientId=c)
         mp = k.mass_properties
         moments, axes = _principal_frame(mp.inertia)
