@@ -279,6 +279,16 @@ def test_balls_resting_in_the_container_are_not_part_of_it():
     assert foreign_pixels(PerceptionConfig()) == 0
 
 
+def test_a_ball_alone_in_a_wide_container_is_not_taken_for_the_container():
+    # The walls of a container whose floor lies flush with the table (a scanned mesh's
+    # zero-thickness floor is segmented away with the table) and a ball alone in its middle: the
+    # ball's cluster is the one nearest the prior, and it is all ball.
+    frames, target = build_scene(slabs=TRAY_SLABS[1:], balls=((0.497, 0.0, BALL_RADIUS),), size=(640, 480))
+    result = perceive(frames, "a tray", PerceptionConfig(), seed=0)
+    assert result.ok, result.reason
+    assert min(quality.mask_ious(result.masks, frames, target).values()) >= 0.9
+
+
 def test_the_crop_drops_a_stray_mask_pixel_far_behind_the_object(tray_scene):
     # Fig. 8 of the paper: a mask pixel off the object sees the floor far behind it.
     frames, target = tray_scene

@@ -102,6 +102,12 @@ def voxel_components(xyz: np.ndarray, voxel: float) -> np.ndarray:
 
 def choose_component(xyz: np.ndarray, height: np.ndarray, labels: np.ndarray, config: GeometricConfig) -> int:
     """The label of the component the workspace prior calls the container."""
+    return int(rank_components(xyz, height, labels, config)[0])
+
+
+def rank_components(xyz: np.ndarray, height: np.ndarray, labels: np.ndarray, config: GeometricConfig) -> np.ndarray:
+    """The labels of the components that may be the container (at least `min_cluster_points`,
+    standing on the floor), the one nearest the workspace prior first."""
     count = np.bincount(labels)
     centre = np.stack([np.bincount(labels, xyz[:, i]) for i in range(2)], axis=1) / np.maximum(count, 1)[:, None]
     base = np.full(len(count), np.inf)
@@ -114,7 +120,8 @@ def choose_component(xyz: np.ndarray, height: np.ndarray, labels: np.ndarray, co
             f"within {config.workspace_radius} m of {config.expected_position}"
         )
     distance = np.linalg.norm(centre - np.asarray(config.expected_position[:2]), axis=1)
-    return int(np.argmin(np.where(eligible, distance, np.inf)))
+    order = np.argsort(np.where(eligible, distance, np.inf), kind="stable")  # ties: the lower label, as argmin
+    return order[eligible[order]]
 
 
 def segment(frames: list[CameraFrame], config: GeometricConfig, rng: np.random.Generator) -> list[CameraSegmentation]:
@@ -128,10 +135,19 @@ def segment(frames: list[CameraFrame], config: GeometricConfig, rng: np.random.G
     if len(chosen) == 0:
         raise PerceptionFailure(f"nothing above the floor {where}")
     labels = voxel_components(pooled.xyz[chosen], config.cluster_voxel_size)
-    target = choose_component(pooled.xyz[chosen], height[chosen], labels, config)
-    container = chosen[labels == target]
-    if config.ball_radius > 0.0:
-        container = container[~_in_balls(frames, pooled, container, config)]
+    # The nearest component, less the balls in it; one that is nothing but a ball (a ball alone
+    # on a container's floor that lies flush with the table, as a scanned mesh's does) is passed
+    # over for the next. None left with points: the nearest one's remains, as they are.
+    container = np.zeros(0, dtype=np.int64)
+    for k, target in enumerate(rank_components(pooled.xyz[chosen], height[chosen], labels, config)):
+        members = chosen[labels == target]
+        if config.ball_radius > 0.0:
+            members = members[~_in_balls(frames, pooled, members, config)]
+        if k == 0:
+            container = members
+        if len(members) >= config.min_cluster_points:
+            container = members
+            break
     return [_camera_mask(frame, pooled.pixel[container[pooled.camera[container] == k]]) for k, frame in enumerate(frames)]
 
 
