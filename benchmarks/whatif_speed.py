@@ -18,6 +18,7 @@ every episode against its source) and the ratio to recording afresh.
 from __future__ import annotations
 
 import argparse
+import json
 import tempfile
 import time
 from pathlib import Path
@@ -41,6 +42,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--per-class", type=int, default=2)
     parser.add_argument("--keep", type=Path, help="keep the runs here")
+    parser.add_argument("--json", type=Path, help="write the figures here (benchmarks/ab.py reads them)")
     args = parser.parse_args()
     config = Config()
     resources = Resources.load(config)
@@ -51,11 +53,15 @@ def main() -> None:
         fresh = timed(record_run, root / "fresh", config, specs, progress=False, resources=resources) / len(specs)
         print(f"{len(specs)} episodes ({args.per_class} per class, 40 s, default pipeline)")
         print(f"recorded afresh       {fresh:6.2f} s per episode")
+        figures = {"afresh_s": fresh}
         for name, overrides in CHANGES.items():
             seconds = timed(whatif_run, root / "fresh", overrides, root / f"whatif-{name}", resources=resources, progress=False)
             per = seconds / len(specs)
             verdict = "" if name == "nothing" else f"  (budget {100 * BUDGET:.0f} %: {'ok' if per <= BUDGET * fresh else 'OVER'})"
             print(f"what-if: {name:<12} {per:6.2f} s per episode = {100 * per / fresh:5.1f} % of recording afresh{verdict}")
+            figures.update({f"whatif_{name}_s": per, f"whatif_{name}_ratio": per / fresh})
+    if args.json is not None:
+        args.json.write_text(json.dumps(figures))
 
 
 if __name__ == "__main__":

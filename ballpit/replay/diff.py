@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -137,7 +137,7 @@ def diff_topic(topic: str, old: list[Any], new: list[Any]) -> TopicDiff:
     return out
 
 
-def _expand(patterns: tuple[str, ...], logs: tuple[EpisodeReader, ...]) -> list[str]:
+def expand_topics(patterns: tuple[str, ...], logs: tuple[EpisodeReader, ...]) -> list[str]:
     names = sorted({n for log in logs for n in log.topic_names()})
     found = []
     for pattern in patterns:
@@ -154,15 +154,24 @@ def diff_topics(
 ) -> list[TopicDiff]:
     """Compare the values of every topic matching `patterns` (those `keep` selects)."""
     out = []
-    for topic in _expand(patterns, (old, new)):
+    for topic in expand_topics(patterns, (old, new)):
         a = [v for v in old.values(topic) if keep(topic, v)] if topic in old.topic_names() else []
         b = [v for v in new.values(topic) if keep(topic, v)] if topic in new.topic_names() else []
         out.append(diff_topic(topic, a, b))
     return out
 
 
-def _raw(log: EpisodeReader, topic: str) -> list[tuple[int, bytes]]:
-    return [(m.log_time, bytes(m.data)) for _, m in log.raw_messages({topic})] if topic in log.topic_names() else []
+RawTopics = dict[str, list[tuple[int, bytes]]]  # topic -> (log time, encoded bytes) of each message, in file order
+
+
+def raw_topics(log: EpisodeReader, names: Iterable[str]) -> RawTopics:
+    """The encoded messages of the topics `names` of `log`, read in one pass over the file."""
+    out: RawTopics = {name: [] for name in names}
+    present = set(out) & set(log.topic_names())
+    if present:
+        for channel, m in log.raw_messages(present):
+            out[channel.topic].append((m.log_time, bytes(m.data)))
+    return out
 
 
 def topics_identical(
@@ -170,12 +179,13 @@ def topics_identical(
     new: EpisodeReader,
     patterns: tuple[str, ...],
     keep: Callable[[str, Any], bool] = lambda topic, value: True,
+    raw: tuple[RawTopics, RawTopics] | None = None,
 ) -> bool:
     """Whether every topic matching `patterns` holds the same values in both logs (those `keep`
     selects), as `diff_topics` would say, but first on the encoded bytes: messages identical in
     time and bytes are identical values, and the values are decoded only where the bytes differ
-    (where `keep` may leave the difference out)."""
-    for topic in _expand(patterns, (old, new)):
-        if _raw(old, topic) != _raw(new, topic) and not diff_topics(old, new, (topic,), keep)[0].identical:
-            return False
-    return True
+    (where `keep` may leave the difference out). `raw`: both logs' `raw_topics`, read once for
+    several checks (each must hold every topic the patterns expand to)."""
+    names = expand_topics(patterns, (old, new))
+    a, b = raw if raw is not None else (raw_topics(old, names), raw_topics(new, names))
+    return all(a[topic] == b[topic] or diff_topics(old, new, (topic,), keep)[0].identical for topic in names)

@@ -49,7 +49,7 @@ from ballpit.log.reader import EpisodeReader
 from ballpit.record.executors import Executor
 from ballpit.record.run import index_row, record_run
 from ballpit.record.runner import EpisodeSpec, EpisodeSummary, Recorded, run_episode
-from ballpit.replay.diff import topics_identical
+from ballpit.replay.diff import expand_topics, raw_topics, topics_identical
 from ballpit.replay.rerun import episode_config, file_sha256
 from ballpit.replay.resim import spec_of
 from ballpit.stages.resources import Resources
@@ -186,15 +186,15 @@ def compare_with_source(path: Path) -> Faithfulness:
         raise UserError(f"{path} is not a what-if episode (no whatif provenance)")
     old = EpisodeReader(provenance["source"])
     config = build_config(new.config)
-    changed = []
-    for name in PIPELINE:
-        stage = stage_for(name, config)
-        if not topics_identical(old, new, stage.outputs, stage.compares):
-            changed.append(name)
+    stages = [stage_for(name, config) for name in PIPELINE]
+    # Every topic compared below, read once from each file (not once per topic and file).
+    names = expand_topics(tuple(p for stage in stages for p in stage.outputs) + (topics.JOINT_STATE,), (old, new))
+    raw = (raw_topics(old, names), raw_topics(new, names))
+    changed = [name for name, stage in zip(PIPELINE, stages) if not topics_identical(old, new, stage.outputs, stage.compares, raw)]
     a, b = old.last(topics.OUTCOME), new.last(topics.OUTCOME)
     outcome_changed = (a is None) != (b is None) or (a is not None and b is not None and
                                                       (a.success, a.balls_in_pit) != (b.success, b.balls_in_pit))
-    same = topics_identical(old, new, (topics.JOINT_STATE,))  # the measured joints, every sample, bit for bit
+    same = topics_identical(old, new, (topics.JOINT_STATE,), raw=raw)  # the measured joints, every sample, bit for bit
     nothing_changed = not changed and provenance.get("execution_changed") != "true"
     return Faithfulness(tuple(changed), outcome_changed, same, nothing_changed and (outcome_changed or not same))
 
