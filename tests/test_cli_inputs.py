@@ -315,3 +315,18 @@ def test_reader_refuses_a_misspelt_topic(episode_file):
         log.values("/grasp/poses")
     assert log.values("/kinematics/plan") == []  # a topic this log does not hold: nothing, quietly
     assert log.last("/grasp/pose") is not None
+
+
+@pytest.mark.parametrize("args,message", [
+    (["workers=2", "--workers", "3"], "--workers 3 and workers=2 disagree"),
+    (["workers=two"], "workers=two: expected a whole number"),
+    (["--executor", "nosuch"], "nosuch"),
+    (["executor=ray", "--executor", "serial"], "--executor serial and executor=ray disagree"),
+    (["threads=2"], "unknown what-if setting 'threads'"),
+])
+def test_whatif_takes_the_run_settings_as_evaluate_does(cli, tmp_path, args, message):
+    """`replay whatif` takes --workers, --executor and --ray-address as flags or as words, like
+    `evaluate`; they are checked before anything is read or written."""
+    before = snapshot(tmp_path)
+    refused(cli("replay", "whatif", tmp_path, *args, "--out", tmp_path / "new"), message)
+    assert snapshot(tmp_path) == before

@@ -53,3 +53,18 @@ def refuse_keys(given: dict[str, tuple[Any, str]], keys: Iterable[str], why: str
     for key in keys:
         if key in given:
             raise UserError(f"{given[key][1]}: {key} {why}")
+
+
+def setting(words: dict[str, str], key: str, flag: str, given, kind: type = str):
+    """A run setting (`evaluate`, `replay whatif`) from its flag or its bare word `key=...` (they
+    must agree; None: neither)."""
+    if key not in words:
+        return given
+    word = words[key]
+    try:
+        value = kind(word)
+    except ValueError:
+        raise UserError(f"{key}={word}: expected a whole number") from None
+    if given is not None and given != value:
+        raise UserError(f"{flag} {given} and {key}={word} disagree: give one of them")
+    return value

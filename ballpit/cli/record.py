@@ -15,7 +15,7 @@ from typing import Annotated
 
 import typer
 
-from ballpit.cli.common import ConfigFiles, Overrides, given_keys, refuse_disagreement, refuse_keys
+from ballpit.cli.common import ConfigFiles, Overrides, given_keys, refuse_disagreement, refuse_keys, setting
 from ballpit.errors import UserError
 
 app = typer.Typer(help="Record episodes: evaluations and scripted demonstrations.", no_args_is_help=True)
@@ -137,20 +137,6 @@ def _split_evaluation_args(args: list[str]) -> tuple[dict[str, str], list[str]]:
     return settings, overrides
 
 
-def _setting(words: dict[str, str], key: str, flag: str, given, kind: type = str):
-    """An evaluation setting from its flag or its bare word (they must agree; None: neither)."""
-    if key not in words:
-        return given
-    word = words[key]
-    try:
-        value = kind(word)
-    except ValueError:
-        raise UserError(f"{key}={word}: expected a whole number") from None
-    if given is not None and given != value:
-        raise UserError(f"{flag} {given} and {key}={word} disagree: give one of them")
-    return value
-
-
 def evaluate(
     args: Annotated[list[str] | None, typer.Argument(help="Config key=value overrides; evaluation settings may also be given as "
                                                           "classes=... episodes=... seed=... executor=... workers=... ray_address=...")] = None,
@@ -168,12 +154,12 @@ def evaluate(
     from ballpit.record.executors import make_executor
 
     words, overrides = _split_evaluation_args(args or [])
-    class_list = [c for c in (_setting(words, "classes", "--classes", classes) or "mug,basket,bowl").split(",") if c]
-    n = _setting(words, "episodes", "--episodes", episodes, int)
-    run_seed = _setting(words, "seed", "--seed", seed, int)
-    kind = _setting(words, "executor", "--executor", executor) or "process"
-    ray = _setting(words, "ray_address", "--ray-address", ray_address)
-    workers = _setting(words, "workers", "--workers", workers, int)  # None: the executor's default
+    class_list = [c for c in (setting(words, "classes", "--classes", classes) or "mug,basket,bowl").split(",") if c]
+    n = setting(words, "episodes", "--episodes", episodes, int)
+    run_seed = setting(words, "seed", "--seed", seed, int)
+    kind = setting(words, "executor", "--executor", executor) or "process"
+    ray = setting(words, "ray_address", "--ray-address", ray_address)
+    workers = setting(words, "workers", "--workers", workers, int)  # None: the executor's default
     n, run_seed = 100 if n is None else n, 0 if run_seed is None else run_seed
     if not class_list:
         raise UserError("classes: name at least one class")

@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from ballpit.cli.common import Force, Overrides
+from ballpit.cli.common import Force, Overrides, setting
 from ballpit.errors import UserError
 
 app = typer.Typer(help="Inspect, recover, view and re-run recorded episode logs.", no_args_is_help=True)
@@ -243,6 +243,8 @@ def replay_whatif(
     perception_from: Annotated[Path | None, typer.Option("--perception-from", help="Take each episode's perception from this run.")] = None,
     rerun_from: Annotated[str | None, typer.Option("--from", help="Run the stages again from this one on, whatever the change touches.")] = None,
     workers: Annotated[int | None, typer.Option(min=1, help="Parallel workers (the executor's default: one per core).")] = None,
+    executor: Annotated[str | None, typer.Option("--executor", help="process (default), serial or ray.")] = None,
+    ray_address: Annotated[str | None, typer.Option("--ray-address", help="A Ray cluster to join (auto, HOST:PORT, ray://HOST:PORT).")] = None,
 ) -> None:
     """Evaluate a recorded run again with a change: the stages the change does not touch are
     reused from the logs, the others run again, every episode is re-simulated from its recorded
@@ -261,15 +263,13 @@ def replay_whatif(
         else:
             overrides.append(arg)
     chosen = selection(failed, all_, episodes, mode, object_class) if (failed or episodes or mode or all_) else Selection("all", object_class=object_class)
-    try:
-        count = int(settings["workers"]) if "workers" in settings else workers
-    except ValueError as err:
-        raise UserError(f"workers: {err}") from None
-    executor = make_executor(settings.get("executor", "process"), count, settings.get("ray_address"))
+    run_executor = make_executor(setting(settings, "executor", "--executor", executor) or "process",
+                                 setting(settings, "workers", "--workers", workers, int),
+                                 setting(settings, "ray_address", "--ray-address", ray_address))
     from ballpit.replay.whatif import summary_lines, whatif_run
 
     takes = {stage: run for stage, run in (("grasping", grasp_from), ("perception", perception_from)) if run is not None}
-    index = whatif_run(source, overrides, out, chosen, takes=takes, rerun_from=rerun_from, executor=executor)
+    index = whatif_run(source, overrides, out, chosen, takes=takes, rerun_from=rerun_from, executor=run_executor)
     for line in summary_lines(index):
         typer.echo(line)
     typer.echo(f"run: {out} (index {out / 'index.parquet'}); compare: ballpit analysis compare {source} {out} --out {out / 'compare'}")
