@@ -93,17 +93,22 @@ def analysis_compare(
     out: Annotated[Path, typer.Option("--out", help="Directory for report.md, pairs.parquet, the plot and the recordings.")] = ...,
     workers: Annotated[int, typer.Option(min=1, help="Processes reading the logs.")] = 1,
     max_recordings: Annotated[int, typer.Option(min=0, help="Flipped pairs written as Rerun recordings (broken first).")] = MAX_RECORDINGS,
+    force: Force = False,
 ) -> None:
     """Pair two runs' episodes (by id, or by a what-if's source episode) and report per class what
     B fixed and broke, the exact McNemar test, the paired change in success rate, failure modes
     and stage times before and after, and a Rerun recording of each flipped pair side by side."""
     from ballpit.analysis.compare import compare_runs, render_comparison
 
-    if (out / "report.md").exists():
-        raise UserError(f"{out} holds a comparison already: choose another --out")
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out} is a file: give a directory for the comparison")
+    if (out / "report.md").exists() and not force:
+        raise UserError(f"{out} holds a comparison already: choose another --out, or --force to overwrite it")
     result = compare_runs(run_a, run_b, workers=workers)
     out.mkdir(parents=True, exist_ok=True)
     result.pairs.to_parquet(out / "pairs.parquet", index=False)
+    for stale in (out / "flipped").glob("*.rrd"):  # --force: the earlier comparison's recordings go with it
+        stale.unlink()
     recordings = _flipped_recordings(result, out / "flipped", max_recordings)
     report = render_comparison(result, out, recordings)
     for row in result.by_class.itertuples():
