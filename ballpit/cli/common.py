@@ -14,6 +14,9 @@ from ballpit.errors import UserError
 ConfigFiles = Annotated[list[Path] | None, typer.Option("--config", "-c", help="YAML config file (repeatable, applied in order).")]
 Overrides = Annotated[list[str] | None, typer.Argument(help="key=value overrides, e.g. world.num_balls=7")]
 Force = Annotated[bool, typer.Option("--force", help="Overwrite the output if it exists.")]
+# The executor of a command that runs episodes (`evaluate`, `replay whatif`), also taken as words.
+ExecutorKind = Annotated[str | None, typer.Option("--executor", help="process (default), serial or ray.")]
+RayAddress = Annotated[str | None, typer.Option("--ray-address", help="A Ray cluster to join (auto, HOST:PORT, ray://HOST:PORT).")]
 
 
 def _flatten(data: dict[str, Any], prefix: str = "") -> dict[str, Any]:
@@ -68,3 +71,18 @@ def setting(words: dict[str, str], key: str, flag: str, given, kind: type = str)
     if given is not None and given != value:
         raise UserError(f"{flag} {given} and {key}={word} disagree: give one of them")
     return value
+
+
+def split_settings(args: list[str], keys: set[str], what: str) -> tuple[dict[str, str], list[str]]:
+    """Bare `key=value` words naming one of a command's settings `keys` (no dot), and the config
+    overrides (dotted keys); a bare word that is neither is refused, naming `what` it would be."""
+    settings, overrides = {}, []
+    for arg in args:
+        key, sep, value = arg.partition("=")
+        if sep and "." not in key and key in keys:
+            settings[key] = value
+        elif sep and "." not in key:
+            raise UserError(f"unknown {what} setting {key!r} (known: {', '.join(sorted(keys))}); config keys have dots")
+        else:
+            overrides.append(arg)
+    return settings, overrides

@@ -15,7 +15,17 @@ from typing import Annotated
 
 import typer
 
-from ballpit.cli.common import ConfigFiles, Overrides, given_keys, refuse_disagreement, refuse_keys, setting
+from ballpit.cli.common import (
+    ConfigFiles,
+    ExecutorKind,
+    Overrides,
+    RayAddress,
+    given_keys,
+    refuse_disagreement,
+    refuse_keys,
+    setting,
+    split_settings,
+)
 from ballpit.errors import UserError
 
 app = typer.Typer(help="Record episodes: evaluations and scripted demonstrations.", no_args_is_help=True)
@@ -123,20 +133,6 @@ def record_demos_cmd(
 EVALUATION_KEYS = {"classes", "episodes", "seed", "executor", "workers", "ray_address"}
 
 
-def _split_evaluation_args(args: list[str]) -> tuple[dict[str, str], list[str]]:
-    """Bare `key=value` arguments naming evaluation settings, and the config overrides."""
-    settings, overrides = {}, []
-    for arg in args:
-        key, sep, value = arg.partition("=")
-        if sep and "." not in key and key in EVALUATION_KEYS:
-            settings[key] = value
-        elif sep and "." not in key:
-            raise UserError(f"unknown evaluation setting {key!r} (known: {', '.join(sorted(EVALUATION_KEYS))}); config keys have dots")
-        else:
-            overrides.append(arg)
-    return settings, overrides
-
-
 def evaluate(
     args: Annotated[list[str] | None, typer.Argument(help="Config key=value overrides; evaluation settings may also be given as "
                                                           "classes=... episodes=... seed=... executor=... workers=... ray_address=...")] = None,
@@ -144,16 +140,16 @@ def evaluate(
     classes: Annotated[str | None, typer.Option("--classes", help="Comma-separated classes (default mug,basket,bowl).")] = None,
     episodes: Annotated[int | None, typer.Option("--episodes", help="Episodes per class (default 100).")] = None,
     seed: Annotated[int | None, typer.Option("--seed", help="Seed of the run (default 0).")] = None,
-    executor: Annotated[str | None, typer.Option("--executor", help="process (default), serial or ray.")] = None,
+    executor: ExecutorKind = None,
     workers: Annotated[int | None, typer.Option("--workers", help="Parallel workers (default: one per core / Ray CPU).")] = None,
-    ray_address: Annotated[str | None, typer.Option("--ray-address", help="A Ray cluster to join (auto, HOST:PORT, ray://HOST:PORT).")] = None,
+    ray_address: RayAddress = None,
     config: ConfigFiles = None,
 ) -> None:
     """The paper's protocol: held-out instances, random yaw, balls dropped from random heights,
     40 s, per class; in parallel, resumable, with the report (in OUT/report) at the end."""
     from ballpit.record.executors import make_executor
 
-    words, overrides = _split_evaluation_args(args or [])
+    words, overrides = split_settings(args or [], EVALUATION_KEYS, "evaluation")
     class_list = [c for c in (setting(words, "classes", "--classes", classes) or "mug,basket,bowl").split(",") if c]
     n = setting(words, "episodes", "--episodes", episodes, int)
     run_seed = setting(words, "seed", "--seed", seed, int)

@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from ballpit.cli.common import Force, Overrides, setting
+from ballpit.cli.common import ExecutorKind, Force, Overrides, RayAddress, setting, split_settings
 from ballpit.errors import UserError
 
 app = typer.Typer(help="Inspect, recover, view and re-run recorded episode logs.", no_args_is_help=True)
@@ -243,8 +243,8 @@ def replay_whatif(
     perception_from: Annotated[Path | None, typer.Option("--perception-from", help="Take each episode's perception from this run.")] = None,
     rerun_from: Annotated[str | None, typer.Option("--from", help="Run the stages again from this one on, whatever the change touches.")] = None,
     workers: Annotated[int | None, typer.Option(min=1, help="Parallel workers (the executor's default: one per core).")] = None,
-    executor: Annotated[str | None, typer.Option("--executor", help="process (default), serial or ray.")] = None,
-    ray_address: Annotated[str | None, typer.Option("--ray-address", help="A Ray cluster to join (auto, HOST:PORT, ray://HOST:PORT).")] = None,
+    executor: ExecutorKind = None,
+    ray_address: RayAddress = None,
 ) -> None:
     """Evaluate a recorded run again with a change: the stages the change does not touch are
     reused from the logs, the others run again, every episode is re-simulated from its recorded
@@ -252,16 +252,7 @@ def replay_whatif(
     from ballpit.analysis.select import Selection, selection
     from ballpit.record.executors import make_executor
 
-    settings: dict[str, str] = {}
-    overrides: list[str] = []
-    for arg in args or []:
-        key, sep, value = arg.partition("=")
-        if sep and key in WHATIF_SETTINGS:
-            settings[key] = value
-        elif sep and "." not in key:
-            raise UserError(f"unknown what-if setting {key!r} (known: {', '.join(sorted(WHATIF_SETTINGS))}); config keys have dots")
-        else:
-            overrides.append(arg)
+    settings, overrides = split_settings(args or [], WHATIF_SETTINGS, "what-if")
     chosen = selection(failed, all_, episodes, mode, object_class) if (failed or episodes or mode or all_) else Selection("all", object_class=object_class)
     run_executor = make_executor(setting(settings, "executor", "--executor", executor) or "process",
                                  setting(settings, "workers", "--workers", workers, int),

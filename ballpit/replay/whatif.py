@@ -178,9 +178,10 @@ class Faithfulness:
     diverged: bool
 
 
-def compare_with_source(path: Path) -> Faithfulness:
-    """`path` (a what-if episode) against the log its provenance names (see the module docstring)."""
-    new = EpisodeReader(path)
+def compare_with_source(path: Path, new: EpisodeReader | None = None) -> Faithfulness:
+    """`path` (a what-if episode; `new`, its reader when already open) against the log its
+    provenance names (see the module docstring)."""
+    new = new or EpisodeReader(path)
     provenance = new.metadata.get("provenance", {})
     if provenance.get("kind") != "whatif":
         raise UserError(f"{path} is not a what-if episode (no whatif provenance)")
@@ -201,8 +202,9 @@ def compare_with_source(path: Path) -> Faithfulness:
 
 def whatif_row(path: Path) -> dict:
     """The what-if run's index row: `record.run.index_row` and the faithfulness columns."""
-    provenance = EpisodeReader(path).metadata.get("provenance", {})
-    check = compare_with_source(path)
+    log = EpisodeReader(path)
+    provenance = log.metadata.get("provenance", {})
+    check = compare_with_source(path, log)
     return {
         **index_row(path),
         "source_episode": provenance.get("source_episode", ""),
