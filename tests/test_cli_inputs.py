@@ -330,3 +330,29 @@ def test_whatif_takes_the_run_settings_as_evaluate_does(cli, tmp_path, args, mes
     before = snapshot(tmp_path)
     refused(cli("replay", "whatif", tmp_path, *args, "--out", tmp_path / "new"), message)
     assert snapshot(tmp_path) == before
+
+
+def test_a_bug_is_one_line_naming_a_file_with_its_traceback_never_a_traceback(cli, monkeypatch, tmp_path):
+    from ballpit.cli import record as record_cli
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("something the code did not expect\nsecond line")
+
+    monkeypatch.setattr(record_cli, "_run_config", broken)
+    monkeypatch.setenv("BALLPIT_CRASH_DIR", str(tmp_path / "crashes"))
+    monkeypatch.delenv("BALLPIT_TRACEBACK", raising=False)
+    result = cli("record", "eval", "--object", "mug", "--out", tmp_path / "run")
+    assert result.code == 1
+    lines = [line for line in result.err.strip().splitlines() if line.strip()]
+    assert len(lines) == 1 and "Traceback" not in result.err, result.err
+    assert lines[0].startswith("ballpit: internal error: RuntimeError: something the code did not expect (")
+    (report,) = (tmp_path / "crashes").iterdir()
+    assert str(report) in lines[0]
+    text = report.read_text()
+    assert text.startswith("ballpit record eval") and "Traceback" in text and "second line" in text
+    assert not (tmp_path / "run").exists()
+    monkeypatch.setenv("BALLPIT_TRACEBACK", "1")
+    with pytest.raises(RuntimeError):
+        from ballpit.cli import main
+
+        main(["record", "eval", "--object", "mug", "--out", str(tmp_path / "run")])

@@ -219,3 +219,35 @@ def test_a_container_that_falls_over_or_loses_its_ball_while_settling_is_no_scen
                                           physicsClientId=world.client)
         with pytest.raises(SceneError, match=r"fell over while settling: tilted \d+ deg"):
             _check_settled(world)
+
+
+def test_train_split_runs_draw_instances_inside_the_split_and_keep_every_one_that_was_inside():
+    from ballpit.datasets.splits import SPLIT_SEEDS, split_container
+
+    size = SPLIT_SEEDS["train"][1] - SPLIT_SEEDS["train"][0]
+    # seed 4242 of a basket run drew instance 999102 (beyond the train split's 999000) at
+    # episode 8, which ended the whole run with a ValueError
+    old = eval_specs("basket", 60, 4242)
+    new = eval_specs("basket", 60, 4242, split="train")
+    assert any(s.instance >= size for s in old)
+    assert all(0 <= s.instance < size for s in new)
+    for a, b in zip(old, new):
+        assert (a.seed, a.episode_id) == (b.seed, b.episode_id)
+        assert b.instance == (a.instance if a.instance < size else a.instance - size)
+    split_container("train", "basket", max(s.instance for s in new))  # builds
+    assert eval_specs("mug", 50, 7) == eval_specs("mug", 50, 7, split="eval")
+
+
+def test_a_container_that_cannot_be_built_at_all_is_that_episodes_logged_failure(tmp_path, config, resources):
+    import dataclasses
+
+    # an instance number beyond the split: container_for raises a plain ValueError, not SceneError
+    good = eval_specs("basket", 2, seed=3, split="train")
+    bad = [dataclasses.replace(good[0], instance=999_500), good[1]]
+    cfg = config.override(["world.object_split=train"])
+    index = record_run(tmp_path / "run", cfg, bad, progress=False, resources=resources)
+    assert len(index) == 2 and not index["success"][0]
+    log = EpisodeReader(tmp_path / "run" / index["path"][0])
+    assert log.complete and "crashed: ValueError" in log.last(topics.OUTCOME).details
+    assert [e.kind for e in log.values(topics.EVENTS)] == [ev.CRASH]
+    assert EpisodeReader(tmp_path / "run" / index["path"][1]).complete  # the run went on

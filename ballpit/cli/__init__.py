@@ -2,12 +2,19 @@
 module each here.
 
 Errors the user can act on (`ballpit.errors.UserError`) are printed on one line and exit with
-status 2; anything else is a bug and keeps its traceback.
+status 2. Anything else is a bug: it is said on one line too, with the file its traceback was
+written to (exit status 1), so that no traceback reaches a user and none is lost;
+`BALLPIT_TRACEBACK=1` lets it propagate instead, for a debugger.
 """
 
 from __future__ import annotations
 
+import os
 import sys
+import tempfile
+import time
+import traceback
+from pathlib import Path
 
 import typer
 
@@ -56,10 +63,32 @@ def main(argv: list[str] | None = None) -> None:
     except UserError as err:
         typer.echo(f"ballpit: error: {err}", err=True)
         sys.exit(err.exit_code)
+    except Exception as err:  # noqa: BLE001 (a bug: one line and a file, never a traceback on screen)
+        if os.environ.get("BALLPIT_TRACEBACK"):
+            raise
+        report = _save_traceback(sys.argv[1:] if argv is None else argv)
+        first = str(err).splitlines()[0] if str(err) else ""
+        typer.echo(f"ballpit: internal error: {type(err).__name__}: {first} (a bug in ballpit; its traceback is in "
+                   f"{report}; please report it)", err=True)
+        sys.exit(1)
     if code == 130:
         typer.echo("ballpit: interrupted", err=True)
     if code:
         sys.exit(code)
+
+
+def _save_traceback(argv: list[str]) -> Path:
+    """Write the exception being handled, with the command line, to a new file; return its path."""
+    folder = Path(os.environ.get("BALLPIT_CRASH_DIR") or tempfile.gettempdir())
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        fd, name = tempfile.mkstemp(prefix=f"ballpit-crash-{time.strftime('%Y%m%d-%H%M%S')}-", suffix=".txt",
+                                    dir=folder)
+    except OSError:
+        fd, name = tempfile.mkstemp(prefix="ballpit-crash-", suffix=".txt")
+    with os.fdopen(fd, "w") as f:
+        f.write(f"ballpit {' '.join(argv)}\n\n{traceback.format_exc()}")
+    return Path(name)
 
 
 if __name__ == "__main__":

@@ -106,7 +106,7 @@ def record_eval(
     from ballpit.record.run import eval_specs, record_run
 
     cfg = _run_config(config or [], overrides or [])
-    index = record_run(out, cfg, eval_specs(object_class, episodes, seed), on_plan=_say_plan)
+    index = record_run(out, cfg, eval_specs(object_class, episodes, seed, split=cfg.world.object_split), on_plan=_say_plan)
     _print_outcomes(out, index)
 
 
@@ -162,7 +162,7 @@ def evaluate(
     cfg = _run_config(config or [], overrides)
     from ballpit.record.run import eval_specs
 
-    specs = [s for cls in class_list for s in eval_specs(cls, n, run_seed)]
+    specs = [s for cls in class_list for s in eval_specs(cls, n, run_seed, split=cfg.world.object_split)]
     # before the heavy imports below: a wrong executor setting is refused at once
     run_executor = make_executor(kind, workers, ray)
 

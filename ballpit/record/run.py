@@ -25,7 +25,7 @@ import pandas as pd
 from tqdm import tqdm
 
 from ballpit.config import Config
-from ballpit.datasets.splits import SPLIT_CLASSES
+from ballpit.datasets.splits import SPLIT_CLASSES, SPLIT_SEEDS
 from ballpit.errors import SceneError, UserError
 from ballpit.log import topics
 from ballpit.log.reader import EpisodeReader
@@ -41,14 +41,23 @@ INSTANCES = 1_000_000  # instances per class in the eval split
 SPEC_FIELDS = tuple(f.name for f in fields(EpisodeSpec))
 
 
-def eval_specs(object_class: str, episodes: int, seed: int, kind: str = "eval") -> list[EpisodeSpec]:
-    """The episodes of an evaluation: held-out instances, each with its own derived seed."""
+def eval_specs(object_class: str, episodes: int, seed: int, kind: str = "eval", split: str = "eval") -> list[EpisodeSpec]:
+    """The episodes of an evaluation: instances of `split` (the held-out eval split unless the
+    run's `world.object_split` says otherwise), each with its own derived seed.
+
+    An instance is the derived number modulo the eval split's size, then modulo `split`'s: for
+    the eval split the second does nothing, and in the smaller train split it changes only the
+    numbers that lie beyond its end (which used to fail), so every episode that ran before is
+    the same."""
     if object_class not in CLASS_IDS:
         raise UserError(f"unknown object class {object_class!r} (known: {', '.join(CLASS_IDS)})")
     if episodes < 1:
         raise UserError(f"episodes={episodes}: a run has at least 1 episode")
     if seed < 0:
         raise UserError(f"seed={seed}: a seed is a whole number from 0 up")
+    if split not in SPLIT_SEEDS:
+        raise UserError(f"unknown split {split!r} (known: {', '.join(SPLIT_SEEDS)})")
+    start, stop = SPLIT_SEEDS[split]
     specs = []
     for i in range(episodes):
         derived = np.random.SeedSequence([seed, CLASS_IDS[object_class], i]).generate_state(2)
@@ -57,7 +66,7 @@ def eval_specs(object_class: str, episodes: int, seed: int, kind: str = "eval") 
                 episode_id=f"{kind}-{object_class}-s{seed}-{i:04d}",
                 kind=kind,
                 object_class=object_class,
-                instance=int(derived[0]) % INSTANCES,
+                instance=int(derived[0]) % INSTANCES % (stop - start),
                 seed=int(derived[1]),
             )
         )

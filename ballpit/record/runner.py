@@ -375,10 +375,10 @@ def run_episode(
     try:
         container = container_for(ep_config.world, spec.seed)
         scene = plan_scene(ep_config.world, container, spec.seed)
-    except SceneError as err:
+    except Exception as err:  # noqa: BLE001 (no scene is this episode's logged failure, never the run's end)
         with EpisodeWriter(out, _card(spec, _instance_name(ep_config, spec), 0.0, balls), ep_config.to_json()) as log:
             _write_metadata(log, resources, metadata)
-            outcome = _scene_invalid(log, 0.0, err, balls)
+            outcome = _scene_invalid(log, 0.0, err, balls) if isinstance(err, SceneError) else _crashed(log, 0.0, err)
         return EpisodeSummary(spec, outcome, {}, time.perf_counter() - t0, out)
     card = _card(spec, container.name, scene.container_yaw, balls, scene.ball_start, container.info)
     log = EpisodeWriter(out, card, ep_config.to_json())  # out None: logging off
