@@ -12,7 +12,13 @@ are only what says when or by which checkout a log was made, not what happened i
 Every stage of every episode is also re-run from its log (`replay rerun` with no overrides) and
 must come back identical; its verdict is printed beside the digest.
 
-`--check FILE` exits 1 when any digest or re-run verdict differs from the file's. A change meant
+`--check FILE` exits 1 when any digest or re-run verdict differs from the file's. Digests are
+per machine: numpy's and torch's kernels depend on the CPU's instruction set, and a chaotic
+simulation turns a last-bit difference into another trajectory (measured: the file written on
+session 5's machine differs on all 9 episodes on an AVX2-only AMD EPYC, one outcome included).
+So the file's first line names the machine it was written on (`machine_line`), and `--check`
+on another machine says so and exits 3 without comparing: write a baseline at the old commit on
+this machine first (`--write` in a worktree, or `--keep` and `--compare`). A change meant
 to change behaviour says which episodes changed and why in its commit and note, and rewrites
 the file with `--write`. To see what changed, keep the logs of both versions (`--keep DIR`, run
 once in a worktree of the old commit) and compare them topic by topic:
@@ -123,6 +129,30 @@ def compare(old_dir: Path, new_dir: Path) -> int:
     return 1 if differ else 0
 
 
+def machine_line() -> str:
+    """What decides the numbers on this machine: the architecture, the CPU model, torch's kernel
+    level and numpy's enabled SIMD extensions."""
+    import platform
+
+    import numpy as np
+    import torch
+
+    model = platform.processor() or platform.machine()
+    try:
+        names = [line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
+                 if line.startswith("model name")]
+        model = names[0] if names else model
+    except OSError:
+        pass
+    try:
+        from numpy._core._multiarray_umath import __cpu_features__ as features
+    except ImportError:  # numpy < 2
+        from numpy.core._multiarray_umath import __cpu_features__ as features
+    simd = ",".join(sorted(k for k, on in features.items() if on and k.startswith(("AVX", "X86_V", "ASIMD", "SVE"))))
+    return (f"# machine: {platform.machine()}, {model}, torch {torch.backends.cpu.get_cpu_capability()}, "
+            f"numpy {np.__version__} SIMD {simd or 'none'}")
+
+
 def digests(cases: tuple[Case, ...] = EPISODES, keep: Path | None = None) -> list[str]:
     """One line per episode: label, log digest, and the re-run verdict of each stage."""
     lines = []
@@ -161,12 +191,21 @@ def main() -> int:
     args = parser.parse_args()
     if args.compare:
         return compare(*args.compare)
-    lines = digests(keep=args.keep)
-    if args.write:
-        args.write.write_text("\n".join(lines) + "\n")
-        print(f"wrote {args.write}")
+    here = machine_line()
     if args.check:
         expected = args.check.read_text().splitlines()
+        there = expected[0] if expected and expected[0].startswith("# machine:") else "# machine: unrecorded"
+        if there != here:
+            print(f"{args.check} was written on another machine, its digests are not comparable here:\n"
+                  f"  file: {there[2:]}\n  here: {here[2:]}\n"
+                  "write a baseline at the old commit on this machine (--write in a worktree of it), then check against it")
+            return 3
+        expected = expected[1:]
+    lines = digests(keep=args.keep)
+    if args.write:
+        args.write.write_text("\n".join([here, *lines]) + "\n")
+        print(f"wrote {args.write}")
+    if args.check:
         differ = [f"  expected {a}\n  got      {b}" for a, b in zip(expected, lines) if a != b]
         if differ or len(expected) != len(lines):
             print(f"{len(differ)} episode(s) differ from {args.check}:\n" + "\n".join(differ))
