@@ -1,7 +1,12 @@
-"""Proof that `episode.stop_when_settled` cannot change an outcome, from full-length episode logs.
+"""Proof that `episode.stop_when_settled` (or `stop_when_poured`) cannot change an outcome, from full-length episode logs.
 
-    ballpit evaluate classes=mug,basket,bowl episodes=35 workers=2 episode.stop_when_settled=false --out runs/settle
+    ballpit evaluate classes=mug,basket,bowl episodes=35 workers=2 episode.stop_when_settled=false episode.stop_when_poured=false --out runs/settle
     .venv/bin/python scripts/settle_check.py runs/settle
+    .venv/bin/python scripts/settle_check.py runs/settle --event poured    # episode.stop_when_poured
+
+With `--event poured` the same checks are made at the `poured` event (the plan in `return`, the
+container level again, every ball still for the window), which a run with
+`episode.stop_when_poured=false` logs where it would have stopped and then runs on.
 
 Every episode logs a `settled` event at the first look after its plan ended at which the
 container, the balls and the arm had been at rest for `episode.settled_window_s`; a stopping
@@ -37,11 +42,11 @@ from ballpit.record.config import in_ball_pit
 SETTLED = "settled"
 
 
-def check(path: Path) -> tuple[dict, list[str]]:
+def check(path: Path, kind: str = SETTLED) -> tuple[dict, list[str]]:
     log = EpisodeReader(path)
     config = Config.from_json(log.config_json).world
     events = log.values(topics.EVENTS)
-    settled = [e for e in events if e.kind == SETTLED]
+    settled = [e for e in events if e.kind == kind]
     name = log.card.episode_id
     if not settled:  # it never settled, so it ran its whole duration either way
         return {"episode": name, "class": log.card.object_class}, []
@@ -58,7 +63,7 @@ def check(path: Path) -> tuple[dict, list[str]]:
     would = (bool(len(balls) > 0 and in_pit_then.all()), int(in_pit_then.sum()))
     if would != (outcome.success, outcome.balls_in_pit):
         problems.append(f"{name}: at {at:.2f} s success, balls in pit {would}; at the end {(outcome.success, outcome.balls_in_pit)}")
-    later = [f"{e.kind}@{e.stamp:.2f}" for e in events if e.stamp > at and e.kind != SETTLED]
+    later = [f"{e.kind}@{e.stamp:.2f}" for e in events if e.stamp > at and e.kind not in (SETTLED, kind)]
     if later:
         problems.append(f"{name}: events after the settled instant {at:.2f} s: {later}")
     end_positions = {c: p.position for c, p in zip(final.children, final.poses)}
@@ -71,22 +76,24 @@ def check(path: Path) -> tuple[dict, list[str]]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("run", type=Path, help="a run directory (or one log) recorded with episode.stop_when_settled=false")
+    parser.add_argument("run", type=Path, help="a run directory (or one log) recorded with the stop off")
+    parser.add_argument("--event", choices=(SETTLED, "poured"), default=SETTLED,
+                        help="the stop to check: settled (stop_when_settled) or poured (stop_when_poured)")
     args = parser.parse_args()
     rows, problems = [], []
     for path in log_paths(args.run):
-        row, found = check(path)
+        row, found = check(path, args.event)
         rows.append(row)
         problems += found
     for line in problems:
         print(line)
     done = [r for r in rows if "settled_s" in r]
-    print(f"{len(rows)} episodes, {len(done)} settled before their end (the rest ran their whole duration); "
+    print(f"{len(rows)} episodes, {len(done)} reached {args.event!r} before their end (the rest ran their whole duration); "
           f"{len(problems)} would have ended otherwise")
     for cls in sorted({r["class"] for r in done}):
         mine = [r for r in done if r["class"] == cls]
         saved = np.mean([r["end_s"] - r["settled_s"] for r in mine])
-        print(f"{cls:<8} {len(mine):4d} episodes, success {sum(r['success'] for r in mine):3d}, settled at "
+        print(f"{cls:<8} {len(mine):4d} episodes, success {sum(r['success'] for r in mine):3d}, {args.event} at "
               f"{np.median([r['settled_s'] for r in mine]):.1f} s median (max {max(r['settled_s'] for r in mine):.1f}), "
               f"{saved:.1f} s of sim saved on average; after it balls moved <= "
               f"{max(r['ball_moved_mm'] for r in mine):.2f} mm, the container <= {max(r['container_moved_mm'] for r in mine):.2f} mm")

@@ -153,7 +153,8 @@ def test_an_episode_stopped_once_settled_ends_as_the_whole_duration_would(tmp_pa
     """`episode.stop_when_settled`: the same episode (true grasp, oracle perception) run to its
     duration and stopped once the plan had ended and everything was at rest: the stop is logged,
     and the outcome and where the balls lie are those of the whole run."""
-    base = Config().override(["episode.grasp=ground_truth", "perception.backend=oracle", "episode.duration_s=36"])
+    base = Config().override(["episode.grasp=ground_truth", "perception.backend=oracle", "episode.duration_s=36",
+                              "episode.stop_when_poured=false"])
     spec = eval_specs("mug", 1, seed=5)[0]
     logs = {}
     for stop in (False, True):
@@ -181,6 +182,38 @@ def test_an_episode_stopped_once_settled_ends_as_the_whole_duration_would(tmp_pa
     n = sum(len(block.times) for block in stopped.values(topics.JOINT_STATE))
     joints = [np.concatenate([block.positions for block in log.values(topics.JOINT_STATE)]) for log in (full, stopped)]
     assert np.array_equal(joints[0][:n], joints[1])
+
+
+@pytest.mark.slow
+def test_an_episode_stopped_once_poured_ends_as_the_whole_duration_would(tmp_path, resources):
+    """`episode.stop_when_poured`: the same episode run on to its end and stopped once the
+    container was level again after the pour and the balls were still: the stop is logged at
+    the same instant in both, inside the plan (in `return`), and the balls in the pit and
+    every joint sample up to it are the whole run's."""
+    base = Config().override(["episode.grasp=ground_truth", "perception.backend=oracle", "episode.duration_s=36",
+                              "episode.stop_when_settled=false"])
+    spec = eval_specs("bowl", 1, seed=5)[0]
+    logs = {}
+    for stop in (False, True):
+        config = base.override([f"episode.stop_when_poured={str(stop).lower()}"])
+        run_episode(spec, config, resources, tmp_path / f"{stop}.mcap")
+        logs[stop] = EpisodeReader(tmp_path / f"{stop}.mcap")
+    full, stopped = logs[False], logs[True]
+    poured = [[e for e in log.values(topics.EVENTS) if e.kind == ev.POURED] for log in (full, stopped)]
+    assert len(poured[0]) == 1 and len(poured[1]) == 1 and poured[0][0].stamp == poured[1][0].stamp
+    at = poured[1][0].stamp
+    entered = {tr.state: tr.stamp for tr in full.values(topics.PLANNER_STATE)}
+    plan_end = entered["home"] + 0.5  # still inside the plan: home is a move of seconds
+    assert entered["return"] <= at < plan_end
+    assert dict(poured[1][0].values)["stopped"] == 1.0 and dict(poured[0][0].values)["stopped"] == 0.0
+    assert '"stop_when_poured": true' in stopped.last(topics.stage("execution")).config_json
+    a, b = full.last(topics.OUTCOME), stopped.last(topics.OUTCOME)
+    assert a.stamp == pytest.approx(36.0) and b.stamp == pytest.approx(at)
+    assert a.success and (a.success, a.balls_in_pit, a.balls_total) == (b.success, b.balls_in_pit, b.balls_total)
+    assert "home" not in [tr.state for tr in stopped.values(topics.PLANNER_STATE)]
+    n = sum(len(block.times) for block in stopped.values(topics.JOINT_STATE))
+    joints = [np.concatenate([block.positions for block in log.values(topics.JOINT_STATE)]) for log in (full, stopped)]
+    assert np.array_equal(joints[0][:n], joints[1]) and len(joints[0]) > n + 240
 
 
 def test_a_scene_that_cannot_be_made_is_that_episodes_logged_failure(tmp_path, config, resources):

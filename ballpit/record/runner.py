@@ -198,9 +198,11 @@ class _Episode:
 
     def execute(self, plan: KinematicsPlan) -> None:
         """Run the plan in the world until the episode's duration, logging at sim rate; with
-        `episode.stop_when_settled`, stop earlier, once the plan has ended and everything has been
-        at rest for `episode.settled_window_s`. That moment is logged either way (a `settled`
-        event); the execution record's config says whether the episode stopped there."""
+        `episode.stop_when_poured`, stop once the plan has reached `return` (the container level
+        again after the pour) and every ball has been still for `episode.settled_window_s`; with
+        `episode.stop_when_settled`, once the plan has ended and everything has been at rest that
+        long. Each moment is logged either way (a `poured` and a `settled` event); the execution
+        record's config says which stops were on."""
         w, log, cfg = self.world, self.log, self.config
         start, end = self.now(), cfg.episode.duration_s
         steps_per_look = max(1, round(cfg.world.time_step_hz / OBJECTS_RATE_HZ))
@@ -208,6 +210,8 @@ class _Episode:
         monitor = EpisodeMonitor(self.resting.position)
         transitions = {tr.state: tr for tr in plan.transitions}
         plan_end, settled = start + plan.duration, _Settled(cfg.episode.settled_window_s)
+        poured = _BallsStill(cfg.episode.settled_window_s)
+        after_pour = set(plan.states[plan.states.index(POUR_OVER):]) if POUR_OVER in plan.states else set()
         state, k, t0 = "", 0, time.perf_counter()
         while w.time < end - 1e-9:
             sample = plan.sample(w.time - start)
@@ -227,6 +231,17 @@ class _Episode:
                 if measured is None:
                     measured = w.joint_state()
                 contacts = self._look(monitor, state, sample.positions, measured)
+                if not poured.reported and state in after_pour and poured.still(w):
+                    stop = cfg.episode.stop_when_poured
+                    level = start + transitions[POUR_OVER].stamp if POUR_OVER in transitions else start
+                    message = (f"poured at {w.time:.3f} s: the container has been level again since {level:.3f} s (plan "
+                               f"state {state!r}) and every ball still since {poured.since:.3f} s; "
+                               + ("stopped" if stop else "running on"))
+                    log.write(topics.EVENTS, t.Event(ev.POURED, message, "info", (
+                        ("level_since_s", level), ("balls_still_since_s", poured.since), ("stopped", float(stop))), w.time))
+                    poured.reported = True
+                    if stop:
+                        break
                 if not settled.reported and w.time >= plan_end and settled.still(w, measured, contacts):
                     # Logged whether or not the episode stops here: a full-length log says where
                     # it could have stopped (`scripts/settle_check.py` checks nothing changed after).
@@ -242,7 +257,8 @@ class _Episode:
         self.stage_times["execution"] = time.perf_counter() - t0
         # The simulation is not a pure stage (no inputs digest), but its wall time belongs with theirs.
         record_config = {"duration_s": end, "joint_log_decimation": decimation,
-                         "stop_when_settled": cfg.episode.stop_when_settled, "settled_window_s": cfg.episode.settled_window_s}
+                         "stop_when_settled": cfg.episode.stop_when_settled, "stop_when_poured": cfg.episode.stop_when_poured,
+                         "settled_window_s": cfg.episode.settled_window_s}
         log.write(topics.stage("execution"), t.StageRecord(
             "execution", "ok", "", json.dumps(record_config),
             self.stage_times["execution"], code_version=code_revision()["revision"], stamp=self.now(),
@@ -315,6 +331,28 @@ class _Settled:
         if self.since is None:
             self.since = world.time
         return world.time - self.since >= self.window_s - 1e-9
+# The state from which the pour is over: the container is level again over the pit.
+POUR_OVER = "return"
+
+
+class _BallsStill:
+    """Whether every ball has been at rest for `window_s`, judged at each look (`since`: from
+    when). A ball's rest is the world's (`World.at_rest`), wherever it lies."""
+
+    def __init__(self, window_s: float) -> None:
+        self.window_s = window_s
+        self.since: float | None = None
+        self.reported = False
+
+    def still(self, world: World) -> bool:
+        if not world.at_rest(world.balls):
+            self.since = None
+            return False
+        if self.since is None:
+            self.since = world.time
+        return world.time - self.since >= self.window_s - 1e-9
+
+
 def _check_settled(world: World) -> None:
     """Raise `SceneError` when the settled world is no pouring task: the container fell over, or
     a ball is not in it."""
