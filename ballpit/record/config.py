@@ -133,10 +133,11 @@ class EpisodeConfig(Section):
     # level again over the pit, held there `unpour_hold_s`) and every ball has been still for
     # `settled_window_s`. What is left of the plan carries the container away from the pit and
     # the arm home: a ball in the pit, on the floor or in the level container stays where it is.
-    # The moment is logged either way (a `poured` event). Proven on full logs before it was the
-    # default (`scripts/pour_stop_check.py`: the balls in the pit at that instant were the final
-    # ones in every episode, and no event came after it); it saves the return and home moves,
-    # about 6.5 s of about 29 s of simulation, with the container in the hand.
+    # The moment is logged either way (a `poured` event). Proven before it was the default on
+    # Table II's 300 episodes (seed 1218) run with it off (`scripts/settle_check.py RUN --event
+    # poured`): the balls in the pit at that instant were the final ones in every episode, and
+    # after it came only 3 joint-limit warnings during `return`, all in successes; it saves the
+    # return and home moves, about 6 s of about 29 s of simulation, with the container in the hand.
     stop_when_poured: bool = True
     settled_window_s: float = Field(0.5, gt=0.0, le=10.0)
 

@@ -331,6 +331,8 @@ class _Settled:
         if self.since is None:
             self.since = world.time
         return world.time - self.since >= self.window_s - 1e-9
+
+
 # The state from which the pour is over: the container is level again over the pit.
 POUR_OVER = "return"
 
