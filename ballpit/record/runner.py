@@ -210,7 +210,7 @@ class _Episode:
         monitor = EpisodeMonitor(self.resting.position)
         transitions = {tr.state: tr for tr in plan.transitions}
         plan_end, settled = start + plan.duration, _Settled(cfg.episode.settled_window_s)
-        poured = _BallsStill(cfg.episode.settled_window_s)
+        poured = _Window(cfg.episode.settled_window_s)  # every ball at rest (`World.at_rest`), wherever it lies
         after_pour = set(plan.states[plan.states.index(POUR_OVER):]) if POUR_OVER in plan.states else set()
         state, k, t0 = "", 0, time.perf_counter()
         while w.time < end - 1e-9:
@@ -231,7 +231,7 @@ class _Episode:
                 if measured is None:
                     measured = w.joint_state()
                 contacts = self._look(monitor, state, sample.positions, measured)
-                if not poured.reported and state in after_pour and poured.still(w):
+                if not poured.reported and state in after_pour and poured.held(w.time, w.at_rest(w.balls)):
                     stop = cfg.episode.stop_when_poured
                     level = start + transitions[POUR_OVER].stamp if POUR_OVER in transitions else start
                     message = (f"poured at {w.time:.3f} s: the container has been level again since {level:.3f} s (plan "
@@ -310,49 +310,39 @@ class _Episode:
         return outcome
 
 
-class _Settled:
+class _Window:
+    """Whether a condition judged at each look has held for `window_s` (`since`: from when);
+    `reported` once its moment has been logged."""
+
+    def __init__(self, window_s: float) -> None:
+        self.window_s = window_s
+        self.since: float | None = None
+        self.reported = False
+
+    def held(self, now: float, holds: bool) -> bool:
+        if not holds:
+            self.since = None
+            return False
+        if self.since is None:
+            self.since = now
+        return now - self.since >= self.window_s - 1e-9
+
+
+class _Settled(_Window):
     """Whether the world has been settled for `window_s`, judged at each look; `since` is when
     it settled. Settled: the arm and every ball at rest, and the container at rest or held
     between both fingers. A container held in the closed gripper jitters in the solver's
     contacts (measured: up to 0.065 rad/s and 1.5 mm/s, above the rest speeds) without going
     anywhere while the arm is still; a ball in it jitters with it, and then the episode runs on."""
 
-    def __init__(self, window_s: float) -> None:
-        self.window_s = window_s
-        self.since: float | None = None
-        self.reported = False
-
     def still(self, world: World, measured: t.JointState, contacts: list[Contact]) -> bool:
         held = {c.link for c in contacts} >= set(FINGER_LINKS)
-        if not (world.arm_at_rest(measured) and world.at_rest(world.balls)
-                and (held or world.at_rest([world.container_body]))):
-            self.since = None
-            return False
-        if self.since is None:
-            self.since = world.time
-        return world.time - self.since >= self.window_s - 1e-9
+        return self.held(world.time, world.arm_at_rest(measured) and world.at_rest(world.balls)
+                         and (held or world.at_rest([world.container_body])))
 
 
 # The state from which the pour is over: the container is level again over the pit.
 POUR_OVER = "return"
-
-
-class _BallsStill:
-    """Whether every ball has been at rest for `window_s`, judged at each look (`since`: from
-    when). A ball's rest is the world's (`World.at_rest`), wherever it lies."""
-
-    def __init__(self, window_s: float) -> None:
-        self.window_s = window_s
-        self.since: float | None = None
-        self.reported = False
-
-    def still(self, world: World) -> bool:
-        if not world.at_rest(world.balls):
-            self.since = None
-            return False
-        if self.since is None:
-            self.since = world.time
-        return world.time - self.since >= self.window_s - 1e-9
 
 
 def _check_settled(world: World) -> None:
