@@ -86,7 +86,12 @@ RECIPES: dict[str, Recipe] = {
     "ik_cannot_step": Recipe(f.IK_NOT_CONVERGED, "IK did not reach the pregrasp keyframe",
                              ("kinematics.ik_max_iterations=1", "kinematics.ik_restarts=0", "kinematics.ik_max_step=0.001",
                               "kinematics.tracking_iterations=1", "episode.duration_s=12")),
-    "grasp_too_low": Recipe(f.KINEMATIC_COLLISION, "container moved", ("episode.duration_s=12",), moved_grasp((0.0, 0.0, -0.03))),
+    # 3 cm too low, the fingers touch the container on the way in; with a 1 N grip the lift then
+    # fails. (With the full 40 N grip, a grasp 3 to 4 cm low is pushed aside and fails on one
+    # machine, and lifts on another: session 6's AVX2-only machine lifted it, and the recipe is
+    # about the classifier, not about how much a low grasp can take.)
+    "grasp_too_low": Recipe(f.KINEMATIC_COLLISION, "touched the container during grasp",
+                            ("episode.duration_s=12", "world.gripper_force=1"), moved_grasp((0.0, 0.0, -0.03))),
     "weak_grip_fast_carry": Recipe(f.GRASP_SLIPPED, "fell out of the hand",
                                    ("world.gripper_force=2.5", "kinematics.durations.move_to_pit_s=0.5", "kinematics.max_joint_velocity=6",
                                     "episode.duration_s=14")),

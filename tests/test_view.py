@@ -388,7 +388,7 @@ EVIDENCE_LABELS = {  # recipe -> (entity, a phrase its label must hold)
     "grasp_above_handle": ("world/objects/object/verdict/grasp_offset", "chosen grasp (red) 80 mm, 0 deg from the handle grasp"),
     "pit_out_of_reach": ("world/verdict/ik/offset", "IK: the hand (orange) "),
     "ik_cannot_step": ("world/verdict/ik/offset", "IK: the hand (orange) "),
-    "grasp_too_low": ("world/verdict/displacement", "container moved 12 mm during grasp"),
+    "grasp_too_low": ("world/verdict/displacement", "robot touched the container during grasp"),
     "held_on_its_side": ("world/verdict/ball_paths", "ball 0: "),
     "pour_30_degrees": ("world/verdict/ball_paths", "ball 0: stayed in the container"),
 }
