@@ -144,10 +144,7 @@ def machine_line() -> str:
         model = names[0] if names else model
     except OSError:
         pass
-    try:
-        from numpy._core._multiarray_umath import __cpu_features__ as features
-    except ImportError:  # numpy < 2
-        from numpy.core._multiarray_umath import __cpu_features__ as features
+    from numpy._core._multiarray_umath import __cpu_features__ as features  # numpy >= 2 (the lock's)
     simd = ",".join(sorted(k for k, on in features.items() if on and k.startswith(("AVX", "X86_V", "ASIMD", "SVE"))))
     return (f"# machine: {platform.machine()}, {model}, torch {torch.backends.cpu.get_cpu_capability()}, "
             f"numpy {np.__version__} SIMD {simd or 'none'}")

@@ -46,29 +46,29 @@ def check(path: Path, kind: str = SETTLED) -> tuple[dict, list[str]]:
     log = EpisodeReader(path)
     config = Config.from_json(log.config_json).world
     events = log.values(topics.EVENTS)
-    settled = [e for e in events if e.kind == kind]
+    stops = [e for e in events if e.kind == kind]
     name = log.card.episode_id
-    if not settled:  # it never settled, so it ran its whole duration either way
+    if not stops:  # it never got there, so it ran its whole duration either way
         return {"episode": name, "class": log.card.object_class}, []
-    at = settled[0].stamp
+    at = stops[0].stamp
     objects = {m.time: m.value for m in log.messages(topics=[topics.OBJECTS])}
     then = objects.get(at)
     final, outcome = log.last(topics.FINAL_STATE), log.last(topics.OUTCOME)
     problems = []
     if then is None:
-        return {"episode": name}, [f"{name}: no /sim/objects at the settled instant {at}"]
+        return {"episode": name}, [f"{name}: no /sim/objects at the {kind} instant {at}"]
     positions = {c: p.position for c, p in zip(then.children, then.poses)}
     balls = [c for c in then.children if c.startswith("ball")]
     in_pit_then = in_ball_pit(np.array([positions[c] for c in balls]).reshape(-1, 3), config)
     would = (bool(len(balls) > 0 and in_pit_then.all()), int(in_pit_then.sum()))
     if would != (outcome.success, outcome.balls_in_pit):
-        problems.append(f"{name}: at {at:.2f} s success, balls in pit {would}; at the end {(outcome.success, outcome.balls_in_pit)}")
+        problems.append(f"{name}: outcome: at {at:.2f} s success, balls in pit {would}; at the end {(outcome.success, outcome.balls_in_pit)}")
     later = [f"{e.kind}@{e.stamp:.2f}" for e in events if e.stamp > at and e.kind not in (SETTLED, kind)]
     if later:
-        problems.append(f"{name}: events after the settled instant {at:.2f} s: {later}")
+        problems.append(f"{name}: events after the {kind} instant {at:.2f} s ({'a success' if outcome.success else 'a failure'}): {later}")
     end_positions = {c: p.position for c, p in zip(final.children, final.poses)}
     moved = {c: float(np.linalg.norm(end_positions[c] - positions[c])) for c in positions}
-    row = {"episode": name, "class": log.card.object_class, "settled_s": at, "end_s": outcome.stamp,
+    row = {"episode": name, "class": log.card.object_class, "stop_s": at, "end_s": outcome.stamp,
            "success": outcome.success, "ball_moved_mm": 1000 * max((moved[c] for c in balls), default=0.0),
            "container_moved_mm": 1000 * moved.get("object", 0.0)}
     return row, problems
@@ -87,15 +87,16 @@ def main() -> None:
         problems += found
     for line in problems:
         print(line)
-    done = [r for r in rows if "settled_s" in r]
+    done = [r for r in rows if "stop_s" in r]
+    outcomes = sum(": outcome: " in line for line in problems)
     print(f"{len(rows)} episodes, {len(done)} reached {args.event!r} before their end (the rest ran their whole duration); "
-          f"{len(problems)} would have ended otherwise")
+          f"{outcomes} would have ended with another outcome, {len(problems) - outcomes} with other events")
     for cls in sorted({r["class"] for r in done}):
         mine = [r for r in done if r["class"] == cls]
-        saved = np.mean([r["end_s"] - r["settled_s"] for r in mine])
+        saved = np.mean([r["end_s"] - r["stop_s"] for r in mine])
         print(f"{cls:<8} {len(mine):4d} episodes, success {sum(r['success'] for r in mine):3d}, {args.event} at "
-              f"{np.median([r['settled_s'] for r in mine]):.1f} s median (max {max(r['settled_s'] for r in mine):.1f}), "
-              f"{saved:.1f} s of sim saved on average; after it balls moved <= "
+              f"{np.median([r['stop_s'] for r in mine]):.1f} s median (max {max(r['stop_s'] for r in mine):.1f}), "
+              f"{saved:.1f} s of sim before the log's end on average; after it balls moved <= "
               f"{max(r['ball_moved_mm'] for r in mine):.2f} mm, the container <= {max(r['container_moved_mm'] for r in mine):.2f} mm")
     sys.exit(1 if problems else 0)
 

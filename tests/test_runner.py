@@ -148,20 +148,25 @@ def test_the_pour_point_is_at_the_opening_not_on_a_handle_over_it():
         np.testing.assert_allclose(point[:2], [0.5, 0.0], atol=5e-3)
 
 
+def _run_on_and_stopped(tmp_path, resources, object_class: str, stop: str, other: str) -> tuple[EpisodeReader, EpisodeReader]:
+    """The same episode (true grasp, oracle perception, 36 s, the `other` stop off) with
+    `episode.<stop>` off and on: (the log that ran on, the log that stopped)."""
+    base = Config().override(["episode.grasp=ground_truth", "perception.backend=oracle", "episode.duration_s=36",
+                              f"episode.{other}=false"])
+    spec = eval_specs(object_class, 1, seed=5)[0]
+    logs = []
+    for on in ("false", "true"):
+        run_episode(spec, base.override([f"episode.{stop}={on}"]), resources, tmp_path / f"{stop}-{on}.mcap")
+        logs.append(EpisodeReader(tmp_path / f"{stop}-{on}.mcap"))
+    return logs[0], logs[1]
+
+
 @pytest.mark.slow
 def test_an_episode_stopped_once_settled_ends_as_the_whole_duration_would(tmp_path, resources):
     """`episode.stop_when_settled`: the same episode (true grasp, oracle perception) run to its
     duration and stopped once the plan had ended and everything was at rest: the stop is logged,
     and the outcome and where the balls lie are those of the whole run."""
-    base = Config().override(["episode.grasp=ground_truth", "perception.backend=oracle", "episode.duration_s=36",
-                              "episode.stop_when_poured=false"])
-    spec = eval_specs("mug", 1, seed=5)[0]
-    logs = {}
-    for stop in (False, True):
-        config = base.override([f"episode.stop_when_settled={str(stop).lower()}"])
-        run_episode(spec, config, resources, tmp_path / f"{stop}.mcap")
-        logs[stop] = EpisodeReader(tmp_path / f"{stop}.mcap")
-    full, stopped = logs[False], logs[True]
+    full, stopped = _run_on_and_stopped(tmp_path, resources, "mug", "stop_when_settled", "stop_when_poured")
     plan = stopped.last(topics.KINEMATICS_PLAN)
     settled = [e for e in stopped.values(topics.EVENTS) if e.kind == "settled"]
     would_have = [e for e in full.values(topics.EVENTS) if e.kind == "settled"]
@@ -190,21 +195,12 @@ def test_an_episode_stopped_once_poured_ends_as_the_whole_duration_would(tmp_pat
     container was level again after the pour and the balls were still: the stop is logged at
     the same instant in both, inside the plan (in `return`), and the balls in the pit and
     every joint sample up to it are the whole run's."""
-    base = Config().override(["episode.grasp=ground_truth", "perception.backend=oracle", "episode.duration_s=36",
-                              "episode.stop_when_settled=false"])
-    spec = eval_specs("bowl", 1, seed=5)[0]
-    logs = {}
-    for stop in (False, True):
-        config = base.override([f"episode.stop_when_poured={str(stop).lower()}"])
-        run_episode(spec, config, resources, tmp_path / f"{stop}.mcap")
-        logs[stop] = EpisodeReader(tmp_path / f"{stop}.mcap")
-    full, stopped = logs[False], logs[True]
+    full, stopped = _run_on_and_stopped(tmp_path, resources, "bowl", "stop_when_poured", "stop_when_settled")
     poured = [[e for e in log.values(topics.EVENTS) if e.kind == ev.POURED] for log in (full, stopped)]
     assert len(poured[0]) == 1 and len(poured[1]) == 1 and poured[0][0].stamp == poured[1][0].stamp
     at = poured[1][0].stamp
     entered = {tr.state: tr.stamp for tr in full.values(topics.PLANNER_STATE)}
-    plan_end = entered["home"] + 0.5  # still inside the plan: home is a move of seconds
-    assert entered["return"] <= at < plan_end
+    assert entered["return"] <= at < entered["home"]  # still inside the plan, before the move home
     assert dict(poured[1][0].values)["stopped"] == 1.0 and dict(poured[0][0].values)["stopped"] == 0.0
     assert '"stop_when_poured": true' in stopped.last(topics.stage("execution")).config_json
     a, b = full.last(topics.OUTCOME), stopped.last(topics.OUTCOME)

@@ -133,11 +133,12 @@ class EpisodeConfig(Section):
     # level again over the pit, held there `unpour_hold_s`) and every ball has been still for
     # `settled_window_s`. What is left of the plan carries the container away from the pit and
     # the arm home: a ball in the pit, on the floor or in the level container stays where it is.
-    # The moment is logged either way (a `poured` event). Proven before it was the default on
-    # Table II's 300 episodes (seed 1218) run with it off (`scripts/settle_check.py RUN --event
-    # poured`): the balls in the pit at that instant were the final ones in every episode, and
-    # after it came only 3 joint-limit warnings during `return`, all in successes; it saves the
-    # return and home moves, about 6 s of about 29 s of simulation, with the container in the hand.
+    # The moment is logged either way (a `poured` event). Checked before it was the default on
+    # 300 episodes run with it off (a what-if of Table II at seed 1218, `grasping.num_inits=16`;
+    # `scripts/settle_check.py RUN --event poured`): 298 reached it, and the balls in the pit there
+    # were the final ones in every one; after it came only 3 joint-limit warnings during `return`,
+    # all in successes. It saves the return and home moves, about 6 s of simulation (the settled
+    # stop came at about 29 s), with the container in the hand.
     stop_when_poured: bool = True
     settled_window_s: float = Field(0.5, gt=0.0, le=10.0)
 
