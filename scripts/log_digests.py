@@ -40,6 +40,7 @@ from mcap.reader import make_reader
 from ballpit.config import Config
 from ballpit.log import topics
 from ballpit.log.proto import ballpit_pb2 as pb
+from ballpit.log.versions import machine
 from ballpit.record.run import eval_specs
 from ballpit.record.runner import run_episode
 from ballpit.replay.rerun import rerun_stage
@@ -130,24 +131,8 @@ def compare(old_dir: Path, new_dir: Path) -> int:
 
 
 def machine_line() -> str:
-    """What decides the numbers on this machine: the architecture, the CPU model, torch's kernel
-    level and numpy's enabled SIMD extensions."""
-    import platform
-
-    import numpy as np
-    import torch
-
-    model = platform.processor() or platform.machine()
-    try:
-        names = [line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
-                 if line.startswith("model name")]
-        model = names[0] if names else model
-    except OSError:
-        pass
-    from numpy._core._multiarray_umath import __cpu_features__ as features  # numpy >= 2 (the lock's)
-    simd = ",".join(sorted(k for k, on in features.items() if on and k.startswith(("AVX", "X86_V", "ASIMD", "SVE"))))
-    return (f"# machine: {platform.machine()}, {model}, torch {torch.backends.cpu.get_cpu_capability()}, "
-            f"numpy {np.__version__} SIMD {simd or 'none'}")
+    """The digest file's first line: the machine it was written on (`versions.machine`)."""
+    return f"# machine: {machine()}"
 
 
 def digests(cases: tuple[Case, ...] = EPISODES, keep: Path | None = None) -> list[str]:

@@ -28,7 +28,12 @@ def transcript(section: str) -> list[tuple[list[str], str]]:
 
 @pytest.mark.slow
 def test_the_small_build_and_training_print_the_readme_hashes(cli, tmp_path, monkeypatch):
-    steps = transcript("Checked in CI, at small size")
+    """Exactly the README's lines: those recorded for this machine (`versions.machine`) where it
+    has them, else the first transcript's (the machine of sessions 1-5, its line unrecorded)."""
+    from ballpit.log.versions import machine
+
+    here = f"Checked in CI, at small size, on {machine()}"
+    steps = transcript(here if f"### {here}\n" in README.read_text() else "Checked in CI, at small size")
     assert [args[:2] for args, _ in steps] == [["datasets", "shapes"], ["train", "lndf"]]
     monkeypatch.chdir(tmp_path)
     for args, expected in steps:
