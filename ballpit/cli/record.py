@@ -160,11 +160,11 @@ def evaluate(
     if not class_list:
         raise UserError("classes: name at least one class")
     cfg = _run_config(config or [], overrides)
+    # before the heavy imports below (the simulator, torch, open3d): a wrong executor setting is refused at once
+    run_executor = make_executor(kind, workers, ray)
     from ballpit.record.run import eval_specs
 
     specs = [s for cls in class_list for s in eval_specs(cls, n, run_seed, split=cfg.world.object_split)]
-    # before the heavy imports below: a wrong executor setting is refused at once
-    run_executor = make_executor(kind, workers, ray)
 
     from ballpit.analysis.report import render_report
     from ballpit.analysis.table import episode_table

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import hashlib
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -23,10 +24,12 @@ from ballpit.pipeline.grasping.config import GraspingConfig
 from ballpit.pipeline.grasping.model import LNDF, load_model
 from ballpit.pipeline.grasping.query_points import query_points_from_config
 from ballpit.pipeline.grasping.stage import GraspDemo, demo_targets
-from ballpit.pipeline.perception.backends.grounded_sam import GroundedSamModels, load_models
 from ballpit.pipeline.perception.config import PerceptionConfig
 from ballpit.pipeline.robot import PandaArm
 from ballpit.stages.preflight import DEFAULT_WEIGHTS, demos_path, weights_path
+
+if TYPE_CHECKING:  # transformers takes 7 s to import: only the grounded_sam backend loads it
+    from ballpit.pipeline.perception.backends.grounded_sam import GroundedSamModels
 
 __all__ = ["DEFAULT_WEIGHTS", "Resources", "demos_path", "grasp_demos", "weights_path"]
 
@@ -47,6 +50,8 @@ class PerceptionResources:
     def load(config: PerceptionConfig) -> PerceptionResources:
         if config.backend != "grounded_sam":
             return PerceptionResources()
+        from ballpit.pipeline.perception.backends.grounded_sam import load_models
+
         return PerceptionResources(load_models(config), config.detector, config.segmenter)
 
     def references(self) -> dict[str, str]:
