@@ -153,7 +153,9 @@ def test_variants_turn_the_grasp_about_its_approach_and_reverse_the_axis():
     turned = variants[1].grasp
     np.testing.assert_allclose(turned[:3, 2], grasp[:3, 2], atol=1e-12)
     np.testing.assert_allclose(turned[:3, 0], -grasp[:3, 0], atol=1e-12)
-    assert variants[2].config.pour_axis == (-1.0, -0.0, -0.0)
+    assert variants[2].reverse_pour and variants[3].reverse_pour and not variants[1].reverse_pour
+    plain, reversed_ = (build_pour_script(grasp, PIT, KinematicsConfig(), CONTAINER, reverse_pour=r) for r in (False, True))
+    np.testing.assert_array_equal(reversed_.pour_axis, -plain.pour_axis)
     assert len(pour_variants(grasp, KinematicsConfig(try_turned_grasp=False, try_reversed_pour=False))) == 1
 
 
@@ -234,3 +236,35 @@ def test_only_a_container_hanging_under_the_hand_gets_a_grip_turn():
     assert not untouched.hanging
     for name, hand in off.hands.items():
         np.testing.assert_allclose(hand, untouched.hands[name], atol=1e-12)
+
+
+def _tip(script) -> np.ndarray:
+    """Where the opening faces at the end of the pour, horizontally."""
+    up = script.hands["pour"][:3, :3] @ np.linalg.inv(script.hands["pit"][:3, :3]) @ np.array([0.0, 0.0, 1.0])
+    return up * np.array([1.0, 1.0, 0.0])
+
+
+@settings(max_examples=30, deadline=None)
+@given(yaw=st.floats(-np.pi, np.pi), half_turns=st.sampled_from([-1, 0, 1]), side=st.sampled_from([-0.05, -0.03, 0.03, 0.05]))
+def test_a_basket_held_by_the_side_of_its_arch_is_tipped_away_from_that_side(yaw, half_turns, side):
+    # The fingers close across the arch (the hand's y), so its side lies along the hand's x.
+    grasp = _hanging_grasp(yaw)
+    grasp[:3, 3] += side * grasp[:3, 0]
+    config = KinematicsConfig()
+    away = build_pour_script(grasp, PIT, config, CONTAINER, half_turns)
+    assert away.hanging
+    grip_side = (away.hands["pit"] @ np.linalg.inv(away.hands["grasp"]))[:3, :3] @ (side * grasp[:3, 0])
+    assert _tip(away) @ grip_side < -0.5 * abs(side)  # away from the grasp side, clearly
+    towards = build_pour_script(grasp, PIT, config, CONTAINER, half_turns, reverse_pour=True)  # the fallback variant
+    assert _tip(towards) @ grip_side > 0.5 * abs(side)
+    # the rule only picks the axis's sign: None leaves it as configured, and one of the two is that
+    as_given = build_pour_script(grasp, PIT, KinematicsConfig(hanging_tip_offset=None), CONTAINER, half_turns)
+    assert any(np.array_equal(as_given.pour_axis, s.pour_axis) for s in (away, towards))
+
+
+def test_a_basket_held_at_the_top_of_its_arch_keeps_the_configured_pour_axis():
+    for yaw in (0.0, 0.4, 2.0):
+        grasp = _top_grasp(CONTAINER + np.array([0.0, 0.01, 0.22]), yaw)  # 1 cm off: within hanging_tip_offset
+        script = build_pour_script(grasp, PIT, KinematicsConfig(), CONTAINER)
+        assert script.hanging
+        np.testing.assert_array_equal(script.pour_axis, [0.0, 1.0, 0.0])  # the base frame's x

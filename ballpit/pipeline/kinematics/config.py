@@ -87,6 +87,12 @@ class KinematicsConfig(Section):
     hanging_radius: float = Field(0.08, ge=0.0, le=0.2)
     hanging_height: float = Field(0.02, ge=0.0, le=0.5)
     hanging_grip_deg: float | None = Field(15.0, ge=-90.0, le=90.0)
+    # A hanging container whose grasp point lies at least this far (m) off its vertical (horizontally
+    # from the container point: a basket held by the side of its arch) is poured with the opening
+    # tipped away from that side (the pour axis negated if need be). Tipped towards it, the balls roll
+    # to the arch's foot under the fingers: on Table II's seed-1218 baskets, 9 of the 39 tipped
+    # towards the grasp side failed, 1 of the 61 tipped away. None: the axis as configured.
+    hanging_tip_offset: float | None = Field(0.015, ge=0.0, le=0.2)
     # Equivalent variants tried, in turn, when the pour as given does not plan without errors.
     try_turned_grasp: bool = True  # the grasp turned 180 deg about its approach axis
     try_reversed_pour: bool = True  # the pour axis negated

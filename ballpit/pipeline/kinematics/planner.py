@@ -215,6 +215,20 @@ def _tip_direction(axis: np.ndarray, angle_deg: float) -> np.ndarray:
     return horizontal / norm if norm > 1e-9 else np.zeros(3)
 
 
+def _tips_towards_grip(config: KinematicsConfig, axis: np.ndarray, angle_deg: float, grip_offset: np.ndarray) -> bool:
+    """Whether pouring by `angle_deg` about `axis` tips the opening towards the side of the
+    container its grasp point is on (`grip_offset`: grasp point minus container point, over the
+    pit) when that point lies at least `config.hanging_tip_offset` off the container's vertical:
+    a basket held by the side of its arch. Tipped that way the balls roll towards the arch's foot
+    under the fingers and can stay there (see the module's docstring)."""
+    if config.hanging_tip_offset is None:
+        return False
+    side = _horizontal_unit(grip_offset)
+    if side is None or np.hypot(grip_offset[0], grip_offset[1]) < config.hanging_tip_offset:
+        return False
+    return float(_tip_direction(axis, angle_deg) @ side) > 0.0
+
+
 def hand_keyframes(
     grasp: np.ndarray,
     grasp_point: np.ndarray,
@@ -223,11 +237,13 @@ def hand_keyframes(
     config: KinematicsConfig,
     hanging: bool = False,
     grip_half_turns: int = 0,
+    reverse_pour: bool = False,
 ) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, float]:
     """Hand keyframes by name, the pour pivot, the pour axis (world) and the grip turn (rad,
     about world z on the way to the pit), from the grasp pose (world_from_hand) and the world
     points of the grasp and of the container; `hanging` says whether the container hangs under
-    the hand (`hangs_under_hand`), `grip_half_turns` as in `build_pour_script`."""
+    the hand (`hangs_under_hand`), `grip_half_turns` and `reverse_pour` as in
+    `build_pour_script`."""
     lift = translation(np.array([0.0, 0.0, config.lift_height]))
     hands = {
         "pregrasp": grasp @ translation(np.array([0.0, 0.0, -config.pregrasp_distance])),
@@ -245,6 +261,10 @@ def hand_keyframes(
     # the way the opening tips, and the container poured about that same axis through it.
     over_pit = _transport(lifted, above, grip_turn) @ lift
     axis = _pour_axis(config, _apply(over_pit, grasp_point), above)
+    if hanging and _tips_towards_grip(config, axis, angle, _apply(over_pit, grasp_point) - above):
+        axis = -axis
+    if reverse_pour:
+        axis = -axis
     pivot = above - config.pour_lead * _tip_direction(axis, angle)
     if turned:
         # Turned for the bearing of `above`, not of the pivot set back from it, so that the
@@ -265,6 +285,7 @@ class PourVariant:
     label: str
     grasp: np.ndarray
     config: KinematicsConfig
+    reverse_pour: bool = False  # the pour axis negated (`build_pour_script`)
 
 
 def pour_variants(grasp_pose: np.ndarray, config: KinematicsConfig) -> list[PourVariant]:
@@ -276,14 +297,13 @@ def pour_variants(grasp_pose: np.ndarray, config: KinematicsConfig) -> list[Pour
     """
     grasp = np.asarray(grasp_pose, dtype=np.float64)
     turned = grasp @ rotation_about(np.array([0.0, 0.0, 1.0]), np.pi, np.zeros(3))
-    reversed_config = config.model_copy(update={"pour_axis": tuple(-float(v) for v in config.pour_axis)})
     variants = [PourVariant("", grasp, config)]
     if config.try_turned_grasp:
         variants.append(PourVariant("grasp turned 180 deg about its approach axis", turned, config))
     if config.try_reversed_pour:
-        variants.append(PourVariant("pour axis reversed", grasp, reversed_config))
+        variants.append(PourVariant("pour axis reversed", grasp, config, reverse_pour=True))
     if config.try_turned_grasp and config.try_reversed_pour:
-        variants.append(PourVariant("grasp turned and pour axis reversed", turned, reversed_config))
+        variants.append(PourVariant("grasp turned and pour axis reversed", turned, config, reverse_pour=True))
     return variants
 
 
@@ -293,6 +313,7 @@ def build_pour_script(
     config: KinematicsConfig,
     container_position: np.ndarray | None = None,
     grip_half_turns: int = 0,
+    reverse_pour: bool = False,
 ) -> PourScript:
     """The keyframes and segments of one pour.
 
@@ -301,7 +322,8 @@ def build_pour_script(
     point cloud), by default the grasp point; `ball_pit_position` (3,) the pit's base position.
     `grip_half_turns` adds that many half turns (pi) to the grip turn of a hanging container: the
     closing direction is a line, so each is as good an alignment, and the stage picks the one
-    its wrist has room for.
+    its wrist has room for. `reverse_pour` negates the pour axis the rules above choose (the
+    "pour axis reversed" variant).
     """
     grasp = np.asarray(grasp_pose, dtype=np.float64)
     grasp_point = _apply(grasp, -np.asarray(config.hand_offset, dtype=np.float64))
@@ -309,7 +331,7 @@ def build_pour_script(
     hanging = container_position is not None and hangs_under_hand(grasp_point, container, config)
     pit = np.asarray(ball_pit_position, dtype=np.float64)
     hands, pivot, axis, grip_turn = hand_keyframes(grasp, grasp_point, container, pit, config, hanging,
-                                                   grip_half_turns)
+                                                   grip_half_turns, reverse_pour)
     segments = _segments(config, hands, pivot, axis, grip_turn)
     return PourScript(hands, segments, pivot, axis, hanging, grip_turn)
 

@@ -349,7 +349,8 @@ def plan_pour(
     variants.sort(key=lambda variant: not _reaches_from_home(arm, variant))
     for variant in variants:
         def rescript(half_turns: int, variant=variant) -> PourScript:
-            return build_pour_script(variant.grasp, ball_pit_position, variant.config, container_position, half_turns)
+            return build_pour_script(variant.grasp, ball_pit_position, variant.config, container_position, half_turns,
+                                     variant.reverse_pour)
 
         plan = _assemble(_context(arm, variant.config, rescript(0)), q, rescript)
         if variant.label:
