@@ -42,6 +42,12 @@ stay within 7 degrees of the hand
 rolls out in the plane of the arch and comes to rest on the arch and the fingers (8 of 50). The
 closing direction is a line, so the turn is taken modulo a half turn; the stage picks the one
 its wrist (joint 7) has room for.
+
+Held by the side of its arch (the grasp point at least `hanging_tip_offset` off the container
+point's vertical), a hanging container is tipped away from that side: the pour axis's sign is
+chosen so (`_tips_towards_grip`). Tipped towards it, the ball rolls to the arch's foot under the
+fingers and can stay there: on seed 1218's 100 baskets, 9 of the 39 tipped that way failed and 1
+of the 61 tipped away; a what-if of seed 2027's baskets without the rule broke 10 and fixed none.
 """
 
 from __future__ import annotations
