@@ -264,7 +264,9 @@ def test_a_basket_held_by_the_side_of_its_arch_is_tipped_away_from_that_side(yaw
 
 def test_a_basket_held_at_the_top_of_its_arch_keeps_the_configured_pour_axis():
     for yaw in (0.0, 0.4, 2.0):
-        grasp = _top_grasp(CONTAINER + np.array([0.0, 0.01, 0.22]), yaw)  # 1 cm off: within hanging_tip_offset
-        script = build_pour_script(grasp, PIT, KinematicsConfig(), CONTAINER)
-        assert script.hanging
-        np.testing.assert_array_equal(script.pour_axis, [0.0, 1.0, 0.0])  # the base frame's x
+        for side in (-0.01, 0.01):  # 1 cm off, within hanging_tip_offset, across the arch: one side would flip
+            grasp = _hanging_grasp(yaw)
+            grasp[:3, 3] += side * grasp[:3, 0]
+            script = build_pour_script(grasp, PIT, KinematicsConfig(), CONTAINER)
+            assert script.hanging
+            np.testing.assert_array_equal(script.pour_axis, [0.0, 1.0, 0.0])  # the base frame's x

@@ -266,8 +266,9 @@ def hand_keyframes(
     # The axis is read with the container above the pit; the pivot is then set back against
     # the way the opening tips, and the container poured about that same axis through it.
     over_pit = _transport(lifted, above, grip_turn) @ lift
-    axis = _pour_axis(config, _apply(over_pit, grasp_point), above)
-    if hanging and _tips_towards_grip(config, axis, angle, _apply(over_pit, grasp_point) - above):
+    carried = _apply(over_pit, grasp_point)
+    axis = _pour_axis(config, carried, above)
+    if hanging and _tips_towards_grip(config, axis, angle, carried - above):
         axis = -axis
     if reverse_pour:
         axis = -axis
