@@ -86,7 +86,16 @@ def test_result_holds_every_candidate_at_every_iteration(model):
     ranked = np.where(feasible, values["energy"], np.inf) if feasible.any() else result.energies[-1]
     assert result.winner == int(np.nanargmin(ranked)) and values["chosen"][result.winner] == 1.0
     assert values["chosen"].sum() == 1.0
-    assert result.grasp_pose == result.candidates.pose(result.winner)
+    # The grasp pose is the chosen candidate's, seated along its approach axis by the logged advance.
+    advance = values["seat_advance"]
+    assert np.count_nonzero(advance[np.arange(k) != result.winner]) == 0
+    chosen = result.candidates.pose(result.winner)
+    np.testing.assert_array_equal(result.grasp_pose.quaternion, chosen.quaternion)
+    approach = chosen.matrix()[:3, 2]
+    np.testing.assert_allclose(result.grasp_pose.position, chosen.position + advance[result.winner] * approach, atol=1e-6)
+    unseated = _predict(model, config=CONFIG.model_copy(update={"seat": CONFIG.seat.model_copy(update={"enabled": False})}))
+    assert unseated.grasp_pose == unseated.candidates.pose(unseated.winner)
+    assert unseated.candidates.values["seat_advance"].max() == 0.0
     # Energy alone (the gripper check off): the results are the last poses, the lowest wins.
     plain = _predict(model, config=CONFIG.model_copy(update={"feasibility": CONFIG.feasibility.model_copy(
         update={"enabled": False})}))

@@ -3,7 +3,7 @@
 
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from ballpit.configbase import Section
 from ballpit.pipeline.robot import MAX_FINGER_TRAVEL
@@ -78,6 +78,28 @@ class FeasibilityConfig(Section):
     check_every: int = Field(25, ge=0)
 
 
+class SeatConfig(Section):
+    """Seating the chosen grasp along its approach axis (`ballpit.pipeline.grasping.seat`): a
+    grasp whose facing surface (the `rank`-th lowest grasp-frame z among the cloud points between
+    the open fingers) lies ahead of `max_surface_z` (m) is advanced so that it lands at
+    `surface_z`, by at most `max_advance`, keeping the largest feasible advance in `step` steps.
+    The shipped demos put it 4.0-5.9 mm behind the grasp origin."""
+
+    enabled: bool = True
+    max_surface_z: float = Field(0.0, ge=-0.05, le=0.05)
+    surface_z: float = Field(-0.004, ge=-0.05, le=0.05)
+    max_advance: float = Field(0.02, ge=0.0, le=0.1)
+    step: float = Field(0.001, gt=0.0, le=0.01)
+    rank: int = Field(3, ge=1, le=1000)  # robust to a stray point or two
+
+    @model_validator(mode="after")
+    def _target_behind_trigger(self) -> "SeatConfig":
+        if self.surface_z > self.max_surface_z:
+            raise ValueError(f"seat.surface_z ({self.surface_z}) must not lie ahead of seat.max_surface_z "
+                             f"({self.max_surface_z}): a seated grasp would be seated again")
+        return self
+
+
 class GraspingConfig(Section):
     """Energy minimisation over grasp poses (L-NDF), plus the query points' box.
 
@@ -88,7 +110,8 @@ class GraspingConfig(Section):
     5 at iterations 10, 25, 50) on 150 lattice points; every candidate keeps its best feasible
     pose. Set `init_samples=0 num_inits=20 init_translations=bbox iterations=500
     num_query_points=1000 query_shape=box prune_at=[]` and `feasibility.enabled=false
-    translation_margin=null` for the paper's method.
+    translation_margin=null seat.enabled=false` for the paper's method. The chosen grasp is then
+    seated along its approach axis when it stops short of the handle (`seat`).
     """
 
     num_inits: int = Field(40, ge=1, le=1024)
@@ -123,5 +146,6 @@ class GraspingConfig(Section):
     # observed point cannot hold anything. None: unbounded (the paper's method).
     translation_margin: float | None = Field(0.02, ge=0.0)
     feasibility: FeasibilityConfig = FeasibilityConfig()
+    seat: SeatConfig = SeatConfig()
     weights: str = "default"
     demos: str = "default"

@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from ballpit.log.types import PointCloud, Pose, PoseSet
-from ballpit.pipeline.grasping import feasibility
+from ballpit.pipeline.grasping import feasibility, seat
 from ballpit.pipeline.grasping.config import GraspingConfig
 from ballpit.pipeline.grasping.model import LNDF
 from ballpit.pipeline.grasping.optimize import (
@@ -119,9 +119,13 @@ def predict_grasp(
         trace = minimise(energy_fn, r_init, t_init, _schedule(config, points), feasible_fn)
         with torch.no_grad():
             w = trace.winner
-            chosen = pose_descriptors(model, grid, q, trace.rotations[w : w + 1], trace.translations[w : w + 1])[0]
+            rotation = trace.rotations[w]
+            advance = seat.seat(points, rotation, trace.translations[w], config.seat, config.feasibility)
+            translation = trace.translations[w] + advance * rotation[:, 2]
+            chosen = pose_descriptors(model, grid, q, rotation[None], translation[None])[0]
             verdict = feasibility.check(points, trace.rotations, trace.translations, config.feasibility)
-    return _result(trace, r_init, t_init, chosen, target, cloud.frame_id, verdict)
+            surface = seat.facing_surface(points, trace.rotations, trace.translations, config.seat, config.feasibility)
+    return _result(trace, r_init, t_init, chosen, target, cloud.frame_id, verdict, surface, advance)
 
 
 def demo_targets(model: LNDF, demos: Sequence[GraspDemo], query_points: np.ndarray, config: GraspingConfig) -> np.ndarray:
@@ -198,6 +202,8 @@ def _result(
     target: torch.Tensor,
     frame_id: str,
     verdict: feasibility.Feasibility,
+    surface: torch.Tensor,
+    advance: float,
 ) -> GraspResult:
     energies = trace.energies.numpy()
     finite = np.isfinite(energies)
@@ -218,11 +224,19 @@ def _result(
         "below_floor": verdict.below_floor.double().numpy(),
         "reachable": verdict.reachable.double().numpy(),
         "chosen": (np.arange(energies.shape[1]) == trace.winner).astype(np.float64),
+        # The facing surface between the fingers (m, grasp-frame z, NaN: none) and, for the chosen
+        # candidate, how far the grasp pose was seated beyond its result along the approach axis
+        # (`seat`; the grasp pose is the chosen candidate's moved by that much).
+        "surface_z": surface.double().numpy(),
+        "seat_advance": np.where(np.arange(energies.shape[1]) == trace.winner, advance, 0.0),
     }
     candidates = _pose_set("grasp_candidates", trace.rotations, trace.translations, frame_id, values)
+    seated = trace.translations.clone()
+    seated[trace.winner] += advance * trace.rotations[trace.winner][:, 2]
+    chosen_pose = _pose_set("grasp_pose", trace.rotations, seated, frame_id, {}).pose(trace.winner)
     initial = _pose_set("grasp_initial_candidates", r_init, t_init, frame_id, {})
     return GraspResult(
-        grasp_pose=candidates.pose(trace.winner),
+        grasp_pose=chosen_pose,
         candidates=candidates,
         initial_candidates=initial,
         energies=energies,
