@@ -312,3 +312,26 @@ def test_a_hanging_container_is_poured_near_the_closing_direction(arm, yaw):
     # the wrist had room for the turn: the move to the pit is short, no restart far away
     start, end = plan.keyframe("lift").joints, plan.keyframe("pit").joints
     assert np.abs(end - start)[1:6].max() < 1.0
+
+
+def test_a_hanging_basket_with_a_long_lip_is_aimed_and_the_log_says_how_far(arm):
+    """A 30 cm box basket held by the top of its arch: the plan moves the pivot along the pour axis
+    (an `exit_aim` info event with the shift) and the arm still reaches every keyframe; with
+    `exit_aim=off` the same plan as without a rim."""
+    grasp = _grasp_for_hand(_top_hand(CONTAINER + [0.0, 0.0, 0.22], 30.0))
+    u = np.linspace(-1.0, 1.0, 31)
+    half_x, half_y = 0.15, 0.1  # the closing direction (hand y) along the box's long side
+    turn = Rotation.from_euler("z", 120.0, degrees=True).as_matrix()[:2, :2]
+    xy = np.vstack([np.column_stack([u * half_x, np.full_like(u, s * half_y)]) for s in (-1, 1)]
+                   + [np.column_stack([np.full_like(u, s * half_x), u * half_y]) for s in (-1, 1)]) @ turn.T
+    rim = np.column_stack([xy + CONTAINER[:2], np.full(len(xy), CONTAINER[2] + 0.05)])
+    plan = plan_pour(grasp, READY, PIT, QUICK, container_position=CONTAINER, rim=rim, arm=arm)
+    assert plan.ok, [e.message for e in plan.events]
+    aims = [e for e in plan.events if e.kind == "exit_aim"]
+    assert len(aims) == 1 and aims[0].severity == "info"
+    assert dict(aims[0].values)["shift_m"] == pytest.approx(np.linalg.norm(plan.aim)) and np.linalg.norm(plan.aim) > 0.01
+    off = QUICK.model_copy(update={"exit_aim": "off"})
+    unaimed = plan_pour(grasp, READY, PIT, off, container_position=CONTAINER, rim=rim, arm=arm)
+    plain = plan_pour(grasp, READY, PIT, off, container_position=CONTAINER, arm=arm)
+    assert not any(e.kind == "exit_aim" for e in unaimed.events)
+    np.testing.assert_array_equal(unaimed.trajectory.positions, plain.trajectory.positions)

@@ -8,7 +8,14 @@ from scipy.spatial.transform import Rotation
 
 from ballpit.config import build_config
 from ballpit.pipeline.kinematics.config import KinematicsConfig
-from ballpit.pipeline.kinematics.planner import STATES, RigidMotion, build_pour_script, pour_variants, rotation_about
+from ballpit.pipeline.kinematics.planner import (
+    STATES,
+    RigidMotion,
+    build_pour_script,
+    exit_point,
+    pour_variants,
+    rotation_about,
+)
 
 PIT = np.array([0.0, 0.55, 0.0])
 CONTAINER = np.array([0.5, 0.0, 0.05])
@@ -270,3 +277,51 @@ def test_a_basket_held_at_the_top_of_its_arch_keeps_the_configured_pour_axis():
             script = build_pour_script(grasp, PIT, KinematicsConfig(), CONTAINER)
             assert script.hanging
             np.testing.assert_array_equal(script.pour_axis, [0.0, 1.0, 0.0])  # the base frame's x
+
+
+def _box_rim(half_x: float, half_y: float, height: float, yaw: float) -> np.ndarray:
+    """World points along the rim of a box basket standing at CONTAINER, turned by `yaw`; its
+    arch spans the y axis, so the fingers close across it along x."""
+    u = np.linspace(-1.0, 1.0, 41)
+    edges = [np.column_stack([u * half_x, np.full_like(u, s * half_y)]) for s in (-1, 1)]
+    edges += [np.column_stack([np.full_like(u, s * half_x), u * half_y]) for s in (-1, 1)]
+    xy = np.vstack(edges) @ Rotation.from_euler("z", yaw).as_matrix()[:2, :2].T
+    return np.column_stack([xy + CONTAINER[:2], np.full(len(xy), CONTAINER[2] + height)])
+
+
+@settings(max_examples=30, deadline=None)
+@given(yaw=st.floats(-np.pi, np.pi), half_turns=st.sampled_from([-1, 0, 1]), half_x=st.floats(0.05, 0.17),
+       reverse=st.booleans())
+def test_a_hanging_basket_is_aimed_so_its_exit_point_lies_over_the_pit_across_the_pour_axis(yaw, half_turns, half_x,
+                                                                                           reverse):
+    """The grip turn leaves a long lip sloping along the pour axis: the pivot is moved along the
+    axis until the rim's lowest point at the deepest tilt lies over the pit's centre line, and
+    nothing else changes (the tilt, the axis; the pivot moves along the axis only)."""
+    grasp = _hanging_grasp(yaw)
+    rim = _box_rim(half_x, 0.7 * half_x, 0.0, yaw + np.pi / 2)  # the hand's closing y along the box's x
+    plain = build_pour_script(grasp, PIT, KinematicsConfig(exit_aim="off"), CONTAINER, half_turns, reverse, rim)
+    aimed = build_pour_script(grasp, PIT, KinematicsConfig(), CONTAINER, half_turns, reverse, rim)
+    assert plain.hanging and aimed.hanging
+    along = aimed.pour_axis * [1.0, 1.0, 0.0] / np.linalg.norm(aimed.pour_axis[:2])
+    before, after = exit_point(plain.hands, rim), exit_point(aimed.hands, rim)
+    assert abs((after - PIT) @ along) < 1e-3
+    np.testing.assert_allclose(aimed.pour_axis, plain.pour_axis, atol=1e-9)
+    shift = aimed.pivot - plain.pivot
+    assert np.linalg.norm(shift - (shift @ along) * along) < 2e-3  # along the axis (and the bearing's turn)
+    assert _angle_deg(aimed.hands["pour"] @ np.linalg.inv(aimed.hands["pit"]),
+                      plain.hands["pour"] @ np.linalg.inv(plain.hands["pit"])) < 1e-6
+    if abs((before - PIT) @ along) > 0.01:
+        assert np.linalg.norm(aimed.aim) > 0.009
+
+
+def test_exit_aim_leaves_other_pours_exactly_as_they_were():
+    rim = _box_rim(0.15, 0.1, 0.0, 0.3)
+    beside = _top_grasp(CONTAINER + [0.06, 0.0, 0.1], 0.3)  # a mug's handle: not hanging
+    for grasp, config in ((beside, KinematicsConfig()), (_hanging_grasp(0.3), KinematicsConfig(exit_aim="off"))):
+        with_rim = build_pour_script(grasp, PIT, config, CONTAINER, rim=rim)
+        without = build_pour_script(grasp, PIT, config, CONTAINER)
+        assert np.array_equal(with_rim.aim, np.zeros(3))
+        for name, hand in without.hands.items():
+            assert np.array_equal(hand, with_rim.hands[name])
+    everyone = build_pour_script(beside, PIT, KinematicsConfig(exit_aim="all"), CONTAINER, rim=rim)
+    assert abs((exit_point(everyone.hands, rim) - PIT) @ (everyone.pour_axis * [1, 1, 0])) < 1e-3

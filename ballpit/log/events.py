@@ -10,7 +10,8 @@ IK_NOT_CONVERGED = "ik_not_converged"
 JOINT_LIMIT = "joint_limit"
 SINGULARITY = "singularity"
 POUR_VARIANT = "pour_variant"
-PLANNED = frozenset({IK_NOT_CONVERGED, JOINT_LIMIT, SINGULARITY, POUR_VARIANT})
+EXIT_AIM = "exit_aim"  # the pivot moved along the pour axis to put the exit point over the pit
+PLANNED = frozenset({IK_NOT_CONVERGED, JOINT_LIMIT, SINGULARITY, POUR_VARIANT, EXIT_AIM})
 
 # perception
 PERCEPTION_WARNING = "perception_warning"  # e.g. a camera saw no valid depth

@@ -93,6 +93,13 @@ class KinematicsConfig(Section):
     # to the arch's foot under the fingers: on Table II's seed-1218 baskets, 9 of the 39 tipped
     # towards the grasp side failed, 1 of the 61 tipped away. None: the axis as configured.
     hanging_tip_offset: float | None = Field(0.015, ge=0.0, le=0.2)
+    # Where the balls leave: the opening's lowest rim point at the deepest tilt (the cloud's rim
+    # carried rigidly with the hand). The grip turn of a hanging container leaves its lip sloping
+    # along the pour axis, so the balls roll to the lip's low end and leave there: on a 33 cm
+    # basket 15 cm along the axis from the pivot, beside the pit (external-mesh corpus, session
+    # 8). "hanging": the pivot of a hanging container is moved along the axis until that point
+    # lies over the pit's centre line; "all": every container's; "off": the pivot as above.
+    exit_aim: Literal["off", "hanging", "all"] = "hanging"
     # Equivalent variants tried, in turn, when the pour as given does not plan without errors.
     try_turned_grasp: bool = True  # the grasp turned 180 deg about its approach axis
     try_reversed_pour: bool = True  # the pour axis negated

@@ -52,7 +52,7 @@ of the 61 tipped away; a what-if of seed 2027's baskets without the rule broke 1
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
@@ -150,6 +150,7 @@ class PourScript:
     pour_axis: np.ndarray
     hanging: bool = False  # the container hangs under the hand (see `hangs_under_hand`)
     grip_turn: float = 0.0  # rad about world z added on the way to the pit (`hanging_grip_deg`)
+    aim: np.ndarray = field(default_factory=lambda: np.zeros(3))  # the pivot's move along the axis (`exit_aim`)
 
 
 def _bearing(point: np.ndarray) -> float:
@@ -244,12 +245,13 @@ def hand_keyframes(
     hanging: bool = False,
     grip_half_turns: int = 0,
     reverse_pour: bool = False,
+    aim: np.ndarray | None = None,
 ) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, float]:
     """Hand keyframes by name, the pour pivot, the pour axis (world) and the grip turn (rad,
     about world z on the way to the pit), from the grasp pose (world_from_hand) and the world
     points of the grasp and of the container; `hanging` says whether the container hangs under
     the hand (`hangs_under_hand`), `grip_half_turns` and `reverse_pour` as in
-    `build_pour_script`."""
+    `build_pour_script`; `aim` (3,) moves the pivot by that much (`exit_aim`)."""
     lift = translation(np.array([0.0, 0.0, config.lift_height]))
     hands = {
         "pregrasp": grasp @ translation(np.array([0.0, 0.0, -config.pregrasp_distance])),
@@ -273,6 +275,8 @@ def hand_keyframes(
     if reverse_pour:
         axis = -axis
     pivot = above - config.pour_lead * _tip_direction(axis, angle)
+    if aim is not None:
+        pivot = pivot + aim
     if turned:
         # Turned for the bearing of `above`, not of the pivot set back from it, so that the
         # closing direction lies exactly along the axis read there.
@@ -314,6 +318,21 @@ def pour_variants(grasp_pose: np.ndarray, config: KinematicsConfig) -> list[Pour
     return variants
 
 
+def exit_point(hands: dict[str, np.ndarray], rim: np.ndarray) -> np.ndarray:
+    """Where the balls leave the opening: its lowest rim point (`rim` (N, 3), world points of the
+    rim at the grasp) at the deepest tilt, the container carried rigidly with the hand from the
+    grasp keyframe to the pour keyframe."""
+    carried = hands["pour"] @ np.linalg.inv(hands["grasp"])
+    moved = rim @ carried[:3, :3].T + carried[:3, 3]
+    return moved[int(np.argmin(moved[:, 2]))]
+
+
+def _exit_aim(config: KinematicsConfig, hanging: bool, rim: np.ndarray | None) -> bool:
+    if rim is None or len(rim) == 0 or config.exit_aim == "off":
+        return False
+    return config.exit_aim == "all" or hanging
+
+
 def build_pour_script(
     grasp_pose: np.ndarray,
     ball_pit_position: np.ndarray,
@@ -321,6 +340,7 @@ def build_pour_script(
     container_position: np.ndarray | None = None,
     grip_half_turns: int = 0,
     reverse_pour: bool = False,
+    rim: np.ndarray | None = None,
 ) -> PourScript:
     """The keyframes and segments of one pour.
 
@@ -330,7 +350,9 @@ def build_pour_script(
     `grip_half_turns` adds that many half turns (pi) to the grip turn of a hanging container: the
     closing direction is a line, so each is as good an alignment, and the stage picks the one
     its wrist has room for. `reverse_pour` negates the pour axis the rules above choose (the
-    "pour axis reversed" variant).
+    "pour axis reversed" variant). `rim` (N, 3): world points of the container's rim at the grasp
+    (`pour_point.rim_points`), for `config.exit_aim`: the pivot is then moved along the pour axis
+    until the predicted exit point (`exit_point`) lies over the pit's centre line across it.
     """
     grasp = np.asarray(grasp_pose, dtype=np.float64)
     grasp_point = _apply(grasp, -np.asarray(config.hand_offset, dtype=np.float64))
@@ -339,8 +361,17 @@ def build_pour_script(
     pit = np.asarray(ball_pit_position, dtype=np.float64)
     hands, pivot, axis, grip_turn = hand_keyframes(grasp, grasp_point, container, pit, config, hanging,
                                                    grip_half_turns, reverse_pour)
+    aim = np.zeros(3)
+    along = _horizontal_unit(axis)
+    if rim is not None and along is not None and _exit_aim(config, hanging, rim):
+        # The aim moves the pivot, which turns the transport a little (the bearing of the pivot):
+        # two corrections bring the exit point within a fraction of a millimetre of the line.
+        for _ in range(2):
+            aim = aim - float((exit_point(hands, rim) - pit) @ along) * along
+            hands, pivot, axis, grip_turn = hand_keyframes(grasp, grasp_point, container, pit, config, hanging,
+                                                           grip_half_turns, reverse_pour, aim)
     segments = _segments(config, hands, pivot, axis, grip_turn)
-    return PourScript(hands, segments, pivot, axis, hanging, grip_turn)
+    return PourScript(hands, segments, pivot, axis, hanging, grip_turn, aim)
 
 
 def _segments(config: KinematicsConfig, hands: dict[str, np.ndarray], pivot: np.ndarray, axis: np.ndarray,

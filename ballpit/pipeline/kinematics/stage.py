@@ -16,7 +16,7 @@ a controller that runs faster than the plan.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -26,7 +26,7 @@ from ballpit.log.types import Event, JointTrajectory, PlannerTransition, PointCl
 from ballpit.pipeline.kinematics.config import KinematicsConfig
 from ballpit.pipeline.kinematics.ik import IKOptions, manipulability, solve_ik, solve_ik_restarts
 from ballpit.pipeline.kinematics.planner import PourScript, RigidMotion, Segment, build_pour_script, pour_variants, translation
-from ballpit.pipeline.kinematics.pour_point import pour_point
+from ballpit.pipeline.kinematics.pour_point import pour_point, rim_points
 from ballpit.pipeline.robot import ARM_JOINTS, FINGER_JOINTS, PandaArm, gripper_width_to_fingers
 
 # A joint is "at its limit" when it is this close (rad) to the bound IK clips to.
@@ -74,6 +74,7 @@ class KinematicsPlan:
     events: list[Event]
     pour_pivot: np.ndarray
     pour_axis: np.ndarray
+    aim: np.ndarray = field(default_factory=lambda: np.zeros(3))  # the pivot's move (`exit_aim`)
 
     @property
     def ok(self) -> bool:
@@ -307,7 +308,7 @@ def plan_episode(
     `grasp_pose`, pivoting about the centre of its opening (`pour_point.pour_point`); see
     `plan_pour` for the rest."""
     return plan_pour(grasp_pose, initial_joints, ball_pit_position, config, arm=arm,
-                     container_position=pour_point(cloud))
+                     container_position=pour_point(cloud), rim=rim_points(cloud))
 
 
 def plan_pour(
@@ -318,6 +319,7 @@ def plan_pour(
     *,
     arm: PandaArm,
     container_position: np.ndarray | None = None,
+    rim: np.ndarray | None = None,
 ) -> KinematicsPlan:
     """Plan the whole pour for one episode.
 
@@ -331,6 +333,8 @@ def plan_pour(
     container_position: (3,) the held container's point brought over the pit and pivoted about
         (e.g. the centroid of its cloud, or its resting position); by default the grasp point.
     arm: the kinematic model (`PandaArm.load()`, loaded once by the caller).
+    rim: (N, 3) world points of the container's rim, for `config.exit_aim` (`planner.exit_point`);
+        an "exit_aim" info event says how far it moved the pivot.
 
     The pour as given is planned first; if it has errors, the equivalent variants of
     `planner.pour_variants` (turned grasp, reversed pour) are tried in turn, and the first without
@@ -350,9 +354,13 @@ def plan_pour(
     for variant in variants:
         def rescript(half_turns: int, variant=variant) -> PourScript:
             return build_pour_script(variant.grasp, ball_pit_position, variant.config, container_position, half_turns,
-                                     variant.reverse_pour)
+                                     variant.reverse_pour, rim)
 
         plan = _assemble(_context(arm, variant.config, rescript(0)), q, rescript)
+        shift = float(np.linalg.norm(plan.aim))
+        if shift > 0.0:
+            plan.events.insert(0, Event(kinds.EXIT_AIM, f"pivot moved {shift * 1000:.0f} mm along the pour axis to put "
+                                        "the exit point over the pit", "info", (("shift_m", shift),)))
         if variant.label:
             plan.events.insert(0, Event(kinds.POUR_VARIANT, f"planned with the {variant.label}", "info"))
         if plan.ok:
@@ -509,4 +517,5 @@ def _finish(ctx: _Context, chunks: list[_Samples], states, transitions, keyframe
         events=sorted(events, key=lambda e: e.stamp),
         pour_pivot=ctx.script.pivot,
         pour_axis=ctx.script.pour_axis,
+        aim=ctx.script.aim,
     )
