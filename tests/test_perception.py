@@ -157,6 +157,23 @@ def test_geometric_backend_matches_the_ground_truth(tray_scene, geometric_result
     assert quality.cloud_coverage(result.cloud.xyz, quality.visible_surface(frames, target)) >= 0.9
 
 
+def test_mask_quality_leaves_out_what_lies_on_the_floor():
+    """A tray whose floor has no thickness to speak of (1 mm, as a mesh's single-surface floor):
+    depth cannot tell it from the floor it lies on, so the crop leaves it out. Against every
+    container pixel the IoU is poor; leaving out those within 5 mm of the floor, the crop is right."""
+    thin = (((0.5, 0.0, 0.0005), (0.08, 0.06, 0.0005)), *TRAY_SLABS[1:])
+    frames, target = build_scene(slabs=thin)
+    result = perceive(frames, "a tray", PerceptionConfig(), seed=3)
+    assert result.ok, result.reason
+    everything = quality.mask_ious(result.masks, frames, target, band=0.0)
+    above = quality.mask_ious(result.masks, frames, target)
+    assert max(everything.values()) < 0.8, everything
+    assert min(above.values()) >= 0.9, above
+    visible = quality.visible_surface(frames, target)
+    assert visible[:, 2].min() >= quality.FLOOR_BAND - 1e-3
+    assert quality.cloud_coverage(result.cloud.xyz, visible) >= 0.9
+
+
 def test_geometric_backend_does_not_read_the_ground_truth(tray_scene, geometric_result):
     frames, _ = tray_scene
     blind = [dataclasses.replace(frame, gt_mask=None) for frame in frames]

@@ -12,7 +12,7 @@ so they tell the same story; an old log is classified by the rules of today.
 |---|---|---|
 | 1 | `scene_invalid` | the scene could not be made or did not settle into a pouring task (a `scene_invalid` event: a container mesh without usable collision pieces or cavity, no place for a ball, the container fell over or a ball was not in it once settled) |
 | 2 | `timeout_or_crash` | the episode did not end normally: no outcome was logged (the process was killed, e.g. by a wall-clock timeout), a stage raised (status `error`), or a `crash` event |
-| 3 | `perception` | bad crop: the perception stage failed, or against the ground truth the mean mask IoU is below `min_mask_iou`, the cloud precision below `min_cloud_precision` or the cloud coverage below `min_cloud_coverage` |
+| 3 | `perception` | bad crop: the perception stage failed, or against the ground truth the mean mask IoU (of what lies at least 5 mm above the floor, which depth can tell from it) is below `min_mask_iou`, the cloud precision below `min_cloud_precision` or the cloud coverage below `min_cloud_coverage` |
 | 4 | `grasp_missed_handle` | the chosen grasp pose is more than `max_grasp_distance_mm` from every valid handle grasp |
 | 5 | `singularity_or_joint_limit` | a relevant `ik_not_converged` error, preceded in the same planner state by a `singularity` or `joint_limit` event (the arm ran out of reach, so IK could not converge) |
 | 6 | `ik_not_converged` | a relevant `ik_not_converged` error: a keyframe the plan never reached |
