@@ -48,6 +48,14 @@ point's vertical), a hanging container is tipped away from that side: the pour a
 chosen so (`_tips_towards_grip`). Tipped towards it, the ball rolls to the arch's foot under the
 fingers and can stay there: on seed 1218's 100 baskets, 9 of the 39 tipped that way failed and 1
 of the 61 tipped away; a what-if of seed 2027's baskets without the rule broke 10 and fixed none.
+
+A hanging container is also aimed by where its balls leave (`exit_aim`): with the fingers 15
+degrees off the axis, its lip slopes along the axis at the deepest tilt, the balls roll to the low
+end and leave there. The exit point (`exit_point`: the cloud's rim carried rigidly with the hand
+to the pour keyframe, its lowest point) is brought over the pit's centre line by moving the pivot
+along the axis. On the corpus's 33 cm basket it lay 15 cm along the axis, beside the pit: aimed,
+4 of 5 poured instead of 2 (what-if from the recorded grasps); on seed 2027's procedural baskets,
+1 fixed and 1 broken of 100.
 """
 
 from __future__ import annotations
