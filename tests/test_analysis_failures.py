@@ -61,6 +61,7 @@ class Planned:
     state: str
     severity: str = "warning"
     message: str = ""
+    values: tuple[tuple[str, float], ...] = ()
 
 
 @dataclass(frozen=True)
@@ -132,14 +133,14 @@ def _grasp(ep: Episode) -> GraspResult:
     positions = np.stack([chosen + 0.05, chosen, chosen - 0.05])
     candidates = t.PoseSet("grasp_candidates", positions, np.tile(turn, (3, 1)),
                            {"energy": np.array([0.05, 0.02, 0.01]), "feasible": np.array([1.0, 1.0, 0.0]),
-                            "chosen": np.array([0.0, 1.0, 0.0])})
+                            "chosen": np.array([0.0, 1.0, 0.0]), "seat_advance": np.array([0.0, 0.007, 0.0])})
     return GraspResult(t.Pose(chosen, turn), candidates, candidates, np.zeros((2, 3)), np.zeros((4, 8), np.float32),
                        np.zeros((4, 8), np.float32), 1)
 
 
 def _kinematics(ep: Episode) -> KinematicsPlan:
     plan = _plan()
-    events = [t.Event(p.kind, p.message or f"{p.kind} seen", p.severity, (), _state_end(plan, p.state)) for p in ep.planned]
+    events = [t.Event(p.kind, p.message or f"{p.kind} seen", p.severity, p.values, _state_end(plan, p.state)) for p in ep.planned]
     return dataclasses.replace(plan, events=events)
 
 

@@ -18,14 +18,15 @@ from ballpit.log.versions import code_revision
 from ballpit.log.writer import EpisodeWriter
 
 from conftest import make_card, make_frame
-from test_analysis_failures import IK_POUR, MISSED, WEIGHTS, _plan, case, write_episode
+from test_analysis_failures import IK_POUR, MISSED, WEIGHTS, Planned, _plan, case, write_episode
 
 COLUMNS = [
     "episode_id", "kind", "object_class", "object_instance", "seed", "yaw", "num_balls",
     "success", "failure_mode", "secondary", "evidence", "cause_time_s", "failure_time_s", "warnings", "balls_total", "balls_in_pit", "complete", "recovered",
     "status_perception", "time_perception_s", "status_grasping", "time_grasping_s", "status_kinematics", "time_kinematics_s",
     "mask_iou", "cloud_precision", "cloud_coverage", "grasp_energy", "grasp_feasible", "grasp_feasible_candidates",
-    "grasp_distance_mm", "grasp_angle_deg", "ik_position_error_max_mm", "ik_rotation_error_max_deg", "manipulability_min",
+    "grasp_seat_mm", "grasp_distance_mm", "grasp_angle_deg", "ik_position_error_max_mm", "ik_rotation_error_max_deg",
+    "manipulability_min", "exit_aim_mm",
     "contact_events", "events", "final_ball_positions",
     "code_version", "code_revision", "code_dirty", "weights_sha256", "world_sha256", "source_episode", "reused_stages", "path",
 ]
@@ -50,15 +51,23 @@ def test_every_column_is_there_and_right(tmp_path):
     assert (row["cloud_precision"], row["cloud_coverage"]) == (0.98, 0.97)
     assert row["grasp_energy"] == 0.02  # the chosen candidate's, not the lowest
     assert (row["grasp_feasible"], row["grasp_feasible_candidates"]) == (1.0, 2.0)
+    assert row["grasp_seat_mm"] == pytest.approx(7.0)  # the chosen candidate's advance
     assert row["grasp_distance_mm"] == pytest.approx(12.0) and row["grasp_angle_deg"] == pytest.approx(10.0)
     plan = _plan()
     assert row["ik_position_error_max_mm"] == np.nanmax(plan.position_error_mm) > 0
     assert row["ik_rotation_error_max_deg"] == np.nanmax(plan.rotation_error_deg)
     assert row["manipulability_min"] == np.min(plan.manipulability) > 0
+    assert row["exit_aim_mm"] == 0.0  # planned, not aimed
     assert row["contact_events"] == 1
     assert row["events"] == "ik_not_converged,contact_before_grasp,container_lifted,ball_left_container,ball_in_pit"
     assert row["final_ball_positions"] == [[0.0, 0.55, 0.02]]
     assert row["code_revision"] == code_revision()["revision"] and row["weights_sha256"] == WEIGHTS
+
+
+def test_the_exit_aim_column_reads_the_plans_event(tmp_path):
+    aimed = Planned(ev.EXIT_AIM, "initial", "info", "pivot moved 42 mm along the pour axis", (("shift_m", 0.042),))
+    row = episode_row(write_episode(tmp_path / "ep.mcap", case(planned=(aimed,))))
+    assert row["exit_aim_mm"] == pytest.approx(42.0) and row["success"]
 
 
 def test_the_verdicts_moments(tmp_path):
@@ -72,6 +81,7 @@ def test_a_stage_that_never_ran_is_empty(tmp_path):
     row = episode_row(write_episode(tmp_path / "ep.mcap", ep))
     assert (row["status_perception"], row["status_grasping"], row["failure_mode"]) == ("failed", "", f.PERCEPTION)
     assert np.isnan(row["time_grasping_s"]) and np.isnan(row["grasp_distance_mm"]) and np.isnan(row["ik_position_error_max_mm"])
+    assert np.isnan(row["grasp_seat_mm"]) and np.isnan(row["exit_aim_mm"])
     assert row["mask_iou"] == pytest.approx(0.94)  # the recorder measures a failed perception's masks too
     assert row["final_ball_positions"] == [[0.0, 0.2, 0.02]]
 

@@ -24,8 +24,12 @@ Columns, in order:
     grasp_feasible, grasp_feasible_candidates   the chosen candidate's gripper verdict (1/0;
                                            NaN for logs made before the verdict existed) and
                                            how many candidates passed it
+    grasp_seat_mm                          how far the grasp was seated along its approach
+                                           (`grasping.seat`; NaN: logged before the seat)
     grasp_distance_mm, grasp_angle_deg     chosen grasp to the nearest valid handle grasp
     ik_position_error_max_mm, ik_rotation_error_max_deg, manipulability_min   over the plan
+    exit_aim_mm                            how far the plan moved the pivot to aim the exit
+                                           point (`kinematics.exit_aim`; 0: not moved)
     contact_events                         unexpected contacts (touched or displaced the container)
     events                                 every event kind, comma-separated, in order
     final_ball_positions                   [[x, y, z], ...] in metres, one per ball
@@ -136,12 +140,23 @@ def _chosen_candidate(found: Found) -> dict[str, float]:
     """The chosen candidate's gripper verdict and the number of feasible candidates (NaN when
     the log has no verdict)."""
     pose, candidates = _last(found, topics.GRASP_POSE), _last(found, topics.GRASP_CANDIDATES)
-    out = {"grasp_feasible": float("nan"), "grasp_feasible_candidates": float("nan")}
+    out = {"grasp_feasible": float("nan"), "grasp_feasible_candidates": float("nan"), "grasp_seat_mm": float("nan")}
     if pose is None or candidates is None or "feasible" not in candidates.values or not len(candidates.positions):
         return out
     chosen = t.chosen_candidate(candidates, pose)
     feasible = np.asarray(candidates.values["feasible"])
-    return {"grasp_feasible": float(feasible[chosen]), "grasp_feasible_candidates": float(np.sum(feasible == 1.0))}
+    seat = candidates.values.get("seat_advance")
+    return {"grasp_feasible": float(feasible[chosen]), "grasp_feasible_candidates": float(np.sum(feasible == 1.0)),
+            "grasp_seat_mm": float(seat[chosen]) * 1000.0 if seat is not None else float("nan")}
+
+
+def _exit_aim_mm(found: Found) -> float:
+    """How far the plan moved the pivot to aim the exit point (mm): 0 when it did not, NaN for a
+    log without a plan."""
+    if topics.KINEMATICS_DIAGNOSTICS not in found:
+        return float("nan")
+    aims = [e for e in found.get(topics.EVENTS, []) if e.kind == ev.EXIT_AIM]
+    return float(dict(aims[-1].values).get("shift_m", float("nan"))) * 1000.0 if aims else 0.0
 
 
 def _chosen_grasp(found: Found) -> tuple[float, float, float]:
@@ -231,6 +246,7 @@ def _measure_columns(found: Found, s: EpisodeSignals) -> dict[str, Any]:
         "ik_position_error_max_mm": _reduce(diagnostics("position_error_mm"), np.max),
         "ik_rotation_error_max_deg": _reduce(diagnostics("rotation_error_deg"), np.max),
         "manipulability_min": _reduce(diagnostics("manipulability"), np.min),
+        "exit_aim_mm": _exit_aim_mm(found),
     }
 
 
