@@ -183,9 +183,12 @@ def train_step(model: LNDF, optimiser: torch.optim.Optimizer, batch: Batch, sett
     return {"loss": loss.item(), "bce": bce.item(), "contrastive": contrastive.item()}
 
 
-def train(model: LNDF, dataset: Sequence[OccupancySample], settings: TrainSettings, out_dir: Path) -> list[dict[str, float]]:
+def train(model: LNDF, dataset: Sequence[OccupancySample], settings: TrainSettings, out_dir: Path,
+          on_start: Callable[[int], None] | None = None) -> list[dict[str, float]]:
     """Train for `settings.steps` steps in total (resuming from `out_dir`); return the loss history.
-    Raises `TrainingInterrupted` (after writing a checkpoint) when stopped with Ctrl-C."""
+    Raises `TrainingInterrupted` (after writing a checkpoint) when stopped with Ctrl-C. `on_start`
+    hears the step training starts from once Ctrl-C stops it with a checkpoint, not before (a
+    Ctrl-C right after "resuming" must not fall between the two)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     optimiser = torch.optim.Adam(model.parameters(), lr=settings.learning_rate)
     start, history = _resume(model, optimiser, out_dir)
@@ -193,6 +196,8 @@ def train(model: LNDF, dataset: Sequence[OccupancySample], settings: TrainSettin
     # Wall time accumulates across resumptions: it is what a from-scratch run would have cost.
     clock = time.perf_counter() - (history[-1]["time_s"] if history else 0.0)
     with torch_threads(settings.num_threads), _stop_on_interrupt() as stop:
+        if on_start is not None:
+            on_start(start)
         for step in steps:
             if stop.requested:
                 steps.close()
@@ -339,12 +344,10 @@ def train_lndf(
     check_recipe(out_dir, recipe)
     dataset = load_shapes(data_dir, cloud_points, query_points, balanced)
     _record_recipe(out_dir, recipe)
-    if on_start is not None:
-        on_start(checkpoint_step(out_dir) or 0)
     with torch.random.fork_rng():
         torch.manual_seed(settings.seed)  # the initial weights are part of the recipe
         model = LNDF(model_config)
-    history = train(model, dataset, settings, out_dir)
+    history = train(model, dataset, settings, out_dir, on_start)
     plot_losses(history, out_dir / "losses.png")
     return save_model(model, out_dir / "lndf.safetensors")
 
