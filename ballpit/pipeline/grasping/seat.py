@@ -2,7 +2,7 @@
 
 The descriptor energy places the grasp origin (between the fingertips) where the demos' query
 points matched, and on handles unlike the training shapes it can stop short: on the external-mesh
-corpus's mugs (tube handles, session 8) the chosen grasps sat 7-18 mm behind the handle's centre
+corpus's mugs (tube handles, session 8) the chosen grasps sat 5-18 mm behind the handle's centre
 line along the approach axis, so the finger pads, which reach 14 mm past the origin, covered the
 top 0-4 mm of the bar, and 3 of 5 tall mugs slipped out on the lift.
 
