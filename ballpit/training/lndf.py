@@ -222,12 +222,6 @@ def learning_rate_at(settings: TrainSettings, step: int) -> float:
     return settings.learning_rate * (f + (1.0 - f) * 0.5 * (1.0 + math.cos(math.pi * step / settings.steps)))
 
 
-def checkpoint_step(out_dir: Path) -> int | None:
-    """The step the checkpoint in `out_dir` was written after (None: no checkpoint)."""
-    path = out_dir / CHECKPOINT
-    return int(torch.load(path, weights_only=True)["step"]) if path.exists() else None
-
-
 def _resume(model: LNDF, optimiser: torch.optim.Optimizer, out_dir: Path) -> tuple[int, list[dict[str, float]]]:
     path = out_dir / CHECKPOINT
     if not path.exists():

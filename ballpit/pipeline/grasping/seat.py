@@ -24,22 +24,10 @@ pose in, the advance out.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 
 from ballpit.pipeline.grasping import feasibility
 from ballpit.pipeline.grasping.config import FeasibilityConfig, SeatConfig
-
-
-@dataclass(frozen=True)
-class Seat:
-    """`surface_z` (B,): each pose's facing surface (m, grasp-frame z; NaN with fewer than `rank`
-    points between the fingers); `advance` (m): how far the seated pose moved along its approach
-    axis (0 when it was not moved)."""
-
-    surface_z: torch.Tensor
-    advance: float
 
 
 def facing_surface(cloud: torch.Tensor, rotations: torch.Tensor, translations: torch.Tensor, config: SeatConfig,

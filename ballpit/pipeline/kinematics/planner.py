@@ -335,12 +335,6 @@ def exit_point(hands: dict[str, np.ndarray], rim: np.ndarray) -> np.ndarray:
     return moved[int(np.argmin(moved[:, 2]))]
 
 
-def _exit_aim(config: KinematicsConfig, hanging: bool, rim: np.ndarray | None) -> bool:
-    if rim is None or len(rim) == 0 or config.exit_aim == "off":
-        return False
-    return config.exit_aim == "all" or hanging
-
-
 def build_pour_script(
     grasp_pose: np.ndarray,
     ball_pit_position: np.ndarray,
@@ -371,7 +365,8 @@ def build_pour_script(
                                                    grip_half_turns, reverse_pour)
     aim = np.zeros(3)
     along = _horizontal_unit(axis)
-    if rim is not None and along is not None and _exit_aim(config, hanging, rim):
+    aimed = config.exit_aim == "all" or (config.exit_aim == "hanging" and hanging)
+    if aimed and rim is not None and len(rim) and along is not None:
         # The aim moves the pivot, which turns the transport a little (the bearing of the pivot):
         # two corrections bring the exit point within a fraction of a millimetre of the line.
         for _ in range(2):
