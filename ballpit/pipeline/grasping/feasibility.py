@@ -144,7 +144,58 @@ def collision_penalty(cloud: torch.Tensor, rotations: torch.Tensor, translations
     """(B,) differentiable measure (m) of how far the open gripper is inside the cloud and
     below the floor estimate: the sum over cloud points of each point's depth inside the finger
     and palm boxes (distance to the nearest face, 0 outside), plus the sum over the boxes'
-    corners of their depth below the cloud's lowest point. Zero for a clear pose."""
+    corners of their depth below the cloud's lowest point. Zero for a clear pose.
+
+    The depth's gradient is written out (`_BoxDepth`): autograd's chain through `minimum`,
+    `min` and `clamp` was a third of a descent step, for a gradient that is +-1 per point inside
+    a box, on the coordinate of its nearest face."""
+    local = _in_grasp_frames(cloud, rotations, translations)
+    boxes = gripper_boxes(config)
+    lo = local.new_tensor([b[0] for b in boxes])
+    hi = local.new_tensor([b[1] for b in boxes])
+    total = _BoxDepth.apply(local, lo, hi)
+    heights = _corner_heights(rotations, translations, config)
+    return total + (cloud[:, 2].min() - heights).clamp(min=0.0).sum(-1)
+
+
+class _BoxDepth(torch.autograd.Function):
+    """(B,) sum over boxes k and points n of max(0, min over faces of the depth of local[b, n]
+    inside box k), for local (B, N, 3) and boxes lo, hi (K, 3); the same operations, in the same
+    order, as the formula left to autograd, so the same bits forward. Backward: d/d local is +1
+    (nearest face a lower one) or -1 (an upper one) on that face's coordinate, for every point at
+    depth >= 0 (where `clamp`'s gradient passes), summed over the boxes: exact small integers
+    times the incoming gradient, as autograd's are, ties between faces aside."""
+
+    @staticmethod
+    def forward(ctx, local: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
+        total = local.new_zeros(local.shape[0])
+        masks, faces, signs = [], [], []
+        for k in range(lo.shape[0]):
+            below, above = local - lo[k], hi[k] - local
+            lower = below <= above
+            depth, face = torch.where(lower, below, above).min(-1)
+            total = total + depth.clamp(min=0.0).sum(-1)
+            masks.append(depth >= 0)
+            faces.append(face)
+            signs.append(lower.gather(-1, face.unsqueeze(-1)).squeeze(-1))
+        ctx.save_for_backward(torch.stack(masks), torch.stack(faces), torch.stack(signs))
+        ctx.shape = local.shape
+        return total
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor, None, None]:
+        masks, faces, signs = ctx.saved_tensors
+        out = grad.new_zeros(ctx.shape)
+        g = grad[:, None]
+        for mask, face, lower in zip(masks, faces, signs):
+            value = torch.where(lower, g, -g) * mask
+            out.scatter_add_(-1, face.unsqueeze(-1), value.unsqueeze(-1))
+        return out, None, None
+
+
+def collision_penalty_reference(cloud: torch.Tensor, rotations: torch.Tensor, translations: torch.Tensor,
+                                config: FeasibilityConfig) -> torch.Tensor:
+    """`collision_penalty` left to autograd: the yardstick its tests check it against."""
     local = _in_grasp_frames(cloud, rotations, translations)
     total = local.new_zeros(len(rotations))
     for lo, hi in gripper_boxes(config):
