@@ -144,3 +144,37 @@ def test_a_rotated_target_gives_a_correspondingly_rotated_optimum():
     a, b = base.winner, turned.winner
     assert (turn @ base.translations[a] - turned.translations[b]).norm() < 0.01
     assert matrix_to_axis_angle((turn @ base.rotations[a]).T @ turned.rotations[b]).norm() < 0.1
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), batch=st.integers(1, 6), points=st.integers(1, 9), tiny=st.booleans())
+def test_the_l1_energy_is_autograds_to_the_bit_and_its_gradient_to_rounding(seed, batch, points, tiny):
+    """The descent's L1 energy (a hand-written backward, `optimize._NormalisedL1`) against the
+    same formula left to autograd: energies bit for bit, gradients within float32 rounding, also
+    for descriptors so short that `normalize`'s epsilon clamps them (their norm carries no
+    gradient there)."""
+    from ballpit.pipeline.grasping.optimize import _NormalisedL1
+
+    g = torch.Generator().manual_seed(seed)
+    raw = torch.randn(batch, points, 16, generator=g)
+    if tiny:
+        raw[0, 0] = 1e-14  # norm below the epsilon of 1e-12
+    target = torch.nn.functional.normalize(torch.randn(points, 16, generator=g), dim=-1)
+    weights = torch.rand(batch, generator=g)
+    a = raw.clone().requires_grad_(True)
+    b = raw.clone().requires_grad_(True)
+    expected = (torch.nn.functional.normalize(a, dim=-1) - target).abs().mean(dim=(1, 2))
+    got = _NormalisedL1.apply(b, target)
+    assert torch.equal(got, expected)
+    (grad_expected,) = torch.autograd.grad(expected, a, weights)
+    (grad_got,) = torch.autograd.grad(got, b, weights)
+    torch.testing.assert_close(grad_got, grad_expected, rtol=1e-5, atol=1e-9)
+
+
+def test_the_l1_energys_gradient_passes_gradcheck_in_double_precision():
+    from ballpit.pipeline.grasping.optimize import _NormalisedL1
+
+    g = torch.Generator().manual_seed(3)
+    raw = torch.randn(3, 5, 8, generator=g, dtype=torch.float64, requires_grad=True)
+    target = torch.randn(5, 8, generator=g, dtype=torch.float64)
+    assert torch.autograd.gradcheck(lambda x: _NormalisedL1.apply(x, target), (raw,))

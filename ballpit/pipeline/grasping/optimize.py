@@ -338,16 +338,54 @@ def descriptor_energy(
     `l1`: mean absolute difference over points and channels (L-NDF); `cosine`: one minus the
     mean cosine similarity per point.
     """
-    if kind == "cosine":
-        target = F.normalize(target, dim=-1)
+    if kind == "l1":
+        def l1(rotations: torch.Tensor, translations: torch.Tensor) -> torch.Tensor:
+            b, q = rotations.shape[0], query_points.shape[0]
+            world = query_points @ rotations.transpose(1, 2) + translations.unsqueeze(1)
+            raw = model.descriptor_activations(grid, world.reshape(1, b * q, 3)).reshape(b, q, -1)
+            return _NormalisedL1.apply(raw, target)
 
-    def energy(rotations: torch.Tensor, translations: torch.Tensor) -> torch.Tensor:
+        return l1
+    target = F.normalize(target, dim=-1)
+
+    def cosine(rotations: torch.Tensor, translations: torch.Tensor) -> torch.Tensor:
         d = pose_descriptors(model, grid, query_points, rotations, translations)
-        if kind == "l1":
-            return (d - target).abs().mean(dim=(1, 2))
         return 1.0 - (d * target).sum(-1).mean(-1)
 
-    return energy
+    return cosine
+
+
+class _NormalisedL1(torch.autograd.Function):
+    """(B,) mean |a / |a| - target| over points and channels, for raw descriptors a (B, Q, D).
+
+    The forward is `F.normalize` followed by the L1 mean, operation for operation, so energies
+    are the same bits as `(model.descriptors(...) - target).abs().mean((1, 2))`. The backward is
+    written out: autograd's chain through `normalize`, `sub` and `abs` costs about a dozen passes
+    over the (B, Q, D) tensor, the closed form below four, and these passes were most of the
+    descent's time (`benchmarks/grasp_speed.py`). With d = a / n, n = max(|a|, eps) and
+    s = sign(d - target) / (Q D):  dE/da = (s - d (s . d)) / n where |a| > eps, else s / eps.
+    """
+
+    @staticmethod
+    def forward(ctx, raw: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        norm = raw.norm(2, dim=-1, keepdim=True)
+        denom = norm.clamp_min(_NORMALIZE_EPS)
+        d = raw / denom.expand_as(raw)
+        diff = d - target
+        ctx.save_for_backward(d, diff, denom, norm)
+        return diff.abs().mean(dim=(1, 2))
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor, None]:
+        d, diff, denom, norm = ctx.saved_tensors
+        scale = grad / (diff.shape[1] * diff.shape[2])
+        s = diff.sign().mul_(scale[:, None, None])  # new tensors only: the saved ones stay intact
+        radial = (s * d).sum(-1, keepdim=True)
+        radial = torch.where(norm > _NORMALIZE_EPS, radial, radial.new_zeros(()))
+        return s.sub_(d * radial).div_(denom), None
+
+
+_NORMALIZE_EPS = 1e-12  # F.normalize's default
 
 
 def pose_descriptors(
