@@ -340,9 +340,7 @@ def descriptor_energy(
     """
     if kind == "l1":
         def l1(rotations: torch.Tensor, translations: torch.Tensor) -> torch.Tensor:
-            b, q = rotations.shape[0], query_points.shape[0]
-            world = query_points @ rotations.transpose(1, 2) + translations.unsqueeze(1)
-            raw = model.descriptor_activations(grid, world.reshape(1, b * q, 3)).reshape(b, q, -1)
+            raw = pose_descriptors(model, grid, query_points, rotations, translations, normalised=False)
             return _NormalisedL1.apply(raw, target)
 
         return l1
@@ -389,9 +387,12 @@ _NORMALIZE_EPS = 1e-12  # F.normalize's default
 
 
 def pose_descriptors(
-    model: LNDF, grid: FeatureGrid, query_points: torch.Tensor, rotations: torch.Tensor, translations: torch.Tensor
+    model: LNDF, grid: FeatureGrid, query_points: torch.Tensor, rotations: torch.Tensor, translations: torch.Tensor,
+    normalised: bool = True,
 ) -> torch.Tensor:
-    """Descriptors (B, Q, D) at query points (Q, 3) moved by B poses, in one decoder call."""
+    """Descriptors (B, Q, D) at query points (Q, 3) moved by B poses, in one decoder call;
+    `normalised=False`: before their L2 normalisation (`LNDF.descriptor_activations`)."""
     b, q = rotations.shape[0], query_points.shape[0]
-    world = query_points @ rotations.transpose(1, 2) + translations.unsqueeze(1)
-    return model.descriptors(grid, world.reshape(1, b * q, 3)).reshape(b, q, -1)
+    world = (query_points @ rotations.transpose(1, 2) + translations.unsqueeze(1)).reshape(1, b * q, 3)
+    read_out = model.descriptors if normalised else model.descriptor_activations
+    return read_out(grid, world).reshape(b, q, -1)
