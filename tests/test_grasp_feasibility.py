@@ -251,19 +251,30 @@ def test_initial_translations_at_cloud_points_are_cloud_points_and_seeded():
         initial_poses(4, cloud, torch.Generator(), "sphere")
 
 
+def _penalty_left_to_autograd(cloud, rotations, translations, config):
+    """The collision penalty as it was before its gradient was written out (`_BoxDepth`)."""
+    local = (cloud.unsqueeze(0) - translations.unsqueeze(1)) @ rotations
+    total = local.new_zeros(len(rotations))
+    for lo, hi in feasibility.gripper_boxes(config):
+        depth = torch.minimum(local - local.new_tensor(lo), local.new_tensor(hi) - local).min(-1).values
+        total = total + depth.clamp(min=0.0).sum(-1)
+    heights = feasibility._corner_heights(rotations, translations, config)
+    return total + (cloud[:, 2].min() - heights).clamp(min=0.0).sum(-1)
+
+
 @settings(max_examples=30, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), candidates=st.integers(1, 12), spread=st.floats(0.02, 0.2))
 def test_the_collision_penalty_and_its_gradient_are_autograds_bit_for_bit(seed, candidates, spread):
-    """`collision_penalty` (a hand-written gradient) against the same formula left to autograd
-    (`collision_penalty_reference`), over random clouds and poses, some deep inside the cloud:
-    the penalty and its gradients with respect to rotations and translations, bit for bit."""
+    """`collision_penalty` (a hand-written gradient) against the same formula left to autograd,
+    over random clouds and poses, some deep inside the cloud: the penalty and its gradients with
+    respect to rotations and translations, bit for bit."""
     g = torch.Generator().manual_seed(seed)
     cloud = (torch.rand(200, 3, generator=g) - 0.5) * spread
     rotations = random_rotations(candidates, g, dtype=torch.float64).float()
     translations = (torch.rand(candidates, 3, generator=g) - 0.5) * spread
     weights = torch.rand(candidates, generator=g)
     grads = []
-    for penalty in (feasibility.collision_penalty, feasibility.collision_penalty_reference):
+    for penalty in (feasibility.collision_penalty, _penalty_left_to_autograd):
         r, t = rotations.clone().requires_grad_(True), translations.clone().requires_grad_(True)
         value = penalty(cloud, r, t, CFG)
         grads.append((value, *torch.autograd.grad(value, [r, t], weights)))

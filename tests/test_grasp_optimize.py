@@ -178,3 +178,37 @@ def test_the_l1_energys_gradient_passes_gradcheck_in_double_precision():
     raw = torch.randn(3, 5, 8, generator=g, dtype=torch.float64, requires_grad=True)
     target = torch.randn(5, 8, generator=g, dtype=torch.float64)
     assert torch.autograd.gradcheck(lambda x: _NormalisedL1.apply(x, target), (raw,))
+
+
+def test_the_descents_l1_energy_through_the_network_is_the_formula_it_replaced():
+    """`descriptor_energy("l1")` on a small real network and random poses: the same energies bit
+    for bit as L1 on `pose_descriptors` (the expression before the backward was written out),
+    and the poses' gradients within float32 rounding of autograd's through that expression."""
+    from ballpit.pipeline.grasping.config import LNDFConfig
+    from ballpit.pipeline.grasping.model import LNDF
+    from ballpit.pipeline.grasping.optimize import descriptor_energy, pose_descriptors
+
+    with torch.random.fork_rng():
+        torch.manual_seed(0)
+        model = LNDF(LNDFConfig(resolution=16, latent_dim=8, encoder_hidden=8, encoder_blocks=2, unet_levels=2,
+                                unet_channels=8, decoder_hidden=16, decoder_blocks=3,
+                                descriptor_layers=(0, 1, 2))).eval().requires_grad_(False)
+    g = torch.Generator().manual_seed(1)
+    cloud = torch.randn(1, 300, 3, generator=g) * 0.05 + torch.tensor([0.5, 0.0, 0.1])
+    with torch.no_grad():
+        grid = model.encode(cloud)
+    query = (torch.rand(20, 3, generator=g) - 0.5) * 0.06
+    target = torch.nn.functional.normalize(torch.randn(20, model.descriptor_dim, generator=g), dim=-1)
+    rotations = random_rotations(7, g, dtype=torch.float64).float()
+    translations = cloud[0, :7].clone()
+    energy = descriptor_energy(model, grid, query, target, "l1")
+    results = []
+    for fn in (energy, lambda r, t: (pose_descriptors(model, grid, query, r, t) - target).abs().mean(dim=(1, 2))):
+        r, t = rotations.clone().requires_grad_(True), translations.clone().requires_grad_(True)
+        value = fn(r, t)
+        results.append((value, *torch.autograd.grad(value.sum(), [r, t])))
+    (got, *got_grads), (expected, *expected_grads) = results
+    assert torch.equal(got, expected)
+    for a, b in zip(got_grads, expected_grads):
+        assert b.abs().max() > 0
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-7)

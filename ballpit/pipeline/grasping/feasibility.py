@@ -147,8 +147,9 @@ def collision_penalty(cloud: torch.Tensor, rotations: torch.Tensor, translations
     corners of their depth below the cloud's lowest point. Zero for a clear pose.
 
     The depth's gradient is written out (`_BoxDepth`): autograd's chain through `minimum`,
-    `min` and `clamp` was a third of a descent step, for a gradient that is +-1 per point inside
-    a box, on the coordinate of its nearest face."""
+    `min` and `clamp` (`where`, `masked_fill`, `eq`, `scatter`) took about 9 of a descent step's
+    54 ms at 40 candidates (`benchmarks/grasp_speed.py`'s profile), for a gradient that is +-1 per
+    point inside a box, on the coordinate of its nearest face."""
     local = _in_grasp_frames(cloud, rotations, translations)
     boxes = gripper_boxes(config)
     lo = local.new_tensor([b[0] for b in boxes])
@@ -160,8 +161,9 @@ def collision_penalty(cloud: torch.Tensor, rotations: torch.Tensor, translations
 
 class _BoxDepth(torch.autograd.Function):
     """(B,) sum over boxes k and points n of max(0, min over faces of the depth of local[b, n]
-    inside box k), for local (B, N, 3) and boxes lo, hi (K, 3); the same operations, in the same
-    order, as the formula left to autograd, so the same bits forward. Backward: d/d local is +1
+    inside box k), for local (B, N, 3) and boxes lo, hi (K, 3): the same values, summed in the
+    same order, as `torch.minimum(local - lo, hi - local).min(-1)` clamped and summed box by box,
+    so the same bits forward. Backward: d/d local is +1
     (nearest face a lower one) or -1 (an upper one) on that face's coordinate, for every point at
     depth >= 0 (where `clamp`'s gradient passes), summed over the boxes: exact small integers
     times the incoming gradient, as autograd's are, ties between faces aside."""
@@ -192,14 +194,3 @@ class _BoxDepth(torch.autograd.Function):
             out.scatter_add_(-1, face.unsqueeze(-1), value.unsqueeze(-1))
         return out, None, None
 
-
-def collision_penalty_reference(cloud: torch.Tensor, rotations: torch.Tensor, translations: torch.Tensor,
-                                config: FeasibilityConfig) -> torch.Tensor:
-    """`collision_penalty` left to autograd: the yardstick its tests check it against."""
-    local = _in_grasp_frames(cloud, rotations, translations)
-    total = local.new_zeros(len(rotations))
-    for lo, hi in gripper_boxes(config):
-        depth = torch.minimum(local - local.new_tensor(lo), local.new_tensor(hi) - local).min(-1).values  # > 0 inside
-        total = total + depth.clamp(min=0.0).sum(-1)
-    heights = _corner_heights(rotations, translations, config)
-    return total + (cloud[:, 2].min() - heights).clamp(min=0.0).sum(-1)

@@ -353,14 +353,18 @@ def descriptor_energy(
     return cosine
 
 
+_NORMALIZE_EPS = 1e-12  # F.normalize's default
+
+
 class _NormalisedL1(torch.autograd.Function):
     """(B,) mean |a / |a| - target| over points and channels, for raw descriptors a (B, Q, D).
 
     The forward is `F.normalize` followed by the L1 mean, operation for operation, so energies
     are the same bits as `(model.descriptors(...) - target).abs().mean((1, 2))`. The backward is
-    written out: autograd's chain through `normalize`, `sub` and `abs` costs about a dozen passes
-    over the (B, Q, D) tensor, the closed form below four, and these passes were most of the
-    descent's time (`benchmarks/grasp_speed.py`). With d = a / n, n = max(|a|, eps) and
+    written out: autograd's chain through `normalize`, `sub` and `abs` made about a dozen passes
+    over the (B, Q, D) tensor, the closed form below seven, and those passes were most of the
+    backward pass, itself about four fifths of a descent step at 40 candidates (46 ms, 10 of them
+    forward; `benchmarks/grasp_speed.py`'s profile). With d = a / n, n = max(|a|, eps) and
     s = sign(d - target) / (Q D):  dE/da = (s - d (s . d)) / n where |a| > eps, else s / eps.
     """
 
@@ -382,8 +386,6 @@ class _NormalisedL1(torch.autograd.Function):
         radial = torch.where(norm > _NORMALIZE_EPS, radial, radial.new_zeros(()))
         return s.sub_(d * radial).div_(denom), None
 
-
-_NORMALIZE_EPS = 1e-12  # F.normalize's default
 
 
 def pose_descriptors(
