@@ -54,6 +54,35 @@ def test_closing_on_air_is_infeasible():
     assert v.between.item() == 0 and v.collisions.item() == 0 and not v.feasible.item()
 
 
+@pytest.mark.parametrize("angle_deg, pinchable", [(0, True), (30, True), (60, False), (75, False)])
+def test_a_plate_crossing_the_fingers_askew_spans_too_much_to_pinch(angle_deg, pinchable):
+    """Closing at `angle_deg` from the plate's normal: across the fingers' 22 mm width the 6 mm
+    plate spans about 22 tan(a) + 6 / cos(a) mm along the closing axis (6, 19, 50 and 105 mm,
+    cut at the fingers' 80 mm); only the limit on that span tells the askew ones apart."""
+    a = math.radians(angle_deg)
+    r, t = top_down((0.5, 0.0, 0.10), closing=(math.sin(a), math.cos(a), 0.0))
+    v = feasibility.check(plate(), r, t, CFG)
+    assert v.collisions.item() == 0 and v.between.item() >= CFG.min_points_between and v.reachable.item()
+    expected = min(2 * CFG.finger_half_width * math.tan(a) + 0.006 / math.cos(a), 2 * CFG.finger_y[0])
+    assert v.span.item() == pytest.approx(expected, abs=0.008)  # the plate's 3 mm lattice
+    assert v.feasible.item() == pinchable
+    assert feasibility.check(plate(), r, t, CFG.model_copy(update={"max_between_span": None})).feasible.item()
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.integers(1, 40), st.integers(1, 6), st.floats(0.0, 1.0))
+def test_the_span_is_the_rank_th_highest_minus_the_rank_th_lowest_point_between(seed, n, rank, fraction):
+    rng = np.random.default_rng(seed)
+    y = rng.normal(0.0, 0.02, (5, n)).astype(np.float32)
+    inside = rng.random((5, n)) < fraction
+    got = feasibility.between_span(torch.from_numpy(y), torch.from_numpy(inside), rank).numpy()
+    for row in range(5):
+        chosen = np.sort(y[row][inside[row]])
+        k = min(rank, n)
+        want = chosen[-k] - chosen[k - 1] if len(chosen) >= 2 * k else 0.0
+        assert got[row] == np.float32(want)
+
+
 def test_fingers_below_the_floor_are_infeasible():
     r, t = top_down((0.5, 0.0, 0.005))  # fingertips 14 mm past the origin: under the floor
     v = feasibility.check(plate(), r, t, CFG)

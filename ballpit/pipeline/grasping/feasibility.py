@@ -16,7 +16,8 @@ margin does not count): two fingers and the palm. A candidate is feasible when
 - no corner of those boxes lies more than `floor_tolerance` below the cloud's lowest point (the
   container stands on the floor, so its lowest observed point estimates the floor);
 - at least `min_points_between` cloud points lie between the fingers (the gripper closes on
-  something);
+  something), and they span at most `max_between_span` along the closing axis (something the
+  fingers can pinch, not a thin band crossing them askew, which twists out as they close);
 - the arm can approach that way: the approach axis (z) rises at most `max_approach_up` and
   points back toward the robot's base at most `max_approach_toward_base` (cosines).
 """
@@ -35,12 +36,13 @@ Box = tuple[tuple[float, float, float], tuple[float, float, float]]
 @dataclass(frozen=True)
 class Feasibility:
     """Per candidate (B,): points of the cloud inside the gripper, the deepest corner below the
-    floor estimate (m, <= 0 when clear), points between the fingers, whether the arm can
-    approach that way, and the verdict."""
+    floor estimate (m, <= 0 when clear), points between the fingers and their extent along the
+    closing axis (m, `between_span`), whether the arm can approach that way, and the verdict."""
 
     collisions: torch.Tensor
     below_floor: torch.Tensor
     between: torch.Tensor
+    span: torch.Tensor
     reachable: torch.Tensor
     feasible: torch.Tensor
 
@@ -76,7 +78,9 @@ def check(cloud: torch.Tensor, rotations: torch.Tensor, translations: torch.Tens
     below_floor = (heights.min(-1).values - cloud[:, 2].min()).clamp(max=0.0)
     w, y0, (z0, z1) = config.finger_half_width, config.finger_y[0], config.between_z
     between_lo, between_hi = local.new_tensor((-w, -y0, z0)), local.new_tensor((w, y0, z1))
-    between = ((local >= between_lo) & (local <= between_hi)).all(-1).sum(-1)
+    inside = ((local >= between_lo) & (local <= between_hi)).all(-1)
+    between = inside.sum(-1)
+    span = between_span(local[..., 1], inside, config.span_rank)
     reachable = approach_ok(rotations, translations, config)
     feasible = (
         (collisions <= config.max_collision_points)
@@ -84,7 +88,22 @@ def check(cloud: torch.Tensor, rotations: torch.Tensor, translations: torch.Tens
         & (between >= config.min_points_between)
         & reachable
     )
-    return Feasibility(collisions, below_floor, between, reachable, feasible)
+    if config.max_between_span is not None:
+        feasible &= span <= config.max_between_span
+    return Feasibility(collisions, below_floor, between, span, reachable, feasible)
+
+
+def between_span(y: torch.Tensor, inside: torch.Tensor, rank: int) -> torch.Tensor:
+    """(B,) extent (m) along the closing axis of the points between the fingers: the `rank`-th
+    highest minus the `rank`-th lowest of `y` (B, N) where `inside` (B, N); 0 where fewer than
+    `2 * rank` points are inside (too few to measure: `min_points_between` judges those)."""
+    k = min(rank, y.shape[-1])
+    if k == 0:
+        return y.new_zeros(y.shape[0])
+    inf = y.new_tensor(float("inf"))
+    low = torch.where(inside, y, inf).topk(k, dim=-1, largest=False).values[:, -1]
+    high = torch.where(inside, y, -inf).topk(k, dim=-1).values[:, -1]
+    return torch.where(inside.sum(-1) >= 2 * k, high - low, y.new_zeros(()))
 
 
 def feasible(cloud: torch.Tensor, rotations: torch.Tensor, translations: torch.Tensor, config: FeasibilityConfig,
