@@ -83,6 +83,36 @@ def test_the_span_is_the_rank_th_highest_minus_the_rank_th_lowest_point_between(
         assert got[row] == np.float32(want)
 
 
+def test_fingers_on_the_plates_edge_close_on_too_little_of_it():
+    """Fingers centred 8 mm beyond the plate's end cover its last 3 mm of length: enough points
+    between them for `min_points_between`, too little surface for `min_area_between`."""
+    cloud = plate()
+    end = cloud[:, 0].max().item()
+    r, t = top_down((end + 0.008, 0.0, 0.10))
+    v = feasibility.check(cloud, r, t, CFG)
+    assert v.collisions.item() == 0 and v.between.item() >= CFG.min_points_between and v.reachable.item()
+    assert v.area.item() < CFG.min_area_between and not v.feasible.item()
+    assert feasibility.check(cloud, r, t, CFG.model_copy(update={"min_area_between": None})).feasible.item()
+    centred = feasibility.check(cloud, *top_down((0.5, 0.0, 0.10)), CFG)
+    assert centred.area.item() >= CFG.min_area_between and centred.feasible.item()
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.integers(1, 500), st.floats(0.01, 3.0))
+def test_the_area_between_is_the_points_between_times_each_points_share_of_the_box(seed, n, scale):
+    """Each point stands for the bounding box's surface over the number of points: scaling the
+    cloud by s scales the area by s^2, and so does nothing else."""
+    g = torch.Generator().manual_seed(seed)
+    cloud = torch.rand(n, 3, generator=g, dtype=torch.float64) * torch.tensor([0.3, 0.2, 0.1], dtype=torch.float64)
+    between = torch.randint(0, n + 1, (7,), generator=g)
+    ex, ey, ez = (cloud.max(0).values - cloud.min(0).values).tolist()
+    want = between.double() * 2 * (ex * ey + ey * ez + ez * ex) / n
+    assert torch.allclose(feasibility.between_area(cloud, between), want, rtol=1e-12, atol=0.0)
+    scaled = feasibility.between_area(cloud * scale, between)
+    assert torch.allclose(scaled, want * scale**2, rtol=1e-9, atol=1e-300)
+    assert torch.allclose(feasibility.between_area(torch.cat([cloud, cloud]), 2 * between), want, rtol=1e-12, atol=0.0)
+
+
 def test_fingers_below_the_floor_are_infeasible():
     r, t = top_down((0.5, 0.0, 0.005))  # fingertips 14 mm past the origin: under the floor
     v = feasibility.check(plate(), r, t, CFG)

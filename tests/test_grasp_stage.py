@@ -192,10 +192,11 @@ def test_every_candidate_carries_the_gripper_verdict_and_the_winner_is_the_best_
     and some fail; on this sparse synthetic cloud, with the default criteria, none passes and
     the lowest energy wins."""
     reach_only = CONFIG.feasibility.model_copy(update={
-        "max_collision_points": 10_000, "min_points_between": 0, "max_between_span": None, "floor_tolerance": 1.0})
+        "max_collision_points": 10_000, "min_points_between": 0, "max_between_span": None, "min_area_between": None,
+        "floor_tolerance": 1.0})
     result = _predict(model, config=CONFIG.model_copy(update={"num_inits": 24, "feasibility": reach_only}))
     values = result.candidates.values
-    for key in ("feasible", "collision_points", "points_between", "between_span", "below_floor", "reachable"):
+    for key in ("feasible", "collision_points", "points_between", "between_span", "between_area", "below_floor", "reachable"):
         assert values[key].shape == (24,)
     np.testing.assert_array_equal(values["feasible"], values["reachable"])
     assert 0 < values["feasible"].sum() < 24  # both kinds present: the ranking is exercised
@@ -214,7 +215,8 @@ def test_screening_starts_the_descent_from_the_best_feasible_of_many_samples(mod
     from ballpit.pipeline.grasping.optimize import initial_poses
 
     reach_only = CONFIG.feasibility.model_copy(update={
-        "max_collision_points": 10_000, "min_points_between": 0, "max_between_span": None, "floor_tolerance": 1.0})
+        "max_collision_points": 10_000, "min_points_between": 0, "max_between_span": None, "min_area_between": None,
+        "floor_tolerance": 1.0})
     config = CONFIG.model_copy(update={"num_inits": 8, "init_samples": 200, "feasibility": reach_only})
     result = _predict(model, config=config)
     start = result.initial_candidates

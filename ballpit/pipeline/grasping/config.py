@@ -77,6 +77,15 @@ class FeasibilityConfig(Section):
     # and bowl (37 mm) there and on the train split (seed 3001) stay within it.
     max_between_span: float | None = Field(0.038, gt=0.0)
     span_rank: int = Field(2, ge=1, le=1000)
+    # ... and there must be enough of it: the visible material between the fingers, estimated as
+    # the points between times the area each cloud point stands for (the cloud's bounding-box
+    # surface over its number of points, so that the estimate does not depend on the object's
+    # size or the sample's), at least this (m^2); None: no limit. A mug grasped beside its handle
+    # (on the handle's edge or the rim) has a few points between the fingers at mug density,
+    # where a basket's thin arch has as few at a basket's. Chosen on seeds 3001 (train split) and
+    # 2032: every chosen grasp that missed a mug's handle stood below 0.9e-3 (3 of 3), every
+    # successful one of any class above 1.19e-3.
+    min_area_between: float | None = Field(1.0e-3, gt=0.0)
     # The part of the fingers' length (grasp-frame z) that the points between must lie in.
     between_z: tuple[float, float] = (-0.044, 0.014)
     robot_base_xy: tuple[float, float] = (0.0, 0.0)

@@ -17,7 +17,8 @@ margin does not count): two fingers and the palm. A candidate is feasible when
   container stands on the floor, so its lowest observed point estimates the floor);
 - at least `min_points_between` cloud points lie between the fingers (the gripper closes on
   something), and they span at most `max_between_span` along the closing axis (something the
-  fingers can pinch, not a thin band crossing them askew, which twists out as they close);
+  fingers can pinch, not a thin band crossing them askew, which twists out as they close) and
+  stand for at least `min_area_between` of surface (`between_area`: not a handle's edge);
 - the arm can approach that way: the approach axis (z) rises at most `max_approach_up` and
   points back toward the robot's base at most `max_approach_toward_base` (cosines).
 """
@@ -36,13 +37,15 @@ Box = tuple[tuple[float, float, float], tuple[float, float, float]]
 @dataclass(frozen=True)
 class Feasibility:
     """Per candidate (B,): points of the cloud inside the gripper, the deepest corner below the
-    floor estimate (m, <= 0 when clear), points between the fingers and their extent along the
-    closing axis (m, `between_span`), whether the arm can approach that way, and the verdict."""
+    floor estimate (m, <= 0 when clear), points between the fingers, their extent along the
+    closing axis (m, `between_span`) and the surface they stand for (m^2, `between_area`),
+    whether the arm can approach that way, and the verdict."""
 
     collisions: torch.Tensor
     below_floor: torch.Tensor
     between: torch.Tensor
     span: torch.Tensor
+    area: torch.Tensor
     reachable: torch.Tensor
     feasible: torch.Tensor
 
@@ -81,6 +84,7 @@ def check(cloud: torch.Tensor, rotations: torch.Tensor, translations: torch.Tens
     inside = ((local >= between_lo) & (local <= between_hi)).all(-1)
     between = inside.sum(-1)
     span = between_span(local[..., 1], inside, config.span_rank)
+    area = between_area(cloud, between)
     reachable = approach_ok(rotations, translations, config)
     feasible = (
         (collisions <= config.max_collision_points)
@@ -90,7 +94,21 @@ def check(cloud: torch.Tensor, rotations: torch.Tensor, translations: torch.Tens
     )
     if config.max_between_span is not None:
         feasible &= span <= config.max_between_span
-    return Feasibility(collisions, below_floor, between, span, reachable, feasible)
+    if config.min_area_between is not None:
+        feasible &= area >= config.min_area_between
+    return Feasibility(collisions, below_floor, between, span, area, reachable, feasible)
+
+
+def between_area(cloud: torch.Tensor, between: torch.Tensor) -> torch.Tensor:
+    """(B,) the surface (m^2) that `between` (B,) points of the (N, 3) cloud stand for: each
+    point stands for the cloud's bounding-box surface over N, a stand-in for the visible surface
+    that scales with the object, so that the estimate does not depend on its size or on how many
+    points the cloud has."""
+    if len(cloud) == 0:
+        return between.new_zeros(between.shape, dtype=cloud.dtype)
+    x, y, z = (cloud.max(0).values - cloud.min(0).values).unbind()
+    per_point = 2 * (x * y + y * z + z * x) / len(cloud)
+    return between.to(cloud.dtype) * per_point
 
 
 def between_span(y: torch.Tensor, inside: torch.Tensor, rank: int) -> torch.Tensor:
