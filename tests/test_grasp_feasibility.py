@@ -109,7 +109,7 @@ def test_the_area_between_is_the_points_between_times_each_points_share_of_the_b
     want = between.double() * 2 * (ex * ey + ey * ez + ez * ex) / n
     assert torch.allclose(feasibility.between_area(cloud, between), want, rtol=1e-12, atol=0.0)
     scaled = feasibility.between_area(cloud * scale, between)
-    assert torch.allclose(scaled, want * scale**2, rtol=1e-9, atol=1e-300)
+    assert torch.allclose(scaled, want * scale**2, rtol=1e-9, atol=0.0)
     assert torch.allclose(feasibility.between_area(torch.cat([cloud, cloud]), 2 * between), want, rtol=1e-12, atol=0.0)
 
 
