@@ -387,7 +387,6 @@ class _NormalisedL1(torch.autograd.Function):
         return s.sub_(d * radial).div_(denom), None
 
 
-
 def pose_descriptors(
     model: LNDF, grid: FeatureGrid, query_points: torch.Tensor, rotations: torch.Tensor, translations: torch.Tensor,
     normalised: bool = True,
