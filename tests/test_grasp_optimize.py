@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
@@ -148,6 +148,7 @@ def test_a_rotated_target_gives_a_correspondingly_rotated_optimum():
 
 @settings(max_examples=25, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), batch=st.integers(1, 6), points=st.integers(1, 9), tiny=st.booleans())
+@example(seed=317436621, batch=3, points=1, tiny=False)  # CI 5cdbd60: one element 2.3e-9 off, 1e-7 of the largest
 def test_the_l1_energy_is_autograds_to_the_bit_and_its_gradient_to_rounding(seed, batch, points, tiny):
     """The descent's L1 energy (a hand-written backward, `optimize._NormalisedL1`) against the
     same formula left to autograd: energies bit for bit, gradients within float32 rounding, also
@@ -168,7 +169,10 @@ def test_the_l1_energy_is_autograds_to_the_bit_and_its_gradient_to_rounding(seed
     assert torch.equal(got, expected)
     (grad_expected,) = torch.autograd.grad(expected, a, weights)
     (grad_got,) = torch.autograd.grad(got, b, weights)
-    torch.testing.assert_close(grad_got, grad_expected, rtol=1e-5, atol=1e-9)
+    # Rounding is relative to the sums an element's gradient is made of, not to the element: an
+    # element near zero may carry an error of a few float32 ulps of the largest one.
+    scale = float(grad_expected.abs().max())
+    torch.testing.assert_close(grad_got, grad_expected, rtol=1e-5, atol=max(1e-9, 1e-6 * scale))
 
 
 def test_the_l1_energys_gradient_passes_gradcheck_in_double_precision():
