@@ -85,16 +85,18 @@ def test_the_span_is_the_rank_th_highest_minus_the_rank_th_lowest_point_between(
 
 def test_fingers_on_the_plates_edge_close_on_too_little_of_it():
     """Fingers centred 8 mm beyond the plate's end cover its last 3 mm of length: enough points
-    between them for `min_points_between`, too little surface for `min_area_between`."""
+    between them for `min_points_between`, too little surface for `min_area_between` (off by
+    default; here at the 10 cm^2 it was chosen at)."""
+    cfg = CFG.model_copy(update={"min_area_between": 1.0e-3})
     cloud = plate()
     end = cloud[:, 0].max().item()
     r, t = top_down((end + 0.008, 0.0, 0.10))
-    v = feasibility.check(cloud, r, t, CFG)
+    v = feasibility.check(cloud, r, t, cfg)
     assert v.collisions.item() == 0 and v.between.item() >= CFG.min_points_between and v.reachable.item()
-    assert v.area.item() < CFG.min_area_between and not v.feasible.item()
-    assert feasibility.check(cloud, r, t, CFG.model_copy(update={"min_area_between": None})).feasible.item()
-    centred = feasibility.check(cloud, *top_down((0.5, 0.0, 0.10)), CFG)
-    assert centred.area.item() >= CFG.min_area_between and centred.feasible.item()
+    assert v.area.item() < cfg.min_area_between and not v.feasible.item()
+    assert feasibility.check(cloud, r, t, CFG).feasible.item()  # the default: no area rule
+    centred = feasibility.check(cloud, *top_down((0.5, 0.0, 0.10)), cfg)
+    assert centred.area.item() >= cfg.min_area_between and centred.feasible.item()
 
 
 @settings(max_examples=40, deadline=None)

@@ -82,10 +82,13 @@ class FeasibilityConfig(Section):
     # surface over its number of points, so that the estimate does not depend on the object's
     # size or the sample's), at least this (m^2); None: no limit. The mug grasps that missed their
     # handle had as few points between the fingers at a mug's density as a basket's thin arch
-    # has at a basket's. Chosen on seeds 3001 (train split) and
-    # 2032: every chosen grasp that missed a mug's handle stood below 0.9e-3 (2 of 2), every
-    # successful one of any class above 1.18e-3.
-    min_area_between: float | None = Field(1.0e-3, gt=0.0)
+    # has at a basket's. Off by default since session 11: 1e-3 was chosen on seeds 3001 (train
+    # split) and 2032 (every chosen grasp that missed a mug's handle below 0.9e-3, 2 of 2; every
+    # success of any class above 1.18e-3), but it refused every handle grasp of the corpus's tall
+    # mug (0.7-0.92e-3; 2 of 5 poured with it, 5 of 5 without, corpus seed 4), and re-run from
+    # recorded perception it moved no Table II (seed 2033: 2 fixed, 1 broken; seed 2034: 2 fixed,
+    # 2 broken).
+    min_area_between: float | None = Field(None, gt=0.0)
     # The part of the fingers' length (grasp-frame z) that the points between must lie in.
     between_z: tuple[float, float] = (-0.044, 0.014)
     robot_base_xy: tuple[float, float] = (0.0, 0.0)

@@ -18,7 +18,8 @@ margin does not count): two fingers and the palm. A candidate is feasible when
 - at least `min_points_between` cloud points lie between the fingers (the gripper closes on
   something), and they span at most `max_between_span` along the closing axis (something the
   fingers can pinch, not a thin band crossing them askew, which can leave them as they close) and
-  stand for at least `min_area_between` of surface (`between_area`: enough to hold);
+  stand for at least `min_area_between` of surface (`between_area`: enough to hold; off by
+  default, see its config);
 - the arm can approach that way: the approach axis (z) rises at most `max_approach_up` and
   points back toward the robot's base at most `max_approach_toward_base` (cosines).
 """
