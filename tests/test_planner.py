@@ -269,6 +269,42 @@ def test_a_basket_held_by_the_side_of_its_arch_is_tipped_away_from_that_side(yaw
     assert any(np.array_equal(as_given.pour_axis, s.pour_axis) for s in (away, towards))
 
 
+def _handle_grasp(yaw: float, reach: float) -> np.ndarray:
+    """A side grasp of a handle `reach` m off CONTAINER's vertical towards bearing `yaw`, just
+    below the container point (a mug's or a bowl's: 3-40 mm below it in the logs): approach
+    horizontal towards the container, fingers closing vertically. The grasp point sits 0.1 m
+    ahead of the hand (`hand_offset`)."""
+    radial = np.array([np.cos(yaw), np.sin(yaw), 0.0])
+    approach = -radial
+    closing = np.array([0.0, 0.0, 1.0])
+    grasp = np.eye(4)
+    grasp[:3, :3] = np.column_stack([np.cross(closing, approach), closing, approach])
+    grasp[:3, 3] = CONTAINER + reach * radial - 0.1 * approach + np.array([0.0, 0.0, -0.02])
+    return grasp
+
+
+@settings(max_examples=30, deadline=None)
+@given(yaw=st.floats(-np.pi, np.pi), reach=st.floats(0.04, 0.15))
+def test_with_tip_away_all_a_container_held_by_its_handle_is_tipped_away_from_it(yaw, reach):
+    """Tipped towards its handle, a bowl's ball rolls out over the fingers and the arm (seeds 2034
+    and 2035: 7 of 7 bowl pours that missed the pit). `tip_away=all` applies the rule of the
+    hanging containers to every container (the default); "hanging" leaves a container that does
+    not hang poured about the axis as configured."""
+    grasp = _handle_grasp(yaw, reach)
+    script = build_pour_script(grasp, PIT, KinematicsConfig(), CONTAINER)
+    assert not script.hanging
+    carried = script.hands["pit"] @ np.linalg.inv(script.hands["grasp"])
+    grip_point = grasp[:3, :3] @ np.array([0.0, 0.0, 0.1]) + grasp[:3, 3]
+    grip_side = carried[:3, :3] @ (grip_point - CONTAINER) * np.array([1.0, 1.0, 0.0])
+    grip_side /= np.linalg.norm(grip_side)
+    assert _tip(script) @ grip_side <= 1e-9
+    as_given = build_pour_script(grasp, PIT, KinematicsConfig(tip_away="hanging"), CONTAINER)
+    np.testing.assert_array_equal(as_given.pour_axis, [0.0, 1.0, 0.0])  # the base frame's x
+    assert np.array_equal(script.pour_axis, as_given.pour_axis) or np.array_equal(script.pour_axis, -as_given.pour_axis)
+    if _tip(as_given) @ grip_side > 1e-9:  # the configured axis tipped it towards the handle: flipped
+        np.testing.assert_array_equal(script.pour_axis, -as_given.pour_axis)
+
+
 def test_a_basket_held_at_the_top_of_its_arch_keeps_the_configured_pour_axis():
     for yaw in (0.0, 0.4, 2.0):
         for side in (-0.01, 0.01):  # 1 cm off, within hanging_tip_offset, across the arch: one side would flip

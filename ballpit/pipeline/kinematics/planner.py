@@ -48,6 +48,11 @@ point's vertical), a hanging container is tipped away from that side: the pour a
 chosen so (`_tips_towards_grip`). Tipped towards it, the ball rolls to the arch's foot under the
 fingers and can stay there: on seed 1218's 100 baskets, 9 of the 39 tipped that way failed and 1
 of the 61 tipped away; a what-if of seed 2027's baskets without the rule broke 10 and fixed none.
+With `tip_away` "all" the rule holds for every container, a mug or a bowl held by its handle
+too: tipped towards its handle, a bowl's ball rolls out over the fingers and the arm and lands
+beside the pit (seeds 2034 and 2035: all 7 bowl pours that missed the pit were tipped within 26
+degrees of the handle's direction, which the base-frame axis gives when the handle points
+along world x over the pit; a what-if of seeds 2033 and 2034's bowls with it fixed 4, broke 0).
 
 A hanging container is also aimed by where its balls leave (`exit_aim`): with the fingers 15
 degrees off the axis, its lip slopes along the axis at the deepest tilt, the balls roll to the low
@@ -278,7 +283,7 @@ def hand_keyframes(
     over_pit = _transport(lifted, above, grip_turn) @ lift
     carried = _apply(over_pit, grasp_point)
     axis = _pour_axis(config, carried, above)
-    if hanging and _tips_towards_grip(config, axis, angle, carried - above):
+    if (hanging or config.tip_away == "all") and _tips_towards_grip(config, axis, angle, carried - above):
         axis = -axis
     if reverse_pour:
         axis = -axis
