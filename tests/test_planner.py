@@ -293,9 +293,13 @@ def test_with_tip_away_all_a_container_held_by_its_handle_is_tipped_away_from_it
     grasp = _handle_grasp(yaw, reach)
     script = build_pour_script(grasp, PIT, KinematicsConfig(), CONTAINER)
     assert not script.hanging
-    carried = script.hands["pit"] @ np.linalg.inv(script.hands["grasp"])
+    # The grip's side as the rule reads it: with the container carried over the pit (turned by
+    # the change in bearing, container -> pit), before the pivot is set back; the set-back turns
+    # the final pose by its own bearing change (8 degrees here), so a handle square to the tilt
+    # may end up leaning up to that much towards it.
     grip_point = grasp[:3, :3] @ np.array([0.0, 0.0, 0.1]) + grasp[:3, 3]
-    grip_side = carried[:3, :3] @ (grip_point - CONTAINER) * np.array([1.0, 1.0, 0.0])
+    turn = np.arctan2(PIT[1], PIT[0]) - np.arctan2(CONTAINER[1], CONTAINER[0])
+    grip_side = Rotation.from_euler("z", turn).as_matrix() @ (grip_point - CONTAINER) * np.array([1.0, 1.0, 0.0])
     grip_side /= np.linalg.norm(grip_side)
     assert _tip(script) @ grip_side <= 1e-9
     as_given = build_pour_script(grasp, PIT, KinematicsConfig(tip_away="hanging"), CONTAINER)
