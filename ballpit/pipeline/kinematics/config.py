@@ -94,11 +94,12 @@ class KinematicsConfig(Section):
     # towards the grasp side failed, 1 of the 61 tipped away. None: the axis as configured.
     hanging_tip_offset: float | None = Field(0.015, ge=0.0, le=0.2)
     # Which containers that rule tips away from their grip: "hanging" ones only, or "all" (a mug
-    # or a bowl held by its handle too: its grasp point lies 40-150 mm off the vertical). Tipped
-    # towards its handle, a bowl's ball rolls out over the fingers and the arm: all 7 bowl pours
-    # that missed the pit at seeds 2034 and 2035 were tipped within 26 degrees of the handle's
-    # direction. "all" (session 11), as what-ifs from the recorded grasps: bowls of seeds 2033
-    # and 2034 4 fixed, 0 broken; mugs and baskets of 2034 0 fixed, 0 broken.
+    # or a bowl held by its handle too, which lies beside the opening, well off its vertical).
+    # Tipped towards its handle, a bowl's ball rolls out over the fingers and the arm: all 7 bowl
+    # pours that missed the pit at seeds 2034 and 2035 were tipped within 26 degrees of the
+    # handle's direction. "all" (session 11), as what-ifs from the recorded grasps: bowls of seeds
+    # 2033-2035 8 fixed, 0 broken; mugs and baskets of 2034 0 fixed, 0 broken. A pour planned
+    # with the reversed-axis variant (`try_reversed_pour`) tips the other way again.
     tip_away: Literal["hanging", "all"] = "all"
     # Where the balls leave: the opening's lowest rim point at the deepest tilt (the cloud's rim
     # carried rigidly with the hand). The grip turn of a hanging container leaves its lip sloping

@@ -239,8 +239,9 @@ def _tips_towards_grip(config: KinematicsConfig, axis: np.ndarray, angle_deg: fl
     """Whether pouring by `angle_deg` about `axis` tips the opening towards the side of the
     container its grasp point is on (`grip_offset`: grasp point minus container point, over the
     pit) when that point lies at least `config.hanging_tip_offset` off the container's vertical:
-    a basket held by the side of its arch. Tipped that way the balls roll towards the arch's foot
-    under the fingers and can stay there (see the module's docstring)."""
+    a basket held by the side of its arch, or (`tip_away` "all") a mug or a bowl held by its
+    handle. Tipped that way the balls roll towards the arch's foot or over the fingers (see the
+    module's docstring)."""
     if config.hanging_tip_offset is None:
         return False
     side = _horizontal_unit(grip_offset)
