@@ -52,7 +52,7 @@ With `tip_away` "all" the rule holds for every container, a mug or a bowl held b
 too: tipped towards its handle, a bowl's ball rolls out over the fingers and the arm and lands
 beside the pit (seeds 2034 and 2035: all 7 bowl pours that missed the pit were tipped within 26
 degrees of the handle's direction, which the base-frame axis gives when the handle points
-along world x over the pit; a what-if of seeds 2033 and 2034's bowls with it fixed 4, broke 0).
+along world x over the pit; what-ifs of seeds 2033-2035's bowls with it: 8 fixed, 0 broken).
 
 A hanging container is also aimed by where its balls leave (`exit_aim`): with the fingers 15
 degrees off the axis, its lip slopes along the axis at the deepest tilt, the balls roll to the low
