@@ -309,6 +309,38 @@ def test_with_tip_away_all_a_container_held_by_its_handle_is_tipped_away_from_it
         np.testing.assert_array_equal(script.pour_axis, -as_given.pour_axis)
 
 
+@settings(max_examples=30, deadline=None)
+@given(yaw=st.floats(-np.pi, np.pi), reach=st.floats(0.04, 0.15))
+def test_a_handle_held_container_falls_back_to_the_axis_across_before_the_reversed_one(yaw, reach):
+    """The reversed-axis variant undoes the tip-away rule (seed 2038's one bowl miss: planned with
+    it, tipped towards its handle). For a container held by a handle the variants therefore pour
+    about the axis turned 90 deg about the vertical first, its sign again chosen away from the
+    grip, and the reversed axis only after them."""
+    grasp = _handle_grasp(yaw, reach)
+    variants = pour_variants(grasp, KinematicsConfig(), CONTAINER)
+    labels = [v.label for v in variants]
+    assert labels == ["", "grasp turned 180 deg about its approach axis", "pour axis turned 90 deg about the vertical",
+                      "grasp turned and pour axis turned 90 deg about the vertical", "pour axis reversed",
+                      "grasp turned and pour axis reversed"]
+    grip_point = grasp[:3, :3] @ np.array([0.0, 0.0, 0.1]) + grasp[:3, 3]
+    turn = np.arctan2(PIT[1], PIT[0]) - np.arctan2(CONTAINER[1], CONTAINER[0])
+    grip_side = Rotation.from_euler("z", turn).as_matrix() @ (grip_point - CONTAINER) * np.array([1.0, 1.0, 0.0])
+    grip_side /= np.linalg.norm(grip_side)
+    scripts = [build_pour_script(v.grasp, PIT, v.config, CONTAINER, reverse_pour=v.reverse_pour) for v in variants]
+    plain, across = scripts[0], scripts[2]
+    assert abs(float(across.pour_axis @ plain.pour_axis)) < 1e-9  # a quarter turn about the vertical
+    for script in scripts[:4]:
+        assert _tip(script) @ grip_side <= 1e-9  # away from the handle, or square to it
+    assert _tip(scripts[4]) @ grip_side >= -1e-9  # the reversed axis: towards it, or square to it
+    # Only where the rule tips the container away: not with tip_away "hanging", not without a
+    # container point, not for a basket hanging under the hand, and not when switched off.
+    for config, grasp_, container in ((KinematicsConfig(tip_away="hanging"), grasp, CONTAINER),
+                                      (KinematicsConfig(), grasp, None),
+                                      (KinematicsConfig(), _hanging_grasp(yaw), CONTAINER),
+                                      (KinematicsConfig(try_across_pour=False), grasp, CONTAINER)):
+        assert not any("90 deg" in v.label for v in pour_variants(grasp_, config, container))
+
+
 def test_a_basket_held_at_the_top_of_its_arch_keeps_the_configured_pour_axis():
     for yaw in (0.0, 0.4, 2.0):
         for side in (-0.01, 0.01):  # 1 cm off, within hanging_tip_offset, across the arch: one side would flip

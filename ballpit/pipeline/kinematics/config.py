@@ -99,7 +99,8 @@ class KinematicsConfig(Section):
     # pours that missed the pit at seeds 2034 and 2035 were tipped within 26 degrees of the
     # handle's direction. "all" (session 11), as what-ifs from the recorded grasps: bowls of seeds
     # 2033-2035 8 fixed, 0 broken; mugs and baskets of 2034 0 fixed, 0 broken. A pour planned
-    # with the reversed-axis variant (`try_reversed_pour`) tips the other way again.
+    # with the reversed-axis variant (`try_reversed_pour`) would tip the other way again, so for a
+    # container this rule tips away (and that does not hang) the across variants come first.
     tip_away: Literal["hanging", "all"] = "all"
     # Where the balls leave: the opening's lowest rim point at the deepest tilt (the cloud's rim
     # carried rigidly with the hand). The grip turn of a hanging container leaves its lip sloping
@@ -111,6 +112,12 @@ class KinematicsConfig(Section):
     # Equivalent variants tried, in turn, when the pour as given does not plan without errors.
     try_turned_grasp: bool = True  # the grasp turned 180 deg about its approach axis
     try_reversed_pour: bool = True  # the pour axis negated
+    # The pour axis turned 90 deg about the vertical (the tip-away rule then picks its sign), for
+    # a container that does not hang under the hand and that `tip_away` tips away from its grip:
+    # tried before the reversed axis, which would tip it towards its handle. Seed 2038's one bowl
+    # miss was planned with the reversed axis (the pour as given and the turned grasp each had an
+    # IK error), tipped towards the handle, its ball left on the arm.
+    try_across_pour: bool = True
     gripper_open_width: float = Field(0.08, ge=0.0, le=0.08)
     gripper_closed_width: float = Field(0.0, ge=0.0, le=0.08)
 

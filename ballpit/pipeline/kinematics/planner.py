@@ -313,23 +313,50 @@ class PourVariant:
     reverse_pour: bool = False  # the pour axis negated (`build_pour_script`)
 
 
-def pour_variants(grasp_pose: np.ndarray, config: KinematicsConfig) -> list[PourVariant]:
+def pour_variants(grasp_pose: np.ndarray, config: KinematicsConfig,
+                  container_position: np.ndarray | None = None) -> list[PourVariant]:
     """The variants the stage tries, in order, until one plans without errors.
 
     The Panda's fingers are symmetric about the hand's z axis, so the grasp turned by 180 deg
     about it holds the handle the same way but can spare the wrist (joint 7) a limit; and the
-    container empties just as well tipped the other way about the pour axis.
+    container empties just as well tipped the other way about the pour axis. Except when it is
+    held by a handle off its vertical and the tip-away rule tips it away from it
+    (`tips_away_from_grip`): tipped the other way it pours over the fingers. Such a container
+    (`container_position` (3,), as in `build_pour_script`) is first poured about the axis turned
+    90 deg about the vertical (`try_across_pour`; the rule picks that axis's sign too), and only
+    then about the reversed one.
     """
     grasp = np.asarray(grasp_pose, dtype=np.float64)
     turned = grasp @ rotation_about(np.array([0.0, 0.0, 1.0]), np.pi, np.zeros(3))
     variants = [PourVariant("", grasp, config)]
     if config.try_turned_grasp:
         variants.append(PourVariant("grasp turned 180 deg about its approach axis", turned, config))
+    across_axis = np.array([-config.pour_axis[1], config.pour_axis[0], config.pour_axis[2]])
+    if (config.try_across_pour and np.hypot(*across_axis[:2]) > 1e-9
+            and tips_away_from_grip(grasp, config, container_position)):
+        across = config.model_copy(update={"pour_axis": tuple(float(v) for v in across_axis)})
+        variants.append(PourVariant("pour axis turned 90 deg about the vertical", grasp, across))
+        if config.try_turned_grasp:
+            variants.append(PourVariant("grasp turned and pour axis turned 90 deg about the vertical", turned, across))
     if config.try_reversed_pour:
         variants.append(PourVariant("pour axis reversed", grasp, config, reverse_pour=True))
     if config.try_turned_grasp and config.try_reversed_pour:
         variants.append(PourVariant("grasp turned and pour axis reversed", turned, config, reverse_pour=True))
     return variants
+
+
+def tips_away_from_grip(grasp: np.ndarray, config: KinematicsConfig, container_position: np.ndarray | None) -> bool:
+    """Whether the pour of a container that does not hang under the hand, held at `grasp`
+    (world_from_hand) with its container point at `container_position`, is tipped away from its
+    grip by `tip_away` "all": its grasp point lies `hanging_tip_offset` or more off its vertical
+    (a handle). False without a container point."""
+    if container_position is None or config.tip_away != "all" or config.hanging_tip_offset is None:
+        return False
+    grasp_point = _apply(np.asarray(grasp, dtype=np.float64), -np.asarray(config.hand_offset, dtype=np.float64))
+    container = np.asarray(container_position, dtype=np.float64)
+    offset = grasp_point - container
+    return (not hangs_under_hand(grasp_point, container, config)
+            and bool(np.hypot(offset[0], offset[1]) >= config.hanging_tip_offset))
 
 
 def exit_point(hands: dict[str, np.ndarray], rim: np.ndarray) -> np.ndarray:

@@ -337,8 +337,8 @@ def plan_pour(
         an "exit_aim" info event says how far it moved the pivot.
 
     The pour as given is planned first; if it has errors, the equivalent variants of
-    `planner.pour_variants` (turned grasp, reversed pour) are tried in turn, and the first without
-    errors is returned, with a "pour_variant" info event naming it. Variants whose pre-grasp IK
+    `planner.pour_variants` (turned grasp, pour axis turned across or reversed) are tried in
+    turn, and the first without errors is returned, with a "pour_variant" info event naming it. Variants whose pre-grasp IK
     converges straight from the home joints go first (`_reaches_from_home`): a first reach that
     needs the random restarts ends in a far, twisted posture, and the joint-space move there
     sweeps the hand well below the pre-grasp pose, into the container. Never raises for an
@@ -348,9 +348,15 @@ def plan_pour(
     q = _validate(arm, grasp_pose, initial_joints)
     best: KinematicsPlan | None = None
     world_from_hand = grasp_pose.matrix() @ translation(np.asarray(config.hand_offset, dtype=np.float64))
-    variants = pour_variants(world_from_hand, config)
-    # stable: the given order among those that reach from home, then among those that do not
-    variants.sort(key=lambda variant: not _reaches_from_home(arm, variant))
+    variants = pour_variants(world_from_hand, config, container_position)
+    # stable: the given order among those that reach from home, then among those that do not;
+    # solved once per grasp frame (the pour axis does not change the pre-grasp pose)
+    reaches: dict[bytes, bool] = {}
+    for variant in variants:
+        key = variant.grasp.tobytes()
+        if key not in reaches:
+            reaches[key] = _reaches_from_home(arm, variant)
+    variants.sort(key=lambda variant: not reaches[variant.grasp.tobytes()])
     for variant in variants:
         def rescript(half_turns: int, variant=variant) -> PourScript:
             return build_pour_script(variant.grasp, ball_pit_position, variant.config, container_position, half_turns,
