@@ -338,12 +338,13 @@ def plan_pour(
 
     The pour as given is planned first; if it has errors, the equivalent variants of
     `planner.pour_variants` (turned grasp, pour axis turned across or reversed) are tried in
-    turn, and the first without errors is returned, with a "pour_variant" info event naming it. Variants whose pre-grasp IK
-    converges straight from the home joints go first (`_reaches_from_home`): a first reach that
-    needs the random restarts ends in a far, twisted posture, and the joint-space move there
-    sweeps the hand well below the pre-grasp pose, into the container. Never raises for an
-    unreachable pose: the plan with the fewest errors is still complete and executable (IK keeps
-    its best effort), and each failure is an "ik_not_converged" error event.
+    turn, and the first without errors is returned, with a "pour_variant" info event naming it.
+    Variants whose pre-grasp IK converges straight from the home joints go first
+    (`_reaches_from_home`): a first reach that needs the random restarts ends in a far, twisted
+    posture, and the joint-space move there sweeps the hand well below the pre-grasp pose, into
+    the container. Never raises for an unreachable pose: the plan with the fewest errors is
+    still complete and executable (IK keeps its best effort), and each failure is an
+    "ik_not_converged" error event.
     """
     q = _validate(arm, grasp_pose, initial_joints)
     best: KinematicsPlan | None = None
