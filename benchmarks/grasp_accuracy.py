@@ -40,7 +40,7 @@ import pybullet as p
 from scipy.spatial.transform import Rotation
 
 from ballpit.config import Config
-from ballpit.datasets.containers import Container
+from ballpit.datasets.containers import SIZES, Container
 from ballpit.datasets.demos import DemoSet
 from ballpit.datasets.splits import split_container
 from ballpit.log.types import PointCloud
@@ -160,7 +160,7 @@ def scene_clouds(config: Config, container: Container, seed: int) -> tuple[np.nd
 def run_instance(
     config: Config, resources: dict, split: str, object_class: str, index: int, stage_seed: int, kinds: list[str]
 ) -> list[Trial]:
-    container = split_container(split, object_class, index)
+    container = split_container(split, object_class, index, config.world.object_sizes)
     seed = container.seed  # the scene (yaw) of an instance is drawn from its seed, as for demos
     world_from_object, clouds = scene_clouds(config, container, seed)
     trials = []
@@ -218,6 +218,7 @@ def main() -> None:
     parser.add_argument("--classes", nargs="+", default=list(CLASSES), choices=CLASSES)
     parser.add_argument("--weights", type=Path, default=DEFAULT_WEIGHTS)
     parser.add_argument("--balls", type=int, default=0, help="balls in the container (episodes have 1)")
+    parser.add_argument("--sizes", default="compact", choices=SIZES, help="the containers' size ranges (world.object_sizes)")
     parser.add_argument("--seed", type=int, default=0, help="the grasp stage's seed")
     parser.add_argument("--grasping", type=json.loads, default={},
                         help='overrides of GraspingConfig as JSON, e.g. \'{"iterations": 300}\'')
@@ -226,7 +227,7 @@ def main() -> None:
                         help="decoder blocks whose activations form the descriptor (default: the weights')")
     parser.add_argument("--json", type=Path, help="write every trial here")
     args = parser.parse_args()
-    config = Config.model_validate({"world": {"num_balls": args.balls}, "grasping": args.grasping})
+    config = Config.model_validate({"world": {"num_balls": args.balls, "object_sizes": args.sizes}, "grasping": args.grasping})
     model, sha = load_model(args.weights)
     if args.descriptor_layers:  # a read-out choice, not a weight: the same network serves any
         model.cfg = model.cfg.model_copy(update={"descriptor_layers": tuple(args.descriptor_layers)})
@@ -238,7 +239,7 @@ def main() -> None:
         "query_points": query_points,
         "arm": PandaArm.load(),
     }
-    print(f"weights {args.weights} sha256 {sha[:16]}, {args.per_class} {args.split} instances per class", flush=True)
+    print(f"weights {args.weights} sha256 {sha[:16]}, {args.per_class} {args.split} instances per class, {args.sizes} sizes", flush=True)
     trials: list[Trial] = []
     for object_class in args.classes:
         for index in range(args.first, args.first + args.per_class):

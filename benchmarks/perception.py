@@ -42,7 +42,7 @@ def true_surface(world: World) -> np.ndarray:
 
 def run_instance(object_class: str, index: int, config: PerceptionConfig, cameras: CamerasConfig, num_balls: int) -> dict[str, float]:
     world_config = WorldConfig(object_class=object_class, num_balls=num_balls)
-    with World.build(world_config, split_container("eval", object_class, index), seed=index) as world:
+    with World.build(world_config, split_container("eval", object_class, index, world_config.object_sizes), seed=index) as world:
         world.settle()
         frames = capture(world, cameras)
         target, surface = world.container_body, true_surface(world)

@@ -1,5 +1,6 @@
 """Procedural containers, splits and external meshes: determinism, geometry, grasp frames."""
 
+import hashlib
 from pathlib import Path
 
 import numpy as np
@@ -9,12 +10,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from ballpit.datasets import shapes
-from ballpit.datasets.containers import CLASSES, EVAL_CLASSES, WALL_SEGMENTS, make_container, mass_properties
+from ballpit.datasets.containers import CLASSES, EVAL_CLASSES, SIZE_RANGES, SIZES, WALL_SEGMENTS, make_container, mass_properties
 from ballpit.datasets.external import ExternalMeshError, detect_up_axis, load_external, read_turned
 from ballpit.datasets.splits import SPLIT_CLASSES, SPLIT_SEEDS, split_container, split_of, split_seed
 
 classes = st.sampled_from(CLASSES)
 seeds = st.integers(0, 2_000_000)
+sizes = st.sampled_from(SIZES)
 
 # The Panda hand in the EE frame (EE = panda_hand shifted 0.1 m along its z): each finger spans
 # x +-0.0105, y from the pad (at half the opening) 0.0264 outwards, z 0.0584-0.1122 of the hand;
@@ -34,6 +36,57 @@ def open_hand_points(half_opening: float = 0.04) -> np.ndarray:
     return np.concatenate([*fingers, _grid(PALM)])
 
 
+# Instance 1000003 of each class as the library made it before its sizes were widened (code
+# 6272bd8): sha256 of its pieces' vertices, first 16 hex digits. Every log recorded before then
+# names its container by (class, seed) alone, so "compact" must rebuild these exactly.
+BEFORE_WIDENING = {"mug": "c90963b0cdaa9ef5", "basket": "30e08612c195d051", "bowl": "295645a5ce3d6c81",
+                   "cup": "697b5fd1b72a0206"}
+
+
+def _vertex_digest(container) -> str:
+    return hashlib.sha256(np.concatenate([p.vertices.ravel() for p in container.pieces]).tobytes()).hexdigest()[:16]
+
+
+def test_compact_sizes_rebuild_the_containers_made_before_the_widening():
+    for cls, digest in BEFORE_WIDENING.items():
+        assert _vertex_digest(make_container(cls, 1000003, "compact")) == digest
+    assert _vertex_digest(make_container("mug", 1000003)) == BEFORE_WIDENING["mug"]  # the default is "compact"
+    assert _vertex_digest(make_container("mug", 1000003, "real")) != BEFORE_WIDENING["mug"]
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.sampled_from(EVAL_CLASSES), seeds)
+def test_real_sizes_stretch_each_instance_and_stay_in_their_ranges(cls, seed):
+    real, compact = make_container(cls, seed, "real"), make_container(cls, seed, "compact")
+    assert real.params.keys() == compact.params.keys()
+    for key, value in compact.params.items():
+        if key != "handle_bottom":  # the handle's top less its span: either may grow more
+            assert real.params[key] >= value - 1e-12, key  # the same draw on a range with the same low end
+    assert real.height >= compact.height - 1e-12
+    lo, hi = np.min([p.vertices.min(0) for p in real.pieces], 0), np.max([p.vertices.max(0) for p in real.pieces], 0)
+    across = hi - lo
+    # the issue's real sizes: mugs up to 15 cm tall and about 20 cm across with the handle,
+    # bowls up to 25 cm across (tab handle out), baskets up to 33 cm across, arch included
+    limit = {"mug": (0.20, 0.16), "bowl": (0.36, 0.09), "basket": (0.34, 0.30)}[cls]
+    assert across[:2].max() <= limit[0] and across[2] <= limit[1]
+
+
+def test_the_widened_library_reaches_real_sizes():
+    extent = {cls: np.array([max(np.ptp(np.concatenate([p.vertices for p in make_container(cls, 1_000_000 + i, "real").pieces]), 0)[:2])
+                             for i in range(60)]) for cls in EVAL_CLASSES}
+    compact = {cls: max(max(np.ptp(np.concatenate([p.vertices for p in make_container(cls, 1_000_000 + i, "compact").pieces]), 0)[:2])
+                        for i in range(60)) for cls in EVAL_CLASSES}
+    assert extent["mug"].max() > 0.17 and compact["mug"] < 0.15
+    assert extent["bowl"].max() > 0.30 and compact["bowl"] < 0.26   # a bowl of 23-25 cm with its tab
+    assert extent["basket"].max() > 0.28 and compact["basket"] < 0.19
+    assert set(SIZE_RANGES) == {"real", "compact"}
+
+
+def test_unknown_sizes_are_refused():
+    with pytest.raises(ValueError, match="unknown container sizes 'huge'"):
+        make_container("mug", 0, "huge")
+
+
 def test_same_class_and_seed_give_the_same_instance():
     for cls in CLASSES:
         a, b = make_container(cls, 17), make_container(cls, 17)
@@ -50,9 +103,9 @@ def test_unknown_class_and_negative_seed_are_refused():
 
 
 @settings(max_examples=30, deadline=None)
-@given(classes, seeds)
-def test_cavity_is_empty_and_walls_are_solid(cls, seed):
-    k = make_container(cls, seed)
+@given(classes, seeds, sizes)
+def test_cavity_is_empty_and_walls_are_solid(cls, seed, size):
+    k = make_container(cls, seed, size)
     centre = k.cavity.vertices.mean(axis=0)
     assert k.in_cavity(centre[None])[0] and not k.occupancy(centre[None])[0]
     inner = np.array([piece.vertices.mean(axis=0) for piece in k.pieces])
@@ -62,9 +115,9 @@ def test_cavity_is_empty_and_walls_are_solid(cls, seed):
 
 
 @settings(max_examples=40, deadline=None)
-@given(st.sampled_from(EVAL_CLASSES), seeds)
-def test_handle_grasp_fits_the_open_panda_hand(cls, seed):
-    k = make_container(cls, seed)
+@given(st.sampled_from(EVAL_CLASSES), seeds, sizes)
+def test_handle_grasp_fits_the_open_panda_hand(cls, seed, size):
+    k = make_container(cls, seed, size)
     for frame in k.grasps["handle"]:
         for pose in frame.equivalents():
             origin = pose[:3, 3]
@@ -191,9 +244,9 @@ def test_boxes_are_recognised_in_any_orientation():
 
 
 @settings(max_examples=20, deadline=None)
-@given(st.sampled_from(EVAL_CLASSES), seeds, st.floats(0.0, 0.01))
-def test_column_hits_agrees_with_points_along_the_column(cls, seed, margin):
-    k = make_container(cls, seed)
+@given(st.sampled_from(EVAL_CLASSES), seeds, st.floats(0.0, 0.01), sizes)
+def test_column_hits_agrees_with_points_along_the_column(cls, seed, margin, size):
+    k = make_container(cls, seed, size)
     rng = np.random.default_rng(seed)
     xy = rng.uniform(-0.12, 0.12, size=(300, 2))
     z_range = (0.02, k.height + 0.02)

@@ -42,7 +42,7 @@ def test_samples_cycle_through_every_class_of_the_train_split():
 def _object_frame(seed: int, i: int, settings: ShapesSettings):
     """The container, its pose and the sample, recomputed the way make_sample draws them."""
     object_class, index = sample_instance(seed, i, settings)
-    container = split_container("train", object_class, index)
+    container = split_container("train", object_class, index, settings.object_sizes)
     pose = random_pose(container, np.random.default_rng([seed, i]), settings.max_tilt_deg)
     return container, pose, make_sample(seed, i, settings)
 

@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ballpit.datasets.containers import CLASSES, make_container
+from ballpit.datasets.containers import CLASSES, EVAL_CLASSES, make_container
 from ballpit.datasets.splits import split_seed
 from ballpit.record.config import WorldConfig
 from ballpit.record.scene import container_for, plan_scene
@@ -23,8 +23,8 @@ def _balls_for(cls: str, n: int) -> int:
     return 0 if cls == "bottle" else n
 
 
-def check_sanity(cls: str, seed: int, num_balls: int) -> None:
-    container = make_container(cls, seed)
+def check_sanity(cls: str, seed: int, num_balls: int, sizes: str = "compact") -> None:
+    container = make_container(cls, seed, sizes)
     with World.build(WorldConfig(num_balls=_balls_for(cls, num_balls)), container, seed) as world:
         assert world.min_distance() > -1e-4, "nothing interpenetrates at the start"
         world.settle(max_s=3.0)
@@ -37,6 +37,12 @@ def check_sanity(cls: str, seed: int, num_balls: int) -> None:
 @pytest.mark.parametrize("seed,num_balls", [(0, 1), (1, 7)])
 def test_container_settles_upright_with_its_balls_inside(cls, seed, num_balls):
     check_sanity(cls, seed, num_balls)
+
+
+@pytest.mark.parametrize("cls", EVAL_CLASSES)
+@pytest.mark.parametrize("seed,num_balls", [(0, 1), (1, 7)])
+def test_a_real_size_container_settles_upright_with_its_balls_inside(cls, seed, num_balls):
+    check_sanity(cls, seed, num_balls, "real")
 
 
 @pytest.mark.slow
@@ -78,7 +84,7 @@ def test_worlds_in_one_process_are_independent():
 @given(st.sampled_from(["mug", "basket", "bowl", "box"]), st.integers(0, 10_000), st.integers(0, 12),
        st.floats(-180.0, 180.0), st.floats(0.0, 90.0))
 def test_scene_drops_balls_apart_above_the_container(cls, seed, num_balls, yaw_lo, yaw_span):
-    container = make_container(cls, seed)
+    container = make_container(cls, seed, "real" if seed % 2 else "compact")
     cfg = WorldConfig(num_balls=num_balls, yaw_range_deg=(yaw_lo, yaw_lo + yaw_span))
     scene = plan_scene(cfg, container, seed)
     assert scene.ball_positions.shape == (num_balls, 3)
@@ -94,14 +100,14 @@ def test_scene_drops_balls_apart_above_the_container(cls, seed, num_balls, yaw_l
     assert np.array_equal(again.ball_positions, scene.ball_positions)
 
 
-# A small round basket under a wide arch (eval split, found by an evaluation at seed 8): no
+# A small round basket under a wide arch (eval split, compact sizes, found by an evaluation at seed 8): no
 # ball of the default radius can fall into it from above without touching the arch.
 NARROW_BASKET = 1526230
 
 
 @pytest.mark.parametrize("num_balls", [1, 3])
 def test_balls_start_inside_a_basket_that_no_fall_from_above_can_enter(num_balls):
-    container = make_container("basket", NARROW_BASKET)
+    container = make_container("basket", NARROW_BASKET, "compact")
     cfg = WorldConfig(num_balls=num_balls)
     scene = plan_scene(cfg, container, 388083658)
     assert scene.ball_start == "inside"

@@ -21,15 +21,20 @@ def datasets_shapes(
     count: Annotated[int, typer.Option(min=1, help="Samples (partial cloud + occupancy queries) to make.")] = 3250,
     seed: Annotated[int, typer.Option(min=0, help="Seed of the data set.")] = 0,
     workers: Annotated[int, typer.Option(min=1, help="Processes.")] = 1,
+    sizes: Annotated[str, typer.Option("--sizes", help="The train split's size ranges: compact (what the shipped weights were trained on) or real (`world.object_sizes`).")] = "compact",
 ) -> None:
     """Build the occupancy training set from the container library's train split: partial
     clouds seen as the world's cameras see them, and occupancy samples near the surface."""
-    from ballpit.training.shapes import build_shapes, shapes_sha256
+    from ballpit.datasets.containers import SIZES
+    from ballpit.training.shapes import ShapesSettings, build_shapes, shapes_sha256
+
+    if sizes not in SIZES:
+        raise UserError(f"--sizes {sizes}: not one of {', '.join(SIZES)}")
 
     if out.exists() and not out.is_dir():
         raise UserError(f"--out {out} is a file: give a directory for the shards")
     try:
-        shards = build_shapes(out, count, seed, workers, progress=True)
+        shards = build_shapes(out, count, seed, workers, ShapesSettings(object_sizes=sizes), progress=True)
     except ValueError as err:
         raise UserError(str(err)) from None
     typer.echo(f"{out}: {count} samples in {len(shards)} shard{'s' if len(shards) != 1 else ''}, sha256 {shapes_sha256(out)}")

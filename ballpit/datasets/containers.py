@@ -37,12 +37,39 @@ from ballpit.datasets.cavity import Cavity
 from ballpit.datasets.shapes import ConvexPiece
 
 EVAL_CLASSES = ("mug", "basket", "bowl")
+# The size ranges an instance's dimensions are drawn from (`SIZE_RANGES`): "real" spans the sizes
+# of real containers (mugs up to 15 cm tall and about 19 cm across with the handle, bowls up to
+# 25 cm, baskets up to 33 cm); "compact", the library's ranges before it was widened (mugs up to
+# 11.5 cm tall, bowls up to 17 cm, baskets up to 18 cm), which every log recorded before the
+# widening was made with.
+SIZES = ("real", "compact")
 EXTRA_CLASSES = ("cup", "bottle", "box")
 CLASSES = EVAL_CLASSES + EXTRA_CLASSES
 
 WALL_SEGMENTS = 24
 # Half the x extent of a Panda finger (0.0105 m) plus 5 mm of clearance to the body.
 FINGER_CLEARANCE = 0.0155
+# The bounds (metres) of the uniform draws of each class's dimensions. Both settings draw the same
+# numbers in the same order and map them onto their own ranges, so instance (class, seed) of one
+# setting is a stretched copy of the other's only where a range differs.
+_COMPACT: dict[str, dict[str, tuple[float, float]]] = {
+    "mug": {"radius": (0.036, 0.048), "height": (0.08, 0.115), "handle_depth": (0.028, 0.040),
+            "handle_span": (0.045, 0.065)},
+    "basket": {"height": (0.06, 0.10), "half_x": (0.055, 0.085), "half_y": (0.045, 0.07),
+               "radius": (0.05, 0.075), "rise": (0.07, 0.12)},
+    "bowl": {"radius_top": (0.065, 0.085), "height": (0.045, 0.065)},
+}
+SIZE_RANGES: dict[str, dict[str, dict[str, tuple[float, float]]]] = {
+    "compact": _COMPACT,
+    "real": {
+        "mug": {"radius": (0.036, 0.065), "height": (0.08, 0.15), "handle_depth": (0.028, 0.045),
+                "handle_span": (0.045, 0.085)},
+        "basket": {"height": (0.06, 0.14), "half_x": (0.055, 0.16), "half_y": (0.045, 0.12),
+                   "radius": (0.05, 0.12), "rise": (0.07, 0.15)},
+        "bowl": {"radius_top": (0.065, 0.125), "height": (0.045, 0.085)},
+    },
+}
+
 # A parallel-jaw grasp turned by 180 degrees about the approach axis is the same grasp.
 FLIP_ABOUT_APPROACH = np.diag([-1.0, -1.0, 1.0, 1.0])
 
@@ -191,15 +218,15 @@ def _c_handle_path(x0: float, depth: float, z_top: float, z_bottom: float) -> np
     return np.column_stack([xz[:, 0], np.zeros(len(xz)), xz[:, 1]])
 
 
-def _mug(rng: np.random.Generator) -> _Shape:
-    radius = rng.uniform(0.036, 0.048)
-    height = rng.uniform(0.08, 0.115)
+def _mug(rng: np.random.Generator, size: dict[str, tuple[float, float]]) -> _Shape:
+    radius = rng.uniform(*size["radius"])
+    height = rng.uniform(*size["height"])
     pieces, cavity, wall, floor = _round_body(rng, radius, radius, height)
     thick = rng.uniform(0.007, 0.010)
     width = rng.uniform(0.012, 0.020)
-    depth = rng.uniform(0.028, 0.040)
+    depth = rng.uniform(*size["handle_depth"])
     z_top = height - rng.uniform(0.010, 0.022)
-    z_bottom = max(z_top - rng.uniform(0.045, 0.065), floor + 0.012)
+    z_bottom = max(z_top - rng.uniform(*size["handle_span"]), floor + 0.012)
     # Start inside the wall so the strip is welded to it, but stop short of the cavity.
     x0 = radius - wall / 2 + thick / 2
     pieces += shapes.strip_chain(_c_handle_path(x0, depth + wall / 2 - thick / 2, z_top, z_bottom),
@@ -248,22 +275,22 @@ def _box_rim_grasps(half_x: float, half_y: float, wall: float, height: float) ->
     return tuple(frames)
 
 
-def _basket(rng: np.random.Generator) -> _Shape:
-    height = rng.uniform(0.06, 0.10)
+def _basket(rng: np.random.Generator, size: dict[str, tuple[float, float]]) -> _Shape:
+    height = rng.uniform(*size["height"])
     if rng.uniform() < 0.5:
-        half_x, half_y = rng.uniform(0.055, 0.085), rng.uniform(0.045, 0.07)
+        half_x, half_y = rng.uniform(*size["half_x"]), rng.uniform(*size["half_y"])
         pieces, cavity, wall, floor = _box_body(rng, half_x, half_y, height)
         rim = _box_rim_grasps(half_x, half_y, wall, height)
         params = {"round": 0.0, "half_x": half_x, "half_y": half_y}
     else:
-        radius = rng.uniform(0.05, 0.075)
+        radius = rng.uniform(*size["radius"])
         pieces, cavity, wall, floor = _round_body(rng, radius, radius, height)
         half_y = radius - wall
         rim = round_rim_grasps(radius - wall / 2, height, avoid_x=False)
         params = {"round": 1.0, "radius": radius}
     thick = rng.uniform(0.006, 0.010)
     width = rng.uniform(0.015, 0.030)
-    rise = rng.uniform(0.07, 0.12)
+    rise = rng.uniform(*size["rise"])
     # The arch's feet sink 8 mm into the wall tops, on the walls' centre lines.
     base = height - 0.008
     pieces += shapes.strip_chain(_arch_path(half_y + wall / 2, base, rise + 0.008), np.array([1.0, 0.0, 0.0]),
@@ -273,10 +300,10 @@ def _basket(rng: np.random.Generator) -> _Shape:
     return _Shape(pieces, cavity, {"handle": (handle,), "rim": rim}, params)
 
 
-def _bowl(rng: np.random.Generator) -> _Shape:
-    r_top = rng.uniform(0.065, 0.085)
+def _bowl(rng: np.random.Generator, size: dict[str, tuple[float, float]]) -> _Shape:
+    r_top = rng.uniform(*size["radius_top"])
     r_bottom = r_top * rng.uniform(0.55, 0.7)
-    height = rng.uniform(0.045, 0.065)
+    height = rng.uniform(*size["height"])
     pieces, cavity, wall, floor = _round_body(rng, r_bottom, r_top, height)
     thick = rng.uniform(0.008, 0.012)
     width = rng.uniform(0.02, 0.03)
@@ -293,7 +320,7 @@ def _bowl(rng: np.random.Generator) -> _Shape:
     return _Shape(pieces, cavity, grasps, params)
 
 
-def _cup(rng: np.random.Generator) -> _Shape:
+def _cup(rng: np.random.Generator, size: dict[str, tuple[float, float]]) -> _Shape:
     r_bottom = rng.uniform(0.03, 0.045)
     r_top = r_bottom * rng.uniform(1.0, 1.25)
     height = rng.uniform(0.07, 0.13)
@@ -302,7 +329,7 @@ def _cup(rng: np.random.Generator) -> _Shape:
     return _Shape(pieces, cavity, {"rim": round_rim_grasps(r_top - wall / 2, height, avoid_x=False)}, params)
 
 
-def _bottle(rng: np.random.Generator) -> _Shape:
+def _bottle(rng: np.random.Generator, size: dict[str, tuple[float, float]]) -> _Shape:
     radius = rng.uniform(0.03, 0.045)
     neck = rng.uniform(0.012, 0.018)
     shoulder = rng.uniform(0.09, 0.14)
@@ -315,7 +342,7 @@ def _bottle(rng: np.random.Generator) -> _Shape:
     return _Shape(pieces, cavity, {"rim": round_rim_grasps(neck - wall / 2, top, avoid_x=False)}, params)
 
 
-def _open_box(rng: np.random.Generator) -> _Shape:
+def _open_box(rng: np.random.Generator, size: dict[str, tuple[float, float]]) -> _Shape:
     half_x, half_y = rng.uniform(0.04, 0.08), rng.uniform(0.04, 0.08)
     height = rng.uniform(0.05, 0.10)
     pieces, cavity, wall, floor = _box_body(rng, half_x, half_y, height)
@@ -323,7 +350,7 @@ def _open_box(rng: np.random.Generator) -> _Shape:
     return _Shape(pieces, cavity, {"rim": _box_rim_grasps(half_x, half_y, wall, height)}, params)
 
 
-_GENERATORS: dict[str, Callable[[np.random.Generator], _Shape]] = {
+_GENERATORS: dict[str, Callable[[np.random.Generator, dict[str, tuple[float, float]]], _Shape]] = {
     "mug": _mug, "basket": _basket, "bowl": _bowl, "cup": _cup, "bottle": _bottle, "box": _open_box,
 }
 
@@ -351,13 +378,17 @@ def class_rng(object_class: str, seed: int) -> np.random.Generator:
     return np.random.default_rng([seed, zlib.crc32(object_class.encode())])
 
 
-def make_container(object_class: str, seed: int) -> Container:
-    """The container of class `object_class` numbered `seed` (see `ballpit.datasets.splits`)."""
+def make_container(object_class: str, seed: int, sizes: str = "compact") -> Container:
+    """The container of class `object_class` numbered `seed` (see `ballpit.datasets.splits`),
+    its dimensions drawn from the `sizes` ranges (`SIZES`; the extras cup, bottle and box have
+    one range)."""
+    if sizes not in SIZE_RANGES:
+        raise ValueError(f"unknown container sizes '{sizes}' (known: {', '.join(SIZES)})")
     if object_class not in _GENERATORS:
         raise ValueError(f"unknown container class '{object_class}' (known: {', '.join(CLASSES)})")
     if seed < 0:
         raise ValueError(f"container seed must be >= 0, got {seed}")
-    shape = _GENERATORS[object_class](class_rng(object_class, seed))
+    shape = _GENERATORS[object_class](class_rng(object_class, seed), SIZE_RANGES[sizes].get(object_class, {}))
     return Container(
         object_class=object_class,
         seed=seed,

@@ -41,9 +41,10 @@ def split_of(seed: int) -> str:
     raise ValueError(f"seed {seed} is in no split")
 
 
-def split_container(split: str, object_class: str, index: int) -> Container:
-    """Instance `index` of `object_class` in `split`; the class must belong to the split."""
+def split_container(split: str, object_class: str, index: int, sizes: str = "compact") -> Container:
+    """Instance `index` of `object_class` in `split`, its dimensions drawn from the `sizes`
+    ranges (`ballpit.datasets.containers.SIZES`); the class must belong to the split."""
     if object_class not in SPLIT_CLASSES.get(split, ()):
         allowed = ", ".join(SPLIT_CLASSES.get(split, ()))
         raise ValueError(f"class '{object_class}' is not in split '{split}' ({allowed})")
-    return make_container(object_class, split_seed(split, index))
+    return make_container(object_class, split_seed(split, index), sizes)

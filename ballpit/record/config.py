@@ -16,7 +16,11 @@ class WorldConfig(Section):
     """The PyBullet scene: robot at the origin, a container, balls and a ball pit.
 
     The container (`ballpit.record.scene.container_for`) is instance number `object_instance` of
-    `object_class` in `object_split` (None: the episode seed is the number), or, when set, the
+    `object_class` in `object_split` (None: the episode seed is the number), its dimensions drawn
+    from the `object_sizes` ranges ("compact", the default: mugs up to 11.5 cm tall, bowls up to
+    17 cm, baskets up to 18 cm, what every log recorded before the key existed was made with;
+    "real": the sizes of real containers, mugs up to 15 cm tall, bowls up to 25 cm, baskets up to
+    33 cm; `ballpit.datasets.containers.SIZE_RANGES`), or, when set, the
     external mesh `object_mesh` (OBJ, STL or URDF; `ballpit.datasets.external`), turned by
     `object_upright_rpy_deg`, scaled by `object_scale`, then turned so that `object_up_axis` of the
     turned mesh points up ("auto": the axis that gives it the largest cavity, recorded in the
@@ -39,6 +43,7 @@ class WorldConfig(Section):
     object_class: Literal["mug", "basket", "bowl", "cup", "bottle", "box"] = "mug"
     object_instance: int | None = Field(None, ge=0)
     object_split: Literal["demo", "train", "eval"] = "eval"
+    object_sizes: Literal["real", "compact"] = "compact"
     object_mesh: str | None = None
     object_scale: float = Field(1.0, gt=0.0)
     object_upright_rpy_deg: Vec3 = (0.0, 0.0, 0.0)

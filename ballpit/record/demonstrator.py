@@ -172,7 +172,7 @@ def attempt_demos(config: Config, demo: DemonstrationConfig, cache_dir: Path | N
     for index in range(demo.first_index, demo.first_index + demo.max_attempts):
         if kept == demo.num_demos:
             return
-        container = split_container(split, demo.object_class, index)
+        container = split_container(split, demo.object_class, index, config.world.object_sizes)
         result = record_demo(container, config.world, config.cameras, demo, container.seed,
                              config.kinematics.hand_offset, query_points, cache_dir)
         kept += result.success

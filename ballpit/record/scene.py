@@ -140,6 +140,6 @@ def container_for(config: WorldConfig, episode_seed: int, cache_dir: Path | None
                              decomposition=config.decomposition, coacd_threshold=config.coacd_threshold,
                              vhacd_resolution=config.vhacd_resolution, cache_dir=cache_dir)
     index = episode_seed if config.object_instance is None else config.object_instance
-    return split_container(config.object_split, config.object_class, index)
+    return split_container(config.object_split, config.object_class, index, config.object_sizes)
 
 

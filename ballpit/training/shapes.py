@@ -54,6 +54,9 @@ class ShapesSettings:
     depth_noise: float = 0.0005  # metres, Gaussian, along each ray
     near_sigmas: tuple[float, float] = (0.003, 0.012)
     box_padding: float = 0.03  # metres around the container's bounds for the uniform samples
+    # the train split's size ranges (`ballpit.datasets.containers.SIZES`): the shipped weights
+    # were trained on "compact" ones, before the library was widened to real sizes
+    object_sizes: str = "compact"
 
 
 def sample_instance(seed: int, i: int, settings: ShapesSettings) -> tuple[str, int]:
@@ -65,7 +68,7 @@ def sample_instance(seed: int, i: int, settings: ShapesSettings) -> tuple[str, i
 def make_sample(seed: int, i: int, settings: ShapesSettings = ShapesSettings()) -> OccupancySample:
     """Sample i of data set `seed`."""
     object_class, index = sample_instance(seed, i, settings)
-    container = split_container("train", object_class, index)
+    container = split_container("train", object_class, index, settings.object_sizes)
     rng = np.random.default_rng([seed, i])
     world_from_object = random_pose(container, rng, settings.max_tilt_deg)
     cloud = perceived_cloud(container, world_from_object, jittered_cameras(rng, settings.camera_jitter), rng, settings)
@@ -225,7 +228,7 @@ def build_shapes(
     shards are kept); return the shard paths in order. `progress` shows a bar of samples."""
     manifest = {"seed": seed, "count": count, "settings": asdict(settings)}
     manifest_path = out_dir / "manifest.json"
-    if manifest_path.exists() and json.loads(manifest_path.read_text()) != json.loads(json.dumps(manifest)):
+    if manifest_path.exists() and _with_sizes(json.loads(manifest_path.read_text())) != json.loads(json.dumps(manifest)):
         raise ValueError(f"{out_dir} holds a different data set ({manifest_path}); use another directory")
     out_dir.mkdir(parents=True, exist_ok=True)
     manifest_path.write_text(json.dumps(manifest, indent=2))
@@ -242,6 +245,15 @@ def build_shapes(
                 future.result()
                 bar.update(stop - start)
         return [f.result() for f in futures]
+
+
+def _with_sizes(manifest: dict) -> dict:
+    """A manifest written before `ShapesSettings.object_sizes` existed: its data set was built
+    from "compact" containers."""
+    settings = manifest.get("settings")
+    if isinstance(settings, dict) and "object_sizes" not in settings:
+        return {**manifest, "settings": {**settings, "object_sizes": "compact"}}
+    return manifest
 
 
 def shapes_sha256(out_dir: Path) -> str:
