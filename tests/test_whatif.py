@@ -28,12 +28,13 @@ from ballpit.analysis.compare import compare_runs, compare_tables, render_compar
 from ballpit.analysis.select import Selection
 from ballpit.analysis.stats import mcnemar_exact, paired_difference_interval
 from ballpit.analysis.table import episode_table
-from ballpit.config import Config
+from ballpit.config import RECORDED_BEFORE, Config, as_recorded
 from ballpit.errors import UserError
 from ballpit.log import topics
 from ballpit.log.reader import EpisodeReader
 from ballpit.record.run import eval_specs, record_run
 from ballpit.replay.diff import diff_topics
+from ballpit.replay.rerun import episode_config
 from ballpit.replay.whatif import first_rerun, summary_lines, touched, whatif_run
 from ballpit.stages import table as stage_table
 from ballpit.stages.table import PIPELINE, stage_for
@@ -266,3 +267,41 @@ def test_the_paired_interval_covers_the_true_change_about_95_percent_of_the_time
         _, low, high = paired_difference_interval(int(both), int(only_a), int(only_b), int(neither))
         hits += low <= 0.10 <= high
     assert 0.93 <= hits / len(draws) <= 0.985
+
+
+def test_a_run_recorded_before_the_library_was_widened_replays_its_own_container(resources, tmp_path, monkeypatch):
+    """Logs and run.json written before `world.object_sizes` existed (made here by recording with
+    "compact" sizes and leaving the key out of every recorded config, as the code before wrote
+    them) must replay the compact container they recorded, whatever the default is."""
+    to_json = Config.to_json
+
+    def without_sizes(self: Config) -> str:
+        data = json.loads(to_json(self))
+        del data["world"]["object_sizes"]
+        return json.dumps(data)
+
+    old = Config().override([*ORACLES, "world.object_sizes=compact"])
+    with monkeypatch.context() as patch:
+        patch.setattr(Config, "to_json", without_sizes)
+        record_run(tmp_path / "old", old, eval_specs("mug", 1, seed=3), progress=False, resources=resources)
+    (log,) = (tmp_path / "old" / "episodes").glob("*.mcap")
+    assert "object_sizes" not in EpisodeReader(log).config["world"]
+    assert "object_sizes" not in json.loads((tmp_path / "old" / "run.json").read_text())["config"]["world"]
+
+    assert as_recorded({"world": {}})["world"]["object_sizes"] == "compact"
+    assert as_recorded({"world": {"object_sizes": "real"}})["world"]["object_sizes"] == "real"
+    assert episode_config(EpisodeReader(log), []).world.object_sizes == "compact"
+    index = whatif_run(tmp_path / "old", [], tmp_path / "again", resources=resources, progress=False)
+    (row,) = index.itertuples()
+    assert row.outputs_changed == "" and row.same_trajectory and not row.diverged
+    # the replay takes the missing key's value from RECORDED_BEFORE: told "real", it builds another mug
+    monkeypatch.setitem(RECORDED_BEFORE, ("world", "object_sizes"), "real")
+    assert episode_config(EpisodeReader(log), []).world.object_sizes == "real"
+    (row,) = whatif_run(tmp_path / "old", [], tmp_path / "real", resources=resources, progress=False).itertuples()
+    assert not row.same_trajectory
+    monkeypatch.undo()
+    # resuming the old run with real sizes is another config; saying "compact" is the same one
+    with pytest.raises(UserError, match="another config"):
+        record_run(tmp_path / "old", Config().override([*ORACLES, "world.object_sizes=real"]), eval_specs("mug", 1, seed=3),
+                   progress=False, resources=resources)
+    record_run(tmp_path / "old", old, eval_specs("mug", 1, seed=3), progress=False, resources=resources)

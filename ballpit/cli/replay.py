@@ -209,7 +209,7 @@ def replay_resim(
     """Re-simulate an episode from its log (same scene), optionally re-configured or with another
     log's grasp, and compare outcome and joint trajectory with the original."""
     _check_new_file(out, False, "--out")
-    from ballpit.config import apply_overrides, build_config
+    from ballpit.config import apply_overrides, as_recorded, build_config
     from ballpit.log.reader import EpisodeReader
     from ballpit.stages.preflight import check_files
 
@@ -217,7 +217,7 @@ def replay_resim(
     log = EpisodeReader(source)
     if grasp_from is not None:
         EpisodeReader(grasp_from)
-    check_files(build_config(apply_overrides(log.config, overrides or [])))
+    check_files(build_config(apply_overrides(as_recorded(log.config), overrides or [])))
     from ballpit.replay.resim import resim
 
     for line in resim(source, overrides or [], out, grasp_from=grasp_from).lines():

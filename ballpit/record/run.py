@@ -24,7 +24,7 @@ import numpy as np
 import pandas as pd
 from tqdm import tqdm
 
-from ballpit.config import Config
+from ballpit.config import Config, as_recorded
 from ballpit.datasets.splits import SPLIT_CLASSES, SPLIT_SEEDS
 from ballpit.errors import SceneError, UserError
 from ballpit.log import topics
@@ -103,7 +103,7 @@ def read_run_record(path: Path) -> dict:
     for entry in record["episodes"]:
         if not isinstance(entry, dict) or set(entry) != set(SPEC_FIELDS):
             raise UserError(f"{path} is not a run record (an episode entry without {', '.join(SPEC_FIELDS)}): {fix}")
-    return record
+    return {**record, "config": as_recorded(record["config"])}
 
 
 @dataclass(frozen=True)

@@ -18,7 +18,7 @@ import multiprocessing
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ballpit.config import Config, apply_overrides, build_config
+from ballpit.config import Config, apply_overrides, as_recorded, build_config
 from ballpit.errors import UserError
 from ballpit.log import topics
 from ballpit.log import types as t
@@ -110,7 +110,7 @@ def episode_config(log: EpisodeReader, overrides: list[str]) -> Config:
         base = json.loads(log.config_json)
     except json.JSONDecodeError:
         raise UserError(f"{log.path}: its config record is not valid JSON") from None
-    return build_config(apply_overrides(base, overrides))
+    return build_config(apply_overrides(as_recorded(base), overrides))
 
 
 def rerun_stage(

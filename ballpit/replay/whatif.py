@@ -42,7 +42,7 @@ from typing import Any
 import pandas as pd
 
 from ballpit.analysis.select import Selection, select_episodes
-from ballpit.config import Config, apply_overrides, build_config
+from ballpit.config import Config, apply_overrides, as_recorded, build_config
 from ballpit.errors import UserError
 from ballpit.log import topics
 from ballpit.log.reader import EpisodeReader
@@ -186,7 +186,7 @@ def compare_with_source(path: Path, new: EpisodeReader | None = None) -> Faithfu
     if provenance.get("kind") != "whatif":
         raise UserError(f"{path} is not a what-if episode (no whatif provenance)")
     old = EpisodeReader(provenance["source"])
-    config = build_config(new.config)
+    config = build_config(as_recorded(new.config))
     stages = [stage_for(name, config) for name in PIPELINE]
     # Every topic compared below, read once from each file (not once per topic and file).
     names = expand_topics(tuple(p for stage in stages for p in stage.outputs) + (topics.JOINT_STATE,), (old, new))
@@ -229,7 +229,7 @@ def _source_config(run: Path) -> dict:
         raise UserError(f"{path} is unreadable ({err})") from None
     if not isinstance(record, dict) or not isinstance(record.get("config"), dict):
         raise UserError(f"{path} holds no run config")
-    return record["config"]
+    return as_recorded(record["config"])
 
 
 def whatif_run(
