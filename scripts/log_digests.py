@@ -24,6 +24,10 @@ the file with `--write`. To see what changed, keep the logs of both versions (`-
 once in a worktree of the old commit) and compare them topic by topic:
 
     .venv/bin/python scripts/log_digests.py --compare OLD_DIR NEW_DIR
+
+`--set KEY=VALUE` (repeatable) applies a config override to every episode, after the case's own:
+the proof that a new setting's old value is the old behaviour (`--keep NEW --set
+world.object_sizes=compact`, then `--compare OLD NEW`: only `metadata:config` may differ).
 """
 
 from __future__ import annotations
@@ -135,15 +139,16 @@ def machine_line() -> str:
     return f"# machine: {machine()}"
 
 
-def digests(cases: tuple[Case, ...] = EPISODES, keep: Path | None = None) -> list[str]:
-    """One line per episode: label, log digest, and the re-run verdict of each stage."""
+def digests(cases: tuple[Case, ...] = EPISODES, keep: Path | None = None, extra: tuple[str, ...] = ()) -> list[str]:
+    """One line per episode: label, log digest, and the re-run verdict of each stage; `extra`
+    overrides apply to every episode after its case's own."""
     lines = []
     resources = Resources.load(Config())
     with tempfile.TemporaryDirectory(prefix="ballpit-digests-") as scratch:
         tmp = keep or Path(scratch)
         tmp.mkdir(parents=True, exist_ok=True)
         for case in cases:
-            config = Config().override(case.overrides)
+            config = Config().override((*case.overrides, *extra))
             spec = eval_specs(case.object_class, case.index + 1, case.seed)[case.index]
             path = Path(tmp) / f"{case.label}.mcap"
             summary = run_episode(spec, config, resources, path)
@@ -170,7 +175,11 @@ def main() -> int:
     group.add_argument("--compare", type=Path, nargs=2, metavar=("OLD", "NEW"),
                        help="compare the logs kept in two directories topic by topic, record nothing")
     parser.add_argument("--keep", type=Path, help="keep the logs in this (new or empty) directory")
+    parser.add_argument("--set", dest="extra", action="append", default=[], metavar="KEY=VALUE",
+                        help="a config override for every episode (repeatable); not with --check or --write")
     args = parser.parse_args()
+    if args.extra and (args.check or args.write):
+        parser.error("--set records other episodes than the digest file's: use it with --keep and --compare")
     if args.compare:
         return compare(*args.compare)
     here = machine_line()
@@ -183,7 +192,7 @@ def main() -> int:
                   "write a baseline at the old commit on this machine (--write in a worktree of it), then check against it")
             return 3
         expected = expected[1:]
-    lines = digests(keep=args.keep)
+    lines = digests(keep=args.keep, extra=tuple(args.extra))
     if args.write:
         args.write.write_text("\n".join([here, *lines]) + "\n")
         print(f"wrote {args.write}")
