@@ -114,3 +114,21 @@ def test_ctrl_c_stops_with_a_checkpoint_and_says_how_to_resume(shapes, tmp_path)
     _wait_for(err, f"resuming {out} from its checkpoint at step {step} of 1000", proc)
     proc.send_signal(signal.SIGINT)
     assert proc.wait(timeout=120) == 130
+
+
+def test_datasets_shapes_takes_the_size_ranges_and_keeps_data_sets_apart(cli, tmp_path):
+    refused(cli("datasets", "shapes", "--out", tmp_path / "x", "--count", "2", "--sizes", "huge"), "--sizes huge")
+    assert not (tmp_path / "x").exists()
+    compact = cli("datasets", "shapes", "--out", tmp_path / "c", "--count", "2")
+    real = cli("datasets", "shapes", "--out", tmp_path / "r", "--count", "2", "--sizes", "real")
+    assert compact.code == 0 and real.code == 0, real.err
+    assert compact.out.split("sha256 ")[1] != real.out.split("sha256 ")[1]  # other containers, other samples
+    assert json.loads((tmp_path / "r" / "manifest.json").read_text())["settings"]["object_sizes"] == "real"
+    refused(cli("datasets", "shapes", "--out", tmp_path / "r", "--count", "2"), "holds a different data set")
+    # a manifest written before the key existed describes a compact data set: it resumes as one
+    manifest = json.loads((tmp_path / "c" / "manifest.json").read_text())
+    del manifest["settings"]["object_sizes"]
+    (tmp_path / "c" / "manifest.json").write_text(json.dumps(manifest))
+    again = cli("datasets", "shapes", "--out", tmp_path / "c", "--count", "2")
+    assert again.code == 0 and again.out == compact.out
+    refused(cli("datasets", "shapes", "--out", tmp_path / "c", "--count", "2", "--sizes", "real"), "holds a different data set")
