@@ -235,6 +235,13 @@ def _tip_direction(axis: np.ndarray, angle_deg: float) -> np.ndarray:
     return horizontal / norm if norm > 1e-9 else np.zeros(3)
 
 
+def _grip_off_vertical(grip_offset: np.ndarray, config: KinematicsConfig) -> bool:
+    """Whether a grasp point (`grip_offset`: minus the container point) lies at least
+    `config.hanging_tip_offset` off the container's vertical, the condition of the tip-away rule
+    (never, with the rule off)."""
+    return config.hanging_tip_offset is not None and bool(np.hypot(grip_offset[0], grip_offset[1]) >= config.hanging_tip_offset)
+
+
 def _tips_towards_grip(config: KinematicsConfig, axis: np.ndarray, angle_deg: float, grip_offset: np.ndarray) -> bool:
     """Whether pouring by `angle_deg` about `axis` tips the opening towards the side of the
     container its grasp point is on (`grip_offset`: grasp point minus container point, over the
@@ -242,10 +249,8 @@ def _tips_towards_grip(config: KinematicsConfig, axis: np.ndarray, angle_deg: fl
     a basket held by the side of its arch, or (`tip_away` "all") a mug or a bowl held by its
     handle. Tipped that way the balls roll towards the arch's foot or over the fingers (see the
     module's docstring)."""
-    if config.hanging_tip_offset is None:
-        return False
     side = _horizontal_unit(grip_offset)
-    if side is None or np.hypot(grip_offset[0], grip_offset[1]) < config.hanging_tip_offset:
+    if side is None or not _grip_off_vertical(grip_offset, config):
         return False
     return float(_tip_direction(axis, angle_deg) @ side) > 0.0
 
@@ -350,13 +355,11 @@ def tips_away_from_grip(grasp: np.ndarray, config: KinematicsConfig, container_p
     (world_from_hand) with its container point at `container_position`, is tipped away from its
     grip by `tip_away` "all": its grasp point lies `hanging_tip_offset` or more off its vertical
     (a handle). False without a container point."""
-    if container_position is None or config.tip_away != "all" or config.hanging_tip_offset is None:
+    if container_position is None or config.tip_away != "all":
         return False
     grasp_point = _apply(np.asarray(grasp, dtype=np.float64), -np.asarray(config.hand_offset, dtype=np.float64))
     container = np.asarray(container_position, dtype=np.float64)
-    offset = grasp_point - container
-    return (not hangs_under_hand(grasp_point, container, config)
-            and bool(np.hypot(offset[0], offset[1]) >= config.hanging_tip_offset))
+    return not hangs_under_hand(grasp_point, container, config) and _grip_off_vertical(grasp_point - container, config)
 
 
 def exit_point(hands: dict[str, np.ndarray], rim: np.ndarray) -> np.ndarray:
