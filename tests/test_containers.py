@@ -1,6 +1,7 @@
 """Procedural containers, splits and external meshes: determinism, geometry, grasp frames."""
 
 import hashlib
+import typing
 from pathlib import Path
 
 import numpy as np
@@ -13,6 +14,7 @@ from ballpit.datasets import shapes
 from ballpit.datasets.containers import CLASSES, EVAL_CLASSES, SIZE_RANGES, SIZES, WALL_SEGMENTS, make_container, mass_properties
 from ballpit.datasets.external import ExternalMeshError, detect_up_axis, load_external, read_turned
 from ballpit.datasets.splits import SPLIT_CLASSES, SPLIT_SEEDS, split_container, split_of, split_seed
+from ballpit.record.config import WorldConfig
 
 classes = st.sampled_from(CLASSES)
 seeds = st.integers(0, 2_000_000)
@@ -79,7 +81,8 @@ def test_the_widened_library_reaches_real_sizes():
     assert extent["mug"].max() > 0.17 and compact["mug"] < 0.15
     assert extent["bowl"].max() > 0.30 and compact["bowl"] < 0.26   # a bowl of 23-25 cm with its tab
     assert extent["basket"].max() > 0.28 and compact["basket"] < 0.19
-    assert set(SIZE_RANGES) == {"real", "compact"}
+    # the world's config offers exactly the library's size ranges
+    assert set(typing.get_args(WorldConfig.model_fields["object_sizes"].annotation)) == set(SIZES) == set(SIZE_RANGES)
 
 
 def test_unknown_sizes_are_refused():

@@ -37,30 +37,27 @@ from ballpit.datasets.cavity import Cavity
 from ballpit.datasets.shapes import ConvexPiece
 
 EVAL_CLASSES = ("mug", "basket", "bowl")
-# The size ranges an instance's dimensions are drawn from (`SIZE_RANGES`): "real" spans the sizes
-# of real containers (mugs up to 15 cm tall and about 19 cm across with the handle, bowls up to
-# 25 cm, baskets up to 33 cm); "compact", the library's ranges before it was widened (mugs up to
-# 11.5 cm tall, bowls up to 17 cm, baskets up to 18 cm), which every log recorded before the
-# widening was made with.
-SIZES = ("real", "compact")
 EXTRA_CLASSES = ("cup", "bottle", "box")
 CLASSES = EVAL_CLASSES + EXTRA_CLASSES
 
 WALL_SEGMENTS = 24
 # Half the x extent of a Panda finger (0.0105 m) plus 5 mm of clearance to the body.
 FINGER_CLEARANCE = 0.0155
-# The bounds (metres) of the uniform draws of each class's dimensions. Both settings draw the same
-# numbers in the same order and map them onto their own ranges, so instance (class, seed) of one
-# setting is a stretched copy of the other's only where a range differs.
-_COMPACT: dict[str, dict[str, tuple[float, float]]] = {
-    "mug": {"radius": (0.036, 0.048), "height": (0.08, 0.115), "handle_depth": (0.028, 0.040),
-            "handle_span": (0.045, 0.065)},
-    "basket": {"height": (0.06, 0.10), "half_x": (0.055, 0.085), "half_y": (0.045, 0.07),
-               "radius": (0.05, 0.075), "rise": (0.07, 0.12)},
-    "bowl": {"radius_top": (0.065, 0.085), "height": (0.045, 0.065)},
-}
+# The size ranges an instance's dimensions are drawn from: the bounds (metres) of the uniform draws
+# of each class's dimensions (the extras cup, bottle and box have one range, in their generators).
+# "compact" is the library before it was widened (mugs up to 11.5 cm tall, bowls up to 17 cm,
+# baskets up to 18 cm), what every log recorded before then was made with; "real" spans the sizes
+# of real containers (mugs up to 15 cm tall and about 19 cm across with the handle, bowls up to
+# 25 cm, baskets up to 33 cm). Both draw the same numbers in the same order onto ranges with the
+# same low ends, so instance (class, seed) of one is the other's stretched where a range differs.
 SIZE_RANGES: dict[str, dict[str, dict[str, tuple[float, float]]]] = {
-    "compact": _COMPACT,
+    "compact": {
+        "mug": {"radius": (0.036, 0.048), "height": (0.08, 0.115), "handle_depth": (0.028, 0.040),
+                "handle_span": (0.045, 0.065)},
+        "basket": {"height": (0.06, 0.10), "half_x": (0.055, 0.085), "half_y": (0.045, 0.07),
+                   "radius": (0.05, 0.075), "rise": (0.07, 0.12)},
+        "bowl": {"radius_top": (0.065, 0.085), "height": (0.045, 0.065)},
+    },
     "real": {
         "mug": {"radius": (0.036, 0.065), "height": (0.08, 0.15), "handle_depth": (0.028, 0.045),
                 "handle_span": (0.045, 0.085)},
@@ -69,6 +66,8 @@ SIZE_RANGES: dict[str, dict[str, dict[str, tuple[float, float]]]] = {
         "bowl": {"radius_top": (0.065, 0.125), "height": (0.045, 0.085)},
     },
 }
+
+SIZES = tuple(SIZE_RANGES)
 
 # A parallel-jaw grasp turned by 180 degrees about the approach axis is the same grasp.
 FLIP_ABOUT_APPROACH = np.diag([-1.0, -1.0, 1.0, 1.0])
