@@ -26,6 +26,7 @@ margin does not count): two fingers and the palm. A candidate is feasible when
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import torch
@@ -65,11 +66,21 @@ def _in_grasp_frames(cloud: torch.Tensor, rotations: torch.Tensor, translations:
 
 def _corner_heights(rotations: torch.Tensor, translations: torch.Tensor, config: FeasibilityConfig) -> torch.Tensor:
     """World z (B, C) of every corner of the gripper's boxes, in each of B grasp frames."""
-    corners = torch.tensor(
-        [[(lo, hi)[k >> i & 1][i] for i in range(3)] for lo, hi in gripper_boxes(config) for k in range(8)],
-        dtype=rotations.dtype,
-    )
+    corners = _box_corners(tuple(gripper_boxes(config)), rotations.dtype)
     return (corners @ rotations.transpose(1, 2) + translations.unsqueeze(1))[..., 2]
+
+
+@functools.lru_cache(maxsize=64)
+def _box_bounds(boxes: tuple[Box, ...], dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
+    """(K, 3) lower and upper corners of K boxes, made once per gripper and dtype (as `_box_corners`)."""
+    return torch.tensor([lo for lo, _ in boxes], dtype=dtype), torch.tensor([hi for _, hi in boxes], dtype=dtype)
+
+
+@functools.lru_cache(maxsize=64)
+def _box_corners(boxes: tuple[Box, ...], dtype: torch.dtype) -> torch.Tensor:
+    """(8 * len(boxes), 3) corners of the boxes, box by box: made once per gripper and dtype
+    (the descent asks for them at every step); nothing writes into the tensor returned."""
+    return torch.tensor([[(lo, hi)[k >> i & 1][i] for i in range(3)] for lo, hi in boxes for k in range(8)], dtype=dtype)
 
 
 def check(cloud: torch.Tensor, rotations: torch.Tensor, translations: torch.Tensor, config: FeasibilityConfig) -> Feasibility:
@@ -189,9 +200,7 @@ def collision_penalty(cloud: torch.Tensor, rotations: torch.Tensor, translations
     54 ms at 40 candidates (`benchmarks/grasp_speed.py`'s profile), for a gradient that is +-1 per
     point inside a box, on the coordinate of its nearest face."""
     local = _in_grasp_frames(cloud, rotations, translations)
-    boxes = gripper_boxes(config)
-    lo = local.new_tensor([b[0] for b in boxes])
-    hi = local.new_tensor([b[1] for b in boxes])
+    lo, hi = _box_bounds(tuple(gripper_boxes(config)), local.dtype)
     total = _BoxDepth.apply(local, lo, hi)
     heights = _corner_heights(rotations, translations, config)
     return total + (cloud[:, 2].min() - heights).clamp(min=0.0).sum(-1)
@@ -208,27 +217,27 @@ class _BoxDepth(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, local: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
+        # Every box at once, (B, K, N, 3): element-wise the same operations as box by box, and
+        # each (b, k) row's sum over the points the same reduction; the boxes' sums are then
+        # added in box order onto zero, as the loop did (tests: bit for bit against autograd).
+        shifted = local.unsqueeze(1)
+        below, above = shifted - lo[:, None, :], hi[:, None, :] - shifted
+        lower = below <= above
+        depth, face = torch.where(lower, below, above).min(-1)
+        sums = depth.clamp(min=0.0).sum(-1)
         total = local.new_zeros(local.shape[0])
-        masks, faces, signs = [], [], []
         for k in range(lo.shape[0]):
-            below, above = local - lo[k], hi[k] - local
-            lower = below <= above
-            depth, face = torch.where(lower, below, above).min(-1)
-            total = total + depth.clamp(min=0.0).sum(-1)
-            masks.append(depth >= 0)
-            faces.append(face)
-            signs.append(lower.gather(-1, face.unsqueeze(-1)).squeeze(-1))
-        ctx.save_for_backward(torch.stack(masks), torch.stack(faces), torch.stack(signs))
+            total = total + sums[:, k]
+        ctx.save_for_backward(depth >= 0, face, lower.gather(-1, face.unsqueeze(-1)).squeeze(-1))
         ctx.shape = local.shape
         return total
 
     @staticmethod
     def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor, None, None]:
-        masks, faces, signs = ctx.saved_tensors
+        masks, faces, signs = ctx.saved_tensors  # each (B, K, N)
         out = grad.new_zeros(ctx.shape)
-        g = grad[:, None]
-        for mask, face, lower in zip(masks, faces, signs):
-            value = torch.where(lower, g, -g) * mask
-            out.scatter_add_(-1, face.unsqueeze(-1), value.unsqueeze(-1))
+        g = grad[:, None, None]
+        values = torch.where(signs, g, -g) * masks
+        for k in range(masks.shape[1]):  # box by box: the order each point's gradient is summed in
+            out.scatter_add_(-1, faces[:, k].unsqueeze(-1), values[:, k].unsqueeze(-1))
         return out, None, None
-

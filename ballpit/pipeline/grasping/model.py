@@ -271,7 +271,9 @@ def _sample_triplane(features: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
     out = F.grid_sample(
         features.reshape(b * 3, c, r, r), uv, mode="bilinear", padding_mode="border", align_corners=False
     )
-    return out.reshape(b, 3, c, m).sum(1).transpose(1, 2)
+    # Contiguous, so that the decoder's linear layers take it as one matrix product each (a
+    # transposed view goes through a batched product: the same values, slower).
+    return out.reshape(b, 3, c, m).sum(1).transpose(1, 2).contiguous()
 
 
 def content_hash(path: str | Path) -> str:

@@ -162,13 +162,15 @@ def minimise(
     best = torch.full((k,), math.inf, dtype=dtype)
     best_at = torch.zeros(k, dtype=torch.long)
     kept = _KeptPoses(k, r0, dtype)
+    early_stopping = schedule.early_stop_tol > 0
     step = 0
     for step in range(schedule.iterations):
         energy, grad = _energy_and_grad(energy_fn, r0[alive], x)
         history[step, alive] = energy.detach()
-        improved = energy.detach() < best[alive] - schedule.early_stop_tol
-        best[alive] = torch.minimum(best[alive], energy.detach())
-        best_at[alive] = torch.where(improved, step, best_at[alive])
+        if early_stopping:  # (each candidate's best energy serves nothing else)
+            improved = energy.detach() < best[alive] - schedule.early_stop_tol
+            best[alive] = torch.minimum(best[alive], energy.detach())
+            best_at[alive] = torch.where(improved, step, best_at[alive])
         pruning = step in schedule.prune_at and len(alive) > schedule.min_candidates
         infeasible = None
         checking = step == 0 or (schedule.check_every > 0 and step % schedule.check_every == 0)
@@ -187,7 +189,7 @@ def minimise(
         x = adam.step(x, grad, schedule.learning_rate)
         if schedule.bounds is not None:
             x[:, :3] = torch.maximum(torch.minimum(x[:, :3], schedule.bounds[1]), schedule.bounds[0])
-        if schedule.early_stop_tol > 0 and step - int(best_at[alive].max()) >= schedule.early_stop_patience:
+        if early_stopping and step - int(best_at[alive].max()) >= schedule.early_stop_patience:
             break
     with torch.no_grad():
         rotations, translations = _poses(r0[alive], x)
