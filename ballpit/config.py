@@ -18,7 +18,7 @@ from typing import Any
 import yaml
 from pydantic import BaseModel, Field, ValidationError, model_validator
 
-from ballpit.configbase import Section
+from ballpit.configbase import RECORDED_BEFORE, Section, as_recorded  # noqa: F401 (re-exported: replay's entry points)
 from ballpit.errors import ConfigError
 from ballpit.pipeline.grasping.config import GraspingConfig
 from ballpit.pipeline.kinematics.config import KinematicsConfig
@@ -89,31 +89,6 @@ def build_config(data: dict[str, Any] | None = None) -> Config:
         return Config.model_validate(data or {})
     except ValidationError as err:
         raise ConfigError(_format_error(err)) from None
-
-
-# Keys added after logs were first recorded whose default is not what those logs ran with: a
-# recorded config that lacks one ran with the value here. (Keys whose default kept the old
-# behaviour need no entry.)
-RECORDED_BEFORE: dict[tuple[str, ...], Any] = {
-    ("world", "object_sizes"): "compact",  # the container library before it was widened
-}
-
-
-def as_recorded(data: dict[str, Any]) -> dict[str, Any]:
-    """A config dict as recorded in a log or run (`EpisodeReader.config`, run.json), with every
-    key of `RECORDED_BEFORE` it lacks set to the value it ran with, so that a replay of an old
-    log rebuilds the episode it recorded, not today's default one."""
-    out = json.loads(json.dumps(data))
-    for path, value in RECORDED_BEFORE.items():
-        node = out
-        for part in path[:-1]:
-            child = node.get(part)
-            if not isinstance(child, dict):
-                break
-            node = child
-        else:
-            node.setdefault(path[-1], value)
-    return out
 
 
 def parse_value(text: str) -> Any:

@@ -6,6 +6,7 @@ pydantic models so that types and ranges are checked when a config is built, and
 resolved config serialises to JSON for the episode log.
 """
 
+import json
 import types
 import typing
 from typing import Any
@@ -42,3 +43,28 @@ class Section(BaseModel):
         if any(isinstance(v, bool) for v in items):
             raise ValueError("a boolean is not a number")
         return value
+
+
+# Keys added after logs were first recorded whose default is not what those logs ran with: a
+# recorded config that lacks one ran with the value here. (Keys whose default kept the old
+# behaviour need no entry.)
+RECORDED_BEFORE: dict[tuple[str, ...], Any] = {
+    ("world", "object_sizes"): "compact",  # the container library before it was widened
+}
+
+
+def as_recorded(data: dict[str, Any]) -> dict[str, Any]:
+    """A config dict as recorded in a log or run (`EpisodeReader.config`, run.json), with every
+    key of `RECORDED_BEFORE` it lacks set to the value it ran with, so that a replay of an old
+    log rebuilds the episode it recorded, not today's default one."""
+    out = json.loads(json.dumps(data))
+    for path, value in RECORDED_BEFORE.items():
+        node = out
+        for part in path[:-1]:
+            child = node.get(part)
+            if not isinstance(child, dict):
+                break
+            node = child
+        else:
+            node.setdefault(path[-1], value)
+    return out

@@ -216,11 +216,11 @@ def _write_end(log: EpisodeWriter, ep: Episode, in_pit: dict[int, bool]) -> None
     log.write(topics.OUTCOME, t.EpisodeOutcome(n > 0 and k == n, n, k, "", f"{k} of {n} balls in the ball pit", ep.end))
 
 
-def write_episode(path: Path, ep: Episode = Episode()) -> Path:
-    """Write `ep` as an episode log at `path`."""
+def write_episode(path: Path, ep: Episode = Episode(), config_json: str | None = None) -> Path:
+    """Write `ep` as an episode log at `path` (recording `config_json`, default `Config()`'s)."""
     card = t.EpisodeCard(ep.episode_id, "eval", ep.object_class, f"{ep.object_class}-7", 11, 0.35, len(ep.balls))
     rng = np.random.default_rng(1)
-    log = EpisodeWriter(path, card, Config().to_json())
+    log = EpisodeWriter(path, card, Config().to_json() if config_json is None else config_json)
     log.metadata("models", {"lndf_weights_sha256": WEIGHTS, "demos_sha256": "cd" * 32})
     if ep.scene_invalid:  # the runner's record of a scene it could not make: no stages ran
         _scene_invalid(log, 0.0, SceneError(ep.scene_invalid), len(ep.balls))

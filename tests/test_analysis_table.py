@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -10,6 +12,7 @@ from typer.testing import CliRunner
 from ballpit.analysis import failures as f
 from ballpit.analysis.table import episode_row, episode_table, log_paths
 from ballpit.cli import app
+from ballpit.config import Config
 from ballpit.log import codec, topics
 from ballpit.log import events as ev
 from ballpit.log import types as t
@@ -21,7 +24,7 @@ from conftest import make_card, make_frame
 from test_analysis_failures import IK_POUR, MISSED, WEIGHTS, Planned, _plan, case, write_episode
 
 COLUMNS = [
-    "episode_id", "kind", "object_class", "object_instance", "seed", "yaw", "num_balls",
+    "episode_id", "kind", "object_class", "object_instance", "seed", "yaw", "num_balls", "object_sizes",
     "success", "failure_mode", "secondary", "evidence", "cause_time_s", "failure_time_s", "warnings", "balls_total", "balls_in_pit", "complete", "recovered",
     "status_perception", "time_perception_s", "status_grasping", "time_grasping_s", "status_kinematics", "time_kinematics_s",
     "mask_iou", "cloud_precision", "cloud_coverage", "grasp_energy", "grasp_feasible", "grasp_feasible_candidates",
@@ -62,6 +65,25 @@ def test_every_column_is_there_and_right(tmp_path):
     assert row["events"] == "ik_not_converged,contact_before_grasp,container_lifted,ball_left_container,ball_in_pit"
     assert row["final_ball_positions"] == [[0.0, 0.55, 0.02]]
     assert row["code_revision"] == code_revision()["revision"] and row["weights_sha256"] == WEIGHTS
+
+
+def test_the_object_sizes_column_is_the_recorded_world_s(tmp_path):
+    def world(**changes) -> str:
+        data = json.loads(Config().to_json())
+        data["world"].update(changes)
+        for key in [k for k, v in changes.items() if v is None]:
+            del data["world"][key]
+        return json.dumps(data)
+
+    logs = {
+        "default": None,
+        "real": world(object_sizes="real"),
+        "before the key": world(object_sizes=None),  # logs made before it ran with compact sizes
+        "a given mesh": world(object_sizes="real", object_mesh="/data/mug.obj"),
+    }
+    got = {name: episode_row(write_episode(tmp_path / f"{i}.mcap", case(), config))["object_sizes"]
+           for i, (name, config) in enumerate(logs.items())}
+    assert got == {"default": "compact", "real": "real", "before the key": "compact", "a given mesh": ""}
 
 
 def test_the_exit_aim_column_reads_the_plans_event(tmp_path):

@@ -13,6 +13,10 @@ flagged `recovered` (what it dropped is in its `recovered` metadata); a damaged 
 
 Columns, in order:
     episode_id, kind, object_class, object_instance, seed, yaw, num_balls   the episode card
+    object_sizes                           the procedural library's size range the container
+                                           was drawn from (`world.object_sizes`: compact, real;
+                                           compact for logs made before the key; "" for a
+                                           given mesh, `world.object_mesh`)
     success, failure_mode, secondary, evidence, cause_time_s, failure_time_s, warnings
                                            `failures.classify`: the primary cause's moment and
                                            when the failure showed (sim s; NaN: unknown)
@@ -59,6 +63,7 @@ import pandas as pd
 from scipy.spatial.transform import Rotation
 
 from ballpit.analysis.failures import EpisodeSignals, Thresholds, classify, warnings_of
+from ballpit.configbase import as_recorded
 from ballpit.errors import UserError
 from ballpit.log import events as ev
 from ballpit.log import topics
@@ -260,12 +265,25 @@ def _final_columns(found: Found, s: EpisodeSignals) -> dict[str, Any]:
     }
 
 
-def _world_sha256(meta: dict[str, dict[str, str]]) -> str:
+def _recorded_world(meta: dict[str, dict[str, str]]) -> dict[str, Any] | None:
+    """The `world` section of the config a log recorded (None: unreadable)."""
     try:
         world = json.loads(meta.get("config", {}).get("json", "{}")).get("world", {})
-    except json.JSONDecodeError:
+    except (json.JSONDecodeError, AttributeError):
+        return None
+    return world if isinstance(world, dict) else None
+
+
+def _world_sha256(meta: dict[str, dict[str, str]]) -> str:
+    world = _recorded_world(meta)
+    return "" if world is None else hashlib.sha256(json.dumps(world, sort_keys=True).encode()).hexdigest()
+
+
+def _object_sizes(meta: dict[str, dict[str, str]]) -> str:
+    world = _recorded_world(meta)
+    if world is None or world.get("object_mesh"):
         return ""
-    return hashlib.sha256(json.dumps(world, sort_keys=True).encode()).hexdigest()
+    return str(as_recorded({"world": world})["world"].get("object_sizes", ""))
 
 
 def _version_columns(meta: dict[str, dict[str, str]]) -> dict[str, Any]:
@@ -288,6 +306,7 @@ def episode_row(path: str | Path, thresholds: Thresholds = Thresholds()) -> dict
     signals = signals_of(found)
     return {
         **_card_columns(log.card),
+        "object_sizes": _object_sizes(log.metadata),
         **_verdict_columns(signals, thresholds),
         "complete": log.complete,
         "recovered": log.recovered is not None,
