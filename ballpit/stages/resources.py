@@ -22,7 +22,7 @@ from ballpit.config import Config
 from ballpit.datasets.demos import DemoSet
 from ballpit.pipeline.grasping.config import GraspingConfig
 from ballpit.pipeline.grasping.model import LNDF, load_model
-from ballpit.pipeline.grasping.query_points import query_points_from_config
+from ballpit.pipeline.grasping.query_points import query_points_from_config, rerank_query_points
 from ballpit.pipeline.grasping.stage import GraspDemo, demo_targets
 from ballpit.pipeline.perception.config import PerceptionConfig
 from ballpit.pipeline.robot import PandaArm
@@ -86,9 +86,22 @@ class GraspResources:
             self._points[key] = query_points_from_config(config)
         return self._points[key]
 
+    def rerank_points(self, config: GraspingConfig) -> np.ndarray:
+        """(R, 3) float32, the final re-rank's lattice (`rerank_query_points`)."""
+        key = "rerank:" + config.model_dump_json(include={"query_box_min", "query_box_max", "rerank"})
+        if key not in self._points:
+            self._points[key] = rerank_query_points(config)
+        return self._points[key]
+
+    def rerank_targets(self, config: GraspingConfig) -> np.ndarray:
+        """(R, D) the demos' mean descriptors at the re-rank's lattice."""
+        return self._targets_at(self.rerank_points(config), config)
+
     def targets(self, config: GraspingConfig) -> np.ndarray:
         """(Q, D) the demos' mean descriptors at `config`'s query points (`demo_targets`)."""
-        points = self.query_points(config)
+        return self._targets_at(self.query_points(config), config)
+
+    def _targets_at(self, points: np.ndarray, config: GraspingConfig) -> np.ndarray:
         key = (points.tobytes(), config.num_threads)
         if key not in self._targets:
             self._targets[key] = demo_targets(self.model, self.demos, points, config)

@@ -127,12 +127,13 @@ PERCEPTION = Stage(
 
 def _gather_grasping(log: EpisodeSource, resources: Resources, config: Config) -> Gathered:
     grasp = resources.grasping
-    return Gathered(
-        {"cloud": required(log, topics.PERCEPTION_SAMPLE, "grasping"),
-         "target_descriptors": grasp.targets(config.grasping),
-         "query_points": grasp.query_points(config.grasping)},
-        {"seed": log.card.seed},
-    )
+    data = {"cloud": required(log, topics.PERCEPTION_SAMPLE, "grasping"),
+            "target_descriptors": grasp.targets(config.grasping),
+            "query_points": grasp.query_points(config.grasping)}
+    if config.grasping.rerank.enabled:  # (only then: the inputs, and their digest, stay as they were)
+        data |= {"rerank_points": grasp.rerank_points(config.grasping),
+                 "rerank_targets": grasp.rerank_targets(config.grasping)}
+    return Gathered(data, {"seed": log.card.seed})
 
 
 def _log_query_points(log: EpisodeLog, gathered: Gathered, stamp: float) -> None:

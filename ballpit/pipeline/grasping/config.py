@@ -122,6 +122,20 @@ class SeatConfig(Section):
         return self
 
 
+class RerankConfig(Section):
+    """Choosing among the descent's results by a finer energy (`ballpit.pipeline.grasping.stage`):
+    when enabled, the chosen candidate is the feasible result (every candidate's best feasible
+    pose, `optimize.minimise`) whose L1 energy over a lattice of `num_query_points` in the same
+    query box, against the demos' mean descriptors there, is lowest, rather than the one whose
+    descent energy (`num_query_points` of the descent, plus the collision penalty) is. Off by
+    default. The lead (session 12, offline over the dev seeds 2033-2035's recorded candidates):
+    a 1000-point lattice brought 2 of 6 mug grasps that missed the handle within 40 mm of it and
+    moved none of 36 mug successes beyond 40 mm; it did nothing for the baskets."""
+
+    enabled: bool = False
+    num_query_points: int = Field(1000, ge=3, le=100000)
+
+
 class GraspingConfig(Section):
     """Energy minimisation over grasp poses (L-NDF), plus the query points' box.
 
@@ -169,5 +183,6 @@ class GraspingConfig(Section):
     translation_margin: float | None = Field(0.02, ge=0.0)
     feasibility: FeasibilityConfig = FeasibilityConfig()
     seat: SeatConfig = SeatConfig()
+    rerank: RerankConfig = RerankConfig()
     weights: str = "default"
     demos: str = "default"

@@ -46,3 +46,9 @@ def query_points_from_config(config: GraspingConfig) -> np.ndarray:
     return box_query_points(
         config.num_query_points, config.query_box_min, config.query_box_max, config.query_seed
     )
+
+
+def rerank_query_points(config: GraspingConfig) -> np.ndarray:
+    """The lattice the final re-rank scores candidates on (`GraspingConfig.rerank`): in the same
+    box as the descent's query points."""
+    return grid_query_points(config.rerank.num_query_points, config.query_box_min, config.query_box_max)

@@ -89,13 +89,21 @@ def predict_grasp(
     model: LNDF,
     config: GraspingConfig,
     seed: int,
+    rerank_points: np.ndarray | None = None,
+    rerank_targets: np.ndarray | None = None,
 ) -> GraspResult:
     """Find the grasp on `cloud` whose query-point descriptors best match `target_descriptors`
-    (Q, D), the demos' mean at the `query_points` (Q, 3) (`demo_targets`)."""
+    (Q, D), the demos' mean at the `query_points` (Q, 3) (`demo_targets`). With
+    `config.rerank.enabled`, the feasible results are ranked again by the energy at
+    `rerank_points` (R, 3) against `rerank_targets` (R, D) (the demos' mean there)."""
     if len(cloud) == 0:
         raise ValueError("the grasp stage needs a non-empty cloud")
     if len(target_descriptors) != len(query_points):
         raise ValueError(f"{len(target_descriptors)} target descriptors for {len(query_points)} query points")
+    if config.rerank.enabled and (rerank_points is None or rerank_targets is None
+                                  or len(rerank_points) != len(rerank_targets)):
+        raise ValueError("grasping.rerank is enabled: the stage needs the re-rank lattice and the demos' descriptors "
+                         "there, one per point")
     with torch_threads(config.num_threads), _frozen(model):
         q = torch.from_numpy(np.asarray(query_points, dtype=np.float32))
         target = torch.from_numpy(np.asarray(target_descriptors, dtype=np.float32))
@@ -118,14 +126,36 @@ def predict_grasp(
             r_init, t_init = initial_poses(config.num_inits, points, generator, config.init_translations)
         trace = minimise(energy_fn, r_init, t_init, _schedule(config, points), feasible_fn)
         with torch.no_grad():
-            w = trace.winner
+            reranked = None
+            if config.rerank.enabled:
+                assert rerank_points is not None and rerank_targets is not None
+                reranked = _rerank_energies(model, grid, trace, rerank_points, rerank_targets, config)
+            w = _winner(trace, reranked)
             rotation = trace.rotations[w]
             advance = seat.seat(points, rotation, trace.translations[w], config.seat, config.feasibility)
             translation = trace.translations[w] + advance * rotation[:, 2]
             chosen = pose_descriptors(model, grid, q, rotation[None], translation[None])[0]
             verdict = feasibility.check(points, trace.rotations, trace.translations, config.feasibility)
             surface = seat.facing_surface(points, trace.rotations, trace.translations, config.seat, config.feasibility)
-    return _result(trace, r_init, t_init, chosen, target, cloud.frame_id, verdict, surface, advance)
+    return _result(trace, w, r_init, t_init, chosen, target, cloud.frame_id, verdict, surface, advance, reranked)
+
+
+def _rerank_energies(model: LNDF, grid, trace: Trace, points: np.ndarray, targets: np.ndarray,
+                     config: GraspingConfig, chunk: int = 8) -> torch.Tensor:
+    """(K,) every candidate's result scored by the energy at the re-rank lattice (no penalty)."""
+    energy = descriptor_energy(model, grid, torch.from_numpy(np.asarray(points, dtype=np.float32)),
+                               torch.from_numpy(np.asarray(targets, dtype=np.float32)), config.energy)
+    rows = torch.arange(len(trace.rotations)).split(chunk)  # bounds the (chunk, R, D) descriptors
+    return torch.cat([energy(trace.rotations[i], trace.translations[i]) for i in rows])
+
+
+def _winner(trace: Trace, reranked: torch.Tensor | None) -> int:
+    """The chosen candidate: the descent's (`optimize.minimise`), or with re-rank energies, the
+    feasible result with the lowest of them (stable: ties go to the lower index); the descent's
+    when no result is feasible."""
+    if reranked is None or not bool(trace.feasible.any()):
+        return trace.winner
+    return int(torch.where(trace.feasible, reranked, torch.full_like(reranked, float("inf"))).argmin())
 
 
 def demo_targets(model: LNDF, demos: Sequence[GraspDemo], query_points: np.ndarray, config: GraspingConfig) -> np.ndarray:
@@ -196,6 +226,7 @@ class _frozen:
 
 def _result(
     trace: Trace,
+    winner: int,
     r_init: torch.Tensor,
     t_init: torch.Tensor,
     chosen: torch.Tensor,
@@ -204,6 +235,7 @@ def _result(
     verdict: feasibility.Feasibility,
     surface: torch.Tensor,
     advance: float,
+    reranked: torch.Tensor | None = None,
 ) -> GraspResult:
     energies = trace.energies.numpy()
     finite = np.isfinite(energies)
@@ -227,17 +259,19 @@ def _result(
         "between_area": verdict.area.double().numpy(),
         "below_floor": verdict.below_floor.double().numpy(),
         "reachable": verdict.reachable.double().numpy(),
-        "chosen": (np.arange(energies.shape[1]) == trace.winner).astype(np.float64),
+        "chosen": (np.arange(energies.shape[1]) == winner).astype(np.float64),
         # The facing surface between the fingers (m, grasp-frame z, NaN: none) and, for the chosen
         # candidate, how far the grasp pose was seated beyond its result along the approach axis
         # (`seat`; the grasp pose is the chosen candidate's moved by that much).
         "surface_z": surface.double().numpy(),
-        "seat_advance": np.where(np.arange(energies.shape[1]) == trace.winner, advance, 0.0),
+        "seat_advance": np.where(np.arange(energies.shape[1]) == winner, advance, 0.0),
     }
+    if reranked is not None:  # the re-rank's energy of each result (`GraspingConfig.rerank`)
+        values["rerank_energy"] = reranked.double().numpy()
     candidates = _pose_set("grasp_candidates", trace.rotations, trace.translations, frame_id, values)
     seated = trace.translations.clone()
-    seated[trace.winner] += advance * trace.rotations[trace.winner][:, 2]
-    chosen_pose = _pose_set("grasp_pose", trace.rotations, seated, frame_id, {}).pose(trace.winner)
+    seated[winner] += advance * trace.rotations[winner][:, 2]
+    chosen_pose = _pose_set("grasp_pose", trace.rotations, seated, frame_id, {}).pose(winner)
     initial = _pose_set("grasp_initial_candidates", r_init, t_init, frame_id, {})
     return GraspResult(
         grasp_pose=chosen_pose,
@@ -246,7 +280,7 @@ def _result(
         energies=energies,
         descriptors=chosen.numpy(),
         target_descriptors=target.numpy(),
-        winner=trace.winner,
+        winner=winner,
     )
 
 
