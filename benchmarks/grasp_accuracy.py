@@ -46,7 +46,7 @@ from ballpit.datasets.splits import split_container
 from ballpit.log.types import PointCloud
 from ballpit.pipeline.grasping.model import load_model
 from ballpit.pipeline.grasping.query_points import query_points_from_config
-from ballpit.pipeline.grasping.stage import demo_targets, predict_grasp
+from ballpit.pipeline.grasping.stage import demo_targets, predict_grasp, rerank_inputs
 from ballpit.pipeline.kinematics.ik import IKOptions, solve_ik_restarts
 from ballpit.pipeline.perception.stage import perceive
 from ballpit.pipeline.robot import FINGER_LINKS, HAND_LINK, PandaArm
@@ -171,7 +171,7 @@ def run_instance(
             continue
         start = time.perf_counter()
         result = predict_grasp(cloud, resources["targets"], resources["query_points"], resources["model"],
-                               config.grasping, stage_seed)
+                               config.grasping, stage_seed, **resources.get("rerank", {}))
         elapsed = time.perf_counter() - start
         grasp = result.grasp_pose.matrix()
         distance, angle = geometric_error(grasp, container, world_from_object)
@@ -237,6 +237,7 @@ def main() -> None:
         "model": model,
         "targets": demo_targets(model, demos, query_points, config.grasping),
         "query_points": query_points,
+        "rerank": rerank_inputs(model, demos, config.grasping),
         "arm": PandaArm.load(),
     }
     print(f"weights {args.weights} sha256 {sha[:16]}, {args.per_class} {args.split} instances per class, {args.sizes} sizes", flush=True)

@@ -98,10 +98,27 @@ def reference_grasp(model: LNDF, cloud: np.ndarray, demos: list[GraspDemo], seed
     return elapsed, pose
 
 
+def rerank_extra(model: LNDF, config: GraspingConfig) -> dict:
+    """`predict_grasp`'s re-rank inputs when the config asks for the re-rank (a package without
+    it, timed by `benchmarks/ab.py`, needs none); once per run, like the demo targets."""
+    if not getattr(getattr(config, "rerank", None), "enabled", False):
+        return {}
+    from ballpit.pipeline.grasping.stage import rerank_inputs
+
+    key = (id(model), config.model_dump_json())
+    if key not in _RERANK:
+        _RERANK[key] = rerank_inputs(model, demo_set(), config)
+    return _RERANK[key]
+
+
+_RERANK: dict = {}
+
+
 def stage_grasp(model: LNDF, cloud: np.ndarray, targets: np.ndarray, config: GraspingConfig, seed: int) -> tuple[float, np.ndarray]:
     query_points = query_points_from_config(config)
+    extra = rerank_extra(model, config)
     start = time.perf_counter()
-    result = predict_grasp(PointCloud(cloud), targets, query_points, model, config, seed)
+    result = predict_grasp(PointCloud(cloud), targets, query_points, model, config, seed, **extra)
     return time.perf_counter() - start, result.grasp_pose.matrix()
 
 

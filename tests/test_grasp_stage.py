@@ -11,7 +11,7 @@ from ballpit.pipeline.grasping.config import GraspingConfig, LNDFConfig
 from ballpit.pipeline.grasping.model import LNDF
 from ballpit.pipeline.grasping.optimize import torch_threads
 from ballpit.pipeline.grasping.query_points import box_query_points, grid_query_points, query_points_from_config
-from ballpit.pipeline.grasping.stage import GraspDemo, demo_targets, demos_from_arrays, predict_grasp
+from ballpit.pipeline.grasping.stage import GraspDemo, demo_targets, demos_from_arrays, predict_grasp, rerank_inputs
 from ballpit.training.lndf import TrainSettings, train
 from ballpit.training.synthetic import make_dataset, mug, surface_points
 
@@ -240,3 +240,56 @@ def test_the_paper_method_is_one_config_away(model):
     energies = result.candidates.values["energy"]
     assert result.winner == int(np.argmin(energies))
     assert _predict(model, config=paper).grasp_pose == result.grasp_pose
+
+
+def test_the_rerank_chooses_the_feasible_result_with_the_lowest_energy_on_its_lattice(model):
+    """With `rerank` on, the winner is the feasible result whose L1 energy over the re-rank
+    lattice (recomputed here from the logged result poses) is lowest; the descent is the same,
+    and without it the stage is as it was (no `rerank_energy`, the descent's winner)."""
+    from ballpit.pipeline.grasping.optimize import descriptor_energy
+    from ballpit.pipeline.grasping.query_points import rerank_query_points
+
+    reach_only = CONFIG.feasibility.model_copy(update={
+        "max_collision_points": 10_000, "min_points_between": 0, "max_between_span": None, "min_area_between": None,
+        "floor_tolerance": 1.0})
+    plain = CONFIG.model_copy(update={"num_inits": 24, "feasibility": reach_only})
+    config = plain.model_copy(update={"rerank": plain.rerank.model_copy(update={"enabled": True, "num_query_points": 200})})
+    cloud = PointCloud(_mug_cloud(yaw=0.7))
+    q, lattice = query_points_from_config(config), rerank_query_points(config)
+    assert len(lattice) > 2 * len(q)
+    demos = _demos()
+    base = predict_grasp(cloud, demo_targets(model, demos, q, plain), q, model, plain, 0)
+    targets = demo_targets(model, demos, lattice, config)
+    result = predict_grasp(cloud, demo_targets(model, demos, q, config), q, model, config, 0,
+                           rerank_points=lattice, rerank_targets=targets)
+    assert "rerank_energy" not in base.candidates.values
+    np.testing.assert_array_equal(result.energies, base.energies)  # the same descent
+    feasible = result.candidates.values["feasible"] == 1.0
+    assert 0 < feasible.sum() < 24
+    # every result's re-rank energy, recomputed from the logged candidate poses
+    rotations = torch.from_numpy(np.stack([result.candidates.pose(i).matrix()[:3, :3] for i in range(24)])).float()
+    translations = torch.from_numpy(result.candidates.positions).float()
+    with torch.no_grad():
+        energy = descriptor_energy(model, model.encode(torch.from_numpy(cloud.xyz)[None]), torch.from_numpy(lattice),
+                                   torch.from_numpy(targets), "l1")(rotations, translations).double().numpy()
+    np.testing.assert_allclose(result.candidates.values["rerank_energy"], energy, rtol=1e-4)
+    assert result.winner == int(np.flatnonzero(feasible)[np.argmin(result.candidates.values["rerank_energy"][feasible])])
+    assert result.candidates.values["chosen"][result.winner] == 1.0
+    # the stage follows the targets it is given: against the descriptors another feasible result
+    # has on the lattice (its energy there is zero), that result wins
+    from ballpit.pipeline.grasping.optimize import pose_descriptors
+
+    j = int(np.flatnonzero(feasible & (np.arange(24) != result.winner))[0])
+    with torch.no_grad():
+        grid = model.encode(torch.from_numpy(cloud.xyz)[None])
+        at_j = pose_descriptors(model, grid, torch.from_numpy(lattice), rotations[j:j + 1], translations[j:j + 1])[0]
+    other = predict_grasp(cloud, demo_targets(model, demos, q, config), q, model, config, 0,
+                          rerank_points=lattice, rerank_targets=at_j.numpy())
+    assert other.winner == j != result.winner
+    with pytest.raises(ValueError, match="rerank is enabled"):
+        predict_grasp(cloud, demo_targets(model, demos, q, config), q, model, config, 0)
+    # what callers pass: nothing when it is off, the lattice and the targets above when on
+    assert rerank_inputs(model, demos, plain) == {}
+    given = rerank_inputs(model, demos, config)
+    np.testing.assert_array_equal(given["rerank_points"], lattice)
+    np.testing.assert_array_equal(given["rerank_targets"], targets)

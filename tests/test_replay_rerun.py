@@ -58,6 +58,23 @@ def test_rerun_with_override_reports_what_changed(episodes, resources, tmp_path)
     assert EpisodeReader(tmp_path / "g.mcap").last(topics.stage("grasping")).config_json.count('"iterations": 5') == 1
 
 
+def test_a_rerun_with_the_rerank_on_logs_its_energies_and_its_inputs(episodes, resources, tmp_path):
+    """`grasping.rerank.enabled=true` from a recorded episode: the stage gets the lattice and the
+    demos' descriptors there (so its inputs digest changes) and logs each result's re-rank
+    energy; the chosen candidate is the feasible one with the lowest (or the descent's, if none)."""
+    rerun_stage(episodes["mug"], "grasping", ["rerank.enabled=true", "rerank.num_query_points=300"],
+                tmp_path / "r.mcap", resources=resources)
+    source, derived = EpisodeReader(episodes["mug"]), EpisodeReader(tmp_path / "r.mcap")
+    assert "rerank_energy" not in source.last(topics.GRASP_CANDIDATES).values
+    assert derived.last(topics.stage("grasping")).inputs_digest != source.last(topics.stage("grasping")).inputs_digest
+    values = derived.last(topics.GRASP_CANDIDATES).values
+    chosen = int(values["chosen"].argmax())
+    feasible = values["feasible"] == 1.0
+    if feasible.any():
+        assert feasible[chosen] and values["rerank_energy"][chosen] == values["rerank_energy"][feasible].min()
+    assert len(values["rerank_energy"]) == len(values["energy"])
+
+
 def test_rerun_of_a_rerun_is_exact(episodes, resources, tmp_path):
     first = tmp_path / "first.mcap"
     rerun_stage(episodes["bowl"], "grasping", ["iterations=7"], first, resources=resources)

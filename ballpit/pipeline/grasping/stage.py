@@ -37,6 +37,7 @@ from ballpit.pipeline.grasping.optimize import (
     screen_initial_poses,
     torch_threads,
 )
+from ballpit.pipeline.grasping.query_points import rerank_query_points
 from ballpit.pipeline.grasping.rotations import matrix_to_quaternion
 
 
@@ -173,6 +174,15 @@ def demo_targets(model: LNDF, demos: Sequence[GraspDemo], query_points: np.ndarr
             d = pose_descriptors(model, grid, q, pose[None, :3, :3], pose[None, :3, 3])[0]
             total = d if k == 0 else total + d
         return (total / len(demos)).numpy()
+
+
+def rerank_inputs(model: LNDF, demos: Sequence[GraspDemo], config: GraspingConfig) -> dict[str, np.ndarray]:
+    """The keyword arguments `predict_grasp` needs for `config.rerank` (none when it is off):
+    the lattice and the demos' mean descriptors there. Compute once, like `demo_targets`."""
+    if not config.rerank.enabled:
+        return {}
+    points = rerank_query_points(config)
+    return {"rerank_points": points, "rerank_targets": demo_targets(model, demos, points, config)}
 
 
 def _with_collision_penalty(energy_fn, points: torch.Tensor, config: GraspingConfig):
