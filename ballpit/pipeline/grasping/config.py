@@ -130,7 +130,10 @@ class RerankConfig(Section):
     descent energy (`num_query_points` of the descent, plus the collision penalty) is. Off by
     default. The lead (session 12, offline over the dev seeds 2033-2035's recorded candidates):
     a 1000-point lattice brought 2 of 6 mug grasps that missed the handle within 40 mm of it and
-    moved none of 36 mug successes beyond 40 mm; it did nothing for the baskets."""
+    moved none of 36 mug successes beyond 40 mm; it did nothing for the baskets. Measured in
+    session 14 as what-ifs from recorded perception (README, Current figures): 3 fixed and 1
+    broken (by a 0.24 mm move: chaos) over 690 episodes of the train split 3002 and seeds 2039
+    and 2040, at +0.1 s per grasp: left off."""
 
     enabled: bool = False
     num_query_points: int = Field(1000, ge=3, le=100000)
