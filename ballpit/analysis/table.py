@@ -274,26 +274,24 @@ def _recorded_world(meta: dict[str, dict[str, str]]) -> dict[str, Any] | None:
     return world if isinstance(world, dict) else None
 
 
-def _world_sha256(meta: dict[str, dict[str, str]]) -> str:
-    world = _recorded_world(meta)
+def _world_sha256(world: dict[str, Any] | None) -> str:
     return "" if world is None else hashlib.sha256(json.dumps(world, sort_keys=True).encode()).hexdigest()
 
 
-def _object_sizes(meta: dict[str, dict[str, str]]) -> str:
-    world = _recorded_world(meta)
+def _object_sizes(world: dict[str, Any] | None) -> str:
     if world is None or world.get("object_mesh"):
         return ""
     return str(as_recorded({"world": world})["world"].get("object_sizes", ""))
 
 
-def _version_columns(meta: dict[str, dict[str, str]]) -> dict[str, Any]:
+def _version_columns(meta: dict[str, dict[str, str]], world: dict[str, Any] | None) -> dict[str, Any]:
     code = meta.get("code", {})
     return {
         "code_version": code.get("version", ""),
         "code_revision": code.get("revision", ""),
         "code_dirty": code.get("dirty", ""),
         "weights_sha256": meta.get("models", {}).get("lndf_weights_sha256", ""),
-        "world_sha256": _world_sha256(meta),
+        "world_sha256": _world_sha256(world),
         "source_episode": meta.get("provenance", {}).get("source_episode", ""),
         "reused_stages": meta.get("provenance", {}).get("reused", ""),
     }
@@ -304,16 +302,17 @@ def episode_row(path: str | Path, thresholds: Thresholds = Thresholds()) -> dict
     log = EpisodeReader(path, recover=True)
     found = read_topics(log)
     signals = signals_of(found)
+    world = _recorded_world(log.metadata)  # read once: two columns come from it
     return {
         **_card_columns(log.card),
-        "object_sizes": _object_sizes(log.metadata),
+        "object_sizes": _object_sizes(world),
         **_verdict_columns(signals, thresholds),
         "complete": log.complete,
         "recovered": log.recovered is not None,
         **_stage_columns(found),
         **_measure_columns(found, signals),
         **_final_columns(found, signals),
-        **_version_columns(log.metadata),
+        **_version_columns(log.metadata, world),
         "path": str(path),
     }
 

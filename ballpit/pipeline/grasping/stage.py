@@ -26,7 +26,7 @@ import torch
 from ballpit.log.types import PointCloud, Pose, PoseSet
 from ballpit.pipeline.grasping import feasibility, seat
 from ballpit.pipeline.grasping.config import GraspingConfig
-from ballpit.pipeline.grasping.model import LNDF
+from ballpit.pipeline.grasping.model import LNDF, FeatureGrid
 from ballpit.pipeline.grasping.optimize import (
     Schedule,
     Trace,
@@ -141,7 +141,7 @@ def predict_grasp(
     return _result(trace, w, r_init, t_init, chosen, target, cloud.frame_id, verdict, surface, advance, reranked)
 
 
-def _rerank_energies(model: LNDF, grid, trace: Trace, points: np.ndarray, targets: np.ndarray,
+def _rerank_energies(model: LNDF, grid: FeatureGrid, trace: Trace, points: np.ndarray, targets: np.ndarray,
                      config: GraspingConfig, chunk: int = 8) -> torch.Tensor:
     """(K,) every candidate's result scored by the energy at the re-rank lattice (no penalty)."""
     energy = descriptor_energy(model, grid, torch.from_numpy(np.asarray(points, dtype=np.float32)),
