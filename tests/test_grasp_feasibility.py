@@ -115,6 +115,42 @@ def test_the_area_between_is_the_points_between_times_each_points_share_of_the_b
     assert torch.allclose(feasibility.between_area(torch.cat([cloud, cloud]), 2 * between), want, rtol=1e-12, atol=0.0)
 
 
+def test_a_wall_goes_on_past_the_fingertips_and_a_handle_has_air_behind_it():
+    """Fingers straddling the top of a 12 cm plate (a container's wall or rim) have its points
+    in the slab past their tips; on a 3 cm bar hung in the air (a handle, an arch) that slab is
+    empty. With `max_points_beyond` the wall is refused and the bar kept; off (the default), both
+    are feasible as before."""
+    cfg = CFG.model_copy(update={"max_points_beyond": 10})
+    wall = plate()
+    bar = plate(height=0.03) + torch.tensor([0.0, 0.0, 0.097])  # z in [0.097, 0.127)
+    pose = top_down((0.5, 0.0, 0.11))  # fingertips at z = 0.096
+    on_wall, on_bar = feasibility.check(wall, *pose, cfg), feasibility.check(bar, *pose, cfg)
+    assert on_wall.beyond.item() > cfg.max_points_beyond and not on_wall.feasible.item()
+    assert on_bar.beyond.item() == 0 and on_bar.feasible.item()
+    assert min(on_wall.between.item(), on_bar.between.item()) >= CFG.min_points_between  # both a grip, told apart past the tips
+    assert feasibility.check(wall, *pose, CFG).feasible.item() and feasibility.check(bar, *pose, CFG).feasible.item()
+    # the batched verdict applies the rule too
+    assert not feasibility.feasible(wall, *pose, cfg).item() and feasibility.feasible(bar, *pose, cfg).item()
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.integers(1, 400), st.floats(0.002, 0.08))
+def test_the_points_beyond_are_those_in_the_slab_past_the_tips(seed, n, depth):
+    """Counted point by point in the grasp frame: |x| <= finger half width, |y| <= the fingers'
+    inner face, tip < z <= tip + depth."""
+    g = torch.Generator().manual_seed(seed)
+    cloud = (torch.rand(n, 3, generator=g, dtype=torch.float64) - 0.5) * 0.2
+    rotations = random_rotations(5, g).double()
+    translations = (torch.rand(5, 3, generator=g, dtype=torch.float64) - 0.5) * 0.05
+    cfg = CFG.model_copy(update={"beyond_depth": depth})
+    got = feasibility.check(cloud, rotations, translations, cfg).beyond
+    w, y0, tip = cfg.finger_half_width, cfg.finger_y[0], cfg.finger_z[1]
+    for b in range(5):
+        local = ((cloud - translations[b]) @ rotations[b]).numpy()
+        want = sum(abs(x) <= w and abs(y) <= y0 and tip < z <= tip + depth for x, y, z in local)
+        assert got[b].item() == want
+
+
 def test_fingers_below_the_floor_are_infeasible():
     r, t = top_down((0.5, 0.0, 0.005))  # fingertips 14 mm past the origin: under the floor
     v = feasibility.check(plate(), r, t, CFG)

@@ -196,7 +196,8 @@ def test_every_candidate_carries_the_gripper_verdict_and_the_winner_is_the_best_
         "floor_tolerance": 1.0})
     result = _predict(model, config=CONFIG.model_copy(update={"num_inits": 24, "feasibility": reach_only}))
     values = result.candidates.values
-    for key in ("feasible", "collision_points", "points_between", "between_span", "between_area", "below_floor", "reachable"):
+    for key in ("feasible", "collision_points", "points_between", "between_span", "between_area", "points_beyond",
+                "below_floor", "reachable"):
         assert values[key].shape == (24,)
     np.testing.assert_array_equal(values["feasible"], values["reachable"])
     assert 0 < values["feasible"].sum() < 24  # both kinds present: the ranking is exercised

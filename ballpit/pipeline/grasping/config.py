@@ -89,6 +89,13 @@ class FeasibilityConfig(Section):
     # recorded perception it moved no Table II (seed 2033: 2 fixed, 1 broken; seed 2034: 2 fixed,
     # 2 broken).
     min_area_between: float | None = Field(None, gt=0.0)
+    # What the fingers close on must have air behind it: at most this many cloud points in the
+    # slab between the fingers from their tips to `beyond_depth` past them (m, along the
+    # approach); None: no limit. A handle (or a basket's arch) is a bar with its opening behind
+    # it; a container's wall or rim, which the descriptor field can rank as well as its handle,
+    # goes on past the tips. Counted on the stage's input cloud (perception's 2048-point sample).
+    max_points_beyond: int | None = Field(None, ge=0)
+    beyond_depth: float = Field(0.01, gt=0.0, le=0.1)
     # The part of the fingers' length (grasp-frame z) that the points between must lie in.
     between_z: tuple[float, float] = (-0.044, 0.014)
     robot_base_xy: tuple[float, float] = (0.0, 0.0)

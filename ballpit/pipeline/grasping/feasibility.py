@@ -20,6 +20,9 @@ margin does not count): two fingers and the palm. A candidate is feasible when
   fingers can pinch, not a thin band crossing them askew, which can leave them as they close) and
   stand for at least `min_area_between` of surface (`between_area`: enough to hold; off by
   default, see its config);
+- at most `max_points_beyond` cloud points lie in the slab between the fingers just past their
+  tips (`beyond_depth` along the approach): a handle or an arch is a bar with air behind it, while
+  a wall or a rim, which the descriptor field can rank as well as a handle, goes on past the tips;
 - the arm can approach that way: the approach axis (z) rises at most `max_approach_up` and
   points back toward the robot's base at most `max_approach_toward_base` (cosines).
 """
@@ -41,13 +44,15 @@ class Feasibility:
     """Per candidate (B,): points of the cloud inside the gripper, the deepest corner below the
     floor estimate (m, <= 0 when clear), points between the fingers, their extent along the
     closing axis (m, `between_span`) and the surface they stand for (m^2, `between_area`),
-    whether the arm can approach that way, and the verdict."""
+    points in the slab between the fingers past their tips (`beyond`), whether the arm can
+    approach that way, and the verdict."""
 
     collisions: torch.Tensor
     below_floor: torch.Tensor
     between: torch.Tensor
     span: torch.Tensor
     area: torch.Tensor
+    beyond: torch.Tensor
     reachable: torch.Tensor
     feasible: torch.Tensor
 
@@ -97,6 +102,7 @@ def check(cloud: torch.Tensor, rotations: torch.Tensor, translations: torch.Tens
     between = inside.sum(-1)
     span = between_span(local[..., 1], inside, config.span_rank)
     area = between_area(cloud, between)
+    beyond = points_beyond(local, config)
     reachable = approach_ok(rotations, translations, config)
     feasible = (
         (collisions <= config.max_collision_points)
@@ -108,7 +114,18 @@ def check(cloud: torch.Tensor, rotations: torch.Tensor, translations: torch.Tens
         feasible &= span <= config.max_between_span
     if config.min_area_between is not None:
         feasible &= area >= config.min_area_between
-    return Feasibility(collisions, below_floor, between, span, area, reachable, feasible)
+    if config.max_points_beyond is not None:
+        feasible &= beyond <= config.max_points_beyond
+    return Feasibility(collisions, below_floor, between, span, area, beyond, reachable, feasible)
+
+
+def points_beyond(local: torch.Tensor, config: FeasibilityConfig) -> torch.Tensor:
+    """(B,) cloud points (`local`, (B, N, 3) in each grasp frame) in the slab the open fingers
+    bound (|x| <= `finger_half_width`, |y| <= the fingers' inner face) from their tips
+    (`finger_z[1]`) to `beyond_depth` further along the approach axis."""
+    w, y0, tip = config.finger_half_width, config.finger_y[0], config.finger_z[1]
+    lo, hi = local.new_tensor((-w, -y0, tip)), local.new_tensor((w, y0, tip + config.beyond_depth))
+    return ((local > lo) & (local <= hi)).all(-1).sum(-1)
 
 
 def between_area(cloud: torch.Tensor, between: torch.Tensor) -> torch.Tensor:

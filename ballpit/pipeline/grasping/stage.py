@@ -260,13 +260,15 @@ def _result(
         # The open gripper against the cloud at each result (whether or not the config ranked
         # by it): 1/0 verdict, cloud points inside the gripper, points between the fingers,
         # extent of those points along the closing axis (m, `feasibility.between_span`) and the
-        # surface they stand for (m^2, `feasibility.between_area`), deepest corner below the
-        # floor estimate (m), approach the arm can take (1/0).
+        # surface they stand for (m^2, `feasibility.between_area`), points past the fingertips
+        # (`feasibility.points_beyond`), deepest corner below the floor estimate (m), approach
+        # the arm can take (1/0).
         "feasible": verdict.feasible.double().numpy(),
         "collision_points": verdict.collisions.double().numpy(),
         "points_between": verdict.between.double().numpy(),
         "between_span": verdict.span.double().numpy(),
         "between_area": verdict.area.double().numpy(),
+        "points_beyond": verdict.beyond.double().numpy(),
         "below_floor": verdict.below_floor.double().numpy(),
         "reachable": verdict.reachable.double().numpy(),
         "chosen": (np.arange(energies.shape[1]) == winner).astype(np.float64),
