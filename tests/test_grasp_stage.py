@@ -233,6 +233,32 @@ def test_screening_starts_the_descent_from_the_best_feasible_of_many_samples(mod
     assert _predict(model, config=config).grasp_pose == result.grasp_pose
 
 
+def test_the_points_beyond_rule_judges_results_not_the_screened_starts(model):
+    """With `max_points_beyond` the starts are screened as without it (a start's fingertips say
+    little of where its descent ends), while every result is judged by it: the winner, when any
+    result passes, has at most that many points past the tips."""
+    from ballpit.pipeline.grasping import feasibility
+
+    reach_only = CONFIG.feasibility.model_copy(update={
+        "max_collision_points": 10_000, "min_points_between": 0, "max_between_span": None, "min_area_between": None,
+        "floor_tolerance": 1.0})
+    plain = CONFIG.model_copy(update={"num_inits": 12, "init_samples": 300, "feasibility": reach_only})
+    strict = plain.model_copy(update={"feasibility": reach_only.model_copy(update={"max_points_beyond": 0})})
+    a, b = _predict(model, config=plain), _predict(model, config=strict)
+    starts = a.initial_candidates
+    np.testing.assert_array_equal(starts.positions, b.initial_candidates.positions)
+    np.testing.assert_array_equal(starts.quaternions, b.initial_candidates.quaternions)
+    # ... though the rule would have refused some of those starts (so screening with it differs)
+    rotations = torch.from_numpy(np.stack([Pose(p, q).matrix()[:3, :3] for p, q in zip(starts.positions, starts.quaternions)]))
+    cloud = torch.from_numpy(_mug_cloud(yaw=0.7)).double()
+    verdict = feasibility.check(cloud, rotations, torch.from_numpy(starts.positions), strict.feasibility)
+    assert (verdict.beyond > 0).any()
+    values = b.candidates.values
+    assert np.array_equal(values["feasible"] == 1.0, (values["points_beyond"] == 0) & (values["reachable"] == 1.0))
+    if values["feasible"].any():
+        assert values["points_beyond"][b.winner] == 0 and values["feasible"][b.winner] == 1.0
+
+
 def test_the_paper_method_is_one_config_away(model):
     """L-NDF as published: no feasibility, unbounded translations, bounding-box initialisation."""
     paper = CONFIG.model_copy(update={"feasibility": CONFIG.feasibility.model_copy(update={"enabled": False}),

@@ -116,13 +116,23 @@ def predict_grasp(
         feasible_fn = None
         if config.feasibility.enabled and config.feasibility.collision_weight > 0:
             energy_fn = _with_collision_penalty(energy_fn, points, config)
+        screen_fn = None
         if config.feasibility.enabled:
             def feasible_fn(rotations: torch.Tensor, translations: torch.Tensor) -> torch.Tensor:
                 return feasibility.feasible(points, rotations, translations, config.feasibility)
+
+            screen_fn = feasible_fn
+            if config.feasibility.max_points_beyond is not None:
+                # A start's fingertips say little of where its descent ends: the rule judges
+                # results (checks, pruning, the choice), not which random poses start.
+                starts = config.feasibility.model_copy(update={"max_points_beyond": None})
+
+                def screen_fn(rotations: torch.Tensor, translations: torch.Tensor) -> torch.Tensor:
+                    return feasibility.feasible(points, rotations, translations, starts)
         if config.init_samples > 0:
             r_init, t_init = initial_poses(max(config.init_samples, config.num_inits), points, generator,
                                            config.init_translations)
-            r_init, t_init = screen_initial_poses(config.num_inits, r_init, t_init, energy_fn, feasible_fn)
+            r_init, t_init = screen_initial_poses(config.num_inits, r_init, t_init, energy_fn, screen_fn)
         else:
             r_init, t_init = initial_poses(config.num_inits, points, generator, config.init_translations)
         trace = minimise(energy_fn, r_init, t_init, _schedule(config, points), feasible_fn)
