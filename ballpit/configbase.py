@@ -50,6 +50,7 @@ class Section(BaseModel):
 # behaviour need no entry.)
 RECORDED_BEFORE: dict[tuple[str, ...], Any] = {
     ("world", "object_sizes"): "compact",  # the container library before it was widened
+    ("grasping", "feasibility", "max_points_beyond"): None,  # before the rule (session 15)
 }
 
 

@@ -94,7 +94,12 @@ class FeasibilityConfig(Section):
     # approach); None: no limit. A handle (or a basket's arch) is a bar with its opening behind
     # it; a container's wall or rim, which the descriptor field can rank as well as its handle,
     # goes on past the tips. Counted on the stage's input cloud (perception's 2048-point sample).
-    max_points_beyond: int | None = Field(None, ge=0)
+    # It judges the descent's results, not the screened starts (`stage.predict_grasp`). Chosen
+    # (session 15) on the logged candidates of seeds 2033-2041's Table II runs: the chosen grasps
+    # of the mugs that missed their handle had 12-76 points there, 99 % of mug successes at most
+    # 10 (baskets' 21, bowls' 0); then what-ifs from recorded perception (the train split at
+    # 3002, the corpus at seeds 4-6, Table II at 2042): see the README's figures.
+    max_points_beyond: int | None = Field(15, ge=0)
     beyond_depth: float = Field(0.01, gt=0.0, le=0.1)
     # The part of the fingers' length (grasp-frame z) that the points between must lie in.
     between_z: tuple[float, float] = (-0.044, 0.014)
