@@ -14,7 +14,9 @@ from ballpit.pipeline.grasping.config import FeasibilityConfig
 from ballpit.pipeline.grasping.optimize import Schedule, initial_poses, minimise, screen_initial_poses
 from ballpit.pipeline.grasping.rotations import random_rotations
 
-CFG = FeasibilityConfig()
+# The default criteria but the points-beyond rule: the test plate stands on the floor like a
+# wall, so the rule (tested on its own below) refuses every grasp on it; these tests are of the others.
+CFG = FeasibilityConfig(max_points_beyond=None)
 
 
 def plate(x: float = 0.5, height: float = 0.12, thickness: float = 0.006, step: float = 0.003) -> torch.Tensor:
@@ -118,8 +120,8 @@ def test_the_area_between_is_the_points_between_times_each_points_share_of_the_b
 def test_a_wall_goes_on_past_the_fingertips_and_a_handle_has_air_behind_it():
     """Fingers straddling the top of a 12 cm plate (a container's wall or rim) have its points
     in the slab past their tips; on a 3 cm bar hung in the air (a handle, an arch) that slab is
-    empty. With `max_points_beyond` the wall is refused and the bar kept; off (the default), both
-    are feasible as before."""
+    empty. With `max_points_beyond` (10 here, 15 by default) the wall is refused and the bar kept;
+    off, both are feasible."""
     cfg = CFG.model_copy(update={"max_points_beyond": 10})
     wall = plate()
     bar = plate(height=0.03) + torch.tensor([0.0, 0.0, 0.097])  # z in [0.097, 0.127)
@@ -129,6 +131,8 @@ def test_a_wall_goes_on_past_the_fingertips_and_a_handle_has_air_behind_it():
     assert on_bar.beyond.item() == 0 and on_bar.feasible.item()
     assert min(on_wall.between.item(), on_bar.between.item()) >= CFG.min_points_between  # both a grip, told apart past the tips
     assert feasibility.check(wall, *pose, CFG).feasible.item() and feasibility.check(bar, *pose, CFG).feasible.item()
+    default = FeasibilityConfig()  # on by default
+    assert not feasibility.check(wall, *pose, default).feasible.item() and feasibility.check(bar, *pose, default).feasible.item()
     # the batched verdict applies the rule too
     assert not feasibility.feasible(wall, *pose, cfg).item() and feasibility.feasible(bar, *pose, cfg).item()
 

@@ -10,7 +10,10 @@ from pydantic import ValidationError
 from ballpit.pipeline.grasping.config import FeasibilityConfig, SeatConfig
 from ballpit.pipeline.grasping.seat import facing_surface, seat
 
-GRIPPER = FeasibilityConfig()
+# The points-beyond rule off: these scenes' bars are dense (4000 points) and start ahead of the
+# fingertips, which the rule refuses until the seat has moved them back; these tests are of the
+# seat's collision stop and its cap.
+GRIPPER = FeasibilityConfig(max_points_beyond=None)
 SEAT = SeatConfig()
 RADIUS = 0.005
 
