@@ -141,7 +141,7 @@ def test_a_wall_goes_on_past_the_fingertips_and_a_handle_has_air_behind_it():
 @given(st.integers(0, 2**31 - 1), st.integers(1, 400), st.floats(0.002, 0.08))
 def test_the_points_beyond_are_those_in_the_slab_past_the_tips(seed, n, depth):
     """Counted point by point in the grasp frame: |x| <= finger half width, |y| <= the fingers'
-    inner face, tip < z <= tip + depth."""
+    inner face, tip < z <= tip + depth (random points never land on the slab's faces)."""
     g = torch.Generator().manual_seed(seed)
     cloud = (torch.rand(n, 3, generator=g, dtype=torch.float64) - 0.5) * 0.2
     rotations = random_rotations(5, g).double()

@@ -121,8 +121,8 @@ def check(cloud: torch.Tensor, rotations: torch.Tensor, translations: torch.Tens
 
 def points_beyond(local: torch.Tensor, config: FeasibilityConfig) -> torch.Tensor:
     """(B,) cloud points (`local`, (B, N, 3) in each grasp frame) in the slab the open fingers
-    bound (|x| <= `finger_half_width`, |y| <= the fingers' inner face) from their tips
-    (`finger_z[1]`) to `beyond_depth` further along the approach axis."""
+    bound (-w < x <= w for `finger_half_width` w, -y0 < y <= y0 for the fingers' inner face y0)
+    from their tips (`finger_z[1]`, excluded) to `beyond_depth` further along the approach axis."""
     w, y0, tip = config.finger_half_width, config.finger_y[0], config.finger_z[1]
     lo, hi = local.new_tensor((-w, -y0, tip)), local.new_tensor((w, y0, tip + config.beyond_depth))
     return ((local > lo) & (local <= hi)).all(-1).sum(-1)
