@@ -49,7 +49,11 @@ def test_rerun_without_overrides_is_bit_exact(episodes, resources, tmp_path, cls
 
 
 def test_rerun_with_override_reports_what_changed(episodes, resources, tmp_path):
-    report = rerun_stage(episodes["mug"], "grasping", ["iterations=5"], tmp_path / "g.mcap", resources=resources)
+    # Fewer iterations and other starts: on this short episode's cloud the chosen result can be a
+    # start itself (the points-beyond rule refusing where its descent went), which fewer
+    # iterations alone would leave where it was.
+    report = rerun_stage(episodes["mug"], "grasping", ["iterations=5", "init_samples=300"], tmp_path / "g.mcap",
+                         resources=resources)
     assert not report.identical
     pose = next(d for d in report.diffs if d.topic == topics.GRASP_POSE)
     assert pose.pose_mm is not None and (pose.pose_mm > 0 or pose.pose_deg > 0)
