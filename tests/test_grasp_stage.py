@@ -255,8 +255,8 @@ def test_the_points_beyond_rule_judges_results_not_the_screened_starts(model):
     assert (verdict.beyond > 0).any()
     values = b.candidates.values
     assert np.array_equal(values["feasible"] == 1.0, (values["points_beyond"] == 0) & (values["reachable"] == 1.0))
-    if values["feasible"].any():
-        assert values["points_beyond"][b.winner] == 0 and values["feasible"][b.winner] == 1.0
+    assert values["feasible"].any()  # some result passes, so the winner is judged by the rule
+    assert values["points_beyond"][b.winner] == 0 and values["feasible"][b.winner] == 1.0
 
 
 def test_the_paper_method_is_one_config_away(model):
