@@ -297,15 +297,39 @@ def test_screening_starts_from_the_best_feasible_samples_and_fills_up_in_drawn_o
     assert plain[:, 0].tolist() == pytest.approx([0.1, 0.2])
 
 
+# `feasible` computes only the measures whose limits are set: every limit on or off.
+VERDICT_CONFIGS = [
+    CFG,
+    FeasibilityConfig(),  # the points-beyond rule at its default
+    FeasibilityConfig(max_points_beyond=0, min_area_between=2e-4),
+    FeasibilityConfig(max_points_beyond=3, max_between_span=None, min_points_between=1),
+]
+
+
 @settings(max_examples=25, deadline=None)
-@given(st.integers(0, 2**31 - 1), st.integers(1, 300))
-def test_the_batched_verdict_equals_the_full_check(seed, num):
+@given(st.integers(0, 2**31 - 1), st.integers(1, 300), st.sampled_from(range(len(VERDICT_CONFIGS))))
+def test_the_batched_verdict_equals_the_full_check(seed, num, which):
+    config = VERDICT_CONFIGS[which]
     g = torch.Generator().manual_seed(seed)
     cloud = plate()
     rotations = random_rotations(num, g).float()
     translations = cloud[torch.randint(len(cloud), (num,), generator=g)] + 0.01 * torch.randn(num, 3, generator=g)
-    full = feasibility.check(cloud, rotations, translations, CFG).feasible
-    assert torch.equal(feasibility.feasible(cloud, rotations, translations, CFG, chunk=64), full)
+    full = feasibility.check(cloud, rotations, translations, config).feasible
+    assert torch.equal(feasibility.feasible(cloud, rotations, translations, config, chunk=64), full)
+
+
+@pytest.mark.parametrize("config", VERDICT_CONFIGS)
+def test_the_batched_check_agrees_where_some_poses_pass_and_some_do_not(config):
+    """Top-down grasps over the plate and random ones: the full check accepts some and refuses
+    some under every config (so the equality above is not one of all-False verdicts), and the
+    batched verdict agrees."""
+    g = torch.Generator().manual_seed(7)
+    cloud = plate()
+    rotations = torch.cat([top_down((0.5, 0.0, 0.1))[0].expand(200, 3, 3), random_rotations(200, g).float()])
+    translations = torch.tensor([0.5, 0.0, 0.1]) + 0.02 * torch.randn(400, 3, generator=g)
+    full = feasibility.check(cloud, rotations, translations, config).feasible
+    assert full.any() and not full.all()
+    assert torch.equal(feasibility.feasible(cloud, rotations, translations, config, chunk=64), full)
 
 
 def test_the_cascade_agrees_with_the_full_check_at_the_boxes_faces():

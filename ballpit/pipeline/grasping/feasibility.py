@@ -91,14 +91,10 @@ def _box_corners(boxes: tuple[Box, ...], dtype: torch.dtype) -> torch.Tensor:
 def check(cloud: torch.Tensor, rotations: torch.Tensor, translations: torch.Tensor, config: FeasibilityConfig) -> Feasibility:
     """Judge B candidate grasp frames (B, 3, 3), (B, 3) against the (N, 3) cloud."""
     local = _in_grasp_frames(cloud, rotations, translations)
-    collisions = torch.zeros(len(rotations), dtype=torch.long)
-    for lo, hi in gripper_boxes(config):
-        collisions += ((local >= local.new_tensor(lo)) & (local <= local.new_tensor(hi))).all(-1).sum(-1)
+    collisions = _collisions(local, config)
     heights = _corner_heights(rotations, translations, config)
     below_floor = (heights.min(-1).values - cloud[:, 2].min()).clamp(max=0.0)
-    w, y0, (z0, z1) = config.finger_half_width, config.finger_y[0], config.between_z
-    between_lo, between_hi = local.new_tensor((-w, -y0, z0)), local.new_tensor((w, y0, z1))
-    inside = ((local >= between_lo) & (local <= between_hi)).all(-1)
+    inside = _between_fingers(local, config)
     between = inside.sum(-1)
     span = between_span(local[..., 1], inside, config.span_rank)
     area = between_area(cloud, between)
@@ -117,6 +113,37 @@ def check(cloud: torch.Tensor, rotations: torch.Tensor, translations: torch.Tens
     if config.max_points_beyond is not None:
         feasible &= beyond <= config.max_points_beyond
     return Feasibility(collisions, below_floor, between, span, area, beyond, reachable, feasible)
+
+
+def _collisions(local: torch.Tensor, config: FeasibilityConfig) -> torch.Tensor:
+    """(B,) cloud points (`local`, (B, N, 3) in each grasp frame) inside the gripper's boxes."""
+    collisions = torch.zeros(local.shape[0], dtype=torch.long)
+    for lo, hi in gripper_boxes(config):
+        collisions += ((local >= local.new_tensor(lo)) & (local <= local.new_tensor(hi))).all(-1).sum(-1)
+    return collisions
+
+
+def _between_fingers(local: torch.Tensor, config: FeasibilityConfig) -> torch.Tensor:
+    """(B, N) whether each point of `local` lies between the open fingers (`between_z` long)."""
+    w, y0, (z0, z1) = config.finger_half_width, config.finger_y[0], config.between_z
+    return ((local >= local.new_tensor((-w, -y0, z0))) & (local <= local.new_tensor((w, y0, z1)))).all(-1)
+
+
+def _cloud_verdict(cloud: torch.Tensor, rotations: torch.Tensor, translations: torch.Tensor,
+                   config: FeasibilityConfig) -> torch.Tensor:
+    """(B,) `check(...).feasible` for poses already within reach and clear of the floor: the
+    tests against the cloud only, each measure computed only where its limit is set."""
+    local = _in_grasp_frames(cloud, rotations, translations)
+    inside = _between_fingers(local, config)
+    between = inside.sum(-1)
+    feasible = (_collisions(local, config) <= config.max_collision_points) & (between >= config.min_points_between)
+    if config.max_between_span is not None:
+        feasible &= between_span(local[..., 1], inside, config.span_rank) <= config.max_between_span
+    if config.min_area_between is not None:
+        feasible &= between_area(cloud, between) >= config.min_area_between
+    if config.max_points_beyond is not None:
+        feasible &= points_beyond(local, config) <= config.max_points_beyond
+    return feasible
 
 
 def points_beyond(local: torch.Tensor, config: FeasibilityConfig) -> torch.Tensor:
@@ -157,8 +184,10 @@ def feasible(cloud: torch.Tensor, rotations: torch.Tensor, translations: torch.T
              chunk: int = 256, subsample: int = 8) -> torch.Tensor:
     """(B,) `check(...).feasible`, the same verdicts, cheaper for many poses: each test runs only
     on the poses that passed the cheaper ones before it. Reach (the pose alone), then the floor
-    (the boxes' corners), then collisions with every `subsample`-th cloud point, then `check` on
-    the full cloud, `chunk` poses at a time.
+    (the boxes' corners), then collisions with every `subsample`-th cloud point, then `check`'s
+    tests against the full cloud, `chunk` poses at a time (only the measures whose limits are set:
+    the points past the tips are not counted where `max_points_beyond` is None, e.g. in the
+    screening of the descent's starts).
 
     The subsample test only rejects, and only with certainty: a pose is dropped when more than
     `max_collision_points` of its subsample points lie inside the boxes shrunk by `_rounding_margin`,
@@ -185,7 +214,7 @@ def feasible(cloud: torch.Tensor, rotations: torch.Tensor, translations: torch.T
             survivors.append(part[keep])
         rows = torch.cat(survivors)
     for part in rows.split(chunk):
-        verdict[part] = check(cloud, rotations[part], translations[part], config).feasible
+        verdict[part] = _cloud_verdict(cloud, rotations[part], translations[part], config)
     return verdict
 
 
