@@ -137,6 +137,43 @@ def test_a_wall_goes_on_past_the_fingertips_and_a_handle_has_air_behind_it():
     assert not feasibility.feasible(wall, *pose, cfg).item() and feasibility.feasible(bar, *pose, cfg).item()
 
 
+def test_the_fraction_past_the_tips_refuses_a_wall_however_densely_it_is_sampled():
+    """A count past the tips depends on the cloud's density, the fraction of the points between
+    does not: the plate sampled at a fifth of its points (a bigger container's sparser cloud)
+    has a fraction of the points past the tips, so a count limit that refuses the dense wall
+    keeps the sparse one, while the fraction rule refuses both; the bar is kept by both, at any
+    density."""
+    frac = CFG.model_copy(update={"max_fraction_beyond": 0.1})
+    pose = top_down((0.5, 0.0, 0.11))
+    bar = plate(height=0.03) + torch.tensor([0.0, 0.0, 0.097])
+    g = torch.Generator().manual_seed(0)
+
+    def sparse(points: torch.Tensor) -> torch.Tensor:  # a random fifth (a regular stride would alias the grid)
+        return points[torch.randperm(len(points), generator=g)[: len(points) // 5]]
+
+    dense, thin = plate(), sparse(plate())
+    d, t = feasibility.check(dense, *pose, frac), feasibility.check(thin, *pose, frac)
+    assert 2 * t.beyond.item() < d.beyond.item()
+    count = CFG.model_copy(update={"max_points_beyond": t.beyond.item()})
+    assert feasibility.check(thin, *pose, count).feasible.item() and not feasibility.check(dense, *pose, count).feasible.item()
+    for v, wall in ((d, dense), (t, thin)):
+        assert v.between.item() >= CFG.min_points_between  # a grip, refused for what lies past the tips
+        assert v.beyond.item() > 0.1 * v.between.item() and not v.feasible.item()
+        assert not feasibility.feasible(wall, *pose, frac).item()
+    for b in (bar, sparse(bar)):
+        assert feasibility.check(b, *pose, frac).feasible.item() and feasibility.feasible(b, *pose, frac).item()
+    assert FeasibilityConfig().max_fraction_beyond is None  # off by default
+
+
+@pytest.mark.parametrize("beyond,between,limit,ok", [
+    (0, 0, 0.0, True), (1, 0, 5.0, False), (2, 10, 0.2, True), (3, 10, 0.2, False), (1, 3, 1 / 3, True)])
+def test_the_fraction_rule_compares_exactly(beyond, between, limit, ok):
+    """`beyond <= limit * between`, in doubles: a fraction at the limit passes (1/3 of 3 is 1),
+    and a point past the tips with none between never does."""
+    got = feasibility._fraction_ok(torch.tensor([beyond]), torch.tensor([between]), limit)
+    assert got.item() == ok
+
+
 @settings(max_examples=40, deadline=None)
 @given(st.integers(0, 2**31 - 1), st.integers(1, 400), st.floats(0.002, 0.08))
 def test_the_points_beyond_are_those_in_the_slab_past_the_tips(seed, n, depth):
@@ -303,6 +340,8 @@ VERDICT_CONFIGS = [
     FeasibilityConfig(),  # the points-beyond rule at its default
     FeasibilityConfig(max_points_beyond=0, min_area_between=2e-4),
     FeasibilityConfig(max_points_beyond=3, max_between_span=None, min_points_between=1),
+    FeasibilityConfig(max_points_beyond=None, max_fraction_beyond=0.05),
+    FeasibilityConfig(max_fraction_beyond=0.2, min_area_between=1e-4),
 ]
 
 

@@ -233,17 +233,18 @@ def test_screening_starts_the_descent_from_the_best_feasible_of_many_samples(mod
     assert _predict(model, config=config).grasp_pose == result.grasp_pose
 
 
-def test_the_points_beyond_rule_judges_results_not_the_screened_starts(model):
-    """With `max_points_beyond` the starts are screened as without it (a start's fingertips say
-    little of where its descent ends), while every result is judged by it: the winner, when any
-    result passes, has at most that many points past the tips."""
+@pytest.mark.parametrize("rule", [{"max_points_beyond": 0}, {"max_fraction_beyond": 0.0}])
+def test_the_points_beyond_rule_judges_results_not_the_screened_starts(model, rule):
+    """With `max_points_beyond` (or `max_fraction_beyond`) the starts are screened as without it
+    (a start's fingertips say little of where its descent ends), while every result is judged by
+    it: the winner, when any result passes, has no points past the tips (both at 0)."""
     from ballpit.pipeline.grasping import feasibility
 
     reach_only = CONFIG.feasibility.model_copy(update={
         "max_collision_points": 10_000, "min_points_between": 0, "max_between_span": None, "min_area_between": None,
         "floor_tolerance": 1.0})
     plain = CONFIG.model_copy(update={"num_inits": 12, "init_samples": 300, "feasibility": reach_only})
-    strict = plain.model_copy(update={"feasibility": reach_only.model_copy(update={"max_points_beyond": 0})})
+    strict = plain.model_copy(update={"feasibility": reach_only.model_copy(update=rule)})
     a, b = _predict(model, config=plain), _predict(model, config=strict)
     starts = a.initial_candidates
     np.testing.assert_array_equal(starts.positions, b.initial_candidates.positions)

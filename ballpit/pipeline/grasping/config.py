@@ -100,6 +100,13 @@ class FeasibilityConfig(Section):
     # 10 (baskets' 21, bowls' 0); then what-ifs from recorded perception (the train split at
     # 3002, the corpus at seeds 4-6, Table II at 2042): see the README's figures.
     max_points_beyond: int | None = Field(15, ge=0)
+    # ... and, relative to what the fingers close on: at most this fraction of the points between
+    # the fingers (`between_z` long) lie in that slab; None: no limit. A count depends on how
+    # densely the cloud samples the object (a big container's 2048 points are sparser), a
+    # fraction does not: a wall that goes on past the tips puts about `beyond_depth` over the
+    # fingers' length there (0.17), a handle or an arch with air behind it none. Judged like the
+    # count: the descent's results, not the screened starts.
+    max_fraction_beyond: float | None = Field(None, ge=0.0)
     beyond_depth: float = Field(0.01, gt=0.0, le=0.1)
     # The part of the fingers' length (grasp-frame z) that the points between must lie in.
     between_z: tuple[float, float] = (-0.044, 0.014)

@@ -23,6 +23,7 @@ margin does not count): two fingers and the palm. A candidate is feasible when
 - at most `max_points_beyond` cloud points lie in the slab between the fingers just past their
   tips (`beyond_depth` along the approach): a handle or an arch is a bar with air behind it, while
   a wall or a rim, which the descriptor field can rank as well as a handle, goes on past the tips;
+  and at most `max_fraction_beyond` of the points between the fingers (off by default);
 - the arm can approach that way: the approach axis (z) rises at most `max_approach_up` and
   points back toward the robot's base at most `max_approach_toward_base` (cosines).
 """
@@ -112,6 +113,8 @@ def check(cloud: torch.Tensor, rotations: torch.Tensor, translations: torch.Tens
         feasible &= area >= config.min_area_between
     if config.max_points_beyond is not None:
         feasible &= beyond <= config.max_points_beyond
+    if config.max_fraction_beyond is not None:
+        feasible &= _fraction_ok(beyond, between, config.max_fraction_beyond)
     return Feasibility(collisions, below_floor, between, span, area, beyond, reachable, feasible)
 
 
@@ -141,9 +144,19 @@ def _cloud_verdict(cloud: torch.Tensor, rotations: torch.Tensor, translations: t
         feasible &= between_span(local[..., 1], inside, config.span_rank) <= config.max_between_span
     if config.min_area_between is not None:
         feasible &= between_area(cloud, between) >= config.min_area_between
-    if config.max_points_beyond is not None:
-        feasible &= points_beyond(local, config) <= config.max_points_beyond
+    if config.max_points_beyond is not None or config.max_fraction_beyond is not None:
+        beyond = points_beyond(local, config)
+        if config.max_points_beyond is not None:
+            feasible &= beyond <= config.max_points_beyond
+        if config.max_fraction_beyond is not None:
+            feasible &= _fraction_ok(beyond, between, config.max_fraction_beyond)
     return feasible
+
+
+def _fraction_ok(beyond: torch.Tensor, between: torch.Tensor, limit: float) -> torch.Tensor:
+    """(B,) whether the points past the tips are at most `limit` of those between the fingers
+    (exact in integers: `beyond <= limit * between`, and none past the tips where none between)."""
+    return beyond.double() <= limit * between.double()
 
 
 def points_beyond(local: torch.Tensor, config: FeasibilityConfig) -> torch.Tensor:

@@ -122,10 +122,11 @@ def predict_grasp(
                 return feasibility.feasible(points, rotations, translations, config.feasibility)
 
             screen_fn = feasible_fn
-            if config.feasibility.max_points_beyond is not None:
-                # A start's fingertips say little of where its descent ends: the rule judges
+            beyond_rules = {"max_points_beyond": None, "max_fraction_beyond": None}
+            if any(getattr(config.feasibility, key) is not None for key in beyond_rules):
+                # A start's fingertips say little of where its descent ends: the rules judge
                 # results (checks, pruning, the choice), not which random poses start.
-                starts = config.feasibility.model_copy(update={"max_points_beyond": None})
+                starts = config.feasibility.model_copy(update=beyond_rules)
 
                 def screen_fn(rotations: torch.Tensor, translations: torch.Tensor) -> torch.Tensor:
                     return feasibility.feasible(points, rotations, translations, starts)
