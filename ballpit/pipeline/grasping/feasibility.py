@@ -199,7 +199,7 @@ def feasible(cloud: torch.Tensor, rotations: torch.Tensor, translations: torch.T
     on the poses that passed the cheaper ones before it. Reach (the pose alone), then the floor
     (the boxes' corners), then collisions with every `subsample`-th cloud point, then `check`'s
     tests against the full cloud, `chunk` poses at a time (only the measures whose limits are set:
-    the points past the tips are not counted where `max_points_beyond` is None, e.g. in the
+    the points past the tips are not counted where neither rule on them is set, e.g. in the
     screening of the descent's starts).
 
     The subsample test only rejects, and only with certainty: a pose is dropped when more than
