@@ -14,9 +14,10 @@ from ballpit.pipeline.grasping.config import FeasibilityConfig
 from ballpit.pipeline.grasping.optimize import Schedule, initial_poses, minimise, screen_initial_poses
 from ballpit.pipeline.grasping.rotations import random_rotations
 
-# The default criteria but the points-beyond rule: the test plate stands on the floor like a
-# wall, so the rule (tested on its own below) refuses every grasp on it; these tests are of the others.
-CFG = FeasibilityConfig(max_points_beyond=None)
+# The default criteria but the rules on the points past the tips: the test plate stands on the
+# floor like a wall, so they (tested on their own below) refuse every grasp on it; these tests are
+# of the others.
+CFG = FeasibilityConfig(max_points_beyond=None, max_fraction_beyond=None)
 
 
 def plate(x: float = 0.5, height: float = 0.12, thickness: float = 0.006, step: float = 0.003) -> torch.Tensor:
@@ -131,7 +132,7 @@ def test_a_wall_goes_on_past_the_fingertips_and_a_handle_has_air_behind_it():
     assert on_bar.beyond.item() == 0 and on_bar.feasible.item()
     assert min(on_wall.between.item(), on_bar.between.item()) >= CFG.min_points_between  # both a grip, told apart past the tips
     assert feasibility.check(wall, *pose, CFG).feasible.item() and feasibility.check(bar, *pose, CFG).feasible.item()
-    default = FeasibilityConfig()  # on by default
+    default = FeasibilityConfig(max_fraction_beyond=None)  # the count on by default, on its own
     assert not feasibility.check(wall, *pose, default).feasible.item() and feasibility.check(bar, *pose, default).feasible.item()
     # the batched verdict applies the rule too
     assert not feasibility.feasible(wall, *pose, cfg).item() and feasibility.feasible(bar, *pose, cfg).item()
@@ -162,7 +163,8 @@ def test_the_fraction_past_the_tips_refuses_a_wall_however_densely_it_is_sampled
         assert not feasibility.feasible(wall, *pose, frac).item()
     for b in (bar, sparse(bar)):
         assert feasibility.check(b, *pose, frac).feasible.item() and feasibility.feasible(b, *pose, frac).item()
-    assert FeasibilityConfig().max_fraction_beyond is None  # off by default
+    default = FeasibilityConfig(max_points_beyond=None)  # the fraction on by default, on its own
+    assert not feasibility.check(dense, *pose, default).feasible.item() and feasibility.check(bar, *pose, default).feasible.item()
 
 
 @pytest.mark.parametrize("beyond,between,limit,ok", [
@@ -337,8 +339,8 @@ def test_screening_starts_from_the_best_feasible_samples_and_fills_up_in_drawn_o
 # `feasible` computes only the measures whose limits are set: every limit on or off.
 VERDICT_CONFIGS = [
     CFG,
-    FeasibilityConfig(),  # the points-beyond rule at its default
-    FeasibilityConfig(max_points_beyond=0, min_area_between=2e-4),
+    FeasibilityConfig(),  # the rules on the points past the tips at their defaults
+    FeasibilityConfig(max_points_beyond=0, max_fraction_beyond=None, min_area_between=2e-4),
     FeasibilityConfig(max_points_beyond=3, max_between_span=None, min_points_between=1),
     FeasibilityConfig(max_points_beyond=None, max_fraction_beyond=0.05),
     FeasibilityConfig(max_fraction_beyond=0.2, min_area_between=1e-4),

@@ -10,10 +10,10 @@ from pydantic import ValidationError
 from ballpit.pipeline.grasping.config import FeasibilityConfig, SeatConfig
 from ballpit.pipeline.grasping.seat import facing_surface, seat
 
-# The points-beyond rule off: these scenes' bars are dense (4000 points) and start ahead of the
-# fingertips, which the rule refuses until the seat has moved them back; these tests are of the
+# The rules on the points past the tips off: these scenes' bars are dense (4000 points) and start
+# ahead of the fingertips, which the rules refuse until the seat has moved them back; these tests are of the
 # seat's collision stop and its cap.
-GRIPPER = FeasibilityConfig(max_points_beyond=None)
+GRIPPER = FeasibilityConfig(max_points_beyond=None, max_fraction_beyond=None)
 SEAT = SeatConfig()
 RADIUS = 0.005
 

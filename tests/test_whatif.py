@@ -307,28 +307,30 @@ def test_a_run_recorded_before_the_library_was_widened_replays_its_own_container
     record_run(tmp_path / "old", old, eval_specs("mug", 1, seed=3), progress=False, resources=resources)
 
 
-def test_a_log_recorded_before_the_points_beyond_rule_replays_its_grasp_without_it(resources, tmp_path, monkeypatch):
-    """A log written before `grasping.feasibility.max_points_beyond` existed (recorded here with
-    the rule off and the key left out of every recorded config) re-runs its learned grasp as it
-    ran, with no rule, whatever the default is; told otherwise by RECORDED_BEFORE, it does not."""
+@pytest.mark.parametrize("key", ["max_points_beyond", "max_fraction_beyond"])
+def test_a_log_recorded_before_the_points_beyond_rule_replays_its_grasp_without_it(resources, tmp_path, monkeypatch, key):
+    """A log written before `grasping.feasibility.max_points_beyond` (or `max_fraction_beyond`)
+    existed (recorded here with that rule off and its key left out of every recorded config)
+    re-runs its learned grasp as it ran, with no rule, whatever the default is; told otherwise by
+    RECORDED_BEFORE, it does not."""
     to_json = Config.to_json
 
     def without_key(self: Config) -> str:
         data = json.loads(to_json(self))
-        del data["grasping"]["feasibility"]["max_points_beyond"]
+        del data["grasping"]["feasibility"][key]
         return json.dumps(data)
 
-    old = Config().override(["perception.backend=oracle", "episode.duration_s=20",
-                             "grasping.feasibility.max_points_beyond=null"])
+    old = Config().override(["perception.backend=oracle", "episode.duration_s=20", f"grasping.feasibility.{key}=null"])
     with monkeypatch.context() as patch:
         patch.setattr(Config, "to_json", without_key)
         record_run(tmp_path / "old", old, eval_specs("mug", 1, seed=3), progress=False, resources=resources)
     (log,) = (tmp_path / "old" / "episodes").glob("*.mcap")
-    assert "max_points_beyond" not in EpisodeReader(log).config["grasping"]["feasibility"]
-    assert as_recorded({"grasping": {"feasibility": {}}})["grasping"]["feasibility"]["max_points_beyond"] is None
-    assert episode_config(EpisodeReader(log), []).grasping.feasibility.max_points_beyond is None
+    assert key not in EpisodeReader(log).config["grasping"]["feasibility"]
+    assert as_recorded({"grasping": {"feasibility": {}}})["grasping"]["feasibility"][key] is None
+    assert getattr(episode_config(EpisodeReader(log), []).grasping.feasibility, key) is None
+    assert getattr(Config().grasping.feasibility, key) is not None  # the default has the rule
     again = rerun_stage(log, "grasping", [], tmp_path / "again.mcap", resources=resources)
     assert again.identical, [d.summary() for d in again.diffs if not d.identical]
-    monkeypatch.setitem(RECORDED_BEFORE, ("grasping", "feasibility", "max_points_beyond"), 0)
-    assert episode_config(EpisodeReader(log), []).grasping.feasibility.max_points_beyond == 0
+    monkeypatch.setitem(RECORDED_BEFORE, ("grasping", "feasibility", key), 0)
+    assert getattr(episode_config(EpisodeReader(log), []).grasping.feasibility, key) == 0
     assert not rerun_stage(log, "grasping", [], tmp_path / "strict.mcap", resources=resources).identical

@@ -105,8 +105,11 @@ class FeasibilityConfig(Section):
     # densely the cloud samples the object (a big container's 2048 points are sparser), a
     # fraction does not: a wall that goes on past the tips puts about `beyond_depth` over the
     # fingers' length there (0.17), a handle or an arch with air behind it none. Judged like the
-    # count: the descent's results, not the screened starts.
-    max_fraction_beyond: float | None = Field(None, ge=0.0)
+    # count: the descent's results, not the screened starts. Chosen (session 16) on the logged
+    # candidates of seed 2043's Table II (dev) and the train split at 3003: the chosen grasps
+    # that missed their handle had 0.23-0.48 there (all but one of the 6 grasp failures), mug
+    # successes at most 0.13; then what-ifs from recorded perception: see the README's figures.
+    max_fraction_beyond: float | None = Field(0.2, ge=0.0)
     beyond_depth: float = Field(0.01, gt=0.0, le=0.1)
     # The part of the fingers' length (grasp-frame z) that the points between must lie in.
     between_z: tuple[float, float] = (-0.044, 0.014)

@@ -23,7 +23,7 @@ margin does not count): two fingers and the palm. A candidate is feasible when
 - at most `max_points_beyond` cloud points lie in the slab between the fingers just past their
   tips (`beyond_depth` along the approach): a handle or an arch is a bar with air behind it, while
   a wall or a rim, which the descriptor field can rank as well as a handle, goes on past the tips;
-  and at most `max_fraction_beyond` of the points between the fingers (off by default);
+  and at most `max_fraction_beyond` of the points between the fingers, however dense the cloud;
 - the arm can approach that way: the approach axis (z) rises at most `max_approach_up` and
   points back toward the robot's base at most `max_approach_toward_base` (cosines).
 """
