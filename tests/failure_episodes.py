@@ -58,7 +58,7 @@ def raising_grasp(ground_truth, config):
 @dataclass(frozen=True)
 class Recipe:
     mode: str  # the primary failure mode the episode must get
-    evidence: str  # a phrase its evidence must contain
+    evidence: str  # a regular expression its evidence must match (`re.search`; most are plain phrases)
     overrides: tuple[str, ...] = ()
     grasp: Callable[..., object] | None = None  # in place of the grasp stage
     object_class: str = "mug"
@@ -89,8 +89,10 @@ RECIPES: dict[str, Recipe] = {
     # 3 cm too low, the fingers touch the container on the way in; with a 1 N grip the lift then
     # fails. (With the full 40 N grip, a grasp 3 to 4 cm low is pushed aside and fails on one
     # machine, and lifts on another: session 6's AVX2-only machine lifted it, and the recipe is
-    # about the classifier, not about how much a low grasp can take.)
-    "grasp_too_low": Recipe(f.KINEMATIC_COLLISION, "touched the container during grasp",
+    # about the classifier, not about how much a low grasp can take.) Whether the touch also
+    # pushes the container past the displacement threshold depends on the machine too (session
+    # 16's AVX512 machine: moved 12 mm), and either is this mode's evidence of the approach.
+    "grasp_too_low": Recipe(f.KINEMATIC_COLLISION, r"(touched the container|container moved \d+ mm) during grasp",
                             ("episode.duration_s=12", "world.gripper_force=1"), moved_grasp((0.0, 0.0, -0.03))),
     "weak_grip_fast_carry": Recipe(f.GRASP_SLIPPED, "fell out of the hand",
                                    ("world.gripper_force=2.5", "kinematics.durations.move_to_pit_s=0.5", "kinematics.max_joint_velocity=6",

@@ -305,7 +305,7 @@ def built_logs(tmp_path_factory) -> dict[str, Path]:
 def test_a_real_failure_gets_its_mode(name, failure_run):
     recipe = RECIPES[name]
     verdict = classify_log(failure_run.paths[name])
-    assert verdict.primary == recipe.mode and recipe.evidence in verdict.evidence
+    assert verdict.primary == recipe.mode and re.search(recipe.evidence, verdict.evidence), verdict.evidence
     assert verdict.primary not in verdict.secondary
 
 

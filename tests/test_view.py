@@ -359,7 +359,7 @@ def test_the_recording_holds_the_reports_verdict_its_moment_and_its_evidence(mod
     name = ONE_PER_MODE[mode]
     path = failure_run.paths[name]
     row = episode_row(path)  # what the table and the report say
-    assert row["failure_mode"] == mode and RECIPES[name].evidence in row["evidence"]
+    assert row["failure_mode"] == mode and re.search(RECIPES[name].evidence, row["evidence"]), row["evidence"]
     rrd, prefix = failure_views[name]
     # the verdict, in the outcome document and the view's title
     text = document(rrd, prefix)
@@ -383,12 +383,13 @@ def test_the_recording_holds_the_reports_verdict_its_moment_and_its_evidence(mod
     assert label == f"FAILURE: {mode} at {moment:.2f} s"
 
 
-EVIDENCE_LABELS = {  # recipe -> (entity, a phrase its label must hold)
+EVIDENCE_LABELS = {  # recipe -> (entity, a phrase its label must hold, or a pattern it must match)
     "out_of_time": ("world/verdict/unfinished_plan", "the episode ended at 8.0 s"),
     "grasp_above_handle": ("world/objects/object/verdict/grasp_offset", "chosen grasp (red) 80 mm, 0 deg from the handle grasp"),
     "pit_out_of_reach": ("world/verdict/ik/offset", "IK: the hand (orange) "),
     "ik_cannot_step": ("world/verdict/ik/offset", "IK: the hand (orange) "),
-    "grasp_too_low": ("world/verdict/displacement", "robot touched the container during grasp"),
+    # touched, or pushed past the displacement threshold, by machine (`failure_episodes.RECIPES`)
+    "grasp_too_low": ("world/verdict/displacement", re.compile(r"(robot touched the container|container moved \d+ mm) during grasp")),
     "held_on_its_side": ("world/verdict/ball_paths", "ball 0: "),
     "pour_30_degrees": ("world/verdict/ball_paths", "ball 0: stayed in the container"),
 }
@@ -401,7 +402,7 @@ def test_the_evidence_says_what_it_shows(name, failure_views):
     entity, phrase = EVIDENCE_LABELS[name]
     column = next(c for c in rrd.columns[f"{prefix}/{entity}"] if c.endswith(":labels"))
     labels = [label for _, v in rrd.timed(f"{prefix}/{entity}", column) for label in v]
-    assert any(phrase in label for label in labels), labels
+    assert any(phrase.search(label) if isinstance(phrase, re.Pattern) else phrase in label for label in labels), labels
 
 
 @pytest.mark.slow
