@@ -107,8 +107,9 @@ class FeasibilityConfig(Section):
     # fingers' length there (0.17), a handle or an arch with air behind it none. Judged like the
     # count: the descent's results, not the screened starts. Chosen (session 16) on the logged
     # candidates of seed 2043's Table II (dev) and the train split at 3003: the chosen grasps
-    # that missed their handle had 0.23-0.48 there (all but one of the 6 grasp failures), mug
-    # successes at most 0.13; then what-ifs from recorded perception: see the README's figures.
+    # of 7 of their 8 grasp failures had 0.23-0.48 there (the eighth, a basket held by the arch's
+    # side, 0), mug successes at most 0.13; then what-ifs from recorded perception: see the
+    # README's figures.
     max_fraction_beyond: float | None = Field(0.2, ge=0.0)
     beyond_depth: float = Field(0.01, gt=0.0, le=0.1)
     # The part of the fingers' length (grasp-frame z) that the points between must lie in.
