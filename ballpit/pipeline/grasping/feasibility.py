@@ -102,19 +102,10 @@ def check(cloud: torch.Tensor, rotations: torch.Tensor, translations: torch.Tens
     beyond = points_beyond(local, config)
     reachable = approach_ok(rotations, translations, config)
     feasible = (
-        (collisions <= config.max_collision_points)
+        _cloud_tests(cloud, local, inside, collisions, config, span=span, area=area, beyond=beyond)
         & (below_floor >= -config.floor_tolerance)
-        & (between >= config.min_points_between)
         & reachable
     )
-    if config.max_between_span is not None:
-        feasible &= span <= config.max_between_span
-    if config.min_area_between is not None:
-        feasible &= area >= config.min_area_between
-    if config.max_points_beyond is not None:
-        feasible &= beyond <= config.max_points_beyond
-    if config.max_fraction_beyond is not None:
-        feasible &= _fraction_ok(beyond, between, config.max_fraction_beyond)
     return Feasibility(collisions, below_floor, between, span, area, beyond, reachable, feasible)
 
 
@@ -132,25 +123,34 @@ def _between_fingers(local: torch.Tensor, config: FeasibilityConfig) -> torch.Te
     return ((local >= local.new_tensor((-w, -y0, z0))) & (local <= local.new_tensor((w, y0, z1)))).all(-1)
 
 
+def _cloud_tests(cloud: torch.Tensor, local: torch.Tensor, inside: torch.Tensor, collisions: torch.Tensor,
+                 config: FeasibilityConfig, *, span: torch.Tensor | None = None, area: torch.Tensor | None = None,
+                 beyond: torch.Tensor | None = None) -> torch.Tensor:
+    """(B,) the verdict of the tests against the cloud (all but the floor and reach), the one
+    place that says which limits apply: `check` passes every measure it has computed, the
+    batched `feasible` none, and a measure not given is computed here only where its limit is set."""
+    between = inside.sum(-1)
+    ok = (collisions <= config.max_collision_points) & (between >= config.min_points_between)
+    if config.max_between_span is not None:
+        span = between_span(local[..., 1], inside, config.span_rank) if span is None else span
+        ok &= span <= config.max_between_span
+    if config.min_area_between is not None:
+        area = between_area(cloud, between) if area is None else area
+        ok &= area >= config.min_area_between
+    if config.max_points_beyond is not None or config.max_fraction_beyond is not None:
+        beyond = points_beyond(local, config) if beyond is None else beyond
+        if config.max_points_beyond is not None:
+            ok &= beyond <= config.max_points_beyond
+        if config.max_fraction_beyond is not None:
+            ok &= _fraction_ok(beyond, between, config.max_fraction_beyond)
+    return ok
+
+
 def _cloud_verdict(cloud: torch.Tensor, rotations: torch.Tensor, translations: torch.Tensor,
                    config: FeasibilityConfig) -> torch.Tensor:
-    """(B,) `check(...).feasible` for poses already within reach and clear of the floor: the
-    tests against the cloud only, each measure computed only where its limit is set."""
+    """(B,) `check(...).feasible` for poses already within reach and clear of the floor."""
     local = _in_grasp_frames(cloud, rotations, translations)
-    inside = _between_fingers(local, config)
-    between = inside.sum(-1)
-    feasible = (_collisions(local, config) <= config.max_collision_points) & (between >= config.min_points_between)
-    if config.max_between_span is not None:
-        feasible &= between_span(local[..., 1], inside, config.span_rank) <= config.max_between_span
-    if config.min_area_between is not None:
-        feasible &= between_area(cloud, between) >= config.min_area_between
-    if config.max_points_beyond is not None or config.max_fraction_beyond is not None:
-        beyond = points_beyond(local, config)
-        if config.max_points_beyond is not None:
-            feasible &= beyond <= config.max_points_beyond
-        if config.max_fraction_beyond is not None:
-            feasible &= _fraction_ok(beyond, between, config.max_fraction_beyond)
-    return feasible
+    return _cloud_tests(cloud, local, _between_fingers(local, config), _collisions(local, config), config)
 
 
 def _fraction_ok(beyond: torch.Tensor, between: torch.Tensor, limit: float) -> torch.Tensor:
