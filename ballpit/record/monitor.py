@@ -89,7 +89,9 @@ class EpisodeMonitor:
                 self._balls_left.add(i)
                 severity = "warning" if o.state in _BEFORE_POUR else "info"
                 out.append(Event(ev.BALL_LEFT_CONTAINER, f"ball {i} left the container during {o.state}", severity, (("ball", float(i)),), o.stamp))
-            if in_pit and i not in self._balls_in_pit:
+            # A ball in the container counts as carried even while the container dips into the
+            # pit's volume (a large basket lowered over it): it has not landed there.
+            if in_pit and not inside and i not in self._balls_in_pit:
                 self._balls_in_pit.add(i)
                 out.append(Event(ev.BALL_IN_PIT, f"ball {i} landed in the ball pit during {o.state}", "info", (("ball", float(i)),), o.stamp))
         return out
