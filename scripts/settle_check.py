@@ -1,12 +1,17 @@
-"""Proof that `episode.stop_when_settled` (or `stop_when_poured`) cannot change an outcome, from full-length episode logs.
+"""Proof that `episode.stop_when_settled` (or `stop_when_poured`, `stop_when_landed`) cannot change an outcome, from full-length episode logs.
 
     ballpit evaluate classes=mug,basket,bowl episodes=35 workers=2 episode.stop_when_settled=false episode.stop_when_poured=false --out runs/settle
     .venv/bin/python scripts/settle_check.py runs/settle
     .venv/bin/python scripts/settle_check.py runs/settle --event poured    # episode.stop_when_poured
+    .venv/bin/python scripts/settle_check.py runs/t2 --event landed        # episode.stop_when_landed (a run with it off)
 
 With `--event poured` the same checks are made at the `poured` event (the plan in `return`, the
 container level again, every ball still for the window), which a run with
-`episode.stop_when_poured=false` logs where it would have stopped and then runs on.
+`episode.stop_when_poured=false` logs where it would have stopped and then runs on; with
+`--event landed`, at the `landed` event (once the pour had begun, every ball in the pit, out of
+the container, still for the window), which every run with `episode.stop_when_landed=false`
+logs. The other stops' own events (`poured`, `settled`) after the instant are expected, not
+counted as problems.
 
 Every episode logs a `settled` event at the first look after its plan ended at which the
 container, the balls and the arm had been at rest for `episode.settled_window_s`; a stopping
@@ -35,11 +40,13 @@ import numpy as np
 
 from ballpit.analysis.table import log_paths
 from ballpit.config import Config
+from ballpit.log import events as ev
 from ballpit.log import topics
 from ballpit.log.reader import EpisodeReader
 from ballpit.record.config import in_ball_pit
 
-SETTLED = "settled"
+SETTLED = ev.SETTLED
+STOPS = (ev.SETTLED, ev.POURED, ev.LANDED)  # the stops' own events
 
 
 def check(path: Path, kind: str = SETTLED) -> tuple[dict, list[str]]:
@@ -63,7 +70,7 @@ def check(path: Path, kind: str = SETTLED) -> tuple[dict, list[str]]:
     would = (bool(len(balls) > 0 and in_pit_then.all()), int(in_pit_then.sum()))
     if would != (outcome.success, outcome.balls_in_pit):
         problems.append(f"{name}: outcome: at {at:.2f} s success, balls in pit {would}; at the end {(outcome.success, outcome.balls_in_pit)}")
-    later = [f"{e.kind}@{e.stamp:.2f}" for e in events if e.stamp > at and e.kind not in (SETTLED, kind)]
+    later = [f"{e.kind}@{e.stamp:.2f}" for e in events if e.stamp > at and e.kind not in STOPS]
     if later:
         problems.append(f"{name}: events after the {kind} instant {at:.2f} s ({'a success' if outcome.success else 'a failure'}): {later}")
     end_positions = {c: p.position for c, p in zip(final.children, final.poses)}
@@ -77,8 +84,8 @@ def check(path: Path, kind: str = SETTLED) -> tuple[dict, list[str]]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("run", type=Path, help="a run directory (or one log) recorded with the stop off")
-    parser.add_argument("--event", choices=(SETTLED, "poured"), default=SETTLED,
-                        help="the stop to check: settled (stop_when_settled) or poured (stop_when_poured)")
+    parser.add_argument("--event", choices=STOPS, default=SETTLED,
+                        help="the stop to check: settled (stop_when_settled), poured (stop_when_poured) or landed (stop_when_landed)")
     args = parser.parse_args()
     rows, problems = [], []
     for path in log_paths(args.run):

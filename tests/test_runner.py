@@ -212,6 +212,33 @@ def test_an_episode_stopped_once_poured_ends_as_the_whole_duration_would(tmp_pat
     assert np.array_equal(joints[0][:n], joints[1]) and len(joints[0]) > n + 240
 
 
+@pytest.mark.slow
+def test_an_episode_stopped_once_landed_ends_as_running_on_would(tmp_path, resources):
+    """`episode.stop_when_landed`: the same episode run on (to the poured stop) and stopped once
+    its ball had lain in the pit, out of the container and still: the stop is logged at the same
+    instant in both, during the pour (before the container is level again), and the outcome, the
+    ball's place and every joint sample up to it are those of the run that went on."""
+    full, stopped = _run_on_and_stopped(tmp_path, resources, "mug", "stop_when_landed", "stop_when_settled")
+    landed = [[e for e in log.values(topics.EVENTS) if e.kind == ev.LANDED] for log in (full, stopped)]
+    assert len(landed[0]) == 1 and len(landed[1]) == 1 and landed[0][0].stamp == landed[1][0].stamp
+    at = landed[1][0].stamp
+    entered = {tr.state: tr.stamp for tr in full.values(topics.PLANNER_STATE)}
+    assert entered["pour"] <= dict(landed[1][0].values)["balls_still_since_s"] < at < entered["return"]
+    assert dict(landed[1][0].values)["stopped"] == 1.0 and dict(landed[0][0].values)["stopped"] == 0.0
+    assert '"stop_when_landed": true' in stopped.last(topics.stage("execution")).config_json
+    assert [e.kind for e in full.values(topics.EVENTS) if e.kind == ev.POURED] == [ev.POURED]  # it did run on
+    assert ev.POURED not in [e.kind for e in stopped.values(topics.EVENTS)]
+    a, b = full.last(topics.OUTCOME), stopped.last(topics.OUTCOME)
+    assert b.stamp == pytest.approx(at) and a.stamp > at + 3.0
+    assert a.success and (a.success, a.balls_in_pit, a.balls_total) == (b.success, b.balls_in_pit, b.balls_total)
+    final = [np.array([p.position for c, p in zip(f.children, f.poses) if c.startswith("ball")])
+             for f in (full.last(topics.FINAL_STATE), stopped.last(topics.FINAL_STATE))]
+    assert len(final[0]) == 1 and np.abs(final[0] - final[1]).max() < 1e-3
+    n = sum(len(block.times) for block in stopped.values(topics.JOINT_STATE))
+    joints = [np.concatenate([block.positions for block in log.values(topics.JOINT_STATE)]) for log in (full, stopped)]
+    assert np.array_equal(joints[0][:n], joints[1]) and len(joints[0]) > n + 240
+
+
 def test_a_scene_that_cannot_be_made_is_that_episodes_logged_failure(tmp_path, config, resources):
     import trimesh
 

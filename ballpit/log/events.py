@@ -27,5 +27,6 @@ BALL_IN_PIT = "ball_in_pit"
 TRACKING_ERROR = "tracking_error"  # measured joints far from the commanded ones
 SETTLED = "settled"  # the plan had ended and everything was at rest: the episode stopped there
 POURED = "poured"  # the container level again after the pour and every ball still: nothing left to decide
+LANDED = "landed"  # once the pour had begun, every ball in the ball pit and still: the outcome is decided
 SCENE_INVALID = "scene_invalid"  # the scene could not be made or settled into a pouring task
 CRASH = "crash"  # the episode raised outside any stage (a bug): the traceback is the message

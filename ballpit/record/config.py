@@ -145,6 +145,13 @@ class EpisodeConfig(Section):
     # all in successes. It saves the return and home moves, about 6 s of simulation (the settled
     # stop came at about 29 s), with the container in the hand.
     stop_when_poured: bool = True
+    # Stop earlier still, once the pour has begun and every ball has lain in the ball pit (out of
+    # the container, by the world's own test) and still for `settled_window_s`: that is the
+    # outcome the episode ends with, whatever the rest of the plan does above the pit. The moment
+    # is logged either way (a `landed` event); an episode whose balls do not all land runs on to
+    # the stops above. What the log then lacks is the tilt back and the return (events there,
+    # such as a joint-limit warning, are not seen).
+    stop_when_landed: bool = False
     settled_window_s: float = Field(0.5, gt=0.0, le=10.0)
 
 

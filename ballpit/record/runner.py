@@ -200,9 +200,11 @@ class _Episode:
         """Run the plan in the world until the episode's duration, logging at sim rate; with
         `episode.stop_when_poured`, stop once the plan has reached `return` (the container level
         again after the pour) and every ball has been still for `episode.settled_window_s`; with
-        `episode.stop_when_settled`, once the plan has ended and everything has been at rest that
-        long. Each moment is logged either way (a `poured` and a `settled` event); the execution
-        record's config says which stops were on."""
+        `episode.stop_when_landed`, once the pour has begun and every ball has lain in the ball
+        pit (out of the container), still, that long; with `episode.stop_when_settled`, once the
+        plan has ended and everything has been at rest that long. Each moment is logged either
+        way (a `landed`, a `poured` and a `settled` event); the execution record's config says
+        which stops were on."""
         w, log, cfg = self.world, self.log, self.config
         start, end = self.now(), cfg.episode.duration_s
         steps_per_look = max(1, round(cfg.world.time_step_hz / OBJECTS_RATE_HZ))
@@ -212,6 +214,8 @@ class _Episode:
         plan_end, settled = start + plan.duration, _Settled(cfg.episode.settled_window_s)
         poured = _Window(cfg.episode.settled_window_s)  # every ball at rest (`World.at_rest`), wherever it lies
         after_pour = set(plan.states[plan.states.index(POUR_OVER):]) if POUR_OVER in plan.states else set()
+        landed = _Window(cfg.episode.settled_window_s)  # every ball in the pit and at rest
+        from_pour = set(plan.states[plan.states.index(POUR):]) if POUR in plan.states else set()
         state, k, t0 = "", 0, time.perf_counter()
         while w.time < end - 1e-9:
             sample = plan.sample(w.time - start)
@@ -230,7 +234,19 @@ class _Episode:
             if k % steps_per_look == 0:
                 if measured is None:
                     measured = w.joint_state()
-                contacts = self._look(monitor, state, sample.positions, measured)
+                contacts, look = self._look(monitor, state, sample.positions, measured)
+                if not landed.reported and state in from_pour and landed.held(
+                        w.time, bool(len(w.balls)) and bool(np.all(look.balls_in_pit & ~look.balls_in_container))
+                        and w.at_rest(w.balls)):
+                    stop = cfg.episode.stop_when_landed
+                    message = (f"landed at {w.time:.3f} s: every ball has lain in the ball pit, out of the container and "
+                               f"still, since {landed.since:.3f} s (plan state {state!r}); "
+                               + ("stopped" if stop else "running on"))
+                    log.write(topics.EVENTS, t.Event(ev.LANDED, message, "info", (
+                        ("balls_still_since_s", landed.since), ("stopped", float(stop))), w.time))
+                    landed.reported = True
+                    if stop:
+                        break
                 if not poured.reported and state in after_pour and poured.held(w.time, w.at_rest(w.balls)):
                     stop = cfg.episode.stop_when_poured
                     level = start + transitions[POUR_OVER].stamp if POUR_OVER in transitions else start
@@ -258,15 +274,17 @@ class _Episode:
         # The simulation is not a pure stage (no inputs digest), but its wall time belongs with theirs.
         record_config = {"duration_s": end, "joint_log_decimation": decimation,
                          "stop_when_settled": cfg.episode.stop_when_settled, "stop_when_poured": cfg.episode.stop_when_poured,
+                         "stop_when_landed": cfg.episode.stop_when_landed,
                          "settled_window_s": cfg.episode.settled_window_s}
         log.write(topics.stage("execution"), t.StageRecord(
             "execution", "ok", "", json.dumps(record_config),
             self.stage_times["execution"], code_version=code_revision()["revision"], stamp=self.now(),
         ))
 
-    def _look(self, monitor: EpisodeMonitor, state: str, command: np.ndarray, measured: t.JointState) -> list[Contact]:
+    def _look(self, monitor: EpisodeMonitor, state: str, command: np.ndarray,
+              measured: t.JointState) -> tuple[list[Contact], Observation]:
         """Ground truth at the look rate: one query of each body's pose serves the monitor and
-        the log. Returns the gripper's contacts with the container."""
+        the log. Returns the gripper's contacts with the container, and what the monitor saw."""
         w, log = self.world, self.log
         contacts = w.gripper_contacts()
         container = w.container_pose()
@@ -288,7 +306,7 @@ class _Episode:
                 [c.link for c in contacts], ["container"] * len(contacts),
                 np.array([c.position for c in contacts]), np.array([c.normal_force for c in contacts]), w.time,
             ))
-        return contacts
+        return contacts, obs
 
     def _objects(self, container: t.Pose | None = None, balls: t.PoseSet | None = None) -> t.Transforms:
         """Poses of the container and the balls now (queried unless the caller has them)."""
@@ -343,6 +361,8 @@ class _Settled(_Window):
 
 # The state from which the pour is over: the container is level again over the pit.
 POUR_OVER = "return"
+# The state in which the container is tipped over the pit (from which a ball may land there).
+POUR = "pour"
 
 
 def _check_settled(world: World) -> None:
