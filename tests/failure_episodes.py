@@ -99,7 +99,10 @@ RECIPES: dict[str, Recipe] = {
                                     "episode.duration_s=14")),
     "held_on_its_side": Recipe(f.BALL_LOST_BEFORE_POUR, "ball 0 left the container during lift", ("episode.duration_s=14",),
                                moved_grasp(turn_deg=90.0, axis="x")),
-    "pour_30_degrees": Recipe(f.POUR_MISSED_PIT, "0 of 1 balls in the pit after the pour", ("kinematics.pour_angle_deg=30", "episode.duration_s=20")),
+    # Tipped 30 deg, the ball stays in: the evidence says how far the container tipped, and of how far planned.
+    "pour_30_degrees": Recipe(f.POUR_MISSED_PIT, r"0 of 1 balls in the pit after the pour \(0 left the container during it\); "
+                              r"the container tipped at most (2[5-9]|3[0-5]) deg of the 30 planned",
+                              ("kinematics.pour_angle_deg=30", "episode.duration_s=20")),
     "no_balls": Recipe(f.UNEXPLAINED, "no rule matched", ("world.num_balls=0", "episode.duration_s=20")),
     "solid_container": Recipe(f.SCENE_INVALID, "no cavity that holds a ball", ("world.decomposition=vhacd",), mesh=brick),
     "poured": Recipe("", "", ("episode.duration_s=20",)),  # a success: the same scene, nothing changed

@@ -38,7 +38,7 @@ from ballpit.pipeline.grasping.stage import GraspResult
 from ballpit.pipeline.kinematics.stage import KinematicsPlan, plan_pour
 from ballpit.pipeline.perception.stage import PerceptionResult
 from ballpit.record.monitor import EpisodeMonitor, Observation
-from ballpit.record.runner import OBJECTS_RATE_HZ, _crashed, _scene_invalid, log_quality
+from ballpit.record.runner import OBJECTS_RATE_HZ, _crashed, _planned_tilt_deg, _scene_invalid, log_quality
 from ballpit.stages.call import call_stage
 from ballpit.stages.table import STAGES
 
@@ -89,6 +89,7 @@ class Episode:
     drop_in: str = ""
     balls: tuple[str, ...] = ("pit",)
     ball_out: str = "pour"
+    tilt_deg: float = 120.0  # the container's tilt, reached by the end of the pour's tipping
     end: float = 40.0
     crash: str = ""  # the episode raised after the stages (the runner's crash record)
     killed: bool = False  # cut at the last stage boundary before the outcome, like a killed writer
@@ -175,7 +176,7 @@ def _execute(log: EpisodeWriter, ep: Episode, plan: KinematicsPlan) -> dict[int,
     reports of the scripted course at its rate. Returns which balls ended in the pit."""
     world_hz = Config().world.time_step_hz
     steps = round(world_hz / OBJECTS_RATE_HZ)
-    monitor = EpisodeMonitor(REST.copy())
+    monitor = EpisodeMonitor(REST.copy(), planned_tilt_deg=_planned_tilt_deg(plan))
     reasons = {tr.state: tr.reason for tr in plan.transitions}
     spans = {s: (min(plan.trajectory.times[i] for i, x in enumerate(plan.states) if x == s), _state_end(plan, s)) for s in set(plan.states)}
 
@@ -183,6 +184,7 @@ def _execute(log: EpisodeWriter, ep: Episode, plan: KinematicsPlan) -> dict[int,
         return STAGE_STAMP + sum(spans[state]) / 2 if state in spans else np.inf
 
     dropped, pushed = mid(ep.drop_in), mid(ep.touch or "grasp")
+    pour_s = Config().kinematics.durations.pour_s
     leave = [mid(ep.ball_out) if fate != "stays" else np.inf for fate in ep.balls]
     state, k, in_pit = "", 0, {}
     while (now := STAGE_STAMP + k / world_hz) < ep.end - 1e-9:
@@ -198,8 +200,10 @@ def _execute(log: EpisodeWriter, ep: Episode, plan: KinematicsPlan) -> dict[int,
         rise = LIFT_M * progress if ep.lift and now < dropped else 0.0
         position = REST + [ep.push_mm / 1000.0 if now >= pushed else 0.0, 0.0, rise]
         in_pit = {i: fate == "pit" and now >= leave[i] + 0.2 for i, fate in enumerate(ep.balls)}
+        tipping = np.clip((now - STAGE_STAMP - spans["pour"][0]) / (pour_s or 1.0), 0.0, 1.0) if state == "pour" else 0.0
         observation = Observation(now, state, position, state == ep.touch, np.array([now < x for x in leave], dtype=bool),
-                                  np.array([in_pit[i] for i in range(len(ep.balls))], dtype=bool), 0.0)
+                                  np.array([in_pit[i] for i in range(len(ep.balls))], dtype=bool), 0.0,
+                                  container_tilt_deg=ep.tilt_deg * tipping)
         for event in monitor.observe(observation):
             log.write(topics.EVENTS, event)
     return in_pit
@@ -283,6 +287,9 @@ CASES = {
     "out_of_time": (case(end=8.0), f.TIMEOUT_OR_CRASH, (), "ended at 8.00 s during lift, before the pour"),
     "pour_missed": (case(balls=("outside",)), f.POUR_MISSED_PIT, (), "0 of 1 balls in the pit after the pour (1 left"),
     "stayed_in_container": (case(balls=("pit", "stays")), f.POUR_MISSED_PIT, (), "1 of 2 balls"),
+    "turned_in_hand": (case(balls=("stays",), tilt_deg=62.0), f.POUR_MISSED_PIT, (),
+                       ("0 of 1 balls in the pit after the pour (0 left the container during it); "
+                        "the container tipped at most 62 deg of the 120 planned")),
     "no_balls": (case(balls=()), f.UNEXPLAINED, (), "no rule matched"),
 }
 

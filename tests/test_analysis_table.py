@@ -62,7 +62,7 @@ def test_every_column_is_there_and_right(tmp_path):
     assert row["manipulability_min"] == np.min(plan.manipulability) > 0
     assert row["exit_aim_mm"] == 0.0  # planned, not aimed
     assert row["contact_events"] == 1
-    assert row["events"] == "ik_not_converged,contact_before_grasp,container_lifted,ball_left_container,ball_in_pit"
+    assert row["events"] == "ik_not_converged,contact_before_grasp,container_lifted,ball_left_container,ball_in_pit,pour_tilt"
     assert row["final_ball_positions"] == [[0.0, 0.55, 0.02]]
     assert row["code_revision"] == code_revision()["revision"] and row["weights_sha256"] == WEIGHTS
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from ballpit.log import events as ev
@@ -38,3 +40,16 @@ def test_a_ball_beside_the_pit_left_the_container_and_did_not_land():
     looks = [_look(1.0, "pour", [True, True], [False, False]), _look(2.0, "pour", [False, True], [False, True]),
              _look(3.0, "pour", [False, False], [False, True])]
     assert _kinds(monitor, looks) == [(ev.BALL_LEFT_CONTAINER, 2.0), (ev.BALL_IN_PIT, 3.0)]
+
+
+def test_the_pour_tilt_is_the_deepest_the_container_reached_in_the_pour_reported_as_it_ends():
+    """`pour_tilt`: the container's deepest tilt during `pour` (not before or after it), with
+    the plan's turn of the hand beside it, reported once when the pour ends."""
+    monitor = EpisodeMonitor(REST.copy(), planned_tilt_deg=120.0)
+    tilts = [("move_to_pit", 95.0), ("pour", 10.0), ("pour", 62.0), ("pour", 55.0), ("unpour", 99.0), ("return", 0.0)]
+    events = [e for k, (state, tilt) in enumerate(tilts)
+              for e in monitor.observe(dataclasses.replace(_look(float(k), state, [True], [False]), container_tilt_deg=tilt))
+              if e.kind == ev.POUR_TILT]
+    assert len(events) == 1 and events[0].stamp == 4.0
+    assert dict(events[0].values) == {"max_tilt_deg": 62.0, "planned_tilt_deg": 120.0}
+    assert events[0].message == "the container tipped at most 62 deg in the pour (the plan turned the hand 120)"

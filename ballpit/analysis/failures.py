@@ -271,11 +271,18 @@ def _pour_missed(s: EpisodeSignals, th: Thresholds) -> Finding | None:
     if s.pour_end is None or s.balls_in_pit >= carried or _first(s.events, {ev.GRASP_MISSED, ev.GRASP_LOST}):
         return None
     poured = sum(e.kind == ev.BALL_LEFT_CONTAINER and e.stamp >= s.pour_start for e in s.events)
+    values: tuple[tuple[str, float], ...] = (
+        ("balls_in_pit", float(s.balls_in_pit)), ("balls_carried", float(carried)), ("balls_poured_out", float(poured)))
+    # How far the container tipped (a ball stays in one that turned in the hand and came short).
+    tilt = next((dict(e.values) for e in s.events if e.kind == ev.POUR_TILT), {})
+    reached, planned = tilt.get("max_tilt_deg", math.nan), tilt.get("planned_tilt_deg", math.nan)
+    how = ""
+    if math.isfinite(reached):
+        how = f"; the container tipped at most {reached:.0f} deg" + (f" of the {planned:.0f} planned" if math.isfinite(planned) else "")
+        values += (("max_tilt_deg", reached), ("planned_tilt_deg", planned))
     return Finding(
-        f"{s.balls_in_pit} of {s.balls_total} balls in the pit after the pour ({poured} left the container during it)",
-        s.pour_end,
-        (("balls_in_pit", float(s.balls_in_pit)), ("balls_carried", float(carried)), ("balls_poured_out", float(poured))),
-    )
+        f"{s.balls_in_pit} of {s.balls_total} balls in the pit after the pour ({poured} left the container during it){how}",
+        s.pour_end, values)
 
 
 RULES: tuple[Rule, ...] = (

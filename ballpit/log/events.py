@@ -24,6 +24,7 @@ GRASP_MISSED = "grasp_missed"  # the lift ended with the container still on the 
 GRASP_LOST = "grasp_lost"  # the container left the hand after the lift
 BALL_LEFT_CONTAINER = "ball_left_container"  # a ball left the container (state tells when)
 BALL_IN_PIT = "ball_in_pit"
+POUR_TILT = "pour_tilt"  # how far the container tipped in the pour (info; short of the plan: it turned in the hand)
 TRACKING_ERROR = "tracking_error"  # measured joints far from the commanded ones
 SETTLED = "settled"  # the plan had ended and everything was at rest: the episode stopped there
 POURED = "poured"  # the container level again after the pour and every ball still: nothing left to decide

@@ -9,6 +9,7 @@ the failure-mode classifier reads.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -20,6 +21,7 @@ from ballpit.log.types import Event
 _BEFORE_CLOSE = {"initial", "settle", "pregrasp", "grasp"}
 _CARRYING = {"move_to_pit", "pour", "unpour"}
 _BEFORE_POUR = {"initial", "settle", "pregrasp", "grasp", "close", "lift", "move_to_pit"}
+POUR = "pour"
 
 
 @dataclass(frozen=True)
@@ -41,17 +43,20 @@ class Observation:
     balls_in_container: np.ndarray  # (N,) bool
     balls_in_pit: np.ndarray  # (N,) bool
     tracking_error: float  # max |commanded - measured| over the arm joints, rad
+    container_tilt_deg: float = 0.0  # between the container's z axis and the world's
 
 
 @dataclass
 class EpisodeMonitor:
     resting_position: np.ndarray  # the container's position after settling
     config: MonitorConfig = field(default_factory=MonitorConfig)
+    planned_tilt_deg: float = math.nan  # how far the plan turns the hand in the pour
     _reported: set[str] = field(default_factory=set)
     _balls_left: set[int] = field(default_factory=set)
     _balls_in_pit: set[int] = field(default_factory=set)
     _previous_state: str = ""
     _max_rise: float = 0.0
+    _max_tilt: float = 0.0  # deg, during the pour
 
     def _once(self, kind: str, message: str, stamp: float, severity: str = "warning", **values: float) -> list[Event]:
         if kind in self._reported:
@@ -76,6 +81,12 @@ class EpisodeMonitor:
                 out += self._once(ev.GRASP_MISSED, f"the lift raised the container {self._max_rise * 1000:.0f} mm only", o.stamp, "error", rise_m=self._max_rise)
         if o.state in _CARRYING and ev.CONTAINER_LIFTED in self._reported and rise < self.config.dropped_m:
             out += self._once(ev.GRASP_LOST, f"container fell out of the hand during {o.state}", o.stamp, "error", rise_m=rise)
+        if o.state == POUR:
+            self._max_tilt = max(self._max_tilt, o.container_tilt_deg)
+        elif self._previous_state == POUR:
+            planned = "" if math.isnan(self.planned_tilt_deg) else f" (the plan turned the hand {self.planned_tilt_deg:.0f})"
+            out += self._once(ev.POUR_TILT, f"the container tipped at most {self._max_tilt:.0f} deg in the pour{planned}",
+                              o.stamp, "info", max_tilt_deg=self._max_tilt, planned_tilt_deg=self.planned_tilt_deg)
         if o.tracking_error > self.config.tracking_rad:
             out += self._once(ev.TRACKING_ERROR, f"arm {o.tracking_error:.2f} rad off its command during {o.state}", o.stamp, error_rad=o.tracking_error)
         out += self._balls(o)

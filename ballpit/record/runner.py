@@ -39,7 +39,7 @@ from ballpit.pipeline.perception import quality
 from ballpit.pipeline.perception.stage import PerceptionResult
 from ballpit.pipeline.robot import FINGER_LINKS, panda_urdf_path
 from ballpit.record.cameras import capture
-from ballpit.record.monitor import EpisodeMonitor, Observation
+from ballpit.record.monitor import POUR, EpisodeMonitor, Observation
 from ballpit.record.scene import Scene, container_for, plan_scene
 from ballpit.record.world import Contact, World
 from ballpit.stages.call import StageRun, call_stage
@@ -209,7 +209,7 @@ class _Episode:
         start, end = self.now(), cfg.episode.duration_s
         steps_per_look = max(1, round(cfg.world.time_step_hz / OBJECTS_RATE_HZ))
         decimation = cfg.episode.joint_log_decimation
-        monitor = EpisodeMonitor(self.resting.position)
+        monitor = EpisodeMonitor(self.resting.position, planned_tilt_deg=_planned_tilt_deg(plan))
         transitions = {tr.state: tr for tr in plan.transitions}
         plan_end, settled = start + plan.duration, _Settled(cfg.episode.settled_window_s)
         poured = _Window(cfg.episode.settled_window_s)  # every ball at rest (`World.at_rest`), wherever it lies
@@ -297,6 +297,7 @@ class _Episode:
             balls_in_container=w.balls_in_container(container, balls.positions),
             balls_in_pit=w.balls_in_pit(balls.positions),
             tracking_error=float(np.max(np.abs(measured.positions[:7] - command[:7]))),
+            container_tilt_deg=_tilt_deg(container.quaternion),
         )
         for event in monitor.observe(obs):
             log.write(topics.EVENTS, event)
@@ -361,8 +362,21 @@ class _Settled(_Window):
 
 # The state from which the pour is over: the container is level again over the pit.
 POUR_OVER = "return"
-# The state in which the container is tipped over the pit (from which a ball may land there).
-POUR = "pour"
+
+
+def _tilt_deg(quaternion: np.ndarray) -> float:
+    """Angle (deg) between the z axis of a frame with this orientation (x, y, z, w) and the world's."""
+    x, y = float(quaternion[0]), float(quaternion[1])
+    return float(np.degrees(np.arccos(np.clip(1.0 - 2.0 * (x * x + y * y), -1.0, 1.0))))
+
+
+def _planned_tilt_deg(plan: KinematicsPlan) -> float:
+    """How far the plan turns the hand from over the pit to the pour (deg); NaN without a pour."""
+    hands = {k.name: k.hand_pose for k in plan.keyframes}
+    if "pit" not in hands or "pour" not in hands:
+        return float("nan")
+    turn = Rotation.from_quat(hands["pour"].quaternion) * Rotation.from_quat(hands["pit"].quaternion).inv()
+    return float(np.degrees(turn.magnitude()))
 
 
 def _check_settled(world: World) -> None:
