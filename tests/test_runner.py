@@ -148,11 +148,11 @@ def test_the_pour_point_is_at_the_opening_not_on_a_handle_over_it():
         np.testing.assert_allclose(point[:2], [0.5, 0.0], atol=5e-3)
 
 
-def _run_on_and_stopped(tmp_path, resources, object_class: str, stop: str, other: str) -> tuple[EpisodeReader, EpisodeReader]:
-    """The same episode (true grasp, oracle perception, 36 s, the `other` stop off) with
+def _run_on_and_stopped(tmp_path, resources, object_class: str, stop: str, *others: str) -> tuple[EpisodeReader, EpisodeReader]:
+    """The same episode (true grasp, oracle perception, 36 s, the `others` stops off) with
     `episode.<stop>` off and on: (the log that ran on, the log that stopped)."""
     base = Config().override(["episode.grasp=ground_truth", "perception.backend=oracle", "episode.duration_s=36",
-                              f"episode.{other}=false"])
+                              *(f"episode.{other}=false" for other in others)])
     spec = eval_specs(object_class, 1, seed=5)[0]
     logs = []
     for on in ("false", "true"):
@@ -166,7 +166,7 @@ def test_an_episode_stopped_once_settled_ends_as_the_whole_duration_would(tmp_pa
     """`episode.stop_when_settled`: the same episode (true grasp, oracle perception) run to its
     duration and stopped once the plan had ended and everything was at rest: the stop is logged,
     and the outcome and where the balls lie are those of the whole run."""
-    full, stopped = _run_on_and_stopped(tmp_path, resources, "mug", "stop_when_settled", "stop_when_poured")
+    full, stopped = _run_on_and_stopped(tmp_path, resources, "mug", "stop_when_settled", "stop_when_poured", "stop_when_landed")
     plan = stopped.last(topics.KINEMATICS_PLAN)
     settled = [e for e in stopped.values(topics.EVENTS) if e.kind == "settled"]
     would_have = [e for e in full.values(topics.EVENTS) if e.kind == "settled"]
@@ -195,7 +195,7 @@ def test_an_episode_stopped_once_poured_ends_as_the_whole_duration_would(tmp_pat
     container was level again after the pour and the balls were still: the stop is logged at
     the same instant in both, inside the plan (in `return`), and the balls in the pit and
     every joint sample up to it are the whole run's."""
-    full, stopped = _run_on_and_stopped(tmp_path, resources, "bowl", "stop_when_poured", "stop_when_settled")
+    full, stopped = _run_on_and_stopped(tmp_path, resources, "bowl", "stop_when_poured", "stop_when_settled", "stop_when_landed")
     poured = [[e for e in log.values(topics.EVENTS) if e.kind == ev.POURED] for log in (full, stopped)]
     assert len(poured[0]) == 1 and len(poured[1]) == 1 and poured[0][0].stamp == poured[1][0].stamp
     at = poured[1][0].stamp
