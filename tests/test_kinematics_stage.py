@@ -335,3 +335,43 @@ def test_a_hanging_basket_with_a_long_lip_is_aimed_and_the_log_says_how_far(arm)
     plain = plan_pour(grasp, READY, PIT, off, container_position=CONTAINER, arm=arm)
     assert not any(e.kind == "exit_aim" for e in unaimed.events)
     np.testing.assert_array_equal(unaimed.trajectory.positions, plain.trajectory.positions)
+
+
+def test_variants_dropped_at_their_first_unreached_keyframe_give_the_same_plan(arm, monkeypatch):
+    """`plan_pour` drops a variant at the first keyframe its IK does not reach (the plan's only
+    errors) instead of planning it to the end: the plan it returns is the one planning every
+    variant in full gives, bit for bit, when a later variant succeeds (the turned grasp, the
+    reversed axis), when the first does, and when none does (then each is planned in full and
+    the fewest errors win)."""
+    from ballpit.pipeline.kinematics import stage
+
+    cases = {"turned": _handle_grasp(np.deg2rad(-120.0)), "reversed": _handle_grasp(np.deg2rad(-75.0)),
+             "as given": _down_grasp(), "out of reach": _grasp_for_hand(_top_hand([1.2, 0.0, 0.2], 0.0))}
+    dropped: dict[str, list[bool]] = {}
+    real = stage._assemble
+
+    def assemble(name):
+        def counted(ctx, q0, rescript=None, until_error=False):
+            plan = real(ctx, q0, rescript, until_error)
+            dropped.setdefault(name, []).append(plan is None)
+            return plan
+        return counted
+
+    fast = {}
+    for name, grasp in cases.items():
+        monkeypatch.setattr(stage, "_assemble", assemble(name))
+        fast[name] = plan_pour(grasp, READY, PIT, QUICK, container_position=CONTAINER, arm=arm)
+    monkeypatch.setattr(stage, "_assemble", lambda ctx, q0, rescript=None, until_error=False: real(ctx, q0, rescript))
+    full = {name: plan_pour(g, READY, PIT, QUICK, container_position=CONTAINER, arm=arm) for name, g in cases.items()}
+    for name in cases:
+        a, b = fast[name], full[name]
+        assert np.array_equal(a.trajectory.positions, b.trajectory.positions) and a.states == b.states, name
+        assert [(e.kind, e.message, e.stamp) for e in a.events] == [(e.kind, e.message, e.stamp) for e in b.events], name
+        assert [(k.name, k.converged) for k in a.keyframes] == [(k.name, k.converged) for k in b.keyframes], name
+    assert fast["as given"].ok and dropped["as given"] == [False]
+    assert fast["turned"].ok and "grasp turned" in fast["turned"].events[0].message and dropped["turned"] == [True, False]
+    assert fast["reversed"].ok and "axis reversed" in fast["reversed"].events[0].message
+    assert dropped["reversed"][0] and dropped["reversed"][-1] is False
+    # out of reach: every variant dropped early, then every one planned in full
+    n = len(dropped["out of reach"]) // 2
+    assert not fast["out of reach"].ok and n >= 2 and dropped["out of reach"] == [True] * n + [False] * n

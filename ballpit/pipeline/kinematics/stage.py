@@ -358,20 +358,33 @@ def plan_pour(
         if key not in reaches:
             reaches[key] = _reaches_from_home(arm, variant)
     variants.sort(key=lambda variant: not reaches[variant.grasp.tobytes()])
-    for variant in variants:
-        def rescript(half_turns: int, variant=variant) -> PourScript:
+
+    def assemble(variant, until_error: bool) -> KinematicsPlan | None:
+        def rescript(half_turns: int) -> PourScript:
             return build_pour_script(variant.grasp, ball_pit_position, variant.config, container_position, half_turns,
                                      variant.reverse_pour, rim)
 
-        plan = _assemble(_context(arm, variant.config, rescript(0)), q, rescript)
+        plan = _assemble(_context(arm, variant.config, rescript(0)), q, rescript, until_error)
+        if plan is None:
+            return None
         shift = float(np.linalg.norm(plan.aim))
         if shift > 0.0:
             plan.events.insert(0, Event(kinds.EXIT_AIM, f"pivot moved {shift * 1000:.0f} mm along the pour axis to put "
                                         "the exit point over the pit", "info", (("shift_m", shift),)))
         if variant.label:
             plan.events.insert(0, Event(kinds.POUR_VARIANT, f"planned with the {variant.label}", "info"))
-        if plan.ok:
+        return plan
+
+    # A plan's only errors are keyframes its IK did not reach, so a variant is dropped at its
+    # first such keyframe: the first variant without errors is the same plan, sooner.
+    for variant in variants:
+        plan = assemble(variant, until_error=True)
+        if plan is not None and plan.ok:
             return plan
+    # None without errors: the one with the fewest, each planned to its end (IK keeps its best effort).
+    for variant in variants:
+        plan = assemble(variant, until_error=False)
+        assert plan is not None
         best = best if best is not None and _errors(best) <= _errors(plan) else plan
     assert best is not None  # pour_variants gives at least the pour as given
     return best
@@ -406,9 +419,10 @@ def _with_wrist_room(ctx: _Context, index: int, q: np.ndarray, rescript) -> _Con
     return ctx
 
 
-def _assemble(ctx: _Context, q0: np.ndarray, rescript=None) -> KinematicsPlan:
+def _assemble(ctx: _Context, q0: np.ndarray, rescript=None, until_error: bool = False) -> KinematicsPlan | None:
     """Run the script's segments in order from the initial joints, the first sample.
-    `rescript(half_turns)` rebuilds the script with another grip turn (`_with_wrist_room`)."""
+    `rescript(half_turns)` rebuilds the script with another grip turn (`_with_wrist_room`).
+    With `until_error`, None as soon as a keyframe is not reached (the plan's only errors)."""
     width = ctx.config.gripper_open_width
     chunks = [_Samples(q0[None], np.array([width]), np.full(1, np.nan), np.full(1, np.nan))]
     states = ["initial"]
@@ -433,6 +447,8 @@ def _assemble(ctx: _Context, q0: np.ndarray, rescript=None) -> KinematicsPlan:
         if seg.motion != "hold":
             keyframes.append(_keyframe(ctx, seg.goal, seg.state, (len(states) - 1) * ctx.dt, q))
             solved[seg.goal] = q
+            if until_error and not keyframes[-1].converged:
+                return None
         previous = seg
     return _finish(ctx, chunks, tuple(states), transitions, keyframes)
 
