@@ -21,8 +21,9 @@ that the look at the `settled` instant logged on `/sim/objects`, and checks, per
 
 - the balls in the pit (the outcome's success and count, by the world's own test
   `record.config.in_ball_pit`) are the same there as at the end,
-- no event other than `settled` came after it (so the failure-mode classifier, which reads the
-  events and the outcome, sees the same), and
+- no event other than the stops' own was written after it (so the failure-mode classifier, which
+  reads the events and the outcome, sees the same; the plan's events, written when it was made
+  and stamped when it gets there, are in a stopped log too), and
 - how far each ball and the container moved after it (printed; a container still in the hand
   can creep a few millimetres below the rest speed).
 
@@ -70,7 +71,10 @@ def check(path: Path, kind: str = SETTLED) -> tuple[dict, list[str]]:
     would = (bool(len(balls) > 0 and in_pit_then.all()), int(in_pit_then.sum()))
     if would != (outcome.success, outcome.balls_in_pit):
         problems.append(f"{name}: outcome: at {at:.2f} s success, balls in pit {would}; at the end {(outcome.success, outcome.balls_in_pit)}")
-    later = [f"{e.kind}@{e.stamp:.2f}" for e in events if e.stamp > at and e.kind not in STOPS]
+    # What happened after the instant, which a stopped log lacks. The plan's events (a joint limit
+    # during `return`) are not among them: the kinematics stage writes them when it plans, stamped
+    # when the plan gets there, so a stopped log has them too.
+    later = [f"{e.kind}@{e.stamp:.2f}" for e in events if e.stamp > at and e.kind not in STOPS and e.kind not in ev.PLANNED]
     if later:
         problems.append(f"{name}: events after the {kind} instant {at:.2f} s ({'a success' if outcome.success else 'a failure'}): {later}")
     end_positions = {c: p.position for c, p in zip(final.children, final.poses)}
