@@ -52,6 +52,7 @@ RECORDED_BEFORE: dict[tuple[str, ...], Any] = {
     ("world", "object_sizes"): "compact",  # the container library before it was widened
     ("grasping", "feasibility", "max_points_beyond"): None,  # before the rule (session 15)
     ("grasping", "feasibility", "max_fraction_beyond"): None,  # before the rule (session 16)
+    ("episode", "stop_when_landed"): False,  # before the stop (session 17)
 }
 
 

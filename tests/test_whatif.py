@@ -334,3 +334,29 @@ def test_a_log_recorded_before_the_points_beyond_rule_replays_its_grasp_without_
     monkeypatch.setitem(RECORDED_BEFORE, ("grasping", "feasibility", key), 0)
     assert getattr(episode_config(EpisodeReader(log), []).grasping.feasibility, key) == 0
     assert not rerun_stage(log, "grasping", [], tmp_path / "strict.mcap", resources=resources).identical
+
+
+def test_a_run_recorded_before_the_landed_stop_replays_running_on(resources, tmp_path, monkeypatch):
+    """Logs written before `episode.stop_when_landed` existed (recorded here with it off and the
+    key left out of every recorded config) ran on past the moment their ball lay in the pit: a
+    what-if with no change replays them so, whatever the default is; told otherwise by
+    RECORDED_BEFORE, the replay stops there, and its trajectory is another (shorter) one."""
+    to_json = Config.to_json
+
+    def without_key(self: Config) -> str:
+        data = json.loads(to_json(self))
+        del data["episode"]["stop_when_landed"]
+        return json.dumps(data)
+
+    old = Config().override([*ORACLES, "episode.stop_when_landed=false"])
+    with monkeypatch.context() as patch:
+        patch.setattr(Config, "to_json", without_key)
+        record_run(tmp_path / "old", old, eval_specs("mug", 1, seed=3), progress=False, resources=resources)
+    (log,) = (tmp_path / "old" / "episodes").glob("*.mcap")
+    assert "stop_when_landed" not in EpisodeReader(log).config["episode"]
+    assert Config().episode.stop_when_landed and not episode_config(EpisodeReader(log), []).episode.stop_when_landed
+    (row,) = whatif_run(tmp_path / "old", [], tmp_path / "again", resources=resources, progress=False).itertuples()
+    assert row.success and row.outputs_changed == "" and row.same_trajectory and not row.diverged
+    monkeypatch.setitem(RECORDED_BEFORE, ("episode", "stop_when_landed"), True)
+    (row,) = whatif_run(tmp_path / "old", [], tmp_path / "stopped", resources=resources, progress=False).itertuples()
+    assert row.success and not row.same_trajectory

@@ -149,9 +149,12 @@ class EpisodeConfig(Section):
     # the container, by the world's own test) and still for `settled_window_s`: that is the
     # outcome the episode ends with, whatever the rest of the plan does above the pit. The moment
     # is logged either way (a `landed` event); an episode whose balls do not all land runs on to
-    # the stops above. What the log then lacks is the tilt back and the return (events there,
-    # such as a joint-limit warning, are not seen).
-    stop_when_landed: bool = False
+    # the stops above. What the log then lacks is the tilt back and the return as simulated (the
+    # plan's own events for them, written when it is made, stay). Checked before it was the
+    # default on Table II at seed 2046 (300 episodes recorded with it off, at 12d9d2a;
+    # `scripts/settle_check.py RUN --event landed`): all 300 reached it, at 16 s median against
+    # the poured stop's 23.2 s, each with the outcome it ended with and no event after it.
+    stop_when_landed: bool = True
     settled_window_s: float = Field(0.5, gt=0.0, le=10.0)
 
 
