@@ -269,22 +269,32 @@ def test_the_paired_interval_covers_the_true_change_about_95_percent_of_the_time
     assert 0.93 <= hits / len(draws) <= 0.985
 
 
+def _recorded_without(key: tuple[str, ...], config: Config, run: Path, resources, monkeypatch) -> Path:
+    """Record one mug episode of `config` into `run` with `key` left out of every recorded config
+    (the episode log's and run.json's), as the code before the key wrote them; the log's path."""
+    to_json = Config.to_json
+
+    def without_key(self: Config) -> str:
+        data = json.loads(to_json(self))
+        node = data
+        for part in key[:-1]:
+            node = node[part]
+        del node[key[-1]]
+        return json.dumps(data)
+
+    with monkeypatch.context() as patch:
+        patch.setattr(Config, "to_json", without_key)
+        record_run(run, config, eval_specs("mug", 1, seed=3), progress=False, resources=resources)
+    (log,) = (run / "episodes").glob("*.mcap")
+    return log
+
+
 def test_a_run_recorded_before_the_library_was_widened_replays_its_own_container(resources, tmp_path, monkeypatch):
     """Logs and run.json written before `world.object_sizes` existed (made here by recording with
     "compact" sizes and leaving the key out of every recorded config, as the code before wrote
     them) must replay the compact container they recorded, whatever the default is."""
-    to_json = Config.to_json
-
-    def without_sizes(self: Config) -> str:
-        data = json.loads(to_json(self))
-        del data["world"]["object_sizes"]
-        return json.dumps(data)
-
     old = Config().override([*ORACLES, "world.object_sizes=compact"])
-    with monkeypatch.context() as patch:
-        patch.setattr(Config, "to_json", without_sizes)
-        record_run(tmp_path / "old", old, eval_specs("mug", 1, seed=3), progress=False, resources=resources)
-    (log,) = (tmp_path / "old" / "episodes").glob("*.mcap")
+    log = _recorded_without(("world", "object_sizes"), old, tmp_path / "old", resources, monkeypatch)
     assert "object_sizes" not in EpisodeReader(log).config["world"]
     assert "object_sizes" not in json.loads((tmp_path / "old" / "run.json").read_text())["config"]["world"]
 
@@ -313,18 +323,8 @@ def test_a_log_recorded_before_the_points_beyond_rule_replays_its_grasp_without_
     existed (recorded here with that rule off and its key left out of every recorded config)
     re-runs its learned grasp as it ran, with no rule, whatever the default is; told otherwise by
     RECORDED_BEFORE, it does not."""
-    to_json = Config.to_json
-
-    def without_key(self: Config) -> str:
-        data = json.loads(to_json(self))
-        del data["grasping"]["feasibility"][key]
-        return json.dumps(data)
-
     old = Config().override(["perception.backend=oracle", "episode.duration_s=20", f"grasping.feasibility.{key}=null"])
-    with monkeypatch.context() as patch:
-        patch.setattr(Config, "to_json", without_key)
-        record_run(tmp_path / "old", old, eval_specs("mug", 1, seed=3), progress=False, resources=resources)
-    (log,) = (tmp_path / "old" / "episodes").glob("*.mcap")
+    log = _recorded_without(("grasping", "feasibility", key), old, tmp_path / "old", resources, monkeypatch)
     assert key not in EpisodeReader(log).config["grasping"]["feasibility"]
     assert as_recorded({"grasping": {"feasibility": {}}})["grasping"]["feasibility"][key] is None
     assert getattr(episode_config(EpisodeReader(log), []).grasping.feasibility, key) is None
@@ -341,18 +341,8 @@ def test_a_run_recorded_before_the_landed_stop_replays_running_on(resources, tmp
     key left out of every recorded config) ran on past the moment their ball lay in the pit: a
     what-if with no change replays them so, whatever the default is; told otherwise by
     RECORDED_BEFORE, the replay stops there, and its trajectory is another (shorter) one."""
-    to_json = Config.to_json
-
-    def without_key(self: Config) -> str:
-        data = json.loads(to_json(self))
-        del data["episode"]["stop_when_landed"]
-        return json.dumps(data)
-
     old = Config().override([*ORACLES, "episode.stop_when_landed=false"])
-    with monkeypatch.context() as patch:
-        patch.setattr(Config, "to_json", without_key)
-        record_run(tmp_path / "old", old, eval_specs("mug", 1, seed=3), progress=False, resources=resources)
-    (log,) = (tmp_path / "old" / "episodes").glob("*.mcap")
+    log = _recorded_without(("episode", "stop_when_landed"), old, tmp_path / "old", resources, monkeypatch)
     assert "stop_when_landed" not in EpisodeReader(log).config["episode"]
     assert Config().episode.stop_when_landed and not episode_config(EpisodeReader(log), []).episode.stop_when_landed
     (row,) = whatif_run(tmp_path / "old", [], tmp_path / "again", resources=resources, progress=False).itertuples()
