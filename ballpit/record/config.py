@@ -142,8 +142,9 @@ class EpisodeConfig(Section):
     # 300 episodes run with it off (a what-if of Table II at seed 1218, `grasping.num_inits=16`;
     # `scripts/settle_check.py RUN --event poured`): 298 reached it, and the balls in the pit there
     # were the final ones in every one; after it came only 3 joint-limit warnings during `return`,
-    # all in successes. It saves the return and home moves, about 6 s of simulation (the settled
-    # stop came at about 29 s), with the container in the hand.
+    # all in successes (planned ones, session 17 found: the kinematics stage writes them when it
+    # plans, so a stopped log has them too). It saves the return and home moves, about 6 s of
+    # simulation (the settled stop came at about 29 s), with the container in the hand.
     stop_when_poured: bool = True
     # Stop earlier still, once the pour has begun and every ball has lain in the ball pit (out of
     # the container, by the world's own test) and still for `settled_window_s`: that is the
