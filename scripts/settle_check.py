@@ -21,9 +21,11 @@ that the look at the `settled` instant logged on `/sim/objects`, and checks, per
 
 - the balls in the pit (the outcome's success and count, by the world's own test
   `record.config.in_ball_pit`) are the same there as at the end,
-- no event other than the stops' own was written after it (so the failure-mode classifier, which
-  reads the events and the outcome, sees the same; the plan's events, written when it was made
-  and stamped when it gets there, are in a stopped log too), and
+- no warning or error came after it, other than the stops' own events (so the failure-mode
+  classifier, which reads the events and the outcome, sees the same; the plan's events, written
+  when it was made and stamped when it gets there, are in a stopped log too). Info events after
+  it are counted, not failed: `pour_tilt`, logged as the pour ends, comes at the stop instead in
+  a log that stopped inside the pour (the tilt up to then), and
 - how far each ball and the container moved after it (printed; a container still in the hand
   can creep a few millimetres below the rest speed).
 
@@ -34,6 +36,7 @@ counted, not checked. Exits 1 if any episode's outcome or events would differ.
 from __future__ import annotations
 
 import argparse
+import collections
 import sys
 from pathlib import Path
 
@@ -74,14 +77,15 @@ def check(path: Path, kind: str = SETTLED) -> tuple[dict, list[str]]:
     # What happened after the instant, which a stopped log lacks. The plan's events (a joint limit
     # during `return`) are not among them: the kinematics stage writes them when it plans, stamped
     # when the plan gets there, so a stopped log has them too.
-    later = [f"{e.kind}@{e.stamp:.2f}" for e in events if e.stamp > at and e.kind not in STOPS and e.kind not in ev.PLANNED]
+    after = [e for e in events if e.stamp > at and e.kind not in STOPS and e.kind not in ev.PLANNED]
+    later = [f"{e.kind}@{e.stamp:.2f}" for e in after if e.severity != "info"]
     if later:
         problems.append(f"{name}: events after the {kind} instant {at:.2f} s ({'a success' if outcome.success else 'a failure'}): {later}")
     end_positions = {c: p.position for c, p in zip(final.children, final.poses)}
     moved = {c: float(np.linalg.norm(end_positions[c] - positions[c])) for c in positions}
     row = {"episode": name, "class": log.card.object_class, "stop_s": at, "end_s": outcome.stamp,
            "success": outcome.success, "ball_moved_mm": 1000 * max((moved[c] for c in balls), default=0.0),
-           "container_moved_mm": 1000 * moved.get("object", 0.0)}
+           "container_moved_mm": 1000 * moved.get("object", 0.0), "info_after": [e.kind for e in after if e.severity == "info"]}
     return row, problems
 
 
@@ -102,6 +106,10 @@ def main() -> None:
     outcomes = sum(": outcome: " in line for line in problems)
     print(f"{len(rows)} episodes, {len(done)} reached {args.event!r} before their end (the rest ran their whole duration); "
           f"{outcomes} would have ended with another outcome, {len(problems) - outcomes} with other events")
+    info = collections.Counter(kind for r in done for kind in r["info_after"])
+    if info:
+        print("info events after it (a stopped log has them at the stop, or not at all): "
+              + ", ".join(f"{kind} in {n}" for kind, n in info.most_common()))
     for cls in sorted({r["class"] for r in done}):
         mine = [r for r in done if r["class"] == cls]
         saved = np.mean([r["end_s"] - r["stop_s"] for r in mine])

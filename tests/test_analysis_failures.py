@@ -206,6 +206,8 @@ def _execute(log: EpisodeWriter, ep: Episode, plan: KinematicsPlan) -> dict[int,
                                   container_tilt_deg=ep.tilt_deg * tipping)
         for event in monitor.observe(observation):
             log.write(topics.EVENTS, event)
+    for event in monitor.close(now):
+        log.write(topics.EVENTS, event)
     return in_pit
 
 

@@ -53,3 +53,21 @@ def test_the_pour_tilt_is_the_deepest_the_container_reached_in_the_pour_reported
     assert len(events) == 1 and events[0].stamp == 4.0
     assert dict(events[0].values) == {"max_tilt_deg": 62.0, "planned_tilt_deg": 120.0}
     assert events[0].message == "the container tipped at most 62 deg in the pour (the plan turned the hand 120)"
+
+
+def test_an_episode_that_ends_inside_the_pour_reports_the_tilt_so_far_when_it_closes():
+    """An episode stopped once its balls had landed ends inside `pour`: `close` reports the tilt
+    up to then, once; after a pour that ended, or with none, it has nothing left to say."""
+    inside = EpisodeMonitor(REST.copy(), planned_tilt_deg=120.0)
+    for k, tilt in enumerate([0.0, 40.0, 118.0]):
+        assert not [e for e in inside.observe(dataclasses.replace(_look(float(k), "pour", [False], [True]), container_tilt_deg=tilt))
+                    if e.kind == ev.POUR_TILT]
+    (event,) = inside.close(3.0)
+    assert event.kind == ev.POUR_TILT and event.stamp == 3.0 and dict(event.values)["max_tilt_deg"] == 118.0
+    assert event.message == "the container tipped at most 118 deg in the pour before the episode ended in it (the plan turned the hand 120)"
+    assert inside.close(4.0) == []
+    after = EpisodeMonitor(REST.copy())
+    for k, state in enumerate(["pour", "unpour"]):
+        after.observe(_look(float(k), state, [False], [True]))
+    assert after.close(2.0) == []
+    assert EpisodeMonitor(REST.copy()).close(0.0) == []

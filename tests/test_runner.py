@@ -228,6 +228,10 @@ def test_an_episode_stopped_once_landed_ends_as_running_on_would(tmp_path, resou
     assert '"stop_when_landed": true' in stopped.last(topics.stage("execution")).config_json
     assert [e.kind for e in full.values(topics.EVENTS) if e.kind == ev.POURED] == [ev.POURED]  # it did run on
     assert ev.POURED not in [e.kind for e in stopped.values(topics.EVENTS)]
+    # the pour's tilt: at the end of the pour when running on, at the stop (so far) when stopped
+    tilts = [[e for e in log.values(topics.EVENTS) if e.kind == ev.POUR_TILT] for log in (full, stopped)]
+    assert len(tilts[0]) == 1 and tilts[0][0].stamp > at and len(tilts[1]) == 1 and tilts[1][0].stamp == at
+    assert 90.0 < dict(tilts[1][0].values)["max_tilt_deg"] <= dict(tilts[0][0].values)["max_tilt_deg"]
     a, b = full.last(topics.OUTCOME), stopped.last(topics.OUTCOME)
     assert b.stamp == pytest.approx(at) and a.stamp > at + 3.0
     assert a.success and (a.success, a.balls_in_pit, a.balls_total) == (b.success, b.balls_in_pit, b.balls_total)

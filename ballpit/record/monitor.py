@@ -84,14 +84,24 @@ class EpisodeMonitor:
         if o.state == POUR:
             self._max_tilt = max(self._max_tilt, o.container_tilt_deg)
         elif self._previous_state == POUR:
-            planned = "" if math.isnan(self.planned_tilt_deg) else f" (the plan turned the hand {self.planned_tilt_deg:.0f})"
-            out += self._once(ev.POUR_TILT, f"the container tipped at most {self._max_tilt:.0f} deg in the pour{planned}",
-                              o.stamp, "info", max_tilt_deg=self._max_tilt, planned_tilt_deg=self.planned_tilt_deg)
+            out += self._pour_tilt(o.stamp, "")
         if o.tracking_error > self.config.tracking_rad:
             out += self._once(ev.TRACKING_ERROR, f"arm {o.tracking_error:.2f} rad off its command during {o.state}", o.stamp, error_rad=o.tracking_error)
         out += self._balls(o)
         self._previous_state = o.state
         return out
+
+    def _pour_tilt(self, stamp: float, note: str) -> list[Event]:
+        planned = "" if math.isnan(self.planned_tilt_deg) else f" (the plan turned the hand {self.planned_tilt_deg:.0f})"
+        return self._once(ev.POUR_TILT, f"the container tipped at most {self._max_tilt:.0f} deg in the pour{note}{planned}",
+                          stamp, "info", max_tilt_deg=self._max_tilt, planned_tilt_deg=self.planned_tilt_deg)
+
+    def close(self, stamp: float) -> list[Event]:
+        """What is left to report when the episode ends at `stamp`: the pour's tilt, when it
+        ended inside the pour (stopped once its balls had landed, or out of time)."""
+        if self._previous_state != POUR:
+            return []
+        return self._pour_tilt(stamp, " before the episode ended in it")
 
     def _balls(self, o: Observation) -> list[Event]:
         out = []

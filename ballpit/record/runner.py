@@ -270,6 +270,8 @@ class _Episode:
                     settled.reported = True
                     if stop:
                         break
+        for event in monitor.close(w.time):
+            log.write(topics.EVENTS, event)
         self.stage_times["execution"] = time.perf_counter() - t0
         # The simulation is not a pure stage (no inputs digest), but its wall time belongs with theirs.
         record_config = {"duration_s": end, "joint_log_decimation": decimation,
