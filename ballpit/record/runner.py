@@ -41,7 +41,7 @@ from ballpit.pipeline.robot import FINGER_LINKS, panda_urdf_path
 from ballpit.record.cameras import capture
 from ballpit.record.monitor import POUR, EpisodeMonitor, Observation
 from ballpit.record.scene import Scene, container_for, plan_scene
-from ballpit.record.world import Contact, World
+from ballpit.record.world import Contact, World, tilt
 from ballpit.stages.call import StageRun, call_stage
 from ballpit.stages.names import PIPELINE, StageName
 from ballpit.stages.resources import Resources
@@ -238,36 +238,26 @@ class _Episode:
                 if not landed.reported and state in from_pour and landed.held(
                         w.time, bool(len(w.balls)) and bool(np.all(look.balls_in_pit & ~look.balls_in_container))
                         and w.at_rest(w.balls)):
-                    stop = cfg.episode.stop_when_landed
-                    message = (f"landed at {w.time:.3f} s: every ball has lain in the ball pit, out of the container and "
-                               f"still, since {landed.since:.3f} s (plan state {state!r}); "
-                               + ("stopped" if stop else "running on"))
-                    log.write(topics.EVENTS, t.Event(ev.LANDED, message, "info", (
-                        ("balls_still_since_s", landed.since), ("stopped", float(stop))), w.time))
-                    landed.reported = True
+                    stop = self._moment(landed, ev.LANDED, cfg.episode.stop_when_landed, (
+                            f"landed at {w.time:.3f} s: every ball has lain in the ball pit, out of the container and "
+                            f"still, since {landed.since:.3f} s (plan state {state!r}); "), (("balls_still_since_s", landed.since),))
                     if stop:
                         break
                 if not poured.reported and state in after_pour and poured.held(w.time, w.at_rest(w.balls)):
-                    stop = cfg.episode.stop_when_poured
                     level = start + transitions[POUR_OVER].stamp if POUR_OVER in transitions else start
-                    message = (f"poured at {w.time:.3f} s: the container has been level again since {level:.3f} s (plan "
-                               f"state {state!r}) and every ball still since {poured.since:.3f} s; "
-                               + ("stopped" if stop else "running on"))
-                    log.write(topics.EVENTS, t.Event(ev.POURED, message, "info", (
-                        ("level_since_s", level), ("balls_still_since_s", poured.since), ("stopped", float(stop))), w.time))
-                    poured.reported = True
+                    stop = self._moment(poured, ev.POURED, cfg.episode.stop_when_poured, (
+                            f"poured at {w.time:.3f} s: the container has been level again since {level:.3f} s (plan "
+                            f"state {state!r}) and every ball still since {poured.since:.3f} s; "),
+                            (("level_since_s", level), ("balls_still_since_s", poured.since)))
                     if stop:
                         break
                 if not settled.reported and w.time >= plan_end and settled.still(w, measured, contacts):
                     # Logged whether or not the episode stops here: a full-length log says where
                     # it could have stopped (`scripts/settle_check.py` checks nothing changed after).
-                    stop = cfg.episode.stop_when_settled
-                    message = (f"settled at {w.time:.3f} s: the plan ended at {plan_end:.3f} s, and the arm, the balls "
-                               f"and the container (at rest or held) have been still since {settled.since:.3f} s; "
-                               + ("stopped" if stop else f"running on to {end:g} s"))
-                    log.write(topics.EVENTS, t.Event(ev.SETTLED, message, "info", (
-                        ("plan_end_s", plan_end), ("at_rest_since_s", settled.since), ("stopped", float(stop))), w.time))
-                    settled.reported = True
+                    stop = self._moment(settled, ev.SETTLED, cfg.episode.stop_when_settled, (
+                            f"settled at {w.time:.3f} s: the plan ended at {plan_end:.3f} s, and the arm, the balls "
+                            f"and the container (at rest or held) have been still since {settled.since:.3f} s; "),
+                            (("plan_end_s", plan_end), ("at_rest_since_s", settled.since)), f"running on to {end:g} s")
                     if stop:
                         break
         for event in monitor.close(w.time):
@@ -282,6 +272,15 @@ class _Episode:
             "execution", "ok", "", json.dumps(record_config),
             self.stage_times["execution"], code_version=code_revision()["revision"], stamp=self.now(),
         ))
+
+    def _moment(self, window: _Window, kind: str, stop: bool, message: str, values: tuple[tuple[str, float], ...],
+                running_on: str = "running on") -> bool:
+        """Log the moment a stop's condition has held (its event, whether or not it stops the
+        episode there; `message` is finished with what happened next); True: stop."""
+        window.reported = True
+        self.log.write(topics.EVENTS, t.Event(kind, message + ("stopped" if stop else running_on), "info",
+                                              (*values, ("stopped", float(stop))), self.world.time))
+        return stop
 
     def _look(self, monitor: EpisodeMonitor, state: str, command: np.ndarray,
               measured: t.JointState) -> tuple[list[Contact], Observation]:
@@ -299,7 +298,7 @@ class _Episode:
             balls_in_container=w.balls_in_container(container, balls.positions),
             balls_in_pit=w.balls_in_pit(balls.positions),
             tracking_error=float(np.max(np.abs(measured.positions[:7] - command[:7]))),
-            container_tilt_deg=_tilt_deg(container.quaternion),
+            container_tilt_deg=float(np.degrees(tilt(container))),
         )
         for event in monitor.observe(obs):
             log.write(topics.EVENTS, event)
@@ -364,12 +363,6 @@ class _Settled(_Window):
 
 # The state from which the pour is over: the container is level again over the pit.
 POUR_OVER = "return"
-
-
-def _tilt_deg(quaternion: np.ndarray) -> float:
-    """Angle (deg) between the z axis of a frame with this orientation (x, y, z, w) and the world's."""
-    x, y = float(quaternion[0]), float(quaternion[1])
-    return float(np.degrees(np.arccos(np.clip(1.0 - 2.0 * (x * x + y * y), -1.0, 1.0))))
 
 
 def _planned_tilt_deg(plan: KinematicsPlan) -> float:

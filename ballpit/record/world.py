@@ -56,6 +56,13 @@ def _pose_tuple(matrix: np.ndarray) -> tuple[list[float], list[float]]:
     return matrix[:3, 3].tolist(), Rotation.from_matrix(matrix[:3, :3]).as_quat().tolist()
 
 
+def tilt(pose: Pose) -> float:
+    """Angle (rad) between the z axis of `pose` and the world's, from its unit quaternion
+    (x, y, z, w): the rotation matrix's z-z entry is 1 - 2 (x^2 + y^2)."""
+    x, y = float(pose.quaternion[0]), float(pose.quaternion[1])
+    return float(np.arccos(np.clip(1.0 - 2.0 * (x * x + y * y), -1.0, 1.0)))
+
+
 def _principal_frame(inertia: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Principal moments and a right-handed rotation to the principal axes."""
     moments, axes = np.linalg.eigh(inertia)
@@ -391,8 +398,7 @@ class World:
 
     def container_tilt(self) -> float:
         """Angle (rad) between the container's z axis and the world's."""
-        z = self.container_pose().matrix()[:3, 2]
-        return float(np.arccos(np.clip(z[2], -1.0, 1.0)))
+        return tilt(self.container_pose())
 
     def ball_positions(self) -> np.ndarray:
         return np.array([p.getBasePositionAndOrientation(b, physicsClientId=self.client)[0]
