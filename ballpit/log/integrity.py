@@ -67,7 +67,7 @@ def corrupt(path: Path, damage: list[Damage]) -> CorruptLogError:
     more = f" (and {len(damage) - 1} more damaged part{'s' if len(damage) > 2 else ''})" if len(damage) > 1 else ""
     return CorruptLogError(
         f"{path} is damaged: {damage[0].describe()}{more}; "
-        f"`ballpit replay recover {path} FIXED.mcap` keeps what checks out", damage
+        f"`ballpit replay recover {path} FIXED.mcap` keeps the parts that check out, if any do", damage
     )
 
 

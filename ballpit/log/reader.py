@@ -106,8 +106,8 @@ class EpisodeReader:
         else:
             if not recover:
                 raise LogFormatError(
-                    f"{self.path} is truncated (no footer): open it with recover=True "
-                    f"or run `ballpit replay recover {self.path} FIXED.mcap`"
+                    f"{self.path} is truncated (no footer): `ballpit replay recover {self.path} FIXED.mcap` "
+                    "writes what it holds as a complete log (in Python: EpisodeReader(path, recover=True))"
                 )
             self._scan = integrity.scan(self.path)
             self._schemas, self._channels = self._scan.schemas, self._scan.channels

@@ -24,7 +24,7 @@ from ballpit.log import topics
 from ballpit.log import types as t
 from ballpit.log.reader import EpisodeReader
 from ballpit.log.versions import code_revision
-from ballpit.log.writer import EpisodeWriter
+from ballpit.log.writer import EpisodeWriter, whole_file
 from ballpit.replay.diff import TopicDiff, diff_topics
 from ballpit.stages.call import call_stage, recorded_scalars
 from ballpit.stages.resources import Resources
@@ -135,7 +135,7 @@ def rerun_stage(
     if missing:
         raise UserError(f"{source}: its {stage} record lacks the input {missing[0]!r}: it cannot be re-run")
     resources = resources or Resources(config)
-    with EpisodeWriter(out, log.card, config.to_json()) as w:
+    with whole_file(out) as partial, EpisodeWriter(partial, log.card, config.to_json()) as w:
         w.metadata("provenance", {
             "source": str(source), "source_sha256": file_sha256(source), "stage": stage,
             "overrides": json.dumps(full), "kind": "rerun",

@@ -20,6 +20,7 @@ import numpy as np
 from ballpit.errors import UserError
 from ballpit.log import topics
 from ballpit.log.reader import EpisodeReader
+from ballpit.log.writer import whole_file
 from ballpit.record.runner import EpisodeSpec, run_episode
 from ballpit.replay.rerun import episode_config, file_sha256
 from ballpit.stages import outputs
@@ -88,7 +89,8 @@ def resim(
             raise UserError(f"{grasp_from} has no grasp to take")
         replacements["grasping"] = lambda **_: grasp
         provenance.update(grasp_from=str(grasp_from), grasp_from_sha256=file_sha256(Path(grasp_from)))
-    summary = run_episode(spec_of(log), config, resources, out, replacements=replacements, metadata={"provenance": provenance})
+    with whole_file(out) as partial:
+        summary = run_episode(spec_of(log), config, resources, partial, replacements=replacements, metadata={"provenance": provenance})
     original = log.last(topics.OUTCOME)
     a, b = _joints(log), _joints(EpisodeReader(out))
     same = a.shape == b.shape and a.tobytes() == b.tobytes()
