@@ -2,7 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
+import os
 import re
+import shutil
+import socket
+import sys
 import tempfile
 import time
 from collections import defaultdict
@@ -23,13 +28,17 @@ from ballpit.replay.view.plots import log_energies, log_event_plots, log_joint_p
 from ballpit.replay.view.robot import home_series, initial_state, joint_series, log_robot, robot_meshes
 from ballpit.replay.view.robot_meshes import LinkMesh
 from ballpit.replay.view.scene import log_ball_pit, log_camera, log_clouds, log_contacts, log_events, log_grasp, log_objects
-from ballpit.replay.view.server import WebViewer, serve_web
+from ballpit.replay.view.server import WebViewer, rerun_binary, serve_web
 from ballpit.replay.view.text import log_text, outcome_markdown
 from ballpit.replay.view.verdict import Verdict, log_verdict, tracks, verdict_of
 
 CONTAINER_FALLBACK = (0.5, 0.0, 0.05)  # where events are drawn when the log has no container poses
 
 ViewMode = Literal["save", "serve", "spawn"]
+
+
+# Seconds the recording may take to reach its file and viewer once every episode is logged.
+FLUSH_TIMEOUT_S = 120.0
 
 
 @dataclass
@@ -73,30 +82,92 @@ def build_view(
                 for label, log, v in zip(_labels(logs, labels), logs, verdicts)]
     tmp = tempfile.TemporaryDirectory(prefix="ballpit-view-") if mode == "serve" and out_rrd is None else None
     rrd = Path(tmp.name) / "view.rrd" if tmp is not None else out_rrd
-    rec = rr.RecordingStream("ballpit")
-    # Wall-clock and call-count timelines say nothing about an episode: sim_time and step do.
-    rec.set_log_time_enabled(False)
-    rec.set_log_tick_enabled(False)
-    rec.set_sinks(*_sinks(mode, rrd, grpc_port or 9876), default_blueprint=view_blueprint(episodes, layout))
-    rec.send_recording_name(", ".join(ep.label for ep in episodes))
-    meshes = robot_meshes(cache_dir)
-    for log, ep, verdict in zip(logs, episodes, verdicts):
-        log_episode(rec, log, ep, verdict, meshes)
-    rec.flush()
-    rec.disconnect()
+    # Written beside its place and renamed into it once complete: a failure (a full disk) leaves
+    # no half recording, and an older one at that path (`--force`) stays until the new one is whole.
+    partial = rrd.with_name(f".{rrd.name}.partial") if rrd is not None else None
+    try:
+        if partial is not None:
+            partial.parent.mkdir(parents=True, exist_ok=True)
+            _check_space(partial.parent, paths)
+        rec = rr.RecordingStream("ballpit")
+        # Wall-clock and call-count timelines say nothing about an episode: sim_time and step do.
+        rec.set_log_time_enabled(False)
+        rec.set_log_tick_enabled(False)
+        try:
+            rec.set_sinks(*_sinks(rec, mode, partial, grpc_port or 9876), default_blueprint=view_blueprint(episodes, layout))
+        except RuntimeError as err:  # the SDK's file sink could not create its file
+            raise UserError(f"cannot write the recording {rrd}: {_first_line(err)}") from None
+        rec.send_recording_name(", ".join(ep.label for ep in episodes))
+        meshes = robot_meshes(cache_dir)
+        for log, ep, verdict in zip(logs, episodes, verdicts):
+            log_episode(rec, log, ep, verdict, meshes)
+        try:
+            # Bounded: a viewer that went away would otherwise hold the flush (and Ctrl-C) forever.
+            rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
+        except RuntimeError as err:  # the file sink's writer stopped (e.g. no space left), or the viewer
+            where = f"the recording {rrd}" if rrd is not None else "to the viewer"
+            raise UserError(f"cannot write {where}: {_first_line(err)}") from None
+        rec.disconnect()
+        if partial is not None and rrd is not None:
+            os.replace(partial, rrd)
+    except BaseException:
+        if partial is not None:
+            with contextlib.suppress(OSError):
+                partial.unlink(missing_ok=True)
+        if tmp is not None:
+            tmp.cleanup()
+        raise
     result = ViewResult(rrd, episodes, time.perf_counter() - start)
     if mode == "serve":
         result.viewer = serve_web(rrd, web_port=web_port, grpc_port=grpc_port, tmp=tmp)
     return result
 
 
-def _sinks(mode: ViewMode, rrd: Path | None, grpc_port: int) -> list:
+def _sinks(rec: rr.RecordingStream, mode: ViewMode, rrd: Path | None, grpc_port: int) -> list:
     """A file sink for the .rrd; for "spawn" also a native viewer, started here, to stream to."""
     sinks: list = [rr.FileSink(str(rrd))] if rrd is not None else []
     if mode == "spawn":
-        rr.spawn(port=grpc_port, connect=False)
+        if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+            raise UserError("--spawn opens the native viewer, which needs a display (DISPLAY and WAYLAND_DISPLAY are "
+                            "unset): use --serve-web, or --save OUT.rrd and open it elsewhere")
+        # `recording`: without it the SDK looks for a global recording, finds none, and starts
+        # nothing; the viewer binary is the one rerun-sdk ships (the venv's bin/ need not be on PATH).
+        try:
+            rr.spawn(port=grpc_port, connect=False, recording=rec, executable_path=rerun_binary())
+        except RuntimeError as err:
+            raise UserError(f"cannot start the native viewer: {_first_line(err)}") from None
+        if not _listening(grpc_port):  # it exited (no usable display, say): nothing would take the stream
+            raise UserError(f"the native viewer did not start (nothing listens on port {grpc_port}; its messages are "
+                            "above): use --serve-web, or --save OUT.rrd and open it elsewhere")
         sinks.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{grpc_port}/proxy"))
     return sinks
+
+
+# A recording takes about this many bytes per byte of the episode logs it shows (4.3 measured for
+# a default episode: its images and clouds go uncompressed into the .rrd).
+RRD_BYTES_PER_LOG_BYTE = 4.5
+
+
+def _check_space(folder: Path, logs: Sequence[Path]) -> None:
+    """Refuse a recording the disk has clearly no room for: the SDK's file sink, refused the
+    space from its first write, stops answering rather than failing (rerun-sdk 0.41)."""
+    need = RRD_BYTES_PER_LOG_BYTE * sum(Path(p).stat().st_size for p in logs)
+    free = shutil.disk_usage(folder).free
+    if free < need:
+        raise UserError(f"{folder} has {free / 1e6:.1f} MB free; a recording of these {len(logs)} log(s) takes about "
+                        f"{need / 1e6:.0f} MB: free some space or save it elsewhere")
+
+
+def _listening(port: int) -> bool:
+    try:
+        with socket.create_connection(("127.0.0.1", port), timeout=2.0):
+            return True
+    except OSError:
+        return False
+
+
+def _first_line(err: BaseException) -> str:
+    return next((line.strip() for line in str(err).splitlines() if line.strip()), type(err).__name__)
 
 
 def _labels(logs: Sequence[EpisodeReader], given: Sequence[str] | None) -> list[str]:

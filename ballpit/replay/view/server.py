@@ -99,6 +99,25 @@ def stop_on_signals() -> Iterator[None]:
             signal.signal(sig, handler)
 
 
+def check_ports_free(web_port: int | None, grpc_port: int | None) -> None:
+    """Refuse a port asked for that another program holds: the viewer would fail to bind the web
+    port while that program answers there, and its printed URL would be that program's."""
+    for port, flag in ((web_port, "--web-port"), (grpc_port, "--grpc-port")):
+        if port is not None and not port_free(port):
+            raise UserError(f"{flag} {port}: another program listens on 127.0.0.1:{port}: choose another port, or leave "
+                            f"{flag} out for a free one")
+
+
+def port_free(port: int) -> bool:
+    """Whether a server could bind 127.0.0.1:`port` now."""
+    with socket.socket() as s:
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+        return True
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -137,6 +156,7 @@ def serve_web(rrd: Path, *, web_port: int | None = None, grpc_port: int | None =
     Rerun's Python `serve_web_viewer` has no bind address, so this runs the viewer binary, whose
     `--bind` keeps the viewer and its gRPC proxy off other interfaces.
     """
+    check_ports_free(web_port, grpc_port)
     attempts = 1 if web_port is not None and grpc_port is not None else 3
     for attempt in range(1, attempts + 1):
         viewer = _start(rrd, web_port or free_port(), grpc_port or free_port())
