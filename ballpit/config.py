@@ -94,9 +94,14 @@ def build_config(data: dict[str, Any] | None = None) -> Config:
 def parse_value(text: str) -> Any:
     """An override's value as YAML reads it (`7`, `0.5`, `true`, `[0.5, 0, 0]`; else the text)."""
     try:
-        return yaml.safe_load(text) if text.strip() else ""
-    except yaml.YAMLError:
+        value = yaml.safe_load(text) if text.strip() else ""
+        json.dumps(value)  # plain data, as a config file must hold (`read_yaml`)
+        return value
+    except (yaml.YAMLError, TypeError):  # not YAML, or YAML's date or binary: the text itself
         return text
+    except (ValueError, RecursionError):
+        raise ConfigError(f"override value {text[:40]!r}{'...' if len(text) > 40 else ''} is not plain data "
+                          "(an alias that holds itself, or nesting too deep)") from None
 
 
 def apply_overrides(data: dict[str, Any], overrides: Iterable[str]) -> dict[str, Any]:
@@ -134,10 +139,14 @@ def read_yaml(path: str | Path) -> dict[str, Any]:
     path = Path(path)
     try:
         data = yaml.safe_load(path.read_text())
+        json.dumps(data)  # plain data: no alias that holds itself, no nesting past Python's recursion limit
     except FileNotFoundError:
         raise ConfigError(f"config file not found: {path}") from None
     except (OSError, UnicodeDecodeError) as err:
         raise ConfigError(f"cannot read config file {path}: {err}") from None
+    except (ValueError, TypeError, RecursionError):
+        raise ConfigError(f"config file {path} is not plain data: an alias that holds itself, a value that is "
+                          "not a string, number, list or mapping, or nesting too deep") from None
     except yaml.YAMLError as err:
         mark = getattr(err, "problem_mark", None)
         where = f" at line {mark.line + 1}" if mark else ""

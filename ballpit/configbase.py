@@ -30,7 +30,9 @@ def _numeric(annotation: Any) -> bool:
 class Section(BaseModel):
     """A config section. Fields carry their defaults and ranges (`Field(ge=..., le=...)`)."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
+    # allow_inf_nan=False: a NaN or an infinity is no setting (a NaN position passed every range
+    # check and crashed the episode it reached).
+    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True, allow_inf_nan=False)
 
     @field_validator("*", mode="before")
     @classmethod

@@ -118,7 +118,9 @@ def test_balanced_loading_raises_the_occupied_share(tmp_path):
 
 
 def test_an_empty_directory_is_refused(tmp_path):
-    with pytest.raises(ValueError, match="no shards"):
+    from ballpit.errors import UserError
+
+    with pytest.raises(UserError, match="no shards"):
         load_shapes(tmp_path)
 
 

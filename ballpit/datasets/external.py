@@ -100,12 +100,23 @@ def _urdf_mesh(path: Path) -> tuple[Path, np.ndarray]:
 
 
 def _read_mesh(path: Path) -> trimesh.Trimesh:
+    if path.suffix.lower() == ".obj" and path.is_file():
+        with open(path, "rb") as f:
+            head = f.read(4096)
+        if b"\x00" in head:  # trimesh reads any OBJ lines it finds, e.g. inside a renamed MCAP's attachment
+            raise ExternalMeshError(f"{path} is not a text OBJ file (it holds binary data)")
     try:
         mesh = trimesh.load(path, force="mesh", process=False)
-    except (OSError, ValueError) as err:
-        raise ExternalMeshError(f"cannot read mesh {path}: {err}") from None
-    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+        faces = np.asarray(mesh.faces) if isinstance(mesh, trimesh.Trimesh) else np.zeros((0, 3), dtype=np.int64)
+        count = len(mesh.vertices) if isinstance(mesh, trimesh.Trimesh) else 0
+    # A damaged or hand-edited file can fail anywhere in trimesh's parsers (a face naming a
+    # vertex that is not there raised IndexError): every such failure is this file's.
+    except Exception as err:  # noqa: BLE001
+        raise ExternalMeshError(f"cannot read mesh {path}: {type(err).__name__}: {err}") from None
+    if len(faces) == 0:
         raise ExternalMeshError(f"{path} holds no triangles")
+    if faces.min() < 0 or faces.max() >= count:
+        raise ExternalMeshError(f"{path}: a face names vertex {int(faces.max()) + 1} of a file with {count} vertices")
     return mesh
 
 

@@ -3,7 +3,7 @@
 from typing import Literal
 
 import numpy as np
-from pydantic import Field
+from pydantic import Field, field_validator
 
 from ballpit.configbase import Section
 from ballpit.pipeline.robot import READY
@@ -67,6 +67,13 @@ class WorldConfig(Section):
     lateral_friction: Literal["dynamic", "static"] = "dynamic"
     robot_home: Vec7 = READY
     gripper_force: float = Field(40.0, gt=0.0, le=140.0)
+
+    @field_validator("yaw_range_deg", "ball_drop_height_range")
+    @classmethod
+    def _range_ordered(cls, value: tuple[float, float]) -> tuple[float, float]:
+        if value[0] > value[1]:
+            raise ValueError(f"the range [{value[0]:g}, {value[1]:g}] runs backwards: give [low, high]")
+        return value
 
 
 def in_ball_pit(positions: np.ndarray, config: WorldConfig) -> np.ndarray:

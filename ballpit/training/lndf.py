@@ -31,6 +31,7 @@ import csv
 import json
 import math
 import os
+import pickle
 import signal
 import sys
 import threading
@@ -226,10 +227,15 @@ def _resume(model: LNDF, optimiser: torch.optim.Optimizer, out_dir: Path) -> tup
     path = out_dir / CHECKPOINT
     if not path.exists():
         return 0, []
-    state = torch.load(path, weights_only=True)
-    model.load_state_dict(state["model"])
-    optimiser.load_state_dict(state["optimiser"])
-    return int(state["step"]), [dict(zip(state["history_keys"], row)) for row in state["history"]]
+    try:
+        state = torch.load(path, weights_only=True)
+        model.load_state_dict(state["model"])
+        optimiser.load_state_dict(state["optimiser"])
+        return int(state["step"]), [dict(zip(state["history_keys"], row)) for row in state["history"]]
+    except (OSError, RuntimeError, EOFError, KeyError, TypeError, ValueError, pickle.UnpicklingError) as err:
+        # kept as it is: the user decides whether to restore it or start over
+        raise UserError(f"{path}: the checkpoint cannot be resumed from ({type(err).__name__}: {_first_line(err)}); "
+                        f"move it away to train {out_dir} from the start") from None
 
 
 def _checkpoint(model: LNDF, optimiser: torch.optim.Optimizer, step: int, history: list[dict[str, float]], out_dir: Path) -> None:
@@ -278,8 +284,22 @@ def recipe_of(
         "cloud_points": cloud_points,
         "query_points": query_points,
         "balanced": balanced,
-        "data": {"manifest": json.loads(manifest.read_text()) if manifest.exists() else None, "sha256": shapes_sha256(data_dir)},
+        "data": {"manifest": _manifest(manifest), "sha256": shapes_sha256(data_dir)},
     }
+
+
+def _manifest(path: Path) -> Any:
+    if not path.exists():
+        return None
+    try:
+        return json.loads(path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise UserError(f"{path}: not valid JSON ({err}); build the data set again with "
+                        f"`ballpit datasets shapes --out {path.parent}`") from None
+
+
+def _first_line(err: BaseException) -> str:
+    return next((line.strip() for line in str(err).splitlines() if line.strip()), "")
 
 
 def _differences(old: Any, new: Any, prefix: str = "") -> list[str]:

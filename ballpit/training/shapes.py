@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import zipfile
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
@@ -36,6 +37,7 @@ from tqdm import tqdm
 from ballpit.datasets.containers import CLASSES, Container
 from ballpit.datasets.npz import write_npz
 from ballpit.datasets.splits import split_container
+from ballpit.errors import UserError
 from ballpit.record.cameras import extrinsics, intrinsics
 from ballpit.record.config import CameraConfig, CamerasConfig, WorldConfig
 from ballpit.training.synthetic import OccupancySample
@@ -280,8 +282,12 @@ def load_shapes(
     thin parts (handles) weigh little in the loss."""
     samples = []
     for path in sorted(data_dir.glob("shard-*[0-9].npz")):
-        with np.load(path) as shard:
-            cloud, points, occupancy = shard["cloud"], shard["points"], shard["occupancy"]
+        try:
+            with np.load(path) as shard:
+                cloud, points, occupancy = shard["cloud"], shard["points"], shard["occupancy"]
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as err:  # cut, damaged, not a shard
+            raise UserError(f"{path}: not a readable shard ({type(err).__name__}: {err}); build the data set again "
+                            f"with `ballpit datasets shapes --out {data_dir}`") from None
         if cloud_points is not None:
             cloud = cloud[:, :cloud_points]
         if query_points is not None and balanced:
@@ -294,7 +300,7 @@ def load_shapes(
             points, occupancy = points[:, keep], occupancy[:, keep]
         samples += [OccupancySample(*row) for row in zip(cloud, points, occupancy)]
     if not samples:
-        raise ValueError(f"no shards in {data_dir} (build them with `ballpit datasets shapes`)")
+        raise UserError(f"no shards in {data_dir} (build them with `ballpit datasets shapes --out {data_dir}`)")
     return samples
 
 
