@@ -113,7 +113,11 @@ def compare_runs(run_a: str | Path, run_b: str | Path, *, workers: int = 1) -> C
         if table.empty:
             raise UserError(f"{run}: no episode logs (*.mcap) found")
         tables.append(table)
-    return compare_tables(tables[0], tables[1], Path(run_a), Path(run_b))
+    result = compare_tables(tables[0], tables[1], Path(run_a), Path(run_b))
+    if result.pairs.empty:  # nothing to count: a report of NaN changes says nothing
+        raise UserError(f"no episode of {run_b} pairs with one of {run_a} (by episode id, or a what-if's source "
+                        "episode): compare a run with a what-if or a re-run of it, or two runs of the same seed")
+    return result
 
 
 def _percent(x: float) -> str:

@@ -2,7 +2,8 @@
 module each here.
 
 Errors the user can act on (`ballpit.errors.UserError`) are printed on one line and exit with
-status 2. Anything else is a bug: it is said on one line too, with the file its traceback was
+status 2; so are the operating system's refusals (`OSError`: a full disk, a read-only or missing
+directory, a name too long, no permission), which say which file and why. Anything else is a bug: it is said on one line too, with the file its traceback was
 written to (exit status 1), so that no traceback reaches a user and none is lost;
 `BALLPIT_TRACEBACK=1` lets it propagate instead, for a debugger.
 """
@@ -63,6 +64,11 @@ def main(argv: list[str] | None = None) -> None:
     except UserError as err:
         typer.echo(f"ballpit: error: {err}", err=True)
         sys.exit(err.exit_code)
+    except OSError as err:  # the system refused a file operation: the user can act on it
+        if os.environ.get("BALLPIT_TRACEBACK"):
+            raise
+        typer.echo(f"ballpit: error: {os_error_message(err)}", err=True)
+        sys.exit(UserError.exit_code)
     except Exception as err:  # noqa: BLE001 (a bug: one line and a file, never a traceback on screen)
         if os.environ.get("BALLPIT_TRACEBACK"):
             raise
@@ -75,6 +81,13 @@ def main(argv: list[str] | None = None) -> None:
         typer.echo("ballpit: interrupted", err=True)
     if code:
         sys.exit(code)
+
+
+def os_error_message(err: OSError) -> str:
+    """One line for an operating-system error: the file(s) it names and the system's reason."""
+    reason = err.strerror or str(err) or type(err).__name__
+    names = [str(n) for n in (err.filename, err.filename2) if n is not None]
+    return f"{' -> '.join(names)}: {reason}" if names else reason
 
 
 def _save_traceback(argv: list[str]) -> Path:

@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from ballpit.cli.common import Force
+from ballpit.cli.common import Force, check_output
 from ballpit.errors import UserError
 
 app = typer.Typer(help="Failure-mode analysis of recorded runs (pandas).", no_args_is_help=True)
@@ -35,6 +35,9 @@ def analysis_table(
             raise UserError(f"--out {out} is a directory: give a .parquet or .csv file name")
         if out.exists() and not force:
             raise UserError(f"{out} exists already: choose another --out, or --force to overwrite it")
+        check_output(out, "--out")
+        if out.name in ("index.parquet", "run.json") and (out.parent / "run.json").exists():
+            raise UserError(f"--out {out} is a run's own {out.name} (what `evaluate` and `replay` read): choose another name")
     paths = log_paths(run)
     if not paths:
         raise UserError(f"{run}: no episode logs (*.mcap) found")
@@ -79,6 +82,7 @@ def analysis_report(
         raise UserError(f"{run} is a file, not a run directory: a report is of a run (`ballpit analysis table {run}` reads one log)")
     if not run.is_dir():
         raise UserError(f"{run}: no such run directory")
+    check_output(out, "--out", directory=True)
     check_report_dir(out, overwrite=force)
     typer.echo(f"report: {write_report(run, out, workers=workers, overwrite=force)}")
 
@@ -102,6 +106,7 @@ def analysis_compare(
 
     if out.exists() and not out.is_dir():
         raise UserError(f"--out {out} is a file: give a directory for the comparison")
+    check_output(out, "--out", directory=True)
     if (out / "report.md").exists() and not force:
         raise UserError(f"{out} holds a comparison already: choose another --out, or --force to overwrite it")
     result = compare_runs(run_a, run_b, workers=workers)

@@ -1,8 +1,10 @@
-"""What the sub-commands share: the option types of config files and overrides, and how a flag
-and a config key that say the same thing are reconciled (they must agree)."""
+"""What the sub-commands share: the option types of config files and overrides, how a flag
+and a config key that say the same thing are reconciled (they must agree), and the check of an
+output path before anything is computed."""
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Annotated, Any
@@ -51,6 +53,10 @@ def refuse_disagreement(given: dict[str, tuple[Any, str]], key: str, value: Any,
         raise UserError(f"{flag} and {given[key][1]} disagree ({key}): give one of them")
 
 
+# What a run sets for each of its episodes, and a re-simulation takes from the recorded one.
+PER_EPISODE = ("world.object_class", "world.object_instance")
+
+
 def refuse_keys(given: dict[str, tuple[Any, str]], keys: Iterable[str], why: str) -> None:
     """Refuse config keys that the command sets itself (silently overridden otherwise)."""
     for key in keys:
@@ -64,6 +70,8 @@ def setting(words: dict[str, str], key: str, flag: str, given, kind: type = str)
     if key not in words:
         return given
     word = words[key]
+    if not word.strip():  # `executor=` is no choice of executor, not the default one
+        raise UserError(f"{key}=: give a value (or leave {key} out for the default)")
     try:
         value = kind(word)
     except ValueError:
@@ -86,3 +94,45 @@ def split_settings(args: list[str], keys: set[str], what: str) -> tuple[dict[str
         else:
             overrides.append(arg)
     return settings, overrides
+
+
+def check_output(path: Path, flag: str, *, directory: bool = False) -> None:
+    """Refuse, on one line, an output path the command could not create: one under a file, in a
+    folder that cannot be written (read-only file system, no permission), or with a name longer
+    than the file system takes. Whether an existing output may be reused or overwritten is the
+    command's to say; this checks only that the path can be made. (A disk that fills up while
+    writing is the top-level `OSError` handler's: `ballpit.cli.main`.)"""
+    try:
+        _check_output(path, flag, directory)
+    except OSError as err:  # e.g. a name too long to even look up
+        raise UserError(f"{flag} {path}: {err.strerror or err}") from None
+
+
+def _check_output(path: Path, flag: str, directory: bool) -> None:
+    what = "folder" if directory else "file"
+    if path.exists():
+        if directory and not path.is_dir():
+            raise UserError(f"{flag} {path} is a file: give a folder")
+        if not directory and path.is_dir():
+            raise UserError(f"{flag} {path} is a folder: give a file name")
+        # written in: the output folder itself, or an existing file's folder
+        writable_in, missing = (path if path.is_dir() else path.parent), []
+    else:
+        ancestor, missing = path, []
+        while not ancestor.exists() and ancestor.parent != ancestor:  # the nearest existing path above
+            missing.append(ancestor.name)
+            ancestor = ancestor.parent
+        if not ancestor.is_dir():
+            raise UserError(f"{flag} {path}: {ancestor} is a file, not a folder, so no {what} can be made under it")
+        writable_in = ancestor
+    if not os.access(writable_in, os.W_OK | os.X_OK):
+        raise UserError(f"{flag} {path}: cannot write in {writable_in} (a read-only file system, or no permission)")
+    if missing:
+        try:
+            longest = int(os.pathconf(writable_in, "PC_NAME_MAX"))
+        except (OSError, ValueError):
+            longest = 255
+        for name in missing:
+            if len(os.fsencode(name)) > longest:
+                raise UserError(f"{flag} {path}: a name of {len(os.fsencode(name))} bytes is longer than the "
+                                f"{longest} this file system takes")

@@ -16,10 +16,12 @@ from typing import Annotated
 import typer
 
 from ballpit.cli.common import (
+    PER_EPISODE,
     ConfigFiles,
     ExecutorKind,
     Overrides,
     RayAddress,
+    check_output,
     given_keys,
     refuse_disagreement,
     refuse_keys,
@@ -32,7 +34,6 @@ app = typer.Typer(help="Record episodes: evaluations and scripted demonstrations
 
 
 MAIN_CLASSES = ("mug", "basket", "bowl")
-PER_EPISODE = ("world.object_class", "world.object_instance")  # what a run sets for each of its episodes
 
 
 def _run_config(config: list[Path], overrides: list[str]):
@@ -105,6 +106,7 @@ def record_eval(
     """Record evaluation episodes on held-out instances; resumes an interrupted run."""
     from ballpit.record.run import eval_specs, record_run
 
+    check_output(out, "--out", directory=True)
     cfg = _run_config(config or [], overrides or [])
     index = record_run(out, cfg, eval_specs(object_class, episodes, seed, split=cfg.world.object_split), on_plan=_say_plan)
     _print_outcomes(out, index)
@@ -125,6 +127,9 @@ def record_demos_cmd(
     if n is not None:
         refuse_disagreement(given_keys(config or [], overrides), "demo.num_demos", n, f"--n {n}")
         overrides = [*overrides, f"demo.num_demos={n}"]
+    check_output(out, "--out", directory=True)
+    if (out / "run.json").exists():  # its demo logs would join that run's episodes
+        raise UserError(f"--out {out} is an evaluation run: give the demos a folder of their own")
     cfg = load_config(config or [], overrides)
     path, kept, attempts = record_demos(out, cfg)
     typer.echo(f"{kept} of {attempts} attempts held; demo set: {path} (use it with grasping.demos={path})")
@@ -150,7 +155,8 @@ def evaluate(
     from ballpit.record.executors import make_executor
 
     words, overrides = split_settings(args or [], EVALUATION_KEYS, "evaluation")
-    class_list = [c for c in (setting(words, "classes", "--classes", classes) or "mug,basket,bowl").split(",") if c]
+    named = setting(words, "classes", "--classes", classes)
+    class_list = [c for c in ("mug,basket,bowl" if named is None else named).split(",") if c]  # "" names none: refused below
     n = setting(words, "episodes", "--episodes", episodes, int)
     run_seed = setting(words, "seed", "--seed", seed, int)
     kind = setting(words, "executor", "--executor", executor) or "process"
@@ -159,6 +165,7 @@ def evaluate(
     n, run_seed = 100 if n is None else n, 0 if run_seed is None else run_seed
     if not class_list:
         raise UserError("classes: name at least one class")
+    check_output(out, "--out", directory=True)
     cfg = _run_config(config or [], overrides)
     # before the heavy imports below (the simulator, torch, open3d): a wrong executor setting is refused at once
     run_executor = make_executor(kind, workers, ray)

@@ -7,7 +7,18 @@ from typing import Annotated
 
 import typer
 
-from ballpit.cli.common import ExecutorKind, Force, Overrides, RayAddress, setting, split_settings
+from ballpit.cli.common import (
+    PER_EPISODE,
+    ExecutorKind,
+    Force,
+    Overrides,
+    RayAddress,
+    check_output,
+    given_keys,
+    refuse_keys,
+    setting,
+    split_settings,
+)
 from ballpit.errors import UserError
 
 app = typer.Typer(help="Inspect, recover, view and re-run recorded episode logs.", no_args_is_help=True)
@@ -55,6 +66,7 @@ def replay_recover(
     """Write a valid, complete log holding every message of the broken file's completed chunks."""
     from ballpit.log.recover import recover
 
+    check_output(fixed, "OUT")
     report = recover(broken, fixed)
     for damage in report.dropped:
         typer.echo(f"dropped: {damage.describe()}")
@@ -99,8 +111,8 @@ def replay_view(
     mode: Annotated[str | None, typer.Option("--mode", help="Only failures of this primary failure mode (alone: --failed too).")] = None,
     object_class: Annotated[str | None, typer.Option("--class", help="Only episodes of this object class.")] = None,
     max_episodes: Annotated[int, typer.Option(min=1, help="The most episodes one recording shows.")] = MAX_VIEWED,
-    web_port: Annotated[int | None, typer.Option(help="Port of the web viewer (with --serve-web; default: a free one).")] = None,
-    grpc_port: Annotated[int | None, typer.Option(help="Port of the viewer's gRPC proxy (default: a free one; 9876 with --spawn).")] = None,
+    web_port: Annotated[int | None, typer.Option(min=1, max=65535, help="Port of the web viewer (with --serve-web; default: a free one).")] = None,
+    grpc_port: Annotated[int | None, typer.Option(min=1, max=65535, help="Port of the viewer's gRPC proxy (default: a free one; 9876 with --spawn).")] = None,
     force: Force = False,
 ) -> None:
     """Build a Rerun recording of episode logs with a blueprint: cameras, 3-D scene, plots, text,
@@ -114,15 +126,23 @@ def replay_view(
         raise UserError(f"unknown layout {layout!r}: auto, single, side_by_side or tabs")
     if save is not None:
         _check_new_file(save, force, "--save")
+        check_output(save, "--save")
     from ballpit.log.reader import EpisodeReader
     from ballpit.replay.view import build_view
     from ballpit.replay.view.server import stop_on_signals
 
     logs, chosen = _run_selection(paths, failed, all_, episodes, mode, object_class, max_episodes)
+    if serve_web:  # before the recording is made: a busy port would serve another program's page
+        from ballpit.replay.view.server import check_ports_free
+
+        check_ports_free(web_port, grpc_port)
+    if save is not None and save.exists() and any(save.samefile(log) for log in logs if Path(log).exists()):
+        raise UserError(f"--save {save} is one of the logs viewed: give the recording another name")
+    if layout == "single" and len(logs) > 1:
+        raise UserError(f"--layout single shows one episode, and {len(logs)} were given: choose auto, side_by_side or tabs")
     for path in logs:  # every log checked before anything is written
         EpisodeReader(path, recover=True)
-    if save is not None and save.exists():
-        save.unlink()  # --force: the old recording goes only once every log has been opened
+    # --force: the old recording is replaced only once the new one is complete (`build_view`)
     mode_ = "serve" if serve_web else "spawn" if spawn else "save"
     with stop_on_signals():  # SIGTERM, SIGHUP: the web viewer is stopped and its files removed, as on Ctrl-C
         result = build_view(logs, save, mode_, layout=layout, web_port=web_port, grpc_port=grpc_port)  # type: ignore[arg-type]
@@ -170,6 +190,7 @@ def replay_rerun(
             raise UserError("with a run directory, say which episodes: --failed or --all")
         if out is not None and out.exists() and not out.is_dir():
             raise UserError(f"--out {out} is a file: give a directory for the derived logs of a run")
+        check_output(out or source / f"rerun-{stage}", "--out", directory=True)
         from ballpit.analysis.select import Selection, select_episodes
         from ballpit.analysis.table import log_paths
         from ballpit.replay.rerun import rerun_batch
@@ -190,6 +211,7 @@ def replay_rerun(
     if out is None:
         raise UserError("say where the derived log goes: --out NEW.mcap")
     _check_new_file(out, False, "--out")
+    check_output(out, "--out")
     from ballpit.log.reader import EpisodeReader
 
     EpisodeReader(source)  # a missing or damaged log is refused before the models load
@@ -209,6 +231,8 @@ def replay_resim(
     """Re-simulate an episode from its log (same scene), optionally re-configured or with another
     log's grasp, and compare outcome and joint trajectory with the original."""
     _check_new_file(out, False, "--out")
+    check_output(out, "--out")
+    refuse_keys(given_keys([], overrides or []), PER_EPISODE, "comes from the recorded episode: resim re-simulates its scene")
     from ballpit.config import apply_overrides, as_recorded, build_config
     from ballpit.log.reader import EpisodeReader
     from ballpit.stages.preflight import check_files
@@ -252,11 +276,16 @@ def replay_whatif(
     from ballpit.analysis.select import Selection, selection
     from ballpit.record.executors import make_executor
 
+    check_output(out, "--out", directory=True)
     settings, overrides = split_settings(args or [], WHATIF_SETTINGS, "what-if")
-    chosen = selection(failed, all_, episodes, mode, object_class) if (failed or episodes or mode or all_) else Selection("all", object_class=object_class)
+    refuse_keys(given_keys([], overrides), PER_EPISODE, "comes from each recorded episode: a what-if re-simulates its scene")
+    chosen = (selection(failed, all_, episodes, mode, object_class) if (failed or episodes is not None or mode or all_)
+              else Selection("all", object_class=object_class))  # --episodes "" names none: refused there
     run_executor = make_executor(setting(settings, "executor", "--executor", executor) or "process",
                                  setting(settings, "workers", "--workers", workers, int),
                                  setting(settings, "ray_address", "--ray-address", ray_address))
+    if (source / "episodes").is_dir() and out.resolve().is_relative_to(source.resolve()):  # a run nested in its source's files
+        raise UserError(f"--out {out} lies inside the source run {source}: give the what-if a folder of its own")
     from ballpit.replay.whatif import summary_lines, whatif_run
 
     takes = {stage: run for stage, run in (("grasping", grasp_from), ("perception", perception_from)) if run is not None}

@@ -8,7 +8,7 @@ from typing import Annotated
 
 import typer
 
-from ballpit.cli.common import ConfigFiles, Overrides
+from ballpit.cli.common import ConfigFiles, Overrides, check_output
 from ballpit.errors import UserError
 
 datasets_app = typer.Typer(help="Data sets: the occupancy training shapes; container meshes.", no_args_is_help=True)
@@ -33,6 +33,7 @@ def datasets_shapes(
 
     if out.exists() and not out.is_dir():
         raise UserError(f"--out {out} is a file: give a directory for the shards")
+    check_output(out, "--out", directory=True)
     try:
         shards = build_shapes(out, count, seed, workers, ShapesSettings(object_sizes=sizes), progress=True)
     except ValueError as err:
@@ -54,6 +55,8 @@ def datasets_inspect(
 
     if save is not None and save.exists():
         raise UserError(f"{save} exists: choose another --save path")
+    if save is not None:
+        check_output(save, "--save")
     cfg = load_config(config or [], [f"world.object_mesh={mesh}", *(overrides or [])])
     report = inspect_mesh(cfg)
     for line in report.lines():
@@ -77,6 +80,7 @@ def train_lndf_cmd(
         raise UserError(f"{data}: no training shapes here: make them with `ballpit datasets shapes --out {data}`")
     if out.exists() and not out.is_dir():
         raise UserError(f"--out {out} is a file: give a directory for the training")
+    check_output(out, "--out", directory=True)
     from ballpit.training.lndf import SHIPPED_RECIPE, train_lndf
 
     settings = replace(SHIPPED_RECIPE, steps=steps or SHIPPED_RECIPE.steps, checkpoint_every=checkpoint_every or SHIPPED_RECIPE.checkpoint_every)

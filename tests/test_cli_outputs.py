@@ -1,0 +1,308 @@
+"""Outputs the system refuses, and inputs damaged in ways no writer of ours makes: one line, exit
+status 2, and no half-written or lost file (found by an adversarial sweep of every command in
+session 18: each of these was an "internal error" before).
+
+Read-only folders are simulated by `os.access` answering no (root writes anywhere, so a real
+chmod proves nothing on CI machines that run as root); a full disk by the writer raising the
+system's ENOSPC; everything else is real: files under files, names too long for the file system,
+YAML aliases that hold themselves, shards cut short, a checkpoint cut short.
+"""
+
+from __future__ import annotations
+
+import errno
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import refused, snapshot, write_episode
+
+LONG = "a" * 300 + ".mcap"  # past every common file system's 255-byte name limit
+
+
+@pytest.fixture(scope="module")
+def episode(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("logs") / "ep.mcap"
+    write_episode(path, np.random.default_rng(0)).close()
+    return path
+
+
+@pytest.fixture
+def cut(episode, tmp_path) -> Path:
+    """A copy of a real log cut short, as a killed writer leaves it."""
+    data = episode.read_bytes()
+    path = tmp_path / "cut.mcap"
+    path.write_bytes(data[: len(data) * 2 // 3])
+    return path
+
+
+def _commands(episode: Path, out: str) -> list[list[str]]:
+    return [
+        ["replay", "recover", str(episode), out],
+        ["replay", "view", str(episode), "--save", out],
+        ["analysis", "table", str(episode.parent), "--out", out],
+        ["replay", "rerun", "kinematics", str(episode), "--out", out],
+    ]
+
+
+@pytest.mark.parametrize("k", range(4))
+def test_an_output_under_a_file_is_refused(cli, episode, tmp_path, k):
+    blocker = tmp_path / "notes.txt"
+    blocker.write_text("mine")
+    out = str(blocker / ("x.parquet" if k == 2 else "x.mcap"))
+    before = snapshot(tmp_path, episode)
+    refused(cli(*_commands(episode, out)[k]), "notes.txt is a file, not a folder")
+    assert snapshot(tmp_path, episode) == before
+
+
+@pytest.mark.parametrize("k", [0, 1, 3])
+def test_a_name_too_long_is_refused(cli, episode, tmp_path, k):
+    before = snapshot(tmp_path)
+    result = cli(*_commands(episode, str(tmp_path / LONG))[k])
+    refused(result)
+    assert "longer than" in result.err or "too long" in result.err.lower()
+    assert snapshot(tmp_path) == before
+
+
+@pytest.mark.parametrize("command", [
+    ["replay", "recover", "{ep}", "{ro}/x.mcap"],
+    ["replay", "view", "{ep}", "--save", "{ro}/x.rrd"],
+    ["analysis", "table", "{logs}", "--out", "{ro}/x.parquet"],
+    ["analysis", "report", "{logs}", "--out", "{ro}/report"],
+    ["record", "eval", "--object", "mug", "--out", "{ro}/run"],
+    ["evaluate", "classes=mug", "episodes=1", "--out", "{ro}/run"],
+    ["datasets", "shapes", "--out", "{ro}/shapes"],
+    ["replay", "whatif", "{logs}", "--out", "{ro}/whatif"],
+])
+def test_an_output_in_a_folder_that_cannot_be_written_is_refused(cli, episode, tmp_path, monkeypatch, command):
+    ro = tmp_path / "readonly"
+    ro.mkdir()
+    real_access = os.access
+    monkeypatch.setattr(os, "access", lambda p, mode, **kw: False if Path(p) == ro else real_access(p, mode, **kw))
+    before = snapshot(tmp_path)
+    args = [a.format(ep=episode, ro=ro, logs=episode.parent) for a in command]
+    refused(cli(*args), f"cannot write in {ro}")
+    assert snapshot(tmp_path) == before
+
+
+def test_a_full_disk_during_recover_leaves_no_half_file_and_names_it(cli, cut, tmp_path, monkeypatch):
+    from mcap.writer import Writer
+
+    def no_space(self):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(Writer, "finish", no_space)
+    out = tmp_path / "fixed.mcap"
+    refused(cli("replay", "recover", cut, out), f"{out}: No space left on device")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cut.mcap"]
+
+
+def test_any_oserror_is_one_line_naming_the_file(cli, episode, tmp_path, monkeypatch):
+    """The top-level handler: the system's refusal is the user's to act on, not a bug."""
+    import ballpit.log.recover as recover_module
+
+    def refuse(broken, fixed):
+        raise PermissionError(errno.EACCES, os.strerror(errno.EACCES), str(fixed))
+
+    monkeypatch.setattr(recover_module, "recover", refuse)
+    refused(cli("replay", "recover", episode, tmp_path / "x.mcap"), "x.mcap: Permission denied")
+
+
+def test_view_force_keeps_the_old_recording_when_the_new_one_cannot_be_made(cli, episode, tmp_path, monkeypatch):
+    import ballpit.replay.view.recording as recording
+
+    old = tmp_path / "view.rrd"
+    old.write_bytes(b"an older recording")
+    monkeypatch.setattr(recording, "RRD_BYTES_PER_LOG_BYTE", 1e12)  # no disk has room for it
+    refused(cli("replay", "view", episode, "--save", old, "--force"), "MB free", "free some space")
+    assert old.read_bytes() == b"an older recording"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["view.rrd"]
+
+
+def test_view_writes_the_recording_whole_or_not_at_all(cli, episode, tmp_path):
+    out = tmp_path / "deeper" / "view.rrd"  # folders are made, as for every other output
+    result = cli("replay", "view", episode, "--save", out)
+    assert result.code == 0, result.err
+    assert out.stat().st_size > 0
+    assert sorted(p.name for p in out.parent.iterdir()) == ["view.rrd"]  # no partial file beside it
+
+
+def test_view_single_layout_with_two_logs_is_refused(cli, episode, tmp_path):
+    refused(cli("replay", "view", episode, episode, "--layout", "single", "--save", tmp_path / "v.rrd"), "--layout single shows one episode")
+    assert not any(tmp_path.iterdir())
+
+
+def test_spawn_without_a_display_is_refused_at_once(cli, episode, monkeypatch):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    monkeypatch.setattr("sys.platform", "linux")
+    refused(cli("replay", "view", episode, "--spawn"), "needs a display", "--serve-web")
+
+
+@pytest.mark.parametrize("text", ["a: &a [*a]\n", "world:\n  num_balls: " + "[" * 2000 + "]" * 2000 + "\n"])
+def test_config_files_that_are_not_plain_data_are_refused(cli, tmp_path, text):
+    path = tmp_path / "c.yaml"
+    path.write_text(text)
+    refused(cli("config", "show", "-c", path), "is not plain data")
+
+
+def test_an_override_nested_too_deep_is_refused(cli):
+    refused(cli("config", "show", "world.num_balls=" + "[" * 3000), "is not plain data")
+
+
+def test_a_date_override_is_read_as_text(cli):
+    refused(cli("config", "show", "world.num_balls=2020-01-01"), "world.num_balls", "got '2020-01-01'")
+
+
+@pytest.fixture(scope="module")
+def shapes(tmp_path_factory) -> Path:
+    from ballpit.training.shapes import build_shapes
+
+    out = tmp_path_factory.mktemp("data") / "shapes"
+    build_shapes(out, count=2, seed=0)
+    return out
+
+
+def test_damaged_training_data_is_named(cli, shapes, tmp_path):
+    data = tmp_path / "data"
+    shutil.copytree(shapes, data)
+    shard = sorted(data.glob("shard-*.npz"))[0]
+    shard.write_bytes(shard.read_bytes()[:100])
+    refused(cli("train", "lndf", "--data", data, "--out", tmp_path / "t", "--steps", "1"), shard.name, "not a readable shard")
+    (data / "manifest.json").write_text("{not json")
+    refused(cli("train", "lndf", "--data", data, "--out", tmp_path / "t2", "--steps", "1"), "manifest.json: not valid JSON")
+    for s in data.glob("shard-*.npz"):
+        s.unlink()
+    (data / "manifest.json").write_text((shapes / "manifest.json").read_text())
+    refused(cli("train", "lndf", "--data", data, "--out", tmp_path / "t3", "--steps", "1"), "no shards in")
+
+
+def test_a_checkpoint_cut_short_is_named_and_kept(cli, shapes, tmp_path):
+    out = tmp_path / "train"
+    first = cli("train", "lndf", "--data", shapes, "--out", out, "--steps", "2", "--checkpoint-every", "1")
+    assert first.code == 0, first.err
+    checkpoint = out / "checkpoint.pt"
+    checkpoint.write_bytes(checkpoint.read_bytes()[:1000])
+    kept = checkpoint.read_bytes()
+    refused(cli("train", "lndf", "--data", shapes, "--out", out, "--steps", "2", "--checkpoint-every", "1"),
+            "checkpoint.pt: the checkpoint cannot be resumed from", "move it away")
+    assert checkpoint.read_bytes() == kept
+
+
+@pytest.mark.parametrize("text", ["v 0 0 0\nf 1 2 99\n", "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3 4 5 x\n", "\x00\xff garbage"])
+def test_a_mesh_file_trimesh_cannot_read_is_named(cli, tmp_path, text):
+    mesh = tmp_path / "m.obj"
+    mesh.write_text(text)
+    refused(cli("datasets", "inspect", mesh), "m.obj")
+
+
+def test_view_save_naming_a_viewed_log_is_refused_even_with_force(cli, episode, tmp_path):
+    log = tmp_path / "self.mcap"
+    shutil.copy(episode, log)
+    before = snapshot(tmp_path)
+    refused(cli("replay", "view", log, "--save", log, "--force"), "is one of the logs viewed")
+    assert snapshot(tmp_path) == before
+
+
+def test_a_failed_derived_log_leaves_nothing_under_its_name(tmp_path):
+    from ballpit.log.writer import whole_file
+
+    out = tmp_path / "derived.mcap"
+    with pytest.raises(OSError, match="derived.mcap"), whole_file(out) as partial:
+        partial.write_bytes(b"half")
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+    assert not any(tmp_path.iterdir())
+    with whole_file(out) as partial:
+        partial.write_bytes(b"whole")
+    assert out.read_bytes() == b"whole" and sorted(p.name for p in tmp_path.iterdir()) == ["derived.mcap"]
+
+
+@pytest.mark.parametrize("command,message", [
+    (["evaluate", "--classes", "", "--out", "{tmp}/run"], "classes: name at least one class"),
+    (["evaluate", "classes=mug", "executor=", "--out", "{tmp}/run"], "executor=: give a value"),
+    (["replay", "whatif", "{logs}", "--episodes", "", "--out", "{tmp}/w"], "--episodes: give episode ids"),
+])
+def test_empty_values_are_refused_not_taken_for_the_default(cli, episode, tmp_path, command, message):
+    refused(cli(*(a.format(tmp=tmp_path, logs=episode.parent) for a in command)), message)
+    assert not any(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("override", ["world.container_position=[.nan,0,0]", "episode.duration_s=.inf", "world.object_scale=-.inf"])
+def test_nan_and_infinity_are_no_settings(cli, override):
+    refused(cli("config", "show", override), "finite number")
+
+
+@pytest.mark.parametrize("command", [
+    ["replay", "resim", "{ep}", "world.object_class=bowl", "--out", "{tmp}/r.mcap"],
+    ["replay", "whatif", "{logs}", "world.object_instance=3", "--out", "{tmp}/w"],
+])
+def test_a_resimulation_refuses_keys_its_recorded_scene_fixes(cli, episode, tmp_path, command):
+    """They were silently ignored: the scene comes from the log."""
+    refused(cli(*(a.format(ep=episode, logs=episode.parent, tmp=tmp_path) for a in command)), "comes from")
+    assert not any(tmp_path.iterdir())
+
+
+def test_serve_web_on_a_port_another_program_holds_is_refused_before_anything(cli, episode, tmp_path):
+    import socket
+
+    with socket.socket() as holder:
+        holder.bind(("127.0.0.1", 0))
+        holder.listen()
+        port = holder.getsockname()[1]
+        refused(cli("replay", "view", episode, "--serve-web", "--web-port", port, "--save", tmp_path / "v.rrd"),
+                f"--web-port {port}: another program listens")
+    assert not any(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("port", ["0", "-1", "70000"])
+def test_a_port_out_of_range_is_refused(cli, episode, port):
+    refused(cli("replay", "view", episode, "--serve-web", "--web-port", port), "--web-port")
+
+
+def test_a_log_renamed_obj_is_no_mesh(cli, episode, tmp_path):
+    """trimesh found the OBJ text of the log's own attachment and reported a mug."""
+    fake = tmp_path / "fake.obj"
+    shutil.copy(episode, fake)
+    refused(cli("datasets", "inspect", fake), "is not a text OBJ file")
+
+
+@pytest.mark.parametrize("override", ["world.yaw_range_deg=[10,-10]", "world.ball_drop_height_range=[0.2,0.1]"])
+def test_a_range_that_runs_backwards_is_refused(cli, override):
+    refused(cli("config", "show", override), "runs backwards")
+
+
+def test_a_table_over_a_runs_own_index_is_refused_even_with_force(cli, tmp_path, episode):
+    run = tmp_path / "run"
+    (run / "episodes").mkdir(parents=True)
+    shutil.copy(episode, run / "episodes" / "ep.mcap")
+    (run / "run.json").write_text("{}")
+    (run / "index.parquet").write_bytes(b"the run's index")
+    before = snapshot(run)
+    refused(cli("analysis", "table", run, "--out", run / "index.parquet", "--force"), "is a run's own index.parquet")
+    assert snapshot(run) == before
+
+
+def test_comparing_runs_with_no_episode_in_common_is_refused(cli, tmp_path, monkeypatch):
+    import conftest
+
+    original = conftest.make_card
+    for name, episode_id in (("a", "ep-0000"), ("b", "ep-0001")):
+        monkeypatch.setattr(conftest, "make_card", lambda *_, _id=episode_id: original(_id))
+        (tmp_path / name / "episodes").mkdir(parents=True)
+        write_episode(tmp_path / name / "episodes" / f"{episode_id}.mcap", np.random.default_rng(0)).close()
+    refused(cli("analysis", "compare", tmp_path / "a", tmp_path / "b", "--out", tmp_path / "cmp"), "pairs with one of")
+    assert not (tmp_path / "cmp").exists()
+
+
+def test_outputs_inside_a_source_run_are_refused(cli, tmp_path, episode):
+    run = tmp_path / "run"
+    (run / "episodes").mkdir(parents=True)
+    shutil.copy(episode, run / "episodes" / "ep.mcap")
+    (run / "run.json").write_text("{}")
+    before = snapshot(run)
+    refused(cli("replay", "whatif", run, "--out", run / "episodes" / "w"), "lies inside the source run")
+    refused(cli("record", "demos", "--n", "1", "--out", run), "is an evaluation run")
+    assert snapshot(run) == before
