@@ -33,3 +33,9 @@ class SceneError(Exception):
     """A scene that cannot be planned or built (a container mesh that does not decompose or has
     no cavity, no place for a ball, a container that falls over while settling): not the user's
     typo but one episode's failure, which the runner logs as `scene_invalid` and the run goes on."""
+
+
+def first_line(err: BaseException) -> str:
+    """The first non-blank line of an exception's message (a library's can run to a page), or
+    its type's name: what fits in a one-line error."""
+    return next((line.strip() for line in str(err).splitlines() if line.strip()), type(err).__name__)

@@ -208,7 +208,7 @@ def test_view_save_naming_a_viewed_log_is_refused_even_with_force(cli, episode, 
 
 
 def test_a_failed_derived_log_leaves_nothing_under_its_name(tmp_path):
-    from ballpit.log.writer import whole_file
+    from ballpit.log.files import whole_file
 
     out = tmp_path / "derived.mcap"
     with pytest.raises(OSError, match="derived.mcap"), whole_file(out) as partial:

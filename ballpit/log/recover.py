@@ -14,10 +14,8 @@ leaves no half-written file.
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import json
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -25,6 +23,7 @@ from mcap.writer import CompressionType, Writer
 
 from ballpit.errors import CorruptLogError, LogFormatError, UserError
 from ballpit.log import integrity
+from ballpit.log.files import whole_file
 from ballpit.log.reader import RECOVERED, check_log_file
 from ballpit.log.writer import PROFILE
 
@@ -104,30 +103,20 @@ def recover(broken: str | Path, fixed: str | Path, *, overwrite: bool = False) -
         note["orphan_messages_dropped"] = orphans
     if earlier is not None:
         note["earlier"] = earlier
-    tmp = fixed.with_name(fixed.name + ".partial")
-    fixed.parent.mkdir(parents=True, exist_ok=True)
-    try:
-        with open(tmp, "wb") as f:
-            writer = Writer(f, compression=CompressionType.ZSTD, enable_data_crcs=True)
-            writer.start(profile=header.profile, library=header.library)
-            for meta in metadata:
-                writer.add_metadata(meta.name, dict(meta.metadata))
-            writer.add_metadata(RECOVERED, {k: json.dumps(v) for k, v in note.items()})
-            for att in found.attachments:
-                writer.add_attachment(att.create_time, att.log_time, att.name, att.media_type, att.data)
-            schema_ids = {sid: writer.register_schema(s.name, s.encoding, s.data) for sid, s in schemas.items()}
-            channel_ids = {
-                cid: writer.register_channel(c.topic, c.message_encoding, schema_ids[c.schema_id], dict(c.metadata))
-                for cid, c in channels.items()
-            }
-            for msg in kept:
-                writer.add_message(channel_ids[msg.channel_id], msg.log_time, msg.data, msg.publish_time, msg.sequence)
-            writer.finish()
-        os.replace(tmp, fixed)
-    except BaseException as err:  # a full disk, an interrupt: no half-written file is left beside the output
-        with contextlib.suppress(OSError):
-            tmp.unlink(missing_ok=True)
-        if isinstance(err, OSError) and err.filename is None:  # say which file (a full disk names none)
-            raise OSError(err.errno, err.strerror, str(fixed)) from err
-        raise
+    with whole_file(fixed) as partial, open(partial, "wb") as f:
+        writer = Writer(f, compression=CompressionType.ZSTD, enable_data_crcs=True)
+        writer.start(profile=header.profile, library=header.library)
+        for meta in metadata:
+            writer.add_metadata(meta.name, dict(meta.metadata))
+        writer.add_metadata(RECOVERED, {k: json.dumps(v) for k, v in note.items()})
+        for att in found.attachments:
+            writer.add_attachment(att.create_time, att.log_time, att.name, att.media_type, att.data)
+        schema_ids = {sid: writer.register_schema(s.name, s.encoding, s.data) for sid, s in schemas.items()}
+        channel_ids = {
+            cid: writer.register_channel(c.topic, c.message_encoding, schema_ids[c.schema_id], dict(c.metadata))
+            for cid, c in channels.items()
+        }
+        for msg in kept:
+            writer.add_message(channel_ids[msg.channel_id], msg.log_time, msg.data, msg.publish_time, msg.sequence)
+        writer.finish()
     return report

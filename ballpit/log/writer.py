@@ -23,9 +23,6 @@ it writes no file and only remembers (logging off, for benchmarks). It is an
 from __future__ import annotations
 
 import json
-import os
-from collections.abc import Iterator
-from contextlib import contextmanager, suppress
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -44,27 +41,6 @@ JOINT_BLOCK_SIZE = 60  # samples per joint block: 0.25 s at 240 Hz
 _JOINT_KINDS = {topics.JOINT_COMMAND: "commanded", topics.JOINT_STATE: "measured"}
 FORMAT_VERSION = "1"
 DEFAULT_CHUNK_SIZE = 4 * 1024 * 1024
-
-
-@contextmanager
-def whole_file(path: str | Path) -> Iterator[Path]:
-    """A new output written beside its place (`.NAME.partial`, yielded) and renamed into `path`
-    once the block ends without error; on any error the partial file goes, so a failed write
-    (a full disk) leaves nothing under the name, and a retry is not refused for a file that
-    exists. For derived logs (`replay rerun`, `replay resim`), which are remade from their
-    sources; an episode's own log is written in place, so that a crash leaves what it had."""
-    path = Path(path)
-    partial = path.with_name(f".{path.name}.partial")
-    partial.unlink(missing_ok=True)  # one left by a process killed mid-write
-    try:
-        yield partial
-        os.replace(partial, path)
-    except BaseException as err:
-        with suppress(OSError):
-            partial.unlink(missing_ok=True)
-        if isinstance(err, OSError) and err.filename is None:  # a full disk names no file: say which
-            raise OSError(err.errno, err.strerror, str(path)) from err
-        raise
 
 
 def card_to_metadata(card: t.EpisodeCard) -> dict[str, str]:

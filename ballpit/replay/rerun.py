@@ -22,9 +22,10 @@ from ballpit.config import Config, apply_overrides, as_recorded, build_config
 from ballpit.errors import UserError
 from ballpit.log import topics
 from ballpit.log import types as t
+from ballpit.log.files import whole_file
 from ballpit.log.reader import EpisodeReader
 from ballpit.log.versions import code_revision
-from ballpit.log.writer import EpisodeWriter, whole_file
+from ballpit.log.writer import EpisodeWriter
 from ballpit.replay.diff import TopicDiff, diff_topics
 from ballpit.stages.call import call_stage, recorded_scalars
 from ballpit.stages.resources import Resources

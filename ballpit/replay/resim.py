@@ -19,8 +19,8 @@ import numpy as np
 
 from ballpit.errors import UserError
 from ballpit.log import topics
+from ballpit.log.files import whole_file
 from ballpit.log.reader import EpisodeReader
-from ballpit.log.writer import whole_file
 from ballpit.record.runner import EpisodeSpec, run_episode
 from ballpit.replay.rerun import episode_config, file_sha256
 from ballpit.stages import outputs

@@ -47,7 +47,7 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from ballpit.errors import UserError
+from ballpit.errors import UserError, first_line
 from ballpit.pipeline.grasping.config import LNDFConfig
 from ballpit.pipeline.grasping.model import LNDF, FeatureGrid, save_model
 from ballpit.pipeline.grasping.optimize import torch_threads
@@ -234,7 +234,7 @@ def _resume(model: LNDF, optimiser: torch.optim.Optimizer, out_dir: Path) -> tup
         return int(state["step"]), [dict(zip(state["history_keys"], row)) for row in state["history"]]
     except (OSError, RuntimeError, EOFError, KeyError, TypeError, ValueError, pickle.UnpicklingError) as err:
         # kept as it is: the user decides whether to restore it or start over
-        raise UserError(f"{path}: the checkpoint cannot be resumed from ({type(err).__name__}: {_first_line(err)}); "
+        raise UserError(f"{path}: the checkpoint cannot be resumed from ({type(err).__name__}: {first_line(err)}); "
                         f"move it away to train {out_dir} from the start") from None
 
 
@@ -297,9 +297,6 @@ def _manifest(path: Path) -> Any:
         raise UserError(f"{path}: not valid JSON ({err}); build the data set again with "
                         f"`ballpit datasets shapes --out {path.parent}`") from None
 
-
-def _first_line(err: BaseException) -> str:
-    return next((line.strip() for line in str(err).splitlines() if line.strip()), "")
 
 
 def _differences(old: Any, new: Any, prefix: str = "") -> list[str]:

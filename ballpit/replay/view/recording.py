@@ -19,8 +19,9 @@ from typing import Literal
 import numpy as np
 import rerun as rr
 
-from ballpit.errors import LogFormatError, UserError
+from ballpit.errors import LogFormatError, UserError, first_line
 from ballpit.log import topics
+from ballpit.log.files import whole_file
 from ballpit.log.reader import EpisodeReader, LoggedMessage
 from ballpit.replay.view.blueprint import EpisodeEntities, Layout, view_blueprint
 from ballpit.replay.view.columns import episode_id_of, safe_name
@@ -82,38 +83,33 @@ def build_view(
                 for label, log, v in zip(_labels(logs, labels), logs, verdicts)]
     tmp = tempfile.TemporaryDirectory(prefix="ballpit-view-") if mode == "serve" and out_rrd is None else None
     rrd = Path(tmp.name) / "view.rrd" if tmp is not None else out_rrd
-    # Written beside its place and renamed into it once complete: a failure (a full disk) leaves
-    # no half recording, and an older one at that path (`--force`) stays until the new one is whole.
-    partial = rrd.with_name(f".{rrd.name}.partial") if rrd is not None else None
+    # Written beside its place and renamed into it once complete (`whole_file`): a failure (a full
+    # disk) leaves no half recording, and an older one at that path (`--force`) stays until the new
+    # one is whole.
     try:
-        if partial is not None:
-            partial.parent.mkdir(parents=True, exist_ok=True)
-            _check_space(partial.parent, paths)
-        rec = rr.RecordingStream("ballpit")
-        # Wall-clock and call-count timelines say nothing about an episode: sim_time and step do.
-        rec.set_log_time_enabled(False)
-        rec.set_log_tick_enabled(False)
-        try:
-            rec.set_sinks(*_sinks(rec, mode, partial, grpc_port or 9876), default_blueprint=view_blueprint(episodes, layout))
-        except RuntimeError as err:  # the SDK's file sink could not create its file
-            raise UserError(f"cannot write the recording {rrd}: {_first_line(err)}") from None
-        rec.send_recording_name(", ".join(ep.label for ep in episodes))
-        meshes = robot_meshes(cache_dir)
-        for log, ep, verdict in zip(logs, episodes, verdicts):
-            log_episode(rec, log, ep, verdict, meshes)
-        try:
-            # Bounded: a viewer that went away would otherwise hold the flush (and Ctrl-C) forever.
-            rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
-        except RuntimeError as err:  # the file sink's writer stopped (e.g. no space left), or the viewer
-            where = f"the recording {rrd}" if rrd is not None else "to the viewer"
-            raise UserError(f"cannot write {where}: {_first_line(err)}") from None
-        rec.disconnect()
-        if partial is not None and rrd is not None:
-            os.replace(partial, rrd)
+        with whole_file(rrd) if rrd is not None else contextlib.nullcontext(None) as partial:
+            if partial is not None:
+                _check_space(partial.parent, paths)
+            rec = rr.RecordingStream("ballpit")
+            # Wall-clock and call-count timelines say nothing about an episode: sim_time and step do.
+            rec.set_log_time_enabled(False)
+            rec.set_log_tick_enabled(False)
+            try:
+                rec.set_sinks(*_sinks(rec, mode, partial, grpc_port or 9876), default_blueprint=view_blueprint(episodes, layout))
+            except RuntimeError as err:  # the SDK's file sink could not create its file
+                raise UserError(f"cannot write the recording {rrd}: {first_line(err)}") from None
+            rec.send_recording_name(", ".join(ep.label for ep in episodes))
+            meshes = robot_meshes(cache_dir)
+            for log, ep, verdict in zip(logs, episodes, verdicts):
+                log_episode(rec, log, ep, verdict, meshes)
+            try:
+                # Bounded: a viewer that went away would otherwise hold the flush (and Ctrl-C) forever.
+                rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
+            except RuntimeError as err:  # the file sink's writer stopped (e.g. no space left), or the viewer
+                where = f"the recording {rrd}" if rrd is not None else "to the viewer"
+                raise UserError(f"cannot write {where}: {first_line(err)}") from None
+            rec.disconnect()
     except BaseException:
-        if partial is not None:
-            with contextlib.suppress(OSError):
-                partial.unlink(missing_ok=True)
         if tmp is not None:
             tmp.cleanup()
         raise
@@ -135,7 +131,7 @@ def _sinks(rec: rr.RecordingStream, mode: ViewMode, rrd: Path | None, grpc_port:
         try:
             rr.spawn(port=grpc_port, connect=False, recording=rec, executable_path=rerun_binary())
         except RuntimeError as err:
-            raise UserError(f"cannot start the native viewer: {_first_line(err)}") from None
+            raise UserError(f"cannot start the native viewer: {first_line(err)}") from None
         if not _listening(grpc_port):  # it exited (no usable display, say): nothing would take the stream
             raise UserError(f"the native viewer did not start (nothing listens on port {grpc_port}; its messages are "
                             "above): use --serve-web, or --save OUT.rrd and open it elsewhere")
@@ -164,10 +160,6 @@ def _listening(port: int) -> bool:
             return True
     except OSError:
         return False
-
-
-def _first_line(err: BaseException) -> str:
-    return next((line.strip() for line in str(err).splitlines() if line.strip()), type(err).__name__)
 
 
 def _labels(logs: Sequence[EpisodeReader], given: Sequence[str] | None) -> list[str]:
