@@ -1,6 +1,8 @@
 """Outputs the system refuses, and inputs damaged in ways no writer of ours makes: one line, exit
-status 2, and no half-written or lost file (found by an adversarial sweep of every command in
-session 18: each of these was an "internal error" before).
+status 2, and no half-written or lost file. Found by an adversarial sweep of every command in
+session 18; run against that session's starting code (d212441), 48 of these 50 fail or hang
+(each was an internal error, a hang, a lost or half file, or a silent acceptance), and the two
+that pass are marked.
 
 Read-only folders are simulated by `os.access` answering no (root writes anywhere, so a real
 chmod proves nothing on CI machines that run as root); a full disk by the writer raising the
@@ -192,6 +194,8 @@ def test_a_checkpoint_cut_short_is_named_and_kept(cli, shapes, tmp_path):
     assert checkpoint.read_bytes() == kept
 
 
+# The first was an internal error (IndexError inside trimesh); the other two were refused
+# before too and stay here as guards of the broader catch.
 @pytest.mark.parametrize("text", ["v 0 0 0\nf 1 2 99\n", "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3 4 5 x\n", "\x00\xff garbage"])
 def test_a_mesh_file_trimesh_cannot_read_is_named(cli, tmp_path, text):
     mesh = tmp_path / "m.obj"

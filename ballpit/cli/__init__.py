@@ -3,9 +3,10 @@ module each here.
 
 Errors the user can act on (`ballpit.errors.UserError`) are printed on one line and exit with
 status 2; so are the operating system's refusals (`OSError`: a full disk, a read-only or missing
-directory, a name too long, no permission), which say which file and why. Anything else is a bug: it is said on one line too, with the file its traceback was
-written to (exit status 1), so that no traceback reaches a user and none is lost;
-`BALLPIT_TRACEBACK=1` lets it propagate instead, for a debugger.
+directory, a name too long, no permission), which say which file and why. Anything else is a
+bug: it is said on one line too, with the file its traceback was written to (exit status 1), so
+that no traceback reaches a user and none is lost; `BALLPIT_TRACEBACK=1` lets it propagate
+instead, for a debugger.
 """
 
 from __future__ import annotations

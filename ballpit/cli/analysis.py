@@ -31,11 +31,7 @@ def analysis_table(
     if out is not None:
         if out.suffix not in (".parquet", ".csv"):
             raise UserError(f"--out {out}: use a .parquet or .csv file name")
-        if out.is_dir():
-            raise UserError(f"--out {out} is a directory: give a .parquet or .csv file name")
-        if out.exists() and not force:
-            raise UserError(f"{out} exists already: choose another --out, or --force to overwrite it")
-        check_output(out, "--out")
+        check_output(out, "--out", new=True, force=force)
         if out.name in ("index.parquet", "run.json") and (out.parent / "run.json").exists():
             raise UserError(f"--out {out} is a run's own {out.name} (what `evaluate` and `replay` read): choose another name")
     paths = log_paths(run)
@@ -104,8 +100,6 @@ def analysis_compare(
     and stage times before and after, and a Rerun recording of each flipped pair side by side."""
     from ballpit.analysis.compare import compare_runs, render_comparison
 
-    if out.exists() and not out.is_dir():
-        raise UserError(f"--out {out} is a file: give a directory for the comparison")
     check_output(out, "--out", directory=True)
     if (out / "report.md").exists() and not force:
         raise UserError(f"{out} holds a comparison already: choose another --out, or --force to overwrite it")

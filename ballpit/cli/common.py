@@ -96,25 +96,29 @@ def split_settings(args: list[str], keys: set[str], what: str) -> tuple[dict[str
     return settings, overrides
 
 
-def check_output(path: Path, flag: str, *, directory: bool = False) -> None:
-    """Refuse, on one line, an output path the command could not create: one under a file, in a
-    folder that cannot be written (read-only file system, no permission), or with a name longer
-    than the file system takes. Whether an existing output may be reused or overwritten is the
-    command's to say; this checks only that the path can be made. (A disk that fills up while
-    writing is the top-level `OSError` handler's: `ballpit.cli.main`.)"""
+def check_output(path: Path, flag: str, *, directory: bool = False, new: bool = False, force: bool | None = None) -> None:
+    """Refuse, on one line, an output path the command could not create: a file where a folder
+    is asked for or the other way round, one under a file, in a folder that cannot be written
+    (read-only file system, no permission), or with a name longer than the file system takes.
+    `new`: a file output must not exist yet, unless `force` (a command with `--force` passes its
+    value; None: the command has no such flag). Whether an existing folder may be reused is the
+    command's to say. (A disk that fills up while writing is the top-level `OSError` handler's:
+    `ballpit.cli.main`.)"""
     try:
-        _check_output(path, flag, directory)
+        _check_output(path, flag, directory, new, force)
     except OSError as err:  # e.g. a name too long to even look up
         raise UserError(f"{flag} {path}: {err.strerror or err}") from None
 
 
-def _check_output(path: Path, flag: str, directory: bool) -> None:
+def _check_output(path: Path, flag: str, directory: bool, new: bool, force: bool | None) -> None:
     what = "folder" if directory else "file"
     if path.exists():
         if directory and not path.is_dir():
-            raise UserError(f"{flag} {path} is a file: give a folder")
+            raise UserError(f"{flag} {path} is a file: give a directory")
         if not directory and path.is_dir():
-            raise UserError(f"{flag} {path} is a folder: give a file name")
+            raise UserError(f"{flag} {path} is a directory: give a file name")
+        if new and not force:
+            raise UserError(f"{path} exists already: choose another {flag}" + ("" if force is None else ", or --force to overwrite it"))
         # written in: the output folder itself, or an existing file's folder
         writable_in, missing = (path if path.is_dir() else path.parent), []
     else:

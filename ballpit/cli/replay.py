@@ -125,8 +125,7 @@ def replay_view(
     if layout not in ("auto", "single", "side_by_side", "tabs"):
         raise UserError(f"unknown layout {layout!r}: auto, single, side_by_side or tabs")
     if save is not None:
-        _check_new_file(save, force, "--save")
-        check_output(save, "--save")
+        check_output(save, "--save", new=True, force=force)
     from ballpit.log.reader import EpisodeReader
     from ballpit.replay.view import build_view
     from ballpit.replay.view.server import stop_on_signals
@@ -157,14 +156,6 @@ def replay_view(
                 viewer.wait()
 
 
-def _check_new_file(path: Path, force: bool, flag: str) -> None:
-    """An output file: refused when it exists (unless `force`) or names a directory."""
-    if path.is_dir():
-        raise UserError(f"{flag} {path} is a directory: give a file name")
-    if path.exists() and not force:
-        raise UserError(f"{path} exists already: choose another {flag}" + (", or --force to overwrite it" if flag == "--save" else ""))
-
-
 def _check_stage(stage: str) -> None:
     from ballpit.stages.names import PIPELINE
 
@@ -188,8 +179,6 @@ def replay_rerun(
     if source.is_dir():
         if failed == all_:
             raise UserError("with a run directory, say which episodes: --failed or --all")
-        if out is not None and out.exists() and not out.is_dir():
-            raise UserError(f"--out {out} is a file: give a directory for the derived logs of a run")
         check_output(out or source / f"rerun-{stage}", "--out", directory=True)
         from ballpit.analysis.select import Selection, select_episodes
         from ballpit.analysis.table import log_paths
@@ -210,8 +199,7 @@ def replay_rerun(
         return
     if out is None:
         raise UserError("say where the derived log goes: --out NEW.mcap")
-    _check_new_file(out, False, "--out")
-    check_output(out, "--out")
+    check_output(out, "--out", new=True)
     from ballpit.log.reader import EpisodeReader
 
     EpisodeReader(source)  # a missing or damaged log is refused before the models load
@@ -230,8 +218,7 @@ def replay_resim(
 ) -> None:
     """Re-simulate an episode from its log (same scene), optionally re-configured or with another
     log's grasp, and compare outcome and joint trajectory with the original."""
-    _check_new_file(out, False, "--out")
-    check_output(out, "--out")
+    check_output(out, "--out", new=True)
     refuse_keys(given_keys([], overrides or []), PER_EPISODE, "comes from the recorded episode: resim re-simulates its scene")
     from ballpit.config import apply_overrides, as_recorded, build_config
     from ballpit.log.reader import EpisodeReader

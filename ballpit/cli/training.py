@@ -31,8 +31,6 @@ def datasets_shapes(
     if sizes not in SIZES:
         raise UserError(f"--sizes {sizes}: not one of {', '.join(SIZES)}")
 
-    if out.exists() and not out.is_dir():
-        raise UserError(f"--out {out} is a file: give a directory for the shards")
     check_output(out, "--out", directory=True)
     try:
         shards = build_shapes(out, count, seed, workers, ShapesSettings(object_sizes=sizes), progress=True)
@@ -53,10 +51,8 @@ def datasets_inspect(
     from ballpit.config import load_config
     from ballpit.record.inspect import inspect_mesh, write_recording
 
-    if save is not None and save.exists():
-        raise UserError(f"{save} exists: choose another --save path")
     if save is not None:
-        check_output(save, "--save")
+        check_output(save, "--save", new=True)
     cfg = load_config(config or [], [f"world.object_mesh={mesh}", *(overrides or [])])
     report = inspect_mesh(cfg)
     for line in report.lines():
@@ -78,8 +74,6 @@ def train_lndf_cmd(
 
     if not (data / "manifest.json").exists():
         raise UserError(f"{data}: no training shapes here: make them with `ballpit datasets shapes --out {data}`")
-    if out.exists() and not out.is_dir():
-        raise UserError(f"--out {out} is a file: give a directory for the training")
     check_output(out, "--out", directory=True)
     from ballpit.training.lndf import SHIPPED_RECIPE, train_lndf
 
