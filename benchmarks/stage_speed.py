@@ -3,6 +3,7 @@
     .venv/bin/python benchmarks/stage_speed.py runs/t2-2052                      # grasping, 20 per class
     .venv/bin/python benchmarks/stage_speed.py runs/t2-2052 --stage kinematics --per-class 10
     .venv/bin/python benchmarks/stage_speed.py runs/t2-2052 --per-class 5 grasping.iterations=75   # a setting
+    .venv/bin/python benchmarks/stage_speed.py runs/t2-2052 --against grasping.iterations=75      # both, interleaved
     python benchmarks/ab.py --baseline OLD_CHECKOUT -- stage_speed.py runs/t2-2052 --per-class 5   # other code
     python -m cProfile -s tottime benchmarks/stage_speed.py runs/t2-2052 --per-class 3 | head -40    # where it goes
 
@@ -18,7 +19,11 @@ the run's config from the log, `key=value` overrides on top), calls the stage on
 then times it `--repeats` times per episode (the best counts) and prints, per class and over all,
 the median and 90th percentile of wall and CPU time, beside the times the run recorded for the
 same episodes. Without overrides it also checks that each result is the recorded one (for the
-grasp: the same chosen pose, bit for bit), so the figure is of the same computation.
+grasp: the same chosen pose, bit for bit), so the figure is of the same computation. With
+`--against KEY=VALUE ...` each episode is also timed with those overrides on top, the two sides
+interleaved (which goes first alternates), and the summary adds the median per-episode ratio and,
+for the grasp, how far the chosen pose moved: a setting's speed and how much it changes, on real
+inputs, before any what-if says what it does to the outcomes.
 """
 
 from __future__ import annotations
@@ -29,7 +34,9 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
+from scipy.spatial.transform import Rotation
 
 from ballpit.errors import UserError
 from ballpit.log import topics
@@ -59,8 +66,15 @@ def same_result(stage: str, log: EpisodeReader, output) -> bool | None:
     return None
 
 
-def time_episode(path: Path, stage_name: str, overrides: list[str], repeats: int, resources: dict) -> dict:
-    log = EpisodeReader(path)
+def pose_change(a, b) -> tuple[float, float]:
+    """Between two grasp results: how far the chosen pose moved (mm) and turned (deg)."""
+    ma, mb = a.grasp_pose.matrix(), b.grasp_pose.matrix()
+    turn = Rotation.from_matrix(ma[:3, :3].T @ mb[:3, :3]).magnitude()
+    return float(np.linalg.norm(ma[:3, 3] - mb[:3, 3]) * 1000), float(np.degrees(turn))
+
+
+def prepare(log: EpisodeReader, stage_name: str, overrides: list[str], resources: dict):
+    """The stage's call on the log's recorded inputs under `overrides`, ready to time."""
     config = episode_config(log, overrides)
     stage = stage_for(stage_name, config)
     # Loaded once per weights, demos and models, as a run's worker does (an episode's config
@@ -70,37 +84,59 @@ def time_episode(path: Path, stage_name: str, overrides: list[str], repeats: int
         resources[key] = Resources(config)
     res = resources[key]
     gathered = stage.gather(log, res, config)
-    record = log.last(topics.stage(stage_name))
     scalars = {**gathered.scalars}
     if stage.world_inputs:
+        record = log.last(topics.stage(stage_name))
         if record is None:
-            raise UserError(f"{path}: no {stage_name} record, so none of its simulator inputs")
+            raise UserError(f"{log.path}: no {stage_name} record, so none of its simulator inputs")
         recorded = recorded_scalars(record)
         scalars |= {name: recorded[name] for name in stage.world_inputs}
     section = getattr(config, stage.section)
+    return lambda: stage.function(**gathered.data, **scalars, config=section, **stage.extra(res))
 
-    def call():
-        return stage.function(**gathered.data, **scalars, config=section, **stage.extra(res))
 
+def timed(call, repeats: int) -> tuple[float, float, object]:
+    """The best wall and CPU time of `repeats` calls, and the last result."""
     walls, cpus, output = [], [], None
     for _ in range(repeats):
         wall, cpu = time.perf_counter(), time.process_time()
         output = call()
         walls.append(time.perf_counter() - wall)
         cpus.append(time.process_time() - cpu)
-    return {
-        "episode_id": log.card.episode_id, "object_class": log.card.object_class,
-        "wall_s": min(walls), "cpu_s": min(cpus),
-        "recorded_s": record.wall_time_s if record is not None else float("nan"),
-        "same": None if overrides else same_result(stage_name, log, output),
-    }
+    return min(walls), min(cpus), output
+
+
+def time_episode(path: Path, stage_name: str, overrides: list[str], against: list[str] | None, repeats: int,
+                 resources: dict, order: int) -> dict:
+    log = EpisodeReader(path)
+    record = log.last(topics.stage(stage_name))
+    row = {"episode_id": log.card.episode_id, "object_class": log.card.object_class,
+           "recorded_s": record.wall_time_s if record is not None else float("nan")}
+    sides = {"": prepare(log, stage_name, overrides, resources)}
+    if against is not None:
+        sides["b_"] = prepare(log, stage_name, [*overrides, *against], resources)
+    outputs = {}
+    for prefix in sorted(sides, reverse=bool(order % 2)):  # which side goes first alternates
+        row[prefix + "wall_s"], row[prefix + "cpu_s"], outputs[prefix] = timed(sides[prefix], repeats)
+    row["same"] = None if overrides else same_result(stage_name, log, outputs[""])
+    if against is not None and stage_name == "grasping":
+        row["moved_mm"], row["turned_deg"] = pose_change(outputs[""], outputs["b_"])
+    return row
 
 
 def summary(rows: pd.DataFrame, label: str) -> str:
     q = rows[["wall_s", "cpu_s", "recorded_s"]]
     med, p90 = q.median(), q.quantile(0.9)
-    return (f"{label:8s} n={len(rows):3d}  wall median {med.wall_s:6.3f} s (p90 {p90.wall_s:6.3f})  "
+    line = (f"{label:8s} n={len(rows):3d}  wall median {med.wall_s:6.3f} s (p90 {p90.wall_s:6.3f})  "
             f"CPU median {med.cpu_s:6.3f} s  | recorded in the run: median {med.recorded_s:6.3f} s (p90 {p90.recorded_s:6.3f})")
+    if "b_wall_s" in rows:
+        ratio = (rows.b_wall_s / rows.wall_s).median()
+        line += f"\n{'':8s} against: wall median {rows.b_wall_s.median():6.3f} s, {ratio:.2f}x (median per-episode ratio)"
+        if "moved_mm" in rows:
+            line += (f"; chosen pose unchanged in {int((rows.moved_mm == 0).sum())} of {len(rows)}, "
+                     f"moved median {rows.moved_mm.median():.1f} mm (max {rows.moved_mm.max():.1f}), "
+                     f"turned median {rows.turned_deg.median():.1f} deg")
+    return line
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -110,6 +146,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--stage", default="grasping", choices=TIMED)
     parser.add_argument("--per-class", type=int, default=20)
     parser.add_argument("--repeats", type=int, default=1, help="timed calls per episode (the best counts)")
+    parser.add_argument("--against", metavar="KEY=VALUE", nargs="+",
+                        help="also time the stage with these overrides on top, interleaved episode by episode")
     parser.add_argument("--json", type=Path, help="write the figures here (for benchmarks/ab.py)")
     args = parser.parse_args(argv)
     if args.per_class < 1 or args.repeats < 1:
@@ -119,10 +157,11 @@ def main(argv: list[str] | None = None) -> int:
         chosen = choose(args.run, args.per_class)
         resources: dict = {}
         first = args.run / chosen.path.iloc[0]
-        time_episode(first, args.stage, args.overrides, 1, resources)  # warm-up: torch, caches
+        time_episode(first, args.stage, args.overrides, args.against, 1, resources, 0)  # warm-up: torch, caches
         rows = []
-        for rel in chosen.path:
-            rows.append(time_episode(args.run / rel, args.stage, args.overrides, args.repeats, resources))
+        for k, rel in enumerate(chosen.path):
+            rows.append(time_episode(args.run / rel, args.stage, args.overrides, args.against, args.repeats,
+                                     resources, k))
             print(f"  {rows[-1]['episode_id']}: {rows[-1]['wall_s']:.3f} s (recorded {rows[-1]['recorded_s']:.3f} s)",
                   file=sys.stderr)
     except UserError as err:
@@ -130,7 +169,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     table = pd.DataFrame(rows)
     print(f"{args.stage} stage on {args.run}'s recorded inputs, alone in one process, best of {args.repeats} per "
-          f"episode{' with ' + ' '.join(args.overrides) if args.overrides else ''}:")
+          f"episode{' with ' + ' '.join(args.overrides) if args.overrides else ''}"
+          f"{'; against ' + ' '.join(args.against) if args.against else ''}:")
     for name, group in table.groupby("object_class"):
         print(summary(group, str(name)))
     print(summary(table, "all"))
@@ -141,6 +181,8 @@ def main(argv: list[str] | None = None) -> int:
         figures = {f"{args.stage}_median_s": float(table.wall_s.median()),
                    f"{args.stage}_cpu_median_s": float(table.cpu_s.median()),
                    "recorded_median_s": float(table.recorded_s.median())}
+        if args.against:
+            figures["against_median_s"] = float(table.b_wall_s.median())
         args.json.write_text(json.dumps(figures))
     return 0
 
