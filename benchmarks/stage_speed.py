@@ -149,7 +149,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--against", metavar="KEY=VALUE", nargs="+",
                         help="also time the stage with these overrides on top, interleaved episode by episode")
     parser.add_argument("--json", type=Path, help="write the figures here (for benchmarks/ab.py)")
-    args = parser.parse_args(argv)
+    args = parser.parse_intermixed_args(argv)
     if args.per_class < 1 or args.repeats < 1:
         parser.error("--per-class and --repeats: at least 1")
     assert set(TIMED) <= set(STAGES)
@@ -166,6 +166,9 @@ def main(argv: list[str] | None = None) -> int:
                   file=sys.stderr)
     except UserError as err:
         print(f"stage_speed: error: {err}", file=sys.stderr)
+        return 2
+    except OSError as err:
+        print(f"stage_speed: error: {err.filename or ''}: {err.strerror or err}", file=sys.stderr)
         return 2
     table = pd.DataFrame(rows)
     print(f"{args.stage} stage on {args.run}'s recorded inputs, alone in one process, best of {args.repeats} per "
