@@ -133,7 +133,7 @@ def summary(rows: pd.DataFrame, label: str) -> str:
         ratio = (rows.b_wall_s / rows.wall_s).median()
         line += f"\n{'':8s} against: wall median {rows.b_wall_s.median():6.3f} s, {ratio:.2f}x (median per-episode ratio)"
         if "moved_mm" in rows:
-            line += (f"; chosen pose unchanged in {int((rows.moved_mm == 0).sum())} of {len(rows)}, "
+            line += (f"; chosen pose unchanged in {int(((rows.moved_mm == 0) & (rows.turned_deg == 0)).sum())} of {len(rows)}, "
                      f"moved median {rows.moved_mm.median():.1f} mm (max {rows.moved_mm.max():.1f}), "
                      f"turned median {rows.turned_deg.median():.1f} deg")
     return line
