@@ -42,9 +42,9 @@ from ballpit.errors import UserError
 from ballpit.log import topics
 from ballpit.log.reader import EpisodeReader
 from ballpit.replay.rerun import episode_config
-from ballpit.stages.call import recorded_scalars
+from ballpit.stages.call import recorded_world_inputs
 from ballpit.stages.resources import Resources
-from ballpit.stages.table import STAGES, stage_for
+from ballpit.stages.table import stage_for
 
 TIMED = ("perception", "grasping", "kinematics")
 
@@ -89,8 +89,7 @@ def prepare(log: EpisodeReader, stage_name: str, overrides: list[str], resources
         record = log.last(topics.stage(stage_name))
         if record is None:
             raise UserError(f"{log.path}: no {stage_name} record, so none of its simulator inputs")
-        recorded = recorded_scalars(record)
-        scalars |= {name: recorded[name] for name in stage.world_inputs}
+        scalars |= recorded_world_inputs(record, stage, log.path)
     section = getattr(config, stage.section)
     return lambda: stage.function(**gathered.data, **scalars, config=section, **stage.extra(res))
 
@@ -152,7 +151,6 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_intermixed_args(argv)
     if args.per_class < 1 or args.repeats < 1:
         parser.error("--per-class and --repeats: at least 1")
-    assert set(TIMED) <= set(STAGES)
     try:
         chosen = choose(args.run, args.per_class)
         resources: dict = {}

@@ -2,16 +2,20 @@
 
 from __future__ import annotations
 
+import dataclasses
+import json
+
 import numpy as np
 import pytest
 
 from ballpit.config import Config
+from ballpit.errors import UserError
 from ballpit.log import topics
 from ballpit.log.reader import EpisodeReader
 from ballpit.log.writer import EpisodeWriter
 from ballpit.pipeline.grasping.stage import demo_targets
 from ballpit.record.run import eval_specs, record_run
-from ballpit.stages.call import call_stage, recorded_scalars
+from ballpit.stages.call import call_stage, recorded_scalars, recorded_world_inputs
 from ballpit.stages.table import KINEMATICS, PIPELINE, STAGES, MissingInput, stage_for
 
 from conftest import make_card, tiny_resources
@@ -60,6 +64,22 @@ def test_a_stage_that_raises_is_recorded_as_an_error_with_its_message(tmp_path):
     record = EpisodeReader(tmp_path / "raises.mcap").last(topics.stage("kinematics"))
     assert record.status == "error" and record.stamp == 1.5 and "Traceback" in record.error
     assert recorded_scalars(record)["initial_joints"].tolist() == [0.0] * 7
+    assert list(recorded_world_inputs(record, KINEMATICS, "raises.mcap")) == ["initial_joints"]
+
+
+def test_a_record_without_the_simulators_input_cannot_be_called_again(tmp_path):
+    log = _log(tmp_path, "no-input")
+    log.write(topics.GRASP_POSE, _pose())
+    log.write(topics.PERCEPTION_CLOUD, _cloud())
+    call_stage(log, KINEMATICS, Config(), tiny_resources(0, []), {"initial_joints": np.zeros(7)}, stamp=1.0,
+               function=lambda **_: None)
+    log.close()
+    record = EpisodeReader(tmp_path / "no-input.mcap").last(topics.stage("kinematics"))
+    kept = json.loads(record.config_json)
+    del kept["inputs"]["initial_joints"]  # as a record written before the input existed
+    stripped = dataclasses.replace(record, config_json=json.dumps(kept))
+    with pytest.raises(UserError, match=r"^old\.mcap: its kinematics record lacks the input 'initial_joints'"):
+        recorded_world_inputs(stripped, KINEMATICS, "old.mcap")
 
 
 def test_a_result_that_says_it_failed_is_failed_with_the_reason(tmp_path):

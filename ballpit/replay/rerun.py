@@ -27,7 +27,7 @@ from ballpit.log.reader import EpisodeReader
 from ballpit.log.versions import code_revision
 from ballpit.log.writer import EpisodeWriter
 from ballpit.replay.diff import TopicDiff, diff_topics
-from ballpit.stages.call import call_stage, recorded_scalars
+from ballpit.stages.call import call_stage, recorded_world_inputs
 from ballpit.stages.resources import Resources
 from ballpit.stages.table import STAGES, MissingInput, Stage, stage_for
 
@@ -131,10 +131,7 @@ def rerun_stage(
     full = _stage_overrides(stage, overrides)
     config = episode_config(log, full)
     spec = stage_for(stage, config)
-    scalars = recorded_scalars(record)
-    missing = [name for name in spec.world_inputs if name not in scalars]
-    if missing:
-        raise UserError(f"{source}: its {stage} record lacks the input {missing[0]!r}: it cannot be re-run")
+    world = recorded_world_inputs(record, spec, source)
     resources = resources or Resources(config)
     with whole_file(out) as partial, EpisodeWriter(partial, log.card, config.to_json()) as w:
         w.metadata("provenance", {
@@ -144,7 +141,7 @@ def rerun_stage(
         for name, data in log.attachments.items():
             w.attach(name, data)
         copy_inputs(log, w, spec)
-        run = call_stage(w, spec, config, resources, {k: scalars[k] for k in spec.world_inputs}, stamp=record.stamp)
+        run = call_stage(w, spec, config, resources, world, stamp=record.stamp)
     warnings = _version_warnings(log, record, spec.references(resources))
     matches = run.record.inputs_digest == record.inputs_digest
     if not matches:

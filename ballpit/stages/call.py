@@ -26,6 +26,7 @@ import numpy as np
 from pydantic import BaseModel
 
 from ballpit.config import Config
+from ballpit.errors import UserError
 from ballpit.log import topics
 from ballpit.log.digest import digest
 from ballpit.log.protocol import EpisodeLog
@@ -90,6 +91,16 @@ def stage_config_json(config: BaseModel, references: dict[str, str], scalars: di
 def recorded_scalars(record: StageRecord) -> dict[str, Any]:
     """The scalar inputs a stage record kept (`stage_config_json`)."""
     return from_jsonable(json.loads(record.config_json).get("inputs", {}))
+
+
+def recorded_world_inputs(record: StageRecord, stage: Stage, source: object) -> dict[str, Any]:
+    """The values the simulator gave `stage` (`Stage.world_inputs`), as its record kept them, for
+    a call again without the simulator; a record that lacks one is refused, naming `source`."""
+    scalars = recorded_scalars(record)
+    missing = [name for name in stage.world_inputs if name not in scalars]
+    if missing:
+        raise UserError(f"{source}: its {stage.name} record lacks the input {missing[0]!r}: it cannot be re-run")
+    return {name: scalars[name] for name in stage.world_inputs}
 
 
 def call_stage(
