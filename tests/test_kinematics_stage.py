@@ -177,6 +177,28 @@ def test_sample_interpolates_between_grid_points(typical):
     assert not after.velocities.any() and after.state == "home"
 
 
+def test_samples_at_sim_rate_are_the_one_at_a_time_interpolation_bit_for_bit(typical):
+    """What the execution loop commands (one `samples` call for every step) is, row by row, the
+    single-sample interpolation `weights @ pair` that the loop computed step by step before."""
+    _, _, plan = typical
+    times, positions, velocities = plan.trajectory.times, plan.trajectory.positions, plan.trajectory.velocities
+    t = np.concatenate([[-1.0, times[0]], 0.3 + np.arange(9000) / 240.0, [times[-1], times[-1] + 1.0]])
+    batch = plan.samples(t)
+    for i, ti in enumerate(t):
+        if ti <= times[0] or ti >= times[-1]:
+            k = 0 if ti <= times[0] else len(times) - 1
+            expected_p, expected_v, state = positions[k], np.zeros(9), plan.states[k]
+        else:
+            k = int(np.searchsorted(times, ti, side="right"))
+            w = float((ti - times[k - 1]) / (times[k] - times[k - 1]))
+            weights = np.array([1.0 - w, w])
+            expected_p, expected_v = weights @ positions[k - 1 : k + 1], weights @ velocities[k - 1 : k + 1]
+            state = plan.states[k if w > 0.0 else k - 1]
+        assert batch.positions[i].tobytes() == expected_p.tobytes(), ti
+        assert batch.velocities[i].tobytes() == expected_v.tobytes(), ti
+        assert batch.states[i] == state
+
+
 def test_unreachable_grasp_is_an_event_not_a_crash(arm):
     config = QUICK.model_copy(update={"ik_restarts": 2, "try_turned_grasp": False, "try_reversed_pour": False})
     far = Pose([1.6, 0.0, 0.3], _down_grasp().quaternion)

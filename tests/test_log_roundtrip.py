@@ -252,3 +252,19 @@ def test_joint_blocks_flush_at_stage_boundary_and_on_layout_change(tmp_path):
     assert [len(b.times) for b in blocks] == [5, 1]
     assert np.array_equal(blocks[0].positions[:, 1], -np.arange(5.0))
     assert blocks[0].velocities is None and np.array_equal(blocks[1].velocities, np.ones((1, 2)))
+
+
+def test_joint_samples_given_as_lists_are_logged_as_the_same_arrays(tmp_path):
+    """The execution loop hands the measured joints over as lists of floats, the command as a
+    row of an array: the blocks written are the same bytes either way."""
+    rng = np.random.default_rng(3)
+    q = rng.normal(size=(30, 9))
+    payloads = []
+    for kind in ("arrays", "lists"):
+        path = tmp_path / f"{kind}.mcap"
+        with EpisodeWriter(path, make_card(), "{}", joint_block_size=12) as w:
+            for k, row in enumerate(q):
+                values = (row, row * 2, row * 3) if kind == "arrays" else (row.tolist(), (row * 2).tolist(), (row * 3).tolist())
+                w.joint_sample(topics.JOINT_STATE, [f"j{i}" for i in range(9)], k / 240, *values)
+        payloads.append([m.data for _, m in EpisodeReader(path).raw_messages({topics.JOINT_STATE})])
+    assert len(payloads[0]) == 3 and payloads[0] == payloads[1]

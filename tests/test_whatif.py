@@ -164,15 +164,15 @@ def test_a_simulation_that_does_not_reproduce_its_log_is_flagged(source, resourc
 
     from ballpit.record.world import World
 
-    step = World.step
+    step = World.command_and_step  # the execution loop's step
 
-    def nudged(self, n: int = 1):  # a simulator that is not deterministic: the same inputs, another trajectory
+    def nudged(self, commands, k: int):  # a simulator that is not deterministic: the same inputs, another trajectory
         if self.time > 6.0 and not getattr(self, "_nudged", False):
             self._nudged = True
             p.applyExternalForce(self.container_body, -1, [0.0, 0.0, 2.0], [0.0, 0.0, 0.0], p.WORLD_FRAME, physicsClientId=self.client)
-        step(self, n)
+        step(self, commands, k)
 
-    monkeypatch.setattr(World, "step", nudged)
+    monkeypatch.setattr(World, "command_and_step", nudged)
     index = whatif_run(source, [], tmp_path / "nudged", Selection("episodes", ("eval-bowl-s3-0000",)), resources=resources,
                        progress=False)
     (row,) = index.itertuples()

@@ -8,9 +8,11 @@ import pybullet_data
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
 
 from ballpit.datasets.containers import CLASSES, EVAL_CLASSES, make_container
 from ballpit.datasets.splits import split_seed
+from ballpit.log.types import Pose
 from ballpit.record.config import WorldConfig
 from ballpit.record.scene import container_for, plan_scene
 from ballpit.record.world import World
@@ -262,3 +264,38 @@ def test_command_joints_is_command_arm_and_command_gripper():
             b.command_joints(row, gripper_force=25.0)
             b.step()
         assert a.state_vector().tobytes() == b.state_vector().tobytes()
+
+
+def test_command_and_step_is_command_joints_then_step():
+    cfg = WorldConfig(num_balls=1)
+    with World.build(cfg, make_container("mug", 2), 2) as a, World.build(cfg, make_container("mug", 2), 2) as b:
+        rows = _swing(a, 25)
+        rows[::3, 7:] = [-0.01, 0.09]  # finger targets outside their travel: clipped alike
+        velocities = np.gradient(rows, axis=0) * cfg.time_step_hz
+        prepared = b.prepare_commands(rows, velocities)
+        for k, row in enumerate(rows):
+            a.command_joints(row, velocities=velocities[k])
+            a.step()
+            b.command_and_step(prepared, k)
+        assert a.step_count == b.step_count == len(rows)
+        assert a.state_vector().tobytes() == b.state_vector().tobytes()
+        measured, lists = a.joint_state(), b.joint_lists()
+        for array, values in zip((measured.positions, measured.velocities, measured.efforts), lists, strict=True):
+            assert array.tobytes() == np.array(values).tobytes()
+
+
+def test_ball_in_cavity_follows_the_container_pose():
+    """`balls_in_container` against the object frame through the 4x4 inverse, for a container
+    turned and moved: the same verdict for points inside, outside and beside its cavity."""
+    container = make_container("bowl", 3)
+    with World.build(WorldConfig(num_balls=0), container, 3) as world:
+        rng = np.random.default_rng(0)
+        for quat in Rotation.random(5, random_state=1).as_quat():
+            pose = Pose(rng.uniform(-0.5, 0.5, 3), quat)
+            lo, hi = container.cavity.vertices.min(axis=0), container.cavity.vertices.max(axis=0)
+            local = rng.uniform(lo - 0.2 * (hi - lo), hi + 0.2 * (hi - lo), size=(400, 3))
+            world_points = local @ pose.matrix()[:3, :3].T + pose.position
+            inverse = np.linalg.inv(pose.matrix())
+            expected = container.in_cavity(world_points @ inverse[:3, :3].T + inverse[:3, 3])
+            assert 50 < expected.sum() < 350, "the sample straddles the cavity"
+            assert np.array_equal(world.balls_in_container(pose, world_points), expected)

@@ -7,6 +7,7 @@ writer remembers what it wrote) or one being read (`ballpit.log.reader.EpisodeRe
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any, Protocol
 
 import numpy as np
@@ -36,8 +37,9 @@ class EpisodeLog(EpisodeSource, Protocol):
 
     def camera_frame(self, frame: t.CameraFrame) -> None: ...
 
-    def joint_sample(self, topic: str, names: list[str], stamp: float, positions: np.ndarray,
-                     velocities: np.ndarray | None = None, efforts: np.ndarray | None = None) -> None: ...
+    def joint_sample(self, topic: str, names: list[str], stamp: float, positions: np.ndarray | Sequence[float],
+                     velocities: np.ndarray | Sequence[float] | None = None,
+                     efforts: np.ndarray | Sequence[float] | None = None) -> None: ...
 
     def attach(self, name: str, data: bytes, media_type: str = ..., stamp: float = ...) -> None: ...
 

@@ -23,6 +23,7 @@ it writes no file and only remembers (logging off, for benchmarks). It is an
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -61,9 +62,9 @@ class _JointBlock:
     has_velocities: bool
     has_efforts: bool
     times: list[float] = field(default_factory=list)
-    positions: list[np.ndarray] = field(default_factory=list)
-    velocities: list[np.ndarray] = field(default_factory=list)
-    efforts: list[np.ndarray] = field(default_factory=list)
+    positions: list[np.ndarray | Sequence[float]] = field(default_factory=list)
+    velocities: list[np.ndarray | Sequence[float]] = field(default_factory=list)
+    efforts: list[np.ndarray | Sequence[float]] = field(default_factory=list)
 
 
 class EpisodeWriter:
@@ -176,9 +177,9 @@ class EpisodeWriter:
         topic: str,
         names: list[str],
         stamp: float,
-        positions: np.ndarray,
-        velocities: np.ndarray | None = None,
-        efforts: np.ndarray | None = None,
+        positions: np.ndarray | Sequence[float],
+        velocities: np.ndarray | Sequence[float] | None = None,
+        efforts: np.ndarray | Sequence[float] | None = None,
     ) -> None:
         """Buffer one sample of the commanded or measured joints; written in blocks.
 
@@ -198,12 +199,14 @@ class EpisodeWriter:
             if block is not None:
                 self._flush_joint_block(topic)
             block = self._joint_blocks[topic] = _JointBlock(list(names), has_velocities, has_efforts)
+        # Kept as given (arrays or lists of floats) and made one array per block at the flush:
+        # this runs at every sim step, where each NumPy call is slow.
         block.times.append(stamp)
-        block.positions.append(np.asarray(positions, dtype=np.float64))
-        if has_velocities:
-            block.velocities.append(np.asarray(velocities, dtype=np.float64))
-        if has_efforts:
-            block.efforts.append(np.asarray(efforts, dtype=np.float64))
+        block.positions.append(positions)
+        if velocities is not None:
+            block.velocities.append(velocities)
+        if efforts is not None:
+            block.efforts.append(efforts)
         if len(block.times) >= self._joint_block_size:
             self._flush_joint_block(topic)
 
@@ -219,9 +222,9 @@ class EpisodeWriter:
                 times=np.array(block.times, dtype=np.float64),
                 # np.array, not np.stack: the same (n, joints) array, without np.stack's per-row
                 # Python overhead (this runs 80 times per second of execution).
-                positions=np.array(block.positions),
-                velocities=np.array(block.velocities) if block.has_velocities else None,
-                efforts=np.array(block.efforts) if block.has_efforts else None,
+                positions=np.array(block.positions, dtype=np.float64),
+                velocities=np.array(block.velocities, dtype=np.float64) if block.has_velocities else None,
+                efforts=np.array(block.efforts, dtype=np.float64) if block.has_efforts else None,
                 stamp=block.times[0],
             ),
         )

@@ -13,6 +13,7 @@ the outcome it has (the balls are not in the pit), recorded as such.
 from __future__ import annotations
 
 import json
+import math
 import time
 import traceback
 from collections.abc import Callable
@@ -37,7 +38,7 @@ from ballpit.log.writer import EpisodeWriter
 from ballpit.pipeline.kinematics.stage import KinematicsPlan
 from ballpit.pipeline.perception import quality
 from ballpit.pipeline.perception.stage import PerceptionResult
-from ballpit.pipeline.robot import FINGER_LINKS, panda_urdf_path
+from ballpit.pipeline.robot import FINGER_LINKS, JOINTS, panda_urdf_path
 from ballpit.record.cameras import capture
 from ballpit.record.monitor import POUR, EpisodeMonitor, Observation
 from ballpit.record.scene import Scene, container_for, plan_scene
@@ -217,24 +218,29 @@ class _Episode:
         landed = _Window(cfg.episode.settled_window_s)  # every ball in the pit and at rest
         from_pour = set(plan.states[plan.states.index(POUR):]) if POUR in plan.states else set()
         state, k, t0 = "", 0, time.perf_counter()
+        # Every step's command from one call (the plan at each step's start time, as the world
+        # counts it), made ready for the simulator once.
+        first, steps = w.step_count, max(0, math.ceil((end - w.time) * cfg.world.time_step_hz)) + 1
+        commands = plan.samples((first + np.arange(steps)) * w.dt - start)
+        prepared = w.prepare_commands(commands.positions, commands.velocities)
+        names = list(JOINTS)
         while w.time < end - 1e-9:
-            sample = plan.sample(w.time - start)
-            if sample.state != state:
-                reason = transitions[sample.state].reason if sample.state in transitions else ""
-                log.write(topics.PLANNER_STATE, t.PlannerTransition(state, sample.state, reason, w.time))
-                state = sample.state
-            w.command_joints(sample.positions, velocities=sample.velocities)
-            w.step()
+            command, sample_state = commands.positions[k], commands.states[k]
+            if sample_state != state:
+                reason = transitions[sample_state].reason if sample_state in transitions else ""
+                log.write(topics.PLANNER_STATE, t.PlannerTransition(state, sample_state, reason, w.time))
+                state = sample_state
+            w.command_and_step(prepared, k)
             k += 1
-            measured = None
+            joints = None
             if k % decimation == 0:
-                measured = w.joint_state()
-                log.joint_sample(topics.JOINT_COMMAND, measured.names, w.time, sample.positions)
-                log.joint_sample(topics.JOINT_STATE, measured.names, w.time, measured.positions, measured.velocities, measured.efforts)
+                joints, now = w.joint_lists(), w.time
+                log.joint_sample(topics.JOINT_COMMAND, names, now, command)
+                log.joint_sample(topics.JOINT_STATE, names, now, *joints)
             if k % steps_per_look == 0:
-                if measured is None:
-                    measured = w.joint_state()
-                contacts, look = self._look(monitor, state, sample.positions, measured)
+                positions, velocities, efforts = joints or w.joint_lists()
+                measured = t.JointState(names, np.array(positions), np.array(velocities), np.array(efforts), w.time)
+                contacts, look = self._look(monitor, state, command, measured)
                 if not landed.reported and state in from_pour and landed.held(
                         w.time, bool(len(w.balls)) and bool(np.all(look.balls_in_pit & ~look.balls_in_container))
                         and w.at_rest(w.balls)):

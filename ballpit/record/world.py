@@ -29,6 +29,7 @@ from ballpit.datasets import shapes
 from ballpit.datasets.cache import default_cache_dir, digest, write_once
 from ballpit.datasets.containers import Container
 from ballpit.errors import SceneError
+from ballpit.log import quaternion
 from ballpit.log.types import EpisodeOutcome, JointState, JointTrajectory, Pose, PoseSet
 from ballpit.pipeline.robot import ARM_JOINTS, FINGER_JOINTS, FINGER_LINKS, HAND_LINK, JOINTS, MAX_FINGER_TRAVEL, panda_urdf_path
 from ballpit.record.config import WorldConfig, ball_pit_boxes, in_ball_pit
@@ -50,6 +51,16 @@ class Contact:
     normal: np.ndarray  # from the container towards the robot
     normal_force: float
     distance: float
+
+
+@dataclass(frozen=True, eq=False)
+class PreparedCommands:
+    """Joint commands for `World.command_and_step`, one row per sim step, as the simulator takes
+    them: position targets (fingers clipped to their travel), velocity targets, motor forces."""
+
+    targets: np.ndarray  # (n, 9)
+    velocities: np.ndarray  # (n, 9)
+    forces: list[float]
 
 
 def _pose_tuple(matrix: np.ndarray) -> tuple[list[float], list[float]]:
@@ -88,7 +99,7 @@ class World:
             self.ball_pit = self._load_ball_pit()
             self.container_body, self._object_from_inertial = self._load_container()
             inverse = np.linalg.inv(self._object_from_inertial)
-            self._inertial_from_object = (inverse[:3, 3], Rotation.from_matrix(inverse[:3, :3]))
+            self._inertial_from_object = (inverse[:3, 3], tuple(Rotation.from_matrix(inverse[:3, :3]).as_quat().tolist()))
             self.balls = [self._load_ball(pos) for pos in scene.ball_positions]
         except Exception:
             p.disconnect(self.client)
@@ -245,6 +256,11 @@ class World:
         return 1.0 / self.config.time_step_hz
 
     @property
+    def step_count(self) -> int:
+        """Sim steps since the world was built (`time` is this times `dt`)."""
+        return self._steps
+
+    @property
     def time(self) -> float:
         """Simulation time in seconds since the world was built."""
         return self._steps * self.dt
@@ -312,6 +328,22 @@ class World:
         p.setJointMotorControlArray(self.robot, self._joints, p.POSITION_CONTROL, targetPositions=targets,
                                     forces=self._joint_forces(gripper_force), physicsClientId=self.client, **extra)
 
+    def prepare_commands(self, positions: np.ndarray, velocities: np.ndarray) -> PreparedCommands:
+        """Rows of positions and velocities (n, 9) made ready for `command_and_step`, whose row k
+        commands exactly what `command_joints(positions[k], velocities=velocities[k])` does."""
+        positions = np.asarray(positions, dtype=np.float64).reshape(-1, 9)
+        targets = np.hstack([positions[:, :7], np.clip(positions[:, 7:], 0.0, MAX_FINGER_TRAVEL)])
+        return PreparedCommands(targets, np.asarray(velocities, dtype=np.float64).reshape(-1, 9), self._joint_forces(None))
+
+    def command_and_step(self, commands: PreparedCommands, k: int) -> None:
+        """`command_joints` with row `k` of `commands`, then one `step`, in two simulator calls:
+        the execution loop runs this at every sim step."""
+        p.setJointMotorControlArray(self.robot, self._joints, p.POSITION_CONTROL, targetPositions=commands.targets[k].tolist(),
+                                    targetVelocities=commands.velocities[k].tolist(), forces=commands.forces,
+                                    physicsClientId=self.client)
+        p.stepSimulation(physicsClientId=self.client)
+        self._steps += 1
+
     def follow(self, positions: np.ndarray, record_every: int = 1,
                gripper_force: float | None = None) -> JointTrajectory:
         """Command row k of `positions` (T, 9) (as `command_joints`) and step, for every row:
@@ -355,9 +387,14 @@ class World:
 
     def joint_state(self) -> JointState:
         """Measured positions, velocities and applied efforts of the 7 arm and 2 finger joints."""
+        positions, velocities, efforts = self.joint_lists()
+        return JointState(list(JOINTS), np.array(positions), np.array(velocities), np.array(efforts), stamp=self.time)
+
+    def joint_lists(self) -> tuple[list[float], list[float], list[float]]:
+        """`joint_state`'s values as lists of floats, for the execution loop, which logs them at
+        every sim step: right after a step, every NumPy call costs tens of microseconds."""
         states = p.getJointStates(self.robot, self._joints, physicsClientId=self.client)
-        positions, velocities, efforts = np.array([(s[0], s[1], s[3]) for s in states]).T.copy()
-        return JointState(list(JOINTS), positions, velocities, efforts, stamp=self.time)
+        return [s[0] for s in states], [s[1] for s in states], [s[3] for s in states]
 
     def gripper_width(self) -> float:
         states = p.getJointStates(self.robot, self.finger_joints, physicsClientId=self.client)
@@ -388,13 +425,14 @@ class World:
 
     def container_pose(self) -> Pose:
         """The container's object frame (bottom centre, z up) in the world."""
-        position, quaternion = p.getBasePositionAndOrientation(self.container_body, physicsClientId=self.client)
-        # Composed as (position, rotation), not 4x4 matrices: the runner asks for this at every
-        # look, and a matrix's quaternion is slow to extract. (PyBullet's own multiplyTransforms
-        # works in single precision.)
+        position, orientation = p.getBasePositionAndOrientation(self.container_body, physicsClientId=self.client)
+        # Composed as (position, rotation), not 4x4 matrices, in plain floats (`quaternion`): the
+        # runner asks for this at every look, SciPy's `Rotation` takes 90 us for it, and a matrix's
+        # quaternion is slow to extract. (PyBullet's own multiplyTransforms works in single precision.)
         offset, rotation = self._inertial_from_object
-        world_from_inertial = Rotation.from_quat(quaternion)
-        return Pose(np.add(position, world_from_inertial.apply(offset)), (world_from_inertial * rotation).as_quat())
+        world_from_inertial = quaternion.normalised(orientation)
+        return Pose(np.add(position, quaternion.matrix(world_from_inertial) @ offset),
+                    quaternion.multiply(world_from_inertial, rotation))
 
     def container_tilt(self) -> float:
         """Angle (rad) between the container's z axis and the world's."""
@@ -433,8 +471,11 @@ class World:
         container's pose and the balls' positions now, unless the caller queried them already)."""
         container = container or self.container_pose()
         positions = self.ball_positions() if positions is None else positions
-        object_from_world = np.linalg.inv(container.matrix())
-        return self.container.in_cavity(shapes.apply(object_from_world, positions))
+        # R^T (x - t) row by row, rather than the inverse 4x4 matrix (a LAPACK call): the same
+        # points up to rounding, which could only change the answer for a ball centre within
+        # about 1e-16 m of the cavity's boundary.
+        rotation = quaternion.matrix(quaternion.normalised(container.quaternion))
+        return self.container.in_cavity((np.asarray(positions, dtype=np.float64) - container.position) @ rotation)
 
     def balls_in_pit(self, positions: np.ndarray | None = None) -> np.ndarray:
         """For each ball, whether its centre lies in the ball pit's interior (inside the walls,

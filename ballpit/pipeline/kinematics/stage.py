@@ -95,18 +95,35 @@ class KinematicsPlan:
     def sample(self, t: float) -> PlanSample:
         """The plan at time `t`, linearly interpolated between samples; before the start and
         after the end the first and last samples hold (with zero velocity)."""
-        times = self.trajectory.times
-        if len(times) == 1 or t <= times[0] or t >= times[-1]:
-            k = 0 if len(times) == 1 or t <= times[0] else len(times) - 1
-            return PlanSample(self.trajectory.positions[k].copy(), np.zeros(len(self.trajectory.names)), self.states[k])
-        k = int(np.searchsorted(times, t, side="right"))
-        w = float((t - times[k - 1]) / (times[k] - times[k - 1]))
-        weights = np.array([1.0 - w, w])
-        state = self.states[k if w > 0.0 else k - 1]
-        positions = weights @ self.trajectory.positions[k - 1 : k + 1]
+        samples = self.samples(np.array([t], dtype=np.float64))
+        return PlanSample(samples.positions[0], samples.velocities[0], samples.states[0])
+
+    def samples(self, t: np.ndarray) -> PlanSamples:
+        """The plan at each of the times `t` (n,), as `sample` gives it at one: the execution
+        loop takes every sim step's command from one call. (The rows of a batched `matmul` are the
+        bits of `weights @ pair` one at a time, as the single-sample code computed them before.)"""
+        t = np.asarray(t, dtype=np.float64).reshape(-1)
+        times, positions = self.trajectory.times, self.trajectory.positions
         velocities = self.trajectory.velocities
         assert velocities is not None  # a plan always carries them (`_finish`)
-        return PlanSample(positions, weights @ velocities[k - 1 : k + 1], state)
+        out_p = np.empty((len(t), positions.shape[1]))
+        out_v = np.zeros((len(t), positions.shape[1]))
+        index = np.zeros(len(t), dtype=np.int64)
+        if len(times) == 1:
+            out_p[:] = positions[0]
+        else:
+            after = t >= times[-1]
+            inner = (t > times[0]) & ~after
+            out_p[~inner] = positions[0]
+            out_p[after] = positions[-1]
+            index[after] = len(times) - 1
+            k = np.searchsorted(times, t[inner], side="right")
+            w = (t[inner] - times[k - 1]) / (times[k] - times[k - 1])
+            weights = np.stack([1.0 - w, w], axis=1)[:, None, :]  # (m, 1, 2)
+            out_p[inner] = np.matmul(weights, np.stack([positions[k - 1], positions[k]], axis=1))[:, 0]
+            out_v[inner] = np.matmul(weights, np.stack([velocities[k - 1], velocities[k]], axis=1))[:, 0]
+            index[inner] = np.where(w > 0.0, k, k - 1)
+        return PlanSamples(out_p, out_v, [self.states[i] for i in index])
 
 
 @dataclass(frozen=True, eq=False)
@@ -118,6 +135,15 @@ class PlanSample:
     positions: np.ndarray
     velocities: np.ndarray
     state: str
+
+
+@dataclass(frozen=True, eq=False)
+class PlanSamples:
+    """`PlanSample`s at n instants: positions and velocities (n, 9) and the states (n,)."""
+
+    positions: np.ndarray
+    velocities: np.ndarray
+    states: list[str]
 
 
 @dataclass(frozen=True, eq=False)
