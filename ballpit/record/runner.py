@@ -239,8 +239,9 @@ class _Episode:
                 log.joint_sample(topics.JOINT_STATE, names, now, *joints)
             if k % steps_per_look == 0:
                 positions, velocities, efforts = joints or w.joint_lists()
-                measured = t.JointState(names, np.array(positions), np.array(velocities), np.array(efforts), w.time)
-                contacts, look = self._look(monitor, state, command, measured)
+                # In floats, as np.max(np.abs(measured - command)) over the arm joints gives it.
+                error = max(abs(a - b) for a, b in zip(positions[:7], command[:7].tolist(), strict=True))
+                contacts, look = self._look(monitor, state, error)
                 if not landed.reported and state in from_pour and landed.held(
                         w.time, bool(len(w.balls)) and bool(np.all(look.balls_in_pit & ~look.balls_in_container))
                         and w.at_rest(w.balls)):
@@ -257,7 +258,8 @@ class _Episode:
                             (("level_since_s", level), ("balls_still_since_s", poured.since)))
                     if stop:
                         break
-                if not settled.reported and w.time >= plan_end and settled.still(w, measured, contacts):
+                if not settled.reported and w.time >= plan_end and settled.still(
+                        w, t.JointState(names, np.array(positions), np.array(velocities), np.array(efforts), w.time), contacts):
                     # Logged whether or not the episode stops here: a full-length log says where
                     # it could have stopped (`scripts/settle_check.py` checks nothing changed after).
                     stop = self._moment(settled, ev.SETTLED, cfg.episode.stop_when_settled, (
@@ -288,10 +290,10 @@ class _Episode:
                                               (*values, ("stopped", float(stop))), self.world.time))
         return stop
 
-    def _look(self, monitor: EpisodeMonitor, state: str, command: np.ndarray,
-              measured: t.JointState) -> tuple[list[Contact], Observation]:
+    def _look(self, monitor: EpisodeMonitor, state: str, tracking_error: float) -> tuple[list[Contact], Observation]:
         """Ground truth at the look rate: one query of each body's pose serves the monitor and
-        the log. Returns the gripper's contacts with the container, and what the monitor saw."""
+        the log (`tracking_error`: the arm's largest joint error from its command, rad). Returns
+        the gripper's contacts with the container, and what the monitor saw."""
         w, log = self.world, self.log
         contacts = w.gripper_contacts()
         container = w.container_pose()
@@ -303,7 +305,7 @@ class _Episode:
             robot_touches_container=bool(contacts),
             balls_in_container=w.balls_in_container(container, balls.positions),
             balls_in_pit=w.balls_in_pit(balls.positions),
-            tracking_error=float(np.max(np.abs(measured.positions[:7] - command[:7]))),
+            tracking_error=tracking_error,
             container_tilt_deg=float(np.degrees(tilt(container))),
         )
         for event in monitor.observe(obs):
