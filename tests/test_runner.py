@@ -90,6 +90,22 @@ def test_same_spec_same_outcome(tmp_path, config, resources, run_dir):
     assert recorded.last(topics.GRASP_POSE) == again.last(topics.GRASP_POSE)
 
 
+def test_commands_made_ready_a_second_at_a_time_run_the_same_episode(tmp_path, config, resources, run_dir, monkeypatch):
+    """The execution loop makes its commands ready in chunks of steps: chunks of one second
+    (eight boundaries in an 8 s episode) log the same joints as the default's single chunk."""
+    from ballpit.record import runner
+
+    monkeypatch.setattr(runner, "_COMMAND_CHUNK_S", 1)
+    spec = eval_specs("mug", 1, seed=3)[0]
+    run_episode(spec, config, resources, tmp_path / "chunked.mcap")
+    recorded = EpisodeReader(run_dir / "episodes" / f"{spec.episode_id}.mcap")
+    chunked = EpisodeReader(tmp_path / "chunked.mcap")
+    for topic in (topics.JOINT_COMMAND, topics.JOINT_STATE):
+        a = np.concatenate([b.positions for b in recorded.values(topic)])
+        b = np.concatenate([b.positions for b in chunked.values(topic)])
+        assert len(a) > 2 * 240 and a.tobytes() == b.tobytes(), topic
+
+
 def test_resume_skips_finished_and_redoes_the_cut_one(tmp_path, config, resources, run_dir):
     out = tmp_path / "eval"
     shutil.copytree(run_dir, out)

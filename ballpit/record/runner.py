@@ -13,7 +13,6 @@ the outcome it has (the balls are not in the pit), recorded as such.
 from __future__ import annotations
 
 import json
-import math
 import time
 import traceback
 from collections.abc import Callable
@@ -35,19 +34,22 @@ from ballpit.log.codec import from_ns, to_ns
 from ballpit.log.protocol import EpisodeLog
 from ballpit.log.versions import code_revision
 from ballpit.log.writer import EpisodeWriter
-from ballpit.pipeline.kinematics.stage import KinematicsPlan
+from ballpit.pipeline.kinematics.stage import KinematicsPlan, PlanSamples
 from ballpit.pipeline.perception import quality
 from ballpit.pipeline.perception.stage import PerceptionResult
 from ballpit.pipeline.robot import FINGER_LINKS, JOINTS, panda_urdf_path
 from ballpit.record.cameras import capture
 from ballpit.record.monitor import POUR, EpisodeMonitor, Observation
 from ballpit.record.scene import Scene, container_for, plan_scene
-from ballpit.record.world import Contact, World, tilt
+from ballpit.record.world import Contact, PreparedCommands, World, tilt
 from ballpit.stages.call import StageRun, call_stage
 from ballpit.stages.names import PIPELINE, StageName
 from ballpit.stages.resources import Resources
 from ballpit.stages.table import stage_for
 
+# The execution loop makes this many seconds of steps' commands ready at a time: a 40 s
+# episode at 240 Hz in four calls, and no long one (600 s at 2000 Hz) all at once.
+_COMMAND_CHUNK_S = 10
 OBJECTS_RATE_HZ = 30.0  # object poses, contacts and the monitor: enough to see any event
 SURFACE_SAMPLES = 60_000  # about 1 mm apart on a mug: well under the 5 mm precision tolerance
 # A container tilted more than this once the world has settled has fallen over (procedural ones
@@ -218,19 +220,20 @@ class _Episode:
         landed = _Window(cfg.episode.settled_window_s)  # every ball in the pit and at rest
         from_pour = set(plan.states[plan.states.index(POUR):]) if POUR in plan.states else set()
         state, k, t0 = "", 0, time.perf_counter()
-        # Every step's command from one call (the plan at each step's start time, as the world
-        # counts it), made ready for the simulator once.
-        first, steps = w.step_count, max(0, math.ceil((end - w.time) * cfg.world.time_step_hz)) + 1
-        commands = plan.samples((first + np.arange(steps)) * w.dt - start)
-        prepared = w.prepare_commands(commands.positions, commands.velocities)
-        names = list(JOINTS)
+        # The steps' commands come from one call per `chunk` steps (the plan at each step's start
+        # time, as the world counts it), made ready for the simulator at once.
+        first, chunk, names = w.step_count, _COMMAND_CHUNK_S * cfg.world.time_step_hz, list(JOINTS)
+        commands, prepared = self._commands(plan, first, chunk, start)
         while w.time < end - 1e-9:
-            command, sample_state = commands.positions[k], commands.states[k]
+            i = k % chunk
+            if i == 0 and k:
+                commands, prepared = self._commands(plan, first + k, chunk, start)
+            command, sample_state = commands.positions[i], commands.states[i]
             if sample_state != state:
                 reason = transitions[sample_state].reason if sample_state in transitions else ""
                 log.write(topics.PLANNER_STATE, t.PlannerTransition(state, sample_state, reason, w.time))
                 state = sample_state
-            w.command_and_step(prepared, k)
+            w.command_and_step(prepared, i)
             k += 1
             joints = None
             if k % decimation == 0:
@@ -280,6 +283,12 @@ class _Episode:
             "execution", "ok", "", json.dumps(record_config),
             self.stage_times["execution"], code_version=code_revision()["revision"], stamp=self.now(),
         ))
+
+    def _commands(self, plan: KinematicsPlan, first: int, count: int, start: float) -> tuple[PlanSamples, PreparedCommands]:
+        """The plan at the start of the `count` sim steps from step number `first` on (a plan
+        started at sim time `start`), and those commands made ready for the simulator."""
+        commands = plan.samples((first + np.arange(count)) * self.world.dt - start)
+        return commands, self.world.prepare_commands(commands.positions, commands.velocities)
 
     def _moment(self, window: _Window, kind: str, stop: bool, message: str, values: tuple[tuple[str, float], ...],
                 running_on: str = "running on") -> bool:
