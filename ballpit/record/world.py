@@ -9,8 +9,9 @@ rebuild the same world: same scene, same state, bit for bit.
 
 A runner uses it as: `World.build(...)`, `settle()`, render cameras (`ballpit.record.cameras`),
 then in closed loop `command_joints(q)` (or `command_arm(q)` / `command_gripper(...)`), `step()`,
-`joint_state()`, or `follow(trajectory)` for a stretch of planned joints at once; and at the end
-`outcome()`. Ground truth for the log: `container_pose()`, `ball_poses()`, `gripper_contacts()`,
+`joint_state()`, or `follow(trajectory)` for a stretch of planned joints at once, or (the
+episode runner's execution loop) `prepare_commands(...)` once, then `command_and_step(prepared, k)`
+and `joint_lists()` at every step; and at the end `outcome()`. Ground truth for the log: `container_pose()`, `ball_poses()`, `gripper_contacts()`,
 which cost far more than a step's commands: query them at a decimated rate.
 """
 
