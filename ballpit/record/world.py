@@ -332,9 +332,8 @@ class World:
     def prepare_commands(self, positions: np.ndarray, velocities: np.ndarray) -> PreparedCommands:
         """Rows of positions and velocities (n, 9) made ready for `command_and_step`, whose row k
         commands exactly what `command_joints(positions[k], velocities=velocities[k])` does."""
-        positions = np.asarray(positions, dtype=np.float64).reshape(-1, 9)
-        targets = np.hstack([positions[:, :7], np.clip(positions[:, 7:], 0.0, MAX_FINGER_TRAVEL)])
-        return PreparedCommands(targets, np.asarray(velocities, dtype=np.float64).reshape(-1, 9), self._joint_forces(None))
+        return PreparedCommands(self._joint_targets(np.asarray(positions, dtype=np.float64).reshape(-1, 9)),
+                                np.asarray(velocities, dtype=np.float64).reshape(-1, 9), self._joint_forces(None))
 
     def command_and_step(self, commands: PreparedCommands, k: int) -> None:
         """`command_joints` with row `k` of `commands`, then one `step`, in two simulator calls:
@@ -351,7 +350,7 @@ class World:
         T steps. Returns the measured joints after each step whose number (since the world was
         built) is a multiple of `record_every`, so that calls on consecutive stretches record on
         one grid. The loop stays in few simulator calls per step, for a long execution."""
-        rows = self._joint_targets(np.asarray(positions, dtype=np.float64).reshape(-1, 9))
+        rows = self._joint_targets(np.asarray(positions, dtype=np.float64).reshape(-1, 9)).tolist()
         robot, joints, forces, c = self.robot, self._joints, self._joint_forces(gripper_force), self.client
         times, samples = [], []
         for row in rows:
@@ -366,9 +365,9 @@ class World:
         return JointTrajectory("measured", list(JOINTS), np.array(times), values[:, :, 0].copy(),
                                values[:, :, 1].copy(), values[:, :, 2].copy(), stamp=self.time)
 
-    def _joint_targets(self, positions: np.ndarray) -> list[list[float]]:
-        fingers = np.clip(positions[:, 7:], 0.0, MAX_FINGER_TRAVEL)
-        return np.hstack([positions[:, :7], fingers]).tolist()
+    def _joint_targets(self, positions: np.ndarray) -> np.ndarray:
+        """Position targets (n, 9) for rows of planned joints: the fingers clipped to their travel."""
+        return np.hstack([positions[:, :7], np.clip(positions[:, 7:], 0.0, MAX_FINGER_TRAVEL)])
 
     def _joint_forces(self, gripper_force: float | None) -> list[float]:
         f = self.config.gripper_force if gripper_force is None else gripper_force
