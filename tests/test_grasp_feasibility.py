@@ -219,6 +219,15 @@ def _random_rotation(a, b, c) -> torch.Tensor:
     return torch.tensor(Rotation.from_euler("zyx", [a, b, c]).as_matrix(), dtype=torch.float32)
 
 
+def _boxes_grown(config, d: float):
+    """`config` with the fingers' and the palm's boxes `d` (m) larger on every side."""
+    (y0, y1), (z0, z1), (lo, hi) = config.finger_y, config.finger_z, config.palm_box
+    return config.model_copy(update={
+        "finger_half_width": config.finger_half_width + d, "finger_y": (y0 - d, y1 + d), "finger_z": (z0 - d, z1 + d),
+        "palm_box": (tuple(v - d for v in lo), tuple(v + d for v in hi)),
+    })
+
+
 def _grown(config, d: float):
     """`config` with the box between the fingers `d` (m) larger on every side."""
     (y0, y1), (z0, z1) = config.finger_y, config.between_z
@@ -239,7 +248,11 @@ def test_the_verdict_does_not_change_when_robot_scene_and_grasp_turn_together(a,
     turn = _random_rotation(yaw, 0.0, 0.0)
     before = feasibility.check(cloud, r, t, CFG)
     after = feasibility.check(cloud @ turn.T, turn @ r, t @ turn.T, CFG)
-    assert after.collisions.item() == before.collisions.item()
+    # The plate's grid points that lie on a finger's or the palm's box may also fall either side
+    # of it after the turn's rounding (hypothesis found 1631 against 1640 at x = 0.5, z = 0.125):
+    # the count must lie between those of the boxes 10 um smaller and 10 um larger, before the turn.
+    fewer, more = (feasibility.check(cloud, r, t, _boxes_grown(CFG, d)).collisions.item() for d in (-1e-5, 1e-5))
+    assert fewer <= after.collisions.item() <= more and fewer <= before.collisions.item() <= more
     # Points of the plate's grid that lie on the box between the fingers may fall either side of
     # it after the turn's rounding: the count must lie between those of the box 10 um smaller and
     # 10 um larger, evaluated before the turn.
