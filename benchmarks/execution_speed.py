@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/execution_speed.py [--episodes 2] [--classes mug basket bowl] [--no-log] [key=value ...]
     python benchmarks/ab.py --baseline OLD_CHECKOUT --rounds 3 -- execution_speed.py --episodes 1   # against other code
-    /tmp/spyenv/bin/py-spy record -r 250 -f raw -o exec.spy -- .venv/bin/python benchmarks/execution_speed.py   # where it goes
+    py-spy record -r 250 -o exec.svg -- .venv/bin/python benchmarks/execution_speed.py   # where it goes (pip install py-spy)
 
 Runs whole episodes (shipped weights and demos, default config unless overridden, logging on
 unless `--no-log`) with `pybullet.stepSimulation` wrapped in a timer, and prints per class the
