@@ -189,7 +189,23 @@ def test_inspect_reports_a_usable_mesh_and_writes_a_recording(tmp_path):
     assert "up axis     +z (detected)" in out and "pieces      " in out and "vhacd" in out
     assert "ball        stays inside" in out and "settled     upright" in out and "verdict     usable" in out
     assert "handle      beside the body" in out
+    assert "mass        " in out and " kg (its pieces at 1000 kg/m^3" in out
     assert rrd.stat().st_size > 10_000
+
+
+def test_inspect_reports_the_mass_a_user_gives(tmp_path, monkeypatch):
+    from ballpit.config import load_config
+    from ballpit.record.inspect import inspect_mesh
+
+    monkeypatch.setenv("BALLPIT_CACHE_DIR", str(tmp_path))
+    overrides = [f"world.object_mesh={external_mug()}", "world.decomposition=vhacd"]
+    solid = inspect_mesh(load_config([], overrides))
+    given = inspect_mesh(load_config([], [*overrides, "world.object_mass=0.25"]))
+    assert not solid.mass_given and solid.mass_kg == pytest.approx(solid.container.mass_properties.mass)
+    assert solid.mass_kg != pytest.approx(0.25)
+    assert given.mass_given and "mass        0.250 kg (world.object_mass)" in given.lines()
+    # The mass changes nothing the report judges by geometry.
+    assert given.cavity_ml == solid.cavity_ml and given.pieces == solid.pieces
 
 
 def external_mug() -> Path:

@@ -162,6 +162,30 @@ def test_container_mass_and_inertia_reach_the_simulator():
         assert np.allclose(world.container_pose().matrix(), world.scene.container_pose().matrix(), atol=1e-9)
 
 
+@pytest.mark.parametrize("mesh", [False, True])
+def test_object_mass_sets_the_simulated_mass_and_scales_the_inertia(mesh, tmp_path):
+    extra = {}
+    if mesh:  # an external mesh, whose mass otherwise comes from its pieces at 1000 kg/m^3
+        extra = {"object_mesh": str(Path(pybullet_data.getDataPath()) / "objects" / "mug.urdf"),
+                 "decomposition": "vhacd"}
+    default = container_for(WorldConfig(num_balls=0, object_class="bowl", **extra), 4, cache_dir=tmp_path)
+    given = container_for(WorldConfig(num_balls=0, object_class="bowl", object_mass=0.3, **extra), 4, cache_dir=tmp_path)
+    assert default.mass_properties.mass != pytest.approx(0.3)
+    with World.build(WorldConfig(num_balls=0, object_mass=0.3, **extra), given, 4) as world:
+        mass, _, moments, *_ = p.getDynamicsInfo(world.container_body, -1, physicsClientId=world.client)
+    ratio = 0.3 / default.mass_properties.mass
+    assert mass == pytest.approx(0.3)
+    assert np.allclose(sorted(moments), np.linalg.eigvalsh(default.mass_properties.inertia) * ratio, rtol=1e-6)
+    assert np.array_equal(given.mass_properties.com, default.mass_properties.com)
+    assert [piece.vertices.tolist() for piece in given.pieces] == [piece.vertices.tolist() for piece in default.pieces]
+
+
+def test_object_mass_must_be_a_positive_weight():
+    for bad in (0.0, -1.0, 51.0):
+        with pytest.raises(ValueError, match="object_mass"):
+            WorldConfig(object_mass=bad)
+
+
 def test_arm_tracks_joint_commands_and_reports_measured_joints():
     with World.build(WorldConfig(num_balls=0), make_container("mug", 0), 0) as world:
         target = np.array(world.config.robot_home) + [0.2, -0.1, 0.1, 0.2, 0.0, -0.1, 0.3]

@@ -98,6 +98,11 @@ class MassProperties:
     com: np.ndarray
     inertia: np.ndarray
 
+    def with_mass(self, mass: float) -> MassProperties:
+        """The same body at another mass: the same centre of mass, the inertia scaled with it
+        (a uniform change of density)."""
+        return MassProperties(float(mass), self.com, self.inertia * (mass / self.mass))
+
 
 @dataclass(frozen=True, eq=False)
 class Container:

@@ -52,6 +52,13 @@ class WorldConfig(Section):
     coacd_threshold: float = Field(0.05, ge=0.01, le=1.0)
     vhacd_resolution: int = Field(100_000, ge=10_000, le=64_000_000)
     object_handle_frame: Vec7 | None = None
+    # The container's mass (kg), its centre of mass kept and its inertia scaled with it; None:
+    # its collision pieces' volume at the class's density (procedural containers: 800 kg/m^3
+    # for baskets, 1800 for mugs and bowls) or, for an external mesh, at 1000 kg/m^3. The pieces
+    # of an open shell are solids the decomposition made (their volume changes with
+    # `coacd_threshold`), so such a mesh weighs what a solid of their volume would: the corpus's
+    # 33 cm basket 1.08 kg. `ballpit datasets inspect` prints the mass; give the real one here.
+    object_mass: float | None = Field(None, gt=0.0, le=50.0)
     container_position: Vec3 = (0.5, 0.0, 0.0)
     yaw_range_deg: tuple[float, float] = (-180.0, 180.0)
     num_balls: int = Field(1, ge=0, le=20)

@@ -62,6 +62,8 @@ class MeshReport:
     ball_stays: bool | None = None
     ball_position: np.ndarray | None = None  # object frame, once settled
     ball_radius: float = 0.0
+    mass_kg: float = float("nan")
+    mass_given: bool = False  # world.object_mass, rather than the pieces at 1000 kg/m^3
     problem: str = ""  # why no episode could run on it ("" when one can)
     container: Container | None = None
 
@@ -87,6 +89,10 @@ class MeshReport:
                 f"by the pieces; rim at {100 * self.rim_height_m:.1f} cm; opening "
                 f"{100 * self.opening_m[0]:.1f} x {100 * self.opening_m[1]:.1f} cm"),
                 f"handle      {self.handle}",
+                f"mass        {self.mass_kg:.3f} kg ("
+                + ("world.object_mass" if self.mass_given else
+                   "its pieces at 1000 kg/m^3; an open shell's pieces are solids: give the real mass as world.object_mass")
+                + ")",
             ]
         if not np.isnan(self.upright_tilt_deg):
             upright = "upright" if self.upright_tilt_deg <= UPRIGHT_TILT_DEG else "FALLS OVER"
@@ -172,6 +178,7 @@ def inspect_mesh(config: Config) -> MeshReport:
         report.problem = str(err)
         return report
     report.container = container
+    report.mass_kg, report.mass_given = container.mass_properties.mass, w.object_mass is not None
     mesh = container.visual_mesh()
     report.extents_m = np.ptp(mesh.vertices, axis=0)
     parts = decompose(mesh, w.decomposition, coacd_threshold=w.coacd_threshold, vhacd_resolution=w.vhacd_resolution)

@@ -11,7 +11,7 @@ to build the same world, bit for bit.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -131,15 +131,20 @@ def collision_margin(piece: shapes.ConvexPiece) -> float:
 
 
 def container_for(config: WorldConfig, episode_seed: int, cache_dir: Path | None = None) -> Container:
-    """The container `config` names (see `WorldConfig`) for an episode of `episode_seed`."""
+    """The container `config` names (see `WorldConfig`) for an episode of `episode_seed`, at
+    `config.object_mass` when that is set."""
     if config.object_mesh:
         handle = config.object_handle_frame
         frame = None if handle is None else Pose(handle[:3], handle[3:]).matrix()
-        return load_external(config.object_mesh, config.object_scale, config.object_upright_rpy_deg,
-                             object_class=config.object_class, handle_frame=frame, up_axis=config.object_up_axis,
-                             decomposition=config.decomposition, coacd_threshold=config.coacd_threshold,
-                             vhacd_resolution=config.vhacd_resolution, cache_dir=cache_dir)
-    index = episode_seed if config.object_instance is None else config.object_instance
-    return split_container(config.object_split, config.object_class, index, config.object_sizes)
+        container = load_external(config.object_mesh, config.object_scale, config.object_upright_rpy_deg,
+                                  object_class=config.object_class, handle_frame=frame, up_axis=config.object_up_axis,
+                                  decomposition=config.decomposition, coacd_threshold=config.coacd_threshold,
+                                  vhacd_resolution=config.vhacd_resolution, cache_dir=cache_dir)
+    else:
+        index = episode_seed if config.object_instance is None else config.object_instance
+        container = split_container(config.object_split, config.object_class, index, config.object_sizes)
+    if config.object_mass is None:
+        return container
+    return replace(container, mass_properties=container.mass_properties.with_mass(config.object_mass))
 
 
