@@ -236,7 +236,21 @@ def test_pairs_by_source_episode_and_lists_the_unpaired():
     assert list(c.flipped["flip"]) == ["broken", "fixed"]  # broken first
     assert c.pairs["scene_matches"].all()
     other = compare_tables(a, b.assign(world_sha256=["w", "v", "w"]), Path("A"), Path("B"))  # another world for e2
-    assert list(other.pairs["scene_matches"]) == [True, False]
+    assert list(other.pairs["scene_matches"]) == [True, False] and other.pairs["planned_matches"].all()
+    moved = compare_tables(a, b.assign(yaw=[0.0, 1.0, 0.0], world_sha256=["v", "w", "w"]), Path("A"), Path("B"))
+    assert list(moved.pairs["planned_matches"]) == [True, False] and not moved.pairs["scene_matches"].any()
+
+
+def test_the_report_tells_other_scenes_from_other_world_settings(tmp_path):
+    a = _table(["e1", "e2", "e3"], ["mug", "mug", "mug"], [True, True, True])
+    b = _table(["n1", "n2", "n3"], ["mug", "mug", "mug"], [True, True, True], source=["e1", "e2", "e3"])
+    same = render_comparison(compare_tables(a, b, Path("A"), Path("B")), tmp_path / "same").read_text()
+    assert "Every pair's scene matched" in same and "different scenes" not in same and "world settings (`world.*`)" not in same
+    b = b.assign(world_sha256=["v", "v", "w"], yaw=[0.0, 0.0, 2.0])
+    text = render_comparison(compare_tables(a, b, Path("A"), Path("B")), tmp_path / "both").read_text()
+    assert "**1 pair(s) had different scenes**: e3" in text
+    assert "2 pair(s) had the same container, seed, yaw and balls in other world settings (`world.*`)" in text
+    assert "e1, e2" in text and "Every pair's scene matched" not in text
 
 
 @settings(max_examples=200, deadline=None)

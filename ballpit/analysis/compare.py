@@ -33,6 +33,7 @@ from ballpit.errors import UserError
 OVERALL = "all"
 PLOT = "comparison_by_class.png"
 SCENE = ("object_instance", "seed", "yaw", "num_balls", "world_sha256")  # what a scene is planned from
+PLANNED = SCENE[:-1]  # the same container, pose and balls, whatever the world's settings
 FLIPS = ("fixed", "broken", "kept", "still_failing")
 
 
@@ -90,6 +91,10 @@ def compare_tables(a: pd.DataFrame, b: pd.DataFrame, run_a: Path, run_b: Path) -
     pairs["flip"] = [flip(bool(x), bool(y)) for x, y in zip(pairs["success_a"], pairs["success_b"])]
     same = np.logical_and.reduce([pairs[f"{c}_a"] == pairs[f"{c}_b"] for c in SCENE]) if len(pairs) else np.array([], bool)
     pairs["scene_matches"] = np.asarray(same, bool)
+    # A what-if of a world key (friction, mass, gripper force) keeps the container, its pose and
+    # the balls, and changes the world's settings: the report says so rather than "other scenes".
+    planned = np.logical_and.reduce([pairs[f"{c}_a"] == pairs[f"{c}_b"] for c in PLANNED]) if len(pairs) else np.array([], bool)
+    pairs["planned_matches"] = np.asarray(planned, bool)
     only_a = a[~a["pair_key"].isin(set(b["pair_key"]))][["episode_id", "object_class", "success", "path"]]
     only_b = b[~b["pair_key"].isin(set(a["pair_key"]))][["episode_id", "object_class", "success", "path"]]
     classes = list(dict.fromkeys(pairs["object_class"]))
@@ -158,9 +163,15 @@ def render_comparison(c: Comparison, out_dir: Path, recordings: list[str] | None
     rows = [[f"`{r.object_class}`" if r.object_class != OVERALL else OVERALL, r.pairs, r.success_a, r.success_b, r.fixed,
              r.broken, r.kept, r.still_failing, f"{r.mcnemar_p:.3g}",
              f"{_percent(r.change)} [{_percent(r.change_low)}, {_percent(r.change_high)}]"] for r in c.by_class.itertuples()]
-    mismatched = c.pairs[~c.pairs["scene_matches"]]
-    scenes = ("Every pair's scene matched (the same container instance, seed, yaw, balls and world settings)."
-              if mismatched.empty else f"**{len(mismatched)} pair(s) had different scenes**: " + ", ".join(mismatched["episode"]))
+    other = c.pairs[~c.pairs["planned_matches"]]
+    world = c.pairs[c.pairs["planned_matches"] & ~c.pairs["scene_matches"]]
+    scenes = " ".join(part for part in (
+        "Every pair's scene matched (the same container instance, seed, yaw, balls and world settings)."
+        if other.empty and world.empty else "",
+        f"**{len(other)} pair(s) had different scenes**: " + ", ".join(other["episode"]) if len(other) else "",
+        (f"{len(world)} pair(s) had the same container, seed, yaw and balls in other world settings (`world.*`), "
+         "as a what-if of a world key has: " + ", ".join(world["episode"])) if len(world) else "",
+    ) if part)
     flipped = [f"- **{r.flip}** `{r.episode}` `{r.object_class}`: {r.failure_mode_a or 'success'} -> {r.failure_mode_b or 'success'}"
                f" ({r.evidence_b or r.evidence_a})" for r in c.flipped.itertuples()]
     sections = [
