@@ -226,6 +226,10 @@ def _coacd(mesh: trimesh.Trimesh, threshold: float) -> list[np.ndarray]:
     return [np.asarray(vertices, dtype=np.float64) for vertices, _ in parts]
 
 
+# kg/m^3 over the volume of a mesh's collision pieces, unless `world.object_mass` gives its mass.
+DENSITY = 1000.0
+
+
 @dataclass(frozen=True, eq=False)
 class Decomposition:
     """The derived geometry of a mesh: convex pieces, their mass properties at unit density, the
@@ -305,7 +309,7 @@ def load_external(
     upright_rpy_deg=(0.0, 0.0, 0.0),
     object_class: str = "external",
     handle_frame: np.ndarray | None = None,
-    density: float = 1000.0,
+    density: float = DENSITY,
     up_axis: str = "auto",
     decomposition: str = "coacd",
     coacd_threshold: float = 0.05,

@@ -25,7 +25,7 @@ from scipy.spatial import cKDTree
 from ballpit.config import Config
 from ballpit.datasets.cavity import VoxelCavity, cavity_from_mesh
 from ballpit.datasets.containers import Container
-from ballpit.datasets.external import cavity_voxel, decompose, detect_up_axis, read_turned
+from ballpit.datasets.external import DENSITY, cavity_voxel, decompose, detect_up_axis, read_turned
 from ballpit.errors import SceneError, UserError
 from ballpit.record.scene import container_for, plan_scene
 from ballpit.record.world import World
@@ -63,7 +63,7 @@ class MeshReport:
     ball_position: np.ndarray | None = None  # object frame, once settled
     ball_radius: float = 0.0
     mass_kg: float = float("nan")
-    mass_given: bool = False  # world.object_mass, rather than the pieces at 1000 kg/m^3
+    mass_given: bool = False  # world.object_mass, rather than the pieces at external.DENSITY
     problem: str = ""  # why no episode could run on it ("" when one can)
     container: Container | None = None
 
@@ -91,7 +91,8 @@ class MeshReport:
                 f"handle      {self.handle}",
                 f"mass        {self.mass_kg:.3f} kg ("
                 + ("world.object_mass" if self.mass_given else
-                   "its pieces at 1000 kg/m^3; an open shell's pieces are solids: give the real mass as world.object_mass")
+                   f"its pieces at {DENSITY:g} kg/m^3; an open shell's pieces are solids: give the real mass as "
+                   "world.object_mass")
                 + ")",
             ]
         if not np.isnan(self.upright_tilt_deg):
