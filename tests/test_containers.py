@@ -114,7 +114,10 @@ def test_cavity_is_empty_and_walls_are_solid(cls, seed, size):
     inner = np.array([piece.vertices.mean(axis=0) for piece in k.pieces])
     assert k.occupancy(inner).all()
     assert not k.in_cavity(np.array([[0.0, 0.0, -0.01], [0.0, 0.0, k.height + 0.05]])).any()
-    assert 0.05 < k.mass_properties.mass < 1.0
+    # Plausible masses: the compact sizes up to about 0.42 kg (measured over 200 seeds per class),
+    # the real ones, 33 cm baskets included, up to about 1.13 kg (2000 basket seeds; seed 514:
+    # 1.009 kg, which a bound of 1 kg for every size failed on in CI).
+    assert 0.05 < k.mass_properties.mass < (1.0 if size == "compact" else 2.0)
 
 
 @settings(max_examples=40, deadline=None)
