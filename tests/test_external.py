@@ -206,6 +206,9 @@ def test_inspect_reports_the_mass_a_user_gives(tmp_path, monkeypatch):
     assert given.mass_given and "mass        0.250 kg (world.object_mass)" in given.lines()
     # The mass changes nothing the report judges by geometry.
     assert given.cavity_ml == solid.cavity_ml and given.pieces == solid.pieces
+    # The first inspection in an empty cache computed the pieces; the second found them there.
+    assert not solid.cached and given.cached
+    assert "computed now" in "\n".join(solid.lines()) and "cached" in "\n".join(given.lines())
 
 
 def external_mug() -> Path:

@@ -25,7 +25,7 @@ from scipy.spatial import cKDTree
 from ballpit.config import Config
 from ballpit.datasets.cavity import VoxelCavity, cavity_from_mesh
 from ballpit.datasets.containers import Container
-from ballpit.datasets.external import DENSITY, cavity_voxel, decompose, detect_up_axis, read_turned
+from ballpit.datasets.external import DENSITY, cavity_voxel, decompose, detect_up_axis, read_turned, upright_mesh
 from ballpit.errors import SceneError, UserError
 from ballpit.record.scene import container_for, plan_scene
 from ballpit.record.world import World
@@ -174,6 +174,11 @@ def inspect_mesh(config: Config) -> MeshReport:
         decomposition=w.decomposition,
     )
     try:
+        # Decomposed before the container is built, which caches the pieces: so the report says
+        # whether this inspection computed them or found them cached.
+        upright, _, _ = upright_mesh(w.object_mesh, w.object_scale, w.object_upright_rpy_deg, w.object_up_axis)
+        parts = decompose(upright, w.decomposition, coacd_threshold=w.coacd_threshold,
+                          vhacd_resolution=w.vhacd_resolution)
         container = container_for(w, 0)
     except SceneError as err:
         report.problem = str(err)
@@ -182,7 +187,6 @@ def inspect_mesh(config: Config) -> MeshReport:
     report.mass_kg, report.mass_given = container.mass_properties.mass, w.object_mass is not None
     mesh = container.visual_mesh()
     report.extents_m = np.ptp(mesh.vertices, axis=0)
-    parts = decompose(mesh, w.decomposition, coacd_threshold=w.coacd_threshold, vhacd_resolution=w.vhacd_resolution)
     cavity = parts.cavity
     alone = cavity_from_mesh(mesh, cavity_voxel(mesh))
     opening = cavity.opening()
