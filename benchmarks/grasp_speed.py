@@ -53,7 +53,7 @@ SWEEP = {
     "32x300 halving@40,80,160, 150 grid": PAPER.model_copy(
         update={"num_inits": 32, "iterations": 300, "num_query_points": 150, "query_shape": "grid", "prune_at": (40, 80, 160)}
     ),
-    # Halved (session 21): 0.54x the time, not adopted (README: it broke 3 Table II episodes, fixed 1).
+    # Halved (session 21): 0.54x the time, not adopted (README: over Table II seeds 2055 and 2056 it broke 4, fixed 2).
     "40x50 halving@5,12,25, 150 grid": GraspingConfig(iterations=50, prune_at=(5, 12, 25)),
     "default: 40x100 halving@10,25,50, 150 grid": GraspingConfig(),
 }

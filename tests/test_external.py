@@ -200,6 +200,8 @@ def test_inspect_reports_the_mass_a_user_gives(tmp_path, monkeypatch):
     monkeypatch.setenv("BALLPIT_CACHE_DIR", str(tmp_path))
     overrides = [f"world.object_mesh={external_mug()}", "world.decomposition=vhacd"]
     solid = inspect_mesh(load_config([], overrides))
+    # One decomposition in the cache: the report's and the container's are the same pieces.
+    assert len([f for f in (tmp_path / "external").glob("*.npz") if not f.name.startswith("up-")]) == 1
     given = inspect_mesh(load_config([], [*overrides, "world.object_mass=0.25"]))
     assert not solid.mass_given and solid.mass_kg == pytest.approx(solid.container.mass_properties.mass)
     assert solid.mass_kg != pytest.approx(0.25)

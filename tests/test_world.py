@@ -168,10 +168,11 @@ def test_object_mass_sets_the_simulated_mass_and_scales_the_inertia(mesh, tmp_pa
     if mesh:  # an external mesh, whose mass otherwise comes from its pieces at 1000 kg/m^3
         extra = {"object_mesh": str(Path(pybullet_data.getDataPath()) / "objects" / "mug.urdf"),
                  "decomposition": "vhacd"}
-    default = container_for(WorldConfig(num_balls=0, object_class="bowl", **extra), 4, cache_dir=tmp_path)
-    given = container_for(WorldConfig(num_balls=0, object_class="bowl", object_mass=0.3, **extra), 4, cache_dir=tmp_path)
+    config = WorldConfig(num_balls=0, object_class="bowl", object_mass=0.3, **extra)
+    default = container_for(config.model_copy(update={"object_mass": None}), 4, cache_dir=tmp_path)
+    given = container_for(config, 4, cache_dir=tmp_path)
     assert default.mass_properties.mass != pytest.approx(0.3)
-    with World.build(WorldConfig(num_balls=0, object_mass=0.3, **extra), given, 4) as world:
+    with World.build(config, given, 4) as world:
         mass, _, moments, *_ = p.getDynamicsInfo(world.container_body, -1, physicsClientId=world.client)
     ratio = 0.3 / default.mass_properties.mass
     assert mass == pytest.approx(0.3)

@@ -32,8 +32,8 @@ from ballpit.errors import UserError
 
 OVERALL = "all"
 PLOT = "comparison_by_class.png"
-SCENE = ("object_instance", "seed", "yaw", "num_balls", "world_sha256")  # what a scene is planned from
-PLANNED = SCENE[:-1]  # the same container, pose and balls, whatever the world's settings
+PLANNED = ("object_instance", "seed", "yaw", "num_balls")  # the same container, pose and balls
+SCENE = (*PLANNED, "world_sha256")  # what a scene is planned from: those and the world's settings
 FLIPS = ("fixed", "broken", "kept", "still_failing")
 
 
@@ -89,12 +89,11 @@ def compare_tables(a: pd.DataFrame, b: pd.DataFrame, run_a: Path, run_b: Path) -
     pairs = a.merge(b, on="pair_key", suffixes=("_a", "_b"))
     pairs = pairs.rename(columns={"pair_key": "episode", "object_class_a": "object_class"})
     pairs["flip"] = [flip(bool(x), bool(y)) for x, y in zip(pairs["success_a"], pairs["success_b"])]
-    same = np.logical_and.reduce([pairs[f"{c}_a"] == pairs[f"{c}_b"] for c in SCENE]) if len(pairs) else np.array([], bool)
-    pairs["scene_matches"] = np.asarray(same, bool)
     # A what-if of a world key (friction, mass, gripper force) keeps the container, its pose and
     # the balls, and changes the world's settings: the report says so rather than "other scenes".
     planned = np.logical_and.reduce([pairs[f"{c}_a"] == pairs[f"{c}_b"] for c in PLANNED]) if len(pairs) else np.array([], bool)
     pairs["planned_matches"] = np.asarray(planned, bool)
+    pairs["scene_matches"] = pairs["planned_matches"] & (pairs["world_sha256_a"] == pairs["world_sha256_b"])
     only_a = a[~a["pair_key"].isin(set(b["pair_key"]))][["episode_id", "object_class", "success", "path"]]
     only_b = b[~b["pair_key"].isin(set(a["pair_key"]))][["episode_id", "object_class", "success", "path"]]
     classes = list(dict.fromkeys(pairs["object_class"]))
@@ -165,13 +164,11 @@ def render_comparison(c: Comparison, out_dir: Path, recordings: list[str] | None
              f"{_percent(r.change)} [{_percent(r.change_low)}, {_percent(r.change_high)}]"] for r in c.by_class.itertuples()]
     other = c.pairs[~c.pairs["planned_matches"]]
     world = c.pairs[c.pairs["planned_matches"] & ~c.pairs["scene_matches"]]
-    scenes = " ".join(part for part in (
-        "Every pair's scene matched (the same container instance, seed, yaw, balls and world settings)."
-        if other.empty and world.empty else "",
-        f"**{len(other)} pair(s) had different scenes**: " + ", ".join(other["episode"]) if len(other) else "",
-        (f"{len(world)} pair(s) had the same container, seed, yaw and balls in other world settings (`world.*`), "
-         "as a what-if of a world key has: " + ", ".join(world["episode"])) if len(world) else "",
-    ) if part)
+    notes = [f"**{len(other)} pair(s) had different scenes**: " + ", ".join(other["episode"])] if len(other) else []
+    if len(world):
+        notes.append(f"{len(world)} pair(s) had the same container, seed, yaw and balls in other world settings "
+                     "(`world.*`), as a what-if of a world key has: " + ", ".join(world["episode"]))
+    scenes = " ".join(notes) or "Every pair's scene matched (the same container instance, seed, yaw, balls and world settings)."
     flipped = [f"- **{r.flip}** `{r.episode}` `{r.object_class}`: {r.failure_mode_a or 'success'} -> {r.failure_mode_b or 'success'}"
                f" ({r.evidence_b or r.evidence_a})" for r in c.flipped.itertuples()]
     sections = [

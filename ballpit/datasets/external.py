@@ -300,7 +300,13 @@ def upright_mesh(path: str | Path, scale: float = 1.0, upright_rpy_deg=(0.0, 0.0
     turned = read_turned(path, scale, upright_rpy_deg)
     detected = up_axis == "auto"
     axis = detect_up_axis(turned, cache_dir)[0] if detected else up_axis
-    return _centred(_turned(turned, up_rotation(axis))), axis, detected
+    return stood_up(turned, axis), axis, detected
+
+
+def stood_up(turned: trimesh.Trimesh, axis: str) -> trimesh.Trimesh:
+    """A turned mesh (`read_turned`) with `axis` up, centred on its footprint, bottom at z = 0:
+    the object frame (steps 3-4 of the module docstring)."""
+    return _centred(_turned(turned, up_rotation(axis)))
 
 
 def load_external(

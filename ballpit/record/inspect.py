@@ -25,7 +25,7 @@ from scipy.spatial import cKDTree
 from ballpit.config import Config
 from ballpit.datasets.cavity import VoxelCavity, cavity_from_mesh
 from ballpit.datasets.containers import Container
-from ballpit.datasets.external import DENSITY, cavity_voxel, decompose, detect_up_axis, read_turned, upright_mesh
+from ballpit.datasets.external import DENSITY, cavity_voxel, decompose, detect_up_axis, read_turned, stood_up
 from ballpit.errors import SceneError, UserError
 from ballpit.record.scene import container_for, plan_scene
 from ballpit.record.world import World
@@ -176,8 +176,7 @@ def inspect_mesh(config: Config) -> MeshReport:
     try:
         # Decomposed before the container is built, which caches the pieces: so the report says
         # whether this inspection computed them or found them cached.
-        upright, _, _ = upright_mesh(w.object_mesh, w.object_scale, w.object_upright_rpy_deg, w.object_up_axis)
-        parts = decompose(upright, w.decomposition, coacd_threshold=w.coacd_threshold,
+        parts = decompose(stood_up(turned, axis), w.decomposition, coacd_threshold=w.coacd_threshold,
                           vhacd_resolution=w.vhacd_resolution)
         container = container_for(w, 0)
     except SceneError as err:
