@@ -162,6 +162,41 @@ class RerankConfig(Section):
     num_query_points: int = Field(1000, ge=3, le=100000)
 
 
+class ChoiceConfig(Section):
+    """Rules on the grasp the stage chooses, off by default, judged on the descent's feasible
+    results only (the screening, the pruning and the descent never see them): the chosen grasp is
+    the best result (by descent energy, or the re-rank's) that meets them, or, when none does, the
+    best feasible result as without them (with a rule set, each result's 1/0 verdict is logged as
+    the candidates' "choice_ok"). A chosen grasp that meets them is the one the stage chose
+    without them, bit for bit.
+
+    - `max_approach_up`: the chosen grasp's approach axis rises at most this (the world z of its
+      unit approach axis; the search's own limit is `feasibility.max_approach_up`). None: no limit.
+    - `arch_height`, `min_above_opening`: a cloud that rises at least `arch_height` (m) above its
+      opening (`ballpit.pipeline.opening.opening_height`: something arches over it, as a basket's
+      handle does) is held above its opening: the chosen grasp's origin lies at least
+      `min_above_opening` (m) above it. None: no such rule.
+
+    Measured (session 22) with `max_approach_up=0.2 arch_height=0.04`, as what-ifs from recorded
+    perception on real-size containers (`world.object_sizes=real`), where every chosen grasp they
+    move is a basket's: the train split at seed 3007 (chosen on), baskets 43 -> 48 of 50 (5 fixed,
+    0 broken: 3 rim grasps and 2 grasps on an arch's side approached from below); fresh Table II at
+    seed 2058, baskets 82 -> 83 of 100 (3 fixed, 2 broken: two rim grasps that had poured became
+    arch grasps that did not; three moved to within 50 mm of the true grasp and still failed, two of
+    them with the arm falling behind its command in the pour). Not adopted: the rule written
+    before was a net gain of at least 2 there. They move no chosen grasp of the compact library
+    (1050 logged episodes)."""
+
+    max_approach_up: float | None = Field(None, ge=-1.0, le=1.0)
+    arch_height: float | None = Field(None, gt=0.0)
+    min_above_opening: float = Field(0.03, ge=-0.5, le=0.5)
+
+    @property
+    def active(self) -> bool:
+        """Whether any rule is set."""
+        return self.max_approach_up is not None or self.arch_height is not None
+
+
 class GraspingConfig(Section):
     """Energy minimisation over grasp poses (L-NDF), plus the query points' box.
 
@@ -210,5 +245,6 @@ class GraspingConfig(Section):
     feasibility: FeasibilityConfig = FeasibilityConfig()
     seat: SeatConfig = SeatConfig()
     rerank: RerankConfig = RerankConfig()
+    choice: ChoiceConfig = ChoiceConfig()
     weights: str = "default"
     demos: str = "default"

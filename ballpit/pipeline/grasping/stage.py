@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from ballpit.log.types import PointCloud, Pose, PoseSet
-from ballpit.pipeline.grasping import feasibility, seat
+from ballpit.pipeline.grasping import choice, feasibility, seat
 from ballpit.pipeline.grasping.config import GraspingConfig
 from ballpit.pipeline.grasping.model import LNDF, FeatureGrid
 from ballpit.pipeline.grasping.optimize import (
@@ -142,14 +142,18 @@ def predict_grasp(
             if config.rerank.enabled:
                 assert rerank_points is not None and rerank_targets is not None
                 reranked = _rerank_energies(model, grid, trace, rerank_points, rerank_targets, config)
-            w = _winner(trace, reranked)
+            allowed = None
+            if config.choice.active:
+                allowed = choice.allowed(cloud.xyz, trace.rotations, trace.translations, config.choice)
+            w = _winner(trace, reranked, allowed)
             rotation = trace.rotations[w]
             advance = seat.seat(points, rotation, trace.translations[w], config.seat, config.feasibility)
             translation = trace.translations[w] + advance * rotation[:, 2]
             chosen = pose_descriptors(model, grid, q, rotation[None], translation[None])[0]
             verdict = feasibility.check(points, trace.rotations, trace.translations, config.feasibility)
             surface = seat.facing_surface(points, trace.rotations, trace.translations, config.seat, config.feasibility)
-    return _result(trace, w, r_init, t_init, chosen, target, cloud.frame_id, verdict, surface, advance, reranked)
+    return _result(trace, w, r_init, t_init, chosen, target, cloud.frame_id, verdict, surface, advance, reranked,
+                   allowed)
 
 
 def _rerank_energies(model: LNDF, grid: FeatureGrid, trace: Trace, points: np.ndarray, targets: np.ndarray,
@@ -161,13 +165,23 @@ def _rerank_energies(model: LNDF, grid: FeatureGrid, trace: Trace, points: np.nd
     return torch.cat([energy(trace.rotations[i], trace.translations[i]) for i in rows])
 
 
-def _winner(trace: Trace, reranked: torch.Tensor | None) -> int:
+def _winner(trace: Trace, reranked: torch.Tensor | None, allowed: torch.Tensor | None = None) -> int:
     """The chosen candidate: the descent's (`optimize.minimise`), or with re-rank energies, the
     feasible result with the lowest of them (stable: ties go to the lower index); the descent's
-    when no result is feasible."""
-    if reranked is None or not bool(trace.feasible.any()):
+    when no result is feasible. With `allowed` (K,) bools (`choice.allowed`), only feasible results
+    it allows compete, by the same energies, while any does; the descent's winner when it is one
+    of them, so the rules change nothing where they hold."""
+    feasible = trace.feasible
+    if allowed is not None and bool((feasible & allowed).any()):
+        feasible = feasible & allowed
+        if reranked is None:
+            if bool(feasible[trace.winner]):
+                return trace.winner
+            energy = torch.where(feasible, trace.result_energies, torch.full_like(trace.result_energies, float("inf")))
+            return int(energy.argmin())
+    if reranked is None or not bool(feasible.any()):
         return trace.winner
-    return int(torch.where(trace.feasible, reranked, torch.full_like(reranked, float("inf"))).argmin())
+    return int(torch.where(feasible, reranked, torch.full_like(reranked, float("inf"))).argmin())
 
 
 def demo_targets(model: LNDF, demos: Sequence[GraspDemo], query_points: np.ndarray, config: GraspingConfig) -> np.ndarray:
@@ -257,6 +271,7 @@ def _result(
     surface: torch.Tensor,
     advance: float,
     reranked: torch.Tensor | None = None,
+    allowed: torch.Tensor | None = None,
 ) -> GraspResult:
     energies = trace.energies.numpy()
     finite = np.isfinite(energies)
@@ -289,6 +304,8 @@ def _result(
         "surface_z": surface.double().numpy(),
         "seat_advance": np.where(np.arange(energies.shape[1]) == winner, advance, 0.0),
     }
+    if allowed is not None:  # 1/0: whether the choice rules allow each result (`GraspingConfig.choice`)
+        values["choice_ok"] = allowed.double().numpy()
     if reranked is not None:  # the re-rank's energy of each result (`GraspingConfig.rerank`)
         values["rerank_energy"] = reranked.double().numpy()
     candidates = _pose_set("grasp_candidates", trace.rotations, trace.translations, frame_id, values)
