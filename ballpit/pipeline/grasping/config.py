@@ -167,15 +167,18 @@ class ChoiceConfig(Section):
     results only (the screening, the pruning and the descent never see them): the chosen grasp is
     the best result (by descent energy, or the re-rank's) that meets them, or, when none does, the
     best feasible result as without them (with a rule set, each result's 1/0 verdict is logged as
-    the candidates' "choice_ok"). A chosen grasp that meets them is the one the stage chose
-    without them, bit for bit.
+    the candidates' "choice_ok"). When the grasp chosen without them meets them, it is still
+    chosen, bit for bit. They judge each result as the descent left it, before the chosen one is
+    seated (`seat`, up to `seat.max_advance` along its approach). With feasibility off, a
+    candidate pruned early competes at the pose it was pruned at, as it does with feasibility on.
 
     - `max_approach_up`: the chosen grasp's approach axis rises at most this (the world z of its
       unit approach axis; the search's own limit is `feasibility.max_approach_up`). None: no limit.
     - `arch_height`, `min_above_opening`: a cloud that rises at least `arch_height` (m) above its
       opening (`ballpit.pipeline.opening.opening_height`: something arches over it, as a basket's
-      handle does) is held above its opening: the chosen grasp's origin lies at least
-      `min_above_opening` (m) above it. None: no such rule.
+      handle does; the cloud's highest point counts, so one stray point can set it) is held above
+      its opening: the chosen result's origin lies at least `min_above_opening` (m) above it. None:
+      no such rule (and `min_above_opening` unused).
 
     Measured (session 22) with `max_approach_up=0.2 arch_height=0.04`, as what-ifs from recorded
     perception on real-size containers (`world.object_sizes=real`), where every chosen grasp they
