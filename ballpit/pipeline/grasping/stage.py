@@ -166,22 +166,21 @@ def _rerank_energies(model: LNDF, grid: FeatureGrid, trace: Trace, points: np.nd
 
 
 def _winner(trace: Trace, reranked: torch.Tensor | None, allowed: torch.Tensor | None = None) -> int:
-    """The chosen candidate: the descent's (`optimize.minimise`), or with re-rank energies, the
-    feasible result with the lowest of them (stable: ties go to the lower index); the descent's
-    when no result is feasible. With `allowed` (K,) bools (`choice.allowed`), only feasible results
-    it allows compete, by the same energies, while any does; the descent's winner when it is one
-    of them, so the rules change nothing where they hold."""
+    """The chosen candidate: among the feasible results, the one with the lowest re-rank energy,
+    or without a re-rank the descent's winner (`optimize.minimise`: the lowest descent energy);
+    the descent's winner when no result is feasible. Ties go to the lower index. With `allowed`
+    (K,) bools (`choice.allowed`), only the feasible results it allows compete while any does, by
+    the same energies: a winner it allows stays the winner, so the rules change nothing where
+    they hold."""
     feasible = trace.feasible
     if allowed is not None and bool((feasible & allowed).any()):
         feasible = feasible & allowed
-        if reranked is None:
-            if bool(feasible[trace.winner]):
-                return trace.winner
-            energy = torch.where(feasible, trace.result_energies, torch.full_like(trace.result_energies, float("inf")))
-            return int(energy.argmin())
-    if reranked is None or not bool(feasible.any()):
+    if not bool(feasible.any()):
         return trace.winner
-    return int(torch.where(feasible, reranked, torch.full_like(reranked, float("inf"))).argmin())
+    if reranked is None and bool(feasible[trace.winner]):
+        return trace.winner
+    energy = trace.result_energies if reranked is None else reranked
+    return int(torch.where(feasible, energy, torch.full_like(energy, float("inf"))).argmin())
 
 
 def demo_targets(model: LNDF, demos: Sequence[GraspDemo], query_points: np.ndarray, config: GraspingConfig) -> np.ndarray:
