@@ -23,6 +23,8 @@ from pathlib import Path
 
 from ballpit.analysis.table import episode_table
 
+import _allocator
+
 BUDGET_S = 30.0
 
 
@@ -88,6 +90,7 @@ def main() -> None:
     parser.add_argument("--count", type=int, default=300)
     parser.add_argument("--workers", type=int, nargs="+", default=[1, 2])
     args = parser.parse_args()
+    _allocator.tune()  # as the `ballpit` command does (BALLPIT_MALLOC=default: glibc's own settings)
     with tempfile.TemporaryDirectory(prefix="analysis-speed-") as tmp:
         run = Path(tmp) / "run"
         episode = args.episode or record_one(Path(tmp) / "recorded.mcap")

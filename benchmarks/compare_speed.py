@@ -34,6 +34,7 @@ from ballpit.record.run import index_row, write_index  # noqa: E402
 from ballpit.replay.whatif import whatif_run  # noqa: E402
 from ballpit.stages.resources import Resources  # noqa: E402
 
+import _allocator
 from failure_episodes import copy_as, make_failed_run  # noqa: E402
 
 BUDGET_S = 30.0
@@ -62,6 +63,7 @@ def main() -> None:
     parser.add_argument("--workers", type=int, nargs="+", default=[1, 2])
     parser.add_argument("--keep", type=Path, help="keep (and reuse) the two runs here")
     args = parser.parse_args()
+    _allocator.tune()  # as the `ballpit` command does (BALLPIT_MALLOC=default: glibc's own settings)
     with tempfile.TemporaryDirectory() as tmp:
         a, b = make_runs(args.keep or Path(tmp))
         for workers in args.workers:

@@ -27,6 +27,8 @@ from ballpit.record.run import eval_specs
 from ballpit.record.runner import run_episode
 from ballpit.stages.resources import Resources
 
+import _allocator
+
 STAGES = ("perception", "grasping", "kinematics", "execution")
 
 
@@ -38,6 +40,7 @@ def main() -> None:
     parser.add_argument("--json", type=Path, help="write the figures here (benchmarks/ab.py reads them)")
     parser.add_argument("overrides", nargs="*")
     args = parser.parse_args()
+    _allocator.tune()  # as the `ballpit` command does (BALLPIT_MALLOC=default: glibc's own settings)
     config = Config().override(args.overrides)
     t0 = time.perf_counter()
     resources = Resources.load(config)

@@ -31,6 +31,8 @@ from ballpit.record.run import eval_specs
 from ballpit.record.runner import run_episode
 from ballpit.stages.resources import Resources
 
+import _allocator
+
 
 class _SteppingTimer:
     """Wraps `pybullet.stepSimulation` (every caller looks it up on the module) and sums its wall time."""
@@ -59,6 +61,7 @@ def main() -> None:
     parser.add_argument("--json", type=Path, help="write the figures here (benchmarks/ab.py reads them)")
     parser.add_argument("overrides", nargs="*")
     args = parser.parse_args()
+    _allocator.tune()  # as the `ballpit` command does (BALLPIT_MALLOC=default: glibc's own settings)
     config = Config().override(args.overrides)
     resources = Resources.load(config)
     timer = _SteppingTimer()

@@ -41,6 +41,8 @@ from ballpit.datasets.external import cavity_voxel, decompose, load_external
 from ballpit.errors import SceneError
 from ballpit.record.world import World
 
+import _allocator
+
 
 def _row(entry, method: str, config: Config) -> dict:
     world = config.world
@@ -96,6 +98,7 @@ def main() -> None:
     parser.add_argument("--only", default="", help="comma-separated mesh names")
     parser.add_argument("overrides", nargs="*")
     args = parser.parse_args()
+    _allocator.tune()  # as the `ballpit` command does (BALLPIT_MALLOC=default: glibc's own settings)
     os.environ.setdefault("BALLPIT_CACHE_DIR", str((args.out / "cache").resolve()))
     config = Config().override(args.overrides)
     entries = [e for e in write_corpus(args.out / "corpus") if not args.only or e.name in args.only.split(",")]

@@ -54,6 +54,8 @@ from ballpit.record.demonstrator import move_hand, observe
 from ballpit.record.world import World
 from ballpit.stages.resources import DEFAULT_WEIGHTS, demos_path, grasp_demos
 
+import _allocator
+
 CLASSES = ("mug", "basket", "bowl")
 CLOUDS = ("oracle", "perception")
 # Allowed overlap (m) of the placed robot with the container or floor: PyBullet's contact margin
@@ -227,6 +229,7 @@ def main() -> None:
                         help="decoder blocks whose activations form the descriptor (default: the weights')")
     parser.add_argument("--json", type=Path, help="write every trial here")
     args = parser.parse_args()
+    _allocator.tune()  # as the `ballpit` command does (BALLPIT_MALLOC=default: glibc's own settings)
     config = Config.model_validate({"world": {"num_balls": args.balls, "object_sizes": args.sizes}, "grasping": args.grasping})
     model, sha = load_model(args.weights)
     if args.descriptor_layers:  # a read-out choice, not a weight: the same network serves any

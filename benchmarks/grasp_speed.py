@@ -45,6 +45,8 @@ from ballpit.pipeline.grasping.stage import GraspDemo, demo_targets, predict_gra
 from ballpit.stages.resources import DEFAULT_WEIGHTS
 from ballpit.training.synthetic import mug, partial_cloud, surface_points
 
+import _allocator
+
 PAPER = GraspingConfig(num_inits=20, iterations=500, num_query_points=1000, query_shape="box", prune_at=())
 SWEEP = {
     "paper 20x500, 1000 pts (batched)": PAPER,
@@ -207,6 +209,7 @@ def main() -> None:
     parser.add_argument("--no-reference", action="store_true", help="skip the paper's method (38 s)")
     parser.add_argument("--json", type=Path, help="write the figures here (benchmarks/ab.py reads them)")
     args = parser.parse_args()
+    _allocator.tune()  # as the `ballpit` command does (BALLPIT_MALLOC=default: glibc's own settings)
     model, _ = load_model(args.weights)
     with torch_threads(1):
         if args.sweep:

@@ -30,6 +30,8 @@ from ballpit.pipeline.kinematics.config import KinematicsConfig
 from ballpit.pipeline.kinematics.stage import plan_pour
 from ballpit.pipeline.robot import PandaArm
 
+import _allocator
+
 PIT = np.array([0.0, 0.55, 0.0])
 CONTAINER = np.array([0.5, 0.0, 0.05])
 
@@ -52,6 +54,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=2, help="plans per grasp (the best counts)")
     parser.add_argument("--json", type=Path, help="write the figures here (benchmarks/ab.py reads them)")
     args = parser.parse_args()
+    _allocator.tune()  # as the `ballpit` command does (BALLPIT_MALLOC=default: glibc's own settings)
     config, arm = KinematicsConfig(), PandaArm.load()
     ready = np.array(robot.READY)
     walls, cpus, variants = [], [], 0

@@ -45,6 +45,8 @@ from ballpit.training.shapes import (
     transform,
 )
 
+import _allocator
+
 CLASSES = ("mug", "basket", "bowl")
 F_THRESHOLD = 0.005  # metres
 LATTICE = 0.0025  # metres between marching-cubes samples
@@ -183,6 +185,7 @@ def main() -> None:
     parser.add_argument("--per-class", type=int, default=10)
     parser.add_argument("--png", help="write a picture of the first instance of each class here")
     args = parser.parse_args()
+    _allocator.tune()  # as the `ballpit` command does (BALLPIT_MALLOC=default: glibc's own settings)
     model, sha = load_model(args.weights)
     settings = ShapesSettings()
     results: list[Scores] = []

@@ -28,6 +28,8 @@ from ballpit.log import types as t
 from ballpit.log.reader import EpisodeReader
 from ballpit.log.writer import EpisodeWriter
 
+import _allocator
+
 H, W = 480, 640
 JOINTS = [f"panda_joint{i}" for i in range(1, 8)] + ["panda_finger_joint1", "panda_finger_joint2"]
 
@@ -90,6 +92,7 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--json", type=Path, help="write the figures here (benchmarks/ab.py reads them)")
     args = parser.parse_args()
+    _allocator.tune()  # as the `ballpit` command does (BALLPIT_MALLOC=default: glibc's own settings)
     rng = np.random.default_rng(0)
     frames = [rendered_frame(rng, n) for n in ("left", "front", "right")]
     cloud = t.PointCloud(rng.normal(0, 0.05, (20_000, 3)).astype(np.float32) + [0.5, 0, 0.05], rng.integers(0, 256, (20_000, 3), dtype=np.uint8), stamp=0.6)

@@ -28,6 +28,8 @@ from ballpit.record.cameras import capture
 from ballpit.record.config import CamerasConfig, WorldConfig
 from ballpit.record.world import World
 
+import _allocator
+
 FLOORS = {"iou": 0.90, "precision": 0.98, "time_s": 0.5}
 SURFACE_SPACING = 0.001  # truth samples 1 mm apart: the nearest-sample error stays far below 5 mm
 
@@ -80,6 +82,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--height", type=int, default=480)
     parser.add_argument("--classes", nargs="+", default=list(EVAL_CLASSES))
     args = parser.parse_args(argv)
+    _allocator.tune()  # as the `ballpit` command does (BALLPIT_MALLOC=default: glibc's own settings)
     config = PerceptionConfig(backend=args.backend)
     cameras = CamerasConfig(cameras=tuple(c.model_copy(update={"width": args.width, "height": args.height}) for c in CamerasConfig().cameras))
     print(f"backend {args.backend}, {len(cameras.cameras)} cameras at {args.width}x{args.height}, "

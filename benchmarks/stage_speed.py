@@ -46,6 +46,8 @@ from ballpit.stages.call import recorded_world_inputs
 from ballpit.stages.resources import Resources
 from ballpit.stages.table import stage_for
 
+import _allocator
+
 TIMED = ("perception", "grasping", "kinematics")
 
 
@@ -149,6 +151,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="also time the stage with these overrides on top, interleaved episode by episode")
     parser.add_argument("--json", type=Path, help="write the figures here (for benchmarks/ab.py)")
     args = parser.parse_intermixed_args(argv)
+    _allocator.tune()  # as the `ballpit` command does (BALLPIT_MALLOC=default: glibc's own settings)
     if args.per_class < 1 or args.repeats < 1:
         parser.error("--per-class and --repeats: at least 1")
     try:

@@ -28,6 +28,8 @@ from ballpit.record.run import eval_specs, record_run
 from ballpit.replay.whatif import whatif_run
 from ballpit.stages.resources import Resources
 
+import _allocator
+
 BUDGET = 0.60
 CHANGES = {"grasping": ["grasping.iterations=90"], "kinematics": ["kinematics.pour_angle_deg=125"], "nothing": []}
 
@@ -44,6 +46,7 @@ def main() -> None:
     parser.add_argument("--keep", type=Path, help="keep the runs here")
     parser.add_argument("--json", type=Path, help="write the figures here (benchmarks/ab.py reads them)")
     args = parser.parse_args()
+    _allocator.tune()  # as the `ballpit` command does (BALLPIT_MALLOC=default: glibc's own settings)
     config = Config()
     resources = Resources.load(config)
     with tempfile.TemporaryDirectory() as tmp:

@@ -35,6 +35,8 @@ from ballpit.record.config import CamerasConfig, DemonstrationConfig, WorldConfi
 from ballpit.record.demonstrator import grasp_and_lift
 from ballpit.record.world import World
 
+import _allocator
+
 LOOK_HZ = 30  # as the episode runner looks at contacts and objects
 SWING_RAD = 0.6  # base joint amplitude of the execution trajectory
 SWING_PERIOD_S = 20.0
@@ -202,6 +204,7 @@ def main() -> None:
     parser.add_argument("--duration", type=float, default=40.0)
     parser.add_argument("--only", default=",".join(BENCHES), help="comma-separated: " + ", ".join(BENCHES))
     args = parser.parse_args()
+    _allocator.tune()  # as the `ballpit` command does (BALLPIT_MALLOC=default: glibc's own settings)
     rows = [row for name in args.only.split(",") for row in BENCHES[name.strip()](args.repeat, args.duration)]
     width = max(len(name) for name, _ in rows)
     for name, value in rows:

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from ballpit import allocator
 from ballpit.config import Config
 from ballpit.log import topics
 from ballpit.log import types as t
@@ -17,6 +18,8 @@ from ballpit.log.writer import EpisodeWriter
 
 # Derived meshes are cached by content; keep the tests' cache out of the user's home.
 os.environ.setdefault("BALLPIT_CACHE_DIR", tempfile.mkdtemp(prefix="ballpit-test-cache-"))
+# As the `ballpit` command does: the tests' stages run at the speed a user's do.
+allocator.tune()
 
 
 def make_card(episode_id: str = "ep-0000") -> t.EpisodeCard:

@@ -62,6 +62,7 @@ import numpy as np
 import pandas as pd
 from scipy.spatial.transform import Rotation
 
+from ballpit import allocator
 from ballpit.analysis.failures import EpisodeSignals, Thresholds, classify, warnings_of
 from ballpit.configbase import as_recorded
 from ballpit.errors import UserError
@@ -350,7 +351,8 @@ def episode_table(
     paths = log_paths(run)
     row = partial(episode_row, thresholds=thresholds)
     if workers > 1 and len(paths) > 1:
-        with ProcessPoolExecutor(min(workers, len(paths)), mp_context=multiprocessing.get_context("spawn")) as pool:
+        with ProcessPoolExecutor(min(workers, len(paths)), mp_context=multiprocessing.get_context("spawn"),
+                                 initializer=allocator.tune) as pool:
             rows = list(pool.map(row, paths, chunksize=max(1, len(paths) // (4 * workers))))
     else:
         rows = [row(p) for p in paths]

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import typer
 
+from ballpit import allocator
 from ballpit.cli import analysis, config, record, replay, training
 from ballpit.errors import UserError
 from ballpit.record.quiet import import_pybullet_quietly
@@ -47,6 +48,7 @@ app.add_typer(config.app, name="config")
 def main(argv: list[str] | None = None) -> None:
     import_pybullet_quietly()
     try:
+        allocator.tune()  # this process's malloc; worker processes tune their own
         # Not standalone: click's own errors (a bad flag value, a missing option) come here, to be
         # said on one line like every other error, instead of in a usage box.
         code = app(args=argv, prog_name="ballpit", standalone_mode=False)

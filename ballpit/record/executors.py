@@ -21,6 +21,7 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from pathlib import Path
 from typing import TYPE_CHECKING, Protocol
 
+from ballpit import allocator
 from ballpit.config import Config
 from ballpit.errors import UserError
 from ballpit.record.quiet import import_pybullet_quietly
@@ -85,6 +86,7 @@ def _init_pool_worker(config_json: str) -> None:
 
 def _init_worker(config_json: str) -> None:
     import_pybullet_quietly()  # before anything imports it loudly
+    allocator.tune()  # a spawned worker (or a Ray actor) starts with glibc's own settings
     import torch
 
     from ballpit.stages.resources import Resources

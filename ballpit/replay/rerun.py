@@ -18,6 +18,7 @@ import multiprocessing
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from ballpit import allocator
 from ballpit.config import Config, apply_overrides, as_recorded, build_config
 from ballpit.errors import UserError
 from ballpit.log import topics
@@ -193,5 +194,5 @@ def rerun_batch(sources: list[Path], stage: str, overrides: list[str], out_dir: 
         raise UserError(f"{clash[0]} exists already: choose another --out")
     if workers <= 1:
         return [_rerun_one(j) for j in jobs]
-    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), initializer=allocator.tune) as pool:
         return list(pool.map(_rerun_one, jobs))

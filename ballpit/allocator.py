@@ -1,0 +1,69 @@
+"""Process-wide tuning of the C allocator (glibc's malloc) for the pipeline's short-lived buffers.
+
+Every descent step of the grasp stage allocates and frees dozens of tensors of 0.1-3 MB (the
+decoder's activations for 40 candidates x 126 query points x 128 channels are 2.6 MB), and
+every episode does the same with images and clouds. glibc serves a request of at least its
+mmap threshold (128 KiB at start, raised on the fly up to 32 MiB as large blocks are freed) with a fresh
+`mmap` and returns it to the kernel when freed, and it hands the top of its heap back to the
+kernel whenever more than twice that threshold is free. Either way the next buffer of that
+size is new memory, which the kernel must fault in and zero page by page: on this project's
+2-core machine that made a descent step at 40 candidates cost 3x one at 20, not 2x
+(`benchmarks/grasp_speed.py --allocator`).
+
+`tune()` raises both thresholds (`mallopt` `M_MMAP_THRESHOLD`, `M_TRIM_THRESHOLD`), so that
+freed buffers stay in the process and are reused. It changes where values live, never what
+they are: every stage's output is the same bits (`scripts/log_digests.py`). The price is
+memory: a process keeps up to `TRIM_THRESHOLD` of freed heap instead of returning it.
+
+Called by the entry points that run stages (the `ballpit` command, the evaluation's and the
+re-run's worker processes, the benchmarks, the tests); a program that imports the package as a
+library calls it itself if it wants it. `BALLPIT_MALLOC=default` leaves the allocator as glibc
+sets it (for a comparison, or a process that must give memory back); where there is no glibc
+(macOS, musl) there is nothing to tune and `tune()` says so by returning False.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import os
+
+ENV = "BALLPIT_MALLOC"
+# Bytes: a request below this comes from the heap, not a fresh mmap (glibc's own ceiling for its
+# moving threshold); and the free top of the heap kept before any is returned to the kernel.
+# Measured on the grasp stage: 32 / 64 MiB as fast as 256 / 512 MiB.
+MMAP_THRESHOLD = 32 << 20
+TRIM_THRESHOLD = 64 << 20
+
+_M_TRIM_THRESHOLD = -1  # glibc's <malloc.h>
+_M_MMAP_THRESHOLD = -3
+
+_state: dict[str, bool] = {}
+
+
+def tune() -> bool:
+    """Raise glibc's mmap and trim thresholds for this process, once; True if they are set
+    (now or by an earlier call), False where `BALLPIT_MALLOC=default` asks for glibc's own
+    settings, or where the C library has no `mallopt` (not glibc)."""
+    if "tuned" in _state:
+        return _state["tuned"]
+    mode = os.environ.get(ENV, "tuned").strip().lower()
+    if mode not in ("tuned", "default"):
+        from ballpit.errors import UserError
+
+        raise UserError(f"{ENV}={os.environ[ENV]!r}: 'tuned' (the default) or 'default' (glibc's own settings)")
+    tuned = mode == "tuned" and _mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD) and _mallopt(_M_TRIM_THRESHOLD, TRIM_THRESHOLD)
+    _state["tuned"] = tuned
+    return tuned
+
+
+def _mallopt(param: int, value: int) -> bool:
+    name = ctypes.util.find_library("c")
+    try:
+        mallopt = ctypes.CDLL(name).mallopt if name else None
+    except (OSError, AttributeError):
+        mallopt = None
+    if mallopt is None:
+        return False
+    mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
+    return bool(mallopt(param, value))
