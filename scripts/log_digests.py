@@ -44,7 +44,7 @@ from mcap.reader import make_reader
 from ballpit.config import Config
 from ballpit.log import topics
 from ballpit.log.proto import ballpit_pb2 as pb
-from ballpit.log.versions import machine
+from ballpit.log.versions import cpu_id, machine
 from ballpit.record.run import eval_specs
 from ballpit.record.runner import run_episode
 from ballpit.replay.rerun import rerun_stage
@@ -135,8 +135,9 @@ def compare(old_dir: Path, new_dir: Path) -> int:
 
 
 def machine_line() -> str:
-    """The digest file's first line: the machine it was written on (`versions.machine`)."""
-    return f"# machine: {machine()}"
+    """The digest file's first line: the machine it was written on (`versions.machine` and
+    `versions.cpu_id`: the line alone named two machines with other bits the same)."""
+    return f"# machine: {machine()}, cpu {cpu_id()}"
 
 
 def digests(cases: tuple[Case, ...] = EPISODES, keep: Path | None = None, extra: tuple[str, ...] = ()) -> list[str]:

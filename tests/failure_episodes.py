@@ -94,8 +94,11 @@ RECIPES: dict[str, Recipe] = {
     # 16's AVX512 machine: moved 12 mm), and either is this mode's evidence of the approach.
     "grasp_too_low": Recipe(f.KINEMATIC_COLLISION, r"(touched the container|container moved \d+ mm) during grasp",
                             ("episode.duration_s=12", "world.gripper_force=1"), moved_grasp((0.0, 0.0, -0.03))),
+    # 2.3 N: the middle of the window where the lift holds and the fast carry shakes the mug out
+    # (session 23's machine: 2.2-2.4 N; 2.0 N lifts nothing, at 2.5 N the ball leaves and the mug
+    # stays; on sessions 16-22's, 2.5 N slipped).
     "weak_grip_fast_carry": Recipe(f.GRASP_SLIPPED, "fell out of the hand",
-                                   ("world.gripper_force=2.5", "kinematics.durations.move_to_pit_s=0.5", "kinematics.max_joint_velocity=6",
+                                   ("world.gripper_force=2.3", "kinematics.durations.move_to_pit_s=0.5", "kinematics.max_joint_velocity=6",
                                     "episode.duration_s=14")),
     "held_on_its_side": Recipe(f.BALL_LOST_BEFORE_POUR, "ball 0 left the container during lift", ("episode.duration_s=14",),
                                moved_grasp(turn_deg=90.0, axis="x")),

@@ -122,16 +122,17 @@ def test_rim_demo_is_a_config_away():
 @pytest.mark.slow
 def test_shipped_demo_set_regenerates_bit_for_bit(tmp_path):
     """The recipe remakes the shipped file byte for byte, except on a machine its `.machine` file
-    names as one where the simulation's last bits differ (`versions.machine`): there the recipe
+    names as one where the simulation's last bits differ (`versions.machine`, or that line and the
+    CPU's family and model, `versions.cpu_id`, where the line alone did not tell): there the recipe
     must be deterministic (made twice, the same bytes) and give the same header (config,
     instances) and query points; only the simulated arrays may differ."""
-    from ballpit.log.versions import machine
+    from ballpit.log.versions import cpu_id, machine
 
     regenerate_default_demos(tmp_path / "again.npz")
     shipped = default_demo_path()
     differs = [line.split(":", 1)[1].strip() for line in shipped.with_suffix(".machine").read_text().splitlines()
                if line.startswith("differs on:")]
-    if machine() not in differs:
+    if not {machine(), f"{machine()}, cpu {cpu_id()}"} & set(differs):
         assert (tmp_path / "again.npz").read_bytes() == shipped.read_bytes()
         return
     again, reference = np.load(tmp_path / "again.npz"), np.load(shipped)

@@ -49,7 +49,8 @@ def machine() -> str:
     model, torch's kernel level and numpy's enabled SIMD extensions. A simulated episode (and
     anything made from one, such as the shipped demo set) is bit for bit the same only between
     machines with the same line: a chaotic simulation turns a last-bit difference into another
-    trajectory."""
+    trajectory. The line is not enough (`cpu_id`): a virtual CPU's model name can hide its
+    generation."""
     import numpy as np
     import torch
     from numpy._core._multiarray_umath import __cpu_features__ as features
@@ -64,3 +65,20 @@ def machine() -> str:
     simd = ",".join(sorted(k for k, on in features.items() if on and k.startswith(("AVX", "X86_V", "ASIMD", "SVE"))))
     return (f"{platform.machine()}, {model}, torch {torch.backends.cpu.get_cpu_capability()}, "
             f"numpy {np.__version__} SIMD {simd or 'none'}")
+
+
+@lru_cache(maxsize=1)
+def cpu_id() -> str:
+    """The CPU's vendor, family and model numbers (`/proc/cpuinfo`), e.g. "AuthenticAMD family 26
+    model 2"; "unknown" where the system does not say. Two machines with the same `machine()` line
+    can still differ in the simulation's last bits (measured: two cloud VMs that name themselves
+    "AMD EPYC" with the same line, session 23's on family 26 and sessions 16-22's, whose numbers
+    went unrecorded, gave other demo arrays and episode logs); this tells them apart."""
+    try:
+        fields = dict(line.split(":", 1) for line in Path("/proc/cpuinfo").read_text().splitlines() if ":" in line)
+    except OSError:
+        return "unknown"
+    fields = {k.strip(): v.strip() for k, v in fields.items()}
+    if not {"vendor_id", "cpu family", "model"} <= fields.keys():
+        return "unknown"
+    return f"{fields['vendor_id']} family {fields['cpu family']} model {fields['model']}"
