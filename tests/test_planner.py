@@ -245,6 +245,27 @@ def test_only_a_container_hanging_under_the_hand_gets_a_grip_turn():
         np.testing.assert_allclose(hand, untouched.hands[name], atol=1e-12)
 
 
+@settings(max_examples=30, deadline=None)
+@given(yaw=st.floats(-np.pi, np.pi), lead=st.floats(0.0, 0.2), hanging_lead=st.floats(0.0, 0.2))
+def test_a_hanging_container_is_set_back_by_its_own_lead_and_no_other_is(yaw, lead, hanging_lead):
+    config = KinematicsConfig(pour_lead=lead, hanging_pour_lead=hanging_lead)
+    script = build_pour_script(_hanging_grasp(yaw), PIT, config, CONTAINER)
+    assert script.hanging
+    above = PIT + np.array([0.0, 0.0, config.pour_height])
+    back = above[:2] - script.pivot[:2]
+    assert np.linalg.norm(back) == pytest.approx(hanging_lead, abs=1e-9)
+    if hanging_lead > 1e-6:
+        assert np.dot(back, _tip(script)[:2]) > 0  # against the way the opening tips
+    # A mug held by its handle does not hang: its plan is the same bits as without the key.
+    handle = _top_grasp(CONTAINER + np.array([0.045, 0.0, 0.1 - 0.012]), yaw)
+    mug = build_pour_script(handle, PIT, config, CONTAINER)
+    plain = build_pour_script(handle, PIT, KinematicsConfig(pour_lead=lead), CONTAINER)
+    assert not mug.hanging
+    for name, hand in mug.hands.items():
+        assert np.array_equal(hand, plain.hands[name]), name
+    assert np.array_equal(mug.pivot, plain.pivot)
+
+
 def _tip(script) -> np.ndarray:
     """Where the opening faces at the end of the pour, horizontally."""
     up = script.hands["pour"][:3, :3] @ np.linalg.inv(script.hands["pit"][:3, :3]) @ np.array([0.0, 0.0, 1.0])

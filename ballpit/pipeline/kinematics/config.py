@@ -70,6 +70,16 @@ class KinematicsConfig(Section):
     # The pivot is set back this far (m) against the way the opening tips: balls roll out of a
     # tilting container with some speed and land ahead of where they left it.
     pour_lead: float = Field(0.08, ge=0.0, le=0.5)
+    # The lead of a container that hangs under the hand (see `hanging_radius`: a basket held by its
+    # arch); None: `pour_lead`. A big basket's lip lies far ahead of its opening's centre, so its
+    # ball lands ahead without the set-back: the 33 cm corpus basket's pours that failed with the
+    # lead of 0.08 m landed against the pit's far side or beside it. Chosen in session 23 on that
+    # basket (corpus seed 7, 100 episodes, what-ifs from kinematics: 0.06 +7, 0.04 +16, 0.02 +15,
+    # 0 +15 net of 100) and pre-registered; on fresh data: that basket at seed 12 54 -> 69 of 100
+    # (18 fixed, 3 broken), real-size Table II at seed 2060 baskets 77 -> 81 (4 / 0), compact
+    # Table II at 2061 baskets 99 -> 100 (1 / 0), the corpus at seed 13 baskets 25 -> 26 of 30
+    # (1 / 0). Mugs and bowls held by a handle do not hang: their plans are the same bits.
+    hanging_pour_lead: float | None = Field(0.04, ge=0.0, le=0.5)
     pour_angle_deg: float = Field(120.0, ge=0.0, le=180.0)
     pour_axis: Vec3 = (1.0, 0.0, 0.0)
     pour_axis_frame: Literal["world", "base", "handle"] = "base"

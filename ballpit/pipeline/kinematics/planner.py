@@ -60,7 +60,9 @@ end and leave there. The exit point (`exit_point`: the cloud's rim carried rigid
 to the pour keyframe, its lowest point) is brought over the pit's centre line by moving the pivot
 along the axis. On the corpus's 33 cm basket it lay 15 cm along the axis, beside the pit: aimed,
 4 of 5 poured instead of 2 (what-if from the recorded grasps); on seed 2027's procedural baskets,
-1 fixed and 1 broken of 100.
+1 fixed and 1 broken of 100. A hanging container is set back by its own lead,
+`hanging_pour_lead` (0.04 m, against `pour_lead`'s 0.08 m): a big basket's lip lies far ahead
+of its opening's centre, and with the full lead its ball landed against the pit's far wall.
 """
 
 from __future__ import annotations
@@ -293,7 +295,8 @@ def hand_keyframes(
         axis = -axis
     if reverse_pour:
         axis = -axis
-    pivot = above - config.pour_lead * _tip_direction(axis, angle)
+    lead = config.hanging_pour_lead if hanging and config.hanging_pour_lead is not None else config.pour_lead
+    pivot = above - lead * _tip_direction(axis, angle)
     if aim is not None:
         pivot = pivot + aim
     if turned:
