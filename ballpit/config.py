@@ -11,6 +11,7 @@ of range, unreadable file) raises `ConfigError` with a one-line message naming t
 from __future__ import annotations
 
 import json
+import re
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
@@ -83,6 +84,25 @@ def _format_error(err: ValidationError) -> str:
     return f"config key '{key}': {first['msg'].lower()}{given_text}"
 
 
+class _Loader(yaml.SafeLoader):
+    """YAML as a config reads it: PyYAML's safe loader with YAML 1.2's booleans, `true` and
+    `false` only. YAML 1.1 (PyYAML's default) also reads `on`, `off`, `yes`, `no`, `y` and `n` as
+    booleans, which turned `kinematics.exit_aim=off` (one of "off", "hanging", "all") into False
+    and refused it; here they stay words, which a true/false key still takes (pydantic reads
+    "off" and "yes" as booleans) and a key of words takes as itself."""
+
+
+_Loader.yaml_implicit_resolvers = {
+    first: [(tag, regexp) for tag, regexp in resolvers if tag != "tag:yaml.org,2002:bool"]
+    for first, resolvers in yaml.SafeLoader.yaml_implicit_resolvers.items()
+}
+_Loader.add_implicit_resolver("tag:yaml.org,2002:bool", re.compile(r"^(?:true|True|TRUE|false|False|FALSE)$"), list("tTfF"))
+
+
+def _load_yaml(text: str) -> Any:
+    return yaml.load(text, Loader=_Loader)  # a SafeLoader: plain data only
+
+
 def build_config(data: dict[str, Any] | None = None) -> Config:
     """Validate a nested dict into a Config; one-line `ConfigError` on any problem."""
     try:
@@ -94,7 +114,7 @@ def build_config(data: dict[str, Any] | None = None) -> Config:
 def parse_value(text: str) -> Any:
     """An override's value as YAML reads it (`7`, `0.5`, `true`, `[0.5, 0, 0]`; else the text)."""
     try:
-        value = yaml.safe_load(text) if text.strip() else ""
+        value = _load_yaml(text) if text.strip() else ""
         json.dumps(value)  # plain data, as a config file must hold (`read_yaml`)
         return value
     except (yaml.YAMLError, TypeError):  # not YAML, or YAML's date or binary: the text itself
@@ -138,7 +158,7 @@ def _deep_merge(base: dict[str, Any], update: dict[str, Any]) -> dict[str, Any]:
 def read_yaml(path: str | Path) -> dict[str, Any]:
     path = Path(path)
     try:
-        data = yaml.safe_load(path.read_text())
+        data = _load_yaml(path.read_text())
         json.dumps(data)  # plain data: no alias that holds itself, no nesting past Python's recursion limit
     except FileNotFoundError:
         raise ConfigError(f"config file not found: {path}") from None

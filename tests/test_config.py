@@ -72,6 +72,29 @@ def test_overrides_are_typed(n, hz):
     assert (cfg.world.num_balls, cfg.world.time_step_hz) == (n, hz)
 
 
+def test_a_word_key_takes_off_as_a_word_in_an_override_and_in_a_file(tmp_path):
+    """YAML 1.1 reads `off` as False: `kinematics.exit_aim=off` ("off", "hanging" or "all") was refused."""
+    assert load_config([], ["kinematics.exit_aim=off"]).kinematics.exit_aim == "off"
+    f = tmp_path / "aim.yaml"
+    f.write_text("kinematics:\n  exit_aim: off\n")
+    assert load_config([f]).kinematics.exit_aim == "off"
+
+
+@pytest.mark.parametrize("word,value", [("true", True), ("True", True), ("on", True), ("yes", True), ("y", True),
+                                        ("false", False), ("FALSE", False), ("off", False), ("no", False), ("n", False)])
+def test_a_true_false_key_still_takes_the_yaml_1_1_words(word, value, tmp_path):
+    assert load_config([], [f"grasping.feasibility.enabled={word}"]).grasping.feasibility.enabled is value
+    f = tmp_path / "c.yaml"
+    f.write_text(f"grasping:\n  feasibility:\n    enabled: {word}\n")
+    assert load_config([f]).grasping.feasibility.enabled is value
+
+
+def test_a_number_key_still_refuses_a_word_and_a_boolean():
+    for override in ("world.num_balls=yes", "world.num_balls=true", "world.container_position=[on,0,0]"):
+        with pytest.raises(ConfigError, match="world.num_balls|world.container_position"):
+            load_config([], [override])
+
+
 def test_apply_overrides_does_not_mutate():
     base = {"world": {"num_balls": 1}}
     out = apply_overrides(base, ["world.num_balls=2"])
