@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -202,6 +203,24 @@ def test_the_commands(source, tipped, tmp_path):
     proc = subprocess.run([BALLPIT, "analysis", "compare", str(source), str(tipped), "--out", str(report), "--force"],
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr
+
+
+def test_a_what_if_of_a_run_still_recording_says_it_takes_the_finished_episodes(source, tmp_path):
+    from ballpit.record.run import index_row, write_index
+
+    partial = tmp_path / "partial"
+    shutil.copytree(source, partial)
+    logs = sorted((partial / "episodes").glob("*.mcap"))
+    write_index(partial, [index_row(p) for p in logs[:2]])  # as a run with 2 of its 3 episodes finished leaves it
+    out = tmp_path / "wi"
+    proc = subprocess.run([BALLPIT, "replay", "whatif", str(partial), "--out", str(out), "executor=serial"],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    assert f"note: {partial} has 2 of its 3 episodes finished" in proc.stderr
+    assert len(pd.read_parquet(out / "index.parquet")) == 2
+    proc = subprocess.run([BALLPIT, "replay", "whatif", str(source), "--episodes", "eval-mug-s3-0000", "--out",
+                           str(tmp_path / "whole"), "executor=serial"], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0 and "note:" not in proc.stderr, proc.stderr
 
 
 @pytest.mark.slow

@@ -273,8 +273,11 @@ def replay_whatif(
                                  setting(settings, "ray_address", "--ray-address", ray_address))
     if (source / "episodes").is_dir() and out.resolve().is_relative_to(source.resolve()):  # a run nested in its source's files
         raise UserError(f"--out {out} lies inside the source run {source}: give the what-if a folder of its own")
-    from ballpit.replay.whatif import summary_lines, whatif_run
+    from ballpit.replay.whatif import summary_lines, unfinished_note, whatif_run
 
+    note = unfinished_note(source)
+    if note:
+        typer.echo(note, err=True)
     takes = {stage: run for stage, run in (("grasping", grasp_from), ("perception", perception_from)) if run is not None}
     index = whatif_run(source, overrides, out, chosen, takes=takes, rerun_from=rerun_from, executor=run_executor)
     for line in summary_lines(index):

@@ -263,6 +263,22 @@ def whatif_run(
                       task=functools.partial(whatif_episode, plan=plan), row=whatif_row, extra={"whatif": plan.record()})
 
 
+def unfinished_note(source_run: str | Path) -> str | None:
+    """A line for a source run whose index holds fewer episodes than its run.json plans (still
+    recording, or interrupted): a what-if takes the finished ones only. None when it is complete,
+    or when its run.json does not say (a run made by other means)."""
+    source_run = Path(source_run)
+    try:
+        planned = len(json.loads((source_run / "run.json").read_text())["episodes"])
+        done = len(pd.read_parquet(source_run / "index.parquet", columns=["episode_id"]))
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    if done >= planned:
+        return None
+    return (f"note: {source_run} has {done} of its {planned} episodes finished (still recording, or interrupted): "
+            f"the what-if takes those {done}; once the source is complete, the same command adds the rest")
+
+
 def summary_lines(index: pd.DataFrame) -> list[str]:
     """What `ballpit replay whatif` prints: how many reproduced, changed, diverged."""
     n = len(index)
