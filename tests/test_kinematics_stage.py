@@ -128,14 +128,19 @@ def test_approach_and_lift_are_straight_lines(typical, arm):
 
 
 def test_pour_turns_the_held_container_over_the_pit(typical, arm):
-    _, config, plan = typical
+    from ballpit.pipeline.kinematics.planner import hangs_under_hand
+
+    grasp, config, plan = typical
     grasp_hand = arm.forward(plan.keyframe("grasp").joints)
     poured = arm.forward(plan.keyframe("pour").joints)
     carry = poured @ np.linalg.inv(grasp_hand)
     np.testing.assert_allclose(carry[:3, :3] @ CONTAINER + carry[:3, 3], plan.pour_pivot, atol=2e-3)
     above = PIT + np.array([0.0, 0.0, config.pour_height])
     assert plan.pour_pivot[2] == pytest.approx(above[2])
-    assert np.linalg.norm(plan.pour_pivot[:2] - above[:2]) == pytest.approx(config.pour_lead)  # set back
+    # set back by the lead (a container hanging under the hand: its own), moved by the exit aim along the axis
+    hanging = hangs_under_hand(grasp.position, CONTAINER, config)
+    lead = config.hanging_pour_lead if hanging and config.hanging_pour_lead is not None else config.pour_lead
+    assert np.linalg.norm(plan.pour_pivot[:2] - plan.aim[:2] - above[:2]) == pytest.approx(lead)
     up = carry[:3, :3] @ np.array([0.0, 0.0, 1.0])
     assert up[2] == pytest.approx(np.cos(np.deg2rad(config.pour_angle_deg)), abs=0.02)  # opening down
 

@@ -86,8 +86,9 @@ def test_container_is_carried_over_the_pit_and_tipped_about_the_pivot(grasp, pit
     # set back from above the pit by pour_lead, against the way the opening tips
     tipped_up = (hands["pour"] @ np.linalg.inv(hands["pit"]))[:3, :3] @ np.array([0.0, 0.0, 1.0])
     back = above[:2] - script.pivot[:2]
+    lead = config.hanging_pour_lead if script.hanging and config.hanging_pour_lead is not None else config.pour_lead
     if np.linalg.norm(tipped_up[:2]) > 1e-6:
-        assert np.linalg.norm(back) == pytest.approx(config.pour_lead, abs=1e-9)
+        assert np.linalg.norm(back) == pytest.approx(lead, abs=1e-9)
         assert np.dot(back, tipped_up[:2]) > 0
     # The held container moves rigidly with the hand: its point ends at the pivot, still upright.
     carry = hands["pit"] @ np.linalg.inv(hands["grasp"])
@@ -237,7 +238,8 @@ def test_only_a_container_hanging_under_the_hand_gets_a_grip_turn():
     for grasp, container in ((beside, CONTAINER), (below, CONTAINER), (handle, CONTAINER), (_hanging_grasp(0.4), None)):
         script = build_pour_script(grasp, PIT, config, container)
         assert not script.hanging and script.grip_turn == 0.0
-    off = build_pour_script(_hanging_grasp(0.4), PIT, KinematicsConfig(hanging_grip_deg=None), CONTAINER)
+    # Not turned, a hanging container plans as one that does not hang, its own lead aside.
+    off = build_pour_script(_hanging_grasp(0.4), PIT, KinematicsConfig(hanging_grip_deg=None, hanging_pour_lead=None), CONTAINER)
     assert off.hanging and off.grip_turn == 0.0
     untouched = build_pour_script(_hanging_grasp(0.4), PIT, KinematicsConfig(hanging_radius=0.0), CONTAINER)
     assert not untouched.hanging
