@@ -302,7 +302,7 @@ def test_the_paired_interval_covers_the_true_change_about_95_percent_of_the_time
     assert 0.93 <= hits / len(draws) <= 0.985
 
 
-def _recorded_without(key: tuple[str, ...], config: Config, run: Path, resources, monkeypatch) -> Path:
+def _recorded_without(key: tuple[str, ...], config: Config, run: Path, resources, monkeypatch, object_class: str = "mug") -> Path:
     """Record one mug episode of `config` into `run` with `key` left out of every recorded config
     (the episode log's and run.json's), as the code before the key wrote them; the log's path."""
     to_json = Config.to_json
@@ -317,7 +317,7 @@ def _recorded_without(key: tuple[str, ...], config: Config, run: Path, resources
 
     with monkeypatch.context() as patch:
         patch.setattr(Config, "to_json", without_key)
-        record_run(run, config, eval_specs("mug", 1, seed=3), progress=False, resources=resources)
+        record_run(run, config, eval_specs(object_class, 1, seed=3), progress=False, resources=resources)
     (log,) = (run / "episodes").glob("*.mcap")
     return log
 
@@ -383,3 +383,19 @@ def test_a_run_recorded_before_the_landed_stop_replays_running_on(resources, tmp
     monkeypatch.setitem(RECORDED_BEFORE, ("episode", "stop_when_landed"), True)
     (row,) = whatif_run(tmp_path / "old", [], tmp_path / "stopped", resources=resources, progress=False).itertuples()
     assert row.success and not row.same_trajectory
+
+
+def test_a_basket_recorded_before_its_own_pour_lead_replays_its_pour_with_the_common_one(resources, tmp_path, monkeypatch):
+    """A log written before `kinematics.hanging_pour_lead` existed (a basket held by its arch,
+    recorded here with the key null and left out of every recorded config) re-plans its pour as it
+    ran, set back by `pour_lead`, whatever the default is; told otherwise by RECORDED_BEFORE, it
+    does not."""
+    old = Config().override([*ORACLES, "kinematics.hanging_pour_lead=null"])
+    log = _recorded_without(("kinematics", "hanging_pour_lead"), old, tmp_path / "old", resources, monkeypatch, "basket")
+    assert "hanging_pour_lead" not in EpisodeReader(log).config["kinematics"]
+    assert Config().kinematics.hanging_pour_lead == 0.04
+    assert episode_config(EpisodeReader(log), []).kinematics.hanging_pour_lead is None
+    again = rerun_stage(log, "kinematics", [], tmp_path / "again.mcap", resources=resources)
+    assert again.identical, [d.summary() for d in again.diffs if not d.identical]
+    monkeypatch.setitem(RECORDED_BEFORE, ("kinematics", "hanging_pour_lead"), 0.04)
+    assert not rerun_stage(log, "kinematics", [], tmp_path / "new.mcap", resources=resources).identical  # the basket hangs
