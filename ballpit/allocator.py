@@ -8,12 +8,15 @@ mmap threshold (128 KiB at start, raised on the fly up to 32 MiB as large blocks
 kernel whenever more than twice that threshold is free. Either way the next buffer of that
 size is new memory, which the kernel must fault in and zero page by page: on this project's
 2-core machine that made a descent step at 40 candidates cost 3x one at 20, not 2x
-(`benchmarks/grasp_speed.py --allocator`).
+(`benchmarks/ab.py --baseline . --baseline-env BALLPIT_MALLOC=default -- grasp_speed.py --no-reference`).
 
 `tune()` raises both thresholds (`mallopt` `M_MMAP_THRESHOLD`, `M_TRIM_THRESHOLD`), so that
 freed buffers stay in the process and are reused. It changes where values live, never what
-they are: every stage's output is the same bits (`scripts/log_digests.py`). The price is
-memory: a process keeps up to `TRIM_THRESHOLD` of freed heap instead of returning it.
+they are: every stage's output is the same bits (a Table II of 300 episodes recorded with and
+without it gave the same logs; `scripts/log_digests.py --check` passes either way). The price
+is memory: freed heap is kept for reuse (the free top of the heap up to `TRIM_THRESHOLD`, and
+buffers up to `MMAP_THRESHOLD` that were mappings before); measured, the largest process of a
+Table II run 795 against 791 MB.
 
 Called by the entry points that run stages (the `ballpit` command, the evaluation's and the
 re-run's worker processes, the benchmarks, the tests); a program that imports the package as a
@@ -25,13 +28,13 @@ sets it (for a comparison, or a process that must give memory back); where there
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
 import os
 
 ENV = "BALLPIT_MALLOC"
 # Bytes: a request below this comes from the heap, not a fresh mmap (glibc's own ceiling for its
 # moving threshold); and the free top of the heap kept before any is returned to the kernel.
-# Measured on the grasp stage: 32 / 64 MiB as fast as 256 / 512 MiB.
+# Measured on the grasp stage (through glibc's MALLOC_*_ environment settings): 32 / 64 MiB as
+# fast as 256 / 512 MiB.
 MMAP_THRESHOLD = 32 << 20
 TRIM_THRESHOLD = 64 << 20
 
@@ -58,12 +61,11 @@ def tune() -> bool:
 
 
 def _mallopt(param: int, value: int) -> bool:
-    name = ctypes.util.find_library("c")
     try:
-        mallopt = ctypes.CDLL(name).mallopt if name else None
-    except (OSError, AttributeError):
-        mallopt = None
-    if mallopt is None:
+        # The C library this process already has (no search for it on disk); macOS's has no
+        # mallopt, and Windows has no such handle.
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError, TypeError):
         return False
     mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
     return bool(mallopt(param, value))

@@ -86,8 +86,7 @@ def _format_error(err: ValidationError) -> str:
 
 class _Loader(yaml.SafeLoader):
     """YAML as a config reads it: PyYAML's safe loader with YAML 1.2's booleans, `true` and
-    `false` only. YAML 1.1 (PyYAML's default) also reads `on`, `off`, `yes`, `no`, `y` and `n` as
-    booleans, which turned `kinematics.exit_aim=off` (one of "off", "hanging", "all") into False
+    `false` only. PyYAML (YAML 1.1) also reads `on`, `off`, `yes` and `no` as booleans, which turned `kinematics.exit_aim=off` (one of "off", "hanging", "all") into False
     and refused it; here they stay words, which a true/false key still takes (pydantic reads
     "off" and "yes" as booleans) and a key of words takes as itself."""
 

@@ -46,8 +46,8 @@ def main() -> None:
     parser.add_argument("benchmark", help="a script in benchmarks/ that takes --json")
     parser.add_argument("args", nargs=argparse.REMAINDER)
     a = parser.parse_args()
-    if any("=" not in kv for kv in a.baseline_env):
-        parser.error("--baseline-env takes KEY=VALUE")
+    if any("=" not in kv or not kv.split("=", 1)[0] or kv.startswith("PYTHONPATH=") for kv in a.baseline_env):
+        parser.error("--baseline-env takes KEY=VALUE, a key other than PYTHONPATH (the side's checkout sets it)")
     envs = {"old": dict(kv.split("=", 1) for kv in a.baseline_env), "new": {}}
     script = HERE / a.benchmark
     args = [x for x in a.args if x != "--"]

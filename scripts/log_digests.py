@@ -25,6 +25,12 @@ once in a worktree of the old commit) and compare them topic by topic:
 
     .venv/bin/python scripts/log_digests.py --compare OLD_DIR NEW_DIR
 
+The first line carries the CPU's family and model since session 23 (`versions.cpu_id`: two
+machines gave the same machine line and other bits), so a file written by a checkout before
+that reads as another machine's: compare with `--keep` and `--compare` across that change.
+The episodes run with the `ballpit` command's allocator settings (`ballpit.allocator`, which
+changes no bit: `BALLPIT_MALLOC=default` gives the same digests).
+
 `--set KEY=VALUE` (repeatable) applies a config override to every episode, after the case's own:
 the proof that a new setting's old value is the old behaviour (`--keep NEW --set
 world.object_sizes=compact`, then `--compare OLD NEW`: only `metadata:config` may differ).
@@ -41,6 +47,7 @@ from pathlib import Path
 
 from mcap.reader import make_reader
 
+from ballpit import allocator
 from ballpit.config import Config
 from ballpit.log import topics
 from ballpit.log.proto import ballpit_pb2 as pb
@@ -179,6 +186,7 @@ def main() -> int:
     parser.add_argument("--set", dest="extra", action="append", default=[], metavar="KEY=VALUE",
                         help="a config override for every episode (repeatable); not with --check or --write")
     args = parser.parse_args()
+    allocator.tune()  # as the `ballpit` command does
     if args.extra and (args.check or args.write):
         parser.error("--set records other episodes than the digest file's: use it with --keep and --compare")
     if args.compare:
