@@ -71,9 +71,10 @@ class KinematicsConfig(Section):
     # tilting container with some speed and land ahead of where they left it.
     pour_lead: float = Field(0.08, ge=0.0, le=0.5)
     # The lead of a container that hangs under the hand (see `hanging_radius`: a basket held by its
-    # arch); None: `pour_lead`. A big basket's lip lies far ahead of its opening's centre, so its
-    # ball lands ahead without the set-back: the 33 cm corpus basket's pours that failed with the
-    # lead of 0.08 m landed against the pit's far side or beside it. Chosen in session 23 on that
+    # arch); None: `pour_lead`. A big basket's lip lies far ahead of its opening's centre: with
+    # the lead of 0.08 m, 9 of the 33 cm corpus basket's 24 missed pours (of 100) had dropped the
+    # ball inside the pit's footprint and it did not stay; 10 fell beside the pit along the pour
+    # axis, which the smaller lead did not mend. Chosen in session 23 on that
     # basket (corpus seed 7, 100 episodes, what-ifs from kinematics: 0.06 +7, 0.04 +16, 0.02 +15,
     # 0 +15 net of 100) and pre-registered; on fresh data: that basket at seed 12 54 -> 69 of 100
     # (18 fixed, 3 broken), real-size Table II at seed 2060 baskets 77 -> 81 (4 / 0), compact

@@ -62,7 +62,8 @@ along the axis. On the corpus's 33 cm basket it lay 15 cm along the axis, beside
 4 of 5 poured instead of 2 (what-if from the recorded grasps); on seed 2027's procedural baskets,
 1 fixed and 1 broken of 100. A hanging container is set back by its own lead,
 `hanging_pour_lead` (0.04 m, against `pour_lead`'s 0.08 m): a big basket's lip lies far ahead
-of its opening's centre, and with the full lead its ball landed against the pit's far wall.
+of its opening's centre; with the full lead the 33 cm basket dropped its ball into the pit's
+footprint and still missed (9 of 24 misses of 100), and the smaller lead keeps more of them.
 """
 
 from __future__ import annotations
