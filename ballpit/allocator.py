@@ -7,7 +7,8 @@ mmap threshold (128 KiB at start, raised on the fly up to 32 MiB as large blocks
 `mmap` and returns it to the kernel when freed, and it hands the top of its heap back to the
 kernel whenever more than twice that threshold is free. Either way the next buffer of that
 size is new memory, which the kernel must fault in and zero page by page: on this project's
-2-core machine that made a descent step at 40 candidates cost 3x one at 20, not 2x
+2-core machine that made a descent step at 40 candidates cost 2.6x one at 20 (13.1 against
+5.1 ms), not 2x (8.2 against 4.2 ms with `tune()`)
 (`benchmarks/ab.py --baseline . --baseline-env BALLPIT_MALLOC=default -- grasp_speed.py --no-reference`).
 
 `tune()` raises both thresholds (`mallopt` `M_MMAP_THRESHOLD`, `M_TRIM_THRESHOLD`), so that
@@ -28,6 +29,7 @@ sets it (for a comparison, or a process that must give memory back); where there
 from __future__ import annotations
 
 import ctypes
+import functools
 import os
 
 ENV = "BALLPIT_MALLOC"
@@ -41,26 +43,19 @@ TRIM_THRESHOLD = 64 << 20
 _M_TRIM_THRESHOLD = -1  # glibc's <malloc.h>
 _M_MMAP_THRESHOLD = -3
 
-_state: dict[str, bool] = {}
-
-
+@functools.cache
 def tune() -> bool:
-    """Raise glibc's mmap and trim thresholds for this process, once; True if they are set
-    (now or by an earlier call), False where `BALLPIT_MALLOC=default` asks for glibc's own
-    settings, or where the C library has no `mallopt` (not glibc)."""
-    if "tuned" in _state:
-        return _state["tuned"]
+    """Raise glibc's mmap and trim thresholds for this process, once (later calls return the
+    first one's answer; a refusal is raised again); True if both are set, False where
+    `BALLPIT_MALLOC=default` asks for glibc's own settings, or where the C library has no
+    `mallopt` (not glibc)."""
     mode = os.environ.get(ENV, "tuned").strip().lower()
     if mode not in ("tuned", "default"):
         from ballpit.errors import UserError
 
         raise UserError(f"{ENV}={os.environ[ENV]!r}: 'tuned' (the default) or 'default' (glibc's own settings)")
-    tuned = mode == "tuned" and _mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD) and _mallopt(_M_TRIM_THRESHOLD, TRIM_THRESHOLD)
-    _state["tuned"] = tuned
-    return tuned
-
-
-def _mallopt(param: int, value: int) -> bool:
+    if mode == "default":
+        return False
     try:
         # The C library this process already has (no search for it on disk); macOS's has no
         # mallopt, and Windows has no such handle.
@@ -68,4 +63,4 @@ def _mallopt(param: int, value: int) -> bool:
     except (OSError, AttributeError, TypeError):
         return False
     mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
-    return bool(mallopt(param, value))
+    return bool(mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD)) and bool(mallopt(_M_TRIM_THRESHOLD, TRIM_THRESHOLD))

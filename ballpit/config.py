@@ -86,9 +86,10 @@ def _format_error(err: ValidationError) -> str:
 
 class _Loader(yaml.SafeLoader):
     """YAML as a config reads it: PyYAML's safe loader with YAML 1.2's booleans, `true` and
-    `false` only. PyYAML (YAML 1.1) also reads `on`, `off`, `yes` and `no` as booleans, which turned `kinematics.exit_aim=off` (one of "off", "hanging", "all") into False
-    and refused it; here they stay words, which a true/false key still takes (pydantic reads
-    "off" and "yes" as booleans) and a key of words takes as itself."""
+    `false` only. PyYAML (YAML 1.1) also reads `on`, `off`, `yes` and `no` as booleans, which
+    turned `kinematics.exit_aim=off` (one of "off", "hanging", "all") into False and refused it;
+    here they stay words, which a true/false key still takes (pydantic reads "off" and "yes" as
+    booleans) and a key of words takes as itself."""
 
 
 _Loader.yaml_implicit_resolvers = {

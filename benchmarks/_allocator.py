@@ -4,13 +4,11 @@ this tree's benchmarks on old code: there glibc's own settings stand, as they di
 
 from __future__ import annotations
 
-import importlib
-
 
 def tune() -> bool:
     """`ballpit.allocator.tune()` where the package has it; False where it has not."""
     try:
-        allocator = importlib.import_module("ballpit.allocator")
+        from ballpit import allocator
     except ImportError:
         return False
-    return bool(allocator.tune())
+    return allocator.tune()

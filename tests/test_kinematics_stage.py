@@ -128,8 +128,6 @@ def test_approach_and_lift_are_straight_lines(typical, arm):
 
 
 def test_pour_turns_the_held_container_over_the_pit(typical, arm):
-    from ballpit.pipeline.kinematics.planner import hangs_under_hand
-
     grasp, config, plan = typical
     grasp_hand = arm.forward(plan.keyframe("grasp").joints)
     poured = arm.forward(plan.keyframe("pour").joints)
@@ -137,9 +135,12 @@ def test_pour_turns_the_held_container_over_the_pit(typical, arm):
     np.testing.assert_allclose(carry[:3, :3] @ CONTAINER + carry[:3, 3], plan.pour_pivot, atol=2e-3)
     above = PIT + np.array([0.0, 0.0, config.pour_height])
     assert plan.pour_pivot[2] == pytest.approx(above[2])
-    # set back by the lead (a container hanging under the hand: its own), moved by the exit aim along the axis
-    hanging = hangs_under_hand(grasp.position, CONTAINER, config)
-    lead = config.hanging_pour_lead if hanging and config.hanging_pour_lead is not None else config.pour_lead
+    # Set back by the lead, moved by the exit aim along the axis. The side grasp's point lies 3 cm
+    # above the container point and 7 cm off it, so the container hangs and takes its own lead;
+    # the down grasp's lies below it.
+    side = np.allclose(grasp.position, _side_grasp().position)
+    lead = 0.04 if side else 0.08
+    assert (config.hanging_pour_lead, config.pour_lead) == (0.04, 0.08)
     assert np.linalg.norm(plan.pour_pivot[:2] - plan.aim[:2] - above[:2]) == pytest.approx(lead)
     up = carry[:3, :3] @ np.array([0.0, 0.0, 1.0])
     assert up[2] == pytest.approx(np.cos(np.deg2rad(config.pour_angle_deg)), abs=0.02)  # opening down
