@@ -223,6 +223,31 @@ def test_a_what_if_of_a_run_still_recording_says_it_takes_the_finished_episodes(
     assert proc.returncode == 0 and "note:" not in proc.stderr, proc.stderr
 
 
+def test_the_analysis_of_a_run_still_recording_says_which_part_it_covers(source, tmp_path):
+    from ballpit.record.run import index_row, write_index
+
+    partial = tmp_path / "partial"
+    shutil.copytree(source, partial)
+    logs = sorted((partial / "episodes").glob("*.mcap"))
+    write_index(partial, [index_row(p) for p in logs[:2]])  # 2 of its 3 episodes finished
+    note = f"note: {partial} holds 2 of the 3 episodes its run.json plans"
+    commands = {
+        "table": ["analysis", "table", str(partial)],
+        "report": ["analysis", "report", str(partial), "--out", str(tmp_path / "report")],
+        "compare": ["analysis", "compare", str(source), str(partial), "--out", str(tmp_path / "compare")],
+    }
+    for name, args in commands.items():
+        proc = subprocess.run([BALLPIT, *args], capture_output=True, text=True, timeout=600)
+        assert proc.returncode == 0, proc.stderr
+        assert note in proc.stderr, (name, proc.stderr)
+    assert "**Unfinished run.** " + note.removeprefix("note: ") in (tmp_path / "report" / "report.md").read_text()
+    assert "**Unfinished run (B).** " + note.removeprefix("note: ") in (tmp_path / "compare" / "report.md").read_text()
+    proc = subprocess.run([BALLPIT, "analysis", "report", str(source), "--out", str(tmp_path / "whole")],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0 and "note:" not in proc.stderr, proc.stderr
+    assert "Unfinished run" not in (tmp_path / "whole" / "report.md").read_text()
+
+
 @pytest.mark.slow
 def test_two_independent_evaluations_with_the_same_seeds_pair_and_say_their_scenes_matched(source, resources, tmp_path):
     other = tmp_path / "other"  # another config, recorded afresh: the mug of the same seed only

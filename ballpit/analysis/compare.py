@@ -27,7 +27,7 @@ from matplotlib.figure import Figure
 
 from ballpit.analysis.failures import MODES
 from ballpit.analysis.stats import mcnemar_exact, paired_difference_interval
-from ballpit.analysis.table import episode_table
+from ballpit.analysis.table import episode_table, unfinished_note
 from ballpit.errors import UserError
 
 OVERALL = "all"
@@ -53,6 +53,13 @@ class Comparison:
     by_class: pd.DataFrame
     modes: pd.DataFrame  # failure mode -> failed episodes in A and in B (the paired ones)
     timing: pd.DataFrame  # stage -> median wall time in A and in B (reused stages left out)
+
+    @property
+    def unfinished(self) -> list[tuple[str, str]]:
+        """("A" or "B", note) for each run that holds fewer episodes than its run.json plans."""
+        counts = {"A": len(self.pairs) + len(self.only_a), "B": len(self.pairs) + len(self.only_b)}
+        notes = [(side, unfinished_note(run, counts[side])) for side, run in (("A", self.run_a), ("B", self.run_b))]
+        return [(side, note) for side, note in notes if note]
 
     @property
     def flipped(self) -> pd.DataFrame:
@@ -171,9 +178,11 @@ def render_comparison(c: Comparison, out_dir: Path, recordings: list[str] | None
     scenes = " ".join(notes) or "Every pair's scene matched (the same container instance, seed, yaw, balls and world settings)."
     flipped = [f"- **{r.flip}** `{r.episode}` `{r.object_class}`: {r.failure_mode_a or 'success'} -> {r.failure_mode_b or 'success'}"
                f" ({r.evidence_b or r.evidence_a})" for r in c.flipped.itertuples()]
+    unfinished = [f"**Unfinished run ({side}).** {note.removeprefix('note: ')}." for side, note in c.unfinished]
     sections = [
         f"# Comparison: {c.run_a.name} (A) vs {c.run_b.name} (B)",
         f"{len(c.pairs)} paired episodes from `{c.run_a}` and `{c.run_b}`. {scenes}",
+        *unfinished,
         "## Outcomes (paired)",
         _markdown(["Object class", "Pairs", "Success A", "Success B", "Fixed", "Broken", "Kept", "Still failing",
                    "McNemar p (exact)", "Change B - A (%) [95 % CI]"], rows),

@@ -24,7 +24,7 @@ from matplotlib.ticker import MaxNLocator
 
 from ballpit.analysis.failures import MODES
 from ballpit.analysis.stats import wilson_interval
-from ballpit.analysis.table import episode_table
+from ballpit.analysis.table import episode_table, unfinished_note
 from ballpit.errors import UserError
 
 AVERAGE = "average"  # Table II's last row: every episode of the run pooled, as in the paper
@@ -192,7 +192,9 @@ def _provenance(table: pd.DataFrame, run_dir: Path) -> str:
     cut, recovered = int((~table["complete"]).sum()), int(table["recovered"].sum())
     note = f"; {cut} log(s) cut short, read in recovery mode" if cut else ""
     note += f"; {recovered} log(s) rewritten by `ballpit replay recover`" if recovered else ""
-    return f"{len(table)} episodes from `{run_dir}`; code {revisions}; L-NDF weights {weights}{note}."
+    unfinished = unfinished_note(run_dir, len(table))
+    warning = f"\n\n**Unfinished run.** {unfinished.removeprefix('note: ')}." if unfinished else ""
+    return f"{len(table)} episodes from `{run_dir}`; code {revisions}; L-NDF weights {weights}{note}.{warning}"
 
 
 def render_report(table: pd.DataFrame, run_dir: Path, out_dir: Path) -> Path:

@@ -332,6 +332,32 @@ def log_paths(run: str | Path | Iterable[str | Path]) -> list[Path]:
     return sorted(p for p in root.rglob("*.mcap") if ".broken-" not in p.name)
 
 
+def run_progress(run: str | Path, recorded: int | None = None) -> tuple[int, int] | None:
+    """(recorded, planned) episodes of a run directory: planned is what its run.json lists,
+    recorded `recorded` or else the rows of its index. None when either cannot be read (not a
+    run directory, a run made by other means, no index yet)."""
+    run = Path(run)
+    try:
+        planned = len(json.loads((run / "run.json").read_text())["episodes"])
+        if recorded is None:
+            recorded = len(pd.read_parquet(run / "index.parquet", columns=["episode_id"]))
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    return recorded, planned
+
+
+def unfinished_note(run: str | Path, recorded: int | None = None) -> str | None:
+    """A line for a run that holds fewer episodes than its run.json plans (still recording, or
+    interrupted; `run_progress`): figures read from it cover the finished ones only. None when it
+    is complete or does not say."""
+    progress = run_progress(run, recorded)
+    if progress is None or progress[0] >= progress[1]:
+        return None
+    done, planned = progress
+    return (f"note: {run} holds {done} of the {planned} episodes its run.json plans (still recording, or "
+            f"interrupted): these figures cover those {done}")
+
+
 def read_index(run: Path, columns: list[str]) -> pd.DataFrame:
     """`columns` of a run's index.parquet; a damaged or foreign one is named (`UserError`)."""
     index = run / "index.parquet"

@@ -24,7 +24,7 @@ def analysis_table(
 ) -> None:
     """One row per episode: outcome, failure mode, stage times, perception and grasp quality.
     Without --out the rows are printed; with it, the table is written and summarised."""
-    from ballpit.analysis.table import episode_table, log_paths
+    from ballpit.analysis.table import episode_table, log_paths, unfinished_note
 
     if not run.exists():
         raise UserError(f"{run}: no such run directory or file")
@@ -38,6 +38,9 @@ def analysis_table(
     if not paths:
         raise UserError(f"{run}: no episode logs (*.mcap) found")
     table = episode_table(paths, workers=workers)
+    note = unfinished_note(run, len(table)) if run.is_dir() else None
+    if note:
+        typer.echo(note, err=True)
     if out is None:
         cols = ["episode_id", "object_class", "success", "failure_mode", "mask_iou", "grasp_distance_mm", "time_grasping_s"]
         typer.echo(table[cols].to_string(index=False))
@@ -73,6 +76,7 @@ def analysis_report(
 ) -> None:
     """Table II (success per class with Wilson intervals), failure modes, stage timing, plots."""
     from ballpit.analysis.report import check_report_dir, write_report
+    from ballpit.analysis.table import unfinished_note
 
     if run.is_file():
         raise UserError(f"{run} is a file, not a run directory: a report is of a run (`ballpit analysis table {run}` reads one log)")
@@ -80,7 +84,11 @@ def analysis_report(
         raise UserError(f"{run}: no such run directory")
     check_output(out, "--out", directory=True)
     check_report_dir(out, overwrite=force)
-    typer.echo(f"report: {write_report(run, out, workers=workers, overwrite=force)}")
+    report = write_report(run, out, workers=workers, overwrite=force)
+    note = unfinished_note(run)
+    if note:
+        typer.echo(note, err=True)
+    typer.echo(f"report: {report}")
 
 
 MAX_RECORDINGS = 20  # flipped pairs written as Rerun recordings, broken ones first
@@ -104,6 +112,8 @@ def analysis_compare(
     if (out / "report.md").exists() and not force:
         raise UserError(f"{out} holds a comparison already: choose another --out, or --force to overwrite it")
     result = compare_runs(run_a, run_b, workers=workers)
+    for _, note in result.unfinished:
+        typer.echo(note, err=True)
     out.mkdir(parents=True, exist_ok=True)
     result.pairs.to_parquet(out / "pairs.parquet", index=False)
     for stale in (out / "flipped").glob("*.rrd"):  # --force: the earlier comparison's recordings go with it

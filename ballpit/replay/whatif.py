@@ -42,6 +42,7 @@ from typing import Any
 import pandas as pd
 
 from ballpit.analysis.select import Selection, select_episodes
+from ballpit.analysis.table import run_progress
 from ballpit.config import Config, apply_overrides, as_recorded, build_config
 from ballpit.errors import UserError
 from ballpit.log import topics
@@ -265,16 +266,12 @@ def whatif_run(
 
 def unfinished_note(source_run: str | Path) -> str | None:
     """A line for a source run whose index holds fewer episodes than its run.json plans (still
-    recording, or interrupted): a what-if takes the finished ones only. None when it is complete,
-    or when its run.json does not say (a run made by other means)."""
-    source_run = Path(source_run)
-    try:
-        planned = len(json.loads((source_run / "run.json").read_text())["episodes"])
-        done = len(pd.read_parquet(source_run / "index.parquet", columns=["episode_id"]))
-    except (OSError, ValueError, KeyError, TypeError):
+    recording, or interrupted; `run_progress`): a what-if takes the finished ones only. None when
+    it is complete, or when its run.json does not say (a run made by other means)."""
+    progress = run_progress(source_run)
+    if progress is None or progress[0] >= progress[1]:
         return None
-    if done >= planned:
-        return None
+    done, planned = progress
     return (f"note: {source_run} has {done} of its {planned} episodes finished (still recording, or interrupted): "
             f"the what-if takes those {done}; once the source is complete, the same command adds the rest")
 
