@@ -82,6 +82,26 @@ def test_what_a_change_touches():
         first_rerun([], {}, "nosuch")
 
 
+def test_the_summary_tells_a_changed_record_from_a_changed_motion():
+    index = pd.DataFrame({
+        "episode_id": ["a", "b", "c", "d"],
+        "outputs_changed": ["", "kinematics", "kinematics", "kinematics"],
+        "same_trajectory": [True, True, True, False],
+        "outcome_changed": [False, False, False, True],
+        "diverged": [False, False, False, False],
+        "success": [True, True, True, False],
+    })
+    assert summary_lines(index) == [
+        "1 of 4 episodes reproduced their source exactly (stage outputs, trajectory, outcome)",
+        ("3 of 4 executed their source's joint trajectory bit for bit (2 of them with stage outputs that differ, "
+         "e.g. by the changed setting they record)"),
+        "1 changed their outcome; success 3/4",
+    ]
+    same = index.assign(outputs_changed="", same_trajectory=True, outcome_changed=False, success=True)
+    assert summary_lines(same) == ["4 of 4 episodes reproduced their source exactly (stage outputs, trajectory, outcome)",
+                                   "0 changed their outcome; success 4/4"]
+
+
 @pytest.mark.slow
 def test_nothing_changed_reproduces_every_episode_bit_for_bit_reusing_the_stages(source, resources, tmp_path, monkeypatch):
     # the reused stages and the cameras must not run: if they do, the episode fails here

@@ -282,8 +282,12 @@ def summary_lines(index: pd.DataFrame) -> list[str]:
     if not n:
         return ["no episodes"]
     same = ~index["outcome_changed"] & index["same_trajectory"] & (index["outputs_changed"] == "")
-    lines = [f"{int(same.sum())} of {n} episodes reproduced their source exactly (stage outputs, trajectory, outcome)",
-             f"{int(index['outcome_changed'].sum())} changed their outcome; success {int(index['success'].sum())}/{n}"]
+    lines = [f"{int(same.sum())} of {n} episodes reproduced their source exactly (stage outputs, trajectory, outcome)"]
+    moved = index["same_trajectory"] & (index["outputs_changed"] != "")
+    if moved.any():  # a changed setting is in the stage records: the plan and the arm's motion may still be the same
+        lines.append(f"{int(index['same_trajectory'].sum())} of {n} executed their source's joint trajectory bit for bit "
+                     f"({int(moved.sum())} of them with stage outputs that differ, e.g. by the changed setting they record)")
+    lines.append(f"{int(index['outcome_changed'].sum())} changed their outcome; success {int(index['success'].sum())}/{n}")
     diverged = index[index["diverged"]]
     if len(diverged):
         lines.append(f"DIVERGED: {len(diverged)} episode(s) re-simulated differently with the same stage outputs: "
