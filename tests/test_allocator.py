@@ -70,3 +70,38 @@ def test_the_command_refuses_a_bad_setting_on_one_line():
     assert proc.stderr.strip().splitlines() == [
         "ballpit: error: BALLPIT_MALLOC='fast': 'tuned' (the default) or 'default' (glibc's own settings)"]
     assert "Traceback" not in proc.stderr + proc.stdout
+
+
+def _pool_probe(spec, config, resources, path):
+    """A task for an evaluation's pool worker: whether a 4 MB buffer comes from a fresh mapping."""
+    import ctypes
+
+    class Info(ctypes.Structure):
+        _fields_ = [(n, ctypes.c_size_t) for n in ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks",
+                                                    "fsmblks", "uordblks", "fordblks", "keepcost")]
+
+    libc = ctypes.CDLL(None)
+    libc.mallinfo2.restype = Info
+    libc.malloc.restype = ctypes.c_void_p
+    libc.malloc.argtypes = [ctypes.c_size_t]
+    libc.free.argtypes = [ctypes.c_void_p]
+    before = libc.mallinfo2().hblks
+    block = libc.malloc(4 << 20)
+    mapped = libc.mallinfo2().hblks - before
+    libc.free(block)
+    return mapped
+
+
+@needs_glibc
+@pytest.mark.parametrize(("setting", "mapped"), [(None, 0), ("default", 1)])
+def test_an_evaluations_pool_workers_are_tuned(setting, mapped, monkeypatch):
+    """The workers `ballpit evaluate` records in are spawned: fresh processes with glibc's own
+    settings until their initializer tunes them (and BALLPIT_MALLOC=default reaches them too)."""
+    from ballpit.config import Config
+    from ballpit.record.executors import ProcessExecutor
+
+    if setting is None:
+        monkeypatch.delenv("BALLPIT_MALLOC", raising=False)
+    else:
+        monkeypatch.setenv("BALLPIT_MALLOC", setting)
+    assert list(ProcessExecutor(1).run(Config(), [(None, None)], task=_pool_probe)) == [mapped]
