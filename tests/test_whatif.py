@@ -238,6 +238,10 @@ def test_a_what_if_of_a_run_still_recording_says_it_takes_the_finished_episodes(
     assert proc.returncode == 0, proc.stderr
     assert f"note: {partial} has 2 of its 3 episodes finished" in proc.stderr
     assert len(pd.read_parquet(out / "index.parquet")) == 2
+    named = pd.read_parquet(partial / "index.parquet")["episode_id"].iloc[0]
+    proc = subprocess.run([BALLPIT, "replay", "whatif", str(partial), "--episodes", named, "--out", str(tmp_path / "named"),
+                           "executor=serial"], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0 and "note:" not in proc.stderr, proc.stderr  # a finished episode, named: nothing left out
     proc = subprocess.run([BALLPIT, "replay", "whatif", str(source), "--episodes", "eval-mug-s3-0000", "--out",
                            str(tmp_path / "whole"), "executor=serial"], capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0 and "note:" not in proc.stderr, proc.stderr

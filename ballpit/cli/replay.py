@@ -275,7 +275,7 @@ def replay_whatif(
         raise UserError(f"--out {out} lies inside the source run {source}: give the what-if a folder of its own")
     from ballpit.replay.whatif import summary_lines, unfinished_note, whatif_run
 
-    note = unfinished_note(source)
+    note = unfinished_note(source) if chosen.which != "episodes" else None  # named ones are there, or refused
     if note:
         typer.echo(note, err=True)
     takes = {stage: run for stage, run in (("grasping", grasp_from), ("perception", perception_from)) if run is not None}
