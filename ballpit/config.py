@@ -80,7 +80,7 @@ def _format_error(err: ValidationError) -> str:
     if kind == "model_type":
         return f"config key '{key}' is a section, not a value: set its keys ({key}.NAME=VALUE)"
     given = first.get("input")
-    given_text = f" (got {given!r})" if not isinstance(given, dict) else ""
+    given_text = f" (got {_shortened(repr(given))})" if not isinstance(given, dict) else ""
     return f"config key '{key}': {first['msg'].lower()}{given_text}"
 
 
@@ -99,8 +99,52 @@ _Loader.yaml_implicit_resolvers = {
 _Loader.add_implicit_resolver("tag:yaml.org,2002:bool", re.compile(r"^(?:true|True|TRUE|false|False|FALSE)$"), list("tTfF"))
 
 
+MAX_VALUES = 100_000  # strings, numbers, lists and mappings in one file or override, aliases counted each time
+MAX_CONFIG_BYTES = 1 << 20  # a config file is a few kB
+
+
+def _shortened(text: str, limit: int = 80) -> str:
+    """`text` cut to `limit` characters for a one-line message, saying how long it was."""
+    return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)"
+
+
 def _load_yaml(text: str) -> Any:
-    return yaml.load(text, Loader=_Loader)  # a SafeLoader: plain data only
+    data = yaml.load(text, Loader=_Loader)  # a SafeLoader: plain data only
+    _check_size(data)
+    return data
+
+
+def _check_size(data: Any) -> None:
+    """Refuse YAML that holds more than `MAX_VALUES` values once its aliases are expanded: a
+    few hundred bytes of nested aliases (`&a [*b, *b, ...]`) stand for billions of values, which
+    validating (or printing) would take minutes and gigabytes to spell out. Counted once per
+    distinct list or mapping, so the count itself is cheap; an alias that holds itself is a
+    `ValueError` and nesting past Python's recursion limit a `RecursionError` (not plain data)."""
+    sizes: dict[int, int] = {}
+    active: set[int] = set()
+
+    def size(value: Any) -> int:
+        if not isinstance(value, (dict, list)):
+            return 1
+        key = id(value)
+        if key in sizes:
+            return sizes[key]
+        if key in active:
+            raise ValueError("an alias that holds itself")
+        active.add(key)
+        children = [*value.keys(), *value.values()] if isinstance(value, dict) else value
+        total = 1 + sum(size(child) for child in children)
+        active.discard(key)
+        if total > MAX_VALUES:
+            raise _TooLarge
+        sizes[key] = total
+        return total
+
+    size(data)
+
+
+class _TooLarge(ValueError):
+    """YAML past `MAX_VALUES` values (`_check_size`)."""
 
 
 def build_config(data: dict[str, Any] | None = None) -> Config:
@@ -119,6 +163,9 @@ def parse_value(text: str) -> Any:
         return value
     except (yaml.YAMLError, TypeError):  # not YAML, or YAML's date or binary: the text itself
         return text
+    except _TooLarge:
+        raise ConfigError(f"override value {_shortened(repr(text), 40)} holds more than {MAX_VALUES} values "
+                          "(aliases expanded): a config value is a number, a word or a short list") from None
     except (ValueError, RecursionError):
         raise ConfigError(f"override value {text[:40]!r}{'...' if len(text) > 40 else ''} is not plain data "
                           "(an alias that holds itself, or nesting too deep)") from None
@@ -157,13 +204,21 @@ def _deep_merge(base: dict[str, Any], update: dict[str, Any]) -> dict[str, Any]:
 
 def read_yaml(path: str | Path) -> dict[str, Any]:
     path = Path(path)
+    if path.exists() and not path.is_file():  # a directory, or a FIFO or device that reading would wait on forever
+        raise ConfigError(f"config file {path} is not a regular file")
     try:
+        if path.stat().st_size > MAX_CONFIG_BYTES:
+            raise ConfigError(f"config file {path} is {path.stat().st_size / 2**20:.1f} MB: a config file is a few kB "
+                              f"(at most {MAX_CONFIG_BYTES >> 20} MB)")
         data = _load_yaml(path.read_text())
         json.dumps(data)  # plain data: no alias that holds itself, no nesting past Python's recursion limit
     except FileNotFoundError:
         raise ConfigError(f"config file not found: {path}") from None
     except (OSError, UnicodeDecodeError) as err:
         raise ConfigError(f"cannot read config file {path}: {err}") from None
+    except _TooLarge:
+        raise ConfigError(f"config file {path} holds more than {MAX_VALUES} values once its aliases are expanded: "
+                          "a config file holds settings, not data") from None
     except (ValueError, TypeError, RecursionError):
         raise ConfigError(f"config file {path} is not plain data: an alias that holds itself, a value that is "
                           "not a string, number, list or mapping, or nesting too deep") from None

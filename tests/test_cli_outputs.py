@@ -15,6 +15,7 @@ from __future__ import annotations
 import errno
 import os
 import shutil
+import time
 from pathlib import Path
 
 import numpy as np
@@ -153,6 +154,42 @@ def test_config_files_that_are_not_plain_data_are_refused(cli, tmp_path, text):
 
 def test_an_override_nested_too_deep_is_refused(cli):
     refused(cli("config", "show", "world.num_balls=" + "[" * 3000), "is not plain data")
+
+
+def _alias_bomb(levels: int = 7) -> str:
+    """A few hundred bytes of YAML that stand for 9**levels values once their aliases expand."""
+    parts = ["&a0 [" + ",".join(["1"] * 9) + "]"]
+    parts += [f"&a{i} [" + ",".join([f"*a{i - 1}"] * 9) + "]" for i in range(1, levels)]
+    return "[" + ", ".join(parts) + "]"
+
+
+def test_yaml_whose_aliases_expand_past_the_limit_is_refused_at_once(cli, tmp_path):
+    """Before the count, a 9-level file took 110 s to refuse and an override printed a 157 MB line."""
+    start = time.monotonic()
+    refused(cli("config", "show", "world.num_balls=" + _alias_bomb()), "holds more than 100000 values")
+    path = tmp_path / "bomb.yaml"
+    path.write_text("world:\n  num_balls: " + _alias_bomb(9) + "\n")
+    refused(cli("config", "show", "-c", path), str(path), "holds more than 100000 values")
+    assert time.monotonic() - start < 30
+    shared = tmp_path / "shared.yaml"  # aliases within the limit are plain YAML, read as such
+    shared.write_text("world:\n  container_position: &p [0.5, 0.0, 0.0]\nkinematics:\n  pour_axis: *p\n")
+    assert cli("config", "show", "-c", shared).code == 0
+
+
+def test_a_long_bad_value_is_named_on_a_short_line(cli):
+    result = cli("config", "show", "world.num_balls=[" + ",".join(["1"] * 5000) + "]")
+    refused(result, "world.num_balls", "(15000 characters)")
+    assert len(result.err) < 300
+
+
+def test_a_config_file_that_is_not_a_regular_file_is_refused_without_waiting(cli, tmp_path):
+    fifo = tmp_path / "c.yaml"
+    os.mkfifo(fifo)  # reading it would wait for a writer forever
+    refused(cli("config", "show", "-c", fifo), f"config file {fifo} is not a regular file")
+    refused(cli("config", "show", "-c", tmp_path), "is not a regular file")
+    big = tmp_path / "big.yaml"
+    big.write_text("# padding\n" * 200_000)
+    refused(cli("config", "show", "-c", big), "a config file is a few kB")
 
 
 def test_a_date_override_is_read_as_text(cli):
