@@ -84,6 +84,11 @@ def test_out_naming_a_file_is_refused(cli, tmp_path, command):
     (["world.object_class=bowl"], "world.object_class is set per episode"),
     (["--episodes", "2", "episodes=3"], "--episodes 2 and episodes=3 disagree"),
     (["--seed", "1", "seed=2"], "--seed 1 and seed=2 disagree"),
+    (["episodes=" + "1" * 31], "a run has at most 100000 episodes per class"),  # its plan was made for ever, in silence
+    (["classes=mug,mug"], "classes: mug named more than once"),  # each episode was planned and counted twice
+    (["classes=mug,,bowl"], "has an empty name in it"),
+    (["--executor", ""], '--executor "": give a value'),  # ran the default executor
+    (["--executor", "ray", "--ray-address", ""], '--ray-address "": give a value'),  # started a local Ray
 ])
 def test_evaluate_refuses_bad_settings_before_making_anything(cli, tmp_path, words, message):
     out = tmp_path / "run"
@@ -99,6 +104,23 @@ def test_record_eval_refuses_a_training_class_at_once(cli, tmp_path):
 
 def test_record_eval_episodes_0_is_one_line(cli, tmp_path):
     refused(cli("record", "eval", "--object", "mug", "--episodes", "0", "--out", tmp_path / "run"), "--episodes", "record eval --help")
+    refused(cli("record", "eval", "--object", "mug", "--episodes", "1" * 31, "--out", tmp_path / "run"), "at most 100000")
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("cls", ["box", "bottle", "cup"])
+def test_record_demos_refuses_a_handle_target_on_a_class_without_handles(cli, tmp_path, cls):
+    """It failed on the first instance as an internal error, leaving the demo folder behind."""
+    refused(cli("record", "demos", "--n", "1", f"demo.object_class={cls}", "--out", tmp_path / "d"),
+            f"a {cls} has no handle", "demo.target=rim")
+    assert not (tmp_path / "d").exists()
+
+
+def test_the_handle_classes_of_the_demo_config_are_the_containers_with_handles():
+    from ballpit.datasets.containers import CLASSES, make_container
+    from ballpit.record.config import HANDLE_CLASSES
+
+    assert [c for c in CLASSES if "handle" in make_container(c, 1).grasps] == list(HANDLE_CLASSES)
 
 
 @pytest.mark.parametrize("content", ["{}", "[]", "null", "not json"])
@@ -323,6 +345,7 @@ def test_reader_refuses_a_misspelt_topic(episode_file):
     (["--executor", "nosuch"], "nosuch"),
     (["executor=ray", "--executor", "serial"], "--executor serial and executor=ray disagree"),
     (["threads=2"], "unknown what-if setting 'threads'"),
+    (["--executor", ""], '--executor "": give a value'),
 ])
 def test_whatif_takes_the_run_settings_as_evaluate_does(cli, tmp_path, args, message):
     """`replay whatif` takes --workers, --executor and --ray-address as flags or as words, like

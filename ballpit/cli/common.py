@@ -68,6 +68,8 @@ def setting(words: dict[str, str], key: str, flag: str, given, kind: type = str)
     """A run setting (`evaluate`, `replay whatif`) from its flag or its bare word `key=...` (they
     must agree; None: neither)."""
     if key not in words:
+        if isinstance(given, str) and not given.strip():  # `--executor ""` is no choice either
+            raise UserError(f'{flag} "": give a value (or leave {flag} out for the default)')
         return given
     word = words[key]
     if not word.strip():  # `executor=` is no choice of executor, not the default one

@@ -41,6 +41,9 @@ INSTANCES = 1_000_000  # instances per class in the eval split
 SPEC_FIELDS = tuple(f.name for f in fields(EpisodeSpec))
 
 
+MAX_EPISODES = 100_000  # per class: days of recording already
+
+
 def eval_specs(object_class: str, episodes: int, seed: int, kind: str = "eval", split: str = "eval") -> list[EpisodeSpec]:
     """The episodes of an evaluation: instances of `split` (the held-out eval split unless the
     run's `world.object_split` says otherwise), each with its own derived seed.
@@ -53,6 +56,8 @@ def eval_specs(object_class: str, episodes: int, seed: int, kind: str = "eval", 
         raise UserError(f"unknown object class {object_class!r} (known: {', '.join(CLASS_IDS)})")
     if episodes < 1:
         raise UserError(f"episodes={episodes}: a run has at least 1 episode")
+    if episodes > MAX_EPISODES:  # the specs are made here, up front: a billion took forever, in silence
+        raise UserError(f"episodes={episodes}: a run has at most {MAX_EPISODES} episodes per class")
     if seed < 0:
         raise UserError(f"seed={seed}: a seed is a whole number from 0 up")
     if split not in SPLIT_SEEDS:
