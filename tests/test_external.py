@@ -235,3 +235,31 @@ def test_a_run_on_a_mesh_with_no_cavity_goes_on_and_counts_its_invalid_scenes(tm
     assert "Traceback" not in proc.stderr + proc.stdout
     assert proc.stdout.count("FAILED (scene_invalid)") == 2
     assert "0/2 succeeded (2 failed as scene_invalid: the scene could not be made)" in proc.stdout
+
+
+@pytest.mark.slow
+def test_a_replay_refuses_a_mesh_file_that_changed_since_the_recording(tmp_path):
+    """A replay rebuilds the scene from the file `world.object_mesh` names: replaced by another
+    mesh, it was re-simulated as the episode without a word (a box for a mug, "outcome
+    unchanged"). Now the container it makes must be the one the card names."""
+    mesh = save(open_cup(0.04, 0.09, handle=True), tmp_path / "cup.obj")
+    original = mesh.read_bytes()
+    env = {**_env(), "BALLPIT_CACHE_DIR": str(tmp_path / "cache")}
+    run = tmp_path / "run"
+    proc = subprocess.run([BALLPIT, "record", "eval", "--object", "mug", "--episodes", "1", "--out", str(run),
+                           f"world.object_mesh={mesh}", "world.decomposition=vhacd"], capture_output=True, text=True,
+                          timeout=600, env=env)
+    assert proc.returncode == 0, proc.stderr
+    (episode,) = (run / "episodes").glob("*.mcap")
+    save(open_cup(0.05, 0.07, handle=True), mesh)  # another cup under the same name
+    for args, made in ((["replay", "resim", str(episode), "--out", str(tmp_path / "re.mcap")], tmp_path / "re.mcap"),
+                       (["replay", "whatif", str(run), "--out", str(tmp_path / "wi"), "executor=serial"], tmp_path / "wi")):
+        proc = subprocess.run([BALLPIT, *args], capture_output=True, text=True, timeout=600, env=env)
+        assert proc.returncode == 2, proc.stdout + proc.stderr
+        lines = proc.stderr.strip().splitlines()
+        assert len(lines) == 1 and "the mesh file changed since" in lines[0] and str(mesh) in lines[0], proc.stderr
+        assert not made.exists()
+    mesh.write_bytes(original)  # put back: the episode re-simulates as it was
+    proc = subprocess.run([BALLPIT, "replay", "resim", str(episode), "--out", str(tmp_path / "re.mcap")],
+                          capture_output=True, text=True, timeout=600, env=env)
+    assert proc.returncode == 0 and "identical" in proc.stdout, proc.stdout + proc.stderr

@@ -448,3 +448,27 @@ def test_a_basket_recorded_before_its_own_pour_lead_replays_its_pour_with_the_co
     assert again.identical, [d.summary() for d in again.diffs if not d.identical]
     monkeypatch.setitem(RECORDED_BEFORE, ("kinematics", "hanging_pour_lead"), 0.04)
     assert not rerun_stage(log, "kinematics", [], tmp_path / "new.mcap", resources=resources).identical  # the basket hangs
+
+
+def test_a_take_that_lacks_an_episode_is_refused_before_anything_runs(source, resources, tmp_path):
+    """Found mid-run, a missing or resultless episode of a --perception-from / --grasp-from run
+    ended the what-if part-way and left a partial run behind."""
+    take = tmp_path / "take"
+    shutil.copytree(source, take)
+    gone = sorted((take / "episodes").glob("*.mcap"))[-1]
+    gone.unlink()
+    out = tmp_path / "wi"
+    with pytest.raises(UserError, match=f"--perception-from {take}: it has no episode {gone.stem}"):
+        whatif_run(source, [], out, takes={"perception": take}, resources=resources, progress=False)
+    with pytest.raises(UserError, match=f"--grasp-from {take}: it has no episode {gone.stem}"):
+        whatif_run(source, [], out, takes={"grasping": take}, resources=resources, progress=False)
+    assert not out.exists()
+
+
+def test_resim_refuses_a_grasp_from_another_episodes_log(source, resources, tmp_path):
+    from ballpit.replay.resim import resim
+
+    mug, basket = (next((source / "episodes").glob(f"eval-{cls}-*.mcap")) for cls in ("mug", "basket"))
+    with pytest.raises(UserError, match=f"is a log of {basket.stem}, not of {mug.stem}"):
+        resim(mug, [], tmp_path / "re.mcap", grasp_from=basket, resources=resources)
+    assert not (tmp_path / "re.mcap").exists()

@@ -65,6 +65,39 @@ def spec_of(log: EpisodeReader) -> EpisodeSpec:
     return EpisodeSpec(card.episode_id, card.kind, card.object_class, int(extra["instance_index"]), card.seed)
 
 
+# The world keys that say which mesh, in which pose and size, a container is made from.
+_MESH_KEYS = ("world.object_mesh", "world.object_scale", "world.object_upright_rpy_deg", "world.object_up_axis")
+
+
+def check_recorded_mesh(log: EpisodeReader, overrides: list[str] = ()) -> None:
+    """Refuse (`UserError`) to re-simulate an episode of an external mesh whose file no longer
+    holds the mesh it recorded: the scene is rebuilt from the file at `world.object_mesh`, and a
+    container's name carries a digest of its mesh, so the container made now must be named as the
+    card says. Before the check a replaced file was re-simulated as the episode, silently (a box
+    for a mug, "outcome unchanged"). Nothing to check for a procedural container (made from its
+    seed), when `overrides` set a mesh key (another mesh is the change), or when the recording
+    made no container (its scene was invalid)."""
+    if any(item.partition("=")[0].strip() in _MESH_KEYS for item in overrides):
+        return
+    from ballpit.errors import SceneError
+    from ballpit.record.scene import container_for
+
+    config = episode_config(log, [])
+    if not config.world.object_mesh:
+        return
+    spec = spec_of(log)
+    recorded = log.card.object_instance
+    if recorded == f"{spec.object_class}-{Path(config.world.object_mesh).stem}":
+        return  # the name of no container (`runner._instance_name`): none was made then
+    try:
+        now = container_for(spec.config_for(config).world, spec.seed).name
+    except SceneError:
+        return  # the re-simulation logs it as its failure
+    if now != recorded:
+        raise UserError(f"{log.path} recorded container {recorded}, but {config.world.object_mesh} now makes {now}: "
+                        "the mesh file changed since; put back the one it recorded to re-simulate it")
+
+
 def _joints(log: EpisodeReader) -> np.ndarray:
     blocks = log.values(topics.JOINT_STATE)
     return np.concatenate([b.positions for b in blocks]) if blocks else np.zeros((0, 9))
@@ -83,8 +116,13 @@ def resim(
     config = episode_config(log, overrides)
     resources = resources or Resources.load(config)
     replacements, provenance = {}, {"source": str(source), "source_sha256": file_sha256(source), "overrides": " ".join(overrides), "kind": "resim"}
+    check_recorded_mesh(log, overrides)
     if grasp_from is not None:
-        grasp = outputs.read_grasp(EpisodeReader(grasp_from))
+        donor = EpisodeReader(grasp_from)
+        if donor.card.episode_id != log.card.episode_id:  # another scene's grasp, applied without a word before
+            raise UserError(f"--grasp-from {grasp_from} is a log of {donor.card.episode_id}, not of "
+                            f"{log.card.episode_id}: take the grasp from a log of the same episode (a re-run or what-if of it)")
+        grasp = outputs.read_grasp(donor)
         if grasp is None:
             raise UserError(f"{grasp_from} has no grasp to take")
         replacements["grasping"] = lambda **_: grasp

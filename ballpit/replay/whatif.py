@@ -52,7 +52,7 @@ from ballpit.record.run import index_row, record_run
 from ballpit.record.runner import EpisodeSpec, EpisodeSummary, Recorded, run_episode
 from ballpit.replay.diff import expand_topics, raw_topics, topics_identical
 from ballpit.replay.rerun import episode_config, file_sha256
-from ballpit.replay.resim import spec_of
+from ballpit.replay.resim import check_recorded_mesh, spec_of
 from ballpit.stages.resources import Resources
 from ballpit.stages.table import PIPELINE, stage_for
 
@@ -117,11 +117,26 @@ class WhatIf:
                 "takes": {stage: str(run) for stage, run in sorted(self.takes.items())}, "from": self.rerun_from}
 
 
+TAKE_FLAGS = {"grasping": "--grasp-from", "perception": "--perception-from"}  # the command's flag per stage
+
+
 def _taken_log(run: Path, episode_id: str, stage: str) -> EpisodeReader:
     path = run / "episodes" / f"{episode_id}.mcap"
     if not path.is_file():
-        raise UserError(f"--{stage}-from {run}: it has no episode {episode_id}")
+        raise UserError(f"{TAKE_FLAGS.get(stage, stage)} {run}: it has no episode {episode_id}")
     return EpisodeReader(path)
+
+
+def check_takes(takes: dict[str, Path], episode_ids: Sequence[str], config: Config) -> None:
+    """Refuse, before anything runs, a what-if whose `takes` (stage -> run) lack an episode or its
+    stage's result, or hold a damaged log of it: found mid-run, it ended the what-if part-way,
+    leaving a partial run behind."""
+    for name, run in takes.items():
+        stage = stage_for(name, config)
+        for episode_id in episode_ids:
+            log = _taken_log(run, episode_id, name)
+            if stage.read_outputs is not None and stage.read_outputs(log) is None:
+                raise UserError(f"{TAKE_FLAGS.get(name, name)} {run}: {log.path} has no {name} result to take")
 
 
 def _returning(result: Any):
@@ -256,10 +271,18 @@ def whatif_run(
     takes = {stage: Path(run).resolve() for stage, run in (takes or {}).items()}
     for stage, run in takes.items():
         if not (run / "episodes").is_dir():
-            raise UserError(f"--{stage}-from {run}: no such run directory")
+            raise UserError(f"{TAKE_FLAGS.get(stage, stage)} {run}: no such run directory")
     plan = WhatIf(source_run, sources, tuple(overrides), takes, rerun_from)
     first_rerun(plan.overrides, takes, rerun_from)  # a bad --from is refused before anything runs
-    specs = [spec_of(EpisodeReader(path)) for path in sources.values()]
+    check_takes(takes, list(sources), config)
+    logs = [EpisodeReader(path) for path in sources.values()]
+    meshes: dict[str, EpisodeReader] = {}
+    for log in logs:  # one check per mesh file: its container is made (from the cache) once
+        meshes.setdefault(str(episode_config(log, []).world.object_mesh or ""), log)
+    for mesh, log in meshes.items():
+        if mesh:
+            check_recorded_mesh(log, list(overrides))
+    specs = [spec_of(log) for log in logs]
     return record_run(out, config, specs, progress=progress, executor=executor, resources=resources,
                       task=functools.partial(whatif_episode, plan=plan), row=whatif_row, extra={"whatif": plan.record()})
 
