@@ -49,15 +49,17 @@ def datasets_inspect(
     """Load a container mesh as the world would (world.* keys apply) and report whether episodes
     can run on it: pieces, cavity, rim, handle, upright after settling, a dropped ball inside."""
     from ballpit.config import load_config
-    from ballpit.record.inspect import inspect_mesh, write_recording
+    from ballpit.record.inspect import check_recording_path, inspect_mesh, write_recording
 
     if save is not None:
         check_output(save, "--save", new=True)
+        check_recording_path(save)
     cfg = load_config(config or [], [f"world.object_mesh={mesh}", *(overrides or [])])
     report = inspect_mesh(cfg)
     for line in report.lines():
         typer.echo(line)
     if save is not None:
+        check_output(save, "--save", new=True)  # again: a file made there during the inspection is kept
         typer.echo(f"Rerun recording: {write_recording(report, save)}  (open it with: rerun {save})")
 
 

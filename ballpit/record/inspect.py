@@ -15,6 +15,9 @@ inspect` prints it.
 
 from __future__ import annotations
 
+import os
+import shutil
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -26,7 +29,8 @@ from ballpit.config import Config
 from ballpit.datasets.cavity import VoxelCavity, cavity_from_mesh
 from ballpit.datasets.containers import Container
 from ballpit.datasets.external import DENSITY, cavity_voxel, decompose, detect_up_axis, read_turned, stood_up
-from ballpit.errors import SceneError, UserError
+from ballpit.errors import SceneError, UserError, first_line
+from ballpit.log.files import whole_file
 from ballpit.record.scene import container_for, plan_scene
 from ballpit.record.world import World
 
@@ -35,6 +39,10 @@ HANDLE_OUTSIDE = 0.012
 HANDLE_ABOVE = 0.01
 SETTLE_S = 3.0
 UPRIGHT_TILT_DEG = 10.0
+# Seconds the recording may take to reach its file once everything is logged.
+FLUSH_TIMEOUT_S = 60.0
+# A recording takes at most about this many bytes per byte of the arrays it logs, and a megabyte.
+RRD_BYTES_PER_ARRAY_BYTE = 2.0
 
 
 @dataclass
@@ -199,13 +207,66 @@ def inspect_mesh(config: Config) -> MeshReport:
     return report
 
 
+def check_recording_path(path: Path, flag: str = "--save") -> None:
+    """Refuse, before an inspection, a recording path where no file can be made. The command's
+    output check goes by the folder's permissions, which root has even where the file system
+    makes no files (/proc, /sys): there the recording would fail only once the inspection is
+    done. So a file is made and removed in the folder (or the nearest one above that exists)."""
+    folder = path.parent
+    while not folder.exists() and folder.parent != folder:
+        folder = folder.parent
+    try:
+        fd, probe = tempfile.mkstemp(dir=folder, prefix=".ballpit-probe-")
+    except OSError as err:
+        raise UserError(f"{flag} {path}: no file can be made in {folder} ({err.strerror or err})") from None
+    os.close(fd)
+    os.unlink(probe)
+
+
 def write_recording(report: MeshReport, path: Path) -> Path:
     """A Rerun recording of the report: the mesh, each convex piece in its own colour, the
-    cavity's voxels, the handle points and the settled ball (object frame)."""
+    cavity's voxels, the handle points and the settled ball (object frame). Written beside its
+    place and renamed into it once complete (`whole_file`): a failure (a full disk) leaves no
+    half recording, and a file at `path` stays as it was until the new one is whole."""
     import rerun as rr
 
-    rec = rr.RecordingStream("ballpit_inspect")
-    rec.set_sinks(rr.FileSink(str(path)))
+    with whole_file(path) as partial:
+        _check_space(report, partial.parent, path)
+        rec = rr.RecordingStream("ballpit_inspect")
+        try:
+            rec.set_sinks(rr.FileSink(str(partial)))
+        except RuntimeError as err:  # the SDK's file sink could not create its file
+            raise UserError(f"cannot write the recording {path}: {first_line(err)}") from None
+        _log_report(rec, report)
+        try:
+            # Bounded: the SDK's file sink, refused the space, stops answering rather than failing.
+            rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
+        except RuntimeError as err:
+            raise UserError(f"cannot write the recording {path}: {first_line(err)}") from None
+        rec.disconnect()
+    return path
+
+
+def _check_space(report: MeshReport, folder: Path, path: Path) -> None:
+    """Refuse a recording the disk has clearly no room for, rather than wait on a file sink
+    that stopped writing."""
+    arrays = [report.handle_points]
+    container = report.container
+    if container is not None:
+        mesh = container.visual_mesh()
+        arrays += [mesh.vertices, mesh.faces, *(piece.vertices for piece in container.pieces)]
+        if isinstance(container.cavity, VoxelCavity):
+            arrays.append(container.cavity.centres())
+    need = RRD_BYTES_PER_ARRAY_BYTE * sum(np.asarray(a).nbytes for a in arrays) + 1e6
+    free = shutil.disk_usage(folder).free
+    if free < need:
+        raise UserError(f"{folder} has {free / 1e6:.1f} MB free; the recording {path} takes about "
+                        f"{need / 1e6:.0f} MB: free some space or save it elsewhere")
+
+
+def _log_report(rec, report: MeshReport) -> None:
+    import rerun as rr
+
     rec.send_recording_name(f"inspect {Path(report.path).name}")
     rec.log("/", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
     rec.log("/report", rr.TextDocument("\n".join(report.lines()), media_type="text/markdown"), static=True)
@@ -227,7 +288,3 @@ def write_recording(report: MeshReport, path: Path) -> Path:
         if report.ball_position is not None:
             rec.log("/ball", rr.Points3D(report.ball_position, radii=report.ball_radius, colors=[[250, 200, 30]]),
                     static=True)
-    rec.flush()
-    rec.disconnect()
-    return path
-

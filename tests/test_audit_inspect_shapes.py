@@ -1,0 +1,102 @@
+"""What a black-box audit found in `datasets inspect`, `datasets shapes`, the external mesh check
+and a run's index: a recording that could not be made only once the inspection was done, data
+set directories whose manifest or shards were not what they seemed, meshes that passed the check
+and failed every episode, and an index write that left its temporary file.
+
+The commands run in this process (`cli`) unless what is checked is a fresh interpreter's own
+output (numpy's warnings on stderr)."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+from conftest import refused
+
+
+def open_cup(radius: float = 0.04, height: float = 0.08, segments: int = 16) -> trimesh.Trimesh:
+    """A single-surface cup (a wall and a floor, open at the top): usable, and quick to inspect."""
+    theta = np.arange(segments) * 2 * np.pi / segments
+    ring = np.column_stack([radius * np.cos(theta), radius * np.sin(theta)])
+    vertices = np.vstack([np.column_stack([ring, np.zeros(segments)]), np.column_stack([ring, np.full(segments, height)]),
+                          [[0.0, 0.0, 0.0]]])
+    faces = []
+    for j in range(segments):
+        k = (j + 1) % segments
+        faces += [[j, k, segments + k], [j, segments + k, segments + j], [2 * segments, k, j]]
+    return trimesh.Trimesh(vertices, np.array(faces), process=False)
+
+
+@pytest.fixture(scope="module")
+def cup(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("meshes") / "cup.obj"
+    path.write_text(trimesh.exchange.obj.export_obj(open_cup(), include_normals=False, include_texture=False))
+    return path
+
+
+VHACD = "world.decomposition=vhacd"  # seconds where CoACD takes tens of them
+
+
+# -- datasets inspect --save ----------------------------------------------------------------------
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="/proc and /sys are Linux's")
+@pytest.mark.parametrize("save", ["/proc/x.rrd", "/sys/x.rrd", "/proc/deeper/x.rrd"])
+def test_inspect_save_where_no_file_can_be_made_is_refused_before_the_inspection(cli, cup, save):
+    """Root may write in /proc and /sys by their permissions, but no file can be made there: the
+    refusal came as an internal error once the whole inspection was done."""
+    result = cli("datasets", "inspect", cup, VHACD, "--save", save)
+    refused(result, f"--save {save}: no file can be made in")
+    assert result.out == ""  # nothing inspected
+
+
+def test_inspect_recording_that_cannot_be_written_leaves_no_file(cli, cup, tmp_path, monkeypatch):
+    """The recording is written beside its place and renamed once whole: a file sink that fails
+    (a full disk) leaves nothing under the name, so the corrected command is not refused for a
+    file that exists."""
+    import rerun as rr
+
+    import ballpit.record.inspect as inspect_module
+
+    out = tmp_path / "out"
+    out.mkdir()
+    save = out / "cup.rrd"
+
+    def no_space(self, *args, **kwargs):
+        raise RuntimeError("No space left on device (os error 28)")
+
+    with monkeypatch.context() as patch:
+        patch.setattr(rr.RecordingStream, "flush", no_space)
+        result = cli("datasets", "inspect", cup, VHACD, "--save", save)
+    refused(result, f"cannot write the recording {save}", "No space left on device")
+    assert "verdict     usable" in result.out and list(out.iterdir()) == []
+    with monkeypatch.context() as patch:
+        patch.setattr(inspect_module, "RRD_BYTES_PER_ARRAY_BYTE", 1e12)  # no disk has room for it
+        refused(cli("datasets", "inspect", cup, VHACD, "--save", save), "MB free", "free some space")
+    assert list(out.iterdir()) == []
+    result = cli("datasets", "inspect", cup, VHACD, "--save", save)
+    assert result.code == 0, result.err
+    assert [p.name for p in out.iterdir()] == ["cup.rrd"] and save.stat().st_size > 10_000
+
+
+def test_inspect_keeps_a_file_made_at_save_while_it_inspected(cli, cup, tmp_path, monkeypatch):
+    """`datasets inspect` has no --force: a file at --save is never replaced, not even one made
+    there after the command checked the path."""
+    import ballpit.record.inspect as inspect_module
+
+    save = tmp_path / "cup.rrd"
+    real = inspect_module.inspect_mesh
+
+    def meanwhile(config):
+        report = real(config)
+        save.write_bytes(b"someone else's recording")
+        return report
+
+    monkeypatch.setattr(inspect_module, "inspect_mesh", meanwhile)
+    refused(cli("datasets", "inspect", cup, VHACD, "--save", save), f"{save} exists already")
+    assert save.read_bytes() == b"someone else's recording"
+    assert [p.name for p in tmp_path.iterdir()] == ["cup.rrd"]
