@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from conftest import refused
+from conftest import refused, snapshot
 
 
 def open_cup(radius: float = 0.04, height: float = 0.08, segments: int = 16) -> trimesh.Trimesh:
@@ -100,3 +100,25 @@ def test_inspect_keeps_a_file_made_at_save_while_it_inspected(cli, cup, tmp_path
     refused(cli("datasets", "inspect", cup, VHACD, "--save", save), f"{save} exists already")
     assert save.read_bytes() == b"someone else's recording"
     assert [p.name for p in tmp_path.iterdir()] == ["cup.rrd"]
+
+
+# -- datasets shapes: the manifest --------------------------------------------------------------
+
+
+@pytest.mark.parametrize("text,why", [
+    (b"[1]", "holds an array, not the JSON object of a data set's manifest"),
+    (b'"str"', "holds a string, not the JSON object"),
+    (b"null", "holds null, not the JSON object"),
+    (b"{bad", "not valid JSON"),
+    (b"\xff\xfe{}", "not valid JSON ('utf-8' codec can't decode"),
+])
+def test_a_manifest_that_is_no_data_sets_is_refused_naming_it(cli, tmp_path, text, why):
+    """JSON that is not an object was an internal error (AttributeError); invalid JSON was
+    refused without saying which file."""
+    data = tmp_path / "shapes"
+    data.mkdir()
+    (data / "manifest.json").write_bytes(text)
+    before = snapshot(data)
+    refused(cli("datasets", "shapes", "--out", data, "--count", "2"), f"{data / 'manifest.json'}", why,
+            "use another directory")
+    assert snapshot(data) == before

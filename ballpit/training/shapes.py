@@ -230,7 +230,7 @@ def build_shapes(
     shards are kept); return the shard paths in order. `progress` shows a bar of samples."""
     manifest = {"seed": seed, "count": count, "settings": asdict(settings)}
     manifest_path = out_dir / "manifest.json"
-    if manifest_path.exists() and _with_sizes(json.loads(manifest_path.read_text())) != json.loads(json.dumps(manifest)):
+    if manifest_path.exists() and _with_sizes(_read_manifest(manifest_path)) != json.loads(json.dumps(manifest)):
         raise ValueError(f"{out_dir} holds a different data set ({manifest_path}); use another directory")
     out_dir.mkdir(parents=True, exist_ok=True)
     manifest_path.write_text(json.dumps(manifest, indent=2))
@@ -247,6 +247,19 @@ def build_shapes(
                 future.result()
                 bar.update(stop - start)
         return [f.result() for f in futures]
+
+
+def _read_manifest(path: Path) -> dict:
+    """The manifest of an existing data set directory, refused on one line when it is not one."""
+    again = f"use another directory, or remove {path.parent} to build the data set there again"
+    try:
+        manifest = json.loads(path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise UserError(f"{path}: not valid JSON ({err}), so not a data set's manifest: {again}") from None
+    if not isinstance(manifest, dict):
+        kind = {list: "an array", str: "a string", bool: "true or false", type(None): "null"}.get(type(manifest), "a number")
+        raise UserError(f"{path} holds {kind}, not the JSON object of a data set's manifest: {again}")
+    return manifest
 
 
 def _with_sizes(manifest: dict) -> dict:
