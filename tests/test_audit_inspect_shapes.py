@@ -122,3 +122,52 @@ def test_a_manifest_that_is_no_data_sets_is_refused_naming_it(cli, tmp_path, tex
     refused(cli("datasets", "shapes", "--out", data, "--count", "2"), f"{data / 'manifest.json'}", why,
             "use another directory")
     assert snapshot(data) == before
+
+
+# -- datasets shapes: resumed over damaged shards ------------------------------------------------
+
+
+def _random_bytes(path: Path) -> None:
+    path.write_bytes(np.random.default_rng(0).bytes(300_000))
+
+
+def _cut(path: Path) -> None:
+    path.write_bytes(path.read_bytes()[:5000])
+
+
+@pytest.mark.parametrize("damage,why", [(_cut, "BadZipFile"), (_random_bytes, "not an .npz archive")])
+def test_a_resumed_build_builds_a_damaged_shard_again_the_same_bytes(cli, tmp_path, damage, why):
+    """A shard counted as done because its file existed: a cut or overwritten one was kept, the
+    data set's hash changed, and training refused the shard and sent the user back here."""
+    from ballpit.training.shapes import load_shapes
+
+    data = tmp_path / "shapes"
+    first = cli("datasets", "shapes", "--out", data, "--count", "2")
+    assert first.code == 0, first.err
+    shard = data / "shard-00000.npz"
+    whole = shard.read_bytes()
+    damage(shard)
+    again = cli("datasets", "shapes", "--out", data, "--count", "2")
+    assert again.code == 0, again.err
+    assert f"{shard}: not a readable shard ({why}" in again.err and "building it again" in again.err
+    assert again.out == first.out  # the same samples, the same sha256
+    assert shard.read_bytes() == whole
+    assert len(load_shapes(data)) == 2  # read as training reads it
+
+
+def test_a_resumed_parallel_build_gives_the_hash_of_an_uninterrupted_one(tmp_path):
+    """Damage the zip checksums catch (a flipped byte inside an array) and a shard of the wrong
+    size (another shard's file) are both built again, by any number of workers."""
+    from ballpit.training.shapes import ShapesSettings, build_shapes, shapes_sha256
+
+    small = ShapesSettings(cloud_points=300, query_points=400, shard_size=2)
+    build_shapes(tmp_path / "whole", count=5, seed=1, workers=1, settings=small)
+    paths = build_shapes(tmp_path / "resumed", count=5, seed=1, workers=1, settings=small)
+    flipped = bytearray(paths[1].read_bytes())
+    flipped[len(flipped) // 2] ^= 0xFF
+    paths[1].write_bytes(bytes(flipped))
+    paths[2].write_bytes(paths[0].read_bytes())  # two samples where one belongs
+    assert build_shapes(tmp_path / "resumed", count=5, seed=1, workers=2, settings=small) == paths
+    for path in paths:
+        assert path.read_bytes() == (tmp_path / "whole" / path.name).read_bytes()
+    assert shapes_sha256(tmp_path / "resumed") == shapes_sha256(tmp_path / "whole")

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import sys
 import zipfile
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -198,8 +199,6 @@ def surface_samples(container: Container, count: int, rng: np.random.Generator) 
 def _build_shard(args: tuple[Path, int, int, int, ShapesSettings], on_sample: Callable[[], object] | None = None) -> Path:
     out_dir, seed, start, stop, settings = args
     path = shard_path(out_dir, start // settings.shard_size)
-    if path.exists():  # shards are deterministic: an existing one is already right
-        return path
     samples = []
     for i in range(start, stop):
         samples.append(make_sample(seed, i, settings))
@@ -211,6 +210,38 @@ def _build_shard(args: tuple[Path, int, int, int, ShapesSettings], on_sample: Ca
         "occupancy": np.stack([s.occupancy for s in samples]),
     })
     return path
+
+
+def shard_problem(path: Path, samples: int, settings: ShapesSettings) -> str:
+    """Why the shard at `path` is not one of `samples` samples made with `settings` ("" when it
+    is): read as training reads it (`read_shard`), its arrays of the shapes the settings give."""
+    try:
+        cloud, points, occupancy = read_shard(path)
+    except ValueError as err:
+        return str(err)
+    expected = {"cloud": ((samples, settings.cloud_points, 3), np.float32),
+                "points": ((samples, settings.query_points, 3), np.float32),
+                "occupancy": ((samples, settings.query_points), np.bool_)}
+    for name, array in (("cloud", cloud), ("points", points), ("occupancy", occupancy)):
+        shape, dtype = expected[name]
+        if array.shape != shape or array.dtype != dtype:
+            return f"its {name} is {array.dtype} {array.shape}, not {np.dtype(dtype)} {shape}"
+    return ""
+
+
+def read_shard(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(cloud, points, occupancy) of a shard, read whole (a damaged member fails its CRC);
+    `ValueError` saying why when the file is cut, damaged or not a shard."""
+    try:
+        with open(path, "rb") as f:
+            zipped = f.read(4) == b"PK\x03\x04"
+        if zipped:
+            with np.load(path) as shard:
+                return shard["cloud"], shard["points"], shard["occupancy"]
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as err:  # cut, damaged, not a shard
+        raise ValueError(f"not a readable shard ({type(err).__name__}: {err})") from None
+    # numpy would take any other file for a pickle (and offer to load it unsafely) or an .npy array
+    raise ValueError("not a readable shard (not an .npz archive)")
 
 
 def shard_path(out_dir: Path, k: int) -> Path:
@@ -227,7 +258,8 @@ def build_shapes(
     progress: bool = False,
 ) -> list[Path]:
     """Write samples [0, count) of data set `seed` as shards in `out_dir` (resumable: finished
-    shards are kept); return the shard paths in order. `progress` shows a bar of samples."""
+    shards are kept, and one that does not read back whole is built again); return the shard
+    paths in order. `progress` shows a bar of samples, and names each shard built again."""
     manifest = {"seed": seed, "count": count, "settings": asdict(settings)}
     manifest_path = out_dir / "manifest.json"
     if manifest_path.exists() and _with_sizes(_read_manifest(manifest_path)) != json.loads(json.dumps(manifest)):
@@ -236,17 +268,30 @@ def build_shapes(
     manifest_path.write_text(json.dumps(manifest, indent=2))
     size = settings.shard_size
     jobs = [(out_dir, seed, s, min(s + size, count), settings) for s in range(0, count, size)]
-    done = sum(stop - start for _, _, start, stop, _ in jobs if shard_path(out_dir, start // size).exists())
+    paths = [shard_path(out_dir, start // size) for _, _, start, _, _ in jobs]
+    # A shard is done when it reads back whole, as training will read it: one cut short or
+    # damaged is built again (its samples are a function of the seed, so the same bytes).
+    todo = []
+    for job, path in zip(jobs, paths):
+        if not path.exists():
+            todo.append(job)
+        elif problem := shard_problem(path, job[3] - job[2], settings):
+            if progress:
+                tqdm.write(f"{path}: {problem}; building it again", file=sys.stderr)
+            todo.append(job)
+    done = count - sum(stop - start for _, _, start, stop, _ in todo)
     with tqdm(total=count, initial=done, desc=f"shapes {out_dir.name}", unit="sample", disable=not progress) as bar:
         if workers <= 1:
-            return [_build_shard(job, lambda: bar.update(1)) for job in jobs]
+            for job in todo:
+                _build_shard(job, lambda: bar.update(1))
+            return paths
         with ProcessPoolExecutor(workers) as pool:
-            futures = {pool.submit(_build_shard, job): job for job in jobs}
+            futures = {pool.submit(_build_shard, job): job for job in todo}
             for future in as_completed(futures):
                 _, _, start, stop, _ = futures[future]
                 future.result()
                 bar.update(stop - start)
-        return [f.result() for f in futures]
+        return paths
 
 
 def _read_manifest(path: Path) -> dict:
@@ -296,11 +341,9 @@ def load_shapes(
     samples = []
     for path in sorted(data_dir.glob("shard-*[0-9].npz")):
         try:
-            with np.load(path) as shard:
-                cloud, points, occupancy = shard["cloud"], shard["points"], shard["occupancy"]
-        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as err:  # cut, damaged, not a shard
-            raise UserError(f"{path}: not a readable shard ({type(err).__name__}: {err}); build the data set again "
-                            f"with `ballpit datasets shapes --out {data_dir}`") from None
+            cloud, points, occupancy = read_shard(path)
+        except ValueError as err:
+            raise UserError(f"{path}: {err}; build the data set again with `ballpit datasets shapes --out {data_dir}`") from None
         if cloud_points is not None:
             cloud = cloud[:, :cloud_points]
         if query_points is not None and balanced:
