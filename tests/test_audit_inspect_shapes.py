@@ -8,6 +8,7 @@ output (numpy's warnings on stderr)."""
 
 from __future__ import annotations
 
+import subprocess
 import sys
 from pathlib import Path
 
@@ -171,3 +172,60 @@ def test_a_resumed_parallel_build_gives_the_hash_of_an_uninterrupted_one(tmp_pat
     for path in paths:
         assert path.read_bytes() == (tmp_path / "whole" / path.name).read_bytes()
     assert shapes_sha256(tmp_path / "resumed") == shapes_sha256(tmp_path / "whole")
+
+
+# -- the external mesh check --------------------------------------------------------------------
+
+
+BALLPIT = str(Path(sys.executable).with_name("ballpit"))
+
+
+@pytest.fixture(scope="module")
+def tiny_run_overrides() -> list[str]:
+    """Short episodes, for the runs the mesh refusals and the index are tried on."""
+    return ["episode.duration_s=2", "grasping.iterations=10", "grasping.num_query_points=100"]
+
+
+def _write(path: Path, text: str) -> Path:
+    path.write_text(text)
+    return path
+
+
+TETRAHEDRON_FACES = "f 1 2 3\nf 1 2 4\nf 1 3 4\nf 2 3 4\n"
+
+
+@pytest.mark.parametrize("value", ["nan", "inf", "-inf"])
+def test_a_mesh_with_non_finite_vertices_is_refused_on_one_line(tmp_path, value):
+    """It was refused as 'nan m across ... set world.object_scale', after two lines of numpy's
+    warnings: a fresh process, so that its stderr is all the user sees."""
+    mesh = _write(tmp_path / "bad.obj", f"v 0 0 0\nv 0.1 0 0\nv 0 0.1 {value}\nv 0 0 0.1\n{TETRAHEDRON_FACES}")
+    proc = subprocess.run([BALLPIT, "datasets", "inspect", str(mesh)], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2, proc.stderr
+    lines = [line for line in proc.stderr.splitlines() if line.strip() and not line.startswith("pybullet build time")]
+    message = (f"ballpit: error: {mesh}: 1 of its 4 vertices has non-finite coordinates (nan or inf; vertex 3 is the "
+               "first): fix the mesh or export it again")
+    assert lines == [message]
+
+
+def test_a_urdf_scale_that_is_not_finite_is_refused_naming_it(cli, cup, tmp_path):
+    urdf = _write(tmp_path / "cup.urdf", f'<robot name="cup"><link name="base"><visual><geometry>'
+                  f'<mesh filename="{cup}" scale="nan 1 1"/></geometry></visual></link></robot>')
+    refused(cli("datasets", "inspect", urdf), f"URDF {urdf}: its mesh's scale 'nan 1 1' is not three finite numbers")
+
+
+@pytest.mark.parametrize("text,why", [
+    ("v 0 0 0\nv 0.1 0 0\nv 0 0.1 0\nf 1 2 3\n", "has 1 face: too few to enclose anything"),
+    ("v 0 0 0\nv 0.1 0 0\nv 0 0.1 0\nv 0 0 0.1\nf 1 2 3\nf 1 2 4\nf 1 3 4\n", "has 3 faces: too few"),
+    # four faces in one plane, turned off the axes (its bounding box has a volume)
+    ("v 0 0 0\nv 0.1 0 0.1\nv 0 0.1 0\nv 0.1 0.1 0.1\nv 0.05 0.05 0.05\nf 1 2 5\nf 2 4 5\nf 4 3 5\nf 3 1 5\n",
+     "is flat (its faces all lie in one plane)"),
+])
+def test_a_mesh_that_can_enclose_nothing_is_refused_before_any_episode(cli, tmp_path, tiny_run_overrides, text, why):
+    """A one-triangle mesh passed the check, and every episode then failed as scene_invalid,
+    although `datasets inspect` said it was not usable: now both refuse it up front."""
+    mesh = _write(tmp_path / "sheet.obj", text)
+    refused(cli("datasets", "inspect", mesh), f"{mesh} {why}")
+    out = tmp_path / "run"
+    refused(cli("record", "eval", "--object", "mug", "--episodes", "2", "--out", out, f"world.object_mesh={mesh}",
+                *tiny_run_overrides), f"{mesh} {why}")
+    assert not out.exists()

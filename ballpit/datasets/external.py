@@ -7,7 +7,8 @@ faces, y up, sometimes millimetres. `load_external`:
 
 1. reads the mesh (a URDF's first visual mesh, with its scale), turns it by `upright_rpy_deg`
    (roll, pitch, yaw about the fixed x, y, z axes, in that order) and scales it by `scale`;
-2. refuses, in one line, a mesh whose size says it is not in metres (`check_size`);
+2. refuses, in one line, a mesh with non-finite coordinates, one whose size says it is not in
+   metres (`check_size`) and one that can enclose nothing (`check_solid`: a few faces, or flat);
 3. turns its `up_axis` (of the turned mesh) to +z; "auto" takes the axis that gives the largest
    cavity (`detect_up_axis`: upside down or on its side, a container holds nothing), and says so
    in `Container.info`;
@@ -95,7 +96,12 @@ def _urdf_mesh(path: Path) -> tuple[Path, np.ndarray]:
     if mesh is None or "filename" not in mesh.attrib:
         raise ExternalMeshError(f"URDF {path} has no visual mesh")
     filename = mesh.attrib["filename"].removeprefix("package://")
-    scale = np.array([float(v) for v in mesh.attrib.get("scale", "1 1 1").split()])
+    try:
+        scale = np.array([float(v) for v in mesh.attrib.get("scale", "1 1 1").split()])
+    except ValueError:
+        scale = np.zeros(0)
+    if scale.shape != (3,) or not np.isfinite(scale).all():
+        raise ExternalMeshError(f"URDF {path}: its mesh's scale {mesh.attrib.get('scale')!r} is not three finite numbers")
     return path.parent / filename, scale
 
 
@@ -117,6 +123,12 @@ def _read_mesh(path: Path) -> trimesh.Trimesh:
         raise ExternalMeshError(f"{path} holds no triangles")
     if faces.min() < 0 or faces.max() >= count:
         raise ExternalMeshError(f"{path}: a face names vertex {int(faces.max()) + 1} of a file with {count} vertices")
+    # Before anything computes with them: NaN sizes, and numpy's warnings, would follow.
+    bad = ~np.isfinite(np.asarray(mesh.vertices, dtype=np.float64)).all(axis=1)
+    if bad.any():
+        n = int(bad.sum())
+        raise ExternalMeshError(f"{path}: {n} of its {count} vertices {'has' if n == 1 else 'have'} non-finite coordinates "
+                                f"(nan or inf; vertex {int(np.argmax(bad)) + 1} is the first): fix the mesh or export it again")
     return mesh
 
 
@@ -133,6 +145,7 @@ def read_turned(path: str | Path, scale: float = 1.0, upright_rpy_deg=(0.0, 0.0,
     vertices = np.asarray(mesh.vertices, dtype=np.float64) * file_scale
     vertices = Rotation.from_euler("xyz", upright_rpy_deg, degrees=True).apply(vertices) * scale
     check_size(path, vertices, scale)
+    check_solid(path, vertices, np.asarray(mesh.faces))
     return trimesh.Trimesh(vertices, np.asarray(mesh.faces), process=False)
 
 
@@ -147,6 +160,20 @@ def check_size(path: Path, vertices: np.ndarray, scale: float) -> None:
     hint = f"its units look like {fits[0][0]}: try world.object_scale={scale * fits[0][1]:g}" if fits else \
         "set world.object_scale so that it is a few centimetres to a metre across"
     raise ExternalMeshError(f"{path} is {size:.4g} m across at world.object_scale={scale:g}; {hint}")
+
+
+def check_solid(path: Path, vertices: np.ndarray, faces: np.ndarray) -> None:
+    """Refuse a mesh that can enclose nothing, whatever its decomposition: fewer faces than the
+    fewest a solid has (4), or its faces all in one plane. Either would otherwise pass here and
+    fail every episode as an invalid scene; a mesh with volume but no cavity (a brick) is the
+    decomposition's to judge (`SceneError`, as `ballpit datasets inspect` reports it)."""
+    if len(faces) < 4:
+        raise ExternalMeshError(f"{path} has {len(faces)} face{'s' if len(faces) != 1 else ''}: too few to enclose "
+                                "anything (a container needs a floor and walls)")
+    used = vertices[np.unique(faces)]
+    spread = np.linalg.svd(used - used.mean(axis=0), compute_uv=False)  # along its three principal axes
+    if spread[2] <= 1e-9 * spread[0]:
+        raise ExternalMeshError(f"{path} is flat (its faces all lie in one plane): a container needs a floor and walls")
 
 
 def up_rotation(axis: str) -> Rotation:
