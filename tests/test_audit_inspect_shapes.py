@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 import trimesh
 
@@ -229,3 +230,28 @@ def test_a_mesh_that_can_enclose_nothing_is_refused_before_any_episode(cli, tmp_
     refused(cli("record", "eval", "--object", "mug", "--episodes", "2", "--out", out, f"world.object_mesh={mesh}",
                 *tiny_run_overrides), f"{mesh} {why}")
     assert not out.exists()
+
+
+# -- a run's index --------------------------------------------------------------------------------
+
+
+def test_a_failed_index_write_leaves_no_temporary_file(cli, tmp_path, tiny_run_overrides):
+    """Resuming a run whose index.parquet is a folder is refused; it left index.parquet.tmp."""
+    out = tmp_path / "run"
+    args = ["record", "eval", "--object", "mug", "--episodes", "1", "--out", out, *tiny_run_overrides]
+    first = cli(*args)
+    assert first.code == 0, first.err
+    index = out / "index.parquet"
+    rows = pd.read_parquet(index)
+    index.unlink()
+    index.mkdir()
+    before = sorted(p.name for p in out.iterdir())
+    resumed = cli(*args)
+    # refused on one line, after the (empty) progress bar of a run with nothing left to record
+    assert resumed.code == 2 and "Traceback" not in resumed.err, resumed.err
+    (line,) = [line for line in resumed.err.splitlines() if line.startswith("ballpit")]
+    assert line.startswith("ballpit: error: ") and line.endswith(f" -> {index}: Is a directory"), line
+    assert sorted(p.name for p in out.iterdir()) == before == ["episodes", "index.parquet", "run.json"]
+    index.rmdir()
+    assert cli(*args).code == 0
+    assert pd.read_parquet(index).equals(rows) and sorted(p.name for p in out.iterdir()) == before

@@ -28,6 +28,7 @@ from ballpit.config import Config, as_recorded
 from ballpit.datasets.splits import SPLIT_CLASSES, SPLIT_SEEDS
 from ballpit.errors import SceneError, UserError
 from ballpit.log import topics
+from ballpit.log.files import whole_file
 from ballpit.log.reader import EpisodeReader
 from ballpit.log.recover import recover
 from ballpit.record.executors import Executor, SerialExecutor, Task, record_episode
@@ -226,10 +227,11 @@ def index_row(path: Path) -> dict:
 
 
 def write_index(out: Path, rows: list[dict]) -> pd.DataFrame:
+    """The run's index, replaced whole (`whole_file`): a write that fails (a full disk, a folder
+    in the index's place) leaves the old index as it was and no partial file beside it."""
     frame = pd.DataFrame(rows)
-    tmp = out / "index.parquet.tmp"
-    frame.to_parquet(tmp, index=False)
-    os.replace(tmp, out / "index.parquet")
+    with whole_file(out / "index.parquet") as partial:
+        frame.to_parquet(partial, index=False)
     return frame
 
 
