@@ -84,12 +84,27 @@ def _format_error(err: ValidationError) -> str:
     return f"config key '{key}': {first['msg'].lower()}{given_text}"
 
 
+class _DuplicateKey(yaml.YAMLError):
+    """A mapping that gives one key twice (`_Loader.construct_mapping`)."""
+
+
 class _Loader(yaml.SafeLoader):
     """YAML as a config reads it: PyYAML's safe loader with YAML 1.2's booleans, `true` and
     `false` only. PyYAML (YAML 1.1) also reads `on`, `off`, `yes` and `no` as booleans, which
     turned `kinematics.exit_aim=off` (one of "off", "hanging", "all") into False and refused it;
     here they stay words, which a true/false key still takes (pydantic reads "off" and "yes" as
-    booleans) and a key of words takes as itself."""
+    booleans) and a key of words takes as itself. A mapping that gives a key twice is refused
+    (PyYAML kept the last one, silently)."""
+
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
+        seen = set()
+        for key_node, _ in node.value:  # its own keys; those a `<<` merge brings may be overridden
+            if isinstance(key_node, yaml.ScalarNode) and key_node.tag != "tag:yaml.org,2002:merge":
+                key = (key_node.tag, key_node.value)
+                if key in seen:
+                    raise _DuplicateKey(f"key {key_node.value!r} is given twice (line {key_node.start_mark.line + 1})")
+                seen.add(key)
+        return super().construct_mapping(node, deep)
 
 
 _Loader.yaml_implicit_resolvers = {
@@ -222,6 +237,8 @@ def read_yaml(path: str | Path) -> dict[str, Any]:
     except (ValueError, TypeError, RecursionError):
         raise ConfigError(f"config file {path} is not plain data: an alias that holds itself, a value that is "
                           "not a string, number, list or mapping, or nesting too deep") from None
+    except _DuplicateKey as err:
+        raise ConfigError(f"config file {path}: {err}") from None
     except yaml.YAMLError as err:
         mark = getattr(err, "problem_mark", None)
         where = f" at line {mark.line + 1}" if mark else ""

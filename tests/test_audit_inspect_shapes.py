@@ -255,3 +255,9 @@ def test_a_failed_index_write_leaves_no_temporary_file(cli, tmp_path, tiny_run_o
     index.rmdir()
     assert cli(*args).code == 0
     assert pd.read_parquet(index).equals(rows) and sorted(p.name for p in out.iterdir()) == before
+
+
+def test_inspect_refuses_another_mesh_in_the_overrides(cli, cup, tmp_path):
+    """MESH is what inspect reads: a world.object_mesh override was taken in its place, silently."""
+    other = tmp_path / "other.obj"
+    refused(cli("datasets", "inspect", cup, f"world.object_mesh={other}"), "sets world.object_mesh", "give one")

@@ -10,6 +10,7 @@ pointed at as they were (`snapshot`).
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -182,6 +183,20 @@ def test_replay_view_save_refuses_an_existing_recording(cli, recorded, tmp_path)
     assert rrd.read_bytes() != b"an older recording"
 
 
+def test_a_rerun_of_one_log_refuses_the_run_selections(cli, recorded, tmp_path):
+    log = next((recorded / "episodes").glob("*.mcap"))
+    for flag in ("--failed", "--all"):  # ignored before: one log is one episode
+        refused(cli("replay", "rerun", "grasping", log, flag, "--out", tmp_path / "r.mcap"), "is one episode's log")
+    assert not any(tmp_path.iterdir())
+
+
+def test_a_log_path_that_is_no_regular_file_is_named_as_such(cli, tmp_path):
+    fifo = tmp_path / "ep.mcap"
+    os.mkfifo(fifo)
+    refused(cli("replay", "info", fifo), "is not a regular file")  # said "no such file"
+    refused(cli("replay", "info", tmp_path / "gone.mcap"), "no such file")
+
+
 def test_rerun_and_resim_refuse_an_existing_out(cli, recorded, tmp_path):
     log = next((recorded / "episodes").glob("*.mcap"))
     existing = tmp_path / "new.mcap"
@@ -198,7 +213,8 @@ def test_rerun_and_resim_refuse_an_existing_out(cli, recorded, tmp_path):
     (["--object", "mug", "--episodes", "2", "--seed", "4"], "asks for other episodes (eval-mug-s4-0000, ...) than the 2 it holds"),
     (["--object", "mug", "--episodes", "1", "--seed", "3"], "asks for 1 of its 2 episodes"),
     (["--object", "bowl", "--episodes", "2", "--seed", "3"], "asks for other episodes (eval-bowl-s3-0000, ...)"),
-    (["--object", "mug", "--episodes", "2", "--seed", "3", "world.num_balls=2"], "holds a run with another config"),
+    (["--object", "mug", "--episodes", "2", "--seed", "3", "world.num_balls=2"],
+     "holds a run with another config (world.num_balls: 1 -> 2)"),  # the key it differs in, named
 ])
 def test_a_resumed_run_must_be_the_same_run(cli, run_copy, tiny, args, message):
     before = snapshot(run_copy)

@@ -192,6 +192,24 @@ def test_a_config_file_that_is_not_a_regular_file_is_refused_without_waiting(cli
     refused(cli("config", "show", "-c", big), "a config file is a few kB")
 
 
+def test_a_key_given_twice_in_a_config_file_is_refused(cli, tmp_path):
+    """PyYAML keeps the last of two settings of a key, silently."""
+    twice = tmp_path / "twice.yaml"
+    twice.write_text("world:\n  num_balls: 2\n  num_balls: 3\n")
+    refused(cli("config", "show", "-c", twice), str(twice), "key 'num_balls' is given twice (line 3)")
+    sections = tmp_path / "sections.yaml"
+    sections.write_text("world:\n  num_balls: 2\nworld:\n  ball_radius: 0.01\n")
+    refused(cli("config", "show", "-c", sections), "key 'world' is given twice")
+    merged = tmp_path / "merged.yaml"  # a key beside a `<<` merge overrides the merged one, as YAML says
+    merged.write_text("world:\n  <<: {num_balls: 2, ball_radius: 0.01}\n  num_balls: 3\n")
+    result = cli("config", "show", "-c", merged)
+    assert result.code == 0 and "num_balls: 3" in result.out, result.err
+
+
+def test_no_cameras_is_refused(cli):
+    refused(cli("config", "show", "cameras.cameras=[]"), "cameras.cameras")
+
+
 def test_a_date_override_is_read_as_text(cli):
     refused(cli("config", "show", "world.num_balls=2020-01-01"), "world.num_balls", "got '2020-01-01'")
 

@@ -197,6 +197,8 @@ def replay_rerun(
         if errors:
             raise typer.Exit(1)
         return
+    if failed or all_:  # they were ignored: one log is one episode
+        raise UserError(f"--failed and --all choose episodes of a run directory; {source} is one episode's log")
     if out is None:
         raise UserError("say where the derived log goes: --out NEW.mcap")
     check_output(out, "--out", new=True)

@@ -8,7 +8,7 @@ from typing import Annotated
 
 import typer
 
-from ballpit.cli.common import ConfigFiles, Overrides, check_output
+from ballpit.cli.common import ConfigFiles, Overrides, check_output, given_keys
 from ballpit.errors import UserError
 
 datasets_app = typer.Typer(help="Data sets: the occupancy training shapes; container meshes.", no_args_is_help=True)
@@ -51,10 +51,13 @@ def datasets_inspect(
     from ballpit.config import load_config
     from ballpit.record.inspect import check_recording_path, inspect_mesh, write_recording
 
+    other = given_keys(config or [], overrides or []).get("world.object_mesh")
+    if other is not None and str(other[0]) != mesh:  # it was taken in the argument's place, without a word
+        raise UserError(f"{other[1]} sets world.object_mesh, and MESH ({mesh}) is the mesh inspect reads: give one")
     if save is not None:
         check_output(save, "--save", new=True)
         check_recording_path(save)
-    cfg = load_config(config or [], [f"world.object_mesh={mesh}", *(overrides or [])])
+    cfg = load_config(config or [], [*(overrides or []), f"world.object_mesh={mesh}"])
     report = inspect_mesh(cfg)
     for line in report.lines():
         typer.echo(line)

@@ -70,7 +70,8 @@ def check_log_file(path: Path) -> int:
     if path.is_dir():
         raise LogFormatError(f"{path} is a directory: give an episode log (.mcap)")
     if not path.is_file():
-        raise LogFormatError(f"{path}: no such file")
+        raise LogFormatError(f"{path} is not a regular file (a FIFO or a device?): give an episode log (.mcap)"
+                             if path.exists() else f"{path}: no such file")
     size = path.stat().st_size
     if size == 0:
         raise LogFormatError(f"{path} is empty: not an episode log")

@@ -130,7 +130,8 @@ def _default_cameras() -> tuple[CameraConfig, ...]:
 
 
 class CamerasConfig(Section):
-    cameras: tuple[CameraConfig, ...] = Field(default_factory=_default_cameras)
+    # At least one: with none every episode ended as `timeout_or_crash`, with nothing to perceive.
+    cameras: tuple[CameraConfig, ...] = Field(default_factory=_default_cameras, min_length=1)
 
 
 class EpisodeConfig(Section):

@@ -19,6 +19,7 @@ import os
 from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -43,6 +44,20 @@ SPEC_FIELDS = tuple(f.name for f in fields(EpisodeSpec))
 
 
 MAX_EPISODES = 100_000  # per class: days of recording already
+
+
+def _config_difference(old: dict, new: dict, limit: int = 3) -> str:
+    """The keys whose values differ between two config dicts, as `key: old -> new`, the first
+    `limit` of them (and how many more)."""
+    def flat(node: Any, prefix: str = "") -> dict[str, Any]:
+        if not isinstance(node, dict):
+            return {prefix: node}
+        return {k: v for key, child in node.items() for k, v in flat(child, f"{prefix}{key}.").items()} or {prefix: {}}
+
+    a, b = flat(old), flat(new)
+    keys = [key for key in sorted(a.keys() | b.keys()) if a.get(key, "(unset)") != b.get(key, "(unset)")]
+    shown = "; ".join(f"{key.rstrip('.')}: {a.get(key, '(unset)')!r} -> {b.get(key, '(unset)')!r}" for key in keys[:limit])
+    return shown + (f"; and {len(keys) - limit} more" if len(keys) > limit else "")
 
 
 def eval_specs(object_class: str, episodes: int, seed: int, kind: str = "eval", split: str = "eval") -> list[EpisodeSpec]:
@@ -150,8 +165,10 @@ def plan_run(out: Path, config: Config, specs: list[EpisodeSpec], extra: dict | 
     old = read_run_record(path)
     if not _has_logs(out):
         return RunPlan(list(specs), len(specs), 0)
-    if old["config"] != json.loads(config.to_json()):
-        raise UserError(f"{out} holds a run with another config: choose another --out (or `ballpit config show` both to compare)")
+    new = json.loads(config.to_json())
+    if old["config"] != new:
+        raise UserError(f"{out} holds a run with another config ({_config_difference(old['config'], new)}): "
+                        "choose another --out, or resume it with the config it was made with")
     changed = [key for key, value in (extra or {}).items() if old.get(key) != value]
     if changed:
         raise UserError(f"{out} holds a run with another {changed[0]}: choose another --out")
