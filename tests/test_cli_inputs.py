@@ -117,6 +117,13 @@ def test_record_demos_refuses_a_handle_target_on_a_class_without_handles(cli, tm
     assert not (tmp_path / "d").exists()
 
 
+def test_record_demos_says_when_the_set_is_smaller_than_asked(cli, tmp_path):
+    result = cli("record", "demos", "--n", "2", "demo.max_attempts=1", "--out", tmp_path / "d")
+    assert result.code == 0, result.err
+    assert "1 of 1 attempts held" in result.out
+    assert "warning: the set holds 1 of the 2 demonstrations asked for: demo.max_attempts=1 ran out" in result.err
+
+
 def test_the_handle_classes_of_the_demo_config_are_the_containers_with_handles():
     from ballpit.datasets.containers import CLASSES, make_container
     from ballpit.record.config import HANDLE_CLASSES

@@ -133,6 +133,9 @@ def record_demos_cmd(
     cfg = load_config(config or [], overrides)
     path, kept, attempts = record_demos(out, cfg)
     typer.echo(f"{kept} of {attempts} attempts held; demo set: {path} (use it with grasping.demos={path})")
+    if kept < cfg.demo.num_demos:  # a smaller set than asked for, made without a word before
+        typer.echo(f"warning: the set holds {kept} of the {cfg.demo.num_demos} demonstrations asked for: "
+                   f"demo.max_attempts={cfg.demo.max_attempts} ran out (raise it for more)", err=True)
 
 
 EVALUATION_KEYS = {"classes", "episodes", "seed", "executor", "workers", "ray_address"}
