@@ -96,15 +96,24 @@ class _Loader(yaml.SafeLoader):
     booleans) and a key of words takes as itself. A mapping that gives a key twice is refused
     (PyYAML kept the last one, silently)."""
 
-    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
-        seen = set()
-        for key_node, _ in node.value:  # its own keys; those a `<<` merge brings may be overridden
-            if isinstance(key_node, yaml.ScalarNode) and key_node.tag != "tag:yaml.org,2002:merge":
-                key = (key_node.tag, key_node.value)
-                if key in seen:
-                    raise _DuplicateKey(f"key {key_node.value!r} is given twice (line {key_node.start_mark.line + 1})")
-                seen.add(key)
-        return super().construct_mapping(node, deep)
+    def __init__(self, stream: str) -> None:
+        super().__init__(stream)
+        self._checked: set[int] = set()
+
+    def flatten_mapping(self, node: yaml.MappingNode) -> None:
+        # Checked here, once per node and before PyYAML rewrites it in place: flattening puts a
+        # merge's keys (`<<: *base`) beside the node's own, which may override them. A node
+        # merged somewhere before it is built itself is flattened (and checked) then.
+        if id(node) not in self._checked:
+            self._checked.add(id(node))
+            seen = set()
+            for key_node, _ in node.value:
+                if isinstance(key_node, yaml.ScalarNode) and key_node.tag != "tag:yaml.org,2002:merge":
+                    key = (key_node.tag, key_node.value)
+                    if key in seen:
+                        raise _DuplicateKey(f"key {key_node.value!r} is given twice (line {key_node.start_mark.line + 1})")
+                    seen.add(key)
+        super().flatten_mapping(node)
 
 
 _Loader.yaml_implicit_resolvers = {
@@ -176,10 +185,12 @@ def parse_value(text: str) -> Any:
         value = _load_yaml(text) if text.strip() else ""
         json.dumps(value)  # plain data, as a config file must hold (`read_yaml`)
         return value
+    except _DuplicateKey as err:
+        raise ConfigError(f"override value {_shortened(repr(text))}: {err}") from None
     except (yaml.YAMLError, TypeError):  # not YAML, or YAML's date or binary: the text itself
         return text
     except _TooLarge:
-        raise ConfigError(f"override value {_shortened(repr(text), 40)} holds more than {MAX_VALUES} values "
+        raise ConfigError(f"override value {_shortened(repr(text))} holds more than {MAX_VALUES} values "
                           "(aliases expanded): a config value is a number, a word or a short list") from None
     except (ValueError, RecursionError):
         raise ConfigError(f"override value {text[:40]!r}{'...' if len(text) > 40 else ''} is not plain data "
@@ -219,13 +230,16 @@ def _deep_merge(base: dict[str, Any], update: dict[str, Any]) -> dict[str, Any]:
 
 def read_yaml(path: str | Path) -> dict[str, Any]:
     path = Path(path)
-    if path.exists() and not path.is_file():  # a directory, or a FIFO or device that reading would wait on forever
-        raise ConfigError(f"config file {path} is not a regular file")
+    piped = str(path) == "/dev/stdin" or str(path).startswith("/dev/fd/")  # a pipe: `-c <(...)`, `-c /dev/stdin`
+    if path.exists() and not path.is_file() and not piped:
+        # a directory, or a named FIFO or a device, which reading would wait on for ever
+        raise ConfigError(f"config file {path} is not a regular file (give a file, or a pipe as /dev/stdin)")
     try:
-        if path.stat().st_size > MAX_CONFIG_BYTES:
-            raise ConfigError(f"config file {path} is {path.stat().st_size / 2**20:.1f} MB: a config file is a few kB "
-                              f"(at most {MAX_CONFIG_BYTES >> 20} MB)")
-        data = _load_yaml(path.read_text())
+        with open(path, "rb") as f:
+            raw = f.read(MAX_CONFIG_BYTES + 1)
+        if len(raw) > MAX_CONFIG_BYTES:
+            raise ConfigError(f"config file {path} is over {MAX_CONFIG_BYTES >> 20} MB: a config file is a few kB")
+        data = _load_yaml(raw.decode())
         json.dumps(data)  # plain data: no alias that holds itself, no nesting past Python's recursion limit
     except FileNotFoundError:
         raise ConfigError(f"config file not found: {path}") from None

@@ -15,6 +15,8 @@ from __future__ import annotations
 import errno
 import os
 import shutil
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -22,6 +24,8 @@ import numpy as np
 import pytest
 
 from conftest import refused, snapshot, write_episode
+
+BALLPIT = str(Path(sys.executable).with_name("ballpit"))
 
 LONG = "a" * 300 + ".mcap"  # past every common file system's 255-byte name limit
 
@@ -204,6 +208,20 @@ def test_a_key_given_twice_in_a_config_file_is_refused(cli, tmp_path):
     merged.write_text("world:\n  <<: {num_balls: 2, ball_radius: 0.01}\n  num_balls: 3\n")
     result = cli("config", "show", "-c", merged)
     assert result.code == 0 and "num_balls: 3" in result.out, result.err
+    # A mapping with its own merge, merged elsewhere before it is built (PyYAML flattens it in place then).
+    nested = tmp_path / "nested.yaml"
+    nested.write_text("base: &base {num_balls: 1}\nworld: {<<: {<<: *base, num_balls: 2}}\n"
+                      "a: {inner: &x {<<: *base, num_balls: 4}}\nb: {<<: *x}\n")
+    from ballpit.config import read_yaml
+
+    assert read_yaml(nested)["world"] == {"num_balls": 2} and read_yaml(nested)["b"] == {"num_balls": 4}
+    refused(cli("config", "show", "world.container_position={a: 1, a: 2}"), "key 'a' is given twice")
+
+
+def test_a_config_piped_in_is_read(tmp_path):
+    proc = subprocess.run([BALLPIT, "config", "show", "-c", "/dev/stdin"], input="world:\n  num_balls: 3\n",
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0 and "num_balls: 3" in proc.stdout, proc.stderr
 
 
 def test_no_cameras_is_refused(cli):
