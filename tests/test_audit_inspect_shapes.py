@@ -211,7 +211,17 @@ def test_a_mesh_with_non_finite_vertices_is_refused_on_one_line(tmp_path, value)
 def test_a_urdf_scale_that_is_not_finite_is_refused_naming_it(cli, cup, tmp_path):
     urdf = _write(tmp_path / "cup.urdf", f'<robot name="cup"><link name="base"><visual><geometry>'
                   f'<mesh filename="{cup}" scale="nan 1 1"/></geometry></visual></link></robot>')
-    refused(cli("datasets", "inspect", urdf), f"URDF {urdf}: its mesh's scale 'nan 1 1' is not three finite numbers")
+    refused(cli("datasets", "inspect", urdf), f"URDF {urdf}: its mesh's scale 'nan 1 1' is not one or three finite numbers")
+
+
+def test_a_urdf_scale_of_one_number_scales_every_axis(cup, tmp_path):
+    """As numpy broadcast it before the check: a URDF with scale="0.5" still loads, at half size."""
+    from ballpit.datasets.external import read_turned
+
+    urdf = _write(tmp_path / "cup.urdf", f'<robot name="cup"><link name="base"><visual><geometry>'
+                  f'<mesh filename="{cup}" scale="0.5"/></geometry></visual></link></robot>')
+    full, half = read_turned(cup), read_turned(urdf)
+    assert np.allclose(half.vertices, 0.5 * full.vertices)
 
 
 @pytest.mark.parametrize("text,why", [
@@ -260,4 +270,6 @@ def test_a_failed_index_write_leaves_no_temporary_file(cli, tmp_path, tiny_run_o
 def test_inspect_refuses_another_mesh_in_the_overrides(cli, cup, tmp_path):
     """MESH is what inspect reads: a world.object_mesh override was taken in its place, silently."""
     other = tmp_path / "other.obj"
-    refused(cli("datasets", "inspect", cup, f"world.object_mesh={other}"), "sets world.object_mesh", "give one")
+    refused(cli("datasets", "inspect", cup, f"world.object_mesh={other}"), "names another mesh than MESH", "give one")
+    same = cli("datasets", "inspect", cup, f"world.object_mesh={Path(cup).resolve()}", VHACD)  # the same file: fine
+    assert same.code == 0, same.err

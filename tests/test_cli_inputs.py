@@ -86,10 +86,10 @@ def test_out_naming_a_file_is_refused(cli, tmp_path, command):
     (["--episodes", "2", "episodes=3"], "--episodes 2 and episodes=3 disagree"),
     (["--seed", "1", "seed=2"], "--seed 1 and seed=2 disagree"),
     (["episodes=" + "1" * 31], "a run has at most 100000 episodes per class"),  # its plan was made for ever, in silence
-    (["classes=mug,mug"], "classes: mug named more than once"),  # each episode was planned and counted twice
+    (["classes=mug,mug"], "classes=mug,mug names mug more than once"),  # each episode was planned and counted twice
     (["classes=mug,,bowl"], "has an empty name in it"),
-    (["--executor", ""], '--executor "": give a value'),  # ran the default executor
-    (["--executor", "ray", "--ray-address", ""], '--ray-address "": give a value'),  # started a local Ray
+    (["--executor", ""], "--executor '': give a value"),  # ran the default executor
+    (["--executor", "ray", "--ray-address", ""], "--ray-address '': give a value"),  # started a local Ray
 ])
 def test_evaluate_refuses_bad_settings_before_making_anything(cli, tmp_path, words, message):
     out = tmp_path / "run"
@@ -124,11 +124,15 @@ def test_record_demos_says_when_the_set_is_smaller_than_asked(cli, tmp_path):
     assert "warning: the set holds 1 of the 2 demonstrations asked for: demo.max_attempts=1 ran out" in result.err
 
 
-def test_the_handle_classes_of_the_demo_config_are_the_containers_with_handles():
-    from ballpit.datasets.containers import CLASSES, make_container
-    from ballpit.record.config import HANDLE_CLASSES
+def test_the_classes_handle_demos_take_are_the_containers_with_handles():
+    from ballpit.datasets.containers import CLASSES, EVAL_CLASSES, make_container
 
-    assert [c for c in CLASSES if "handle" in make_container(c, 1).grasps] == list(HANDLE_CLASSES)
+    assert [c for c in CLASSES if "handle" in make_container(c, 1).grasps] == list(EVAL_CLASSES)
+
+
+def test_a_recorded_config_with_a_handleless_demo_class_still_loads(cli):
+    # `demo.*` is read back with every log's config: the refusal belongs to `record demos` alone.
+    assert cli("config", "show", "demo.object_class=cup").code == 0
 
 
 @pytest.mark.parametrize("content", ["{}", "[]", "null", "not json"])
@@ -193,7 +197,8 @@ def test_replay_view_save_refuses_an_existing_recording(cli, recorded, tmp_path)
 def test_a_rerun_of_one_log_refuses_the_run_selections(cli, recorded, tmp_path):
     log = next((recorded / "episodes").glob("*.mcap"))
     for flag in ("--failed", "--all"):  # ignored before: one log is one episode
-        refused(cli("replay", "rerun", "grasping", log, flag, "--out", tmp_path / "r.mcap"), "is one episode's log")
+        refused(cli("replay", "rerun", "grasping", log, flag, "--out", tmp_path / "r.mcap"), f"{flag} chooses episodes",
+                "is one episode's log")
     assert not any(tmp_path.iterdir())
 
 
@@ -368,7 +373,7 @@ def test_reader_refuses_a_misspelt_topic(episode_file):
     (["--executor", "nosuch"], "nosuch"),
     (["executor=ray", "--executor", "serial"], "--executor serial and executor=ray disagree"),
     (["threads=2"], "unknown what-if setting 'threads'"),
-    (["--executor", ""], '--executor "": give a value'),
+    (["--executor", ""], "--executor '': give a value"),
 ])
 def test_whatif_takes_the_run_settings_as_evaluate_does(cli, tmp_path, args, message):
     """`replay whatif` takes --workers, --executor and --ray-address as flags or as words, like

@@ -298,7 +298,7 @@ def test_a_failed_derived_log_leaves_nothing_under_its_name(tmp_path):
 
 
 @pytest.mark.parametrize("command,message", [
-    (["evaluate", "--classes", "", "--out", "{tmp}/run"], '--classes "": give a value'),
+    (["evaluate", "--classes", "", "--out", "{tmp}/run"], "--classes '': give a value"),
     (["evaluate", "classes=mug", "executor=", "--out", "{tmp}/run"], "executor=: give a value"),
     (["replay", "whatif", "{logs}", "--episodes", "", "--out", "{tmp}/w"], "--episodes: give episode ids"),
 ])

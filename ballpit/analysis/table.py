@@ -334,14 +334,15 @@ def log_paths(run: str | Path | Iterable[str | Path]) -> list[Path]:
 
 def run_progress(run: str | Path, recorded: int | None = None) -> tuple[int, int] | None:
     """(recorded, planned) episodes of a run directory: planned is what its run.json lists,
-    recorded `recorded` or else the rows of its index. None when either cannot be read (not a
-    run directory, a run made by other means, no index yet)."""
+    recorded `recorded` or else the logs the analysis reads of it (`log_paths`: its index's, or
+    every log when it has none). None when run.json cannot be read (not a run directory, a run
+    made by other means)."""
     run = Path(run)
     try:
         planned = len(json.loads((run / "run.json").read_text())["episodes"])
         if recorded is None:
-            recorded = len(pd.read_parquet(run / "index.parquet", columns=["episode_id"]))
-    except (OSError, ValueError, KeyError, TypeError):
+            recorded = len(log_paths(run))
+    except (OSError, ValueError, KeyError, TypeError, UserError):
         return None
     return recorded, planned
 

@@ -69,7 +69,7 @@ def setting(words: dict[str, str], key: str, flag: str, given, kind: type = str)
     must agree; None: neither)."""
     if key not in words:
         if isinstance(given, str) and not given.strip():  # `--executor ""` is no choice either
-            raise UserError(f'{flag} "": give a value (or leave {flag} out for the default)')
+            raise UserError(f"{flag} {given!r}: give a value (or leave {flag} out for the default)")
         return given
     word = words[key]
     if not word.strip():  # `executor=` is no choice of executor, not the default one

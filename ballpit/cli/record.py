@@ -159,14 +159,15 @@ def evaluate(
 
     words, overrides = split_settings(args or [], EVALUATION_KEYS, "evaluation")
     named = setting(words, "classes", "--classes", classes)
+    label = f"--classes {named!r}" if classes is not None else f"classes={named}"  # as typed
     class_list = [c.strip() for c in ("mug,basket,bowl" if named is None else named).split(",")]
     if class_list == [""]:
         class_list = []  # "" names none: refused below
     elif "" in class_list:
-        raise UserError(f"classes: {named!r} has an empty name in it (comma-separated names: mug,basket,bowl)")
+        raise UserError(f"{label} has an empty name in it (comma-separated names: mug,basket,bowl)")
     twice = sorted({c for c in class_list if class_list.count(c) > 1})
     if twice:  # each class's episodes would be planned (and counted) twice under the same ids
-        raise UserError(f"classes: {', '.join(twice)} named more than once in {named!r}")
+        raise UserError(f"{label} names {', '.join(twice)} more than once")
     n = setting(words, "episodes", "--episodes", episodes, int)
     run_seed = setting(words, "seed", "--seed", seed, int)
     kind = setting(words, "executor", "--executor", executor) or "process"

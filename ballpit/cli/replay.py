@@ -198,7 +198,8 @@ def replay_rerun(
             raise typer.Exit(1)
         return
     if failed or all_:  # they were ignored: one log is one episode
-        raise UserError(f"--failed and --all choose episodes of a run directory; {source} is one episode's log")
+        raise UserError(f"{'--failed' if failed else '--all'} chooses episodes of a run directory; {source} is one "
+                        "episode's log")
     if out is None:
         raise UserError("say where the derived log goes: --out NEW.mcap")
     check_output(out, "--out", new=True)

@@ -51,9 +51,9 @@ def datasets_inspect(
     from ballpit.config import load_config
     from ballpit.record.inspect import check_recording_path, inspect_mesh, write_recording
 
-    other = given_keys(config or [], overrides or []).get("world.object_mesh")
-    if other is not None and str(other[0]) != mesh:  # it was taken in the argument's place, without a word
-        raise UserError(f"{other[1]} sets world.object_mesh, and MESH ({mesh}) is the mesh inspect reads: give one")
+    other = given_keys([], overrides or []).get("world.object_mesh")  # MESH comes after config files' settings
+    if other is not None and Path(str(other[0])).resolve() != Path(mesh).resolve():  # it was read in MESH's place
+        raise UserError(f"{other[1]} names another mesh than MESH ({mesh}), which is what inspect reads: give one")
     if save is not None:
         check_output(save, "--save", new=True)
         check_recording_path(save)

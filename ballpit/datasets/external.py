@@ -33,6 +33,7 @@ cavity) is a `ballpit.errors.SceneError`: an evaluation logs it as each episode'
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import io
 import os
 import sys
@@ -100,9 +101,23 @@ def _urdf_mesh(path: Path) -> tuple[Path, np.ndarray]:
         scale = np.array([float(v) for v in mesh.attrib.get("scale", "1 1 1").split()])
     except ValueError:
         scale = np.zeros(0)
+    if len(scale) == 1:  # one number scales every axis, as numpy broadcast it before the check
+        scale = np.repeat(scale, 3)
     if scale.shape != (3,) or not np.isfinite(scale).all():
-        raise ExternalMeshError(f"URDF {path}: its mesh's scale {mesh.attrib.get('scale')!r} is not three finite numbers")
+        raise ExternalMeshError(f"URDF {path}: its mesh's scale {mesh.attrib.get('scale')!r} is not one or three "
+                                "finite numbers")
     return path.parent / filename, scale
+
+
+def mesh_file_sha256(path: str | Path) -> str:
+    """sha256 of what a container is read from: the file's bytes, and for a URDF those of the mesh
+    it names too. Episode cards record it (`Container.info`), so a replay can tell a mesh file
+    changed since the recording from the code reading it differently."""
+    path = Path(path)
+    h = hashlib.sha256(path.read_bytes())
+    if path.suffix.lower() == ".urdf":
+        h.update(_urdf_mesh(path)[0].read_bytes())
+    return h.hexdigest()
 
 
 def _read_mesh(path: Path) -> trimesh.Trimesh:
@@ -361,7 +376,8 @@ def load_external(
         grasps["handle"] = (GraspFrame("handle", np.asarray(handle_frame, dtype=np.float64)),)
     height = float(mesh.vertices[:, 2].max())
     key = _mesh_key(mesh)[:8]
-    info = (("mesh", str(path)), ("up_axis", f"{axis} ({'detected' if detected else 'given'})"),
+    info = (("mesh", str(path)), ("mesh_sha256", mesh_file_sha256(path)),
+            ("up_axis", f"{axis} ({'detected' if detected else 'given'})"),
             ("decomposition", f"{decomposition}, {len(parts.pieces)} pieces"),
             ("cavity_ml", f"{parts.cavity.volume * 1e6:.0f}"))
     return Container(

@@ -3,7 +3,7 @@
 from typing import Literal
 
 import numpy as np
-from pydantic import Field, field_validator, model_validator
+from pydantic import Field, field_validator
 
 from ballpit.configbase import Section
 from ballpit.pipeline.robot import READY
@@ -174,11 +174,6 @@ class EpisodeConfig(Section):
     settled_window_s: float = Field(0.5, gt=0.0, le=10.0)
 
 
-# The classes whose containers have handle grasp frames (`ballpit.datasets.containers`, which
-# imports trimesh: too heavy for every config read; a test keeps the two in step).
-HANDLE_CLASSES = ("mug", "basket", "bowl")
-
-
 class DemonstrationConfig(Section):
     """The scripted demonstrator: which grasp target, on which instances, and its motion.
 
@@ -203,11 +198,3 @@ class DemonstrationConfig(Section):
     hold_s: float = Field(1.0, ge=0.0)
     min_lift_fraction: float = Field(0.8, gt=0.0, le=1.0)
     cloud_points: int = Field(2048, ge=16)
-
-    @model_validator(mode="after")
-    def _target_exists(self) -> "DemonstrationConfig":
-        # A class without that grasp target failed on the first instance, as an internal error.
-        if self.target == "handle" and self.object_class not in HANDLE_CLASSES:
-            raise ValueError(f"a {self.object_class} has no handle: demo.target=handle takes "
-                             f"{', '.join(HANDLE_CLASSES)} (demo.target=rim takes every class)")
-        return self

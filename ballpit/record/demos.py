@@ -13,6 +13,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from ballpit.config import Config
+from ballpit.datasets.containers import EVAL_CLASSES
 from ballpit.errors import UserError
 from ballpit.log import topics
 from ballpit.log import types as t
@@ -40,6 +41,9 @@ def log_demo(path: Path, result: DemoResult, config: Config) -> None:
 
 def record_demos(out: Path, config: Config, progress: bool = True) -> tuple[Path, int, int]:
     """Record demonstrations into `out`; returns (demo set path, kept, attempted)."""
+    if config.demo.target == "handle" and config.demo.object_class not in EVAL_CLASSES:  # failed on its first instance
+        raise UserError(f"demo.object_class={config.demo.object_class}: a {config.demo.object_class} has no handle; "
+                        f"demo.target=handle takes {', '.join(EVAL_CLASSES)} (demo.target=rim takes every class)")
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise UserError(f"--out {out} is a file: give a directory for the demos")

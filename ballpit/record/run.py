@@ -56,7 +56,12 @@ def _config_difference(old: dict, new: dict, limit: int = 3) -> str:
 
     a, b = flat(old), flat(new)
     keys = [key for key in sorted(a.keys() | b.keys()) if a.get(key, "(unset)") != b.get(key, "(unset)")]
-    shown = "; ".join(f"{key.rstrip('.')}: {a.get(key, '(unset)')!r} -> {b.get(key, '(unset)')!r}" for key in keys[:limit])
+    def short(value: Any) -> str:
+        text = repr(value)
+        return text if len(text) <= 40 else text[:40] + "..."
+
+    shown = "; ".join(f"{key.rstrip('.')}: {short(a.get(key, '(unset)'))} -> {short(b.get(key, '(unset)'))}"
+                      for key in keys[:limit])
     return shown + (f"; and {len(keys) - limit} more" if len(keys) > limit else "")
 
 

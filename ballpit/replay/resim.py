@@ -72,30 +72,46 @@ _MESH_KEYS = ("world.object_mesh", "world.object_scale", "world.object_upright_r
 def check_recorded_mesh(log: EpisodeReader, overrides: list[str] = ()) -> None:
     """Refuse (`UserError`) to re-simulate an episode of an external mesh whose file no longer
     holds the mesh it recorded: the scene is rebuilt from the file at `world.object_mesh`, and a
-    container's name carries a digest of its mesh, so the container made now must be named as the
-    card says. Before the check a replaced file was re-simulated as the episode, silently (a box
-    for a mug, "outcome unchanged"). Nothing to check for a procedural container (made from its
-    seed), when `overrides` set a mesh key (another mesh is the change), or when the recording
-    made no container (its scene was invalid)."""
+    replaced file was re-simulated as the episode before, silently (a box for a mug, "outcome
+    unchanged"). The card records the file's sha256 (`mesh_file_sha256`); a log from before that
+    is checked by its container's name, which carries a digest of the mesh as read. Nothing to
+    check for a procedural container (made from its seed), when `overrides` set a mesh key
+    (another mesh is the change), or when the recording made no container."""
     if any(item.partition("=")[0].strip() in _MESH_KEYS for item in overrides):
+        return
+    config = episode_config(log, [])
+    mesh = config.world.object_mesh
+    if not mesh:
+        return
+    spec = spec_of(log)
+    recorded = log.card.object_instance
+    if recorded == f"{spec.object_class}-{Path(mesh).stem}":
+        return  # the name of no container (`runner._instance_name`): none was made then
+    if not Path(mesh).is_file():
+        raise UserError(f"{log.path} recorded the mesh {mesh}, and there is no file there now: put it back to "
+                        "re-simulate the episode")
+    from ballpit.datasets.external import ExternalMeshError, mesh_file_sha256
+
+    sha = dict(log.card.extra).get("mesh_sha256")
+    if sha is not None:
+        try:
+            now = mesh_file_sha256(mesh)
+        except (OSError, ExternalMeshError) as err:
+            raise UserError(f"{log.path} recorded the mesh {mesh}, which cannot be read now ({err})") from None
+        if now != sha:
+            raise UserError(f"{log.path} recorded {mesh} with sha256 {sha[:12]}..., the file has {now[:12]}... now: "
+                            "the mesh file changed since; put back the one it recorded to re-simulate it")
         return
     from ballpit.errors import SceneError
     from ballpit.record.scene import container_for
 
-    config = episode_config(log, [])
-    if not config.world.object_mesh:
-        return
-    spec = spec_of(log)
-    recorded = log.card.object_instance
-    if recorded == f"{spec.object_class}-{Path(config.world.object_mesh).stem}":
-        return  # the name of no container (`runner._instance_name`): none was made then
     try:
-        now = container_for(spec.config_for(config).world, spec.seed).name
+        made = container_for(spec.config_for(config).world, spec.seed).name
     except SceneError:
-        return  # the re-simulation logs it as its failure
-    if now != recorded:
-        raise UserError(f"{log.path} recorded container {recorded}, but {config.world.object_mesh} now makes {now}: "
-                        "the mesh file changed since; put back the one it recorded to re-simulate it")
+        made = "no container (an invalid scene)"
+    if made != recorded:  # a log from before the cards held the file's sha256
+        raise UserError(f"{log.path} recorded container {recorded}, and {mesh} makes {made} now: the mesh file, "
+                        "or the code that reads it, changed since the recording")
 
 
 def _joints(log: EpisodeReader) -> np.ndarray:
@@ -114,9 +130,9 @@ def resim(
     source, out = Path(source), Path(out)
     log = EpisodeReader(source)
     config = episode_config(log, overrides)
+    check_recorded_mesh(log, overrides)  # before the models load: a refusal comes at once
     resources = resources or Resources.load(config)
     replacements, provenance = {}, {"source": str(source), "source_sha256": file_sha256(source), "overrides": " ".join(overrides), "kind": "resim"}
-    check_recorded_mesh(log, overrides)
     if grasp_from is not None:
         donor = EpisodeReader(grasp_from)
         if donor.card.episode_id != log.card.episode_id:  # another scene's grasp, applied without a word before
