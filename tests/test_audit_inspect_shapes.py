@@ -16,27 +16,15 @@ import numpy as np
 import pandas as pd
 import pytest
 import trimesh
+from test_external import open_cup
 
 from conftest import refused, snapshot
-
-
-def open_cup(radius: float = 0.04, height: float = 0.08, segments: int = 16) -> trimesh.Trimesh:
-    """A single-surface cup (a wall and a floor, open at the top): usable, and quick to inspect."""
-    theta = np.arange(segments) * 2 * np.pi / segments
-    ring = np.column_stack([radius * np.cos(theta), radius * np.sin(theta)])
-    vertices = np.vstack([np.column_stack([ring, np.zeros(segments)]), np.column_stack([ring, np.full(segments, height)]),
-                          [[0.0, 0.0, 0.0]]])
-    faces = []
-    for j in range(segments):
-        k = (j + 1) % segments
-        faces += [[j, k, segments + k], [j, segments + k, segments + j], [2 * segments, k, j]]
-    return trimesh.Trimesh(vertices, np.array(faces), process=False)
 
 
 @pytest.fixture(scope="module")
 def cup(tmp_path_factory) -> Path:
     path = tmp_path_factory.mktemp("meshes") / "cup.obj"
-    path.write_text(trimesh.exchange.obj.export_obj(open_cup(), include_normals=False, include_texture=False))
+    path.write_text(trimesh.exchange.obj.export_obj(open_cup(0.04, 0.08, segments=16), include_normals=False, include_texture=False))
     return path
 
 
