@@ -263,3 +263,13 @@ def test_a_replay_refuses_a_mesh_file_that_changed_since_the_recording(tmp_path)
     proc = subprocess.run([BALLPIT, "replay", "resim", str(episode), "--out", str(tmp_path / "re.mcap")],
                           capture_output=True, text=True, timeout=600, env=env)
     assert proc.returncode == 0 and "identical" in proc.stdout, proc.stdout + proc.stderr
+
+
+def test_inspect_of_a_mesh_with_no_cavity_says_why_without_sending_the_user_back_to_inspect(tmp_path):
+    brick = save(trimesh.creation.box(extents=(0.08, 0.08, 0.06)), tmp_path / "brick.obj")
+    proc = subprocess.run([BALLPIT, "datasets", "inspect", str(brick), "world.decomposition=vhacd"], capture_output=True,
+                          text=True, timeout=300, env={**_env(), "BALLPIT_CACHE_DIR": str(tmp_path / "cache")})
+    assert proc.returncode == 0, proc.stderr
+    (verdict,) = [line for line in proc.stdout.splitlines() if line.startswith("verdict")]
+    assert "NOT USABLE" in verdict and "no cavity that holds a ball" in verdict
+    assert "datasets inspect" not in verdict  # the advice of a run's refusal, circular here

@@ -219,7 +219,7 @@ def test_the_commands(source, tipped, tmp_path):
     assert set(pairs["flip"]) == {"broken"}
     proc = subprocess.run([BALLPIT, "analysis", "compare", str(source), str(tipped), "--out", str(report)],
                           capture_output=True, text=True, timeout=600)
-    assert proc.returncode == 2 and "holds a comparison already" in proc.stderr and "--force" in proc.stderr
+    assert proc.returncode == 2 and "holds a report.md already" in proc.stderr and "--force" in proc.stderr
     proc = subprocess.run([BALLPIT, "analysis", "compare", str(source), str(tipped), "--out", str(report), "--force"],
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr

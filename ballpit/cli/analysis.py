@@ -110,7 +110,8 @@ def analysis_compare(
 
     check_output(out, "--out", directory=True)
     if (out / "report.md").exists() and not force:
-        raise UserError(f"{out} holds a comparison already: choose another --out, or --force to overwrite it")
+        raise UserError(f"{out} holds a report.md already (a comparison's, or a run's report): choose another --out, "
+                        "or --force to overwrite it")
     result = compare_runs(run_a, run_b, workers=workers)
     for _, note in result.unfinished:
         typer.echo(note, err=True)

@@ -188,7 +188,8 @@ def inspect_mesh(config: Config) -> MeshReport:
                           vhacd_resolution=w.vhacd_resolution)
         container = container_for(w, 0)
     except SceneError as err:
-        report.problem = str(err)
+        # The scene's own advice is to run this very inspection: left out of its report.
+        report.problem = str(err).split(": try `ballpit datasets inspect", 1)[0]
         return report
     report.container = container
     report.mass_kg, report.mass_given = container.mass_properties.mass, w.object_mass is not None
