@@ -8,6 +8,7 @@ output (numpy's warnings on stderr)."""
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -261,3 +262,15 @@ def test_inspect_refuses_another_mesh_in_the_overrides(cli, cup, tmp_path):
     refused(cli("datasets", "inspect", cup, f"world.object_mesh={other}"), "names another mesh than MESH", "give one")
     same = cli("datasets", "inspect", cup, f"world.object_mesh={Path(cup).resolve()}", VHACD)  # the same file: fine
     assert same.code == 0, same.err
+
+
+def test_a_cache_directory_that_cannot_be_made_is_named_with_its_variable(cup, tmp_path):
+    """The path came from BALLPIT_CACHE_DIR, not the command line: the refusal says so."""
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    env = {**os.environ, "BALLPIT_CACHE_DIR": str(blocker / "cache")}
+    proc = subprocess.run([BALLPIT, "datasets", "inspect", str(cup), VHACD],
+                          capture_output=True,
+                          text=True, timeout=300, env=env)
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    assert f"(the cache directory BALLPIT_CACHE_DIR={blocker / 'cache'})" in proc.stderr, proc.stderr

@@ -90,7 +90,18 @@ def os_error_message(err: OSError) -> str:
     """One line for an operating-system error: the file(s) it names and the system's reason."""
     reason = err.strerror or str(err) or type(err).__name__
     names = [str(n) for n in (err.filename, err.filename2) if n is not None]
-    return f"{' -> '.join(names)}: {reason}" if names else reason
+    line = f"{' -> '.join(names)}: {reason}" if names else reason
+    cache = os.environ.get("BALLPIT_CACHE_DIR")
+    if cache and any(_within(name, cache) for name in names):  # a path the user set, but not on the command line
+        line += f" (the cache directory BALLPIT_CACHE_DIR={cache})"
+    return line
+
+
+def _within(name: str, folder: str) -> bool:
+    try:
+        return Path(name).resolve().is_relative_to(Path(folder).resolve())
+    except (OSError, ValueError):
+        return False
 
 
 def _save_traceback(argv: list[str]) -> Path:
