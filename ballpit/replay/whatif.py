@@ -283,6 +283,7 @@ def whatif_run(
         if mesh:
             check_recorded_mesh(log, list(overrides))
     specs = [spec_of(log) for log in logs]
+    del logs, meshes  # the workers open their own: not 300 readers held through the run
     return record_run(out, config, specs, progress=progress, executor=executor, resources=resources,
                       task=functools.partial(whatif_episode, plan=plan), row=whatif_row, extra={"whatif": plan.record()})
 
