@@ -275,15 +275,9 @@ def whatif_run(
     plan = WhatIf(source_run, sources, tuple(overrides), takes, rerun_from)
     first_rerun(plan.overrides, takes, rerun_from)  # a bad --from is refused before anything runs
     check_takes(takes, list(sources), config)
-    logs = [EpisodeReader(path) for path in sources.values()]
-    meshes: dict[str, EpisodeReader] = {}
-    for log in logs:  # one check per mesh file: its container is made (from the cache) once
-        meshes.setdefault(str(episode_config(log, []).world.object_mesh or ""), log)
-    for mesh, log in meshes.items():
-        if mesh:
-            check_recorded_mesh(log, list(overrides))
-    specs = [spec_of(log) for log in logs]
-    del logs, meshes  # the workers open their own: not 300 readers held through the run
+    specs = [spec_of(EpisodeReader(path)) for path in sources.values()]
+    if sources:  # a run has one config, so one mesh file: its first episode's card speaks for every one
+        check_recorded_mesh(EpisodeReader(next(iter(sources.values()))), list(overrides))
     return record_run(out, config, specs, progress=progress, executor=executor, resources=resources,
                       task=functools.partial(whatif_episode, plan=plan), row=whatif_row, extra={"whatif": plan.record()})
 
