@@ -85,7 +85,7 @@ def _format_error(err: ValidationError) -> str:
 
 
 class _DuplicateKey(yaml.YAMLError):
-    """A mapping that gives one key twice (`_Loader.construct_mapping`)."""
+    """A mapping that gives one key twice (`_Loader.flatten_mapping`)."""
 
 
 class _Loader(yaml.SafeLoader):
@@ -193,7 +193,7 @@ def parse_value(text: str) -> Any:
         raise ConfigError(f"override value {_shortened(repr(text))} holds more than {MAX_VALUES} values "
                           "(aliases expanded): a config value is a number, a word or a short list") from None
     except (ValueError, RecursionError):
-        raise ConfigError(f"override value {text[:40]!r}{'...' if len(text) > 40 else ''} is not plain data "
+        raise ConfigError(f"override value {_shortened(repr(text))} is not plain data "
                           "(an alias that holds itself, or nesting too deep)") from None
 
 
@@ -240,7 +240,7 @@ def read_yaml(path: str | Path) -> dict[str, Any]:
         if len(raw) > MAX_CONFIG_BYTES:
             raise ConfigError(f"config file {path} is over {MAX_CONFIG_BYTES >> 20} MB: a config file is a few kB")
         data = _load_yaml(raw.decode())
-        json.dumps(data)  # plain data: no alias that holds itself, no nesting past Python's recursion limit
+        json.dumps(data)  # plain data: no date or binary value (`_check_size` has refused aliases and nesting)
     except FileNotFoundError:
         raise ConfigError(f"config file not found: {path}") from None
     except (OSError, UnicodeDecodeError) as err:
