@@ -129,6 +129,28 @@ def test_resume_skips_finished_and_redoes_the_cut_one(tmp_path, config, resource
     assert len(kept) == 1 and EpisodeReader(kept[0]).complete  # what the cut log had is kept
 
 
+def test_resume_keeps_a_damaged_logs_bytes_beside_what_it_recovered(tmp_path, config, resources, run_dir):
+    """A finished log with a damaged chunk is recorded again; its recovery drops that chunk, so
+    the original bytes are kept too (`.broken-0.raw`), not deleted."""
+    from ballpit.log import integrity
+
+    out = tmp_path / "eval"
+    shutil.copytree(run_dir, out)
+    path = sorted((out / "episodes").glob("*.mcap"))[0]
+    chunk = max((u for u in integrity.scan(path).units if u.kind == "chunk"), key=lambda u: u.end - u.start)
+    data = bytearray(path.read_bytes())
+    middle = (chunk.start + chunk.end) // 2
+    data[middle:middle + 64] = np.random.default_rng(0).bytes(64)
+    path.write_bytes(bytes(data))
+    assert not finished(path)
+    record_run(out, config, eval_specs("mug", 2, seed=3), progress=False, resources=resources)
+    assert finished(path)
+    raw = path.with_name(f"{path.stem}.broken-0.raw")
+    assert raw.read_bytes() == bytes(data)  # the damaged original, byte for byte
+    recovered = EpisodeReader(path.with_name(f"{path.stem}.broken-0.mcap"))
+    assert recovered.complete and recovered.recovered["state"] == "damaged"
+
+
 def test_a_run_dir_refuses_another_config(tmp_path, config, resources, run_dir):
     from ballpit.errors import UserError
 

@@ -5,6 +5,7 @@
                             (the same episodes, or more of them: `plan_run`)
       episodes/<id>.mcap    one log per episode
       episodes/<id>.broken-<k>.mcap   what an interrupted episode had left, recovered and kept
+      episodes/<id>.broken-<k>.raw    a damaged log's original bytes (or a log with no readable header)
       index.parquet         one row per finished episode: card, outcome, stage times
 
 Started again after an interruption, a run skips every episode whose log is complete, recovers
@@ -225,16 +226,23 @@ def finished(path: Path) -> bool:
 
 
 def set_aside(path: Path) -> Path:
-    """Keep what an interrupted episode wrote: recovered into a valid file beside it."""
+    """Keep what an interrupted or damaged episode wrote: recovered into a valid file beside it
+    (`<id>.broken-<k>.mcap`). The original bytes are kept too (`<id>.broken-<k>.raw`) unless the
+    recovered file holds all of them that can be framed (a log merely cut short): a damaged
+    log's recovery drops the chunks whose CRC fails, and those bytes are the user's, not ours to
+    delete."""
     k = 0
-    while (kept := path.with_name(f"{path.stem}.broken-{k}.mcap")).exists():
+    while (kept := path.with_name(f"{path.stem}.broken-{k}.mcap")).exists() or kept.with_suffix(".raw").exists():
         k += 1
     try:
-        recover(path, kept)
+        report = recover(path, kept)
     except UserError:
         os.replace(path, kept.with_suffix(".raw"))  # not even a readable header: keep the bytes
     else:
-        path.unlink()
+        if report.dropped:
+            os.replace(path, kept.with_suffix(".raw"))
+        else:
+            path.unlink()
     return kept
 
 
