@@ -80,6 +80,9 @@ def _format_error(err: ValidationError) -> str:
     if kind == "model_type":
         return f"config key '{key}' is a section, not a value: set its keys ({key}.NAME=VALUE)"
     given = first.get("input")
+    if kind in ("tuple_type", "list_type") and isinstance(given, dict) and given and all(str(k).isdigit() for k in given):
+        return (f"config key '{key}' is a list: its items cannot be set by index ({key}.{next(iter(given))}...); "
+                f"give the whole list ({key}=[...])")
     given_text = f" (got {_shortened(repr(given))})" if not isinstance(given, dict) else ""
     return f"config key '{key}': {first['msg'].lower()}{given_text}"
 

@@ -302,6 +302,8 @@ def test_rerun_and_resim_refuse_a_missing_file_before_loading_models(tmp_path, c
 
 @pytest.mark.parametrize("override,message", [
     ("world=3", "config key 'world' is a section, not a value"),
+    ("world.ball_pit_size.0=0.4", "config key 'world.ball_pit_size' is a list: its items cannot be set by index"),
+    ("cameras.cameras.0.width=640", "give the whole list (cameras.cameras=[...])"),
     ("world.num_balls=true", "config key 'world.num_balls': value error, a boolean is not a number"),
     ("world.container_position=[true,0,0]", "a boolean is not a number"),
     ("grasping.weights=/nonexistent/w.safetensors", "grasping.weights: no weights file at"),
@@ -311,6 +313,24 @@ def test_rerun_and_resim_refuse_a_missing_file_before_loading_models(tmp_path, c
 ])
 def test_config_show_refuses_bad_values_and_missing_files(cli, override, message):
     refused(cli("config", "show", *override.split()), message)
+
+
+@pytest.mark.parametrize("override,message", [
+    ("perception.device=quantum", "config key 'perception.device': value error, not a device torch runs models on"),
+    ("perception.device=cuda:x", "not a device torch runs models on"),
+    ("perception.prompts={mug: ' ', bowl: a bowl}", "the prompt of 'mug' is empty"),
+])
+def test_perception_device_and_prompts_are_checked(cli, override, message):
+    refused(cli("config", "show", override), message)
+
+
+def test_a_device_this_machine_lacks_is_refused_before_anything_runs(cli, tmp_path):
+    """cuda:999: no machine has a thousand accelerators, so this holds with or without a GPU."""
+    model = tmp_path / "model"
+    model.mkdir()
+    (model / "config.json").write_text("{}")
+    refused(cli("config", "show", "perception.backend=grounded_sam", f"perception.detector={model}", f"perception.segmenter={model}",
+                "perception.device=cuda:999"), "perception.device: cuda:999 is not usable on this machine", "perception.device=cpu")
 
 
 def test_files_of_the_wrong_kind_are_named(cli, recorded, tmp_path):

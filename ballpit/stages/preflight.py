@@ -79,6 +79,22 @@ def check_files(config: Config) -> None:
     if config.perception.backend == "grounded_sam":
         for key, name in (("detector", config.perception.detector), ("segmenter", config.perception.segmenter)):
             _check_model(f"perception.{key}", name, config.perception.allow_download)
+        _check_device(config.perception.device)
+
+
+def _check_device(device: str) -> None:
+    """The grounded_sam models' device is one this machine has: an empty tensor is made on it
+    (torch is imported: the stage imports it anyway)."""
+    if device.partition(":")[0] == "cpu":
+        return
+    import torch
+
+    try:
+        torch.empty(0, device=device)
+    except (RuntimeError, AssertionError, ValueError) as err:
+        why = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise ConfigError(f"perception.device: {device} is not usable on this machine ({why[:80]}); "
+                          "perception.device=cpu runs anywhere") from None
 
 
 def _check_model(key: str, name: str, allow_download: bool) -> None:

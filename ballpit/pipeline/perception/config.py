@@ -4,9 +4,10 @@ The flat keys are shared by every backend (the paper's thresholds and outlier re
 the cloud handed to grasping); `geometric` holds the depth-only segmenter's workspace prior.
 """
 
+import re
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, field_validator
 
 from ballpit.configbase import Section
 from ballpit.errors import ConfigError
@@ -18,6 +19,9 @@ DEFAULT_PROMPTS = {
 }
 
 Vec3 = tuple[float, float, float]
+
+# The device strings torch takes for the grounded_sam models: a kind, and for an accelerator an index.
+_DEVICE = re.compile(r"(cpu|cuda|mps|xpu)(:\d+)?")
 
 
 class GeometricConfig(Section):
@@ -88,6 +92,21 @@ class PerceptionConfig(Section):
     min_points: int = Field(100, ge=1)
     num_points: int = Field(2048, ge=16)
     geometric: GeometricConfig = Field(default_factory=GeometricConfig)
+
+    @field_validator("device")
+    @classmethod
+    def _a_torch_device(cls, device: str) -> str:
+        if not _DEVICE.fullmatch(device):
+            raise ValueError("not a device torch runs models on: cpu, cuda, mps or xpu, an accelerator's index after a colon (cuda:1)")
+        return device
+
+    @field_validator("prompts")
+    @classmethod
+    def _prompts_say_something(cls, prompts: dict[str, str]) -> dict[str, str]:
+        empty = [name for name, text in prompts.items() if not text.strip()]
+        if empty:
+            raise ValueError(f"the prompt of {', '.join(map(repr, empty))} is empty: the detector would find nothing to look for")
+        return prompts
 
     def prompt(self, object_class: str) -> str:
         """The text prompt of `object_class`."""
