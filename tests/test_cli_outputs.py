@@ -249,6 +249,8 @@ def test_damaged_training_data_is_named(cli, shapes, tmp_path):
     refused(cli("train", "lndf", "--data", data, "--out", tmp_path / "t", "--steps", "1"), shard.name, "not a readable shard")
     (data / "manifest.json").write_text("{not json")
     refused(cli("train", "lndf", "--data", data, "--out", tmp_path / "t2", "--steps", "1"), "manifest.json: not valid JSON")
+    (data / "manifest.json").write_text("[1, 2]")
+    refused(cli("train", "lndf", "--data", data, "--out", tmp_path / "t2", "--steps", "1"), "manifest.json holds list JSON, not the object")
     for s in data.glob("shard-*.npz"):
         s.unlink()
     (data / "manifest.json").write_text((shapes / "manifest.json").read_text())

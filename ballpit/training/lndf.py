@@ -291,11 +291,14 @@ def recipe_of(
 def _manifest(path: Path) -> Any:
     if not path.exists():
         return None
+    again = f"build the data set again with `ballpit datasets shapes --out {path.parent}`"
     try:
-        return json.loads(path.read_text())
+        manifest = json.loads(path.read_text())
     except (UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise UserError(f"{path}: not valid JSON ({err}); build the data set again with "
-                        f"`ballpit datasets shapes --out {path.parent}`") from None
+        raise UserError(f"{path}: not valid JSON ({err}); {again}") from None
+    if not isinstance(manifest, dict):
+        raise UserError(f"{path} holds {type(manifest).__name__} JSON, not the object of a data set's manifest; {again}")
+    return manifest
 
 
 
