@@ -465,6 +465,26 @@ def test_a_take_that_lacks_an_episode_is_refused_before_anything_runs(source, re
     assert not out.exists()
 
 
+def test_a_take_whose_episode_has_no_result_of_the_stage_is_refused_before_anything_runs(source, resources, tmp_path, monkeypatch):
+    """The take's episode is there, but its perception raised (a failed stage is a result, and is
+    taken as one; a stage that raised left none): there is nothing to take, and the what-if says
+    so before it writes anything."""
+    def broken(**_):
+        raise RuntimeError("a bug in the stage")
+
+    take = tmp_path / "take"
+    mug = eval_specs("mug", 1, seed=3)
+    with monkeypatch.context() as patch:
+        patch.setitem(stage_table.STAGES, "perception", dataclasses.replace(stage_table.STAGES["perception"], function=broken))
+        record_run(take, Config().override(ORACLES), mug, progress=False, resources=resources)
+    assert EpisodeReader(take / "episodes" / f"{mug[0].episode_id}.mcap").last(topics.stage("perception")).status == "error"
+    out = tmp_path / "wi"
+    with pytest.raises(UserError, match=f"--perception-from {take}: .*{mug[0].episode_id}.mcap has no perception result to take"):
+        whatif_run(source, [], out, Selection("episodes", (mug[0].episode_id,)), takes={"perception": take},
+                   resources=resources, progress=False)
+    assert not out.exists()
+
+
 def test_resim_refuses_a_grasp_from_another_episodes_log(source, resources, tmp_path):
     from ballpit.replay.resim import resim
 
