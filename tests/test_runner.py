@@ -160,6 +160,31 @@ def test_a_run_dir_refuses_another_config(tmp_path, config, resources, run_dir):
         record_run(out, config.override(["world.num_balls=2"]), eval_specs("mug", 2, seed=3), progress=False, resources=resources)
 
 
+def test_a_run_made_before_a_config_key_existed_resumes_unless_the_key_changes_what_it_did(tmp_path, config, resources, run_dir):
+    """A key this version added with a default that does what the run did (perception.device, as
+    if the run predated it) does not stop the run resuming; one whose default differs from what
+    the run ran with (`RECORDED_BEFORE`: kinematics.hanging_pour_lead was the common lead) does,
+    naming it."""
+    import json
+
+    from ballpit.errors import UserError
+
+    for key, refusal in ((("perception", "device"), None),
+                         (("kinematics", "hanging_pour_lead"), "kinematics.hanging_pour_lead: None -> 0.04")):
+        out = tmp_path / key[-1]
+        shutil.copytree(run_dir, out)
+        record = json.loads((out / "run.json").read_text())
+        del record["config"][key[0]][key[1]]
+        (out / "run.json").write_text(json.dumps(record))
+        specs = eval_specs("mug", 2, seed=3)
+        if refusal is None:
+            index = record_run(out, config, specs, progress=False, resources=resources)
+            assert len(index) == 2 and key[1] in json.loads((out / "run.json").read_text())["config"][key[0]]
+        else:
+            with pytest.raises(UserError, match=refusal):
+                record_run(out, config, specs, progress=False, resources=resources)
+
+
 def _basket_cloud(arch: bool) -> np.ndarray:
     """Points on a 14 x 10 x 8 cm open box at (0.5, 0, 0), with (or without) a 2 cm wide arch
     rising 9 cm over its opening along y, turned 0.5 rad about the vertical."""

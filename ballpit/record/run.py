@@ -26,7 +26,7 @@ import numpy as np
 import pandas as pd
 from tqdm import tqdm
 
-from ballpit.config import Config, as_recorded
+from ballpit.config import Config, as_recorded, build_config
 from ballpit.datasets.splits import SPLIT_CLASSES, SPLIT_SEEDS
 from ballpit.errors import SceneError, UserError
 from ballpit.log import topics
@@ -64,6 +64,17 @@ def _config_difference(old: dict, new: dict, limit: int = 3) -> str:
     shown = "; ".join(f"{key.rstrip('.')}: {short(a.get(key, '(unset)'))} -> {short(b.get(key, '(unset)'))}"
                       for key in keys[:limit])
     return shown + (f"; and {len(keys) - limit} more" if len(keys) > limit else "")
+
+
+def _as_config_now(recorded: dict) -> dict:
+    """A run's recorded config (`read_run_record`: keys of `RECORDED_BEFORE` filled in) with the
+    keys this version added since at their defaults, which by `RECORDED_BEFORE`'s rule do what
+    the run did without them: so a run this version has a new key for still resumes. One this
+    version cannot read (a key it no longer has) is compared as it was recorded."""
+    try:
+        return json.loads(build_config(recorded).to_json())
+    except UserError:
+        return recorded
 
 
 def eval_specs(object_class: str, episodes: int, seed: int, kind: str = "eval", split: str = "eval") -> list[EpisodeSpec]:
@@ -172,8 +183,8 @@ def plan_run(out: Path, config: Config, specs: list[EpisodeSpec], extra: dict | 
     if not _has_logs(out):
         return RunPlan(list(specs), len(specs), 0)
     new = json.loads(config.to_json())
-    if old["config"] != new:
-        raise UserError(f"{out} holds a run with another config ({_config_difference(old['config'], new)}): "
+    if _as_config_now(old["config"]) != new:
+        raise UserError(f"{out} holds a run with another config ({_config_difference(_as_config_now(old['config']), new)}): "
                         "choose another --out, or resume it with the config it was made with")
     changed = [key for key, value in (extra or {}).items() if old.get(key) != value]
     if changed:
