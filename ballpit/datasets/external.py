@@ -5,7 +5,8 @@ Meshes as scanned and modelled data sets store them are rarely what a simulator 
 are single surfaces with no thickness, open tops, normals any way round, duplicate and internal
 faces, y up, sometimes millimetres. `load_external`:
 
-1. reads the mesh (a URDF's first visual mesh, with its scale), turns it by `upright_rpy_deg`
+1. reads the mesh (a URDF's visual mesh, with its scale and its origin's turn; a URDF of several
+   visual meshes is refused), turns it by `upright_rpy_deg`
    (roll, pitch, yaw about the fixed x, y, z axes, in that order) and scales it by `scale`;
 2. refuses, in one line, a mesh with non-finite coordinates, one whose size says it is not in
    metres (`check_size`) and one that can enclose nothing (`check_solid`: a few faces, or flat);
@@ -60,7 +61,10 @@ DECOMPOSITIONS = ("coacd", "vhacd")
 CACHE_VERSION = "2"
 # Accepted sizes (m) of a mesh's largest extent once scaled: a container a robot can grasp.
 MIN_SIZE, MAX_SIZE = 0.02, 1.0
-# The cavity's voxels: the largest extent over this many, within these bounds (m).
+# The cavity's voxels: the largest extent over this many, within these bounds (m); a mesh
+# bigger than CAVITY_VOXELS times the upper bound (36 cm) gets CAVITY_VOXELS along its largest
+# extent, coarser voxels: at 3 mm a 99 cm bucket's grid held 36 million cells and its ray casts
+# ran for minutes (session 25's mesh audit).
 CAVITY_VOXELS, CAVITY_VOXEL_RANGE = 120, (0.0015, 0.003)
 # Up-axis detection compares cavities on a coarser grid.
 DETECT_VOXELS = 40
@@ -87,16 +91,39 @@ class ExternalMeshError(UserError):
     """A mesh or URDF that cannot be used as a container."""
 
 
-def _urdf_mesh(path: Path) -> tuple[Path, np.ndarray]:
-    """The first visual mesh of a URDF and its `scale` attribute."""
+@dataclass(frozen=True)
+class UrdfMesh:
+    """The visual mesh a URDF names: its file, its `scale` and the rotation of its `<origin>`
+    (rpy; the origin's xyz moves it, which the centring of step 4 undoes)."""
+
+    path: Path
+    scale: np.ndarray
+    rotation: Rotation
+
+
+def _urdf_mesh(path: Path) -> UrdfMesh:
+    """The visual mesh of a URDF of one link with one visual mesh; a URDF with more is refused
+    (ballpit makes one rigid container of one mesh: reading the first alone built another
+    container without a word)."""
     try:
         root = ET.parse(path).getroot()
     except (OSError, ET.ParseError) as err:
         raise ExternalMeshError(f"cannot read URDF {path}: {err}") from None
-    mesh = root.find(".//visual/geometry/mesh")
-    if mesh is None or "filename" not in mesh.attrib:
+    found = [(link.get("name", "?"), visual) for link in root.iter("link") for visual in link.findall("visual")
+             if visual.find("geometry/mesh") is not None]
+    if not found:
         raise ExternalMeshError(f"URDF {path} has no visual mesh")
-    filename = mesh.attrib["filename"].removeprefix("package://")
+    if len(found) > 1:
+        links = list(dict.fromkeys(name for name, _ in found))
+        where = f"in {len(links)} links ({', '.join(links[:4])})" if len(links) > 1 else f"in link {links[0]!r}"
+        raise ExternalMeshError(f"URDF {path} has {len(found)} visual meshes {where}: a container is one rigid mesh; "
+                                "merge them into one OBJ or STL file and give that (or a URDF naming it)")
+    visual = found[0][1]
+    mesh = visual.find("geometry/mesh")
+    assert mesh is not None
+    filename = mesh.attrib.get("filename", "").strip()
+    if not filename:
+        raise ExternalMeshError(f"URDF {path}: its visual mesh has no filename")
     try:
         scale = np.array([float(v) for v in mesh.attrib.get("scale", "1 1 1").split()])
     except ValueError:
@@ -106,7 +133,34 @@ def _urdf_mesh(path: Path) -> tuple[Path, np.ndarray]:
     if scale.shape != (3,) or not np.isfinite(scale).all():
         raise ExternalMeshError(f"URDF {path}: its mesh's scale {mesh.attrib.get('scale')!r} is not one or three "
                                 "finite numbers")
-    return path.parent / filename, scale
+    origin = visual.find("origin")
+    try:
+        rpy = [float(v) for v in (origin.get("rpy", "0 0 0") if origin is not None else "0 0 0").split()]
+    except ValueError:
+        rpy = []
+    if len(rpy) != 3 or not np.isfinite(rpy).all():
+        raise ExternalMeshError(f"URDF {path}: its visual origin's rpy {origin.get('rpy') if origin is not None else ''!r} "
+                                "is not three finite numbers")
+    return UrdfMesh(_urdf_file(path, filename), scale, Rotation.from_euler("xyz", rpy))
+
+
+def _urdf_file(urdf: Path, filename: str) -> Path:
+    """Where a URDF's mesh `filename` is: relative to the URDF's folder, a `file://` URI, or a
+    `package://NAME/...` URI, looked for in the URDF's folder (as before), in the folder named
+    NAME above it (a ROS package: NAME/urdf/x.urdf naming package://NAME/meshes/x.obj) and
+    beside the URDF without NAME. The first that exists; else the first, for the message."""
+    if filename.startswith("file://"):
+        return Path(filename.removeprefix("file://"))
+    if not filename.startswith("package://"):
+        return urdf.parent / filename
+    rest = filename.removeprefix("package://")
+    package, _, inside = rest.partition("/")
+    candidates = [urdf.parent / rest]
+    candidates += [folder / inside for folder in urdf.resolve().parent.parents if folder.name == package]
+    if urdf.resolve().parent.name == package:
+        candidates.append(urdf.resolve().parent / inside)
+    candidates.append(urdf.parent / inside)
+    return next((c for c in candidates if c.is_file()), candidates[0])
 
 
 def mesh_file_sha256(path: str | Path) -> str:
@@ -116,7 +170,7 @@ def mesh_file_sha256(path: str | Path) -> str:
     path = Path(path)
     h = hashlib.sha256(path.read_bytes())
     if path.suffix.lower() == ".urdf":
-        h.update(_urdf_mesh(path)[0].read_bytes())
+        h.update(_urdf_mesh(path).path.read_bytes())
     return h.hexdigest()
 
 
@@ -127,7 +181,11 @@ def _read_mesh(path: Path) -> trimesh.Trimesh:
         if b"\x00" in head:  # trimesh reads any OBJ lines it finds, e.g. inside a renamed MCAP's attachment
             raise ExternalMeshError(f"{path} is not a text OBJ file (it holds binary data)")
     try:
-        mesh = trimesh.load(path, force="mesh", process=False)
+        text = _obj_rewritten(path) if path.suffix.lower() == ".obj" and path.is_file() else None
+        if text is None:
+            mesh = trimesh.load(path, force="mesh", process=False)
+        else:
+            mesh = trimesh.load(io.BytesIO(text.encode()), file_type="obj", force="mesh", process=False)
         faces = np.asarray(mesh.faces) if isinstance(mesh, trimesh.Trimesh) else np.zeros((0, 3), dtype=np.int64)
         count = len(mesh.vertices) if isinstance(mesh, trimesh.Trimesh) else 0
     # A damaged or hand-edited file can fail anywhere in trimesh's parsers (a face naming a
@@ -135,7 +193,12 @@ def _read_mesh(path: Path) -> trimesh.Trimesh:
     except Exception as err:  # noqa: BLE001
         raise ExternalMeshError(f"cannot read mesh {path}: {type(err).__name__}: {err}") from None
     if len(faces) == 0:
-        raise ExternalMeshError(f"{path} holds no triangles")
+        raise ExternalMeshError(f"{path} holds no triangles that can be read (an empty, cut or damaged file, or one "
+                                "of vertices or lines only)")
+    width = np.asarray(mesh.vertices).shape[1] if np.asarray(mesh.vertices).ndim == 2 else 0
+    if width != 3:
+        raise ExternalMeshError(f"{path}: its vertices are read with {width} coordinates, not 3 (x, y, z): "
+                                "a vertex line with too few numbers?")
     if faces.min() < 0 or faces.max() >= count:
         raise ExternalMeshError(f"{path}: a face names vertex {int(faces.max()) + 1} of a file with {count} vertices")
     # Before anything computes with them: NaN sizes, and numpy's warnings, would follow.
@@ -147,26 +210,75 @@ def _read_mesh(path: Path) -> trimesh.Trimesh:
     return mesh
 
 
+_BOM = b"\xef\xbb\xbf"
+
+
+def _obj_rewritten(path: Path) -> str | None:
+    """The text of an OBJ file that trimesh would misread as it is, put right; None for one it
+    reads as the file says (most: it is then read from the file, as before).
+
+    Two things it misreads: a UTF-8 byte-order mark before the first line (the line is lost,
+    and a face then names a vertex that is not there), and relative (negative) indices, which
+    OBJ resolves against the vertices defined so far and trimesh against the file's end (two
+    objects' faces then both name the last object's vertices, silently). Indices are made
+    absolute; nothing else changes."""
+    data = path.read_bytes()
+    bom = data.startswith(_BOM)
+    text = data[len(_BOM):].decode("utf-8", errors="replace") if bom else data.decode("utf-8", errors="replace")
+    lines = text.splitlines()
+    relative = any(line.lstrip().startswith("f ") and " -" in line.replace("\t", " ") for line in lines)
+    if not bom and not relative:
+        return None
+    if relative:
+        counts = {"v": 0, "vt": 0, "vn": 0}
+        for i, line in enumerate(lines):
+            words = line.split()
+            if not words:
+                continue
+            if words[0] in counts:
+                counts[words[0]] += 1
+            elif words[0] == "f":
+                lines[i] = " ".join(["f", *(_absolute(word, counts) for word in words[1:])])
+    return "\n".join(lines) + "\n"
+
+
+def _absolute(corner: str, counts: dict[str, int]) -> str:
+    """One face corner `v[/vt[/vn]]` with its negative indices made absolute (1-based)."""
+    parts = corner.split("/")
+    for k, (part, kind) in enumerate(zip(parts, ("v", "vt", "vn"))):
+        if part.startswith("-") and part[1:].isdigit():
+            parts[k] = str(counts[kind] + int(part) + 1)
+    return "/".join(parts)
+
+
 def read_turned(path: str | Path, scale: float = 1.0, upright_rpy_deg=(0.0, 0.0, 0.0)) -> trimesh.Trimesh:
     """The mesh of an OBJ, STL or URDF file turned by `upright_rpy_deg` and scaled (steps 1-2 of
     the module docstring), its faces as the file has them."""
     path = Path(path)
-    file_scale = np.ones(3)
+    urdf = None
     if path.suffix.lower() == ".urdf":
-        path, file_scale = _urdf_mesh(path)
+        urdf = _urdf_mesh(path)
+        if urdf.path.suffix.lower() not in MESH_SUFFIXES:
+            raise ExternalMeshError(f"URDF {path}: its mesh {urdf.path} is not an OBJ or STL file")
+        if not urdf.path.is_file():
+            raise ExternalMeshError(f"URDF {path}: its mesh {urdf.path} is not a file")
+        path = urdf.path
     if path.suffix.lower() not in MESH_SUFFIXES:
         raise ExternalMeshError(f"{path}: expected an OBJ, STL or URDF file")
     mesh = _read_mesh(path)
-    vertices = np.asarray(mesh.vertices, dtype=np.float64) * file_scale
+    vertices = np.asarray(mesh.vertices, dtype=np.float64)
+    if urdf is not None:
+        vertices = urdf.rotation.apply(vertices * urdf.scale)
     vertices = Rotation.from_euler("xyz", upright_rpy_deg, degrees=True).apply(vertices) * scale
-    check_size(path, vertices, scale)
+    check_size(path, vertices, scale, urdf.scale if urdf is not None else None)
     check_solid(path, vertices, np.asarray(mesh.faces))
     return trimesh.Trimesh(vertices, np.asarray(mesh.faces), process=False)
 
 
-def check_size(path: Path, vertices: np.ndarray, scale: float) -> None:
+def check_size(path: Path, vertices: np.ndarray, scale: float, urdf_scale: np.ndarray | None = None) -> None:
     """Refuse a mesh whose largest extent is not that of a graspable container (MIN_SIZE to
-    MAX_SIZE metres), naming the scale that would make it one."""
+    MAX_SIZE metres), naming the scale that would make it one (and the URDF's, when it has one
+    that is not 1)."""
     size = float(np.ptp(vertices, axis=0).max())
     if MIN_SIZE <= size <= MAX_SIZE:
         return
@@ -174,7 +286,10 @@ def check_size(path: Path, vertices: np.ndarray, scale: float) -> None:
     fits = [(name, factor) for name, factor in units.items() if 0.05 <= size * factor <= 0.5]
     hint = f"its units look like {fits[0][0]}: try world.object_scale={scale * fits[0][1]:g}" if fits else \
         "set world.object_scale so that it is a few centimetres to a metre across"
-    raise ExternalMeshError(f"{path} is {size:.4g} m across at world.object_scale={scale:g}; {hint}")
+    also = ""
+    if urdf_scale is not None and not np.allclose(urdf_scale, 1.0):
+        also = f" and the URDF's scale {' '.join(f'{v:g}' for v in urdf_scale)}"
+    raise ExternalMeshError(f"{path} is {size:.4g} m across at world.object_scale={scale:g}{also}; {hint}")
 
 
 def check_solid(path: Path, vertices: np.ndarray, faces: np.ndarray) -> None:
@@ -297,8 +412,18 @@ def _split(values: np.ndarray, sizes: np.ndarray) -> list[np.ndarray]:
 
 
 def cavity_voxel(mesh: trimesh.Trimesh) -> float:
+    """The cavity grid's voxel (m) for `mesh`: `CAVITY_VOXEL_RANGE` bounds it, but never more
+    than `CAVITY_VOXELS` cells along the largest extent."""
     lo, hi = CAVITY_VOXEL_RANGE
-    return float(np.clip(float(np.ptp(mesh.vertices, axis=0).max()) / CAVITY_VOXELS, lo, hi))
+    size = float(np.ptp(mesh.vertices, axis=0).max())
+    return float(max(np.clip(size / CAVITY_VOXELS, lo, hi), size / CAVITY_VOXELS))
+
+
+def _voxel_setting(mesh: trimesh.Trimesh) -> tuple[str, ...]:
+    """The cache key's part for a voxel above `CAVITY_VOXEL_RANGE`'s bound (none below it, so
+    that what was cached before the bound was lifted keeps its key)."""
+    voxel = cavity_voxel(mesh)
+    return (f"cavity voxel={voxel:.9g}",) if voxel > CAVITY_VOXEL_RANGE[1] else ()
 
 
 def decompose(mesh: trimesh.Trimesh, method: str = "coacd", *, coacd_threshold: float = 0.05,
@@ -309,7 +434,7 @@ def decompose(mesh: trimesh.Trimesh, method: str = "coacd", *, coacd_threshold: 
         raise ExternalMeshError(f"world.decomposition: {method!r} is none of {', '.join(DECOMPOSITIONS)}")
     setting = (f"coacd threshold={coacd_threshold:g} {sorted(COACD_SEARCH.items())}" if method == "coacd"
                else f"vhacd resolution={vhacd_resolution}")
-    out = (Path(cache_dir) if cache_dir else default_cache_dir()) / "external" / f"{_mesh_key(mesh, setting)}.npz"
+    out = (Path(cache_dir) if cache_dir else default_cache_dir()) / "external" / f"{_mesh_key(mesh, setting, *_voxel_setting(mesh))}.npz"
     if out.exists():
         data = np.load(out)
         pieces = [shapes.ConvexPiece(v, h, f) for v, h, f in zip(

@@ -1,0 +1,164 @@
+"""What an adversarial mesh audit (session 25) found in reading a container a user brings: OBJ
+files trimesh misreads (a byte-order mark, relative indices, a vertex line short of a number),
+URDFs read as another container (two visual meshes, the first taken; an origin's turn ignored;
+`file://` and ROS `package://` paths not found) or refused naming the wrong problem, and a big
+mesh whose cavity grid took minutes."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+from scipy.spatial.transform import Rotation
+from test_external import open_cup
+
+from ballpit.datasets import external
+from ballpit.datasets.external import ExternalMeshError, read_turned
+
+from conftest import refused
+
+
+@pytest.fixture(scope="module")
+def cup_text() -> str:
+    return trimesh.exchange.obj.export_obj(open_cup(0.04, 0.08, segments=12), include_normals=False,
+                                           include_texture=False)
+
+
+@pytest.fixture(scope="module")
+def cup(tmp_path_factory, cup_text) -> Path:
+    path = tmp_path_factory.mktemp("meshes") / "cup.obj"
+    path.write_text(cup_text)
+    return path
+
+
+def _same_mesh(a: trimesh.Trimesh, b: trimesh.Trimesh) -> bool:
+    return np.array_equal(a.vertices, b.vertices) and np.array_equal(a.faces, b.faces)
+
+
+def _relative(text: str) -> str:
+    """`text` (an OBJ of `v` and `f` lines) with every face's indices relative to its line."""
+    out, seen = [], 0
+    for line in text.splitlines():
+        words = line.split()
+        if words and words[0] == "v":
+            seen += 1
+        if words and words[0] == "f":
+            line = "f " + " ".join(str(int(w.split("/")[0]) - seen - 1) for w in words[1:])
+        out.append(line)
+    return "\n".join(out) + "\n"
+
+
+def test_a_byte_order_mark_is_read_past(cup, cup_text, tmp_path):
+    """The mark hid the first vertex, and a face then named one that was not there."""
+    marked = tmp_path / "bom.obj"
+    plain = "".join(line + "\n" for line in cup_text.splitlines() if not line.startswith("#"))
+    assert plain.startswith("v ")  # the mark right before the first vertex, as the audit's file had it
+    marked.write_bytes(b"\xef\xbb\xbf" + plain.encode())
+    assert _same_mesh(read_turned(marked), read_turned(cup))
+
+
+def test_relative_indices_name_the_vertices_defined_so_far(cup, cup_text, tmp_path):
+    """OBJ's -1 is the last vertex defined before the face; trimesh took the file's last. One cup
+    became one triangle 384 times over ("is flat"), two cups in one file became the second twice."""
+    one = tmp_path / "relative.obj"
+    one.write_text(_relative(cup_text))
+    assert _same_mesh(read_turned(one), read_turned(cup))
+    moved = "\n".join(f"v {float(x) + 0.15} {y} {z}" if line.startswith("v ") else line
+                      for line in cup_text.splitlines() for _, x, y, z in [(line.split() + ["0"] * 4)[:4]])
+    two = tmp_path / "two.obj"
+    two.write_text(_relative(cup_text) + _relative(moved))
+    mesh = read_turned(two)
+    single = read_turned(cup)
+    assert len(mesh.faces) == 2 * len(single.faces) and len(np.unique(mesh.faces)) == 2 * len(single.vertices)
+    assert np.ptp(mesh.vertices[:, 0]) == pytest.approx(np.ptp(single.vertices[:, 0]) + 0.15)
+
+
+def test_a_vertex_line_short_of_a_number_is_refused_not_an_internal_error(cli, cup_text, tmp_path):
+    lines = cup_text.splitlines()
+    first = next(i for i, line in enumerate(lines) if line.startswith("v "))
+    lines[first] = "v 0.04 0.05"
+    bad = tmp_path / "short.obj"
+    bad.write_text("\n".join(lines) + "\n")
+    refused(cli("datasets", "inspect", bad), f"{bad}: its vertices are read with 2 coordinates, not 3")
+
+
+def _urdf(path: Path, *visuals: str, links: int = 1) -> Path:
+    body = "".join(f'<link name="l{i}">{"".join(visuals) if i == 0 else visuals[-1]}</link>' for i in range(links))
+    path.write_text(f'<robot name="cup">{body}</robot>')
+    return path
+
+
+def _visual(filename: str, rpy: str = "0 0 0") -> str:
+    return f'<visual><origin xyz="0.1 0 0" rpy="{rpy}"/><geometry><mesh filename="{filename}"/></geometry></visual>'
+
+
+def test_a_urdf_of_several_visual_meshes_is_refused_naming_them(cli, cup, tmp_path):
+    """The first was read alone, without a word (a handle then had no cavity)."""
+    two_links = _urdf(tmp_path / "links.urdf", _visual(str(cup)), links=2)
+    refused(cli("datasets", "inspect", two_links), "has 2 visual meshes in 2 links (l0, l1): a container is one rigid mesh")
+    one_link = _urdf(tmp_path / "visuals.urdf", _visual(str(cup)), _visual(str(cup)))
+    refused(cli("datasets", "inspect", one_link), "has 2 visual meshes in link 'l0'")
+
+
+def test_a_urdf_visual_origin_turns_its_mesh(cup, tmp_path):
+    turned = read_turned(_urdf(tmp_path / "turned.urdf", _visual(str(cup), rpy="1.5707963 0 0")))
+    expected = Rotation.from_euler("xyz", [1.5707963, 0, 0]).apply(read_turned(cup).vertices)
+    np.testing.assert_allclose(turned.vertices, expected, atol=1e-12)
+    assert _same_mesh(read_turned(_urdf(tmp_path / "plain.urdf", _visual(str(cup)))), read_turned(cup))
+
+
+def test_urdf_mesh_paths_a_user_writes_are_found(cup, tmp_path):
+    """`file://` URIs, and `package://` in a ROS package's layout (NAME/urdf/x.urdf naming
+    package://NAME/meshes/x.obj), were looked for in the wrong place."""
+    expected = read_turned(cup)
+    assert _same_mesh(read_turned(_urdf(tmp_path / "uri.urdf", _visual(f"file://{cup}"))), expected)
+    package = tmp_path / "cup_description"
+    (package / "urdf").mkdir(parents=True)
+    (package / "meshes").mkdir()
+    (package / "meshes" / "cup.obj").write_bytes(cup.read_bytes())
+    ros = _urdf(package / "urdf" / "cup.urdf", _visual("package://cup_description/meshes/cup.obj"))
+    assert _same_mesh(read_turned(ros), expected)
+    beside = _urdf(package / "beside.urdf", _visual("package://other_name/meshes/cup.obj"))
+    assert _same_mesh(read_turned(beside), expected)  # beside the URDF without the package's name
+
+
+@pytest.mark.parametrize("filename,message", [
+    ("", "its visual mesh has no filename"),
+    ("missing.obj", "its mesh {dir}/missing.obj is not a file"),
+    ("other.urdf", "its mesh {dir}/other.urdf is not an OBJ or STL file"),
+])
+def test_a_urdf_whose_mesh_is_wrong_is_refused_naming_what_is_wrong(cli, tmp_path, filename, message):
+    urdf = _urdf(tmp_path / "cup.urdf", _visual(filename))
+    refused(cli("datasets", "inspect", urdf), message.format(dir=tmp_path))
+
+
+def test_a_size_refusal_names_the_urdfs_scale(cup, tmp_path):
+    urdf = tmp_path / "tiny.urdf"
+    urdf.write_text(f'<robot name="c"><link name="b"><visual><geometry><mesh filename="{cup}" scale="0.01 0.01 0.01"/>'
+                    "</geometry></visual></link></robot>")
+    with pytest.raises(ExternalMeshError, match="at world.object_scale=1 and the URDF's scale 0.01 0.01 0.01"):
+        read_turned(urdf)
+
+
+def test_a_big_meshs_cavity_grid_has_at_most_120_cells_along_it_and_a_small_ones_is_as_it_was():
+    """At 3 mm a 99 cm bucket's grid held 36 million cells and its ray casts ran for minutes.
+    Up to 36 cm nothing changes, the decomposition cache's key included."""
+    def box(size: float) -> trimesh.Trimesh:
+        return trimesh.creation.box(extents=(size, size * 0.8, size * 0.5))
+
+    assert external.cavity_voxel(box(0.99)) == pytest.approx(0.99 / 120)
+    for size, voxel in ((0.33, 0.33 / 120), (0.12, 0.0015), (0.36, 0.003), (0.5, 0.5 / 120)):
+        assert external.cavity_voxel(box(size)) == pytest.approx(voxel)
+    assert external._voxel_setting(box(0.33)) == () and external._voxel_setting(box(0.5)) != ()
+
+
+def test_inspect_gives_the_size_of_a_mesh_it_cannot_make_a_container_of(cli, tmp_path):
+    """It said 0.0 x 0.0 x 0.0 cm whenever the decomposition found no cavity."""
+    sphere = tmp_path / "sphere.obj"
+    sphere.write_text(trimesh.exchange.obj.export_obj(trimesh.creation.icosphere(subdivisions=2, radius=0.05),
+                                                      include_normals=False, include_texture=False))
+    result = cli("datasets", "inspect", sphere, "world.decomposition=vhacd")
+    assert result.code == 0 and "NOT USABLE" in result.out, result.out
+    assert "size        10.0 x 10.0 x 10.0 cm" in result.out, result.out
