@@ -177,8 +177,10 @@ def inspect_mesh(config: Config) -> MeshReport:
     detected, volumes = detect_up_axis(turned)
     merged, components = _components(turned)
     axis = detected if w.object_up_axis == "auto" else w.object_up_axis
+    upright = stood_up(turned, axis)
     report = MeshReport(
-        path=w.object_mesh, extents_m=np.zeros(3), faces=len(turned.faces), watertight=bool(merged.is_watertight),
+        # The upright mesh's size, also when no container can be made of it (it said 0.0 cm then).
+        path=w.object_mesh, extents_m=np.ptp(np.asarray(upright.vertices), axis=0), faces=len(turned.faces), watertight=bool(merged.is_watertight),
         winding_consistent=bool(merged.is_winding_consistent), components=components, up_axis=axis,
         up_detected=w.object_up_axis == "auto", cavity_by_axis_ml={a: v * 1e6 for a, v in volumes.items()},
         decomposition=w.decomposition,
@@ -186,7 +188,7 @@ def inspect_mesh(config: Config) -> MeshReport:
     try:
         # Decomposed before the container is built, which caches the pieces: so the report says
         # whether this inspection computed them or found them cached.
-        parts = decompose(stood_up(turned, axis), w.decomposition, coacd_threshold=w.coacd_threshold,
+        parts = decompose(upright, w.decomposition, coacd_threshold=w.coacd_threshold,
                           vhacd_resolution=w.vhacd_resolution)
         container = container_for(w, 0)
     except SceneError as err:
