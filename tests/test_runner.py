@@ -7,6 +7,7 @@ The grasp model here is a small randomly initialised L-NDF: these tests check th
 from __future__ import annotations
 
 import shutil
+import struct
 
 import numpy as np
 import pytest
@@ -138,7 +139,8 @@ def test_resume_keeps_a_damaged_logs_bytes_beside_what_it_recovered(tmp_path, co
     shutil.copytree(run_dir, out)
     path = sorted((out / "episodes").glob("*.mcap"))[0]
     chunk = max((u for u in integrity.scan(path).units if u.kind == "chunk"), key=lambda u: u.end - u.start)
-    data = bytearray(path.read_bytes())
+    original = path.read_bytes()
+    data = bytearray(original)
     middle = (chunk.start + chunk.end) // 2
     data[middle:middle + 64] = np.random.default_rng(0).bytes(64)
     path.write_bytes(bytes(data))
@@ -149,6 +151,14 @@ def test_resume_keeps_a_damaged_logs_bytes_beside_what_it_recovered(tmp_path, co
     assert raw.read_bytes() == bytes(data)  # the damaged original, byte for byte
     recovered = EpisodeReader(path.with_name(f"{path.stem}.broken-0.mcap"))
     assert recovered.complete and recovered.recovered["state"] == "damaged"
+    # A chunk's record length pointed past the end: the recovery reads the log as cut short
+    # there and drops nothing it could frame, but the file was finished, so it is kept too.
+    data = bytearray(original)
+    struct.pack_into("<Q", data, chunk.start + 1, 1 << 40)
+    path.write_bytes(bytes(data))
+    record_run(out, config, eval_specs("mug", 2, seed=3), progress=False, resources=resources)
+    assert EpisodeReader(path.with_name(f"{path.stem}.broken-1.mcap")).recovered["state"] == "cut short"
+    assert path.with_name(f"{path.stem}.broken-1.raw").read_bytes() == bytes(data)
 
 
 def test_a_run_dir_refuses_another_config(tmp_path, config, resources, run_dir):
@@ -170,7 +180,10 @@ def test_a_run_made_before_a_config_key_existed_resumes_unless_the_key_changes_w
     from ballpit.errors import UserError
 
     for key, refusal in ((("perception", "device"), None),
-                         (("kinematics", "hanging_pour_lead"), "kinematics.hanging_pour_lead: None -> 0.04")):
+                         (("kinematics", "hanging_pour_lead"), "kinematics.hanging_pour_lead: None -> 0.04"),
+                         # a whole section: what the run did in it cannot be told (RECORDED_BEFORE
+                         # has max_points_beyond=None for runs without it)
+                         (("grasping", "feasibility"), "grasping.feasibility")):
         out = tmp_path / key[-1]
         shutil.copytree(run_dir, out)
         record = json.loads((out / "run.json").read_text())

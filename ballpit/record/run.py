@@ -31,6 +31,7 @@ from ballpit.datasets.splits import SPLIT_CLASSES, SPLIT_SEEDS
 from ballpit.errors import SceneError, UserError
 from ballpit.log import topics
 from ballpit.log.files import whole_file
+from ballpit.log.integrity import MAGIC
 from ballpit.log.reader import EpisodeReader
 from ballpit.log.recover import recover
 from ballpit.record.executors import Executor, SerialExecutor, Task, record_episode
@@ -72,9 +73,19 @@ def _as_config_now(recorded: dict) -> dict:
     the run did without them: so a run this version has a new key for still resumes. One this
     version cannot read (a key it no longer has) is compared as it was recorded."""
     try:
-        return json.loads(build_config(recorded).to_json())
+        now = json.loads(build_config(recorded).to_json())
     except UserError:
         return recorded
+    if _sections(now) - _sections(recorded):
+        # A whole section the run lacks: `RECORDED_BEFORE` fills keys of sections the record
+        # has, so what the run did in it cannot be told; a difference.
+        return recorded
+    return now
+
+
+def _sections(config: dict, prefix: str = "") -> set[str]:
+    return {f"{prefix}{key}" for key, value in config.items() if isinstance(value, dict)} | {
+        name for key, value in config.items() if isinstance(value, dict) for name in _sections(value, f"{prefix}{key}.")}
 
 
 def eval_specs(object_class: str, episodes: int, seed: int, kind: str = "eval", split: str = "eval") -> list[EpisodeSpec]:
@@ -239,9 +250,9 @@ def finished(path: Path) -> bool:
 def set_aside(path: Path) -> Path:
     """Keep what an interrupted or damaged episode wrote: recovered into a valid file beside it
     (`<id>.broken-<k>.mcap`). The original bytes are kept too (`<id>.broken-<k>.raw`) unless the
-    recovered file holds all of them that can be framed (a log merely cut short): a damaged
-    log's recovery drops the chunks whose CRC fails, and those bytes are the user's, not ours to
-    delete."""
+    log was merely cut short (the recovery dropped nothing and the file does not end as a
+    finished one): a damaged log's recovery drops the chunks whose CRC fails, or all after a
+    length the damage changed, and those bytes are the user's, not ours to delete."""
     k = 0
     while (kept := path.with_name(f"{path.stem}.broken-{k}.mcap")).exists() or kept.with_suffix(".raw").exists():
         k += 1
@@ -250,11 +261,23 @@ def set_aside(path: Path) -> Path:
     except UserError:
         os.replace(path, kept.with_suffix(".raw"))  # not even a readable header: keep the bytes
     else:
-        if report.dropped:
+        if report.dropped or _ends_written(path):
             os.replace(path, kept.with_suffix(".raw"))
         else:
             path.unlink()
     return kept
+
+
+def _ends_written(path: Path) -> bool:
+    """Whether the file ends as a finished MCAP file does (its closing magic): one that needs a
+    recovery then was damaged, not cut, though the recovery may read it as cut short (a record
+    length the damage pointed past the end)."""
+    with open(path, "rb") as f:
+        f.seek(0, os.SEEK_END)
+        if f.tell() < len(MAGIC):
+            return False
+        f.seek(-len(MAGIC), os.SEEK_END)
+        return f.read() == MAGIC
 
 
 def index_row(path: Path) -> dict:
