@@ -11,7 +11,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import trimesh
-from scipy.spatial.transform import Rotation
 from test_external import open_cup
 
 from ballpit.datasets import external
@@ -75,6 +74,24 @@ def test_relative_indices_name_the_vertices_defined_so_far(cup, cup_text, tmp_pa
     assert np.ptp(mesh.vertices[:, 0]) == pytest.approx(np.ptp(single.vertices[:, 0]) + 0.15)
 
 
+def test_relative_indices_on_a_continued_line_and_ones_that_name_nothing(tmp_path):
+    """trimesh joins a line ending in a backslash to the next before it parses; an index before
+    the first vertex would be taken as another vertex (0 as the first, -1 as the file's last)."""
+    cube = trimesh.creation.box(extents=(0.1, 0.1, 0.1))
+    def text(shift: float) -> str:
+        vs = "".join(f"v {x + shift} {y} {z}\n" for x, y, z in cube.vertices)
+        return vs + "".join(f"f {a - 8} {b - 8} \\\n {c - 8}\n" for a, b, c in cube.faces)
+    continued = tmp_path / "continued.obj"
+    continued.write_text(text(0.0) + text(0.3))
+    mesh = read_turned(continued)
+    xs = mesh.vertices[mesh.faces][:, :, 0]
+    assert len(mesh.faces) == 24 and not (np.ptp(xs, axis=1) > 0.15).any()  # no face spans both cubes
+    nothing = tmp_path / "nothing.obj"
+    nothing.write_text("v 0 0 0\nv 0.1 0 0\nv 0 0.1 0\nv 0 0 0.1\nf -1 -2 -9\nf 1 2 4\nf 1 3 4\nf 2 3 4\n")
+    with pytest.raises(ExternalMeshError, match="line 5's face names v -9, and only 4 are defined before it"):
+        read_turned(nothing)
+
+
 def test_a_vertex_line_short_of_a_number_is_refused_not_an_internal_error(cli, cup_text, tmp_path):
     lines = cup_text.splitlines()
     first = next(i for i, line in enumerate(lines) if line.startswith("v "))
@@ -100,11 +117,21 @@ def test_a_urdf_of_several_visual_meshes_is_refused_naming_them(cli, cup, tmp_pa
     refused(cli("datasets", "inspect", two_links), "has 2 visual meshes in 2 links (l0, l1): a container is one rigid mesh")
     one_link = _urdf(tmp_path / "visuals.urdf", _visual(str(cup)), _visual(str(cup)))
     refused(cli("datasets", "inspect", one_link), "has 2 visual meshes in link 'l0'")
+    primitive = '<visual><geometry><box size="0.1 0.1 0.01"/></geometry></visual>'
+    with_box = _urdf(tmp_path / "box.urdf", _visual(str(cup)), primitive)
+    refused(cli("datasets", "inspect", with_box), "has 2 visual shapes (meshes and primitives) in link 'l0'")
 
 
 def test_a_urdf_visual_origin_turns_its_mesh(cup, tmp_path):
-    turned = read_turned(_urdf(tmp_path / "turned.urdf", _visual(str(cup), rpy="1.5707963 0 0")))
-    expected = Rotation.from_euler("xyz", [1.5707963, 0, 0]).apply(read_turned(cup).vertices)
+    """URDF's rpy is roll about x, then pitch about y, then yaw about z, all fixed axes:
+    R = Rz(yaw) Ry(pitch) Rx(roll), written out here rather than asked of scipy."""
+    roll, pitch, yaw = 0.3, -0.5, 1.1
+    turned = read_turned(_urdf(tmp_path / "turned.urdf", _visual(str(cup), rpy=f"{roll} {pitch} {yaw}")))
+    c, s = np.cos, np.sin
+    rx = np.array([[1, 0, 0], [0, c(roll), -s(roll)], [0, s(roll), c(roll)]])
+    ry = np.array([[c(pitch), 0, s(pitch)], [0, 1, 0], [-s(pitch), 0, c(pitch)]])
+    rz = np.array([[c(yaw), -s(yaw), 0], [s(yaw), c(yaw), 0], [0, 0, 1]])
+    expected = read_turned(cup).vertices @ (rz @ ry @ rx).T
     np.testing.assert_allclose(turned.vertices, expected, atol=1e-12)
     assert _same_mesh(read_turned(_urdf(tmp_path / "plain.urdf", _visual(str(cup)))), read_turned(cup))
 
@@ -114,6 +141,12 @@ def test_urdf_mesh_paths_a_user_writes_are_found(cup, tmp_path):
     package://NAME/meshes/x.obj), were looked for in the wrong place."""
     expected = read_turned(cup)
     assert _same_mesh(read_turned(_urdf(tmp_path / "uri.urdf", _visual(f"file://{cup}"))), expected)
+    spaced = tmp_path / "my cups" / "cup.obj"
+    spaced.parent.mkdir()
+    spaced.write_bytes(cup.read_bytes())
+    quoted = f"file://{str(spaced).replace(' ', '%20')}"
+    assert _same_mesh(read_turned(_urdf(tmp_path / "quoted.urdf", _visual(quoted))), expected)
+    assert _same_mesh(read_turned(_urdf(tmp_path / "host.urdf", _visual(f"file://localhost{cup}"))), expected)
     package = tmp_path / "cup_description"
     (package / "urdf").mkdir(parents=True)
     (package / "meshes").mkdir()
@@ -162,3 +195,43 @@ def test_inspect_gives_the_size_of_a_mesh_it_cannot_make_a_container_of(cli, tmp
     result = cli("datasets", "inspect", sphere, "world.decomposition=vhacd")
     assert result.code == 0 and "NOT USABLE" in result.out, result.out
     assert "size        10.0 x 10.0 x 10.0 cm" in result.out, result.out
+
+
+def test_what_the_first_mesh_reader_read_differently_is_named(cup, cup_text, tmp_path):
+    """For a replay of an episode recorded before these fixes (no `mesh_reader` on its card)."""
+    assert external.read_differently_before(cup) is None
+    assert external.read_differently_before(_urdf(tmp_path / "plain.urdf", _visual(str(cup)))) is None
+    marked = tmp_path / "bom.obj"
+    marked.write_bytes(b"\xef\xbb\xbf" + cup_text.encode())
+    assert "byte-order mark or relative" in external.read_differently_before(marked)
+    turned = _urdf(tmp_path / "turned.urdf", _visual(str(cup), rpy="0.2 0 0"))
+    assert "origin rpy" in external.read_differently_before(turned)
+    assert "finer grid" in external.read_differently_before(cup, scale=5.0)  # 40 cm across
+    assert external.read_differently_before(cup, scale=4.0) is None  # 32 cm
+
+
+def test_a_replay_of_a_mesh_an_older_reader_read_differently_is_refused(cup_text, tmp_path, monkeypatch):
+    """Recorded by this reader the card says so and the replay goes on; told the card's reader
+    is an older one that read the file otherwise, the re-simulation would not be of the episode."""
+    from ballpit.config import Config
+    from ballpit.errors import UserError
+    from ballpit.log.reader import EpisodeReader
+    from ballpit.record.run import eval_specs, record_run
+    from ballpit.replay.resim import check_recorded_mesh
+
+    from conftest import tiny_resources
+
+    marked = tmp_path / "bom.obj"
+    marked.write_bytes(b"\xef\xbb\xbf" + cup_text.encode())
+    monkeypatch.setenv("BALLPIT_CACHE_DIR", str(tmp_path / "cache"))
+    overrides = ["episode.grasp=ground_truth", "perception.backend=oracle", "episode.duration_s=2",
+                 f"world.object_mesh={marked}", "world.decomposition=vhacd"]
+    record_run(tmp_path / "run", Config().override(overrides), eval_specs("mug", 1, seed=3), progress=False,
+               resources=tiny_resources(0, overrides))
+    (episode,) = (tmp_path / "run" / "episodes").glob("*.mcap")
+    log = EpisodeReader(episode)
+    assert dict(log.card.extra)["mesh_reader"] == external.MESH_READER
+    check_recorded_mesh(log)  # the reader that recorded it
+    monkeypatch.setattr(external, "MESH_READER", "3")
+    with pytest.raises(UserError, match="was recorded by a ballpit that read .* into another container .*byte-order mark"):
+        check_recorded_mesh(log)

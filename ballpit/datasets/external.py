@@ -40,6 +40,7 @@ import os
 import sys
 import tempfile
 import time
+import urllib.parse
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
@@ -102,21 +103,23 @@ class UrdfMesh:
 
 
 def _urdf_mesh(path: Path) -> UrdfMesh:
-    """The visual mesh of a URDF of one link with one visual mesh; a URDF with more is refused
-    (ballpit makes one rigid container of one mesh: reading the first alone built another
-    container without a word)."""
+    """The visual mesh of a URDF whose one visual shape is a mesh (its links may be many); a URDF
+    of more visual shapes is refused (ballpit makes one rigid container of one mesh: reading
+    the first mesh alone built another container without a word)."""
     try:
         root = ET.parse(path).getroot()
     except (OSError, ET.ParseError) as err:
         raise ExternalMeshError(f"cannot read URDF {path}: {err}") from None
-    found = [(link.get("name", "?"), visual) for link in root.iter("link") for visual in link.findall("visual")
-             if visual.find("geometry/mesh") is not None]
+    shapes_ = [(link.get("name", "?"), visual) for link in root.iter("link") for visual in link.findall("visual")
+               if (geometry := visual.find("geometry")) is not None and len(geometry) > 0]
+    found = [(name, visual) for name, visual in shapes_ if visual.find("geometry/mesh") is not None]
     if not found:
         raise ExternalMeshError(f"URDF {path} has no visual mesh")
-    if len(found) > 1:
-        links = list(dict.fromkeys(name for name, _ in found))
+    if len(shapes_) > 1:
+        links = list(dict.fromkeys(name for name, _ in shapes_))
+        kinds = "visual meshes" if len(found) == len(shapes_) else "visual shapes (meshes and primitives)"
         where = f"in {len(links)} links ({', '.join(links[:4])})" if len(links) > 1 else f"in link {links[0]!r}"
-        raise ExternalMeshError(f"URDF {path} has {len(found)} visual meshes {where}: a container is one rigid mesh; "
+        raise ExternalMeshError(f"URDF {path} has {len(shapes_)} {kinds} {where}: a container is one rigid mesh; "
                                 "merge them into one OBJ or STL file and give that (or a URDF naming it)")
     visual = found[0][1]
     mesh = visual.find("geometry/mesh")
@@ -150,7 +153,8 @@ def _urdf_file(urdf: Path, filename: str) -> Path:
     NAME above it (a ROS package: NAME/urdf/x.urdf naming package://NAME/meshes/x.obj) and
     beside the URDF without NAME. The first that exists; else the first, for the message."""
     if filename.startswith("file://"):
-        return Path(filename.removeprefix("file://"))
+        uri = urllib.parse.urlparse(filename)
+        return Path(urllib.parse.unquote(uri.path))  # file:///a%20b/x.obj, file://localhost/x.obj
     if not filename.startswith("package://"):
         return urdf.parent / filename
     rest = filename.removeprefix("package://")
@@ -161,6 +165,31 @@ def _urdf_file(urdf: Path, filename: str) -> Path:
         candidates.append(urdf.resolve().parent / inside)
     candidates.append(urdf.parent / inside)
     return next((c for c in candidates if c.is_file()), candidates[0])
+
+
+# The version of what turns a mesh file into a container's mesh and cavity, in the episode card
+# (`mesh_reader`): "2" since session 25 (an OBJ's byte-order mark and relative indices read as OBJ
+# means them, a URDF visual's origin applied, at most CAVITY_VOXELS voxels along a mesh over 36 cm).
+# A card without it was read by "1".
+MESH_READER = "2"
+
+
+def read_differently_before(path: str | Path, scale: float = 1.0, upright_rpy_deg=(0.0, 0.0, 0.0)) -> str | None:
+    """Why MESH_READER "1" made another container of the file `path` than this version does (in
+    words), or None when it made the same: for a replay of an episode recorded by it."""
+    path = Path(path)
+    mesh_path = path
+    if path.suffix.lower() == ".urdf":
+        urdf = _urdf_mesh(path)
+        if not np.allclose(urdf.rotation.as_matrix(), np.eye(3), rtol=0.0, atol=0.0):
+            return "it ignored the URDF visual's origin rpy"
+        mesh_path = urdf.path
+    if mesh_path.suffix.lower() == ".obj" and mesh_path.is_file() and _obj_rewritten(mesh_path) is not None:
+        return "it misread the OBJ's byte-order mark or relative (negative) indices"
+    size = float(np.ptp(read_turned(path, scale, upright_rpy_deg).vertices, axis=0).max())
+    if size > CAVITY_VOXELS * CAVITY_VOXEL_RANGE[1]:
+        return f"it found the cavity of a mesh over {CAVITY_VOXELS * CAVITY_VOXEL_RANGE[1] * 100:.0f} cm on a finer grid"
+    return None
 
 
 def mesh_file_sha256(path: str | Path) -> str:
@@ -182,6 +211,9 @@ def _read_mesh(path: Path) -> trimesh.Trimesh:
             raise ExternalMeshError(f"{path} is not a text OBJ file (it holds binary data)")
     try:
         text = _obj_rewritten(path) if path.suffix.lower() == ".obj" and path.is_file() else None
+    except OSError as err:
+        raise ExternalMeshError(f"cannot read mesh {path}: {err.strerror or err}") from None
+    try:
         if text is None:
             mesh = trimesh.load(path, force="mesh", process=False)
         else:
@@ -225,8 +257,10 @@ def _obj_rewritten(path: Path) -> str | None:
     data = path.read_bytes()
     bom = data.startswith(_BOM)
     text = data[len(_BOM):].decode("utf-8", errors="replace") if bom else data.decode("utf-8", errors="replace")
-    lines = text.splitlines()
-    relative = any(line.lstrip().startswith("f ") and " -" in line.replace("\t", " ") for line in lines)
+    # Lines as trimesh's parser takes them: CR LF and CR are line ends, a backslash at a line's
+    # end continues it on the next.
+    lines = text.replace("\r\n", "\n").replace("\r", "\n").replace("\\\n", " ").split("\n")
+    relative = any(line.split()[:1] == ["f"] and "-" in line for line in lines)
     if not bom and not relative:
         return None
     if relative:
@@ -238,16 +272,21 @@ def _obj_rewritten(path: Path) -> str | None:
             if words[0] in counts:
                 counts[words[0]] += 1
             elif words[0] == "f":
-                lines[i] = " ".join(["f", *(_absolute(word, counts) for word in words[1:])])
+                lines[i] = " ".join(["f", *(_absolute(path, i + 1, word, counts) for word in words[1:])])
     return "\n".join(lines) + "\n"
 
 
-def _absolute(corner: str, counts: dict[str, int]) -> str:
-    """One face corner `v[/vt[/vn]]` with its negative indices made absolute (1-based)."""
+def _absolute(path: Path, line: int, corner: str, counts: dict[str, int]) -> str:
+    """One face corner `v[/vt[/vn]]` of `line` with its negative indices made absolute (1-based);
+    one that names no element defined before it is refused (trimesh would take it as another)."""
     parts = corner.split("/")
     for k, (part, kind) in enumerate(zip(parts, ("v", "vt", "vn"))):
         if part.startswith("-") and part[1:].isdigit():
-            parts[k] = str(counts[kind] + int(part) + 1)
+            index = counts[kind] + int(part) + 1
+            if index < 1:
+                raise ExternalMeshError(f"{path}: line {line}'s face names {kind} {part}, and only {counts[kind]} are "
+                                        "defined before it")
+            parts[k] = str(index)
     return "/".join(parts)
 
 
@@ -501,7 +540,7 @@ def load_external(
         grasps["handle"] = (GraspFrame("handle", np.asarray(handle_frame, dtype=np.float64)),)
     height = float(mesh.vertices[:, 2].max())
     key = _mesh_key(mesh)[:8]
-    info = (("mesh", str(path)), ("mesh_sha256", mesh_file_sha256(path)),
+    info = (("mesh", str(path)), ("mesh_sha256", mesh_file_sha256(path)), ("mesh_reader", MESH_READER),
             ("up_axis", f"{axis} ({'detected' if detected else 'given'})"),
             ("decomposition", f"{decomposition}, {len(parts.pieces)} pieces"),
             ("cavity_ml", f"{parts.cavity.volume * 1e6:.0f}"))

@@ -41,8 +41,8 @@ SETTLE_S = 3.0
 UPRIGHT_TILT_DEG = 10.0
 # Seconds the recording may take to reach its file once everything is logged.
 FLUSH_TIMEOUT_S = 60.0
-# A recording takes at most about this many bytes per byte of the arrays it logs, and a megabyte:
-# a bound, not a guess. Measured (session 25): the corpus's mug-small 0.39 (2.47 MB of arrays,
+# A recording takes at most about this many bytes per byte of the arrays it logs, and a megabyte.
+# Measured on two meshes (session 25, before the pieces' faces were counted too): the corpus's mug-small 0.39 (2.47 MB of arrays,
 # a 0.96 MB recording), basket-large 0.23 (7.5 MB, 1.7 MB); Rerun keeps the float64 arrays as float32 and compresses.
 RRD_BYTES_PER_ARRAY_BYTE = 1.0
 
@@ -259,7 +259,8 @@ def _check_space(report: MeshReport, folder: Path, path: Path) -> None:
     container = report.container
     if container is not None:
         mesh = container.visual_mesh()
-        arrays += [mesh.vertices, mesh.faces, *(piece.vertices for piece in container.pieces)]
+        arrays += [mesh.vertices, mesh.faces, *(piece.vertices for piece in container.pieces),
+                   *(piece.faces for piece in container.pieces if piece.faces is not None)]
         if isinstance(container.cavity, VoxelCavity):
             arrays.append(container.cavity.centres())
     need = RRD_BYTES_PER_ARRAY_BYTE * sum(np.asarray(a).nbytes for a in arrays) + 1e6

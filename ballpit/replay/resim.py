@@ -73,9 +73,10 @@ def check_recorded_mesh(log: EpisodeReader, overrides: list[str] = ()) -> None:
     """Refuse (`UserError`) to re-simulate an episode of an external mesh whose file no longer
     holds the mesh it recorded: the scene is rebuilt from the file at `world.object_mesh`, and a
     replaced file was re-simulated as the episode before, silently (a box for a mug, "outcome
-    unchanged"). The card records the file's sha256 (`mesh_file_sha256`); a log from before that
-    is checked by its container's name, which carries a digest of the mesh as read. Nothing to
-    check for a procedural container (made from its seed), when `overrides` set a mesh key
+    unchanged"). The card records the file's sha256 (`mesh_file_sha256`) and the version of the
+    code that read it (`mesh_reader`: a file an older one read differently is refused too,
+    `read_differently_before`); a log from before the sha256 is checked by its container's name,
+    which carries a digest of the mesh as read. Nothing to check for a procedural container (made from its seed), when `overrides` set a mesh key
     (another mesh is the change), or when the recording made no container."""
     if any(item.partition("=")[0].strip() in _MESH_KEYS for item in overrides):
         return
@@ -90,17 +91,24 @@ def check_recorded_mesh(log: EpisodeReader, overrides: list[str] = ()) -> None:
     if not Path(mesh).is_file():
         raise UserError(f"{log.path} recorded the mesh {mesh}, and there is no file there now: put it back to "
                         "re-simulate the episode")
-    from ballpit.datasets.external import ExternalMeshError, mesh_file_sha256
+    from ballpit.datasets.external import MESH_READER, ExternalMeshError, mesh_file_sha256, read_differently_before
 
-    sha = dict(log.card.extra).get("mesh_sha256")
+    extra = dict(log.card.extra)
+    sha = extra.get("mesh_sha256")
     if sha is not None:
         try:
             now = mesh_file_sha256(mesh)
+            w = config.world
+            why = None if extra.get("mesh_reader") == MESH_READER else read_differently_before(
+                mesh, w.object_scale, w.object_upright_rpy_deg)
         except (OSError, ExternalMeshError) as err:
             raise UserError(f"{log.path} recorded the mesh {mesh}, which cannot be read now ({err})") from None
         if now != sha:
             raise UserError(f"{log.path} recorded {mesh} with sha256 {sha[:12]}..., the file has {now[:12]}... now: "
                             "the mesh file changed since; put back the one it recorded to re-simulate it")
+        if why is not None:
+            raise UserError(f"{log.path} was recorded by a ballpit that read {mesh} into another container ({why}): "
+                            "a re-simulation would not be of the episode; record it again")
         return
     from ballpit.errors import SceneError
     from ballpit.record.scene import container_for
