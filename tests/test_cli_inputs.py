@@ -316,8 +316,8 @@ def test_config_show_refuses_bad_values_and_missing_files(cli, override, message
 
 
 @pytest.mark.parametrize("override,message", [
-    ("perception.device=quantum", "config key 'perception.device': value error, not a device torch runs models on"),
-    ("perception.device=cuda:x", "not a device torch runs models on"),
+    ("perception.device=Quantum!", "config key 'perception.device': value error, not a device string"),
+    ("perception.device=cuda:x", "not a device string"),
     ("perception.prompts={mug: ' ', bowl: a bowl}", "the prompt of 'mug' is empty"),
 ])
 def test_perception_device_and_prompts_are_checked(cli, override, message):
@@ -330,7 +330,9 @@ def test_a_device_this_machine_lacks_is_refused_before_anything_runs(cli, tmp_pa
     model.mkdir()
     (model / "config.json").write_text("{}")
     refused(cli("config", "show", "perception.backend=grounded_sam", f"perception.detector={model}", f"perception.segmenter={model}",
-                "perception.device=cuda:999"), "perception.device: cuda:999 is not usable on this machine", "perception.device=cpu")
+                "perception.device=cuda:999"), "perception.device: cuda:999 is not on this machine (it has ", "perception.device=cpu")
+    refused(cli("config", "show", "perception.backend=grounded_sam", f"perception.detector={model}", f"perception.segmenter={model}",
+                "perception.device=hpu"), "perception.device: hpu is not usable on this machine")
 
 
 def test_files_of_the_wrong_kind_are_named(cli, recorded, tmp_path):

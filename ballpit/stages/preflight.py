@@ -89,9 +89,27 @@ def _check_device(device: str) -> None:
         return
     import torch
 
+    kind, _, index = device.partition(":")
+    if kind == "meta":
+        raise ConfigError("perception.device: meta tensors hold no data: the models cannot run there; "
+                          "perception.device=cpu runs anywhere")
+    try:
+        backend = getattr(torch, kind, None)  # torch.hpu and the like import on first use, and may not be there
+    except ImportError:
+        backend = None
+    counts = getattr(backend, "device_count", None)
+    available = getattr(backend, "is_available", None)
+    if callable(counts) and callable(available):
+        # Asked, not used: a tensor made on a CUDA device would hold a context for the whole run.
+        count = int(counts()) if available() else 0
+        if count == 0 or (index and int(index) >= count):
+            have = f"{count} {kind} device{'s' if count != 1 else ''}" if count else f"no {kind} device"
+            raise ConfigError(f"perception.device: {device} is not on this machine (it has {have}); "
+                              "perception.device=cpu runs anywhere")
+        return
     try:
         torch.empty(0, device=device)
-    except (RuntimeError, AssertionError, ValueError) as err:
+    except (RuntimeError, AssertionError, ValueError, ImportError) as err:
         why = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
         raise ConfigError(f"perception.device: {device} is not usable on this machine ({why[:80]}); "
                           "perception.device=cpu runs anywhere") from None

@@ -20,8 +20,9 @@ DEFAULT_PROMPTS = {
 
 Vec3 = tuple[float, float, float]
 
-# The device strings torch takes for the grounded_sam models: a kind, and for an accelerator an index.
-_DEVICE = re.compile(r"(cpu|cuda|mps|xpu)(:\d+)?")
+# The form of a device string torch takes for the grounded_sam models: a kind (cpu, cuda, mps,
+# xpu, hpu, npu, ...), and an index after a colon; whether this machine has it is checked up front.
+_DEVICE = re.compile(r"[a-z][a-z_]*(:\d+)?")
 
 
 class GeometricConfig(Section):
@@ -97,7 +98,7 @@ class PerceptionConfig(Section):
     @classmethod
     def _a_torch_device(cls, device: str) -> str:
         if not _DEVICE.fullmatch(device):
-            raise ValueError("not a device torch runs models on: cpu, cuda, mps or xpu, an accelerator's index after a colon (cuda:1)")
+            raise ValueError("not a device string: a kind (cpu, cuda, mps, xpu, ...) and an index after a colon (cuda:1)")
         return device
 
     @field_validator("prompts")
