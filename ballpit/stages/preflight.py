@@ -83,8 +83,9 @@ def check_files(config: Config) -> None:
 
 
 def _check_device(device: str) -> None:
-    """The grounded_sam models' device is one this machine has: an empty tensor is made on it
-    (torch is imported: the stage imports it anyway)."""
+    """The grounded_sam models' device is one this machine has: asked of `torch.<kind>` (its
+    device count) where torch has one, else an empty tensor is made on it (torch is imported:
+    the stage imports it anyway)."""
     if device.partition(":")[0] == "cpu":
         return
     import torch
