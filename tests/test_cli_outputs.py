@@ -250,7 +250,7 @@ def test_damaged_training_data_is_named(cli, shapes, tmp_path):
     (data / "manifest.json").write_text("{not json")
     refused(cli("train", "lndf", "--data", data, "--out", tmp_path / "t2", "--steps", "1"), "manifest.json: not valid JSON")
     (data / "manifest.json").write_text("[1, 2]")
-    refused(cli("train", "lndf", "--data", data, "--out", tmp_path / "t2", "--steps", "1"), "manifest.json holds list JSON, not the object")
+    refused(cli("train", "lndf", "--data", data, "--out", tmp_path / "t2", "--steps", "1"), "manifest.json holds an array, not the JSON object of a data set's manifest")
     for s in data.glob("shard-*.npz"):
         s.unlink()
     (data / "manifest.json").write_text((shapes / "manifest.json").read_text())

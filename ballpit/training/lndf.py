@@ -52,7 +52,7 @@ from ballpit.pipeline.grasping.config import LNDFConfig
 from ballpit.pipeline.grasping.model import LNDF, FeatureGrid, save_model
 from ballpit.pipeline.grasping.optimize import torch_threads
 from ballpit.pipeline.grasping.rotations import random_rotations
-from ballpit.training.shapes import load_shapes, shapes_sha256
+from ballpit.training.shapes import load_shapes, read_manifest, shapes_sha256
 from ballpit.training.synthetic import OccupancySample
 
 _DISTANCE_FLOOR = 0.002  # metres, L-NDF's offset in the contrastive target
@@ -291,14 +291,7 @@ def recipe_of(
 def _manifest(path: Path) -> Any:
     if not path.exists():
         return None
-    again = f"build the data set again with `ballpit datasets shapes --out {path.parent}`"
-    try:
-        manifest = json.loads(path.read_text())
-    except (UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise UserError(f"{path}: not valid JSON ({err}); {again}") from None
-    if not isinstance(manifest, dict):
-        raise UserError(f"{path} holds {type(manifest).__name__} JSON, not the object of a data set's manifest; {again}")
-    return manifest
+    return read_manifest(path, f"build the data set again with `ballpit datasets shapes --out {path.parent}`")
 
 
 

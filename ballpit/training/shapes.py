@@ -262,7 +262,7 @@ def build_shapes(
     paths in order. `progress` shows a bar of samples, and names each shard built again."""
     manifest = {"seed": seed, "count": count, "settings": asdict(settings)}
     manifest_path = out_dir / "manifest.json"
-    if manifest_path.exists() and _with_sizes(_read_manifest(manifest_path)) != json.loads(json.dumps(manifest)):
+    if manifest_path.exists() and _with_sizes(read_manifest(manifest_path)) != json.loads(json.dumps(manifest)):
         raise ValueError(f"{out_dir} holds a different data set ({manifest_path}); use another directory")
     out_dir.mkdir(parents=True, exist_ok=True)
     manifest_path.write_text(json.dumps(manifest, indent=2))
@@ -294,9 +294,10 @@ def build_shapes(
         return paths
 
 
-def _read_manifest(path: Path) -> dict:
-    """The manifest of an existing data set directory, refused on one line when it is not one."""
-    again = f"use another directory, or remove {path.parent} to build the data set there again"
+def read_manifest(path: Path, again: str | None = None) -> dict:
+    """The manifest of an existing data set directory, refused on one line when it is not one,
+    saying `again` (what to do; by default: use another directory or build it there again)."""
+    again = again or f"use another directory, or remove {path.parent} to build the data set there again"
     try:
         manifest = json.loads(path.read_text())
     except (UnicodeDecodeError, json.JSONDecodeError) as err:
