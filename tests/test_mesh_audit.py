@@ -64,8 +64,13 @@ def test_relative_indices_name_the_vertices_defined_so_far(cup, cup_text, tmp_pa
     one = tmp_path / "relative.obj"
     one.write_text(_relative(cup_text))
     assert _same_mesh(read_turned(one), read_turned(cup))
-    moved = "\n".join(f"v {float(x) + 0.15} {y} {z}" if line.startswith("v ") else line
-                      for line in cup_text.splitlines() for _, x, y, z in [(line.split() + ["0"] * 4)[:4]])
+    def shifted(line: str) -> str:  # a vertex line 0.15 m along x
+        if not line.startswith("v "):
+            return line
+        _, x, y, z = line.split()
+        return f"v {float(x) + 0.15} {y} {z}"
+
+    moved = "\n".join(shifted(line) for line in cup_text.splitlines())
     two = tmp_path / "two.obj"
     two.write_text(_relative(cup_text) + _relative(moved))
     mesh = read_turned(two)
