@@ -325,14 +325,16 @@ def test_perception_device_and_prompts_are_checked(cli, override, message):
 
 
 def test_a_device_this_machine_lacks_is_refused_before_anything_runs(cli, tmp_path):
-    """cuda:999: no machine has a thousand accelerators, so this holds with or without a GPU."""
+    """cuda:999: no machine has a thousand accelerators, so this holds with or without a GPU.
+    hpu: refused whether this torch lacks the module ("is not usable", it raised
+    ModuleNotFoundError before) or has it with no device ("is not on this machine")."""
     model = tmp_path / "model"
     model.mkdir()
     (model / "config.json").write_text("{}")
     refused(cli("config", "show", "perception.backend=grounded_sam", f"perception.detector={model}", f"perception.segmenter={model}",
                 "perception.device=cuda:999"), "perception.device: cuda:999 is not on this machine (it has ", "perception.device=cpu")
     refused(cli("config", "show", "perception.backend=grounded_sam", f"perception.detector={model}", f"perception.segmenter={model}",
-                "perception.device=hpu"), "perception.device: hpu is not usable on this machine")
+                "perception.device=hpu"), "perception.device: hpu is not ", "perception.device=cpu")
 
 
 def test_files_of_the_wrong_kind_are_named(cli, recorded, tmp_path):

@@ -110,16 +110,16 @@ def _urdf_mesh(path: Path) -> UrdfMesh:
         root = ET.parse(path).getroot()
     except (OSError, ET.ParseError) as err:
         raise ExternalMeshError(f"cannot read URDF {path}: {err}") from None
-    shapes_ = [(link.get("name", "?"), visual) for link in root.iter("link") for visual in link.findall("visual")
+    visuals = [(link.get("name", "?"), visual) for link in root.iter("link") for visual in link.findall("visual")
                if (geometry := visual.find("geometry")) is not None and len(geometry) > 0]
-    found = [(name, visual) for name, visual in shapes_ if visual.find("geometry/mesh") is not None]
+    found = [(name, visual) for name, visual in visuals if visual.find("geometry/mesh") is not None]
     if not found:
         raise ExternalMeshError(f"URDF {path} has no visual mesh")
-    if len(shapes_) > 1:
-        links = list(dict.fromkeys(name for name, _ in shapes_))
-        kinds = "visual meshes" if len(found) == len(shapes_) else "visual shapes (meshes and primitives)"
+    if len(visuals) > 1:
+        links = list(dict.fromkeys(name for name, _ in visuals))
+        kinds = "visual meshes" if len(found) == len(visuals) else "visual shapes (meshes and primitives)"
         where = f"in {len(links)} links ({', '.join(links[:4])})" if len(links) > 1 else f"in link {links[0]!r}"
-        raise ExternalMeshError(f"URDF {path} has {len(shapes_)} {kinds} {where}: a container is one rigid mesh; "
+        raise ExternalMeshError(f"URDF {path} has {len(visuals)} {kinds} {where}: a container is one rigid mesh; "
                                 "merge them into one OBJ or STL file and give that (or a URDF naming it)")
     visual = found[0][1]
     mesh = visual.find("geometry/mesh")
@@ -160,9 +160,8 @@ def _urdf_file(urdf: Path, filename: str) -> Path:
     rest = filename.removeprefix("package://")
     package, _, inside = rest.partition("/")
     candidates = [urdf.parent / rest]
-    candidates += [folder / inside for folder in urdf.resolve().parent.parents if folder.name == package]
-    if urdf.resolve().parent.name == package:
-        candidates.append(urdf.resolve().parent / inside)
+    here = urdf.resolve().parent
+    candidates += [folder / inside for folder in (here, *here.parents) if folder.name == package]
     candidates.append(urdf.parent / inside)
     return next((c for c in candidates if c.is_file()), candidates[0])
 
@@ -204,15 +203,15 @@ def mesh_file_sha256(path: str | Path) -> str:
 
 
 def _read_mesh(path: Path) -> trimesh.Trimesh:
+    text = None
     if path.suffix.lower() == ".obj" and path.is_file():
-        with open(path, "rb") as f:
-            head = f.read(4096)
-        if b"\x00" in head:  # trimesh reads any OBJ lines it finds, e.g. inside a renamed MCAP's attachment
+        try:
+            data = path.read_bytes()
+        except OSError as err:
+            raise ExternalMeshError(f"cannot read mesh {path}: {err.strerror or err}") from None
+        if b"\x00" in data[:4096]:  # trimesh reads any OBJ lines it finds, e.g. inside a renamed MCAP's attachment
             raise ExternalMeshError(f"{path} is not a text OBJ file (it holds binary data)")
-    try:
-        text = _obj_rewritten(path) if path.suffix.lower() == ".obj" and path.is_file() else None
-    except OSError as err:
-        raise ExternalMeshError(f"cannot read mesh {path}: {err.strerror or err}") from None
+        text = _obj_rewritten(path, data)
     try:
         if text is None:
             mesh = trimesh.load(path, force="mesh", process=False)
@@ -245,16 +244,17 @@ def _read_mesh(path: Path) -> trimesh.Trimesh:
 _BOM = b"\xef\xbb\xbf"
 
 
-def _obj_rewritten(path: Path) -> str | None:
-    """The text of an OBJ file that trimesh would misread as it is, put right; None for one it
-    reads as the file says (most: it is then read from the file, as before).
+def _obj_rewritten(path: Path, data: bytes | None = None) -> str | None:
+    """The text of an OBJ file (`data`: its bytes, read from `path` when not given) that trimesh
+    would misread as it is, put right; None for one it reads as the file says (most: it is then
+    read from the file, as before).
 
     Two things it misreads: a UTF-8 byte-order mark before the first line (the line is lost,
     and a face then names a vertex that is not there), and relative (negative) indices, which
     OBJ resolves against the vertices defined so far and trimesh against the file's end (two
     objects' faces then both name the last object's vertices, silently). Indices are made
     absolute; nothing else changes."""
-    data = path.read_bytes()
+    data = path.read_bytes() if data is None else data
     bom = data.startswith(_BOM)
     text = data[len(_BOM):].decode("utf-8", errors="replace") if bom else data.decode("utf-8", errors="replace")
     # Lines as trimesh's parser takes them: CR LF and CR are line ends, a backslash at a line's

@@ -42,8 +42,9 @@ UPRIGHT_TILT_DEG = 10.0
 # Seconds the recording may take to reach its file once everything is logged.
 FLUSH_TIMEOUT_S = 60.0
 # A recording takes at most about this many bytes per byte of the arrays it logs, and a megabyte.
-# Measured on two meshes (session 25, before the pieces' faces were counted too): the corpus's mug-small 0.39 (2.47 MB of arrays,
-# a 0.96 MB recording), basket-large 0.23 (7.5 MB, 1.7 MB); Rerun keeps the float64 arrays as float32 and compresses.
+# Measured on two meshes (session 25, before the pieces' faces were counted too): the corpus's
+# mug-small 0.39 (2.47 MB of arrays, a 0.96 MB recording), basket-large 0.23 (7.5 MB, 1.7 MB);
+# Rerun keeps the float64 arrays as float32 and compresses.
 RRD_BYTES_PER_ARRAY_BYTE = 1.0
 
 
@@ -180,7 +181,8 @@ def inspect_mesh(config: Config) -> MeshReport:
     upright = stood_up(turned, axis)
     report = MeshReport(
         # The upright mesh's size, also when no container can be made of it (it said 0.0 cm then).
-        path=w.object_mesh, extents_m=np.ptp(np.asarray(upright.vertices), axis=0), faces=len(turned.faces), watertight=bool(merged.is_watertight),
+        path=w.object_mesh, extents_m=np.ptp(np.asarray(upright.vertices), axis=0), faces=len(turned.faces),
+        watertight=bool(merged.is_watertight),
         winding_consistent=bool(merged.is_winding_consistent), components=components, up_axis=axis,
         up_detected=w.object_up_axis == "auto", cavity_by_axis_ml={a: v * 1e6 for a, v in volumes.items()},
         decomposition=w.decomposition,
@@ -198,7 +200,6 @@ def inspect_mesh(config: Config) -> MeshReport:
     report.container = container
     report.mass_kg, report.mass_given = container.mass_properties.mass, w.object_mass is not None
     mesh = container.visual_mesh()
-    report.extents_m = np.ptp(mesh.vertices, axis=0)
     cavity = parts.cavity
     alone = cavity_from_mesh(mesh, cavity_voxel(mesh))
     opening = cavity.opening()

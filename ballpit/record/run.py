@@ -84,8 +84,12 @@ def _as_config_now(recorded: dict) -> dict:
 
 
 def _sections(config: dict, prefix: str = "") -> set[str]:
-    return {f"{prefix}{key}" for key, value in config.items() if isinstance(value, dict)} | {
-        name for key, value in config.items() if isinstance(value, dict) for name in _sections(value, f"{prefix}{key}.")}
+    """The dotted names of every section (nested mapping) of a config dict."""
+    names: set[str] = set()
+    for key, value in config.items():
+        if isinstance(value, dict):
+            names |= {f"{prefix}{key}", *_sections(value, f"{prefix}{key}.")}
+    return names
 
 
 def eval_specs(object_class: str, episodes: int, seed: int, kind: str = "eval", split: str = "eval") -> list[EpisodeSpec]:
@@ -193,9 +197,9 @@ def plan_run(out: Path, config: Config, specs: list[EpisodeSpec], extra: dict | 
     old = read_run_record(path)
     if not _has_logs(out):
         return RunPlan(list(specs), len(specs), 0)
-    new = json.loads(config.to_json())
-    if _as_config_now(old["config"]) != new:
-        raise UserError(f"{out} holds a run with another config ({_config_difference(_as_config_now(old['config']), new)}): "
+    new, recorded = json.loads(config.to_json()), _as_config_now(old["config"])
+    if recorded != new:
+        raise UserError(f"{out} holds a run with another config ({_config_difference(recorded, new)}): "
                         "choose another --out, or resume it with the config it was made with")
     changed = [key for key, value in (extra or {}).items() if old.get(key) != value]
     if changed:

@@ -76,8 +76,9 @@ def check_recorded_mesh(log: EpisodeReader, overrides: list[str] = ()) -> None:
     unchanged"). The card records the file's sha256 (`mesh_file_sha256`) and the version of the
     code that read it (`mesh_reader`: a file an older one read differently is refused too,
     `read_differently_before`); a log from before the sha256 is checked by its container's name,
-    which carries a digest of the mesh as read. Nothing to check for a procedural container (made from its seed), when `overrides` set a mesh key
-    (another mesh is the change), or when the recording made no container."""
+    which carries a digest of the mesh as read. Nothing to check for a procedural container (made
+    from its seed), when `overrides` set a mesh key (another mesh is the change), or when the
+    recording made no container."""
     if any(item.partition("=")[0].strip() in _MESH_KEYS for item in overrides):
         return
     config = episode_config(log, [])

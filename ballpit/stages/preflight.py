@@ -86,11 +86,11 @@ def _check_device(device: str) -> None:
     """The grounded_sam models' device is one this machine has: asked of `torch.<kind>` (its
     device count) where torch has one, else an empty tensor is made on it (torch is imported:
     the stage imports it anyway)."""
-    if device.partition(":")[0] == "cpu":
+    kind, _, index = device.partition(":")
+    if kind == "cpu":
         return
     import torch
 
-    kind, _, index = device.partition(":")
     if kind == "meta":
         raise ConfigError("perception.device: meta tensors hold no data: the models cannot run there; "
                           "perception.device=cpu runs anywhere")
