@@ -15,6 +15,7 @@ from test_external import open_cup
 
 from ballpit.datasets import external
 from ballpit.datasets.external import ExternalMeshError, read_turned
+from ballpit.record.inspect import _components as _inspect_components
 
 from conftest import refused
 
@@ -73,7 +74,7 @@ def test_relative_indices_name_the_vertices_defined_so_far(cup, cup_text, tmp_pa
     moved = "\n".join(shifted(line) for line in cup_text.splitlines())
     two = tmp_path / "two.obj"
     two.write_text(_relative(cup_text) + _relative(moved))
-    mesh = read_turned(two)
+    mesh = external._read_mesh(two)  # as read: the world refuses two objects (`check_one_object`)
     single = read_turned(cup)
     assert len(mesh.faces) == 2 * len(single.faces) and len(np.unique(mesh.faces)) == 2 * len(single.vertices)
     assert np.ptp(mesh.vertices[:, 0]) == pytest.approx(np.ptp(single.vertices[:, 0]) + 0.15)
@@ -88,7 +89,7 @@ def test_relative_indices_on_a_continued_line_and_ones_that_name_nothing(tmp_pat
         return vs + "".join(f"f {a - 8} {b - 8} \\\n {c - 8}\n" for a, b, c in cube.faces)
     continued = tmp_path / "continued.obj"
     continued.write_text(text(0.0) + text(0.3))
-    mesh = read_turned(continued)
+    mesh = external._read_mesh(continued)
     xs = mesh.vertices[mesh.faces][:, :, 0]
     assert len(mesh.faces) == 24 and not (np.ptp(xs, axis=1) > 0.15).any()  # no face spans both cubes
     nothing = tmp_path / "nothing.obj"
@@ -240,3 +241,57 @@ def test_a_replay_of_a_mesh_an_older_reader_read_differently_is_refused(cup_text
     monkeypatch.setattr(external, "MESH_READER", "3")
     with pytest.raises(UserError, match="was recorded by a ballpit that read .* into another container .*byte-order mark"):
         check_recorded_mesh(log)
+
+
+def test_index_zero_is_refused_naming_its_line(tmp_path):
+    """OBJ counts vertices from 1; trimesh read `f 0 1 2` as a triangle of vertices 1, 1, 2."""
+    zero = tmp_path / "zero.obj"
+    zero.write_text("v 0 0 0\nv 0.1 0 0\nv 0 0.1 0\nv 0 0 0.1\nf 1 2 3\nf 0/1 2/1 4/1\nf 1 3 4\nf 2 3 4\n")
+    with pytest.raises(ExternalMeshError, match="line 6's face names vertex 0, and OBJ counts vertices from 1"):
+        read_turned(zero)
+
+
+def _soup(mesh: trimesh.Trimesh, rng: np.random.Generator) -> trimesh.Trimesh:
+    """`mesh` as a triangle soup (no shared vertices), a third of its faces turned, 5 % twice."""
+    faces = np.asarray(mesh.faces).copy()
+    flip = rng.uniform(size=len(faces)) < 1 / 3
+    faces[flip] = faces[flip][:, ::-1]
+    faces = np.vstack([faces, faces[rng.uniform(size=len(faces)) < 0.05]])
+    return trimesh.Trimesh(np.asarray(mesh.vertices)[faces.reshape(-1)], np.arange(3 * len(faces)).reshape(-1, 3),
+                           process=False)
+
+
+def test_parts_are_counted_through_shared_positions_not_edges():
+    """A duplicated face makes its edges non-manifold, and trimesh's face adjacency leaves those
+    out: inspect counted 1152 components for one cup stored as a soup with duplicates."""
+    cup = open_cup(0.04, 0.08, segments=12, handle=True)
+    soup = _soup(cup, np.random.default_rng(0))
+    assert len(trimesh.graph.connected_components(trimesh.Trimesh(soup.vertices, soup.faces).face_adjacency,
+                                                  nodes=np.arange(len(soup.faces)))) > 2  # the old count
+    for mesh in (cup, soup):
+        parts = external.mesh_parts(np.asarray(mesh.vertices), np.asarray(mesh.faces))
+        assert (parts.components, parts.objects) == (2, 1)  # the cup, and its handle modelled apart
+        assert _inspect_components(mesh)[1] == 2  # what `datasets inspect` reports
+
+
+def test_a_file_of_two_containers_is_refused_and_one_with_a_handle_apart_is_not(cli, cup_text, tmp_path):
+    """Two cups side by side were welded into one container, the second taken for the first's
+    handle. A handle modelled apart from its body (not touching it) is one container."""
+    cup = open_cup(0.04, 0.08, segments=12)
+    beside = cup.copy()
+    beside.apply_translation((0.15, 0.0, 0.0))
+    two = tmp_path / "two cups.obj"
+    two.write_text(trimesh.exchange.obj.export_obj(trimesh.util.concatenate([cup, beside]), include_normals=False,
+                                                   include_texture=False))
+    refused(cli("datasets", "inspect", two), f"{two} holds 2 separate objects (the two largest 8 and 8 cm across, "
+            "their centres 15 cm apart, not touching)")
+    saucer = trimesh.creation.cylinder(radius=0.07, height=0.01)
+    saucer.apply_translation((0.0, 0.0, -0.005 - 0.001))  # 1 mm under the cup: touching, one object
+    on_saucer = tmp_path / "on_saucer.obj"
+    on_saucer.write_text(trimesh.exchange.obj.export_obj(trimesh.util.concatenate([cup, saucer]), include_normals=False,
+                                                         include_texture=False))
+    assert external.mesh_parts(read_turned(on_saucer).vertices, read_turned(on_saucer).faces).objects == 1
+    apart = tmp_path / "apart.obj"
+    apart.write_text(trimesh.exchange.obj.export_obj(open_cup(0.04, 0.08, segments=12, handle=True),
+                                                     include_normals=False, include_texture=False))
+    assert len(read_turned(apart).faces) == len(open_cup(0.04, 0.08, segments=12, handle=True).faces)

@@ -9,7 +9,8 @@ faces, y up, sometimes millimetres. `load_external`:
    visual meshes is refused), turns it by `upright_rpy_deg`
    (roll, pitch, yaw about the fixed x, y, z axes, in that order) and scales it by `scale`;
 2. refuses, in one line, a mesh with non-finite coordinates, one whose size says it is not in
-   metres (`check_size`) and one that can enclose nothing (`check_solid`: a few faces, or flat);
+   metres (`check_size`), one that can enclose nothing (`check_solid`: a few faces, or flat) and
+   one of several separate objects (`check_one_object`: two cups side by side);
 3. turns its `up_axis` (of the turned mesh) to +z; "auto" takes the axis that gives the largest
    cavity (`detect_up_axis`: upside down or on its side, a container holds nothing), and says so
    in `Container.info`;
@@ -260,7 +261,14 @@ def _obj_rewritten(path: Path, data: bytes | None = None) -> str | None:
     # Lines as trimesh's parser takes them: CR LF and CR are line ends, a backslash at a line's
     # end continues it on the next.
     lines = text.replace("\r\n", "\n").replace("\r", "\n").replace("\\\n", " ").split("\n")
-    relative = any(line.split()[:1] == ["f"] and "-" in line for line in lines)
+    relative = False
+    for i, line in enumerate(lines):
+        words = line.split()
+        if words[:1] != ["f"]:
+            continue
+        relative = relative or "-" in line
+        if any((index := word.split("/")[0]) and index.lstrip("+-0") == "" for word in words[1:]):
+            raise ExternalMeshError(f"{path}: line {i + 1}'s face names vertex 0, and OBJ counts vertices from 1")
     if not bom and not relative:
         return None
     if relative:
@@ -311,6 +319,7 @@ def read_turned(path: str | Path, scale: float = 1.0, upright_rpy_deg=(0.0, 0.0,
     vertices = Rotation.from_euler("xyz", upright_rpy_deg, degrees=True).apply(vertices) * scale
     check_size(path, vertices, scale, urdf.scale if urdf is not None else None)
     check_solid(path, vertices, np.asarray(mesh.faces))
+    check_one_object(path, vertices, np.asarray(mesh.faces))
     return trimesh.Trimesh(vertices, np.asarray(mesh.faces), process=False)
 
 
@@ -497,6 +506,88 @@ def decompose(mesh: trimesh.Trimesh, method: str = "coacd", *, coacd_threshold: 
                          halfspace_counts=halfspace_counts, faces=faces, face_counts=face_counts, mass=np.array(unit.mass),
                          com=unit.com, inertia=unit.inertia, seconds=np.array(seconds), **cavity.arrays()))
     return Decomposition(pieces, unit, cavity, seconds, False)
+
+
+# Parts of a mesh whose bounding boxes, grown by this much (m), overlap are taken as one object;
+# one whose box holds at least OBJECT_SHARE of the largest's box volume is an object of its own
+# (less: a crumb, or a handle modelled apart from its body, which the world welds to it).
+OBJECT_GAP, OBJECT_SHARE = 0.002, 0.25
+
+
+@dataclass(frozen=True)
+class Parts:
+    """A mesh's connected parts (faces linked through shared vertex positions, so that a
+    triangle soup or duplicated faces do not split it) and its separate objects: parts whose
+    bounding boxes, grown by `OBJECT_GAP`, overlap, directly or through others, make one object
+    (a handle pushed into a body, the overlapping pieces a modeller exported)."""
+
+    components: int
+    boxes: np.ndarray  # (K, 2, 3): each object's bounding box, the largest first (`volumes`)
+
+    @property
+    def volumes(self) -> np.ndarray:
+        """(K,) each object's bounding-box volume (m^3), grown by `OBJECT_GAP` (a flat one has some)."""
+        return (np.ptp(self.boxes, axis=1) + OBJECT_GAP).prod(axis=1)
+
+    @property
+    def objects(self) -> int:
+        """Objects whose box holds at least `OBJECT_SHARE` of the largest one's."""
+        volumes = self.volumes
+        return int((volumes >= OBJECT_SHARE * volumes[0]).sum()) if len(volumes) else 0
+
+
+def mesh_parts(vertices: np.ndarray, faces: np.ndarray) -> Parts:
+    """The connected parts and separate objects of a mesh (`Parts`)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    used = np.unique(faces)
+    # Vertices at one position (to 0.1 um) are one: a triangle soup's corners are joined again.
+    _, merged = np.unique(np.round(vertices[used] * 1e7), axis=0, return_inverse=True)
+    index = np.zeros(len(vertices), dtype=np.int64)
+    index[used] = merged.reshape(-1)
+    f = index[faces]
+    n = int(merged.max()) + 1
+    rows, cols = np.concatenate([f[:, 0], f[:, 1]]), np.concatenate([f[:, 1], f[:, 2]])
+    count, labels = connected_components(coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, n)), directed=False)
+    position = np.zeros((n, 3))
+    position[merged.reshape(-1)] = vertices[used]
+    lo = np.full((count, 3), np.inf)
+    hi = np.full((count, 3), -np.inf)
+    np.minimum.at(lo, labels, position)
+    np.maximum.at(hi, labels, position)
+    # Union the parts whose grown boxes overlap, until nothing more joins (few parts: quadratic).
+    keep = np.ptp(np.stack([lo, hi], axis=1), axis=1).max(axis=1) >= 0.01 * float(np.ptp(position, axis=0).max()) \
+        if count > 2000 else np.ones(count, dtype=bool)  # a scan's dust ignored past 2000 parts
+    boxes = [(lo[k] - OBJECT_GAP, hi[k] + OBJECT_GAP) for k in np.flatnonzero(keep)]
+    joined = True
+    while joined and len(boxes) > 1:
+        joined = False
+        for i in range(len(boxes)):
+            for j in range(len(boxes) - 1, i, -1):
+                (alo, ahi), (blo, bhi) = boxes[i], boxes[j]
+                if (alo <= bhi).all() and (blo <= ahi).all():
+                    boxes[i] = (np.minimum(alo, blo), np.maximum(ahi, bhi))
+                    del boxes[j]
+                    joined = True
+    out = np.array([[lo_ + OBJECT_GAP, hi_ - OBJECT_GAP] for lo_, hi_ in boxes]).reshape(-1, 2, 3)
+    order = np.argsort(-(np.ptp(out, axis=1) + OBJECT_GAP).prod(axis=1), kind="stable")
+    return Parts(count, out[order])
+
+
+def check_one_object(path: Path, vertices: np.ndarray, faces: np.ndarray) -> None:
+    """Refuse a file of several separate objects (two cups side by side, a cup and its saucer
+    apart): the world would weld them into one rigid container and take one for the other's
+    handle. Crumbs and a handle modelled apart (`OBJECT_SHARE`) do not count."""
+    parts = mesh_parts(vertices, faces)
+    if parts.objects < 2:
+        return
+    centres = parts.boxes.mean(axis=1)
+    sizes = np.ptp(parts.boxes, axis=1).max(axis=1)
+    raise ExternalMeshError(
+        f"{path} holds {parts.objects} separate objects (the two largest {sizes[0] * 100:.3g} and "
+        f"{sizes[1] * 100:.3g} cm across, their centres {np.linalg.norm(centres[1] - centres[0]) * 100:.3g} cm apart, "
+        "not touching): a container is one object; export it alone")
 
 
 def upright_mesh(path: str | Path, scale: float = 1.0, upright_rpy_deg=(0.0, 0.0, 0.0), up_axis: str = "auto",

@@ -28,7 +28,15 @@ from scipy.spatial import cKDTree
 from ballpit.config import Config
 from ballpit.datasets.cavity import VoxelCavity, cavity_from_mesh
 from ballpit.datasets.containers import Container
-from ballpit.datasets.external import DENSITY, cavity_voxel, decompose, detect_up_axis, read_turned, stood_up
+from ballpit.datasets.external import (
+    DENSITY,
+    cavity_voxel,
+    decompose,
+    detect_up_axis,
+    mesh_parts,
+    read_turned,
+    stood_up,
+)
 from ballpit.errors import SceneError, UserError, first_line
 from ballpit.log.files import whole_file
 from ballpit.record.scene import container_for, plan_scene
@@ -121,8 +129,10 @@ def _yes(flag: bool) -> str:
 
 
 def _components(mesh: trimesh.Trimesh) -> tuple[trimesh.Trimesh, int]:
-    merged = trimesh.Trimesh(mesh.vertices, mesh.faces, process=True)  # merges duplicate vertices
-    return merged, len(trimesh.graph.connected_components(merged.face_adjacency, nodes=np.arange(len(merged.faces))))
+    """The mesh with duplicate vertices merged, and its connected parts (`mesh_parts`: through
+    shared vertices, not edges, which duplicated faces make non-manifold)."""
+    merged = trimesh.Trimesh(mesh.vertices, mesh.faces, process=True)
+    return merged, mesh_parts(np.asarray(mesh.vertices), np.asarray(mesh.faces)).components
 
 
 def handle_points(mesh: trimesh.Trimesh, cavity: VoxelCavity, count: int = 4000) -> np.ndarray:
