@@ -295,3 +295,32 @@ def test_a_file_of_two_containers_is_refused_and_one_with_a_handle_apart_is_not(
     apart.write_text(trimesh.exchange.obj.export_obj(open_cup(0.04, 0.08, segments=12, handle=True),
                                                      include_normals=False, include_texture=False))
     assert len(read_turned(apart).faces) == len(open_cup(0.04, 0.08, segments=12, handle=True).faces)
+
+
+@pytest.mark.parametrize("tilt_deg, falls", [(15.0, False), (25.0, True)])
+def test_inspect_calls_a_container_fallen_when_an_episode_would(monkeypatch, tilt_deg, falls):
+    """inspect said FALLS OVER above 10 deg, where an episode's scene check refuses above 20: a
+    mesh settling at 15 deg was called unusable and ran its episodes."""
+    from ballpit.config import Config
+    from ballpit.errors import SceneError
+    from ballpit.record import inspect, runner
+    from ballpit.record.scene import container_for
+    from ballpit.record.world import World
+
+    monkeypatch.setattr(World, "container_tilt", lambda self: np.deg2rad(tilt_deg))
+    config = Config()
+    container = container_for(config.world, 0)
+    report = inspect.MeshReport(path="x", extents_m=np.zeros(3), faces=0, watertight=True, winding_consistent=True,
+                                components=1, up_axis="+z", up_detected=False, cavity_by_axis_ml={}, decomposition="")
+    inspect._settle(config, container, report)
+    assert report.upright_tilt_deg == pytest.approx(tilt_deg)
+    assert ("falls over" in report.problem) == falls
+    assert any(line.startswith("settled") and ("FALLS OVER" in line) == falls for line in report.lines())
+    scene = runner.plan_scene(config.world, container, 0)
+    with World(config.world, container, scene) as world:
+        world.settle()
+        if falls:
+            with pytest.raises(SceneError, match="fell over"):
+                runner._check_settled(world)
+        else:
+            runner._check_settled(world)

@@ -40,13 +40,12 @@ from ballpit.datasets.external import (
 from ballpit.errors import SceneError, UserError, first_line
 from ballpit.log.files import whole_file
 from ballpit.record.scene import container_for, plan_scene
-from ballpit.record.world import World
+from ballpit.record.world import MAX_SETTLED_TILT_DEG, World
 
 # Mesh this far (m) outside the cavity's outline, or this far above its rim, is taken for a handle.
 HANDLE_OUTSIDE = 0.012
 HANDLE_ABOVE = 0.01
 SETTLE_S = 3.0
-UPRIGHT_TILT_DEG = 10.0
 # Seconds the recording may take to reach its file once everything is logged.
 FLUSH_TIMEOUT_S = 60.0
 # A recording takes at most about this many bytes per byte of the arrays it logs, and a megabyte.
@@ -115,7 +114,7 @@ class MeshReport:
                 + ")",
             ]
         if not np.isnan(self.upright_tilt_deg):
-            upright = "upright" if self.upright_tilt_deg <= UPRIGHT_TILT_DEG else "FALLS OVER"
+            upright = "upright" if self.upright_tilt_deg <= MAX_SETTLED_TILT_DEG else "FALLS OVER"
             lines.append(f"settled     {upright}: tilted {self.upright_tilt_deg:.1f} deg after {SETTLE_S:g} s")
         if self.ball_stays is not None:
             lines.append(f"ball        {'stays inside' if self.ball_stays else 'DOES NOT STAY INSIDE'} "
@@ -173,7 +172,7 @@ def _settle(config: Config, container: Container, report: MeshReport) -> None:
         pose = world.container_pose().matrix()
         report.ball_position = (world.ball_positions() - pose[:3, 3]) @ pose[:3, :3]
         report.ball_radius = world_config.ball_radius
-    if report.upright_tilt_deg > UPRIGHT_TILT_DEG:
+    if report.upright_tilt_deg > MAX_SETTLED_TILT_DEG:
         report.problem = f"it falls over in the simulator (tilted {report.upright_tilt_deg:.0f} deg once settled)"
     elif not report.ball_stays:
         report.problem = "a ball dropped into it does not stay inside"

@@ -41,7 +41,7 @@ from ballpit.pipeline.robot import FINGER_LINKS, JOINTS, panda_urdf_path
 from ballpit.record.cameras import capture
 from ballpit.record.monitor import POUR, EpisodeMonitor, Observation
 from ballpit.record.scene import Scene, container_for, plan_scene
-from ballpit.record.world import Contact, PreparedCommands, World, tilt
+from ballpit.record.world import MAX_SETTLED_TILT_DEG, Contact, PreparedCommands, World, tilt
 from ballpit.stages.call import StageRun, call_stage
 from ballpit.stages.names import PIPELINE, StageName
 from ballpit.stages.resources import Resources
@@ -52,9 +52,6 @@ from ballpit.stages.table import stage_for
 _COMMAND_CHUNK_S = 10
 OBJECTS_RATE_HZ = 30.0  # object poses, contacts and the monitor: enough to see any event
 SURFACE_SAMPLES = 60_000  # about 1 mm apart on a mug: well under the 5 mm precision tolerance
-# A container tilted more than this once the world has settled has fallen over (procedural ones
-# stand within a degree).
-MAX_SETTLED_TILT_DEG = 20.0
 
 
 @dataclass(frozen=True)

@@ -38,6 +38,9 @@ from ballpit.record.scene import Scene, plan_scene
 
 # Bodies that are not "objects" get this coefficient; PyBullet multiplies the two of a contact.
 NEUTRAL_FRICTION = 1.0
+# A container tilted more than this once the world has settled has fallen over (procedural ones
+# stand within a degree): an episode's scene is then invalid, and `datasets inspect` says so.
+MAX_SETTLED_TILT_DEG = 20.0
 # A body is at rest below these speeds (m/s, rad/s).
 REST_LINEAR = 2e-3
 REST_ANGULAR = 2e-2
