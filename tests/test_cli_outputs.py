@@ -282,7 +282,7 @@ def test_view_save_naming_a_viewed_log_is_refused_even_with_force(cli, episode, 
     log = tmp_path / "self.mcap"
     shutil.copy(episode, log)
     before = snapshot(tmp_path)
-    refused(cli("replay", "view", log, "--save", log, "--force"), "is one of the logs viewed")
+    refused(cli("replay", "view", log, "--save", log, "--force"), "use a .rrd file name")
     assert snapshot(tmp_path) == before
 
 

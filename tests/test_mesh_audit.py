@@ -324,3 +324,9 @@ def test_inspect_calls_a_container_fallen_when_an_episode_would(monkeypatch, til
                 runner._check_settled(world)
         else:
             runner._check_settled(world)
+
+
+def test_inspect_of_a_missing_mesh_says_so(cli, tmp_path):
+    """It said "cannot read mesh ...: ValueError: string is not a file"."""
+    refused(cli("datasets", "inspect", tmp_path / "nope.obj"), f"{tmp_path / 'nope.obj'}: no such mesh file")
+    refused(cli("datasets", "inspect", tmp_path), f"{tmp_path} is not a file")

@@ -492,3 +492,91 @@ def test_resim_refuses_a_grasp_from_another_episodes_log(source, resources, tmp_
     with pytest.raises(UserError, match=f"is a log of {basket.stem}, not of {mug.stem}"):
         resim(mug, [], tmp_path / "re.mcap", grasp_from=basket, resources=resources)
     assert not (tmp_path / "re.mcap").exists()
+
+
+# --- a run's own files, damaged or replaced (session 26's audit of analysis and replay) ---------
+
+
+def _copy(run: Path, tmp_path: Path, name: str = "run") -> Path:
+    out = tmp_path / name
+    shutil.copytree(run, out)
+    return out
+
+
+def test_a_what_if_names_a_source_run_json_it_cannot_read_or_whose_config_is_bad(source, resources, tmp_path):
+    """A run.json of random bytes was an internal error (UnicodeDecodeError); a bad key in it
+    was named as though the user's override were wrong; a log given for the run was "run.json
+    ... Not a directory"."""
+    run = _copy(source, tmp_path)
+    record = (run / "run.json").read_text()
+    (run / "run.json").write_bytes(bytes(range(128, 256)) * 4)
+    with pytest.raises(UserError, match=r"run.json is unreadable \('utf-8' codec"):
+        whatif_run(run, [], tmp_path / "a", resources=resources, progress=False)
+    bad = json.loads(record)
+    bad["config"]["world"]["num_balls"] = "three"
+    (run / "run.json").write_text(json.dumps(bad))
+    with pytest.raises(UserError, match=r"run.json: its recorded config is not one this ballpit reads: config key "
+                                         r"'world.num_balls'"):
+        whatif_run(run, [], tmp_path / "b", resources=resources, progress=False)
+    with pytest.raises(UserError, match="is not a run directory: a what-if takes the directory a recording wrote"):
+        whatif_run(run / "episodes" / "eval-mug-s3-0000.mcap", [], tmp_path / "c", resources=resources, progress=False)
+    assert not any((tmp_path / n).exists() for n in "abc")
+
+
+def test_a_resumed_run_records_again_an_episode_whose_log_is_another_episodes(source, resources, tmp_path):
+    """A complete log copied in under another episode's name was taken as that episode's record:
+    the index then listed the copy's id twice. It is set aside whole and the episode recorded."""
+    run = _copy(source, tmp_path)
+    mug, basket = run / "episodes" / "eval-mug-s3-0000.mcap", run / "episodes" / "eval-basket-s3-0000.mcap"
+    foreign = basket.read_bytes()
+    mug.write_bytes(foreign)
+    specs = [s for cls in ("mug", "basket", "bowl") for s in eval_specs(cls, 1, seed=3)]
+    index = record_run(run, Config().override(ORACLES), specs, progress=False, resources=resources)
+    assert list(index["episode_id"]) == [s.episode_id for s in specs]
+    assert EpisodeReader(mug).card.episode_id == "eval-mug-s3-0000"
+    assert mug.with_name("eval-mug-s3-0000.broken-0.raw").read_bytes() == foreign  # the user's bytes, kept
+
+
+def test_a_run_without_its_index_reads_the_episodes_its_run_json_plans(source, cli, tmp_path):
+    """Without index.parquet every log below the run was read: a re-run written into episodes/
+    (or a copy) was counted as a failed episode of the run."""
+    run = _copy(source, tmp_path)
+    (run / "index.parquet").unlink()
+    shutil.copy(run / "episodes" / "eval-mug-s3-0000.mcap", run / "episodes" / "eval-mug-s3-0000.perception.mcap")
+    table = episode_table(run)
+    assert sorted(table["episode_id"]) == ["eval-basket-s3-0000", "eval-bowl-s3-0000", "eval-mug-s3-0000"]
+    assert table["success"].all()
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda t: pd.concat([t, t.iloc[:1]]), "episodes/eval-mug-s3-0000.mcap twice"),
+    (lambda t: t.assign(path=["../other/episodes/x.mcap", *t["path"][1:]]), "../other/episodes/x.mcap, outside"),
+])
+def test_an_index_listing_a_log_twice_or_outside_the_run_is_refused(source, tmp_path, edit, message):
+    run = _copy(source, tmp_path)
+    index = pd.read_parquet(run / "index.parquet")
+    edit(index).to_parquet(run / "index.parquet")
+    with pytest.raises(UserError, match=f"index.parquet lists {message}"):
+        episode_table(run)
+
+
+@pytest.mark.parametrize("target", ["episodes/eval-basket-s3-0000.mcap", "run.json", "index.parquet"])
+def test_outputs_over_a_runs_own_files_are_refused_even_with_force(source, cli, tmp_path, target):
+    """`replay view --save` overwrote a run's other logs, run.json and index with --force, and
+    `analysis table --out` its index through a link; re-runs could be written into episodes/."""
+    from conftest import refused, snapshot
+
+    run = _copy(source, tmp_path)
+    log = run / "episodes" / "eval-mug-s3-0000.mcap"
+    before = snapshot(run)
+    link = tmp_path / "link.rrd"
+    link.symlink_to(run / target)
+    refused(cli("replay", "view", log, "--save", link, "--force"), "own", "choose a path outside them")
+    table = tmp_path / "link.parquet"
+    table.symlink_to(run / target)
+    refused(cli("analysis", "table", run, "--out", table, "--force"), "own", "choose a path outside them")
+    if target.endswith(".mcap"):
+        refused(cli("replay", "view", log, "--save", run / target, "--force"), "use a .rrd file name")
+        refused(cli("replay", "rerun", "kinematics", log, "--out", run / "episodes" / "x.mcap"), "is in the run")
+        refused(cli("replay", "resim", log, "--out", run / "episodes" / "y.mcap"), "is in the run")
+    assert snapshot(run) == before

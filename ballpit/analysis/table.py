@@ -319,7 +319,9 @@ def episode_row(path: str | Path, thresholds: Thresholds = Thresholds()) -> dict
 
 
 def log_paths(run: str | Path | Iterable[str | Path]) -> list[Path]:
-    """The episode logs of a run: those its index lists, else every log below it (not the
+    """The episode logs of a run: those its index lists; else, for a run whose run.json lists
+    its episodes, the logs of those (`episodes/<id>.mcap`, the ones there are: not the re-runs,
+    what-ifs or copies a user wrote beside them); else every log below the folder (not the
     recovered remains of interrupted episodes, `*.broken-<k>.mcap`); or the given paths."""
     if not isinstance(run, (str, Path)):
         return [Path(p) for p in run]
@@ -328,8 +330,39 @@ def log_paths(run: str | Path | Iterable[str | Path]) -> list[Path]:
         return [root]
     index = root / "index.parquet"
     if index.exists():
-        return [root / p for p in read_index(root, ["path"])["path"]]
+        return _indexed(root, read_index(root, ["path"])["path"])
+    planned = _planned_ids(root)
+    if planned is not None:
+        return [path for i in planned if (path := root / "episodes" / f"{i}.mcap").exists()]
     return sorted(p for p in root.rglob("*.mcap") if ".broken-" not in p.name)
+
+
+def _indexed(run: Path, paths: Iterable[object]) -> list[Path]:
+    """The logs an index lists, refused (naming the index) when it lists one outside the run's
+    folder or one twice: an index is written by the run, and such a one was edited or copied."""
+    out, seen, inside = [], set(), run.resolve()
+    for entry in paths:
+        path = run / str(entry)
+        where = path.resolve()
+        problem = ("a path that is not text" if not isinstance(entry, str) else
+                   f"{entry}, outside {run}" if not where.is_relative_to(inside) else
+                   f"{entry} twice" if where in seen else "")
+        if problem:
+            raise UserError(f"{run / 'index.parquet'} lists {problem}: it was edited or copied from another run; "
+                            f"resuming the run with the command that made it rewrites it, or remove it to read the logs")
+        seen.add(where)
+        out.append(path)
+    return out
+
+
+def _planned_ids(run: Path) -> list[str] | None:
+    """The episode ids a run's run.json plans, in its order; None without a readable one."""
+    try:
+        episodes = json.loads((run / "run.json").read_text())["episodes"]
+        ids = [str(e["episode_id"]) for e in episodes]
+    except (OSError, UnicodeDecodeError, ValueError, KeyError, TypeError):
+        return None
+    return ids if all(Path(i).name == i and i not in ("", ".", "..") for i in ids) else None
 
 
 def run_progress(run: str | Path, recorded: int | None = None) -> tuple[int, int] | None:

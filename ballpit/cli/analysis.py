@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from ballpit.cli.common import Force, check_output
+from ballpit.cli.common import Force, check_not_in_run, check_output
 from ballpit.errors import UserError
 
 app = typer.Typer(help="Failure-mode analysis of recorded runs (pandas).", no_args_is_help=True)
@@ -32,8 +32,7 @@ def analysis_table(
         if out.suffix not in (".parquet", ".csv"):
             raise UserError(f"--out {out}: use a .parquet or .csv file name")
         check_output(out, "--out", new=True, force=force)
-        if out.name in ("index.parquet", "run.json") and (out.parent / "run.json").exists():
-            raise UserError(f"--out {out} is a run's own {out.name} (what `evaluate` and `replay` read): choose another name")
+        check_not_in_run(out, "--out")
     paths = log_paths(run)
     if not paths:
         raise UserError(f"{run}: no episode logs (*.mcap) found")
@@ -83,6 +82,7 @@ def analysis_report(
     if not run.is_dir():
         raise UserError(f"{run}: no such run directory")
     check_output(out, "--out", directory=True)
+    check_not_in_run(out, "--out")
     check_report_dir(out, overwrite=force)
     report = write_report(run, out, workers=workers, overwrite=force)
     note = unfinished_note(run)
@@ -109,6 +109,7 @@ def analysis_compare(
     from ballpit.analysis.compare import compare_runs, render_comparison
 
     check_output(out, "--out", directory=True)
+    check_not_in_run(out, "--out")
     if (out / "report.md").exists() and not force:
         raise UserError(f"{out} holds a report.md already (a comparison's, or a run's report): choose another --out, "
                         "or --force to overwrite it")

@@ -112,6 +112,23 @@ def check_output(path: Path, flag: str, *, directory: bool = False, new: bool = 
         raise UserError(f"{flag} {path}: {err.strerror or err}") from None
 
 
+def check_not_in_run(path: Path, flag: str) -> None:
+    """Refuse an output that is, or (through a link) writes to, a run's own files: its run.json,
+    its index.parquet, or anything in its episodes/ folder (the logs `evaluate`, `replay` and
+    `analysis` read; a re-run written there was counted as an episode of the run). `--force`
+    does not lift this: overwriting them loses the run."""
+    resolved = path.resolve()
+    for folder in resolved.parents:
+        if not (folder / "run.json").is_file() or not (folder / "episodes").is_dir():
+            continue
+        inner = resolved.relative_to(folder).parts
+        if inner[0] == "episodes" or inner in (("run.json",), ("index.parquet",)):
+            raise UserError(f"{flag} {path} is {'in' if inner[0] == 'episodes' else 'one of'} the run {folder}'s own "
+                            f"{'logs' if inner[0] == 'episodes' else 'files'} (what `evaluate`, `replay` and `analysis` "
+                            "read): choose a path outside them")
+        return
+
+
 def _check_output(path: Path, flag: str, directory: bool, new: bool, force: bool | None) -> None:
     what = "folder" if directory else "file"
     if path.exists():

@@ -13,6 +13,7 @@ from ballpit.cli.common import (
     Force,
     Overrides,
     RayAddress,
+    check_not_in_run,
     check_output,
     given_keys,
     refuse_keys,
@@ -126,6 +127,9 @@ def replay_view(
         raise UserError(f"unknown layout {layout!r}: auto, single, side_by_side or tabs")
     if save is not None:
         check_output(save, "--save", new=True, force=force)
+        if save.suffix != ".rrd":  # e.g. a log's name: --force would have overwritten it
+            raise UserError(f"--save {save}: use a .rrd file name (a Rerun recording)")
+        check_not_in_run(save, "--save")
     from ballpit.log.reader import EpisodeReader
     from ballpit.replay.view import build_view
     from ballpit.replay.view.server import stop_on_signals
@@ -180,6 +184,7 @@ def replay_rerun(
         if failed == all_:
             raise UserError("with a run directory, say which episodes: --failed or --all")
         check_output(out or source / f"rerun-{stage}", "--out", directory=True)
+        check_not_in_run(out or source / f"rerun-{stage}", "--out")
         from ballpit.analysis.select import Selection, select_episodes
         from ballpit.analysis.table import log_paths
         from ballpit.replay.rerun import rerun_batch
@@ -203,6 +208,7 @@ def replay_rerun(
     if out is None:
         raise UserError("say where the derived log goes: --out NEW.mcap")
     check_output(out, "--out", new=True)
+    check_not_in_run(out, "--out")
     from ballpit.log.reader import EpisodeReader
 
     EpisodeReader(source)  # a missing or damaged log is refused before the models load
@@ -222,6 +228,7 @@ def replay_resim(
     """Re-simulate an episode from its log (same scene), optionally re-configured or with another
     log's grasp, and compare outcome and joint trajectory with the original."""
     check_output(out, "--out", new=True)
+    check_not_in_run(out, "--out")
     refuse_keys(given_keys([], overrides or []), PER_EPISODE, "comes from the recorded episode: resim re-simulates its scene")
     from ballpit.config import apply_overrides, as_recorded, build_config
     from ballpit.log.reader import EpisodeReader

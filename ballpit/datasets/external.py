@@ -302,6 +302,8 @@ def read_turned(path: str | Path, scale: float = 1.0, upright_rpy_deg=(0.0, 0.0,
     """The mesh of an OBJ, STL or URDF file turned by `upright_rpy_deg` and scaled (steps 1-2 of
     the module docstring), its faces as the file has them."""
     path = Path(path)
+    if not path.is_file():  # trimesh said "ValueError: string is not a file"
+        raise ExternalMeshError(f"{path}: no such mesh file" if not path.exists() else f"{path} is not a file")
     urdf = None
     if path.suffix.lower() == ".urdf":
         urdf = _urdf_mesh(path)

@@ -240,13 +240,16 @@ def episode_path(out: Path, spec: EpisodeSpec) -> Path:
     return out / "episodes" / f"{spec.episode_id}.mcap"
 
 
-def finished(path: Path) -> bool:
-    """A complete log with an outcome."""
+def finished(path: Path, spec: EpisodeSpec | None = None) -> bool:
+    """A complete log with an outcome (and with `spec`, of that episode: its id and seed; another
+    run's log copied in under this one's name is no record of it, and is set aside whole)."""
     if not path.exists():
         return False
     try:
         log = EpisodeReader(path, recover=True)
     except UserError:
+        return False
+    if spec is not None and (log.card.episode_id, log.card.seed) != (spec.episode_id, spec.seed):
         return False
     return log.complete and topics.OUTCOME in log.topic_names()
 
@@ -353,7 +356,7 @@ def record_run(
     if on_plan is not None:
         on_plan(plan)
     specs = plan.specs
-    rows = {s.episode_id: row(p) for s in specs if finished(p := episode_path(out, s))}
+    rows = {s.episode_id: row(p) for s in specs if finished(p := episode_path(out, s), s)}
     todo = [s for s in specs if s.episode_id not in rows]
     for spec in todo:
         if episode_path(out, spec).exists():

@@ -44,7 +44,7 @@ import pandas as pd
 from ballpit.analysis.select import Selection, select_episodes
 from ballpit.analysis.table import run_progress
 from ballpit.config import Config, apply_overrides, as_recorded, build_config
-from ballpit.errors import UserError
+from ballpit.errors import ConfigError, UserError
 from ballpit.log import topics
 from ballpit.log.reader import EpisodeReader
 from ballpit.record.executors import Executor
@@ -236,16 +236,26 @@ def whatif_row(path: Path) -> dict:
 
 
 def _source_config(run: Path) -> dict:
+    """The source run's recorded config, checked on its own: a bad key in it is the run.json's
+    to name, not the user's overrides'."""
+    if run.exists() and not run.is_dir():
+        raise UserError(f"{run} is not a run directory: a what-if takes the directory a recording wrote "
+                        "(its episodes/ and run.json)")
     path = run / "run.json"
     try:
         record = json.loads(path.read_text())
     except FileNotFoundError:
         raise UserError(f"{run}: no run.json: a what-if needs a recorded run directory") from None
-    except (OSError, json.JSONDecodeError) as err:
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
         raise UserError(f"{path} is unreadable ({err})") from None
     if not isinstance(record, dict) or not isinstance(record.get("config"), dict):
         raise UserError(f"{path} holds no run config")
-    return as_recorded(record["config"])
+    config = as_recorded(record["config"])
+    try:
+        build_config(config)
+    except ConfigError as err:
+        raise UserError(f"{path}: its recorded config is not one this ballpit reads: {err}") from None
+    return config
 
 
 def whatif_run(
