@@ -279,6 +279,10 @@ def test_messages_name_what_was_typed(cli, recorded, tmp_path):
     log = next((recorded / "episodes").glob("*.mcap"))
     refused(cli("replay", "rerun", "grasping", log, "world.num_balls=-1", "--out", tmp_path / "x.mcap"),
             "a grasping re-run changes only grasping.* settings; world.* is the episode's")
+    # a key without its section is read as the stage's: the message names what was typed (it
+    # said "unknown config key 'grasping.nosuch'" for nosuch.key=1)
+    refused(cli("replay", "rerun", "grasping", log, "nosuch.key=1", "--out", tmp_path / "x.mcap"),
+            "nosuch.key (read as grasping.nosuch.key, a grasping re-run's key): unknown config key 'grasping.nosuch'")
     refused(cli("replay", "info", recorded), "is a directory: give an episode log")
     refused(cli("analysis", "report", log, "--out", tmp_path / "r"), "is a file, not a run directory")
     refused(cli("analysis", "report", recorded), "Missing option '--out'")

@@ -580,3 +580,10 @@ def test_outputs_over_a_runs_own_files_are_refused_even_with_force(source, cli, 
         refused(cli("replay", "rerun", "kinematics", log, "--out", run / "episodes" / "x.mcap"), "is in the run")
         refused(cli("replay", "resim", log, "--out", run / "episodes" / "y.mcap"), "is in the run")
     assert snapshot(run) == before
+
+
+def test_a_what_if_into_a_recorded_run_says_it_is_one(source, resources, tmp_path):
+    """It said "holds a run with another whatif" of a run that is no what-if."""
+    run = _copy(source, tmp_path)
+    with pytest.raises(UserError, match="holds a run with no whatif \\(a recorded run, not a whatif\\)"):
+        whatif_run(source, [], run, resources=resources, progress=False)

@@ -203,7 +203,8 @@ def plan_run(out: Path, config: Config, specs: list[EpisodeSpec], extra: dict | 
                         "choose another --out, or resume it with the config it was made with")
     changed = [key for key, value in (extra or {}).items() if old.get(key) != value]
     if changed:
-        raise UserError(f"{out} holds a run with another {changed[0]}: choose another --out")
+        what = f"no {changed[0]} (a recorded run, not a {changed[0]})" if changed[0] not in old else f"another {changed[0]}"
+        raise UserError(f"{out} holds a run with {what}: choose another --out")
     planned = [EpisodeSpec(**e) for e in old["episodes"]]
     known = {s.episode_id: s for s in planned}
     asked = {s.episode_id for s in specs}

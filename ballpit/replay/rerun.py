@@ -20,7 +20,7 @@ from pathlib import Path
 
 from ballpit import allocator
 from ballpit.config import Config, apply_overrides, as_recorded, build_config
-from ballpit.errors import UserError
+from ballpit.errors import ConfigError, UserError
 from ballpit.log import topics
 from ballpit.log import types as t
 from ballpit.log.files import whole_file
@@ -67,7 +67,13 @@ def _stage_overrides(stage: str, overrides: list[str]) -> list[str]:
             raise UserError(f"{item}: a {stage} re-run changes only {section}.* settings; {head}.* is the episode's "
                             "(`ballpit replay resim` re-simulates it with other settings)")
         else:
-            out.append(f"{section}.{item}")
+            read_as = f"{section}.{item}"
+            try:  # a key's validity is the config's, whatever the log recorded
+                build_config(apply_overrides(Config().model_dump(), [read_as]))
+            except ConfigError as err:
+                raise ConfigError(f"{item.split('=', 1)[0].strip()} (read as {read_as.split('=', 1)[0].strip()}, a "
+                                  f"{stage} re-run's key): {err}") from None
+            out.append(read_as)
     return out
 
 
