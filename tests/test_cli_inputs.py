@@ -47,7 +47,24 @@ def recorded(tmp_path_factory, tiny) -> Path:
     proc = subprocess.run([BALLPIT, "record", "eval", "--object", "mug", "--episodes", "2", "--seed", "3", "--out", str(out), *tiny],
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr
+    (out.parent / "record.out").write_text(proc.stdout)
     return out
+
+
+def test_the_recording_hint_record_prints_is_a_command_that_runs(cli, recorded, tmp_path):
+    """It named a recording inside the run's episodes/ (which view refuses: a run's own logs)
+    and was not quoted for the shell."""
+    import shlex
+
+    line = next(line for line in (recorded.parent / "record.out").read_text().splitlines() if "inspect one in Rerun" in line)
+    words = shlex.split(line.split(":", 1)[1])
+    assert words[:3] == ["ballpit", "replay", "view"]
+    run = tmp_path / "a run"
+    shutil.copytree(recorded, run)
+    words = [w.replace(str(recorded), str(run)) for w in words]
+    result = cli(*words[1:])
+    assert result.code == 0, result.err
+    assert Path(words[-1]).is_file() and Path(words[-1]).parent == run
 
 
 @pytest.fixture

@@ -10,6 +10,7 @@ is made (`ballpit.record.run.record_run`).
 
 from __future__ import annotations
 
+import shlex
 from pathlib import Path
 from typing import Annotated
 
@@ -81,8 +82,9 @@ def _print_outcomes(out: Path, index) -> None:
         typer.echo(f"{row.episode_id:<28} {row.object_class:<7} {verdict:<34} {row.path}")
     typer.echo(f"\n{_summary(table)}; index: {out / 'index.parquet'}")
     if len(table):
-        first = table.iloc[0]["path"]
-        typer.echo(f"inspect one in Rerun:  ballpit replay view {first} --save {Path(first).with_suffix('.rrd')}")
+        first = table.iloc[0]["path"]  # the recording beside the run's episodes/, not in it (`check_not_in_run`)
+        rrd = out / f"{Path(first).stem}.rrd"
+        typer.echo(f"inspect one in Rerun:  ballpit replay view {shlex.quote(str(first))} --save {shlex.quote(str(rrd))}")
 
 
 def _summary(table) -> str:

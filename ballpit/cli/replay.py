@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shlex
 from pathlib import Path
 from typing import Annotated
 
@@ -292,4 +293,6 @@ def replay_whatif(
     index = whatif_run(source, overrides, out, chosen, takes=takes, rerun_from=rerun_from, executor=run_executor)
     for line in summary_lines(index):
         typer.echo(line)
-    typer.echo(f"run: {out} (index {out / 'index.parquet'}); compare: ballpit analysis compare {source} {out} --out {out / 'compare'}")
+    q = lambda path: shlex.quote(str(path))  # noqa: E731 (a path with spaces must paste as one word)
+    typer.echo(f"run: {out} (index {out / 'index.parquet'}); compare: ballpit analysis compare {q(source)} {q(out)} "
+               f"--out {q(out / 'compare')}")
