@@ -360,7 +360,7 @@ def test_a_table_over_a_runs_own_index_is_refused_even_with_force(cli, tmp_path,
     (run / "run.json").write_text("{}")
     (run / "index.parquet").write_bytes(b"the run's index")
     before = snapshot(run)
-    refused(cli("analysis", "table", run, "--out", run / "index.parquet", "--force"), "is a run's own index.parquet")
+    refused(cli("analysis", "table", run, "--out", run / "index.parquet", "--force"), "is one of the run", "own files")
     assert snapshot(run) == before
 
 
