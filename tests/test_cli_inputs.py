@@ -51,17 +51,21 @@ def recorded(tmp_path_factory, tiny) -> Path:
     return out
 
 
-def test_the_recording_hint_record_prints_is_a_command_that_runs(cli, recorded, tmp_path):
+def test_the_recording_hint_record_prints_is_a_command_that_runs(cli, recorded, tmp_path, capsys):
     """It named a recording inside the run's episodes/ (which view refuses: a run's own logs)
-    and was not quoted for the shell."""
+    and was not quoted for the shell: a run folder with a space or a quote in its name broke it."""
     import shlex
 
-    line = next(line for line in (recorded.parent / "record.out").read_text().splitlines() if "inspect one in Rerun" in line)
-    words = shlex.split(line.split(":", 1)[1])
-    assert words[:3] == ["ballpit", "replay", "view"]
-    run = tmp_path / "a run"
+    import pandas as pd
+
+    from ballpit.cli.record import _print_outcomes
+
+    run = tmp_path / "Bob's run"
     shutil.copytree(recorded, run)
-    words = [w.replace(str(recorded), str(run)) for w in words]
+    _print_outcomes(run, pd.read_parquet(run / "index.parquet"))
+    line = next(line for line in capsys.readouterr().out.splitlines() if "inspect one in Rerun" in line)
+    words = shlex.split(line.split(":", 1)[1])
+    assert words[:3] == ["ballpit", "replay", "view"] and words[-2] == "--save"
     result = cli(*words[1:])
     assert result.code == 0, result.err
     assert Path(words[-1]).is_file() and Path(words[-1]).parent == run
@@ -300,6 +304,10 @@ def test_messages_name_what_was_typed(cli, recorded, tmp_path):
     # said "unknown config key 'grasping.nosuch'" for nosuch.key=1)
     refused(cli("replay", "rerun", "grasping", log, "nosuch.key=1", "--out", tmp_path / "x.mcap"),
             "nosuch.key (read as grasping.nosuch.key, a grasping re-run's key): unknown config key 'grasping.nosuch'")
+    from ballpit.replay.rerun import _stage_overrides  # settings judged together, as the config judges them
+
+    assert _stage_overrides("grasping", ["seat.max_surface_z=0.01", "seat.surface_z=0.005"]) == [
+        "grasping.seat.max_surface_z=0.01", "grasping.seat.surface_z=0.005"]
     refused(cli("replay", "info", recorded), "is a directory: give an episode log")
     refused(cli("analysis", "report", log, "--out", tmp_path / "r"), "is a file, not a run directory")
     refused(cli("analysis", "report", recorded), "Missing option '--out'")

@@ -59,7 +59,7 @@ def _commands(episode: Path, out: str) -> list[list[str]]:
 def test_an_output_under_a_file_is_refused(cli, episode, tmp_path, k):
     blocker = tmp_path / "notes.txt"
     blocker.write_text("mine")
-    out = str(blocker / ("x.parquet" if k == 2 else "x.mcap"))
+    out = str(blocker / ("x.parquet" if k == 2 else "x.rrd" if k == 1 else "x.mcap"))
     before = snapshot(tmp_path, episode)
     refused(cli(*_commands(episode, out)[k]), "notes.txt is a file, not a folder")
     assert snapshot(tmp_path, episode) == before
@@ -68,7 +68,7 @@ def test_an_output_under_a_file_is_refused(cli, episode, tmp_path, k):
 @pytest.mark.parametrize("k", [0, 1, 3])
 def test_a_name_too_long_is_refused(cli, episode, tmp_path, k):
     before = snapshot(tmp_path)
-    result = cli(*_commands(episode, str(tmp_path / LONG))[k])
+    result = cli(*_commands(episode, str(tmp_path / LONG) + (".rrd" if k == 1 else ""))[k])
     refused(result)
     assert "longer than" in result.err or "too long" in result.err.lower()
     assert snapshot(tmp_path) == before
@@ -283,7 +283,17 @@ def test_view_save_naming_a_viewed_log_is_refused_even_with_force(cli, episode, 
     shutil.copy(episode, log)
     before = snapshot(tmp_path)
     refused(cli("replay", "view", log, "--save", log, "--force"), "use a .rrd file name")
+    named = tmp_path / "self.rrd"  # a log named as a recording
+    shutil.copy(episode, named)
+    before = snapshot(tmp_path)
+    refused(cli("replay", "view", named, "--save", named, "--force"), "is one of the logs viewed")
     assert snapshot(tmp_path) == before
+
+
+def test_an_output_that_is_a_loop_of_links_is_refused(cli, episode, tmp_path):
+    (tmp_path / "a.parquet").symlink_to(tmp_path / "b.parquet")
+    (tmp_path / "b.parquet").symlink_to(tmp_path / "a.parquet")
+    refused(cli("analysis", "table", episode, "--out", tmp_path / "a.parquet", "--force"), "a loop of symbolic links")
 
 
 def test_a_failed_derived_log_leaves_nothing_under_its_name(tmp_path):

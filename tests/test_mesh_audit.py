@@ -249,6 +249,10 @@ def test_index_zero_is_refused_naming_its_line(tmp_path):
     zero.write_text("v 0 0 0\nv 0.1 0 0\nv 0 0.1 0\nv 0 0 0.1\nf 1 2 3\nf 0/1 2/1 4/1\nf 1 3 4\nf 2 3 4\n")
     with pytest.raises(ExternalMeshError, match="line 6's face names vertex 0, and OBJ counts vertices from 1"):
         read_turned(zero)
+    commented = tmp_path / "commented.obj"  # a 0 in a comment is no index (trimesh reads no comment there)
+    commented.write_text("v 0 0 0\nv 0.1 0 0\nv 0 0.1 0\nv 0 0 0.1\nf 1 2 3 # face 0\nf 1 2 4\nf 1 3 4\nf 2 3 4\n")
+    with pytest.raises(ExternalMeshError, match="cannot read mesh .*: ValueError: invalid literal"):
+        read_turned(commented)
 
 
 def _soup(mesh: trimesh.Trimesh, rng: np.random.Generator) -> trimesh.Trimesh:

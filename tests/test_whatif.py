@@ -515,8 +515,8 @@ def test_a_what_if_names_a_source_run_json_it_cannot_read_or_whose_config_is_bad
     bad = json.loads(record)
     bad["config"]["world"]["num_balls"] = "three"
     (run / "run.json").write_text(json.dumps(bad))
-    with pytest.raises(UserError, match=r"run.json: its recorded config is not one this ballpit reads: config key "
-                                         r"'world.num_balls'"):
+    with pytest.raises(UserError, match=r"run.json: its recorded config is not one this ballpit reads \(config key "
+                                         r"'world.num_balls'.*fix the run.json, or record the run again"):
         whatif_run(run, [], tmp_path / "b", resources=resources, progress=False)
     with pytest.raises(UserError, match="is not a run directory: a what-if takes the directory a recording wrote"):
         whatif_run(run / "episodes" / "eval-mug-s3-0000.mcap", [], tmp_path / "c", resources=resources, progress=False)
@@ -558,6 +558,13 @@ def test_an_index_listing_a_log_twice_or_outside_the_run_is_refused(source, tmp_
     edit(index).to_parquet(run / "index.parquet")
     with pytest.raises(UserError, match=f"index.parquet lists {message}"):
         episode_table(run)
+
+
+def test_a_run_whose_episodes_folder_is_a_link_to_other_storage_reads_as_before(source, tmp_path):
+    run = _copy(source, tmp_path)
+    shutil.move(run / "episodes", tmp_path / "scratch")
+    (run / "episodes").symlink_to(tmp_path / "scratch")
+    assert len(episode_table(run)) == 3 and episode_table(run)["success"].all()
 
 
 @pytest.mark.parametrize("target", ["episodes/eval-basket-s3-0000.mcap", "run.json", "index.parquet"])

@@ -6,7 +6,7 @@
 The run's index (`index.parquet`, written by the recorder) says which episodes failed, so only the
 failed episodes' logs are read, and only to classify them when a mode is asked for
 (`failures.classify`, as the report does): choosing from a 300-episode run reads a dozen logs, not
-300. A run without an index is read whole (`table.episode_table`).
+300. A run without an index reads the logs of the episodes its run.json plans (`table.log_paths`).
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """One pandas row per episode log: who it was, how it ended, why, and what each stage measured.
 
-    df = episode_table("runs/eval")               # the run's episodes (its index, else every log)
+    df = episode_table("runs/eval")               # the run's episodes (`log_paths`: its index's, else its run.json's)
     df = episode_table([path1, path2], workers=2)
 
 Only the small topics the table needs are decoded (outcome, events, planner transitions, stage
@@ -52,6 +52,7 @@ from __future__ import annotations
 import hashlib
 import json
 import multiprocessing
+import os
 from collections.abc import Iterable
 from concurrent.futures import ProcessPoolExecutor
 from functools import partial
@@ -339,19 +340,20 @@ def log_paths(run: str | Path | Iterable[str | Path]) -> list[Path]:
 
 def _indexed(run: Path, paths: Iterable[object]) -> list[Path]:
     """The logs an index lists, refused (naming the index) when it lists one outside the run's
-    folder or one twice: an index is written by the run, and such a one was edited or copied."""
-    out, seen, inside = [], set(), run.resolve()
+    folder (an absolute path, or one through "..") or one twice: an index is written by the run,
+    with paths relative to it, and such a one was edited or copied. (The paths are judged as
+    written: a run whose episodes/ is a link to other storage is read as before.)"""
+    out, seen = [], set()
     for entry in paths:
-        path = run / str(entry)
-        where = path.resolve()
+        written = Path(str(entry))
         problem = ("a path that is not text" if not isinstance(entry, str) else
-                   f"{entry}, outside {run}" if not where.is_relative_to(inside) else
-                   f"{entry} twice" if where in seen else "")
+                   f"{entry}, outside {run}" if written.is_absolute() or ".." in written.parts else
+                   f"{entry} twice" if os.path.normpath(entry) in seen else "")
         if problem:
             raise UserError(f"{run / 'index.parquet'} lists {problem}: it was edited or copied from another run; "
-                            f"resuming the run with the command that made it rewrites it, or remove it to read the logs")
-        seen.add(where)
-        out.append(path)
+                            "remove it to read the logs its run.json plans")
+        seen.add(os.path.normpath(entry))
+        out.append(run / written)
     return out
 
 
@@ -368,7 +370,7 @@ def _planned_ids(run: Path) -> list[str] | None:
 def run_progress(run: str | Path, recorded: int | None = None) -> tuple[int, int] | None:
     """(recorded, planned) episodes of a run directory: planned is what its run.json lists,
     recorded `recorded` or else the logs the analysis reads of it (`log_paths`: its index's, or
-    every log when it has none). None when run.json cannot be read (not a run directory, a run
+    those of its planned episodes there are when it has none). None when run.json cannot be read (not a run directory, a run
     made by other means)."""
     run = Path(run)
     try:
@@ -400,7 +402,7 @@ def read_index(run: Path, columns: list[str]) -> pd.DataFrame:
     except (OSError, ValueError, KeyError) as err:  # pyarrow's ArrowInvalid is a ValueError
         first = str(err).splitlines()[0] if str(err) else type(err).__name__
         raise UserError(f"{index} is damaged ({first}): resuming the run with the command that made it rewrites it; "
-                        f"or remove it to read every log in {run}") from None
+                        f"or remove it to read the logs {run}'s run.json plans") from None
 
 
 def episode_table(

@@ -31,8 +31,8 @@ def analysis_table(
     if out is not None:
         if out.suffix not in (".parquet", ".csv"):
             raise UserError(f"--out {out}: use a .parquet or .csv file name")
+        check_not_in_run(out, "--out")  # before check_output: --force does not lift it
         check_output(out, "--out", new=True, force=force)
-        check_not_in_run(out, "--out")
     paths = log_paths(run)
     if not paths:
         raise UserError(f"{run}: no episode logs (*.mcap) found")

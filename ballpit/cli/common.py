@@ -117,7 +117,10 @@ def check_not_in_run(path: Path, flag: str) -> None:
     its index.parquet, or anything in its episodes/ folder (the logs `evaluate`, `replay` and
     `analysis` read; a re-run written there was counted as an episode of the run). `--force`
     does not lift this: overwriting them loses the run."""
-    resolved = path.resolve()
+    try:
+        resolved = path.resolve()
+    except (OSError, RuntimeError) as err:  # RuntimeError: a loop of symbolic links (Python 3.11)
+        raise UserError(f"{flag} {path}: {getattr(err, 'strerror', None) or 'a loop of symbolic links'}") from None
     for folder in resolved.parents:
         if not (folder / "run.json").is_file() or not (folder / "episodes").is_dir():
             continue

@@ -127,10 +127,11 @@ def replay_view(
     if layout not in ("auto", "single", "side_by_side", "tabs"):
         raise UserError(f"unknown layout {layout!r}: auto, single, side_by_side or tabs")
     if save is not None:
-        check_output(save, "--save", new=True, force=force)
+        # first what no --force lifts: its advice would lead to another refusal
         if save.suffix != ".rrd":  # e.g. a log's name: --force would have overwritten it
             raise UserError(f"--save {save}: use a .rrd file name (a Rerun recording)")
         check_not_in_run(save, "--save")
+        check_output(save, "--save", new=True, force=force)
     from ballpit.log.reader import EpisodeReader
     from ballpit.replay.view import build_view
     from ballpit.replay.view.server import stop_on_signals
@@ -208,8 +209,8 @@ def replay_rerun(
                         "episode's log")
     if out is None:
         raise UserError("say where the derived log goes: --out NEW.mcap")
-    check_output(out, "--out", new=True)
     check_not_in_run(out, "--out")
+    check_output(out, "--out", new=True)
     from ballpit.log.reader import EpisodeReader
 
     EpisodeReader(source)  # a missing or damaged log is refused before the models load
@@ -228,8 +229,8 @@ def replay_resim(
 ) -> None:
     """Re-simulate an episode from its log (same scene), optionally re-configured or with another
     log's grasp, and compare outcome and joint trajectory with the original."""
-    check_output(out, "--out", new=True)
     check_not_in_run(out, "--out")
+    check_output(out, "--out", new=True)
     refuse_keys(given_keys([], overrides or []), PER_EPISODE, "comes from the recorded episode: resim re-simulates its scene")
     from ballpit.config import apply_overrides, as_recorded, build_config
     from ballpit.log.reader import EpisodeReader

@@ -263,7 +263,7 @@ def _obj_rewritten(path: Path, data: bytes | None = None) -> str | None:
     lines = text.replace("\r\n", "\n").replace("\r", "\n").replace("\\\n", " ").split("\n")
     relative = False
     for i, line in enumerate(lines):
-        words = line.split()
+        words = line.split("#", 1)[0].split()
         if words[:1] != ["f"]:
             continue
         relative = relative or "-" in line
@@ -558,21 +558,23 @@ def mesh_parts(vertices: np.ndarray, faces: np.ndarray) -> Parts:
     hi = np.full((count, 3), -np.inf)
     np.minimum.at(lo, labels, position)
     np.maximum.at(hi, labels, position)
-    # Union the parts whose grown boxes overlap, until nothing more joins (few parts: quadratic).
-    keep = np.ptp(np.stack([lo, hi], axis=1), axis=1).max(axis=1) >= 0.01 * float(np.ptp(position, axis=0).max()) \
-        if count > 2000 else np.ones(count, dtype=bool)  # a scan's dust ignored past 2000 parts
-    boxes = [(lo[k] - OBJECT_GAP, hi[k] + OBJECT_GAP) for k in np.flatnonzero(keep)]
-    joined = True
-    while joined and len(boxes) > 1:
-        joined = False
-        for i in range(len(boxes)):
-            for j in range(len(boxes) - 1, i, -1):
-                (alo, ahi), (blo, bhi) = boxes[i], boxes[j]
-                if (alo <= bhi).all() and (blo <= ahi).all():
-                    boxes[i] = (np.minimum(alo, blo), np.maximum(ahi, bhi))
-                    del boxes[j]
-                    joined = True
-    out = np.array([[lo_ + OBJECT_GAP, hi_ - OBJECT_GAP] for lo_, hi_ in boxes]).reshape(-1, 2, 3)
+    # Parts whose grown boxes overlap are one object, directly or through others: a sweep along
+    # x finds the overlapping pairs (a scan's thousands of crumbs cost little), and the objects
+    # are the pairs' connected components.
+    grown_lo, grown_hi = lo - OBJECT_GAP, hi + OBJECT_GAP
+    first, second, active = [], [], []
+    for k in np.argsort(grown_lo[:, 0], kind="stable"):
+        active = [a for a in active if grown_hi[a, 0] >= grown_lo[k, 0]]
+        for a in active:
+            if (grown_lo[a, 1:] <= grown_hi[k, 1:]).all() and (grown_lo[k, 1:] <= grown_hi[a, 1:]).all():
+                first.append(a)
+                second.append(k)
+        active.append(k)
+    overlaps = coo_matrix((np.ones(len(first)), (first, second)), shape=(count, count))
+    objects, group = connected_components(overlaps, directed=False)
+    out = np.stack([np.full((objects, 3), np.inf), np.full((objects, 3), -np.inf)], axis=1)
+    np.minimum.at(out[:, 0], group, lo)
+    np.maximum.at(out[:, 1], group, hi)
     order = np.argsort(-(np.ptp(out, axis=1) + OBJECT_GAP).prod(axis=1), kind="stable")
     return Parts(count, out[order])
 

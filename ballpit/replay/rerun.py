@@ -18,6 +18,8 @@ import multiprocessing
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from pydantic import BaseModel
+
 from ballpit import allocator
 from ballpit.config import Config, apply_overrides, as_recorded, build_config
 from ballpit.errors import ConfigError, UserError
@@ -68,13 +70,26 @@ def _stage_overrides(stage: str, overrides: list[str]) -> list[str]:
                             "(`ballpit replay resim` re-simulates it with other settings)")
         else:
             read_as = f"{section}.{item}"
-            try:  # a key's validity is the config's, whatever the log recorded
-                build_config(apply_overrides(Config().model_dump(), [read_as]))
-            except ConfigError as err:
+            unknown = _unknown_part(read_as.split("=", 1)[0].strip())
+            if unknown:  # named as typed: "grasping.nosuch" was no key the user wrote
                 raise ConfigError(f"{item.split('=', 1)[0].strip()} (read as {read_as.split('=', 1)[0].strip()}, a "
-                                  f"{stage} re-run's key): {err}") from None
+                                  f"{stage} re-run's key): unknown config key '{unknown}'")
             out.append(read_as)
     return out
+
+
+def _unknown_part(key: str) -> str:
+    """The first prefix of a dotted `key` that names no config field ("" when every part does,
+    up to a setting: its value, and any rule between settings, is the config's to judge with the
+    episode's recorded values)."""
+    model: type[BaseModel] | None = Config
+    parts = key.split(".")
+    for i, part in enumerate(parts):
+        if model is None or part not in model.model_fields:
+            return ".".join(parts[: i + 1]) if model is not None else ""
+        annotation = model.model_fields[part].annotation
+        model = annotation if isinstance(annotation, type) and issubclass(annotation, BaseModel) else None
+    return ""
 
 
 def _recorded(log: EpisodeReader, stage: str) -> t.StageRecord:

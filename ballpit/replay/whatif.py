@@ -254,7 +254,8 @@ def _source_config(run: Path) -> dict:
     try:
         build_config(config)
     except ConfigError as err:
-        raise UserError(f"{path}: its recorded config is not one this ballpit reads: {err}") from None
+        raise UserError(f"{path}: its recorded config is not one this ballpit reads ({err}): the source run's "
+                        "config is what its episodes ran with; fix the run.json, or record the run again") from None
     return config
 
 
