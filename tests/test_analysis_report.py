@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+import shutil
+import urllib.parse
 from pathlib import Path
 
 import numpy as np
@@ -130,7 +132,7 @@ def test_each_failure_links_its_replay(report, run_dir):
         line = next(line for line in lines if line.startswith(f"- [{path.stem}]("))
         assert line.endswith(f"Replay: `ballpit replay view {run_dir} --episodes {path.stem} --save {path.stem}.rrd`")
         link = line.split("](", 1)[1].split(")", 1)[0]
-        assert (report.parent / link).resolve() == path.resolve()
+        assert (report.parent / urllib.parse.unquote(link)).resolve() == path.resolve()
     assert "**ik_not_converged** at " in next(line for line in lines if "basket-0011" in line)
     text = report.read_text()
     assert f"`ballpit replay view {run_dir} --failed --serve-web`" in text
@@ -149,3 +151,13 @@ def test_plots_are_valid_png_images(report, name, size):
 def test_an_empty_run_is_a_user_error(tmp_path):
     with pytest.raises(UserError, match="no episode logs"):
         write_report(tmp_path, tmp_path / "report")
+
+
+def test_a_failures_link_holds_no_space_when_the_run_folder_has_one(run_dir, tmp_path):
+    """A Markdown link's target ended at the space of "my run": the link pointed nowhere."""
+    run = tmp_path / "my run"
+    shutil.copytree(run_dir, run)
+    report = render_report(known_times(episode_table(run)), run, tmp_path / "the report")
+    links = [line.split("](", 1)[1].split(")", 1)[0] for line in report.read_text().splitlines() if line.startswith("- [")]
+    assert len(links) == 6 and all(" " not in link and "%20" in link for link in links)
+    assert all((report.parent / urllib.parse.unquote(link)).is_file() for link in links)

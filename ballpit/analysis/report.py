@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import os
 import shlex
+import urllib.parse
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -150,7 +151,8 @@ def _failure_lines(table: pd.DataFrame, run_dir: Path, out_dir: Path) -> list[st
     for row in failed.itertuples():
         also = f" (also: {row.secondary.replace(',', ', ')})" if row.secondary else ""
         when = f" at {row.cause_time_s:.2f} s" if np.isfinite(row.cause_time_s) else ""
-        link = Path(os.path.relpath(Path(row.path).resolve(), out_dir.resolve())).as_posix()
+        # percent-encoded: a Markdown link's target ends at a space (a run folder named "my run")
+        link = urllib.parse.quote(Path(os.path.relpath(Path(row.path).resolve(), out_dir.resolve())).as_posix())
         lines.append(f"- [{row.episode_id}]({link}) `{row.object_class}` {row.object_instance}: "
                      f"**{row.failure_mode}**{when}{also}: {row.evidence}. Replay: `{replay_command(run_dir, row.episode_id)}`")
     return lines
