@@ -594,3 +594,16 @@ def test_a_what_if_into_a_recorded_run_says_it_is_one(source, resources, tmp_pat
     run = _copy(source, tmp_path)
     with pytest.raises(UserError, match="holds a run with no whatif \\(a recorded run, not a whatif\\)"):
         whatif_run(source, [], run, resources=resources, progress=False)
+
+
+def test_a_what_if_refuses_a_source_run_json_its_episodes_did_not_run_with(source, resources, tmp_path):
+    """An edited run.json went into the what-if's run.json while its episodes ran each log's
+    config: "reproduced exactly" under a config that said another pour angle."""
+    run = _copy(source, tmp_path)
+    record = json.loads((run / "run.json").read_text())
+    record["config"]["kinematics"]["pour_angle_deg"] = 100.0
+    (run / "run.json").write_text(json.dumps(record))
+    with pytest.raises(UserError, match=r"run.json says another config than its episodes ran with "
+                                         r"\(kinematics.pour_angle_deg: 100.0 -> 120.0; eval-mug-s3-0000.mcap as recorded\)"):
+        whatif_run(run, [], tmp_path / "out", resources=resources, progress=False)
+    assert not (tmp_path / "out").exists()

@@ -48,7 +48,7 @@ SPEC_FIELDS = tuple(f.name for f in fields(EpisodeSpec))
 MAX_EPISODES = 100_000  # per class: days of recording already
 
 
-def _config_difference(old: dict, new: dict, limit: int = 3) -> str:
+def config_difference(old: dict, new: dict, limit: int = 3) -> str:
     """The keys whose values differ between two config dicts, as `key: old -> new`, the first
     `limit` of them (and how many more)."""
     def flat(node: Any, prefix: str = "") -> dict[str, Any]:
@@ -199,7 +199,7 @@ def plan_run(out: Path, config: Config, specs: list[EpisodeSpec], extra: dict | 
         return RunPlan(list(specs), len(specs), 0)
     new, recorded = json.loads(config.to_json()), _as_config_now(old["config"])
     if recorded != new:
-        raise UserError(f"{out} holds a run with another config ({_config_difference(recorded, new)}): "
+        raise UserError(f"{out} holds a run with another config ({config_difference(recorded, new)}): "
                         "choose another --out, or resume it with the config it was made with")
     changed = [key for key, value in (extra or {}).items() if old.get(key) != value]
     if changed:

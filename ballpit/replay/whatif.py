@@ -48,7 +48,7 @@ from ballpit.errors import ConfigError, UserError
 from ballpit.log import topics
 from ballpit.log.reader import EpisodeReader
 from ballpit.record.executors import Executor
-from ballpit.record.run import index_row, record_run
+from ballpit.record.run import config_difference, index_row, record_run
 from ballpit.record.runner import EpisodeSpec, EpisodeSummary, Recorded, run_episode
 from ballpit.replay.diff import expand_topics, raw_topics, topics_identical
 from ballpit.replay.rerun import episode_config, file_sha256
@@ -259,6 +259,20 @@ def _source_config(run: Path) -> dict:
     return config
 
 
+def _check_logs_ran(run: Path, recorded: dict, log: EpisodeReader) -> None:
+    """Refuse a source whose run.json says another config than its episodes ran with (an edited
+    run.json): the what-if's run.json is the source's with the overrides, its episodes each log's
+    with them, and the two would disagree. The container instance is each episode's own."""
+    planned = json.loads(build_config(recorded).to_json())
+    ran = json.loads(episode_config(log, []).to_json())
+    for key in ("object_class", "object_instance"):
+        ran["world"][key] = planned["world"][key]
+    if ran != planned:
+        raise UserError(f"{run / 'run.json'} says another config than its episodes ran with "
+                        f"({config_difference(planned, ran)}; {log.path.name} as recorded): the logs are what ran; "
+                        "put the run.json back, or record the run again")
+
+
 def whatif_run(
     source_run: str | Path,
     overrides: Sequence[str],
@@ -276,7 +290,8 @@ def whatif_run(
     source_run, out = Path(source_run).resolve(), Path(out)
     if out.resolve() == source_run:
         raise UserError("--out must not be the source run")
-    config = build_config(apply_overrides(_source_config(source_run), overrides))
+    recorded = _source_config(source_run)
+    config = build_config(apply_overrides(recorded, overrides))
     table = select_episodes(source_run, chosen)
     sources = {row.episode_id: Path(row.path).resolve() for row in table.itertuples()}
     takes = {stage: Path(run).resolve() for stage, run in (takes or {}).items()}
@@ -288,7 +303,9 @@ def whatif_run(
     check_takes(takes, list(sources), config)
     specs = [spec_of(EpisodeReader(path)) for path in sources.values()]
     if sources:  # a run has one config, so one mesh file: its first episode's card speaks for every one
-        check_recorded_mesh(EpisodeReader(next(iter(sources.values()))), list(overrides))
+        first = EpisodeReader(next(iter(sources.values())))
+        _check_logs_ran(source_run, recorded, first)
+        check_recorded_mesh(first, list(overrides))
     return record_run(out, config, specs, progress=progress, executor=executor, resources=resources,
                       task=functools.partial(whatif_episode, plan=plan), row=whatif_row, extra={"whatif": plan.record()})
 
