@@ -228,6 +228,9 @@ def test_a_log_path_that_is_no_regular_file_is_named_as_such(cli, tmp_path):
     os.mkfifo(fifo)
     refused(cli("replay", "info", fifo), "is not a regular file")  # said "no such file"
     refused(cli("replay", "info", tmp_path / "gone.mcap"), "no such file")
+    (tmp_path / "a.mcap").symlink_to(tmp_path / "b.mcap")
+    (tmp_path / "b.mcap").symlink_to(tmp_path / "a.mcap")
+    refused(cli("replay", "info", tmp_path / "a.mcap"), "is a link to nothing (its target was removed, or a loop")
 
 
 def test_rerun_and_resim_refuse_an_existing_out(cli, recorded, tmp_path):

@@ -71,7 +71,9 @@ def check_log_file(path: Path) -> int:
         raise LogFormatError(f"{path} is a directory: give an episode log (.mcap)")
     if not path.is_file():
         raise LogFormatError(f"{path} is not a regular file (a FIFO or a device?): give an episode log (.mcap)"
-                             if path.exists() else f"{path}: no such file")
+                             if path.exists() else
+                             f"{path} is a link to nothing (its target was removed, or a loop of links)"
+                             if path.is_symlink() else f"{path}: no such file")
     size = path.stat().st_size
     if size == 0:
         raise LogFormatError(f"{path} is empty: not an episode log")
