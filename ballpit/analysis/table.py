@@ -368,18 +368,18 @@ def _planned_ids(run: Path) -> list[str] | None:
 
 
 def run_progress(run: str | Path, recorded: int | None = None) -> tuple[int, int] | None:
-    """(recorded, planned) episodes of a run directory: planned is what its run.json lists,
-    recorded `recorded` or else the logs the analysis reads of it (`log_paths`: its index's, or
-    those of its planned episodes there are when it has none). None when run.json cannot be read (not a run directory, a run
-    made by other means)."""
+    """(recorded, planned) episodes of a run directory: planned is what its run.json lists
+    (`_planned_ids`), recorded `recorded` or else the logs the analysis reads of it (`log_paths`:
+    its index's, or those of its planned episodes there are when it has none). None when run.json
+    cannot be read (not a run directory, a run made by other means) or its index is damaged."""
     run = Path(run)
-    try:
-        planned = len(json.loads((run / "run.json").read_text())["episodes"])
-        if recorded is None:
-            recorded = len(log_paths(run))
-    except (OSError, ValueError, KeyError, TypeError, UserError):
+    planned = _planned_ids(run)
+    if planned is None:
         return None
-    return recorded, planned
+    try:
+        return (len(log_paths(run)) if recorded is None else recorded), len(planned)
+    except UserError:
+        return None
 
 
 def unfinished_note(run: str | Path, recorded: int | None = None) -> str | None:
