@@ -307,10 +307,12 @@ def test_messages_name_what_was_typed(cli, recorded, tmp_path):
     # said "unknown config key 'grasping.nosuch'" for nosuch.key=1)
     refused(cli("replay", "rerun", "grasping", log, "nosuch.key=1", "--out", tmp_path / "x.mcap"),
             "nosuch.key (read as grasping.nosuch.key, a grasping re-run's key): unknown config key 'grasping.nosuch'")
-    from ballpit.replay.rerun import _stage_overrides  # settings judged together, as the config judges them
+    from ballpit.replay.overrides import stage_overrides  # settings judged together, as the config judges them
+    from ballpit.stages.table import STAGES
 
-    assert _stage_overrides("grasping", ["seat.max_surface_z=0.01", "seat.surface_z=0.005"]) == [
+    assert stage_overrides("grasping", ["seat.max_surface_z=0.01", "seat.surface_z=0.005"]) == [
         "grasping.seat.max_surface_z=0.01", "grasping.seat.surface_z=0.005"]
+    assert all(s.section == name for name, s in STAGES.items())  # what stage_overrides takes for each stage's section
     refused(cli("replay", "info", recorded), "is a directory: give an episode log")
     refused(cli("analysis", "report", log, "--out", tmp_path / "r"), "is a file, not a run directory")
     refused(cli("analysis", "report", recorded), "Missing option '--out'")

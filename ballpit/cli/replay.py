@@ -182,6 +182,9 @@ def replay_rerun(
     """Re-run a stage offline from the recorded inputs (recorded config + overrides) and diff.
     With a run directory, exit status 1 says that some re-runs could not be made (each is listed)."""
     _check_stage(stage)
+    from ballpit.replay.overrides import stage_overrides
+
+    stage_overrides(stage, overrides or [])  # a mistyped key refused before the pipeline is imported
     if source.is_dir():
         if failed == all_:
             raise UserError("with a run directory, say which episodes: --failed or --all")

@@ -18,11 +18,9 @@ import multiprocessing
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from pydantic import BaseModel
-
 from ballpit import allocator
 from ballpit.config import Config, apply_overrides, as_recorded, build_config
-from ballpit.errors import ConfigError, UserError
+from ballpit.errors import UserError
 from ballpit.log import topics
 from ballpit.log import types as t
 from ballpit.log.files import whole_file
@@ -30,6 +28,7 @@ from ballpit.log.reader import EpisodeReader
 from ballpit.log.versions import code_revision
 from ballpit.log.writer import EpisodeWriter
 from ballpit.replay.diff import TopicDiff, diff_topics
+from ballpit.replay.overrides import stage_overrides
 from ballpit.stages.call import call_stage, recorded_world_inputs
 from ballpit.stages.resources import Resources
 from ballpit.stages.table import STAGES, MissingInput, Stage, stage_for
@@ -54,42 +53,6 @@ class RerunReport:
 
 def file_sha256(path: Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
-
-
-def _stage_overrides(stage: str, overrides: list[str]) -> list[str]:
-    """Overrides of a stage re-run may omit the stage's section: `iterations=50` means
-    `grasping.iterations=50`. Another section's keys are refused: a re-run changes only its stage."""
-    section = STAGES[stage].section
-    out = []
-    for item in overrides:
-        head = item.split("=", 1)[0].strip().split(".")[0]
-        if head == section:
-            out.append(item)
-        elif head in Config.model_fields:
-            raise UserError(f"{item}: a {stage} re-run changes only {section}.* settings; {head}.* is the episode's "
-                            "(`ballpit replay resim` re-simulates it with other settings)")
-        else:
-            read_as = f"{section}.{item}"
-            unknown = _unknown_part(read_as.split("=", 1)[0].strip())
-            if unknown:  # named as typed: "grasping.nosuch" was no key the user wrote
-                raise ConfigError(f"{item.split('=', 1)[0].strip()} (read as {read_as.split('=', 1)[0].strip()}, a "
-                                  f"{stage} re-run's key): unknown config key '{unknown}'")
-            out.append(read_as)
-    return out
-
-
-def _unknown_part(key: str) -> str:
-    """The first prefix of a dotted `key` that names no config field ("" when every part does,
-    up to a setting: its value, and any rule between settings, is the config's to judge with the
-    episode's recorded values)."""
-    model: type[BaseModel] | None = Config
-    parts = key.split(".")
-    for i, part in enumerate(parts):
-        if model is None or part not in model.model_fields:
-            return ".".join(parts[: i + 1]) if model is not None else ""
-        annotation = model.model_fields[part].annotation
-        model = annotation if isinstance(annotation, type) and issubclass(annotation, BaseModel) else None
-    return ""
 
 
 def _recorded(log: EpisodeReader, stage: str) -> t.StageRecord:
@@ -150,7 +113,7 @@ def rerun_stage(
     source, out = Path(source), Path(out)
     log = EpisodeReader(source)
     record = _recorded(log, stage)
-    full = _stage_overrides(stage, overrides)
+    full = stage_overrides(stage, overrides)
     config = episode_config(log, full)
     spec = stage_for(stage, config)
     world = recorded_world_inputs(record, spec, source)
