@@ -11,6 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import trimesh
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from test_external import open_cup
 
 from ballpit.datasets import external
@@ -334,3 +336,23 @@ def test_inspect_of_a_missing_mesh_says_so(cli, tmp_path):
     """It said "cannot read mesh ...: ValueError: string is not a file"."""
     refused(cli("datasets", "inspect", tmp_path / "nope.obj"), f"{tmp_path / 'nope.obj'}: no such mesh file")
     refused(cli("datasets", "inspect", tmp_path), f"{tmp_path} is not a file")
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.floats(-1, 1, allow_nan=False), min_size=3, max_size=9),
+       st.lists(st.lists(st.integers(0, 120), min_size=3, max_size=4), min_size=1, max_size=5),
+       st.sampled_from(["{:.8f}", "{:.3f}", "{:g}"]), st.sampled_from(["{}", "{}/1", "{}//1", "{}/1/1"]),
+       st.sampled_from([" ", "\t", "  "]), st.sampled_from(["0", "00", "+0", "-0"]))
+def test_the_zero_prefilter_never_misses_a_face_naming_vertex_0(coords, faces, number, corner, space, zero):
+    """`_may_name_zero` lets the exact (slow) check be skipped: it says True for every file the
+    exact check refuses, and False for files of fixed-point floats and indices from 1."""
+    vertices = "".join("v" + space + space.join(number.format(c) for c in coords[i:i + 3]) + "\n"
+                       for i in range(0, len(coords) - 2, 3))
+    body = "".join("f" + space + space.join(corner.format(zero if i == 0 else i) for i in face) + "\n" for face in faces)
+    data = (vertices + body).encode()
+    if any(0 in face for face in faces):
+        assert external._may_name_zero(data)
+        with pytest.raises(ExternalMeshError, match="names vertex 0"):
+            external._obj_rewritten(Path("x.obj"), data)
+    elif number != "{:g}":  # "%g" writes 0 as "0", a token of zeros: then True is no miss
+        assert not external._may_name_zero(data)

@@ -261,14 +261,13 @@ def _obj_rewritten(path: Path, data: bytes | None = None) -> str | None:
     # Lines as trimesh's parser takes them: CR LF and CR are line ends, a backslash at a line's
     # end continues it on the next.
     lines = text.replace("\r\n", "\n").replace("\r", "\n").replace("\\\n", " ").split("\n")
-    relative = False
-    for i, line in enumerate(lines):
-        words = line.split("#", 1)[0].split()
-        if words[:1] != ["f"]:
-            continue
-        relative = relative or "-" in line
-        if any((index := word.split("/")[0]) and index.lstrip("+-0") == "" for word in words[1:]):
-            raise ExternalMeshError(f"{path}: line {i + 1}'s face names vertex 0, and OBJ counts vertices from 1")
+    relative = any(line.split()[:1] == ["f"] and "-" in line for line in lines)
+    if _may_name_zero(data):  # rare: the exact check's loop is 0.15 s of a 330k-face file, each episode
+        for i, line in enumerate(lines):
+            words = line.split("#", 1)[0].split()
+            if words[:1] == ["f"] and any((index := word.split("/")[0]) and index.lstrip("+-0") == ""
+                                          for word in words[1:]):
+                raise ExternalMeshError(f"{path}: line {i + 1}'s face names vertex 0, and OBJ counts vertices from 1")
     if not bom and not relative:
         return None
     if relative:
@@ -282,6 +281,27 @@ def _obj_rewritten(path: Path, data: bytes | None = None) -> str | None:
             elif words[0] == "f":
                 lines[i] = " ".join(["f", *(_absolute(path, i + 1, word, counts) for word in words[1:])])
     return "\n".join(lines) + "\n"
+
+
+_TOKEN_END = np.frombuffer(b"/ \t\r\n\x0b\x0c#", dtype=np.uint8)
+_TOKEN_START = np.frombuffer(b" \t\r\n\x0b\x0c+-", dtype=np.uint8)
+
+
+def _may_name_zero(data: bytes) -> bool:
+    """Whether an OBJ file's bytes hold a token of zeros alone (after a space or a sign, before a
+    slash, a space, a comment or the end: "0", "00", "-0", not a float's "0.000"): False rules a
+    face naming vertex 0 out in a few ms, where a loop over the lines took 0.15 s for a 330k-face
+    file, on every episode of it."""
+    b = np.frombuffer(data + b" ", dtype=np.uint8)  # a space past the end: a token may end there
+    zeros = np.flatnonzero(b == ord("0"))
+    before = b[np.maximum(zeros - 1, 0)]
+    at = zeros[np.isin(before, _TOKEN_START) | (zeros == 0)]  # tokens that begin with a zero
+    while len(at):  # along each one's zeros: "0." (a float) drops out at once
+        after = b[at + 1]
+        if np.isin(after, _TOKEN_END).any():
+            return True
+        at = at[after == ord("0")] + 1
+    return False
 
 
 def _absolute(path: Path, line: int, corner: str, counts: dict[str, int]) -> str:
@@ -575,8 +595,8 @@ def mesh_parts(vertices: np.ndarray, faces: np.ndarray) -> Parts:
     out = np.stack([np.full((objects, 3), np.inf), np.full((objects, 3), -np.inf)], axis=1)
     np.minimum.at(out[:, 0], group, lo)
     np.maximum.at(out[:, 1], group, hi)
-    order = np.argsort(-(np.ptp(out, axis=1) + OBJECT_GAP).prod(axis=1), kind="stable")
-    return Parts(count, out[order])
+    unsorted = Parts(count, out)
+    return Parts(count, out[np.argsort(-unsorted.volumes, kind="stable")])
 
 
 def check_one_object(path: Path, vertices: np.ndarray, faces: np.ndarray) -> None:
