@@ -106,6 +106,10 @@ RECIPES: dict[str, Recipe] = {
     "pour_30_degrees": Recipe(f.POUR_MISSED_PIT, r"0 of 1 balls in the pit after the pour \(0 left the container during it\); "
                               r"the container tipped at most (2[5-9]|3[0-5]) deg of the 30 planned",
                               ("kinematics.pour_angle_deg=30", "episode.duration_s=20")),
+    # Poured 30 cm behind the pit's centre, the ball leaves the mug beside the pit: the evidence
+    # says so, and how far off its edge.
+    "pour_far_back": Recipe(f.POUR_MISSED_PIT, r"\(1 left the container during it: 1 beside the pit, up to \d+ mm off its edge\)",
+                            ("kinematics.pour_lead=0.3", "episode.duration_s=20")),
     "no_balls": Recipe(f.UNEXPLAINED, "no rule matched", ("world.num_balls=0", "episode.duration_s=20")),
     "solid_container": Recipe(f.SCENE_INVALID, "no cavity that holds a ball", ("world.decomposition=vhacd",), mesh=brick),
     "poured": Recipe("", "", ("episode.duration_s=20",)),  # a success: the same scene, nothing changed

@@ -37,7 +37,7 @@ from ballpit.log.writer import EpisodeWriter
 from ballpit.pipeline.grasping.stage import GraspResult
 from ballpit.pipeline.kinematics.stage import KinematicsPlan, plan_pour
 from ballpit.pipeline.perception.stage import PerceptionResult
-from ballpit.record.monitor import EpisodeMonitor, Observation
+from ballpit.record.monitor import EpisodeMonitor, Observation, PitFootprint
 from ballpit.record.runner import OBJECTS_RATE_HZ, _crashed, _planned_tilt_deg, _scene_invalid, log_quality
 from ballpit.stages.call import call_stage
 from ballpit.stages.table import STAGES
@@ -70,8 +70,9 @@ class Episode:
     plan that `failed` still executes, as in the runner); `statuses` "error" makes the stage
     raise. The course of the execution is scripted for the monitor: `touch` and `push_mm` in
     a state before the fingers close, whether the lift raises the container, the state it drops
-    out of the hand in, and per ball where it goes (`balls`: "pit", "outside" or "stays") and in
-    which state it leaves the container (`ball_out`, default "pour")."""
+    out of the hand in, and per ball where it goes (`balls`: "pit"; "outside", left beside the
+    pit; "bounced", into the pit and out of it again; or "stays") and in which state it leaves
+    the container (`ball_out`, default "pour")."""
 
     episode_id: str = "eval-mug-0000"
     object_class: str = "mug"
@@ -94,6 +95,7 @@ class Episode:
     crash: str = ""  # the episode raised after the stages (the runner's crash record)
     killed: bool = False  # cut at the last stage boundary before the outcome, like a killed writer
     scene_invalid: str = ""  # the runner could not make the scene: no stages, its event and the outcome
+    monitor_pit: bool = True  # False: the monitor does not know the pit (logs made before it said where balls left)
 
 
 def case(**changes) -> Episode:
@@ -176,7 +178,8 @@ def _execute(log: EpisodeWriter, ep: Episode, plan: KinematicsPlan) -> dict[int,
     reports of the scripted course at its rate. Returns which balls ended in the pit."""
     world_hz = Config().world.time_step_hz
     steps = round(world_hz / OBJECTS_RATE_HZ)
-    monitor = EpisodeMonitor(REST.copy(), planned_tilt_deg=_planned_tilt_deg(plan))
+    monitor = EpisodeMonitor(REST.copy(), planned_tilt_deg=_planned_tilt_deg(plan), pit=PitFootprint.of(Config().world) if ep.monitor_pit else None)
+    pit = np.asarray(Config().world.ball_pit_position)
     reasons = {tr.state: tr.reason for tr in plan.transitions}
     spans = {s: (min(plan.trajectory.times[i] for i, x in enumerate(plan.states) if x == s), _state_end(plan, s)) for s in set(plan.states)}
 
@@ -199,11 +202,17 @@ def _execute(log: EpisodeWriter, ep: Episode, plan: KinematicsPlan) -> dict[int,
         progress = np.clip((now - STAGE_STAMP - start) / (stop - start), 0.0, 1.0)
         rise = LIFT_M * progress if ep.lift and now < dropped else 0.0
         position = REST + [ep.push_mm / 1000.0 if now >= pushed else 0.0, 0.0, rise]
-        in_pit = {i: fate == "pit" and now >= leave[i] + 0.2 for i, fate in enumerate(ep.balls)}
+        in_pit = {i: (fate == "pit" and now >= leave[i] + 0.2) or (fate == "bounced" and leave[i] + 0.2 <= now < leave[i] + 1.0)
+                  for i, fate in enumerate(ep.balls)}
+        # Held, a ball rides with the container; out of it, it falls over the pit (or beside it)
+        # and lies in it, or beside it.
+        beside = [fate == "outside" or (fate == "bounced" and now >= leave[i] + 1.0) for i, fate in enumerate(ep.balls)]
+        balls = np.array([position + [0.0, 0.0, 0.03] if now < leave[i] else pit + [0.25 if beside[i] else 0.0, 0.0, 0.03]
+                          for i in range(len(ep.balls))]).reshape(-1, 3)
         tipping = np.clip((now - STAGE_STAMP - spans["pour"][0]) / (pour_s or 1.0), 0.0, 1.0) if state == "pour" else 0.0
         observation = Observation(now, state, position, state == ep.touch, np.array([now < x for x in leave], dtype=bool),
                                   np.array([in_pit[i] for i in range(len(ep.balls))], dtype=bool), 0.0,
-                                  container_tilt_deg=ep.tilt_deg * tipping)
+                                  container_tilt_deg=ep.tilt_deg * tipping, ball_positions=balls)
         for event in monitor.observe(observation):
             log.write(topics.EVENTS, event)
     for event in monitor.close(now):
@@ -287,7 +296,10 @@ CASES = {
     "ball_jumped_out": (case(ball_out="move_to_pit", balls=("outside",)), f.BALL_LOST_BEFORE_POUR, (),
                         "ball 0 left the container during move_to_pit"),
     "out_of_time": (case(end=8.0), f.TIMEOUT_OR_CRASH, (), "ended at 8.00 s during lift, before the pour"),
-    "pour_missed": (case(balls=("outside",)), f.POUR_MISSED_PIT, (), "0 of 1 balls in the pit after the pour (1 left"),
+    "pour_missed": (case(balls=("outside",)), f.POUR_MISSED_PIT, (),
+                    "0 of 1 balls in the pit after the pour (1 left the container during it: 1 beside the pit, up to 110 mm off its edge)"),
+    "bounced_out": (case(balls=("pit", "bounced")), f.POUR_MISSED_PIT, (),
+                    "1 of 2 balls in the pit after the pour (2 left the container during it: 1 over the pit that bounced out of it, 1 over the pit)"),
     "stayed_in_container": (case(balls=("pit", "stays")), f.POUR_MISSED_PIT, (), "1 of 2 balls"),
     "turned_in_hand": (case(balls=("stays",), tilt_deg=62.0), f.POUR_MISSED_PIT, (),
                        ("0 of 1 balls in the pit after the pour (0 left the container during it); "

@@ -17,6 +17,7 @@ from ballpit.analysis import failures as f
 from ballpit.analysis.report import (
     failure_modes_by_class,
     grasp_accuracy,
+    pour_misses_by_class,
     render_report,
     stage_timing,
     success_by_class,
@@ -161,3 +162,21 @@ def test_a_failures_link_holds_no_space_when_the_run_folder_has_one(run_dir, tmp
     links = [line.split("](", 1)[1].split(")", 1)[0] for line in report.read_text().splitlines() if line.startswith("- [")]
     assert len(links) == 6 and all(" " not in link and "%20" in link for link in links)
     assert all((report.parent / urllib.parse.unquote(link)).is_file() for link in links)
+
+
+def test_missed_pours_by_where_their_balls_went(run_dir, report, tmp_path):
+    """The report breaks the missed pours down by `pour_miss`, per class, in its order, and says
+    nothing of them when none missed."""
+    assert pour_misses_by_class(episode_table(run_dir)).to_dict() == {"stayed_in": {"mug": 1}}
+    assert "### Missed pours: where the balls went" in report.read_text()
+    assert "| Object class | `stayed_in` |\n|---|---|\n| `mug` | 1 |" in report.read_text()
+    run = tmp_path / "run"
+    (run / "episodes").mkdir(parents=True)
+    for i, (cls, balls) in enumerate([("bowl", ("pit", "bounced")), ("mug", ("outside",)), ("bowl", ("outside",)), ("mug", ("pit",))]):
+        write_episode(run / "episodes" / f"eval-{cls}-{i:04d}.mcap", case(episode_id=f"eval-{cls}-{i:04d}", object_class=cls, balls=balls))
+    misses = pour_misses_by_class(episode_table(run))
+    assert list(misses.columns) == ["beside_pit", "bounced_out"] and misses.to_dict() == {
+        "beside_pit": {"bowl": 1, "mug": 1}, "bounced_out": {"bowl": 1, "mug": 0}}
+    only_successes = episode_table(run).query("success")
+    assert pour_misses_by_class(only_successes).empty
+    assert "Missed pours" not in render_report(only_successes, run, tmp_path / "report").read_text()

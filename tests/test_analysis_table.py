@@ -30,7 +30,7 @@ COLUMNS = [
     "mask_iou", "cloud_precision", "cloud_coverage", "grasp_energy", "grasp_feasible", "grasp_feasible_candidates",
     "grasp_seat_mm", "grasp_distance_mm", "grasp_angle_deg", "ik_position_error_max_mm", "ik_rotation_error_max_deg",
     "manipulability_min", "exit_aim_mm",
-    "contact_events", "events", "final_ball_positions",
+    "contact_events", "exit_outside_pit_mm", "balls_bounced_out", "pour_miss", "events", "final_ball_positions",
     "code_version", "code_revision", "code_dirty", "weights_sha256", "world_sha256", "source_episode", "reused_stages", "path",
 ]
 
@@ -62,6 +62,8 @@ def test_every_column_is_there_and_right(tmp_path):
     assert row["manipulability_min"] == np.min(plan.manipulability) > 0
     assert row["exit_aim_mm"] == 0.0  # planned, not aimed
     assert row["contact_events"] == 1
+    # the ball left the container over the pit and landed in it: not a missed pour
+    assert (row["exit_outside_pit_mm"], row["balls_bounced_out"], row["pour_miss"]) == (0.0, 0, "")
     assert row["events"] == "ik_not_converged,contact_before_grasp,container_lifted,ball_left_container,ball_in_pit,pour_tilt"
     assert row["final_ball_positions"] == [[0.0, 0.55, 0.02]]
     assert row["code_revision"] == code_revision()["revision"] and row["weights_sha256"] == WEIGHTS
@@ -164,3 +166,30 @@ def test_the_cli_writes_the_api_table(run_dir, tmp_path):
 
 def test_workers_read_the_same_table(run_dir):
     pd.testing.assert_frame_equal(episode_table(run_dir, workers=2), episode_table(run_dir))
+
+
+@pytest.mark.parametrize(("balls", "tilt", "how", "outside_mm", "bounced"), [
+    (("outside",), 120.0, "beside_pit", 110.0, 0),
+    (("pit", "bounced"), 120.0, "bounced_out", 0.0, 1),
+    (("pit", "stays"), 120.0, "stayed_in", 0.0, 0),
+    (("stays",), 62.0, "stayed_in", np.nan, 0),
+    (("outside", "bounced"), 120.0, "beside_pit", 110.0, 1),  # beside the pit comes first
+])
+def test_a_missed_pour_says_what_became_of_the_balls(tmp_path, balls, tilt, how, outside_mm, bounced):
+    """`pour_miss` names the first of: a ball left the container beside the pit, one left it
+    over the pit and bounced out, one never left it; with the farthest exit beside the pit's
+    footprint and the balls that bounced out, from the monitor's events."""
+    row = episode_row(write_episode(tmp_path / "ep.mcap", case(balls=balls, tilt_deg=tilt)))
+    assert row["failure_mode"] == f.POUR_MISSED_PIT
+    assert row["pour_miss"] == how and row["balls_bounced_out"] == bounced
+    assert row["exit_outside_pit_mm"] == pytest.approx(outside_mm, abs=1e-6, nan_ok=True)
+
+
+def test_a_log_made_before_the_monitor_said_where_a_ball_left_is_unknown_not_a_guess(tmp_path):
+    """An older log's `ball_left_container` carries only the ball (a monitor without the pit, as
+    before it said where): where it left is unknown, so the table says so and the evidence says
+    no more than it did."""
+    row = episode_row(write_episode(tmp_path / "ep.mcap", case(balls=("outside",), monitor_pit=False)))
+    assert row["failure_mode"] == f.POUR_MISSED_PIT and row["pour_miss"] == "unknown"
+    assert np.isnan(row["exit_outside_pit_mm"])
+    assert "(1 left the container during it);" in row["evidence"]

@@ -5,9 +5,10 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+import pytest
 
 from ballpit.log import events as ev
-from ballpit.record.monitor import EpisodeMonitor, Observation
+from ballpit.record.monitor import EpisodeMonitor, Observation, PitFootprint
 
 REST = np.array([0.5, 0.0, 0.05])
 
@@ -71,3 +72,44 @@ def test_an_episode_that_ends_inside_the_pour_reports_the_tilt_so_far_when_it_cl
         after.observe(_look(float(k), state, [False], [True]))
     assert after.close(2.0) == []
     assert EpisodeMonitor(REST.copy()).close(0.0) == []
+
+
+PIT = PitFootprint((0.0, 0.55), (0.14, 0.14))
+
+
+def _at(stamp: float, state: str, inside: list[bool], in_pit: list[bool], positions: list[list[float]]) -> Observation:
+    return dataclasses.replace(_look(stamp, state, inside, in_pit), ball_positions=np.array(positions, dtype=float))
+
+
+def test_a_ball_that_leaves_the_container_says_how_far_beside_the_pit_it_left():
+    """Where a ball leaves the container is where the pour aimed it: over the pit's footprint
+    (0) or so far off its edge (the nearest point of the footprint, not its centre)."""
+    monitor = EpisodeMonitor(REST.copy(), pit=PIT)
+    left = [e for o in (_at(1.0, "pour", [True, True], [False, False], [[0.0, 0.55, 0.3], [0.0, 0.55, 0.3]]),
+                        _at(2.0, "pour", [False, True], [False, False], [[0.05, 0.45, 0.25], [0.0, 0.55, 0.3]]),
+                        _at(3.0, "pour", [False, False], [False, False], [[0.05, 0.45, 0.1], [0.2, 0.3, 0.25]]))
+            for e in monitor.observe(o) if e.kind == ev.BALL_LEFT_CONTAINER]
+    assert [e.message for e in left] == ["ball 0 left the container during pour, over the ball pit",
+                                         "ball 1 left the container during pour, 125 mm beside the ball pit"]
+    assert dict(left[0].values) == {"ball": 0.0, "x": 0.05, "y": 0.45, "z": 0.25, "outside_pit_m": 0.0}
+    assert dict(left[1].values)["outside_pit_m"] == pytest.approx(np.hypot(0.06, 0.11))
+
+
+def test_a_ball_bounced_out_of_the_pit_once_it_is_off_its_footprint_not_above_it():
+    """A ball that lands in the pit and bounces above its walls' top is out of its volume but
+    still over it: not out of the pit. Once off its footprint it is, reported once."""
+    monitor = EpisodeMonitor(REST.copy(), pit=PIT)
+    looks = [_at(1.0, "pour", [True], [False], [[0.0, 0.55, 0.3]]),
+             _at(2.0, "pour", [False], [True], [[0.0, 0.55, 0.05]]),
+             _at(3.0, "pour", [False], [False], [[0.1, 0.55, 0.2]]),  # bounced above the walls' top
+             _at(4.0, "pour", [False], [True], [[0.1, 0.55, 0.05]]),
+             _at(5.0, "pour", [False], [False], [[0.2, 0.55, 0.02]]),  # out over the wall
+             _at(6.0, "unpour", [False], [False], [[0.3, 0.55, 0.02]])]
+    assert [(e.kind, e.stamp) for o in looks for e in monitor.observe(o) if e.kind == ev.BALL_LEFT_PIT] == [(ev.BALL_LEFT_PIT, 5.0)]
+
+
+def test_without_the_pit_or_positions_the_monitor_says_only_that_a_ball_left():
+    for monitor, look in ((EpisodeMonitor(REST.copy()), _at(1.0, "pour", [False], [False], [[0.5, 0.5, 0.5]])),
+                          (EpisodeMonitor(REST.copy(), pit=PIT), _look(1.0, "pour", [False], [False]))):
+        (event,) = monitor.observe(look)
+        assert event.message == "ball 0 left the container during pour" and dict(event.values) == {"ball": 0.0}

@@ -21,7 +21,7 @@ so they tell the same story; an old log is classified by the rules of today.
 | 9 | `grasp_slipped` | the container left the hand after the lift (`grasp_lost`) |
 | 10 | `ball_lost_before_pour` | a ball left the container (`ball_left_container`) before the planner entered `pour` |
 | 11 | `timeout_or_crash` | out of time: the robot was executing its plan, but the episode's duration ended before the pour had finished |
-| 12 | `pour_missed_pit` | the pour finished with the container in the hand (no `grasp_missed` or `grasp_lost`) and fewer balls are in the pit than were still in the container when the pour began: they stayed in it or landed beside the pit |
+| 12 | `pour_missed_pit` | the pour finished with the container in the hand (no `grasp_missed` or `grasp_lost`) and fewer balls are in the pit than were still in the container when the pour began: they stayed in it, left it beside the pit, or left it over the pit and bounced out (`ball_left_container`'s `outside_pit_m`, `ball_left_pit`) |
 | 13 | `unexplained` | failed, and none of the above |
 
 Kinematics events are relevant when they happened no later than the failure showed (the first
@@ -147,7 +147,7 @@ def _first(events: tuple[Event, ...], kinds: set[str]) -> Event | None:
     return next((e for e in events if e.kind in kinds), None)
 
 
-def _lost_before_pour(s: EpisodeSignals) -> list[Event]:
+def lost_before_pour(s: EpisodeSignals) -> list[Event]:
     """The monitor's `ball_left_container` events (one per ball) before the pour began."""
     start = s.pour_start if s.pour_start is not None else math.inf
     return [e for e in s.events if e.kind == ev.BALL_LEFT_CONTAINER and e.stamp < start]
@@ -156,7 +156,7 @@ def _lost_before_pour(s: EpisodeSignals) -> list[Event]:
 def failure_time(s: EpisodeSignals) -> float:
     """When the failure showed (see the module docstring): the horizon of relevant events."""
     shown = [e.stamp for e in s.events if e.kind in (ev.GRASP_MISSED, ev.GRASP_LOST)]
-    shown += [e.stamp for e in _lost_before_pour(s)]
+    shown += [e.stamp for e in lost_before_pour(s)]
     if shown:
         return min(shown)
     if s.pour_end is not None:
@@ -256,7 +256,7 @@ def _event_rule(kind: str) -> Check:
 
 
 def _ball_lost(s: EpisodeSignals, th: Thresholds) -> Finding | None:
-    lost = _lost_before_pour(s)
+    lost = lost_before_pour(s)
     return _event(lost[0]) if lost else None
 
 
@@ -266,13 +266,38 @@ def _out_of_time(s: EpisodeSignals, th: Thresholds) -> Finding | None:
     return Finding(f"the episode ended at {s.end:.2f} s during {s.transitions[-1].state}, before the pour had finished", s.end)
 
 
+def pour_exits(s: EpisodeSignals) -> dict[int, float]:
+    """Ball -> how far beside the pit's footprint it left the container in the pour (m; 0: over
+    it; NaN: the log does not say, made before the monitor said where), for every ball that left
+    it in the pour: by a `ball_left_container` event, or by a `ball_in_pit` one with none before
+    it (no look saw the ball between the two: it left over the pit)."""
+    start = s.pour_start
+    exits: dict[int, float] = {}
+    for e in s.events:
+        if start is None or e.stamp < start or e.kind not in (ev.BALL_LEFT_CONTAINER, ev.BALL_IN_PIT):
+            continue
+        values = dict(e.values)
+        ball = int(values.get("ball", -1))
+        if ball not in exits:
+            exits[ball] = values.get("outside_pit_m", math.nan) if e.kind == ev.BALL_LEFT_CONTAINER else 0.0
+    return exits
+
+
+def bounced_out(s: EpisodeSignals) -> set[int]:
+    """The balls that bounced or rolled out of the pit after landing in it (`ball_left_pit`)."""
+    return {int(dict(e.values).get("ball", -1)) for e in s.events if e.kind == ev.BALL_LEFT_PIT}
+
+
 def _pour_missed(s: EpisodeSignals, th: Thresholds) -> Finding | None:
-    carried = s.balls_total - len(_lost_before_pour(s))
+    carried = s.balls_total - len(lost_before_pour(s))
     if s.pour_end is None or s.balls_in_pit >= carried or _first(s.events, {ev.GRASP_MISSED, ev.GRASP_LOST}):
         return None
-    poured = sum(e.kind == ev.BALL_LEFT_CONTAINER and e.stamp >= s.pour_start for e in s.events)
+    exits = pour_exits(s)
     values: tuple[tuple[str, float], ...] = (
-        ("balls_in_pit", float(s.balls_in_pit)), ("balls_carried", float(carried)), ("balls_poured_out", float(poured)))
+        ("balls_in_pit", float(s.balls_in_pit)), ("balls_carried", float(carried)), ("balls_poured_out", float(len(exits))))
+    where, beside, bounced = _where_they_fell(s, exits)
+    if where:
+        values += (("balls_left_beside_pit", float(beside)), ("balls_bounced_out", float(bounced)))
     # How far the container tipped (a ball stays in one that turned in the hand and came short).
     tilt = next((dict(e.values) for e in s.events if e.kind == ev.POUR_TILT), {})
     reached, planned = tilt.get("max_tilt_deg", math.nan), tilt.get("planned_tilt_deg", math.nan)
@@ -281,8 +306,28 @@ def _pour_missed(s: EpisodeSignals, th: Thresholds) -> Finding | None:
         how = f"; the container tipped at most {reached:.0f} deg" + (f" of the {planned:.0f} planned" if math.isfinite(planned) else "")
         values += (("max_tilt_deg", reached), ("planned_tilt_deg", planned))
     return Finding(
-        f"{s.balls_in_pit} of {s.balls_total} balls in the pit after the pour ({poured} left the container during it){how}",
+        f"{s.balls_in_pit} of {s.balls_total} balls in the pit after the pour ({len(exits)} left the container during it{where}){how}",
         s.pour_end, values)
+
+
+def _where_they_fell(s: EpisodeSignals, exits: dict[int, float]) -> tuple[str, int, int]:
+    """What became of the balls that left the container in the pour (`pour_exits`), as the
+    monitor saw it (`record.monitor`): in words, and how many left it beside the pit (off its
+    edge, not its centre: the most the exit missed by is said) and how many left it over the pit
+    and bounced out. ("", 0, 0) when the log does not say (made before the monitor said where)."""
+    if not exits or not all(math.isfinite(d) for d in exits.values()):
+        return "", 0, 0
+    beside = [d for d in exits.values() if d > 0.0]
+    over = [ball for ball, d in exits.items() if d == 0.0]
+    bounced = len(bounced_out(s) & set(over))
+    parts = []
+    if beside:
+        parts.append(f"{len(beside)} beside the pit, up to {max(beside) * 1000:.0f} mm off its edge")
+    if bounced:
+        parts.append(f"{bounced} over the pit that bounced out of it")
+    if len(over) > bounced:
+        parts.append(f"{len(over) - bounced} over the pit")
+    return ": " + ", ".join(parts), len(beside), bounced
 
 
 RULES: tuple[Rule, ...] = (

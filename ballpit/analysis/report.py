@@ -23,7 +23,7 @@ import pandas as pd
 from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator
 
-from ballpit.analysis.failures import MODES
+from ballpit.analysis.failures import MODES, POUR_MISSED_PIT
 from ballpit.analysis.stats import wilson_interval
 from ballpit.analysis.table import episode_table, unfinished_note
 from ballpit.errors import UserError
@@ -61,6 +61,24 @@ def failure_modes_by_class(table: pd.DataFrame) -> pd.DataFrame:
         index=pd.Index(classes, name="object_class"),
     )
     return counts.assign(failures=counts.sum(axis=1))
+
+
+POUR_MISSES = ("beside_pit", "bounced_out", "stayed_in", "over_pit", "unknown")  # `pour_miss`, in its order
+
+
+def pour_misses_by_class(table: pd.DataFrame) -> pd.DataFrame:
+    """The `pour_missed_pit` episodes per class (rows) by what became of their balls (columns,
+    those that occur, in `POUR_MISSES` order; `ballpit.analysis.table`'s `pour_miss`). Empty
+    when no pour missed, or for a table from before the column."""
+    if "pour_miss" not in table:
+        return pd.DataFrame()
+    missed = table[table["failure_mode"] == POUR_MISSED_PIT]
+    classes = [c for c in _classes(table) if (missed["object_class"] == c).any()]
+    return pd.DataFrame(
+        {k: [int(((missed["object_class"] == c) & (missed["pour_miss"] == k)).sum()) for c in classes]
+         for k in POUR_MISSES if k in set(missed["pour_miss"])},
+        index=pd.Index(classes, name="object_class"),
+    )
 
 
 def grasp_accuracy(table: pd.DataFrame) -> pd.DataFrame:
@@ -116,6 +134,18 @@ def _failure_section(modes: pd.DataFrame) -> str:
     header = ["Object class", *(f"`{m}`" for m in modes.columns[:-1]), "failures"]
     rows = [(f"`{name}`", *(int(v) for v in counts)) for name, counts in modes.iterrows()]
     return _markdown(header, rows)
+
+
+def _pour_miss_section(misses: pd.DataFrame) -> list[str]:
+    if misses.empty:
+        return []
+    rows = [(f"`{name}`", *(int(v) for v in counts)) for name, counts in misses.iterrows()]
+    return ["### Missed pours: where the balls went",
+            ("`beside_pit`: a ball left the container beside the pit's footprint (the aim); `bounced_out`: one "
+             "left it over the pit and bounced out; `stayed_in`: one never left it (the container came short of "
+             "the planned tilt, or held it); `over_pit`: all left it over the pit; `unknown`: a log made before "
+             "the recorder said where. The first that applies, per episode."),
+            _markdown(["Object class", *(f"`{k}`" for k in misses.columns)], rows)]
 
 
 def _grasp_section(accuracy: pd.DataFrame) -> str:
@@ -214,6 +244,7 @@ def render_report(table: pd.DataFrame, run_dir: Path, out_dir: Path) -> Path:
         "## Failure modes by class",
         "Primary modes (the earliest cause; the rules are in `ballpit.analysis.failures`).",
         _failure_section(modes), f"![failure modes by class]({FAILURE_PLOT})",
+        *_pour_miss_section(pour_misses_by_class(table)),
         "## Grasp accuracy",
         ("The chosen grasp against the nearest ground-truth handle grasp (distance between their "
         "origins, and the rotation to the nearest symmetric equivalent), by class and outcome."),

@@ -35,6 +35,16 @@ Columns, in order:
     exit_aim_mm                            how far the plan moved the pivot to aim the exit
                                            point (`kinematics.exit_aim`; 0: not moved)
     contact_events                         unexpected contacts (touched or displaced the container)
+    exit_outside_pit_mm, balls_bounced_out where the balls that left the container in the pour
+                                           left it: the farthest beside the pit's footprint (mm;
+                                           0: all over it; NaN: none left, or logged before the
+                                           monitor said), and how many bounced out of the pit
+    pour_miss                              for a `pour_missed_pit`, what became of the balls:
+                                           the first that applies of beside_pit (one left the
+                                           container beside the pit), bounced_out (one left it
+                                           over the pit and bounced out), stayed_in (one never
+                                           left it), over_pit (all left it over the pit); unknown
+                                           for a log made before the monitor said; "" otherwise
     events                                 every event kind, comma-separated, in order
     final_ball_positions                   [[x, y, z], ...] in metres, one per ball
     code_version, code_revision, code_dirty, weights_sha256   what made the log
@@ -64,7 +74,16 @@ import pandas as pd
 from scipy.spatial.transform import Rotation
 
 from ballpit import allocator
-from ballpit.analysis.failures import EpisodeSignals, Thresholds, classify, warnings_of
+from ballpit.analysis.failures import (
+    POUR_MISSED_PIT,
+    EpisodeSignals,
+    Thresholds,
+    bounced_out,
+    classify,
+    lost_before_pour,
+    pour_exits,
+    warnings_of,
+)
 from ballpit.configbase import as_recorded
 from ballpit.errors import UserError
 from ballpit.log import events as ev
@@ -257,14 +276,37 @@ def _measure_columns(found: Found, s: EpisodeSignals) -> dict[str, Any]:
     }
 
 
-def _final_columns(found: Found, s: EpisodeSignals) -> dict[str, Any]:
+def _final_columns(found: Found, s: EpisodeSignals, failure_mode: str) -> dict[str, Any]:
     final = _last(found, topics.FINAL_STATE)
     balls = [p.position.tolist() for c, p in zip(final.children, final.poses) if c.startswith("ball")] if final else []
     return {
         "contact_events": sum(e.kind in _CONTACT_KINDS for e in s.events),
+        **_pour_exits(s, failure_mode),
         "events": ",".join(e.kind for e in s.events),
         "final_ball_positions": balls,
     }
+
+
+def _pour_exits(s: EpisodeSignals, failure_mode: str) -> dict[str, Any]:
+    """Where the balls that left the container in the pour left it, as the monitor saw it (see
+    the module docstring: `exit_outside_pit_mm`, `balls_bounced_out`, `pour_miss`)."""
+    exits = pour_exits(s)
+    said = bool(exits) and all(np.isfinite(d) for d in exits.values())
+    bounced = bounced_out(s)
+    how = ""
+    if failure_mode == POUR_MISSED_PIT:
+        if not said and exits:
+            how = "unknown"
+        elif any(d > 0.0 for d in exits.values()):
+            how = "beside_pit"
+        elif bounced & set(exits):
+            how = "bounced_out"
+        elif len(exits) < s.balls_total - len(lost_before_pour(s)):
+            how = "stayed_in"
+        else:
+            how = "over_pit"
+    return {"exit_outside_pit_mm": max(exits.values()) * 1000.0 if said else float("nan"),
+            "balls_bounced_out": len(bounced), "pour_miss": how}
 
 
 def _recorded_world(meta: dict[str, dict[str, str]]) -> dict[str, Any] | None:
@@ -305,15 +347,16 @@ def episode_row(path: str | Path, thresholds: Thresholds = Thresholds()) -> dict
     found = read_topics(log)
     signals = signals_of(found)
     world = _recorded_world(log.metadata)  # read once: two columns come from it
+    verdict = _verdict_columns(signals, thresholds)
     return {
         **_card_columns(log.card),
         "object_sizes": _object_sizes(world),
-        **_verdict_columns(signals, thresholds),
+        **verdict,
         "complete": log.complete,
         "recovered": log.recovered is not None,
         **_stage_columns(found),
         **_measure_columns(found, signals),
-        **_final_columns(found, signals),
+        **_final_columns(found, signals, verdict["failure_mode"]),
         **_version_columns(log.metadata, world),
         "path": str(path),
     }

@@ -16,6 +16,7 @@ import numpy as np
 
 from ballpit.log import events as ev
 from ballpit.log.types import Event
+from ballpit.record.config import WorldConfig
 
 # States before the fingers close, and those in which the container should be in the hand.
 _BEFORE_CLOSE = {"initial", "settle", "pregrasp", "grasp"}
@@ -32,6 +33,27 @@ class MonitorConfig:
     tracking_rad: float = 0.2  # measured arm joints this far from the commanded ones
 
 
+@dataclass(frozen=True)
+class PitFootprint:
+    """The ball pit's interior seen from above (world metres): where a ball that leaves the
+    container above it can land in it."""
+
+    centre: tuple[float, float]
+    half_size: tuple[float, float]
+
+    @staticmethod
+    def of(config: WorldConfig) -> PitFootprint:
+        """The footprint of the world's pit: inside its walls, as `record.config.in_ball_pit` counts."""
+        sx, sy, _ = config.ball_pit_size
+        x, y, _ = config.ball_pit_position
+        return PitFootprint((x, y), (sx / 2 - config.ball_pit_wall, sy / 2 - config.ball_pit_wall))
+
+    def outside_m(self, position: np.ndarray) -> float:
+        """How far (m) the point's horizontal position lies outside the footprint (0 above it)."""
+        off = np.abs(np.asarray(position, dtype=np.float64)[:2] - self.centre) - self.half_size
+        return float(np.linalg.norm(np.maximum(off, 0.0)))
+
+
 @dataclass
 class Observation:
     """One look at the simulation."""
@@ -44,6 +66,7 @@ class Observation:
     balls_in_pit: np.ndarray  # (N,) bool
     tracking_error: float  # max |commanded - measured| over the arm joints, rad
     container_tilt_deg: float = 0.0  # between the container's z axis and the world's
+    ball_positions: np.ndarray | None = None  # (N, 3) world centres of the balls
 
 
 @dataclass
@@ -51,9 +74,11 @@ class EpisodeMonitor:
     resting_position: np.ndarray  # the container's position after settling
     config: MonitorConfig = field(default_factory=MonitorConfig)
     planned_tilt_deg: float = math.nan  # how far the plan turns the hand in the pour
+    pit: PitFootprint | None = None  # where a ball that left the container would land in the pit
     _reported: set[str] = field(default_factory=set)
     _balls_left: set[int] = field(default_factory=set)
     _balls_in_pit: set[int] = field(default_factory=set)
+    _balls_out_of_pit: set[int] = field(default_factory=set)
     _previous_state: str = ""
     _max_rise: float = 0.0
     _max_tilt: float = 0.0  # deg, during the pour
@@ -108,11 +133,34 @@ class EpisodeMonitor:
         for i, (inside, in_pit) in enumerate(zip(o.balls_in_container, o.balls_in_pit)):
             if not inside and not in_pit and i not in self._balls_left:
                 self._balls_left.add(i)
-                severity = "warning" if o.state in _BEFORE_POUR else "info"
-                out.append(Event(ev.BALL_LEFT_CONTAINER, f"ball {i} left the container during {o.state}", severity, (("ball", float(i)),), o.stamp))
+                out.append(self._left(o, i))
             # A ball in the container counts as carried even while the container dips into the
             # pit's volume (a large basket lowered over it): it has not landed there.
             if in_pit and not inside and i not in self._balls_in_pit:
                 self._balls_in_pit.add(i)
                 out.append(Event(ev.BALL_IN_PIT, f"ball {i} landed in the ball pit during {o.state}", "info", (("ball", float(i)),), o.stamp))
+            # Out of the pit's footprint, not merely above it (a bounce above the walls' top).
+            if (i in self._balls_in_pit and i not in self._balls_out_of_pit and not in_pit and not inside
+                    and self._outside_pit(o, i) > 0.0):
+                self._balls_out_of_pit.add(i)
+                out.append(Event(ev.BALL_LEFT_PIT, f"ball {i} bounced out of the ball pit during {o.state}", "warning",
+                                 (("ball", float(i)),), o.stamp))
         return out
+
+    def _outside_pit(self, o: Observation, i: int) -> float:
+        """How far ball `i` lies outside the pit's footprint (m); NaN when the look has no positions."""
+        if self.pit is None or o.ball_positions is None:
+            return math.nan
+        return self.pit.outside_m(o.ball_positions[i])
+
+    def _left(self, o: Observation, i: int) -> Event:
+        """Ball `i` has just left the container: where, and how far beside the pit that is."""
+        severity = "warning" if o.state in _BEFORE_POUR else "info"
+        message, values = f"ball {i} left the container during {o.state}", [("ball", float(i))]
+        outside = self._outside_pit(o, i)
+        if math.isfinite(outside) and o.ball_positions is not None:
+            x, y, z = (float(v) for v in o.ball_positions[i])
+            values += [("x", x), ("y", y), ("z", z), ("outside_pit_m", outside)]
+            where = "over the ball pit" if outside == 0.0 else f"{outside * 1000:.0f} mm beside the ball pit"
+            message += f", {where}"
+        return Event(ev.BALL_LEFT_CONTAINER, message, severity, tuple(values), o.stamp)

@@ -39,7 +39,7 @@ from ballpit.pipeline.perception import quality
 from ballpit.pipeline.perception.stage import PerceptionResult
 from ballpit.pipeline.robot import FINGER_LINKS, JOINTS, panda_urdf_path
 from ballpit.record.cameras import capture
-from ballpit.record.monitor import POUR, EpisodeMonitor, Observation
+from ballpit.record.monitor import POUR, EpisodeMonitor, Observation, PitFootprint
 from ballpit.record.scene import Scene, container_for, plan_scene
 from ballpit.record.world import MAX_SETTLED_TILT_DEG, Contact, PreparedCommands, World, tilt
 from ballpit.stages.call import StageRun, call_stage
@@ -209,7 +209,8 @@ class _Episode:
         start, end = self.now(), cfg.episode.duration_s
         steps_per_look = max(1, round(cfg.world.time_step_hz / OBJECTS_RATE_HZ))
         decimation = cfg.episode.joint_log_decimation
-        monitor = EpisodeMonitor(self.resting.position, planned_tilt_deg=_planned_tilt_deg(plan))
+        monitor = EpisodeMonitor(self.resting.position, planned_tilt_deg=_planned_tilt_deg(plan),
+                                 pit=PitFootprint.of(cfg.world))
         transitions = {tr.state: tr for tr in plan.transitions}
         plan_end, settled = start + plan.duration, _Settled(cfg.episode.settled_window_s)
         poured = _Window(cfg.episode.settled_window_s)  # every ball at rest (`World.at_rest`), wherever it lies
@@ -313,6 +314,7 @@ class _Episode:
             balls_in_pit=w.balls_in_pit(balls.positions),
             tracking_error=tracking_error,
             container_tilt_deg=float(np.degrees(tilt(container))),
+            ball_positions=balls.positions,
         )
         for event in monitor.observe(obs):
             log.write(topics.EVENTS, event)
