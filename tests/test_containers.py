@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pybullet_data
 import pytest
+import trimesh
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -194,8 +195,8 @@ MUG_URDF = Path(pybullet_data.getDataPath()) / "objects" / "mug.urdf"
 def test_external_urdf_mug_is_decomposed_and_cached(tmp_path):
     # VHACD here for speed; CoACD, the default, in tests/test_external.py
     k = load_external(MUG_URDF, decomposition="vhacd", cache_dir=tmp_path)
-    # one cache file for the up axis, one for the pieces and the cavity
-    assert len(k.pieces) > 3 and len(list((tmp_path / "external").glob("*.npz"))) == 2
+    # one cache file for the mesh as read, one for the up axis, one for the pieces and the cavity
+    assert len(k.pieces) > 3 and len(list((tmp_path / "external").glob("*.npz"))) == 3
     lo, hi = k.visual_mesh().bounds
     assert np.allclose([lo[2], (lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2], 0.0, atol=1e-9)
     again = load_external(MUG_URDF, decomposition="vhacd", cache_dir=tmp_path)
@@ -264,3 +265,32 @@ def test_column_hits_agrees_with_points_along_the_column(cls, seed, margin, size
     # Sampling can only miss hits (between samples), never invent them.
     assert not (sampled & ~hits).any()
     assert (hits & ~sampled).sum() <= 0.02 * len(xy)
+
+
+def _obj_text_line_by_line(meshes) -> str:
+    """The OBJ text as `shapes.obj_text` wrote it before it formatted whole groups at once."""
+    lines, offset = [], 1
+    for k, mesh in enumerate(meshes):
+        lines.append(f"o part{k}")
+        lines += [f"v {x:.9g} {y:.9g} {z:.9g}" for x, y, z in np.asarray(mesh.vertices)]
+        lines += [f"f {a + offset} {b + offset} {c + offset}" for a, b, c in np.asarray(mesh.faces)]
+        offset += len(mesh.vertices)
+    return "\n".join(lines) + "\n"
+
+
+_coordinate = st.floats(-1e6, 1e6, allow_nan=False, allow_infinity=False) | st.sampled_from([0.0, -0.0, 1e-12, -3.5e-7, 0.1, 1 / 3])
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(st.lists(st.tuples(_coordinate, _coordinate, _coordinate), min_size=1, max_size=12),
+                          st.integers(0, 12), st.booleans()), min_size=1, max_size=3))
+def test_obj_text_is_the_line_by_line_text(groups):
+    """PyBullet reads what `obj_text` writes: formatting a group's numbers at once writes the same
+    bytes as a line at a time did, for any coordinates (signed zeros, tiny and huge ones, float32
+    as the pieces may hold them) and several groups."""
+    meshes = []
+    for vertices, count, single in groups:
+        v = np.array(vertices, dtype=np.float32 if single else np.float64)
+        faces = np.random.default_rng(count).integers(0, len(v), (count, 3))
+        meshes.append(trimesh.Trimesh(v, faces, process=False))
+    assert shapes.obj_text(meshes) == _obj_text_line_by_line(meshes)

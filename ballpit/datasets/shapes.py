@@ -206,13 +206,18 @@ def strip_chain(path: np.ndarray, across: np.ndarray, thickness: float, width: f
 def obj_text(meshes: Sequence[trimesh.Trimesh]) -> str:
     """Wavefront OBJ with one object group per mesh: PyBullet makes one convex hull of each
     group of a collision file, and renders all groups of a visual one."""
-    lines, offset = [], 1
+    # One %-format per group's vertices and one per its faces: the same text as a line at a
+    # time (f"{x:.9g}" is "%.9g"), about 4x faster on a scan's mesh (626 k faces drawn both ways:
+    # 1.2 against 4.4 s, at every episode).
+    parts, offset = [], 1
     for k, mesh in enumerate(meshes):
-        lines.append(f"o part{k}")
-        lines += [f"v {x:.9g} {y:.9g} {z:.9g}" for x, y, z in np.asarray(mesh.vertices)]
-        lines += [f"f {a + offset} {b + offset} {c + offset}" for a, b, c in np.asarray(mesh.faces)]
-        offset += len(mesh.vertices)
-    return "\n".join(lines) + "\n"
+        vertices = np.asarray(mesh.vertices, dtype=np.float64)
+        faces = np.asarray(mesh.faces, dtype=np.int64) + offset
+        parts.append(f"o part{k}\n")
+        parts.append(("v %.9g %.9g %.9g\n" * len(vertices)) % tuple(vertices.ravel().tolist()))
+        parts.append(("f %d %d %d\n" * len(faces)) % tuple(faces.ravel().tolist()))
+        offset += len(vertices)
+    return "".join(parts)
 
 
 def obj_groups(text: str) -> list[np.ndarray]:
