@@ -118,7 +118,7 @@ def test_a_decomposition_is_computed_once_and_its_cavity_lies_in_the_meshs(tmp_p
     assert alone.inside.shape == k.cavity.inside.shape and not (k.cavity.inside & ~alone.inside).any()
     assert np.isclose(k.rim_height, 0.08, atol=external.cavity_voxel(mesh))
     again = decompose(mesh, "vhacd", cache_dir=tmp_path)
-    assert again.cached and len(list((tmp_path / "external").glob("*.npz"))) == 2  # the pieces, the up axis
+    assert again.cached and len(list((tmp_path / "external").glob("*.npz"))) == 3  # the mesh as read, the pieces, the up axis
     assert all(np.array_equal(a.vertices, b.vertices) and np.array_equal(a.faces, b.faces)
                for a, b in zip(k.pieces, again.pieces))
     assert np.array_equal(again.cavity.inside, k.cavity.inside)
@@ -201,7 +201,7 @@ def test_inspect_reports_the_mass_a_user_gives(tmp_path, monkeypatch):
     overrides = [f"world.object_mesh={external_mug()}", "world.decomposition=vhacd"]
     solid = inspect_mesh(load_config([], overrides))
     # One decomposition in the cache: the report's and the container's are the same pieces.
-    assert len([f for f in (tmp_path / "external").glob("*.npz") if not f.name.startswith("up-")]) == 1
+    assert len([f for f in (tmp_path / "external").glob("*.npz") if not f.name.startswith(("up-", "read-"))]) == 1
     given = inspect_mesh(load_config([], [*overrides, "world.object_mass=0.25"]))
     assert not solid.mass_given and solid.mass_kg == pytest.approx(solid.container.mass_properties.mass)
     assert solid.mass_kg != pytest.approx(0.25)
@@ -273,3 +273,42 @@ def test_inspect_of_a_mesh_with_no_cavity_says_why_without_sending_the_user_back
     (verdict,) = [line for line in proc.stdout.splitlines() if line.startswith("verdict")]
     assert "NOT USABLE" in verdict and "no cavity that holds a ball" in verdict
     assert "datasets inspect" not in verdict  # the advice of a run's refusal, circular here
+
+
+def test_a_mesh_read_once_is_read_from_the_cache_until_its_bytes_change(tmp_path, monkeypatch):
+    """The mesh as read and checked is cached by the file's bytes, scale and turn: a second load
+    parses nothing (the parser is made to fail, and the load still works), the same file with
+    other bytes is read again, and another scale or turn is its own entry."""
+    path = save(open_cup(0.04, 0.09), tmp_path / "cup.obj")
+    cache = tmp_path / "cache"
+    first, sha = external.read_turned_cached(path, cache_dir=cache)
+    assert sha == external.mesh_file_sha256(path) and len(list((cache / "external").glob("read-*.npz"))) == 1
+    real_read = external._read_mesh
+
+    def no_parse(_path):
+        raise AssertionError("parsed again")
+
+    monkeypatch.setattr(external, "_read_mesh", no_parse)
+    again, _ = external.read_turned_cached(path, cache_dir=cache)
+    assert np.array_equal(again.vertices, first.vertices) and np.array_equal(again.faces, first.faces)
+    assert load_external(path, up_axis="+z", cache_dir=cache).name.startswith("external-cup-")  # the whole load, no parse
+    monkeypatch.setattr(external, "_read_mesh", real_read)
+    save(open_cup(0.05, 0.09), path)  # other bytes at the same path
+    changed, _ = external.read_turned_cached(path, cache_dir=cache)
+    assert np.ptp(changed.vertices[:, 0]) == pytest.approx(np.ptp(first.vertices[:, 0]) * 1.25)
+    external.read_turned_cached(path, scale=0.5, cache_dir=cache)
+    external.read_turned_cached(path, upright_rpy_deg=(90.0, 0.0, 0.0), cache_dir=cache)
+    assert len(list((cache / "external").glob("read-*.npz"))) == 4
+
+
+def test_a_refused_mesh_is_not_cached_and_is_refused_again(tmp_path):
+    """Only a mesh that passed every check is cached: one whose size says millimetres is refused
+    at every load, with its message, and leaves nothing in the cache; so does a missing file."""
+    path = save(open_cup(40.0, 90.0), tmp_path / "mm.obj")
+    cache = tmp_path / "cache"
+    for _ in range(2):
+        with pytest.raises(ExternalMeshError, match="units look like millimetres"):
+            external.read_turned_cached(path, cache_dir=cache)
+    with pytest.raises(ExternalMeshError, match="no such mesh file"):
+        external.read_turned_cached(tmp_path / "gone.obj", cache_dir=cache)
+    assert not list(cache.rglob("read-*.npz"))

@@ -22,9 +22,10 @@ faces, y up, sometimes millimetres. `load_external`:
 6. finds the cavity from the mesh itself by ray casts, less what the pieces fill
    (`ballpit.datasets.cavity`).
 
-The pieces and the cavity of step 5-6 and the up axis of step 3 are cached under the cache
-directory (`ballpit.datasets.cache`), keyed by the mesh and every parameter, so they are computed
-once and a second load only reads them. A handle frame (a 4x4 EE pose in the object frame, see
+The mesh as read and checked (steps 1-2, keyed by the file's bytes, the scale and the turn), the
+pieces and the cavity of step 5-6 and the up axis of step 3 are cached under the cache directory
+(`ballpit.datasets.cache`), keyed by the mesh and every parameter, so they are computed once and
+a second load only reads them. A handle frame (a 4x4 EE pose in the object frame, see
 `ballpit.datasets.containers`) is optional.
 
 A mesh that cannot be read, or whose size is wrong, is the user's to fix (`ExternalMeshError`,
@@ -59,7 +60,9 @@ from ballpit.errors import SceneError, UserError
 
 MESH_SUFFIXES = (".obj", ".stl")
 DECOMPOSITIONS = ("coacd", "vhacd")
-# Bumped whenever what the cache holds is computed differently.
+# Bumped whenever what the cache holds is computed differently: the pieces, the cavity, the up
+# axis, and the mesh as read and checked (`read_turned_cached`: a new refusal in `read_turned`
+# must bump it too, or a file read before would skip it).
 CACHE_VERSION = "2"
 # Accepted sizes (m) of a mesh's largest extent once scaled: a container a robot can grasp.
 MIN_SIZE, MAX_SIZE = 0.02, 1.0
@@ -345,6 +348,29 @@ def read_turned(path: str | Path, scale: float = 1.0, upright_rpy_deg=(0.0, 0.0,
     return trimesh.Trimesh(vertices, np.asarray(mesh.faces), process=False)
 
 
+def read_turned_cached(path: str | Path, scale: float = 1.0, upright_rpy_deg=(0.0, 0.0, 0.0),
+                       cache_dir: Path | None = None) -> tuple[trimesh.Trimesh, str]:
+    """`read_turned`'s mesh and the file's sha256 (`mesh_file_sha256`), the mesh read from the
+    cache when these bytes were read with this scale and turn before: a 27 MB scan of 626 k
+    faces took 3-5 s to parse and check at every episode, its cached arrays load in a fraction
+    of that. Only a mesh that passed every check is cached, so a file refused once is checked
+    (and refused) again, and a file that changed has another key."""
+    path = Path(path)
+    try:
+        sha = mesh_file_sha256(path)
+    except (OSError, UserError):  # no file, a directory, unreadable, a URDF that names no mesh: its message
+        return read_turned(path, scale, upright_rpy_deg), ""
+    turn = ",".join(repr(float(v)) for v in upright_rpy_deg)
+    key = digest(sha, repr(float(scale)), turn, CACHE_VERSION, MESH_READER)
+    out = (Path(cache_dir) if cache_dir else default_cache_dir()) / "external" / f"read-{key}.npz"
+    if out.exists():
+        data = np.load(out)
+        return trimesh.Trimesh(data["vertices"], data["faces"], process=False), sha
+    mesh = read_turned(path, scale, upright_rpy_deg)
+    write_once(out, _npz(vertices=np.asarray(mesh.vertices, dtype=np.float64), faces=np.asarray(mesh.faces, dtype=np.int64)))
+    return mesh, sha
+
+
 def check_size(path: Path, vertices: np.ndarray, scale: float, urdf_scale: np.ndarray | None = None) -> None:
     """Refuse a mesh whose largest extent is not that of a graspable container (MIN_SIZE to
     MAX_SIZE metres), naming the scale that would make it one (and the URDF's, when it has one
@@ -618,7 +644,7 @@ def upright_mesh(path: str | Path, scale: float = 1.0, upright_rpy_deg=(0.0, 0.0
                  cache_dir: Path | None = None) -> tuple[trimesh.Trimesh, str, bool]:
     """The mesh in the object frame (steps 1-4 of the module docstring), the axis of the turned
     file that was taken as up, and whether it was detected."""
-    turned = read_turned(path, scale, upright_rpy_deg)
+    turned, _ = read_turned_cached(path, scale, upright_rpy_deg, cache_dir)
     detected = up_axis == "auto"
     axis = detect_up_axis(turned, cache_dir)[0] if detected else up_axis
     return stood_up(turned, axis), axis, detected

@@ -34,7 +34,7 @@ from ballpit.datasets.external import (
     decompose,
     detect_up_axis,
     mesh_parts,
-    read_turned,
+    read_turned_cached,
     stood_up,
 )
 from ballpit.errors import SceneError, UserError, first_line
@@ -183,7 +183,8 @@ def inspect_mesh(config: Config) -> MeshReport:
     w = config.world
     if not w.object_mesh:
         raise UserError("no mesh to inspect: give its path (world.object_mesh)")
-    turned = read_turned(w.object_mesh, w.object_scale, w.object_upright_rpy_deg)
+    # Cached as it is read: the container built below reads it from the cache.
+    turned, _ = read_turned_cached(w.object_mesh, w.object_scale, w.object_upright_rpy_deg)
     detected, volumes = detect_up_axis(turned)
     merged, components = _components(turned)
     axis = detected if w.object_up_axis == "auto" else w.object_up_axis
