@@ -71,7 +71,8 @@ class Episode:
     raise. The course of the execution is scripted for the monitor: `touch` and `push_mm` in
     a state before the fingers close, whether the lift raises the container, the state it drops
     out of the hand in, and per ball where it goes (`balls`: "pit"; "outside", left beside the
-    pit; "bounced", into the pit and out of it again; or "stays") and in which state it leaves
+    pit; "bounced", into the pit and out of it again; "late_in", left beside the pit and then
+    into it; "back", into the pit, out of it and back; or "stays") and in which state it leaves
     the container (`ball_out`, default "pour")."""
 
     episode_id: str = "eval-mug-0000"
@@ -202,11 +203,11 @@ def _execute(log: EpisodeWriter, ep: Episode, plan: KinematicsPlan) -> dict[int,
         progress = np.clip((now - STAGE_STAMP - start) / (stop - start), 0.0, 1.0)
         rise = LIFT_M * progress if ep.lift and now < dropped else 0.0
         position = REST + [ep.push_mm / 1000.0 if now >= pushed else 0.0, 0.0, rise]
-        in_pit = {i: (fate == "pit" and now >= leave[i] + 0.2) or (fate == "bounced" and leave[i] + 0.2 <= now < leave[i] + 1.0)
-                  for i, fate in enumerate(ep.balls)}
+        courses = [_course(fate, now - leave[i]) for i, fate in enumerate(ep.balls)]
+        in_pit = {i: course[0] for i, course in enumerate(courses)}
         # Held, a ball rides with the container; out of it, it falls over the pit (or beside it)
         # and lies in it, or beside it.
-        beside = [fate == "outside" or (fate == "bounced" and now >= leave[i] + 1.0) for i, fate in enumerate(ep.balls)]
+        beside = [course[1] for course in courses]
         balls = np.array([position + [0.0, 0.0, 0.03] if now < leave[i] else pit + [0.25 if beside[i] else 0.0, 0.0, 0.03]
                           for i in range(len(ep.balls))]).reshape(-1, 3)
         tipping = np.clip((now - STAGE_STAMP - spans["pour"][0]) / (pour_s or 1.0), 0.0, 1.0) if state == "pour" else 0.0
@@ -218,6 +219,23 @@ def _execute(log: EpisodeWriter, ep: Episode, plan: KinematicsPlan) -> dict[int,
     for event in monitor.close(now):
         log.write(topics.EVENTS, event)
     return in_pit
+
+
+def _course(fate: str, since: float) -> tuple[bool, bool]:
+    """Whether a ball of `fate` is in the pit, and whether it is beside it (off its footprint),
+    `since` s after it left the container (see `Episode.balls`)."""
+    if since < 0.0 or fate == "stays":
+        return False, False
+    spans = {  # (in the pit from, to), (beside it from, to), s after leaving
+        "pit": [((0.2, np.inf), None)],
+        "outside": [(None, (0.0, np.inf))],
+        "bounced": [((0.2, 1.0), (1.0, np.inf))],
+        "late_in": [((0.4, np.inf), (0.0, 0.4))],  # left it beside the pit, then rolled into it
+        "back": [((0.2, 1.0), (1.0, 1.5)), ((1.5, np.inf), None)],  # bounced out and back in
+    }[fate]
+    inside = any(p is not None and p[0] <= since < p[1] for p, _ in spans)
+    off = any(b is not None and b[0] <= since < b[1] for _, b in spans)
+    return inside, off
 
 
 def _write_end(log: EpisodeWriter, ep: Episode, in_pit: dict[int, bool]) -> None:
@@ -299,7 +317,7 @@ CASES = {
     "pour_missed": (case(balls=("outside",)), f.POUR_MISSED_PIT, (),
                     "0 of 1 balls in the pit after the pour (1 left the container during it: 1 beside the pit, up to 110 mm off its edge)"),
     "bounced_out": (case(balls=("pit", "bounced")), f.POUR_MISSED_PIT, (),
-                    "1 of 2 balls in the pit after the pour (2 left the container during it: 1 over the pit that bounced out of it, 1 over the pit)"),
+                    "1 of 2 balls in the pit after the pour (2 left the container during it: 1 in the pit that bounced out of it)"),
     "stayed_in_container": (case(balls=("pit", "stays")), f.POUR_MISSED_PIT, (), "1 of 2 balls"),
     "turned_in_hand": (case(balls=("stays",), tilt_deg=62.0), f.POUR_MISSED_PIT, (),
                        ("0 of 1 balls in the pit after the pour (0 left the container during it); "

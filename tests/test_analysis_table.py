@@ -174,6 +174,8 @@ def test_workers_read_the_same_table(run_dir):
     (("pit", "stays"), 120.0, "stayed_in", 0.0, 0),
     (("stays",), 62.0, "stayed_in", np.nan, 0),
     (("outside", "bounced"), 120.0, "beside_pit", 110.0, 1),  # beside the pit comes first
+    (("late_in", "stays"), 120.0, "stayed_in", 110.0, 0),  # left beside the pit, but it rolled in: not why it missed
+    (("back", "stays"), 120.0, "stayed_in", 0.0, 0),  # bounced out and back in: in the pit
 ])
 def test_a_missed_pour_says_what_became_of_the_balls(tmp_path, balls, tilt, how, outside_mm, bounced):
     """`pour_miss` names the first of: a ball left the container beside the pit, one left it
@@ -189,7 +191,8 @@ def test_a_log_made_before_the_monitor_said_where_a_ball_left_is_unknown_not_a_g
     """An older log's `ball_left_container` carries only the ball (a monitor without the pit, as
     before it said where): where it left is unknown, so the table says so and the evidence says
     no more than it did."""
-    row = episode_row(write_episode(tmp_path / "ep.mcap", case(balls=("outside",), monitor_pit=False)))
-    assert row["failure_mode"] == f.POUR_MISSED_PIT and row["pour_miss"] == "unknown"
-    assert np.isnan(row["exit_outside_pit_mm"])
-    assert "(1 left the container during it);" in row["evidence"]
+    for balls in (("outside",), ("pit", "bounced")):  # the second: into the pit first, then out
+        row = episode_row(write_episode(tmp_path / f"ep-{len(balls)}.mcap", case(balls=balls, monitor_pit=False)))
+        assert row["failure_mode"] == f.POUR_MISSED_PIT and row["pour_miss"] == "unknown"
+        assert np.isnan(row["exit_outside_pit_mm"])
+        assert f"({len(balls)} left the container during it);" in row["evidence"]

@@ -4,6 +4,7 @@ decomposition (CoACD and VHACD, cached), the real-style corpus, and `ballpit dat
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import subprocess
 import sys
 from pathlib import Path
@@ -282,7 +283,7 @@ def test_a_mesh_read_once_is_read_from_the_cache_until_its_bytes_change(tmp_path
     path = save(open_cup(0.04, 0.09), tmp_path / "cup.obj")
     cache = tmp_path / "cache"
     first, sha = external.read_turned_cached(path, cache_dir=cache)
-    assert sha == external.mesh_file_sha256(path) and len(list((cache / "external").glob("read-*.npz"))) == 1
+    assert sha == hashlib.sha256(path.read_bytes()).hexdigest() and len(list((cache / "external").glob("read-*.npz"))) == 1
     real_read = external._read_mesh
 
     def no_parse(_path):
@@ -312,3 +313,35 @@ def test_a_refused_mesh_is_not_cached_and_is_refused_again(tmp_path):
     with pytest.raises(ExternalMeshError, match="no such mesh file"):
         external.read_turned_cached(tmp_path / "gone.obj", cache_dir=cache)
     assert not list(cache.rglob("read-*.npz"))
+
+
+def test_a_cached_read_is_refused_under_a_name_the_reader_refuses(tmp_path):
+    """The suffix is part of the key: the same bytes as a cached OBJ, named .txt, are refused as
+    `read_turned` refuses them, not served from the cache."""
+    path = save(open_cup(0.04, 0.09), tmp_path / "cup.obj")
+    cache = tmp_path / "cache"
+    external.read_turned_cached(path, cache_dir=cache)
+    renamed = tmp_path / "cup.txt"
+    renamed.write_bytes(path.read_bytes())
+    with pytest.raises(ExternalMeshError, match="expected an OBJ, STL or URDF file"):
+        external.read_turned_cached(renamed, cache_dir=cache)
+
+
+@pytest.mark.parametrize("cut", ["half", "empty", "not_npz", "other_arrays"])
+def test_a_damaged_cache_file_is_computed_again_not_a_crash(tmp_path, cut):
+    """A cache file cut short or damaged on disk (or holding other arrays) is a miss: removed,
+    computed again and written anew; the mesh loads as from a sound cache."""
+    path = save(open_cup(0.04, 0.09, handle=True), tmp_path / "cup.obj")
+    cache = tmp_path / "cache"
+    first = load_external(path, decomposition="vhacd", cache_dir=cache)
+    files = sorted((cache / "external").glob("*.npz"))
+    assert len(files) == 3  # the mesh as read, the up axis, the pieces
+    for f in files:
+        data = f.read_bytes()
+        damaged = {"half": data[: len(data) // 2], "empty": b"", "not_npz": b"not a zip file at all",
+                   "other_arrays": external._npz(nothing=np.zeros(1))}[cut]
+        f.write_bytes(damaged)
+    again = load_external(path, decomposition="vhacd", cache_dir=cache)
+    assert len(again.pieces) == len(first.pieces) and again.cavity.volume == pytest.approx(first.cavity.volume)
+    assert np.array_equal(again.visual_mesh().vertices, first.visual_mesh().vertices)
+    assert all(f.stat().st_size > 100 for f in files)  # written anew, whole

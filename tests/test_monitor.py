@@ -113,3 +113,18 @@ def test_without_the_pit_or_positions_the_monitor_says_only_that_a_ball_left():
                           (EpisodeMonitor(REST.copy(), pit=PIT), _look(1.0, "pour", [False], [False]))):
         (event,) = monitor.observe(look)
         assert event.message == "ball 0 left the container during pour" and dict(event.values) == {"ball": 0.0}
+
+
+def test_a_ball_straight_from_the_container_into_the_pit_did_not_leave_it_again_when_it_bounces():
+    """No look saw the ball between the container and the pit: its bounce above the walls is not
+    the ball leaving the container. Bounced off the pit and back in, it lands in it again."""
+    monitor = EpisodeMonitor(REST.copy(), pit=PIT)
+    looks = [_at(1.0, "pour", [True], [False], [[0.0, 0.55, 0.3]]),
+             _at(2.0, "pour", [False], [True], [[0.0, 0.55, 0.05]]),
+             _at(3.0, "pour", [False], [False], [[0.0, 0.55, 0.2]]),  # above the walls' top
+             _at(4.0, "pour", [False], [False], [[0.2, 0.55, 0.02]]),  # off the footprint
+             _at(5.0, "pour", [False], [True], [[0.1, 0.55, 0.03]])]  # rolled back in
+    kinds = [(e.kind, e.stamp, e.message) for o in looks for e in monitor.observe(o)]
+    assert kinds == [(ev.BALL_IN_PIT, 2.0, "ball 0 landed in the ball pit during pour"),
+                     (ev.BALL_LEFT_PIT, 4.0, "ball 0 bounced out of the ball pit during pour"),
+                     (ev.BALL_IN_PIT, 5.0, "ball 0 landed in the ball pit again during pour")]

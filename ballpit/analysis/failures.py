@@ -268,36 +268,91 @@ def _out_of_time(s: EpisodeSignals, th: Thresholds) -> Finding | None:
 
 def pour_exits(s: EpisodeSignals) -> dict[int, float]:
     """Ball -> how far beside the pit's footprint it left the container in the pour (m; 0: over
-    it; NaN: the log does not say, made before the monitor said where), for every ball that left
-    it in the pour: by a `ball_left_container` event, or by a `ball_in_pit` one with none before
-    it (no look saw the ball between the two: it left over the pit)."""
+    it), for every ball that left it in the pour, not before: by a `ball_left_container` event,
+    or by a `ball_in_pit` one with none before it (no look saw the ball between the two: it left
+    over the pit). All NaN when the log does not say where balls left (a `ball_left_container`
+    without `outside_pit_m`: made before the monitor said, or by one that did not know the pit)."""
     start = s.pour_start
-    exits: dict[int, float] = {}
+    first: dict[int, Event] = {}
     for e in s.events:
-        if start is None or e.stamp < start or e.kind not in (ev.BALL_LEFT_CONTAINER, ev.BALL_IN_PIT):
-            continue
-        values = dict(e.values)
-        ball = int(values.get("ball", -1))
-        if ball not in exits:
-            exits[ball] = values.get("outside_pit_m", math.nan) if e.kind == ev.BALL_LEFT_CONTAINER else 0.0
+        if e.kind in (ev.BALL_LEFT_CONTAINER, ev.BALL_IN_PIT):
+            first.setdefault(int(dict(e.values).get("ball", -1)), e)
+    said = all("outside_pit_m" in dict(e.values) for e in s.events if e.kind == ev.BALL_LEFT_CONTAINER)
+    exits: dict[int, float] = {}
+    for ball, e in first.items():
+        if start is None or e.stamp < start:
+            continue  # lost before the pour (`lost_before_pour`), or never poured
+        exits[ball] = math.nan if not said else dict(e.values)["outside_pit_m"] if e.kind == ev.BALL_LEFT_CONTAINER else 0.0
     return exits
 
 
+def _last_pit_event(s: EpisodeSignals) -> dict[int, str]:
+    last: dict[int, str] = {}
+    for e in s.events:
+        if e.kind in (ev.BALL_IN_PIT, ev.BALL_LEFT_PIT):
+            last[int(dict(e.values).get("ball", -1))] = e.kind
+    return last
+
+
 def bounced_out(s: EpisodeSignals) -> set[int]:
-    """The balls that bounced or rolled out of the pit after landing in it (`ball_left_pit`)."""
-    return {int(dict(e.values).get("ball", -1)) for e in s.events if e.kind == ev.BALL_LEFT_PIT}
+    """The balls that bounced or rolled off the pit's footprint after landing in it and did not
+    land in it again (`ball_left_pit` their last pit event)."""
+    return {ball for ball, kind in _last_pit_event(s).items() if kind == ev.BALL_LEFT_PIT}
+
+
+def landed(s: EpisodeSignals) -> set[int]:
+    """The balls whose last pit event is landing in it (`ball_in_pit`)."""
+    return {ball for ball, kind in _last_pit_event(s).items() if kind == ev.BALL_IN_PIT}
+
+
+@dataclass(frozen=True)
+class PourMiss:
+    """What became of the balls of a pour that missed (`pour_miss`), as the monitor saw it:
+    of the balls that left the container in the pour and are not in the pit, those that left it
+    beside the pit (their distances off its edge, m), that bounced out of it, and that left it
+    over the pit and never landed in it; and how many never left it. `said` is False for a log
+    that does not say where balls left."""
+
+    beside_m: tuple[float, ...]
+    bounced: int
+    over: int
+    stayed: int
+    said: bool
+
+    @property
+    def how(self) -> str:
+        """The first that applies: beside_pit, bounced_out, stayed_in, over_pit ("unknown" when
+        the log does not say where a ball that left went; "" when nothing missed)."""
+        if not self.said:
+            return "unknown"
+        for name, count in (("beside_pit", len(self.beside_m)), ("bounced_out", self.bounced), ("stayed_in", self.stayed),
+                            ("over_pit", self.over)):
+            if count:
+                return name
+        return ""
+
+
+def pour_miss(s: EpisodeSignals) -> PourMiss:
+    """`PourMiss` of an episode (whatever its outcome: a success has none of each)."""
+    exits, down, out = pour_exits(s), landed(s), bounced_out(s)
+    carried = s.balls_total - len(lost_before_pour(s))
+    said = all(math.isfinite(d) for d in exits.values())
+    missed = {ball: d for ball, d in exits.items() if ball not in down}
+    beside = tuple(d for ball, d in missed.items() if ball not in out and d > 0.0)
+    over = sum(ball not in out and d == 0.0 for ball, d in missed.items())
+    return PourMiss(beside, len(out & set(missed)), over, max(carried - len(exits), 0), said or not exits)
 
 
 def _pour_missed(s: EpisodeSignals, th: Thresholds) -> Finding | None:
     carried = s.balls_total - len(lost_before_pour(s))
     if s.pour_end is None or s.balls_in_pit >= carried or _first(s.events, {ev.GRASP_MISSED, ev.GRASP_LOST}):
         return None
-    exits = pour_exits(s)
+    exits, miss = pour_exits(s), pour_miss(s)
     values: tuple[tuple[str, float], ...] = (
         ("balls_in_pit", float(s.balls_in_pit)), ("balls_carried", float(carried)), ("balls_poured_out", float(len(exits))))
-    where, beside, bounced = _where_they_fell(s, exits)
+    where = _where_they_fell(miss) if exits else ""
     if where:
-        values += (("balls_left_beside_pit", float(beside)), ("balls_bounced_out", float(bounced)))
+        values += (("balls_left_beside_pit", float(len(miss.beside_m))), ("balls_bounced_out", float(miss.bounced)))
     # How far the container tipped (a ball stays in one that turned in the hand and came short).
     tilt = next((dict(e.values) for e in s.events if e.kind == ev.POUR_TILT), {})
     reached, planned = tilt.get("max_tilt_deg", math.nan), tilt.get("planned_tilt_deg", math.nan)
@@ -310,24 +365,20 @@ def _pour_missed(s: EpisodeSignals, th: Thresholds) -> Finding | None:
         s.pour_end, values)
 
 
-def _where_they_fell(s: EpisodeSignals, exits: dict[int, float]) -> tuple[str, int, int]:
-    """What became of the balls that left the container in the pour (`pour_exits`), as the
-    monitor saw it (`record.monitor`): in words, and how many left it beside the pit (off its
-    edge, not its centre: the most the exit missed by is said) and how many left it over the pit
-    and bounced out. ("", 0, 0) when the log does not say (made before the monitor said where)."""
-    if not exits or not all(math.isfinite(d) for d in exits.values()):
-        return "", 0, 0
-    beside = [d for d in exits.values() if d > 0.0]
-    over = [ball for ball, d in exits.items() if d == 0.0]
-    bounced = len(bounced_out(s) & set(over))
+def _where_they_fell(miss: PourMiss) -> str:
+    """In words, what became of the poured balls that are not in the pit (`PourMiss`): how many
+    left the container beside the pit (and the most one missed its edge by), bounced out of it,
+    or left it over the pit and never landed in it. "" when the log does not say."""
+    if not miss.said:
+        return ""
     parts = []
-    if beside:
-        parts.append(f"{len(beside)} beside the pit, up to {max(beside) * 1000:.0f} mm off its edge")
-    if bounced:
-        parts.append(f"{bounced} over the pit that bounced out of it")
-    if len(over) > bounced:
-        parts.append(f"{len(over) - bounced} over the pit")
-    return ": " + ", ".join(parts), len(beside), bounced
+    if miss.beside_m:
+        parts.append(f"{len(miss.beside_m)} beside the pit, up to {max(miss.beside_m) * 1000:.0f} mm off its edge")
+    if miss.bounced:
+        parts.append(f"{miss.bounced} in the pit that bounced out of it")
+    if miss.over:
+        parts.append(f"{miss.over} over the pit that never landed in it")
+    return ": " + ", ".join(parts) if parts else ""
 
 
 RULES: tuple[Rule, ...] = (

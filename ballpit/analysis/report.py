@@ -141,10 +141,11 @@ def _pour_miss_section(misses: pd.DataFrame) -> list[str]:
         return []
     rows = [(f"`{name}`", *(int(v) for v in counts)) for name, counts in misses.iterrows()]
     return ["### Missed pours: where the balls went",
-            ("`beside_pit`: a ball left the container beside the pit's footprint (the aim); `bounced_out`: one "
-             "left it over the pit and bounced out; `stayed_in`: one never left it (the container came short of "
-             "the planned tilt, or held it); `over_pit`: all left it over the pit; `unknown`: a log made before "
-             "the recorder said where. The first that applies, per episode."),
+            ("Of the balls not in the pit: `beside_pit`, one left the container beside the pit's footprint (the "
+             "aim); `bounced_out`, one landed in the pit and bounced out; `stayed_in`, one never left the container "
+             "(it came short of the planned tilt, or held the ball); `over_pit`, one left it over the pit and never "
+             "landed in it; `unknown`, a log that does not say where balls left. The first that applies, per "
+             "episode."),
             _markdown(["Object class", *(f"`{k}`" for k in misses.columns)], rows)]
 
 

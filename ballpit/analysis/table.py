@@ -39,12 +39,14 @@ Columns, in order:
                                            left it: the farthest beside the pit's footprint (mm;
                                            0: all over it; NaN: none left, or logged before the
                                            monitor said), and how many bounced out of the pit
-    pour_miss                              for a `pour_missed_pit`, what became of the balls:
-                                           the first that applies of beside_pit (one left the
-                                           container beside the pit), bounced_out (one left it
-                                           over the pit and bounced out), stayed_in (one never
-                                           left it), over_pit (all left it over the pit); unknown
-                                           for a log made before the monitor said; "" otherwise
+    pour_miss                              for a `pour_missed_pit`, what became of the balls
+                                           not in the pit (`failures.pour_miss`): the first that
+                                           applies of beside_pit (one left the container beside
+                                           the pit), bounced_out (one landed in it and bounced
+                                           out), stayed_in (one never left the container),
+                                           over_pit (one left it over the pit and never landed in
+                                           it); unknown for a log that does not say where balls
+                                           left; "" otherwise
     events                                 every event kind, comma-separated, in order
     final_ball_positions                   [[x, y, z], ...] in metres, one per ball
     code_version, code_revision, code_dirty, weights_sha256   what made the log
@@ -80,8 +82,8 @@ from ballpit.analysis.failures import (
     Thresholds,
     bounced_out,
     classify,
-    lost_before_pour,
     pour_exits,
+    pour_miss,
     warnings_of,
 )
 from ballpit.configbase import as_recorded
@@ -292,21 +294,9 @@ def _pour_exits(s: EpisodeSignals, failure_mode: str) -> dict[str, Any]:
     the module docstring: `exit_outside_pit_mm`, `balls_bounced_out`, `pour_miss`)."""
     exits = pour_exits(s)
     said = bool(exits) and all(np.isfinite(d) for d in exits.values())
-    bounced = bounced_out(s)
-    how = ""
-    if failure_mode == POUR_MISSED_PIT:
-        if not said and exits:
-            how = "unknown"
-        elif any(d > 0.0 for d in exits.values()):
-            how = "beside_pit"
-        elif bounced & set(exits):
-            how = "bounced_out"
-        elif len(exits) < s.balls_total - len(lost_before_pour(s)):
-            how = "stayed_in"
-        else:
-            how = "over_pit"
     return {"exit_outside_pit_mm": max(exits.values()) * 1000.0 if said else float("nan"),
-            "balls_bounced_out": len(bounced), "pour_miss": how}
+            "balls_bounced_out": len(bounced_out(s)),
+            "pour_miss": pour_miss(s).how if failure_mode == POUR_MISSED_PIT else ""}
 
 
 def _recorded_world(meta: dict[str, dict[str, str]]) -> dict[str, Any] | None:

@@ -44,6 +44,7 @@ import tempfile
 import time
 import urllib.parse
 import xml.etree.ElementTree as ET
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -60,10 +61,11 @@ from ballpit.errors import SceneError, UserError
 
 MESH_SUFFIXES = (".obj", ".stl")
 DECOMPOSITIONS = ("coacd", "vhacd")
-# Bumped whenever what the cache holds is computed differently: the pieces, the cavity, the up
-# axis, and the mesh as read and checked (`read_turned_cached`: a new refusal in `read_turned`
-# must bump it too, or a file read before would skip it).
+# Bumped whenever what the cache holds is computed differently: the pieces, the cavity, the up axis.
 CACHE_VERSION = "2"
+# Bumped whenever `read_turned` reads or checks a file differently (a new refusal too: a file read
+# and cached before would skip it); its own, so that bumping it keeps every decomposition.
+READ_CACHE_VERSION = "1"
 # Accepted sizes (m) of a mesh's largest extent once scaled: a container a robot can grasp.
 MIN_SIZE, MAX_SIZE = 0.02, 1.0
 # The cavity's voxels: the largest extent over this many, within these bounds (m); a mesh
@@ -350,25 +352,45 @@ def read_turned(path: str | Path, scale: float = 1.0, upright_rpy_deg=(0.0, 0.0,
 
 def read_turned_cached(path: str | Path, scale: float = 1.0, upright_rpy_deg=(0.0, 0.0, 0.0),
                        cache_dir: Path | None = None) -> tuple[trimesh.Trimesh, str]:
-    """`read_turned`'s mesh and the file's sha256 (`mesh_file_sha256`), the mesh read from the
-    cache when these bytes were read with this scale and turn before: a 27 MB scan of 626 k
-    faces took 3-5 s to parse and check at every episode, its cached arrays load in a fraction
-    of that. Only a mesh that passed every check is cached, so a file refused once is checked
-    (and refused) again, and a file that changed has another key."""
+    """`read_turned`'s mesh and the sha256 of the bytes it was read from (`mesh_file_sha256`),
+    the mesh read from the cache when these bytes, under this name's suffix, were read with this
+    scale and turn by this reader before: a 27 MB scan of 626 k faces took 3.5 s to parse and
+    check at every episode (`benchmarks/mesh_load.py`). Only a mesh that passed every check is
+    cached, so a file refused once is refused again, a file that changed has another key, and
+    one that changed while it was read is not cached."""
     path = Path(path)
     try:
         sha = mesh_file_sha256(path)
     except (OSError, UserError):  # no file, a directory, unreadable, a URDF that names no mesh: its message
         return read_turned(path, scale, upright_rpy_deg), ""
     turn = ",".join(repr(float(v)) for v in upright_rpy_deg)
-    key = digest(sha, repr(float(scale)), turn, CACHE_VERSION, MESH_READER)
+    key = digest(sha, path.suffix.lower(), repr(float(scale)), turn, READ_CACHE_VERSION, MESH_READER, trimesh.__version__)
     out = (Path(cache_dir) if cache_dir else default_cache_dir()) / "external" / f"read-{key}.npz"
-    if out.exists():
-        data = np.load(out)
-        return trimesh.Trimesh(data["vertices"], data["faces"], process=False), sha
+    cached = _cached_arrays(out, ("vertices", "faces"))
+    if cached is not None:
+        return trimesh.Trimesh(cached["vertices"], cached["faces"], process=False), sha
     mesh = read_turned(path, scale, upright_rpy_deg)
-    write_once(out, _npz(vertices=np.asarray(mesh.vertices, dtype=np.float64), faces=np.asarray(mesh.faces, dtype=np.int64)))
+    if mesh_file_sha256(path) == sha:
+        write_once(out, _npz(vertices=np.asarray(mesh.vertices, dtype=np.float64), faces=np.asarray(mesh.faces, dtype=np.int64)))
     return mesh, sha
+
+
+def _cached_arrays(out: Path, names: tuple[str, ...]) -> dict[str, np.ndarray] | None:
+    """The arrays `names` of a cache file, or None when there is none or it cannot be read whole
+    (cut or damaged on disk, or without one of them): that one is removed, to be computed again
+    and written anew."""
+    if not out.exists():
+        return None
+    try:
+        with np.load(out) as data:
+            return {name: data[name] for name in names}
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile):
+        out.unlink(missing_ok=True)
+        return None
+
+
+_DECOMPOSITION_ARRAYS = ("vertices", "vertex_counts", "halfspaces", "halfspace_counts", "faces", "face_counts", "mass",
+                         "com", "inertia", "seconds", "cavity_shape", "cavity_bits", "cavity_origin", "cavity_voxel")
 
 
 def check_size(path: Path, vertices: np.ndarray, scale: float, urdf_scale: np.ndarray | None = None) -> None:
@@ -430,8 +452,9 @@ def detect_up_axis(mesh: trimesh.Trimesh, cache_dir: Path | None = None) -> tupl
     the axis with the largest cavity ("+z" when none holds a ball). Cached."""
     out = (Path(cache_dir) if cache_dir else default_cache_dir()) / "external" / f"up-{_mesh_key(mesh)}.npz"
     axes = tuple(_UP)
-    if out.exists():
-        volumes = dict(zip(axes, np.load(out)["volumes"].tolist()))
+    cached = _cached_arrays(out, ("volumes",))
+    if cached is not None:
+        volumes = dict(zip(axes, cached["volumes"].tolist()))
     else:
         voxel = float(np.ptp(mesh.vertices, axis=0).max()) / DETECT_VOXELS
         volumes = {axis: cavity_from_mesh(_turned(mesh, _UP[axis]), voxel).volume for axis in axes}
@@ -531,8 +554,8 @@ def decompose(mesh: trimesh.Trimesh, method: str = "coacd", *, coacd_threshold: 
     setting = (f"coacd threshold={coacd_threshold:g} {sorted(COACD_SEARCH.items())}" if method == "coacd"
                else f"vhacd resolution={vhacd_resolution}")
     out = (Path(cache_dir) if cache_dir else default_cache_dir()) / "external" / f"{_mesh_key(mesh, setting, *_voxel_setting(mesh))}.npz"
-    if out.exists():
-        data = np.load(out)
+    data = _cached_arrays(out, _DECOMPOSITION_ARRAYS)
+    if data is not None:
         pieces = [shapes.ConvexPiece(v, h, f) for v, h, f in zip(
             _split(data["vertices"], data["vertex_counts"]), _split(data["halfspaces"], data["halfspace_counts"]),
             _split(data["faces"], data["face_counts"]))]
@@ -644,10 +667,16 @@ def upright_mesh(path: str | Path, scale: float = 1.0, upright_rpy_deg=(0.0, 0.0
                  cache_dir: Path | None = None) -> tuple[trimesh.Trimesh, str, bool]:
     """The mesh in the object frame (steps 1-4 of the module docstring), the axis of the turned
     file that was taken as up, and whether it was detected."""
-    turned, _ = read_turned_cached(path, scale, upright_rpy_deg, cache_dir)
+    return _upright(path, scale, upright_rpy_deg, up_axis, cache_dir)[:3]
+
+
+def _upright(path: str | Path, scale: float, upright_rpy_deg, up_axis: str,
+             cache_dir: Path | None) -> tuple[trimesh.Trimesh, str, bool, str]:
+    """`upright_mesh`'s, and the sha256 of the bytes the mesh was read from."""
+    turned, sha = read_turned_cached(path, scale, upright_rpy_deg, cache_dir)
     detected = up_axis == "auto"
     axis = detect_up_axis(turned, cache_dir)[0] if detected else up_axis
-    return stood_up(turned, axis), axis, detected
+    return stood_up(turned, axis), axis, detected, sha
 
 
 def stood_up(turned: trimesh.Trimesh, axis: str) -> trimesh.Trimesh:
@@ -670,7 +699,7 @@ def load_external(
     cache_dir: Path | None = None,
 ) -> Container:
     """A container from an external mesh (see the module docstring)."""
-    mesh, axis, detected = upright_mesh(path, scale, upright_rpy_deg, up_axis, cache_dir)
+    mesh, axis, detected, sha = _upright(path, scale, upright_rpy_deg, up_axis, cache_dir)
     parts = decompose(mesh, decomposition, coacd_threshold=coacd_threshold, vhacd_resolution=vhacd_resolution,
                       cache_dir=cache_dir)
     if parts.cavity.volume < MIN_CAVITY:
@@ -681,7 +710,7 @@ def load_external(
         grasps["handle"] = (GraspFrame("handle", np.asarray(handle_frame, dtype=np.float64)),)
     height = float(mesh.vertices[:, 2].max())
     key = _mesh_key(mesh)[:8]
-    info = (("mesh", str(path)), ("mesh_sha256", mesh_file_sha256(path)), ("mesh_reader", MESH_READER),
+    info = (("mesh", str(path)), ("mesh_sha256", sha), ("mesh_reader", MESH_READER),
             ("up_axis", f"{axis} ({'detected' if detected else 'given'})"),
             ("decomposition", f"{decomposition}, {len(parts.pieces)} pieces"),
             ("cavity_ml", f"{parts.cavity.volume * 1e6:.0f}"))

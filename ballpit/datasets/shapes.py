@@ -207,8 +207,8 @@ def obj_text(meshes: Sequence[trimesh.Trimesh]) -> str:
     """Wavefront OBJ with one object group per mesh: PyBullet makes one convex hull of each
     group of a collision file, and renders all groups of a visual one."""
     # One %-format per group's vertices and one per its faces: the same text as a line at a
-    # time (f"{x:.9g}" is "%.9g"), about 4x faster on a scan's mesh (626 k faces drawn both ways:
-    # 1.2 against 4.4 s, at every episode).
+    # time (f"{x:.9g}" is "%.9g"), 4.5x faster on a scan's mesh (626 k faces drawn both ways:
+    # 0.60 against 2.72 s at every episode; benchmarks/mesh_load.py).
     parts, offset = [], 1
     for k, mesh in enumerate(meshes):
         vertices = np.asarray(mesh.vertices, dtype=np.float64)
@@ -217,7 +217,7 @@ def obj_text(meshes: Sequence[trimesh.Trimesh]) -> str:
         parts.append(("v %.9g %.9g %.9g\n" * len(vertices)) % tuple(vertices.ravel().tolist()))
         parts.append(("f %d %d %d\n" * len(faces)) % tuple(faces.ravel().tolist()))
         offset += len(vertices)
-    return "".join(parts)
+    return "".join(parts) or "\n"  # no group: one empty line, as a line at a time wrote it
 
 
 def obj_groups(text: str) -> list[np.ndarray]:

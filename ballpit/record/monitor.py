@@ -136,10 +136,17 @@ class EpisodeMonitor:
                 out.append(self._left(o, i))
             # A ball in the container counts as carried even while the container dips into the
             # pit's volume (a large basket lowered over it): it has not landed there.
-            if in_pit and not inside and i not in self._balls_in_pit:
+            if in_pit and not inside and (i not in self._balls_in_pit or i in self._balls_out_of_pit):
+                again = " again" if i in self._balls_out_of_pit else ""
                 self._balls_in_pit.add(i)
-                out.append(Event(ev.BALL_IN_PIT, f"ball {i} landed in the ball pit during {o.state}", "info", (("ball", float(i)),), o.stamp))
-            # Out of the pit's footprint, not merely above it (a bounce above the walls' top).
+                self._balls_out_of_pit.discard(i)
+                # Out of the container now, whether or not a look saw it between the two: a later
+                # bounce above the pit's walls is not the ball leaving the container.
+                self._balls_left.add(i)
+                out.append(Event(ev.BALL_IN_PIT, f"ball {i} landed in the ball pit{again} during {o.state}", "info",
+                                 (("ball", float(i)),), o.stamp))
+            # Out of the pit's footprint, not merely above it (a bounce above the walls' top); each
+            # time it does, after it has landed in the pit (again).
             if (i in self._balls_in_pit and i not in self._balls_out_of_pit and not in_pit and not inside
                     and self._outside_pit(o, i) > 0.0):
                 self._balls_out_of_pit.add(i)
