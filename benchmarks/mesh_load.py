@@ -9,7 +9,8 @@ shell, Y-up. Decomposed once (CoACD; about a minute at 4) into a fresh cache, th
 same run: the file parsed and checked as every episode did before the read was cached
 (`read_turned`), the cached read (`read_turned_cached`), the whole second load
 (`load_external`), and the visual mesh's OBJ text the world writes for PyBullet at each episode
-(`shapes.obj_text`) against the line-at-a-time text it wrote before. Medians of `--repeats`.
+(`shapes.obj_text`; session 27 measured the line-at-a-time writer it replaced, the same text, at
+2.72 s against 0.60 s). Medians of `--repeats`.
 """
 
 from __future__ import annotations
@@ -38,16 +39,6 @@ def _median_s(fn, repeats: int) -> float:
     return statistics.median(times)
 
 
-def _line_by_line(meshes) -> str:
-    lines, offset = [], 1
-    for k, mesh in enumerate(meshes):
-        lines.append(f"o part{k}")
-        lines += [f"v {x:.9g} {y:.9g} {z:.9g}" for x, y, z in np.asarray(mesh.vertices)]
-        lines += [f"f {a + offset} {b + offset} {c + offset}" for a, b, c in np.asarray(mesh.faces)]
-        offset += len(mesh.vertices)
-    return "\n".join(lines) + "\n"
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--subdivisions", type=int, default=4)
@@ -74,10 +65,8 @@ def main() -> None:
               f"{'met' if second <= BUDGET_S else 'NOT met'})")
         visual = container.visual_mesh()
         both_ways = trimesh.Trimesh(visual.vertices, np.vstack([visual.faces, visual.faces[:, ::-1]]), process=False)
-        before = _median_s(lambda: _line_by_line([both_ways]), args.repeats)
         now = _median_s(lambda: shapes.obj_text([both_ways]), args.repeats)
-        print(f"visual OBJ text ({len(both_ways.faces)} faces): {now:.2f} s against {before:.2f} s line by line "
-              f"({before / now:.1f}x)")
+        print(f"visual OBJ text ({len(both_ways.faces)} faces): {now:.2f} s")
 
 
 if __name__ == "__main__":
