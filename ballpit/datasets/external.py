@@ -385,7 +385,8 @@ def _cached_arrays(out: Path, names: tuple[str, ...]) -> dict[str, np.ndarray] |
         with np.load(out) as data:
             return {name: data[name] for name in names}
     except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile):
-        out.unlink(missing_ok=True)
+        with contextlib.suppress(OSError):  # a cache one may not write to: computed again each time
+            out.unlink(missing_ok=True)
         return None
 
 
