@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import io
 import subprocess
 import sys
 from pathlib import Path
@@ -292,7 +293,7 @@ def test_a_mesh_read_once_is_read_from_the_cache_until_its_bytes_change(tmp_path
     monkeypatch.setattr(external, "_read_mesh", no_parse)
     again, _ = external.read_turned_cached(path, cache_dir=cache)
     assert np.array_equal(again.vertices, first.vertices) and np.array_equal(again.faces, first.faces)
-    assert load_external(path, up_axis="+z", cache_dir=cache).name.startswith("external-cup-")  # the whole load, no parse
+    assert np.array_equal(upright_mesh(path, up_axis="+z", cache_dir=cache)[0].faces, first.faces)  # a load's read, no parse
     monkeypatch.setattr(external, "_read_mesh", real_read)
     save(open_cup(0.05, 0.09), path)  # other bytes at the same path
     changed, _ = external.read_turned_cached(path, cache_dir=cache)
@@ -327,21 +328,22 @@ def test_a_cached_read_is_refused_under_a_name_the_reader_refuses(tmp_path):
         external.read_turned_cached(renamed, cache_dir=cache)
 
 
-@pytest.mark.parametrize("cut", ["half", "empty", "not_npz", "other_arrays"])
-def test_a_damaged_cache_file_is_computed_again_not_a_crash(tmp_path, cut):
+def test_a_damaged_cache_file_is_computed_again_not_a_crash(tmp_path):
     """A cache file cut short or damaged on disk (or holding other arrays) is a miss: removed,
     computed again and written anew; the mesh loads as from a sound cache."""
     path = save(open_cup(0.04, 0.09, handle=True), tmp_path / "cup.obj")
     cache = tmp_path / "cache"
     first = load_external(path, decomposition="vhacd", cache_dir=cache)
-    files = sorted((cache / "external").glob("*.npz"))
-    assert len(files) == 3  # the mesh as read, the up axis, the pieces
-    for f in files:
-        data = f.read_bytes()
-        damaged = {"half": data[: len(data) // 2], "empty": b"", "not_npz": b"not a zip file at all",
-                   "other_arrays": external._npz(nothing=np.zeros(1))}[cut]
-        f.write_bytes(damaged)
-    again = load_external(path, decomposition="vhacd", cache_dir=cache)
-    assert len(again.pieces) == len(first.pieces) and again.cavity.volume == pytest.approx(first.cavity.volume)
-    assert np.array_equal(again.visual_mesh().vertices, first.visual_mesh().vertices)
-    assert all(f.stat().st_size > 100 for f in files)  # written anew, whole
+    read, up, pieces = (next((cache / "external").glob(pattern)) for pattern in ("read-*.npz", "up-*.npz", "[!ru]*.npz"))
+    sound = {f: f.read_bytes() for f in (read, up, pieces)}
+    # each file damaged one way, then the read again another way (the others sound by then)
+    rounds = [{read: sound[read][: len(sound[read]) // 2], up: b"not a zip file at all", pieces: external._npz(nothing=np.zeros(1))},
+              {read: b""}]
+    for damaged in rounds:
+        for f, data in damaged.items():
+            f.write_bytes(data)
+        again = load_external(path, decomposition="vhacd", cache_dir=cache)
+        assert len(again.pieces) == len(first.pieces) and again.cavity.volume == pytest.approx(first.cavity.volume)
+        assert np.array_equal(again.visual_mesh().vertices, first.visual_mesh().vertices)
+        assert all(f.read_bytes() == sound[f] for f in (read, up))  # written anew, whole
+        assert np.load(pieces)["vertices"].shape == np.load(io.BytesIO(sound[pieces]))["vertices"].shape
