@@ -54,7 +54,7 @@ def main() -> None:
         print(f"mesh: {len(faces)} faces, {path.stat().st_size / 1e6:.1f} MB OBJ")
         start = time.perf_counter()
         container = external.load_external(path, up_axis="+y", cache_dir=cache)
-        print(f"first load (parse, checks, up axis, CoACD, cavity): {time.perf_counter() - start:.1f} s, "
+        print(f"first load (parse, checks, CoACD, cavity): {time.perf_counter() - start:.1f} s, "
               f"{len(container.pieces)} pieces")
         parsed = _median_s(lambda: external.read_turned(path), args.repeats)
         cached = _median_s(lambda: external.read_turned_cached(path, cache_dir=cache), args.repeats)

@@ -37,7 +37,8 @@ from ballpit.log.writer import EpisodeWriter
 from ballpit.pipeline.grasping.stage import GraspResult
 from ballpit.pipeline.kinematics.stage import KinematicsPlan, plan_pour
 from ballpit.pipeline.perception.stage import PerceptionResult
-from ballpit.record.monitor import EpisodeMonitor, Observation, PitFootprint
+from ballpit.record.config import PitFootprint
+from ballpit.record.monitor import EpisodeMonitor, Observation
 from ballpit.record.runner import OBJECTS_RATE_HZ, _crashed, _planned_tilt_deg, _scene_invalid, log_quality
 from ballpit.stages.call import call_stage
 from ballpit.stages.table import STAGES

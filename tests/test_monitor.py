@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from ballpit.log import events as ev
-from ballpit.record.monitor import EpisodeMonitor, Observation, PitFootprint
+from ballpit.record.config import PitFootprint
+from ballpit.record.monitor import EpisodeMonitor, Observation
 
 REST = np.array([0.5, 0.0, 0.05])
 

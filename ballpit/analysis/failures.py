@@ -21,7 +21,7 @@ so they tell the same story; an old log is classified by the rules of today.
 | 9 | `grasp_slipped` | the container left the hand after the lift (`grasp_lost`) |
 | 10 | `ball_lost_before_pour` | a ball left the container (`ball_left_container`) before the planner entered `pour` |
 | 11 | `timeout_or_crash` | out of time: the robot was executing its plan, but the episode's duration ended before the pour had finished |
-| 12 | `pour_missed_pit` | the pour finished with the container in the hand (no `grasp_missed` or `grasp_lost`) and fewer balls are in the pit than were still in the container when the pour began: they stayed in it, left it beside the pit, or left it over the pit and bounced out (`ball_left_container`'s `outside_pit_m`, `ball_left_pit`) |
+| 12 | `pour_missed_pit` | the pour finished with the container in the hand (no `grasp_missed` or `grasp_lost`) and fewer balls are in the pit than were still in the container when the pour began: they stayed in it, left it beside the pit, or landed in the pit and bounced out (`ball_left_container`'s `outside_pit_m`, `ball_left_pit`; `pour_miss`) |
 | 13 | `unexplained` | failed, and none of the above |
 
 Kinematics events are relevant when they happened no later than the failure showed (the first
@@ -305,19 +305,23 @@ def landed(s: EpisodeSignals) -> set[int]:
     return {ball for ball, kind in _last_pit_event(s).items() if kind == ev.BALL_IN_PIT}
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class PourMiss:
-    """What became of the balls of a pour that missed (`pour_miss`), as the monitor saw it:
-    of the balls that left the container in the pour and are not in the pit, those that left it
-    beside the pit (their distances off its edge, m), that bounced out of it, and that left it
-    over the pit and never landed in it; and how many never left it. `said` is False for a log
-    that does not say where balls left."""
+    """What became of the balls of a pour, as the monitor saw it: `exits`, where each ball that
+    left the container in the pour left it (`pour_exits`); of those not in the pit, the ones that
+    left it beside the pit (their distances off its edge, m), that bounced out of it, and that left
+    it over the pit and never landed in it; and how many never left it."""
 
+    exits: dict[int, float]
     beside_m: tuple[float, ...]
     bounced: int
     over: int
     stayed: int
-    said: bool
+
+    @property
+    def said(self) -> bool:
+        """Whether the log says where the balls that left went (True when none left)."""
+        return all(math.isfinite(d) for d in self.exits.values())
 
     @property
     def how(self) -> str:
@@ -336,21 +340,20 @@ def pour_miss(s: EpisodeSignals) -> PourMiss:
     """`PourMiss` of an episode (whatever its outcome: a success has none of each)."""
     exits, down, out = pour_exits(s), landed(s), bounced_out(s)
     carried = s.balls_total - len(lost_before_pour(s))
-    said = all(math.isfinite(d) for d in exits.values())
     missed = {ball: d for ball, d in exits.items() if ball not in down}
     beside = tuple(d for ball, d in missed.items() if ball not in out and d > 0.0)
     over = sum(ball not in out and d == 0.0 for ball, d in missed.items())
-    return PourMiss(beside, len(out & set(missed)), over, max(carried - len(exits), 0), said or not exits)
+    return PourMiss(exits, beside, len(out & set(missed)), over, max(carried - len(exits), 0))
 
 
 def _pour_missed(s: EpisodeSignals, th: Thresholds) -> Finding | None:
     carried = s.balls_total - len(lost_before_pour(s))
     if s.pour_end is None or s.balls_in_pit >= carried or _first(s.events, {ev.GRASP_MISSED, ev.GRASP_LOST}):
         return None
-    exits, miss = pour_exits(s), pour_miss(s)
+    miss = pour_miss(s)
     values: tuple[tuple[str, float], ...] = (
-        ("balls_in_pit", float(s.balls_in_pit)), ("balls_carried", float(carried)), ("balls_poured_out", float(len(exits))))
-    where = _where_they_fell(miss) if exits else ""
+        ("balls_in_pit", float(s.balls_in_pit)), ("balls_carried", float(carried)), ("balls_poured_out", float(len(miss.exits))))
+    where = _where_they_fell(miss)
     if where:
         values += (("balls_left_beside_pit", float(len(miss.beside_m))), ("balls_bounced_out", float(miss.bounced)))
     # How far the container tipped (a ball stays in one that turned in the hand and came short).
@@ -361,15 +364,15 @@ def _pour_missed(s: EpisodeSignals, th: Thresholds) -> Finding | None:
         how = f"; the container tipped at most {reached:.0f} deg" + (f" of the {planned:.0f} planned" if math.isfinite(planned) else "")
         values += (("max_tilt_deg", reached), ("planned_tilt_deg", planned))
     return Finding(
-        f"{s.balls_in_pit} of {s.balls_total} balls in the pit after the pour ({len(exits)} left the container during it{where}){how}",
+        f"{s.balls_in_pit} of {s.balls_total} balls in the pit after the pour ({len(miss.exits)} left the container during it{where}){how}",
         s.pour_end, values)
 
 
 def _where_they_fell(miss: PourMiss) -> str:
     """In words, what became of the poured balls that are not in the pit (`PourMiss`): how many
     left the container beside the pit (and the most one missed its edge by), bounced out of it,
-    or left it over the pit and never landed in it. "" when the log does not say."""
-    if not miss.said:
+    or left it over the pit and never landed in it. "" when none left, or the log does not say."""
+    if not miss.exits or not miss.said:
         return ""
     parts = []
     if miss.beside_m:

@@ -39,6 +39,7 @@ Columns, in order:
                                            left it: the farthest beside the pit's footprint (mm;
                                            0: all over it; NaN: none left, or logged before the
                                            monitor said), and how many bounced out of the pit
+                                           and did not land in it again
     pour_miss                              for a `pour_missed_pit`, what became of the balls
                                            not in the pit (`failures.pour_miss`): the first that
                                            applies of beside_pit (one left the container beside
@@ -82,7 +83,6 @@ from ballpit.analysis.failures import (
     Thresholds,
     bounced_out,
     classify,
-    pour_exits,
     pour_miss,
     warnings_of,
 )
@@ -292,11 +292,10 @@ def _final_columns(found: Found, s: EpisodeSignals, failure_mode: str) -> dict[s
 def _pour_exits(s: EpisodeSignals, failure_mode: str) -> dict[str, Any]:
     """Where the balls that left the container in the pour left it, as the monitor saw it (see
     the module docstring: `exit_outside_pit_mm`, `balls_bounced_out`, `pour_miss`)."""
-    exits = pour_exits(s)
-    said = bool(exits) and all(np.isfinite(d) for d in exits.values())
-    return {"exit_outside_pit_mm": max(exits.values()) * 1000.0 if said else float("nan"),
+    miss = pour_miss(s)
+    return {"exit_outside_pit_mm": max(miss.exits.values()) * 1000.0 if miss.exits and miss.said else float("nan"),
             "balls_bounced_out": len(bounced_out(s)),
-            "pour_miss": pour_miss(s).how if failure_mode == POUR_MISSED_PIT else ""}
+            "pour_miss": miss.how if failure_mode == POUR_MISSED_PIT else ""}
 
 
 def _recorded_world(meta: dict[str, dict[str, str]]) -> dict[str, Any] | None:

@@ -1,5 +1,6 @@
 """Config sections of the simulated world, its cameras, the episode runner and the demonstrator."""
 
+from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
@@ -83,15 +84,36 @@ class WorldConfig(Section):
         return value
 
 
+@dataclass(frozen=True)
+class PitFootprint:
+    """The ball pit's interior seen from above (world metres): inside its walls."""
+
+    centre: tuple[float, float]
+    half_size: tuple[float, float]
+
+    @staticmethod
+    def of(config: WorldConfig) -> "PitFootprint":
+        sx, sy, _ = config.ball_pit_size
+        x, y, _ = config.ball_pit_position
+        return PitFootprint((x, y), (sx / 2 - config.ball_pit_wall, sy / 2 - config.ball_pit_wall))
+
+    def covers(self, positions: np.ndarray) -> np.ndarray:
+        """For each of (N, 3) points, whether its horizontal position lies inside the footprint."""
+        off = np.abs(np.asarray(positions).reshape(-1, 3)[:, :2] - np.array(self.centre))
+        return (off[:, 0] < self.half_size[0]) & (off[:, 1] < self.half_size[1])
+
+    def outside_m(self, position: np.ndarray) -> float:
+        """How far (m) the point's horizontal position lies outside the footprint (0 over it)."""
+        off = np.abs(np.asarray(position, dtype=np.float64)[:2] - self.centre) - self.half_size
+        return float(np.linalg.norm(np.maximum(off, 0.0)))
+
+
 def in_ball_pit(positions: np.ndarray, config: WorldConfig) -> np.ndarray:
-    """For each of (N, 3) ball centres, whether it lies in the ball pit's interior (inside the
-    walls, above the floor, below the walls' top): the world's success test, usable on logged
-    positions."""
-    sx, sy, sz = config.ball_pit_size
-    t = config.ball_pit_wall
-    local = np.asarray(positions).reshape(-1, 3) - np.array(config.ball_pit_position)
-    inside = (np.abs(local[:, 0]) < sx / 2 - t) & (np.abs(local[:, 1]) < sy / 2 - t)
-    return inside & (local[:, 2] > t) & (local[:, 2] < sz)
+    """For each of (N, 3) ball centres, whether it lies in the ball pit's interior (over its
+    footprint, above the floor, below the walls' top): the world's success test, usable on
+    logged positions."""
+    height = np.asarray(positions).reshape(-1, 3)[:, 2] - config.ball_pit_position[2]
+    return PitFootprint.of(config).covers(positions) & (height > config.ball_pit_wall) & (height < config.ball_pit_size[2])
 
 
 def ball_pit_boxes(size: Vec3, wall: float) -> tuple[np.ndarray, np.ndarray]:

@@ -16,7 +16,7 @@ import numpy as np
 
 from ballpit.log import events as ev
 from ballpit.log.types import Event
-from ballpit.record.config import WorldConfig
+from ballpit.record.config import PitFootprint
 
 # States before the fingers close, and those in which the container should be in the hand.
 _BEFORE_CLOSE = {"initial", "settle", "pregrasp", "grasp"}
@@ -31,27 +31,6 @@ class MonitorConfig:
     lifted_m: float = 0.03  # the container rose at least this much by the end of the lift
     dropped_m: float = 0.03  # while carrying, container this close to its resting height: dropped
     tracking_rad: float = 0.2  # measured arm joints this far from the commanded ones
-
-
-@dataclass(frozen=True)
-class PitFootprint:
-    """The ball pit's interior seen from above (world metres): where a ball that leaves the
-    container above it can land in it."""
-
-    centre: tuple[float, float]
-    half_size: tuple[float, float]
-
-    @staticmethod
-    def of(config: WorldConfig) -> PitFootprint:
-        """The footprint of the world's pit: inside its walls, as `record.config.in_ball_pit` counts."""
-        sx, sy, _ = config.ball_pit_size
-        x, y, _ = config.ball_pit_position
-        return PitFootprint((x, y), (sx / 2 - config.ball_pit_wall, sy / 2 - config.ball_pit_wall))
-
-    def outside_m(self, position: np.ndarray) -> float:
-        """How far (m) the point's horizontal position lies outside the footprint (0 above it)."""
-        off = np.abs(np.asarray(position, dtype=np.float64)[:2] - self.centre) - self.half_size
-        return float(np.linalg.norm(np.maximum(off, 0.0)))
 
 
 @dataclass
@@ -165,7 +144,7 @@ class EpisodeMonitor:
         severity = "warning" if o.state in _BEFORE_POUR else "info"
         message, values = f"ball {i} left the container during {o.state}", [("ball", float(i))]
         outside = self._outside_pit(o, i)
-        if math.isfinite(outside) and o.ball_positions is not None:
+        if o.ball_positions is not None and math.isfinite(outside):  # finite: the pit and the positions known
             x, y, z = (float(v) for v in o.ball_positions[i])
             values += [("x", x), ("y", y), ("z", z), ("outside_pit_m", outside)]
             where = "over the ball pit" if outside == 0.0 else f"{outside * 1000:.0f} mm beside the ball pit"

@@ -39,7 +39,8 @@ from ballpit.pipeline.perception import quality
 from ballpit.pipeline.perception.stage import PerceptionResult
 from ballpit.pipeline.robot import FINGER_LINKS, JOINTS, panda_urdf_path
 from ballpit.record.cameras import capture
-from ballpit.record.monitor import POUR, EpisodeMonitor, Observation, PitFootprint
+from ballpit.record.config import PitFootprint
+from ballpit.record.monitor import POUR, EpisodeMonitor, Observation
 from ballpit.record.scene import Scene, container_for, plan_scene
 from ballpit.record.world import MAX_SETTLED_TILT_DEG, Contact, PreparedCommands, World, tilt
 from ballpit.stages.call import StageRun, call_stage
