@@ -98,6 +98,7 @@ class Episode:
     killed: bool = False  # cut at the last stage boundary before the outcome, like a killed writer
     scene_invalid: str = ""  # the runner could not make the scene: no stages, its event and the outcome
     monitor_pit: bool = True  # False: the monitor does not know the pit (logs made before it said where balls left)
+    held_turn_deg: float | None = None  # the container's turn in the hand over the lift (None: the monitor not told the hand's pose)
 
 
 def case(**changes) -> Episode:
@@ -175,6 +176,12 @@ def _stages(log: EpisodeWriter, ep: Episode) -> KinematicsPlan | None:
     return run.output
 
 
+def _turned_z(deg: float) -> np.ndarray:
+    out = np.eye(4)
+    out[:3, :3] = Rotation.from_euler("z", deg, degrees=True).as_matrix()
+    return out
+
+
 def _execute(log: EpisodeWriter, ep: Episode, plan: KinematicsPlan) -> dict[int, bool]:
     """The execution as the runner logs it: planner transitions at sim rate, and what the monitor
     reports of the scripted course at its rate. Returns which balls ended in the pit."""
@@ -214,7 +221,8 @@ def _execute(log: EpisodeWriter, ep: Episode, plan: KinematicsPlan) -> dict[int,
         tipping = np.clip((now - STAGE_STAMP - spans["pour"][0]) / (pour_s or 1.0), 0.0, 1.0) if state == "pour" else 0.0
         observation = Observation(now, state, position, state == ep.touch, np.array([now < x for x in leave], dtype=bool),
                                   np.array([in_pit[i] for i in range(len(ep.balls))], dtype=bool), 0.0,
-                                  container_tilt_deg=ep.tilt_deg * tipping, ball_positions=balls)
+                                  container_tilt_deg=ep.tilt_deg * tipping, ball_positions=balls,
+                                  held_pose=None if ep.held_turn_deg is None else _turned_z(ep.held_turn_deg * progress))
         for event in monitor.observe(observation):
             log.write(topics.EVENTS, event)
     for event in monitor.close(now):

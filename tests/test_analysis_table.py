@@ -29,7 +29,7 @@ COLUMNS = [
     "status_perception", "time_perception_s", "status_grasping", "time_grasping_s", "status_kinematics", "time_kinematics_s",
     "mask_iou", "cloud_precision", "cloud_coverage", "grasp_energy", "grasp_feasible", "grasp_feasible_candidates",
     "grasp_seat_mm", "grasp_distance_mm", "grasp_angle_deg", "ik_position_error_max_mm", "ik_rotation_error_max_deg",
-    "manipulability_min", "exit_aim_mm",
+    "manipulability_min", "exit_aim_mm", "pinch_turn_deg", "held_turn_deg",
     "contact_events", "exit_outside_pit_mm", "balls_bounced_out", "pour_miss", "events", "final_ball_positions",
     "code_version", "code_revision", "code_dirty", "weights_sha256", "world_sha256", "source_episode", "reused_stages", "path",
 ]
@@ -60,7 +60,7 @@ def test_every_column_is_there_and_right(tmp_path):
     assert row["ik_position_error_max_mm"] == np.nanmax(plan.position_error_mm) > 0
     assert row["ik_rotation_error_max_deg"] == np.nanmax(plan.rotation_error_deg)
     assert row["manipulability_min"] == np.min(plan.manipulability) > 0
-    assert row["exit_aim_mm"] == 0.0  # planned, not aimed
+    assert row["exit_aim_mm"] == 0.0 and row["pinch_turn_deg"] == 0.0  # planned rigid, not aimed
     assert row["contact_events"] == 1
     # the ball left the container over the pit and landed in it: not a missed pour
     assert (row["exit_outside_pit_mm"], row["balls_bounced_out"], row["pour_miss"]) == (0.0, 0, "")
@@ -94,6 +94,19 @@ def test_the_exit_aim_column_reads_the_plans_event(tmp_path):
     assert row["exit_aim_mm"] == pytest.approx(42.0) and row["success"]
 
 
+def test_the_held_turn_column_reads_the_recorders_measure(tmp_path):
+    turned = episode_row(write_episode(tmp_path / "turned.mcap", case(held_turn_deg=-17.0)))
+    blind = episode_row(write_episode(tmp_path / "blind.mcap", case()))
+    assert turned["held_turn_deg"] == pytest.approx(-17.0, abs=0.5) and np.isnan(blind["held_turn_deg"])
+
+
+def test_the_pinch_turn_column_reads_the_plans_event(tmp_path):
+    turned = Planned(ev.PINCH_TURN, "initial", "info", "planned for the container turned -23 deg",
+                     (("turn_deg", -23.0), ("shift_m", 0.004)))
+    row = episode_row(write_episode(tmp_path / "ep.mcap", case(planned=(turned,))))
+    assert row["pinch_turn_deg"] == pytest.approx(-23.0) and row["success"]
+
+
 def test_the_verdicts_moments(tmp_path):
     row = episode_row(write_episode(tmp_path / "ep.mcap", case(drop_in="move_to_pit", balls=("stays",))))
     lost = next(e for e in EpisodeReader(tmp_path / "ep.mcap").values(topics.EVENTS) if e.kind == ev.GRASP_LOST)
@@ -105,7 +118,7 @@ def test_a_stage_that_never_ran_is_empty(tmp_path):
     row = episode_row(write_episode(tmp_path / "ep.mcap", ep))
     assert (row["status_perception"], row["status_grasping"], row["failure_mode"]) == ("failed", "", f.PERCEPTION)
     assert np.isnan(row["time_grasping_s"]) and np.isnan(row["grasp_distance_mm"]) and np.isnan(row["ik_position_error_max_mm"])
-    assert np.isnan(row["grasp_seat_mm"]) and np.isnan(row["exit_aim_mm"])
+    assert np.isnan(row["grasp_seat_mm"]) and np.isnan(row["exit_aim_mm"]) and np.isnan(row["pinch_turn_deg"])
     assert row["mask_iou"] == pytest.approx(0.94)  # the recorder measures a failed perception's masks too
     assert row["final_ball_positions"] == [[0.0, 0.2, 0.02]]
 

@@ -403,3 +403,45 @@ def test_variants_dropped_at_their_first_unreached_keyframe_give_the_same_plan(a
     # out of reach: every variant dropped early, then every one planned in full
     n = len(dropped["out of reach"]) // 2
     assert not fast["out of reach"].ok and n >= 2 and dropped["out of reach"] == [True] * n + [False] * n
+
+
+def test_a_basket_whose_arch_lies_across_the_pads_is_planned_turned_and_the_log_says_by_how_much(arm):
+    """A 30 cm box basket seen as a cloud, held by the top of an arch that crosses the pads at
+    25 deg: with `pinch_turn=hanging`, `plan_episode` plans its pour for the basket turned -25
+    deg about the approach axis (a "pinch_turn" info event with the turn); with `pinch_turn=off`
+    (the default), the rigid plan, bit for bit the one `plan_pour` makes from the cloud's pour
+    point and rim, and no such event."""
+    from ballpit.log.types import PointCloud
+    from ballpit.pipeline.kinematics.pour_point import pour_point, rim_points
+    from ballpit.pipeline.kinematics.stage import plan_episode
+
+    hand = _top_hand(CONTAINER + [0.0, 0.0, 0.22], 30.0)
+    grasp_point = hand.matrix()[:3, :3] @ -HAND_OFFSET + hand.matrix()[:3, 3]
+    rng = np.random.default_rng(3)
+    u = rng.uniform(-1.0, 1.0, 3000)
+    half_x, half_y, height = 0.15, 0.1, 0.08
+    walls = np.vstack([np.column_stack([u * half_x, np.full_like(u, s * half_y)]) for s in (-1, 1)]
+                      + [np.column_stack([np.full_like(u, s * half_x), u * half_y]) for s in (-1, 1)])
+    z = rng.uniform(0.0, height, len(walls))
+    box = np.column_stack([walls + CONTAINER[:2], CONTAINER[2] - height + z])
+    # the arch: a bar through the grasp point, 25 deg from the hand's x (the pads' axis)
+    pads = hand.matrix()[:3, :3]
+    a = np.deg2rad(25.0)
+    along = pads @ np.array([np.cos(a), np.sin(a), 0.0])
+    t_ = rng.uniform(-0.1, 0.1, 1500)
+    around = rng.uniform(0.0, 2 * np.pi, 1500)
+    side, up = pads @ np.array([-np.sin(a), np.cos(a), 0.0]), pads[:, 2]
+    arch = grasp_point + t_[:, None] * along + 0.006 * (np.cos(around)[:, None] * side + np.sin(around)[:, None] * up)
+    cloud = PointCloud(np.vstack([box, arch]).astype(np.float32))
+    grasp = _grasp_for_hand(hand)
+
+    plan = plan_episode(grasp, cloud, READY, PIT, QUICK.model_copy(update={"pinch_turn": "hanging"}), arm=arm)
+    turns = [e for e in plan.events if e.kind == "pinch_turn"]
+    assert plan.hanging and len(turns) == 1 and turns[0].severity == "info"
+    assert dict(turns[0].values)["turn_deg"] == pytest.approx(-25.0, abs=2.0)
+    off = QUICK.model_copy(update={"pinch_turn": "off"})
+    rigid = plan_episode(grasp, cloud, READY, PIT, off, arm=arm)
+    assert not any(e.kind == "pinch_turn" for e in rigid.events)
+    direct = plan_pour(grasp, READY, PIT, off, container_position=pour_point(cloud), rim=rim_points(cloud), arm=arm)
+    np.testing.assert_array_equal(rigid.trajectory.positions, direct.trajectory.positions)
+    assert not np.allclose(rigid.keyframe("pit").hand_pose.position, plan.keyframe("pit").hand_pose.position, atol=0.01)

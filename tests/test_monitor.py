@@ -129,3 +129,49 @@ def test_a_ball_straight_from_the_container_into_the_pit_did_not_leave_it_again_
     assert kinds == [(ev.BALL_IN_PIT, 2.0, "ball 0 landed in the ball pit during pour"),
                      (ev.BALL_LEFT_PIT, 4.0, "ball 0 bounced out of the ball pit during pour"),
                      (ev.BALL_IN_PIT, 5.0, "ball 0 landed in the ball pit again during pour")]
+
+
+def _held(turn_z_deg: float, tilt_x_deg: float = 0.0) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    out = np.eye(4)
+    out[:3, :3] = Rotation.from_euler("zx", [turn_z_deg, tilt_x_deg], degrees=True).as_matrix()
+    return out
+
+
+def test_the_turn_in_the_hand_is_measured_from_the_grasp_to_the_pour_against_the_plans():
+    """`held_turn`: the container's pose in the hand at the last look before `close` against the
+    first of `pour`, split into the turn about the approach axis and the rest, with the turn the
+    plan expected; reported once, as the pour begins. Turns before the fingers close (the hand
+    still arriving) and during the pour do not count."""
+    monitor = EpisodeMonitor(REST.copy(), planned_held_turn_deg=30.0)
+    lifted = dataclasses.replace(_look(0.0, "lift", [True], [False]), container_position=REST + [0.0, 0.0, 0.2])
+    course = [("grasp", _held(-5.0)), ("grasp", _held(2.0)), ("close", _held(12.0)), ("lift", _held(20.0)), ("lift", _held(29.0)),
+              ("move_to_pit", _held(30.0, 4.0)), ("move_to_pit", _held(30.0, 4.0)), ("pour", _held(30.0, 4.0)),
+              ("pour", _held(60.0, 40.0)), ("unpour", _held(0.0))]
+    events = [e for k, (state, held) in enumerate(course)
+              for e in monitor.observe(dataclasses.replace(lifted, stamp=float(k), state=state, held_pose=held))
+              if e.kind == ev.HELD_TURN]
+    assert len(events) == 1 and events[0].stamp == 7.0 and events[0].severity == "info"
+    values = dict(events[0].values)
+    assert values["turn_deg"] == pytest.approx(28.0, abs=0.5)  # 30 - 2: from the last look before the closing
+    assert values["other_deg"] == pytest.approx(4.0, abs=0.5) and values["planned_deg"] == 30.0
+    assert events[0].message.startswith("the container turned +28 deg in the hand about its approach axis")
+    assert events[0].message.endswith("(the plan expected +30)")
+
+
+def test_no_turn_in_the_hand_is_reported_without_the_hands_pose_or_a_lift():
+    rigid = EpisodeMonitor(REST.copy())
+    states = ["grasp", "close", "lift", "move_to_pit", "pour"]
+    blind = [e.kind for k, s in enumerate(states) for e in rigid.observe(
+        dataclasses.replace(_look(float(k), s, [True], [False]), container_position=REST + [0.0, 0.0, 0.2]))]
+    assert ev.HELD_TURN not in blind
+    unlifted = EpisodeMonitor(REST.copy())  # the lift left it on the floor: nothing held to turn
+    seen = [e.kind for k, s in enumerate(states) for e in unlifted.observe(
+        dataclasses.replace(_look(float(k), s, [True], [False]), container_position=REST, held_pose=_held(10.0 * k)))]
+    assert ev.HELD_TURN not in seen and ev.GRASP_MISSED in seen
+    planned_rigid = EpisodeMonitor(REST.copy())
+    said = [e.message for k, s in enumerate(states) for e in planned_rigid.observe(
+        dataclasses.replace(_look(float(k), s, [True], [False]), container_position=REST + [0.0, 0.0, 0.2], held_pose=_held(5.0 * k)))
+        if e.kind == ev.HELD_TURN]
+    assert len(said) == 1 and said[0].endswith("(planned as carried rigidly)")

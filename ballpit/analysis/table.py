@@ -34,6 +34,12 @@ Columns, in order:
     ik_position_error_max_mm, ik_rotation_error_max_deg, manipulability_min   over the plan
     exit_aim_mm                            how far the plan moved the pivot to aim the exit
                                            point (`kinematics.exit_aim`; 0: not moved)
+    pinch_turn_deg                         the turn about the approach axis the plan expected
+                                           the closing fingers to give the container
+                                           (`kinematics.pinch_turn`; 0: planned rigid)
+    held_turn_deg                          the container's turn in the hand about the approach
+                                           axis between the grasp and the pour, as the recorder
+                                           measured it (NaN: no pour, or logged before it)
     contact_events                         unexpected contacts (touched or displaced the container)
     exit_outside_pit_mm, balls_bounced_out where the balls that left the container in the pour
                                            left it: the farthest beside the pit's footprint (mm;
@@ -187,6 +193,21 @@ def _exit_aim_mm(found: Found) -> float:
     return float(dict(aims[-1].values).get("shift_m", float("nan"))) * 1000.0 if aims else 0.0
 
 
+def _pinch_turn_deg(found: Found) -> float:
+    """The turn (deg) the plan expected the closing fingers to give the container: 0 when it
+    planned the container rigid, NaN for a log without a plan."""
+    if topics.KINEMATICS_DIAGNOSTICS not in found:
+        return float("nan")
+    turns = [e for e in found.get(topics.EVENTS, []) if e.kind == ev.PINCH_TURN]
+    return float(dict(turns[-1].values).get("turn_deg", float("nan"))) if turns else 0.0
+
+
+def _event_value(found: Found, kind: str, name: str) -> float:
+    """Value `name` of the last event of `kind`; NaN when there is none."""
+    events = [e for e in found.get(topics.EVENTS, []) if e.kind == kind]
+    return float(dict(events[-1].values).get(name, float("nan"))) if events else float("nan")
+
+
 def _chosen_grasp(found: Found) -> tuple[float, float, float]:
     """Energy of the chosen candidate, and its distance (mm) and angle (deg) to the handle."""
     pose, truth = _last(found, topics.GRASP_POSE), _last(found, topics.GRASP_GROUND_TRUTH)
@@ -275,6 +296,8 @@ def _measure_columns(found: Found, s: EpisodeSignals) -> dict[str, Any]:
         "ik_rotation_error_max_deg": _reduce(diagnostics("rotation_error_deg"), np.max),
         "manipulability_min": _reduce(diagnostics("manipulability"), np.min),
         "exit_aim_mm": _exit_aim_mm(found),
+        "pinch_turn_deg": _pinch_turn_deg(found),
+        "held_turn_deg": _event_value(found, ev.HELD_TURN, "turn_deg"),
     }
 
 

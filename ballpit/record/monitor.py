@@ -13,6 +13,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from ballpit.log import events as ev
 from ballpit.log.types import Event
@@ -46,6 +47,7 @@ class Observation:
     tracking_error: float  # max |commanded - measured| over the arm joints, rad
     container_tilt_deg: float = 0.0  # between the container's z axis and the world's
     ball_positions: np.ndarray | None = None  # (N, 3) world centres of the balls
+    held_pose: np.ndarray | None = None  # (4, 4) the container's pose in the hand's frame (panda_hand)
 
 
 @dataclass
@@ -54,6 +56,7 @@ class EpisodeMonitor:
     config: MonitorConfig = field(default_factory=MonitorConfig)
     planned_tilt_deg: float = math.nan  # how far the plan turns the hand in the pour
     pit: PitFootprint | None = None  # where a ball that left the container would land in the pit
+    planned_held_turn_deg: float = 0.0  # the turn in the hand the plan expected (its `pinch_turn`; 0: rigid)
     _reported: set[str] = field(default_factory=set)
     _balls_left: set[int] = field(default_factory=set)
     _balls_in_pit: set[int] = field(default_factory=set)
@@ -61,6 +64,8 @@ class EpisodeMonitor:
     _previous_state: str = ""
     _max_rise: float = 0.0
     _max_tilt: float = 0.0  # deg, during the pour
+    _held: np.ndarray | None = None  # the container in the hand at the last look
+    _held_closed: np.ndarray | None = None  # ... at the last look before the fingers closed
 
     def _once(self, kind: str, message: str, stamp: float, severity: str = "warning", **values: float) -> list[Event]:
         if kind in self._reported:
@@ -85,6 +90,11 @@ class EpisodeMonitor:
                 out += self._once(ev.GRASP_MISSED, f"the lift raised the container {self._max_rise * 1000:.0f} mm only", o.stamp, "error", rise_m=self._max_rise)
         if o.state in _CARRYING and ev.CONTAINER_LIFTED in self._reported and rise < self.config.dropped_m:
             out += self._once(ev.GRASP_LOST, f"container fell out of the hand during {o.state}", o.stamp, "error", rise_m=rise)
+        if o.state == "close" and self._previous_state != "close":
+            self._held_closed = self._held  # the last look before the fingers close
+        if o.state == POUR and self._previous_state != POUR:
+            out += self._held_turn(o)
+        self._held = o.held_pose
         if o.state == POUR:
             self._max_tilt = max(self._max_tilt, o.container_tilt_deg)
         elif self._previous_state == POUR:
@@ -94,6 +104,22 @@ class EpisodeMonitor:
         out += self._balls(o)
         self._previous_state = o.state
         return out
+
+    def _held_turn(self, o: Observation) -> list[Event]:
+        """How far the container had turned in the hand from the last look before the fingers
+        closed to the first of the pour: about the hand's approach axis (+z; the turn closing
+        fingers give what they pinch, `pipeline.kinematics.pinch`) and about the other two,
+        against the turn the plan expected. Nothing without both looks (a log without the
+        hand's pose, or a pour that did not follow a lift)."""
+        if o.held_pose is None or self._held_closed is None or ev.CONTAINER_LIFTED not in self._reported:
+            return []
+        turn = Rotation.from_matrix(o.held_pose[:3, :3] @ self._held_closed[:3, :3].T).as_rotvec()
+        about_z, other = float(np.degrees(turn[2])), float(np.degrees(np.hypot(turn[0], turn[1])))
+        planned = self.planned_held_turn_deg
+        expected = f"the plan expected {planned:+.0f}" if planned else "planned as carried rigidly"
+        return self._once(ev.HELD_TURN, f"the container turned {about_z:+.0f} deg in the hand about its approach axis "
+                          f"(and {other:.0f} deg about the others) between the grasp and the pour ({expected})",
+                          o.stamp, "info", turn_deg=about_z, other_deg=other, planned_deg=planned)
 
     def _pour_tilt(self, stamp: float, note: str) -> list[Event]:
         planned = "" if math.isnan(self.planned_tilt_deg) else f" (the plan turned the hand {self.planned_tilt_deg:.0f})"

@@ -211,7 +211,7 @@ class _Episode:
         steps_per_look = max(1, round(cfg.world.time_step_hz / OBJECTS_RATE_HZ))
         decimation = cfg.episode.joint_log_decimation
         monitor = EpisodeMonitor(self.resting.position, planned_tilt_deg=_planned_tilt_deg(plan),
-                                 pit=PitFootprint.of(cfg.world))
+                                 pit=PitFootprint.of(cfg.world), planned_held_turn_deg=_planned_held_turn_deg(plan))
         transitions = {tr.state: tr for tr in plan.transitions}
         plan_end, settled = start + plan.duration, _Settled(cfg.episode.settled_window_s)
         poured = _Window(cfg.episode.settled_window_s)  # every ball at rest (`World.at_rest`), wherever it lies
@@ -316,6 +316,7 @@ class _Episode:
             tracking_error=tracking_error,
             container_tilt_deg=float(np.degrees(tilt(container))),
             ball_positions=balls.positions,
+            held_pose=np.linalg.inv(w.hand_pose().matrix()) @ container.matrix(),
         )
         for event in monitor.observe(obs):
             log.write(topics.EVENTS, event)
@@ -380,6 +381,13 @@ class _Settled(_Window):
 
 # The state from which the pour is over: the container is level again over the pit.
 POUR_OVER = "return"
+
+
+def _planned_held_turn_deg(plan: KinematicsPlan) -> float:
+    """The turn in the hand about the approach axis the plan expected the closing fingers to give
+    the container (its `pinch_turn` event, deg); 0 for a plan that carries it rigidly."""
+    turns = [dict(e.values)["turn_deg"] for e in plan.events if e.kind == ev.PINCH_TURN]
+    return float(turns[-1]) if turns else 0.0
 
 
 def _planned_tilt_deg(plan: KinematicsPlan) -> float:

@@ -120,6 +120,22 @@ class KinematicsConfig(Section):
     # 8). "hanging": the pivot of a hanging container is moved along the axis until that point
     # lies over the pit's centre line; "all": every container's; "off": the pivot as above.
     exit_aim: Literal["off", "hanging", "all"] = "hanging"
+    # Closing fingers turn what they pinch into line with their pads (and centre it), and the
+    # container turns with it once lifted (`ballpit.pipeline.kinematics.pinch`): "hanging"
+    # plans the pour of a hanging container (its pivot and the rim the exit aim reads) with the
+    # container moved so, predicted from the cloud between the pads; "all" every container's;
+    # "off" (the default) takes it as carried rigidly from the grasp. Session 28: on the 33 cm
+    # corpus basket (corpus seed 7, the dev set) "hanging" poured 77 of 100 against 69 (12
+    # fixed, 4 broken); its pre-registered fresh tests: corpus seed 19 baskets 28 -> 29 of 30,
+    # compact baskets at eval seed 2063 100 -> 100, real-size baskets at 2064 84 -> 83 (3 / 4):
+    # the last failed "fixed >= broken", so it is not the default. The pads' half extent (m)
+    # along the approach axis (the points read lie within that of the grasp point, and within
+    # half the open width of the axis), and how many points with how clear a direction (the
+    # ratio of the two principal spreads) a prediction needs.
+    pinch_turn: Literal["off", "hanging", "all"] = "off"
+    pinch_depth: float = Field(0.02, gt=0.0, le=0.1)
+    pinch_min_points: int = Field(20, ge=3, le=100000)
+    pinch_min_elongation: float = Field(2.0, ge=1.0, le=100.0)
     # Equivalent variants tried, in turn, when the pour as given does not plan without errors.
     try_turned_grasp: bool = True  # the grasp turned 180 deg about its approach axis
     try_reversed_pour: bool = True  # the pour axis negated

@@ -375,6 +375,12 @@ def exit_point(hands: dict[str, np.ndarray], rim: np.ndarray) -> np.ndarray:
     return moved[int(np.argmin(moved[:, 2]))]
 
 
+def pinch_applies(config: KinematicsConfig, hanging: bool) -> bool:
+    """Whether the pour of a container (`hanging` under the hand or not) is planned with the
+    motion the closing fingers give it (`config.pinch_turn`)."""
+    return config.pinch_turn == "all" or (config.pinch_turn == "hanging" and hanging)
+
+
 def build_pour_script(
     grasp_pose: np.ndarray,
     ball_pit_position: np.ndarray,
@@ -383,6 +389,7 @@ def build_pour_script(
     grip_half_turns: int = 0,
     reverse_pour: bool = False,
     rim: np.ndarray | None = None,
+    pinch: np.ndarray | None = None,
 ) -> PourScript:
     """The keyframes and segments of one pour.
 
@@ -395,11 +402,18 @@ def build_pour_script(
     "pour axis reversed" variant). `rim` (N, 3): world points of the container's rim at the grasp
     (`pour_point.rim_points`), for `config.exit_aim`: the pivot is then moved along the pour axis
     until the predicted exit point (`exit_point`) lies over the pit's centre line across it.
+    `pinch` (4, 4): the world transform the closing fingers give the container (`pinch.Pinch`);
+    when `config.pinch_turn` applies to it (a hanging container, or "all"), the container point
+    and the rim are moved by it before the pour is planned. Whether the container hangs is
+    judged before that move.
     """
     grasp = np.asarray(grasp_pose, dtype=np.float64)
     grasp_point = _apply(grasp, -np.asarray(config.hand_offset, dtype=np.float64))
     container = grasp_point if container_position is None else np.asarray(container_position, dtype=np.float64)
     hanging = container_position is not None and hangs_under_hand(grasp_point, container, config)
+    if pinch is not None and pinch_applies(config, hanging):
+        container = _apply(pinch, container)
+        rim = None if rim is None else np.asarray(rim, dtype=np.float64) @ pinch[:3, :3].T + pinch[:3, 3]
     pit = np.asarray(ball_pit_position, dtype=np.float64)
     hands, pivot, axis, grip_turn = hand_keyframes(grasp, grasp_point, container, pit, config, hanging,
                                                    grip_half_turns, reverse_pour)

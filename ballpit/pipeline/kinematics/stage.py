@@ -25,7 +25,16 @@ from ballpit.log import events as kinds
 from ballpit.log.types import Event, JointTrajectory, PlannerTransition, PointCloud, Pose
 from ballpit.pipeline.kinematics.config import KinematicsConfig
 from ballpit.pipeline.kinematics.ik import IKOptions, manipulability, solve_ik, solve_ik_restarts
-from ballpit.pipeline.kinematics.planner import PourScript, RigidMotion, Segment, build_pour_script, pour_variants, translation
+from ballpit.pipeline.kinematics.pinch import Pinch, pinch_motion
+from ballpit.pipeline.kinematics.planner import (
+    PourScript,
+    RigidMotion,
+    Segment,
+    build_pour_script,
+    pinch_applies,
+    pour_variants,
+    translation,
+)
 from ballpit.pipeline.kinematics.pour_point import pour_point, rim_points
 from ballpit.pipeline.robot import ARM_JOINTS, FINGER_JOINTS, PandaArm, gripper_width_to_fingers
 
@@ -75,6 +84,7 @@ class KinematicsPlan:
     pour_pivot: np.ndarray
     pour_axis: np.ndarray
     aim: np.ndarray = field(default_factory=lambda: np.zeros(3))  # the pivot's move (`exit_aim`)
+    hanging: bool = False  # the container hangs under the hand (`planner.hangs_under_hand`)
 
     @property
     def ok(self) -> bool:
@@ -333,8 +343,10 @@ def plan_episode(
     """The stage: plan the pour of the container seen as `cloud` (world frame), held at
     `grasp_pose`, pivoting about the centre of its opening (`pour_point.pour_point`); see
     `plan_pour` for the rest."""
+    hand = grasp_pose.matrix() @ translation(np.asarray(config.hand_offset, dtype=np.float64))
+    pinch = pinch_motion(cloud.xyz, hand, config) if config.pinch_turn != "off" else None
     return plan_pour(grasp_pose, initial_joints, ball_pit_position, config, arm=arm,
-                     container_position=pour_point(cloud), rim=rim_points(cloud))
+                     container_position=pour_point(cloud), rim=rim_points(cloud), pinch=pinch)
 
 
 def plan_pour(
@@ -346,6 +358,7 @@ def plan_pour(
     arm: PandaArm,
     container_position: np.ndarray | None = None,
     rim: np.ndarray | None = None,
+    pinch: Pinch | None = None,
 ) -> KinematicsPlan:
     """Plan the whole pour for one episode.
 
@@ -361,6 +374,8 @@ def plan_pour(
     arm: the kinematic model (`PandaArm.load()`, loaded once by the caller).
     rim: (N, 3) world points of the container's rim, for `config.exit_aim` (`planner.exit_point`);
         an "exit_aim" info event says how far it moved the pivot.
+    pinch: the motion the closing fingers give the container (`pinch.pinch_motion`), planned
+        for where `config.pinch_turn` says; a "pinch_turn" info event says by how much.
 
     The pour as given is planned first; if it has errors, the equivalent variants of
     `planner.pour_variants` (turned grasp, pour axis turned across or reversed) are tried in
@@ -388,7 +403,7 @@ def plan_pour(
     def assemble(variant, until_error: bool) -> KinematicsPlan | None:
         def rescript(half_turns: int) -> PourScript:
             return build_pour_script(variant.grasp, ball_pit_position, variant.config, container_position, half_turns,
-                                     variant.reverse_pour, rim)
+                                     variant.reverse_pour, rim, None if pinch is None else pinch.motion)
 
         plan = _assemble(_context(arm, variant.config, rescript(0)), q, rescript, until_error)
         if plan is None:
@@ -397,6 +412,11 @@ def plan_pour(
         if shift > 0.0:
             plan.events.insert(0, Event(kinds.EXIT_AIM, f"pivot moved {shift * 1000:.0f} mm along the pour axis to put "
                                         "the exit point over the pit", "info", (("shift_m", shift),)))
+        if pinch is not None and pinch_applies(variant.config, plan.hanging):
+            plan.events.insert(0, Event(kinds.PINCH_TURN, f"planned for the container turned {np.degrees(pinch.turn):+.0f} deg "
+                                        f"about the approach axis and moved {pinch.shift * 1000:+.0f} mm across by the "
+                                        "closing fingers", "info",
+                                        (("turn_deg", float(np.degrees(pinch.turn))), ("shift_m", pinch.shift))))
         if variant.label:
             plan.events.insert(0, Event(kinds.POUR_VARIANT, f"planned with the {variant.label}", "info"))
         return plan
@@ -567,4 +587,5 @@ def _finish(ctx: _Context, chunks: list[_Samples], states, transitions, keyframe
         pour_pivot=ctx.script.pivot,
         pour_axis=ctx.script.pour_axis,
         aim=ctx.script.aim,
+        hanging=ctx.script.hanging,
     )
