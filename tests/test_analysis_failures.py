@@ -426,6 +426,21 @@ def test_irrelevant_kinematics_is_not_a_secondary_signal(tmp_path):
     assert (verdict.primary, verdict.secondary) == (f.POUR_MISSED_PIT, ())
 
 
+def test_a_missed_pour_names_an_unplanned_turn_in_the_hand(tmp_path):
+    """The recorder's `held_turn` in a missed pour's evidence when the container turned in the
+    hand at least `held_turn_deg` more than the plan expected; not below that, nor for a pour
+    that landed."""
+    turned = classify_log(write_episode(tmp_path / "turned.mcap", case(balls=("outside",), held_turn_deg=25.0)))
+    assert turned.primary == f.POUR_MISSED_PIT
+    assert turned.evidence.endswith("; it had turned +25 deg in the hand about the approach axis before the pour "
+                                    "(planned as carried rigidly)")
+    assert dict(turned.values)["held_turn_deg"] == pytest.approx(25.0, abs=0.5)
+    slight = classify_log(write_episode(tmp_path / "slight.mcap", case(balls=("outside",), held_turn_deg=6.0)))
+    assert "in the hand" not in slight.evidence and "held_turn_deg" not in dict(slight.values)
+    poured = classify_log(write_episode(tmp_path / "poured.mcap", case(held_turn_deg=25.0)))
+    assert poured.primary == "" and "in the hand" not in poured.evidence
+
+
 def test_thresholds_decide_perception():
     signals = f.EpisodeSignals(has_outcome=True, success=False, balls_total=1, cloud_coverage=0.4)
     assert f.classify(signals).primary == f.PERCEPTION

@@ -73,6 +73,7 @@ class Thresholds:
     min_cloud_precision: float = 0.9  # fraction of cloud points within 5 mm of the true surface
     min_cloud_coverage: float = 0.5  # fraction of the truly visible surface the cloud covers
     max_grasp_distance_mm: float = 40.0  # beyond this the fingers close beside the handle
+    held_turn_deg: float = 10.0  # a missed pour's evidence names a turn in the hand this far off the plan's
 
 
 @dataclass(frozen=True)
@@ -363,6 +364,14 @@ def _pour_missed(s: EpisodeSignals, th: Thresholds) -> Finding | None:
     if math.isfinite(reached):
         how = f"; the container tipped at most {reached:.0f} deg" + (f" of the {planned:.0f} planned" if math.isfinite(planned) else "")
         values += (("max_tilt_deg", reached), ("planned_tilt_deg", planned))
+    # How far it had turned in the hand before the pour (the closing fingers turn what they
+    # pinch; an unplanned turn moves where the balls leave).
+    held = next((dict(e.values) for e in s.events if e.kind == ev.HELD_TURN), {})
+    turn, expected = held.get("turn_deg", math.nan), held.get("planned_deg", 0.0)
+    if math.isfinite(turn) and abs(turn - expected) >= th.held_turn_deg:
+        plan = f"the plan expected {expected:+.0f}" if expected else "planned as carried rigidly"
+        how += f"; it had turned {turn:+.0f} deg in the hand about the approach axis before the pour ({plan})"
+        values += (("held_turn_deg", turn),)
     return Finding(
         f"{s.balls_in_pit} of {s.balls_total} balls in the pit after the pour ({len(miss.exits)} left the container during it{where}){how}",
         s.pour_end, values)
