@@ -98,6 +98,7 @@ class Episode:
     killed: bool = False  # cut at the last stage boundary before the outcome, like a killed writer
     scene_invalid: str = ""  # the runner could not make the scene: no stages, its event and the outcome
     monitor_pit: bool = True  # False: the monitor does not know the pit (logs made before it said where balls left)
+    grasp_align_deg: float | None = None  # the grasp stage's turn into line with the pads (`grasping.align`; None: not enabled)
     held_turn_deg: float | None = None  # the container's turn in the hand over the lift (None: the monitor not told the hand's pose)
 
 
@@ -139,7 +140,8 @@ def _grasp(ep: Episode) -> GraspResult:
     positions = np.stack([chosen + 0.05, chosen, chosen - 0.05])
     candidates = t.PoseSet("grasp_candidates", positions, np.tile(turn, (3, 1)),
                            {"energy": np.array([0.05, 0.02, 0.01]), "feasible": np.array([1.0, 1.0, 0.0]),
-                            "chosen": np.array([0.0, 1.0, 0.0]), "seat_advance": np.array([0.0, 0.007, 0.0])})
+                            "chosen": np.array([0.0, 1.0, 0.0]), "seat_advance": np.array([0.0, 0.007, 0.0]),
+                            **({"align_turn": np.array([0.0, np.deg2rad(ep.grasp_align_deg), 0.0])} if ep.grasp_align_deg is not None else {})})
     return GraspResult(t.Pose(chosen, turn), candidates, candidates, np.zeros((2, 3)), np.zeros((4, 8), np.float32),
                        np.zeros((4, 8), np.float32), 1)
 

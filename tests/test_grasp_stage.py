@@ -321,3 +321,66 @@ def test_the_rerank_chooses_the_feasible_result_with_the_lowest_energy_on_its_la
     given = rerank_inputs(model, demos, config)
     np.testing.assert_array_equal(given["rerank_points"], lattice)
     np.testing.assert_array_equal(given["rerank_targets"], targets)
+
+
+def _bar_points(angle_deg: float, n: int = 3000, seed: int = 0) -> torch.Tensor:
+    """A round bar 20 cm long through the origin of the grasp frame, across its approach axis at
+    `angle_deg` from the pads' axis (x), as a cloud in that frame (the identity pose)."""
+    rng = np.random.default_rng(seed)
+    a = np.deg2rad(angle_deg)
+    along, around = rng.uniform(-0.1, 0.1, n), rng.uniform(0.0, 2 * np.pi, n)
+    direction, side = np.array([np.cos(a), np.sin(a), 0.0]), np.array([-np.sin(a), np.cos(a), 0.0])
+    points = (along[:, None] * direction + 0.006 * np.cos(around)[:, None] * side
+              + 0.006 * np.sin(around)[:, None] * np.array([0.0, 0.0, 1.0]))
+    return torch.from_numpy(points.astype(np.float32))
+
+
+@pytest.mark.parametrize("angle", [-60.0, -20.0, 5.0, 35.0, 75.0])
+def test_the_grasp_is_turned_into_line_with_what_its_pads_pinch(angle):
+    from ballpit.pipeline.grasping.stage import _align_turn
+
+    config = GraspingConfig(align={"enabled": True}, feasibility={"enabled": False})
+    turn = _align_turn(_bar_points(angle), torch.eye(3), torch.zeros(3), config)
+    assert math.degrees(turn) == pytest.approx(angle, abs=1.5)
+    # nothing between the pads, or nothing with a direction: not turned
+    assert _align_turn(_bar_points(angle) + torch.tensor([0.0, 0.0, 0.1]), torch.eye(3), torch.zeros(3), config) == 0.0
+    blob = torch.from_numpy(np.random.default_rng(1).normal(scale=0.008, size=(500, 3)).astype(np.float32))
+    assert _align_turn(blob, torch.eye(3), torch.zeros(3), config) == 0.0
+
+
+def test_a_turn_that_puts_a_finger_into_the_cloud_is_not_taken():
+    """A bar at 30 deg across the pads, and a knob where the turned grasp's finger would be:
+    the grasp as chosen passes the gripper check, the turned one has the knob inside a finger,
+    so it is not turned; without the knob it is."""
+    from ballpit.pipeline.grasping import feasibility
+    from ballpit.pipeline.grasping.stage import _about_z, _align_turn
+
+    config = GraspingConfig(align={"enabled": True})
+    hand = torch.tensor([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])  # approaching straight down
+    at = torch.tensor([0.5, 0.0, 0.1])
+    floor = torch.from_numpy(np.random.default_rng(2).uniform([-0.15, -0.15, 0.059], [0.15, 0.15, 0.06], (800, 3)).astype(np.float32))
+    bar = _bar_points(30.0)
+    knob_at = _about_z(math.radians(30.0)) @ torch.tensor([0.0, 0.053, -0.01])
+    knob = knob_at + 0.003 * torch.randn(40, 3, generator=torch.Generator().manual_seed(0))
+    plain, knobbed = (torch.cat(parts) @ hand.T + at for parts in ([bar, floor], [bar, floor, knob]))
+    assert bool(feasibility.feasible(plain, hand[None], at[None], config.feasibility)[0])
+    assert bool(feasibility.feasible(knobbed, hand[None], at[None], config.feasibility)[0])
+    turned = (hand @ _about_z(math.radians(30.0)))[None]
+    assert int(feasibility.check(knobbed, turned, at[None], config.feasibility).collisions[0]) > 0
+    assert math.degrees(_align_turn(plain, hand, at, config)) == pytest.approx(30.0, abs=1.5)
+    assert _align_turn(knobbed, hand, at, config) == 0.0
+
+
+def test_with_align_the_chosen_grasp_is_the_plain_one_turned_and_logged(model):
+    plain = _predict(model)
+    aligned_config = CONFIG.model_copy(update={"align": CONFIG.align.model_copy(update={"enabled": True})})
+    aligned = _predict(model, config=aligned_config)
+    assert "align_turn" not in plain.candidates.values
+    turns = aligned.candidates.values["align_turn"]
+    assert np.count_nonzero(turns[np.arange(len(turns)) != aligned.winner]) == 0
+    turn = float(turns[aligned.winner])
+    c, s = math.cos(turn), math.sin(turn)
+    expected = plain.grasp_pose.matrix()[:3, :3] @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    np.testing.assert_allclose(aligned.grasp_pose.matrix()[:3, :3], expected, atol=1e-5)
+    np.testing.assert_allclose(aligned.grasp_pose.position, plain.grasp_pose.position, atol=1e-7)
+    assert aligned.winner == plain.winner

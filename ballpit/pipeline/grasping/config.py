@@ -200,6 +200,23 @@ class ChoiceConfig(Section):
         return self.max_approach_up is not None or self.arch_height is not None
 
 
+class AlignConfig(Section):
+    """Turning the chosen grasp about its approach axis into line with what its pads will pinch
+    (`ballpit.pipeline.pinch`): closing fingers turn an arch or a handle that crosses the pads
+    at an angle into line with them, and once lifted the container turns with it, which the
+    pour does not expect (the corpus's 33 cm basket: up to 50 deg, its exit point 5.8 cm off).
+    The grasp is turned by the angle of the cloud's points between the open fingers (within
+    `finger_y[0]` of the approach axis, `depth` of the grasp point along it; at least
+    `min_points`, elongated at least `min_elongation`), so the container is not; a turn that
+    would put the fingers or the palm into the cloud where the chosen grasp had none is not
+    taken."""
+
+    enabled: bool = False
+    depth: float = Field(0.02, gt=0.0, le=0.1)
+    min_points: int = Field(20, ge=3, le=100000)
+    min_elongation: float = Field(2.0, ge=1.0, le=100.0)
+
+
 class GraspingConfig(Section):
     """Energy minimisation over grasp poses (L-NDF), plus the query points' box.
 
@@ -247,6 +264,7 @@ class GraspingConfig(Section):
     translation_margin: float | None = Field(0.02, ge=0.0)
     feasibility: FeasibilityConfig = FeasibilityConfig()
     seat: SeatConfig = SeatConfig()
+    align: AlignConfig = AlignConfig()
     rerank: RerankConfig = RerankConfig()
     choice: ChoiceConfig = ChoiceConfig()
     weights: str = "default"

@@ -17,6 +17,7 @@ The stage record (timing, input digest) is the recorder's job: it wraps this cal
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -39,6 +40,7 @@ from ballpit.pipeline.grasping.optimize import (
 )
 from ballpit.pipeline.grasping.query_points import rerank_query_points
 from ballpit.pipeline.grasping.rotations import matrix_to_quaternion
+from ballpit.pipeline.pinch import pinched
 
 
 @dataclass(frozen=True)
@@ -149,11 +151,42 @@ def predict_grasp(
             rotation = trace.rotations[w]
             advance = seat.seat(points, rotation, trace.translations[w], config.seat, config.feasibility)
             translation = trace.translations[w] + advance * rotation[:, 2]
+            turn = _align_turn(points, rotation, translation, config) if config.align.enabled else None
+            if turn:
+                rotation = rotation @ _about_z(turn)
             chosen = pose_descriptors(model, grid, q, rotation[None], translation[None])[0]
             verdict = feasibility.check(points, trace.rotations, trace.translations, config.feasibility)
             surface = seat.facing_surface(points, trace.rotations, trace.translations, config.seat, config.feasibility)
     return _result(trace, w, r_init, t_init, chosen, target, cloud.frame_id, verdict, surface, advance, reranked,
-                   allowed)
+                   allowed, turn)
+
+
+def _about_z(angle: float) -> torch.Tensor:
+    c, s = math.cos(angle), math.sin(angle)
+    return torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float32)
+
+
+def _align_turn(points: torch.Tensor, rotation: torch.Tensor, translation: torch.Tensor, config: GraspingConfig) -> float:
+    """The turn (rad) about the grasp's approach axis that lays the points its pads will pinch
+    along them (`grasping.align`, `ballpit.pipeline.pinch`); 0 when nothing with a direction
+    lies between them, or when the turn would put the fingers or the palm into the cloud (more
+    than `feasibility.max_collision_points` of its points inside them) where the grasp as
+    chosen had none there. The rest of the gripper check is not asked again: it judges what
+    lies between the fingers, which a turn into line makes narrower (measured on the 33 cm
+    corpus basket: with the whole check, most turns were refused for fewer than
+    `min_points_between` of the grasp stage's subsampled cloud between the fingers)."""
+    local = ((points - translation) @ rotation).double().numpy()
+    part = pinched(local, config.feasibility.finger_y[0], config.align.depth, config.align.min_points,
+                   config.align.min_elongation)
+    if part is None or part.angle == 0.0:
+        return 0.0
+    if config.feasibility.enabled:
+        poses = torch.stack([rotation, rotation @ _about_z(part.angle)])
+        inside = feasibility.check(points, poses, translation.expand(2, 3), config.feasibility).collisions
+        limit = config.feasibility.max_collision_points
+        if bool(inside[0] <= limit) and not bool(inside[1] <= limit):
+            return 0.0
+    return part.angle
 
 
 def _rerank_energies(model: LNDF, grid: FeatureGrid, trace: Trace, points: np.ndarray, targets: np.ndarray,
@@ -271,6 +304,7 @@ def _result(
     advance: float,
     reranked: torch.Tensor | None = None,
     allowed: torch.Tensor | None = None,
+    turn: float | None = None,
 ) -> GraspResult:
     energies = trace.energies.numpy()
     finite = np.isfinite(energies)
@@ -307,10 +341,15 @@ def _result(
         values["choice_ok"] = allowed.double().numpy()
     if reranked is not None:  # the re-rank's energy of each result (`GraspingConfig.rerank`)
         values["rerank_energy"] = reranked.double().numpy()
+    if turn is not None:  # the chosen grasp's turn about its approach axis (rad, `GraspingConfig.align`)
+        values["align_turn"] = np.where(np.arange(energies.shape[1]) == winner, turn, 0.0)
     candidates = _pose_set("grasp_candidates", trace.rotations, trace.translations, frame_id, values)
     seated = trace.translations.clone()
     seated[winner] += advance * trace.rotations[winner][:, 2]
-    chosen_pose = _pose_set("grasp_pose", trace.rotations, seated, frame_id, {}).pose(winner)
+    final = trace.rotations.clone()
+    if turn:
+        final[winner] = final[winner] @ _about_z(turn)
+    chosen_pose = _pose_set("grasp_pose", final, seated, frame_id, {}).pose(winner)
     initial = _pose_set("grasp_initial_candidates", r_init, t_init, frame_id, {})
     return GraspResult(
         grasp_pose=chosen_pose,

@@ -12,13 +12,13 @@ as carried rigidly from the grasp, so a big basket's predicted exit point was of
 (median) and by more than 10 cm in 30 of 95 pours; with the turn predicted from the cloud,
 1.8 cm and 17. `kinematics.pinch_turn` says where the planner uses it (not by default).
 
-`pinch_motion` predicts that motion from the grasp's cloud: the points between the closing
-fingers (within half the open width of the approach axis through the grasp point, and
-`pinch_depth` of the grasp point along it), their principal direction in the plane across the
-approach axis, and the turn
-that lays it along the hand's x, with the shift that centres it between the pads. Nothing is
-predicted for a grasp with too few points there (`pinch_min_points`) or none with a direction
-(`pinch_min_elongation`: the ratio of the two principal spreads).
+`pinch_motion` predicts that motion from the grasp's cloud (`ballpit.pipeline.pinch.pinched`:
+the points between the closing fingers, within half the open width of the approach axis and
+`pinch_depth` of the grasp point along it, and their principal direction across the axis): the
+turn that lays it along the hand's x, with the shift that centres it between the pads. Nothing
+is predicted for a grasp with too few points there (`pinch_min_points`) or none with a
+direction (`pinch_min_elongation`: the ratio of the two principal spreads). The grasp stage can
+instead turn the grasp into line with what it pinches (`grasping.align`).
 """
 
 from __future__ import annotations
@@ -29,6 +29,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from ballpit.pipeline.kinematics.config import KinematicsConfig
+from ballpit.pipeline.pinch import pinched
 
 
 @dataclass(frozen=True, eq=False)
@@ -52,30 +53,15 @@ def pinch_motion(cloud: np.ndarray, world_from_hand: np.ndarray, config: Kinemat
     """The motion the closing fingers give the container seen as `cloud` (N, 3, world) held by
     the hand at `world_from_hand` (the commanded link `panda_hand`: fingers close along its y,
     approach along +z); None when too few points lie between the pads or they have no
-    direction (see the module's docstring)."""
+    direction (`ballpit.pipeline.pinch.pinched`)."""
     hand = np.asarray(world_from_hand, dtype=np.float64)
     grasp_point = hand[:3, :3] @ -np.asarray(config.hand_offset, dtype=np.float64) + hand[:3, 3]
     local = (np.asarray(cloud, dtype=np.float64).reshape(-1, 3) - grasp_point) @ hand[:3, :3]
-    # A round window across the approach axis (a box's corners would bias the direction towards
-    # its sides), as wide as the open fingers, as deep as the pads.
-    inside = ((np.hypot(local[:, 0], local[:, 1]) <= config.gripper_open_width / 2)
-              & (np.abs(local[:, 2]) <= config.pinch_depth))
-    pinched = local[inside]
-    if len(pinched) < config.pinch_min_points:
+    part = pinched(local, config.gripper_open_width / 2, config.pinch_depth, config.pinch_min_points,
+                   config.pinch_min_elongation)
+    if part is None:
         return None
-    centre = pinched.mean(axis=0)
-    across = pinched[:, :2] - centre[:2]
-    spreads, directions = np.linalg.eigh(across.T @ across / len(across))
-    if spreads[0] <= 0.0:
-        elongation = np.inf
-    else:
-        elongation = float(np.sqrt(max(spreads[1], 0.0) / spreads[0]))
-    if elongation < config.pinch_min_elongation:
-        return None
-    major = directions[:, 1]
-    # A line, not a direction: the angle from the pads' axis within (-90, 90] degrees.
-    angle = float((np.arctan2(major[1], major[0]) + np.pi / 2) % np.pi - np.pi / 2)
-    turn = -angle
+    turn, centre = -part.angle, part.centre
     # In the hand's frame: turned about the approach axis through the pinched part's centre,
     # then moved along the closing direction until that centre lies between the pads.
     local_motion = np.eye(4)
@@ -85,7 +71,7 @@ def pinch_motion(cloud: np.ndarray, world_from_hand: np.ndarray, config: Kinemat
     to_local[:3, :3] = hand[:3, :3].T
     to_local[:3, 3] = -hand[:3, :3].T @ grasp_point
     motion = np.linalg.inv(to_local) @ local_motion @ to_local
-    return Pinch(turn, float(-centre[1]), motion, int(len(pinched)), elongation)
+    return Pinch(turn, float(-centre[1]), motion, part.points, part.elongation)
 
 
 def moved(points: np.ndarray, motion: np.ndarray) -> np.ndarray:
