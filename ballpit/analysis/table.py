@@ -190,28 +190,18 @@ def _chosen_candidate(found: Found) -> dict[str, float]:
             "grasp_align_deg": float(np.degrees(align[chosen])) if align is not None else float("nan")}
 
 
-def _exit_aim_mm(found: Found) -> float:
-    """How far the plan moved the pivot to aim the exit point (mm): 0 when it did not, NaN for a
-    log without a plan."""
-    if topics.KINEMATICS_DIAGNOSTICS not in found:
-        return float("nan")
-    aims = [e for e in found.get(topics.EVENTS, []) if e.kind == ev.EXIT_AIM]
-    return float(dict(aims[-1].values).get("shift_m", float("nan"))) * 1000.0 if aims else 0.0
-
-
-def _pinch_turn_deg(found: Found) -> float:
-    """The turn (deg) the plan expected the closing fingers to give the container: 0 when it
-    planned the container rigid, NaN for a log without a plan."""
-    if topics.KINEMATICS_DIAGNOSTICS not in found:
-        return float("nan")
-    turns = [e for e in found.get(topics.EVENTS, []) if e.kind == ev.PINCH_TURN]
-    return float(dict(turns[-1].values).get("turn_deg", float("nan"))) if turns else 0.0
-
-
-def _event_value(found: Found, kind: str, name: str) -> float:
-    """Value `name` of the last event of `kind`; NaN when there is none."""
+def _event_value(found: Found, kind: str, name: str, missing: float = float("nan")) -> float:
+    """Value `name` of the last event of `kind`; `missing` when there is none."""
     events = [e for e in found.get(topics.EVENTS, []) if e.kind == kind]
-    return float(dict(events[-1].values).get(name, float("nan"))) if events else float("nan")
+    return float(dict(events[-1].values).get(name, float("nan"))) if events else missing
+
+
+def _planned_value(found: Found, kind: str, name: str) -> float:
+    """Value `name` of the plan's last event of `kind` (`exit_aim`, `pinch_turn`): 0 when the
+    plan has none (it did not aim, or planned the container rigid), NaN for a log without a plan."""
+    if topics.KINEMATICS_DIAGNOSTICS not in found:
+        return float("nan")
+    return _event_value(found, kind, name, missing=0.0)
 
 
 def _chosen_grasp(found: Found) -> tuple[float, float, float]:
@@ -301,8 +291,8 @@ def _measure_columns(found: Found, s: EpisodeSignals) -> dict[str, Any]:
         "ik_position_error_max_mm": _reduce(diagnostics("position_error_mm"), np.max),
         "ik_rotation_error_max_deg": _reduce(diagnostics("rotation_error_deg"), np.max),
         "manipulability_min": _reduce(diagnostics("manipulability"), np.min),
-        "exit_aim_mm": _exit_aim_mm(found),
-        "pinch_turn_deg": _pinch_turn_deg(found),
+        "exit_aim_mm": _planned_value(found, ev.EXIT_AIM, "shift_m") * 1000.0,
+        "pinch_turn_deg": _planned_value(found, ev.PINCH_TURN, "turn_deg"),
         "held_turn_deg": _event_value(found, ev.HELD_TURN, "turn_deg"),
     }
 

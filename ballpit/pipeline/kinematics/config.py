@@ -127,8 +127,10 @@ class KinematicsConfig(Section):
     # "off" (the default) takes it as carried rigidly from the grasp. Session 28: on the 33 cm
     # corpus basket (corpus seed 7, the dev set) "hanging" poured 77 of 100 against 69 (12
     # fixed, 4 broken); its pre-registered fresh tests: corpus seed 19 baskets 28 -> 29 of 30,
-    # compact baskets at eval seed 2063 100 -> 100, real-size baskets at 2064 84 -> 83 (3 / 4):
-    # the last failed "fixed >= broken", so it is not the default. The pads' half extent (m)
+    # compact baskets at eval seed 2063 100 -> 100, real-size baskets at 2064 84 -> 83 (3 / 4);
+    # a second round, corpus seed 21 24 -> 25, compact 2065 99 -> 99, real-size 2066 81 -> 78
+    # (3 / 6): the real-size runs failed "fixed >= broken" both times, so it is not the default
+    # (`grasping.align` turns the grasp instead, so that the container does not turn). The pads' half extent (m)
     # along the approach axis (the points read lie within that of the grasp point, and within
     # half the open width of the axis), and how many points with how clear a direction (the
     # ratio of the two principal spreads) a prediction needs.

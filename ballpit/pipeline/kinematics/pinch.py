@@ -7,7 +7,7 @@ it turns, about the hand's approach axis, by that angle. Measured on the corpus'
 (corpus seed 7, 100 episodes): the container's turn in the hand from the closing to the pour
 follows the angle between the cloud's points between the pads and the pads' long axis (the
 hand's x) with a correlation of -0.71 (up to 50 degrees; median 7.5; about 0.7 of the angle
-for that 1.1 kg basket, the whole of it for a light one). The pour planner takes the container
+for that 1.1 kg basket, nearly the whole of it for a light one: 28 of 30 deg). The pour planner takes the container
 as carried rigidly from the grasp, so a big basket's predicted exit point was off by 5.8 cm
 (median) and by more than 10 cm in 30 of 95 pours; with the turn predicted from the cloud,
 1.8 cm and 17. `kinematics.pinch_turn` says where the planner uses it (not by default).
