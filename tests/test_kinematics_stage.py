@@ -437,7 +437,7 @@ def test_a_basket_whose_arch_lies_across_the_pads_is_planned_turned_and_the_log_
 
     plan = plan_episode(grasp, cloud, READY, PIT, QUICK.model_copy(update={"pinch_turn": "hanging"}), arm=arm)
     turns = [e for e in plan.events if e.kind == "pinch_turn"]
-    assert plan.hanging and len(turns) == 1 and turns[0].severity == "info"
+    assert plan.pinched and len(turns) == 1 and turns[0].severity == "info"
     assert dict(turns[0].values)["turn_deg"] == pytest.approx(-25.0, abs=2.0)
     off = QUICK.model_copy(update={"pinch_turn": "off"})
     rigid = plan_episode(grasp, cloud, READY, PIT, off, arm=arm)

@@ -9,11 +9,11 @@ from scipy.spatial.transform import Rotation
 
 from ballpit.configbase import as_recorded
 from ballpit.pipeline.kinematics.config import KinematicsConfig
-from ballpit.pipeline.kinematics.pinch import moved, pinch_motion
-from ballpit.pipeline.kinematics.planner import build_pour_script, exit_point
+from ballpit.pipeline.kinematics.pinch import pinch_motion
+from ballpit.pipeline.kinematics.planner import build_pour_script, exit_point, transformed
 
-PIT = np.array([0.0, 0.55, 0.0])
-CONTAINER = np.array([0.5, 0.0, 0.05])
+from test_planner import CONTAINER, PIT, _box_rim, _top_grasp
+
 CONFIG = KinematicsConfig(pinch_turn="hanging")
 
 
@@ -42,7 +42,7 @@ def _bar(hand: np.ndarray, angle_deg: float, offset_y: float, length: float = 0.
     side = np.array([-np.sin(a), np.cos(a), 0.0])
     local = (along[:, None] * direction + radius * np.cos(around)[:, None] * side
              + radius * np.sin(around)[:, None] * np.array([0.0, 0.0, 1.0]) + [0.0, offset_y, 0.0])
-    return moved(local, _hand_frame(hand))
+    return transformed(_hand_frame(hand), local)
 
 
 def _hand_frame(hand: np.ndarray) -> np.ndarray:
@@ -72,7 +72,7 @@ def test_a_bar_across_the_pads_is_turned_into_line_with_them_and_centred(hand, a
     # the bar's nearest point to the approach axis lies offset * cos(angle)^2 off the midplane
     assert pinch.shift == pytest.approx(-offset * np.cos(np.deg2rad(angle)) ** 2, abs=1.5e-3)
     assert pinch.elongation > CONFIG.pinch_min_elongation and pinch.points >= CONFIG.pinch_min_points
-    local = (moved(bar, pinch.motion) - _grasp_point(hand)) @ hand[:3, :3]
+    local = (transformed(pinch.motion, bar) - _grasp_point(hand)) @ hand[:3, :3]
     near = np.abs(local[:, 0]) < 0.02
     assert np.abs(local[near, 1]).max() < 0.009  # the bar's radius and the fit's error, no more
     # a rigid motion about the approach axis: heights along it and distances kept
@@ -111,40 +111,25 @@ def test_points_outside_the_pads_do_not_change_the_prediction():
     assert with_body.turn == alone.turn and with_body.points == alone.points
 
 
-def _top_hand(position, yaw: float) -> np.ndarray:
-    out = np.eye(4)
-    out[:3, :3] = Rotation.from_euler("zx", [yaw, np.pi]).as_matrix()
-    out[:3, 3] = position
-    return out
-
-
-def _box_rim(half_x: float, half_y: float, yaw: float) -> np.ndarray:
-    u = np.linspace(-1.0, 1.0, 41)
-    edges = [np.column_stack([u * half_x, np.full_like(u, s * half_y)]) for s in (-1, 1)]
-    edges += [np.column_stack([np.full_like(u, s * half_x), u * half_y]) for s in (-1, 1)]
-    xy = np.vstack(edges) @ Rotation.from_euler("z", yaw).as_matrix()[:2, :2].T
-    return np.column_stack([xy + CONTAINER[:2], np.full(len(xy), CONTAINER[2])])
-
-
 @settings(max_examples=25, deadline=None)
 @given(yaw=st.floats(-np.pi, np.pi), turn=st.floats(-60.0, 60.0), half_turns=st.sampled_from([-1, 0, 1]))
 def test_a_hanging_container_is_planned_as_the_pinch_leaves_it(yaw, turn, half_turns):
     """A basket held by the top of its arch: the pour planned with the pinch's motion is the pour
     of the container moved by it (its point and its rim), and the exit aim then puts the moved
     rim's exit point over the pit; with `pinch_turn=off` the motion is ignored."""
-    hand = _top_hand(CONTAINER + [0.0, 0.0, 0.22], yaw)
+    hand = _top_grasp(CONTAINER + [0.0, 0.0, 0.22], yaw)
     grasp_point = _grasp_point(hand)
     motion = np.eye(4)
     motion[:3, :3] = Rotation.from_rotvec(hand[:3, 2] * np.deg2rad(turn)).as_matrix()
     motion[:3, 3] = grasp_point - motion[:3, :3] @ grasp_point
-    rim = _box_rim(0.16, 0.11, yaw + np.pi / 2)
+    rim = _box_rim(0.16, 0.11, 0.0, yaw + np.pi / 2)
     pinched = build_pour_script(hand, PIT, CONFIG, CONTAINER, half_turns, rim=rim, pinch=motion)
-    premoved = build_pour_script(hand, PIT, CONFIG, moved(CONTAINER, motion), half_turns, rim=moved(rim, motion))
-    assert pinched.hanging
+    premoved = build_pour_script(hand, PIT, CONFIG, transformed(motion, CONTAINER), half_turns, rim=transformed(motion, rim))
+    assert pinched.hanging and pinched.pinched
     for name, pose in premoved.hands.items():
         np.testing.assert_allclose(pinched.hands[name], pose, atol=1e-12)
     along = pinched.pour_axis * [1.0, 1.0, 0.0] / np.linalg.norm(pinched.pour_axis[:2])
-    assert abs((exit_point(pinched.hands, moved(rim, motion)) - PIT) @ along) < 1e-3
+    assert abs((exit_point(pinched.hands, transformed(motion, rim)) - PIT) @ along) < 1e-3
     off = KinematicsConfig(pinch_turn="off")
     ignored = build_pour_script(hand, PIT, off, CONTAINER, half_turns, rim=rim, pinch=motion)
     rigid = build_pour_script(hand, PIT, off, CONTAINER, half_turns, rim=rim)
@@ -155,20 +140,20 @@ def test_a_hanging_container_is_planned_as_the_pinch_leaves_it(yaw, turn, half_t
 def test_a_container_that_does_not_hang_is_planned_rigid_unless_all_say_so():
     """A mug held by its handle (beside the opening, not hanging): "hanging" leaves its plan as
     it was, bit for bit; "all" plans it moved too."""
-    hand = _top_hand(CONTAINER + [0.06, 0.0, 0.1], 0.3)
+    hand = _top_grasp(CONTAINER + [0.06, 0.0, 0.1], 0.3)
     grasp_point = _grasp_point(hand)
     motion = np.eye(4)
     motion[:3, :3] = Rotation.from_rotvec(hand[:3, 2] * np.deg2rad(20.0)).as_matrix()
     motion[:3, 3] = grasp_point - motion[:3, :3] @ grasp_point
-    rim = _box_rim(0.05, 0.05, 0.0)
+    rim = _box_rim(0.05, 0.05, 0.0, 0.0)
     plain = build_pour_script(hand, PIT, CONFIG, CONTAINER, rim=rim)
     given_pinch = build_pour_script(hand, PIT, CONFIG, CONTAINER, rim=rim, pinch=motion)
-    assert not plain.hanging
+    assert not plain.hanging and not given_pinch.pinched
     for name, pose in plain.hands.items():
         assert np.array_equal(given_pinch.hands[name], pose)
     everyone = KinematicsConfig(pinch_turn="all")
     moved_all = build_pour_script(hand, PIT, everyone, CONTAINER, rim=rim, pinch=motion)
-    premoved = build_pour_script(hand, PIT, everyone, moved(CONTAINER, motion), rim=moved(rim, motion))
+    premoved = build_pour_script(hand, PIT, everyone, transformed(motion, CONTAINER), rim=transformed(motion, rim))
     for name, pose in premoved.hands.items():
         np.testing.assert_allclose(moved_all.hands[name], pose, atol=1e-12)
     assert not np.allclose(moved_all.hands["pit"], plain.hands["pit"])

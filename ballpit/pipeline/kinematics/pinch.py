@@ -72,9 +72,3 @@ def pinch_motion(cloud: np.ndarray, world_from_hand: np.ndarray, config: Kinemat
     to_local[:3, 3] = -hand[:3, :3].T @ grasp_point
     motion = np.linalg.inv(to_local) @ local_motion @ to_local
     return Pinch(turn, float(-centre[1]), motion, part.points, part.elongation)
-
-
-def moved(points: np.ndarray, motion: np.ndarray) -> np.ndarray:
-    """(N, 3) or (3,) world points moved by the world transform `motion` (4, 4)."""
-    p = np.asarray(points, dtype=np.float64)
-    return p @ motion[:3, :3].T + motion[:3, 3]

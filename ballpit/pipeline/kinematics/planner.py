@@ -167,6 +167,7 @@ class PourScript:
     hanging: bool = False  # the container hangs under the hand (see `hangs_under_hand`)
     grip_turn: float = 0.0  # rad about world z added on the way to the pit (`hanging_grip_deg`)
     aim: np.ndarray = field(default_factory=lambda: np.zeros(3))  # the pivot's move along the axis (`exit_aim`)
+    pinched: bool = False  # planned for the container moved by the closing fingers (`pinch_turn`)
 
 
 def _bearing(point: np.ndarray) -> float:
@@ -177,6 +178,11 @@ def _horizontal_unit(vector: np.ndarray) -> np.ndarray | None:
     flat = np.asarray(vector, dtype=np.float64) * np.array([1.0, 1.0, 0.0])
     norm = np.linalg.norm(flat)
     return flat / norm if norm >= _MIN_ARM else None
+
+
+def transformed(transform: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(N, 3) or (3,) points moved by the world transform `transform` (4, 4)."""
+    return np.asarray(points, dtype=np.float64) @ transform[:3, :3].T + transform[:3, 3]
 
 
 def _apply(transform: np.ndarray, point: np.ndarray) -> np.ndarray:
@@ -370,15 +376,8 @@ def exit_point(hands: dict[str, np.ndarray], rim: np.ndarray) -> np.ndarray:
     """Where the balls leave the opening: its lowest rim point (`rim` (N, 3), world points of the
     rim at the grasp) at the deepest tilt, the container carried rigidly with the hand from the
     grasp keyframe to the pour keyframe."""
-    carried = hands["pour"] @ np.linalg.inv(hands["grasp"])
-    moved = rim @ carried[:3, :3].T + carried[:3, 3]
+    moved = transformed(hands["pour"] @ np.linalg.inv(hands["grasp"]), rim)
     return moved[int(np.argmin(moved[:, 2]))]
-
-
-def pinch_applies(config: KinematicsConfig, hanging: bool) -> bool:
-    """Whether the pour of a container (`hanging` under the hand or not) is planned with the
-    motion the closing fingers give it (`config.pinch_turn`)."""
-    return config.pinch_turn == "all" or (config.pinch_turn == "hanging" and hanging)
 
 
 def build_pour_script(
@@ -411,9 +410,11 @@ def build_pour_script(
     grasp_point = _apply(grasp, -np.asarray(config.hand_offset, dtype=np.float64))
     container = grasp_point if container_position is None else np.asarray(container_position, dtype=np.float64)
     hanging = container_position is not None and hangs_under_hand(grasp_point, container, config)
-    if pinch is not None and pinch_applies(config, hanging):
+    pinched = pinch is not None and (config.pinch_turn == "all" or (config.pinch_turn == "hanging" and hanging))
+    if pinched:
+        assert pinch is not None
         container = _apply(pinch, container)
-        rim = None if rim is None else np.asarray(rim, dtype=np.float64) @ pinch[:3, :3].T + pinch[:3, 3]
+        rim = None if rim is None else transformed(pinch, rim)
     pit = np.asarray(ball_pit_position, dtype=np.float64)
     hands, pivot, axis, grip_turn = hand_keyframes(grasp, grasp_point, container, pit, config, hanging,
                                                    grip_half_turns, reverse_pour)
@@ -428,7 +429,7 @@ def build_pour_script(
             hands, pivot, axis, grip_turn = hand_keyframes(grasp, grasp_point, container, pit, config, hanging,
                                                            grip_half_turns, reverse_pour, aim)
     segments = _segments(config, hands, pivot, axis, grip_turn)
-    return PourScript(hands, segments, pivot, axis, hanging, grip_turn, aim)
+    return PourScript(hands, segments, pivot, axis, hanging, grip_turn, aim, pinched)
 
 
 def _segments(config: KinematicsConfig, hands: dict[str, np.ndarray], pivot: np.ndarray, axis: np.ndarray,

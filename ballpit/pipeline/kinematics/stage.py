@@ -31,7 +31,6 @@ from ballpit.pipeline.kinematics.planner import (
     RigidMotion,
     Segment,
     build_pour_script,
-    pinch_applies,
     pour_variants,
     translation,
 )
@@ -84,7 +83,7 @@ class KinematicsPlan:
     pour_pivot: np.ndarray
     pour_axis: np.ndarray
     aim: np.ndarray = field(default_factory=lambda: np.zeros(3))  # the pivot's move (`exit_aim`)
-    hanging: bool = False  # the container hangs under the hand (`planner.hangs_under_hand`)
+    pinched: bool = False  # planned for the container moved by the closing fingers (`pinch_turn`)
 
     @property
     def ok(self) -> bool:
@@ -412,7 +411,7 @@ def plan_pour(
         if shift > 0.0:
             plan.events.insert(0, Event(kinds.EXIT_AIM, f"pivot moved {shift * 1000:.0f} mm along the pour axis to put "
                                         "the exit point over the pit", "info", (("shift_m", shift),)))
-        if pinch is not None and pinch_applies(variant.config, plan.hanging):
+        if pinch is not None and plan.pinched:
             plan.events.insert(0, Event(kinds.PINCH_TURN, f"planned for the container turned {np.degrees(pinch.turn):+.0f} deg "
                                         f"about the approach axis and moved {pinch.shift * 1000:+.0f} mm across by the "
                                         "closing fingers", "info",
@@ -587,5 +586,5 @@ def _finish(ctx: _Context, chunks: list[_Samples], states, transitions, keyframe
         pour_pivot=ctx.script.pivot,
         pour_axis=ctx.script.pour_axis,
         aim=ctx.script.aim,
-        hanging=ctx.script.hanging,
+        pinched=ctx.script.pinched,
     )
