@@ -28,6 +28,7 @@ import argparse
 import collections
 import json
 import os
+import sys
 import time
 from pathlib import Path
 
@@ -38,7 +39,7 @@ from ballpit.config import Config
 from ballpit.datasets.cavity import cavity_from_mesh
 from ballpit.datasets.corpus import write_corpus
 from ballpit.datasets.external import cavity_voxel, decompose, load_external
-from ballpit.errors import SceneError
+from ballpit.errors import SceneError, UserError
 from ballpit.record.world import World
 
 import _allocator
@@ -87,7 +88,16 @@ def _episodes(entry, method: str, config: Config, args, out: Path) -> dict:
             "grasp_mm": float(np.nanmedian(table["grasp_distance_mm"])) if table["grasp_distance_mm"].notna().any() else None}
 
 
-def main() -> None:
+def main() -> int:
+    try:
+        _main()
+    except UserError as err:  # a bad override, an unreadable mesh, workers that died: one line, as `ballpit` says it
+        print(f"external_meshes: error: {err}", file=sys.stderr)
+        return err.exit_code
+    return 0
+
+
+def _main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("runs/external"))
     parser.add_argument("--episodes", type=int, default=5, help="per mesh (0: geometry only)")
@@ -135,4 +145,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -26,7 +26,7 @@ from ballpit.log.digest import digest
 from ballpit.log.reader import EpisodeReader
 from ballpit.pipeline.grasping.config import LNDFConfig
 from ballpit.pipeline.grasping.model import LNDF, save_model
-from ballpit.record.executors import ProcessExecutor, RayExecutor, SerialExecutor, make_executor
+from ballpit.record.executors import ProcessExecutor, RayExecutor, SerialExecutor, WorkerDied, make_executor, record_episode
 from ballpit.record.run import episode_path, eval_specs, finished, record_run
 
 BALLPIT = str(Path(sys.executable).with_name("ballpit"))
@@ -157,6 +157,52 @@ def test_a_killed_multi_worker_evaluate_resumes_with_nothing_lost_or_doubled(tmp
     reference = tmp_path / "reference"
     record_run(reference, config, cut[:1], progress=False, executor=SerialExecutor())
     assert_same_logs(reference, out, cut[:1])
+
+
+DOOMED = eval_specs("basket", 1, seed=5)[0]
+
+
+def _record_unless_doomed(spec, config, resources, path):
+    """`record_episode`, but the worker recording DOOMED dies the way the kernel's OOM killer
+    kills one (SIGKILL: no clean-up, no exception), leaving a cut-short log behind."""
+    if spec.episode_id == DOOMED.episode_id:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(b"\x89MCAP0\r\n")
+        os.kill(os.getpid(), signal.SIGKILL)
+    return record_episode(spec, config, resources, path)
+
+
+@pytest.mark.slow
+def test_a_worker_that_dies_loses_only_its_episode_and_the_run_goes_on(tmp_path, config, serial):
+    """A pool worker killed mid-episode: the other episodes are all recorded (bit for bit as in
+    one process, one of them again after being in flight beside it), the run then names the one
+    lost, and the same command again records it."""
+    import pandas as pd
+
+    out = tmp_path / "run"
+    specs = [SPECS[0], DOOMED, SPECS[1]]
+    with pytest.raises(WorkerDied, match=f"1 episode\\(s\\) not recorded: the worker process recording {DOOMED.episode_id} died"):
+        record_run(out, config, specs, progress=False, executor=ProcessExecutor(2), task=_record_unless_doomed)
+    assert sorted(pd.read_parquet(out / "index.parquet")["episode_id"]) == sorted(s.episode_id for s in SPECS)
+    assert_same_logs(serial, out)
+    assert not finished(episode_path(out, DOOMED))
+    resumed = record_run(out, config, specs, progress=False, executor=ProcessExecutor(2))
+    assert list(resumed["episode_id"]) == [s.episode_id for s in specs] and finished(episode_path(out, DOOMED))
+    assert_same_logs(serial, out)
+
+
+def test_workers_that_cannot_start_stop_the_run_with_one_line(tmp_path, config, capfd):
+    """Workers whose start fails (here: weights that went missing after the run's checks) do not
+    retry every episode: the run stops after two tries alone, and each worker says why in one
+    line, not with a traceback."""
+    gone = config.override([f"grasping.weights={tmp_path / 'gone.safetensors'}"])
+    jobs = [(spec, episode_path(tmp_path / "run", spec)) for spec in eval_specs("mug", 4, seed=5)]
+    capfd.readouterr()
+    with pytest.raises(WorkerDied, match="die before recording any episode"):
+        list(ProcessExecutor(2).run(gone, jobs))
+    err = capfd.readouterr().err
+    assert "ballpit: error: a worker process could not start:" in err and "gone.safetensors" in err
+    assert "Traceback" not in err
 
 
 def test_log_digest_sees_a_difference(tmp_path, serial):

@@ -17,13 +17,14 @@ import signal
 import socket
 import sys
 from collections.abc import Callable, Iterator
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 from typing import TYPE_CHECKING, Protocol
 
 from ballpit import allocator
 from ballpit.config import Config
-from ballpit.errors import UserError
+from ballpit.errors import UserError, first_line
 from ballpit.record.quiet import import_pybullet_quietly
 
 if TYPE_CHECKING:  # the runner and the resources import torch and the models: only where episodes run
@@ -79,9 +80,22 @@ def _die_with_parent() -> None:
         os._exit(1)
 
 
+class WorkerDied(UserError):
+    """Episodes whose worker process died while recording them (killed, e.g. for memory, or a
+    crash in native code): every other episode of the run was recorded; running the same
+    command again records these (a resumed run sets a cut-short log aside)."""
+
+    exit_code = 1
+
+
 def _init_pool_worker(config_json: str) -> None:
     _die_with_parent()
-    _init_worker(config_json)
+    try:
+        _init_worker(config_json)
+    except BaseException as err:  # noqa: BLE001 (the pool would print the traceback; one line instead)
+        print(f"ballpit: error: a worker process could not start: {type(err).__name__}: {first_line(err)}",
+              file=sys.stderr, flush=True)
+        os._exit(3)
 
 
 def _init_worker(config_json: str) -> None:
@@ -107,22 +121,73 @@ def _work(job: Job, task: Task = record_episode) -> EpisodeSummary:
 
 
 class ProcessExecutor:
-    """A pool of worker processes, one per core by default."""
+    """A pool of worker processes, one per core by default.
+
+    A worker that dies (killed for memory, a crash in native code) loses only the episode it
+    was recording: the pool is started again, the episodes that were in flight are recorded
+    again one at a time, each alone in a fresh worker, to tell which one it was, and the run
+    goes on; at its end `WorkerDied` names the episodes whose worker died even alone. Workers
+    that die alone on two episodes before any is recorded (they cannot start) stop the run."""
 
     def __init__(self, workers: int) -> None:
         self.workers = workers
 
     def run(self, config: Config, jobs: list[Job], task: Task = record_episode) -> Iterator[EpisodeSummary]:
-        if not jobs:
-            return
+        queue, suspects, died, recorded = list(jobs), [], [], False
+        while queue or suspects:
+            alone = bool(suspects)
+            batch = [suspects.pop(0)] if alone else queue
+            finished: list[Job] = []
+            for item in self._pool(config, batch, task, 1 if alone else self.workers):
+                if isinstance(item, list):  # the pool broke: these were in flight
+                    (died if alone else suspects).extend(item)
+                    continue  # the pool's last item: the loop ends with it
+                finished.append(item[0])
+                recorded = True
+                yield item[1]
+            if len(died) >= 2 and not recorded:  # not one episode's death: the workers cannot work
+                raise WorkerDied(f"the worker processes die before recording any episode (alone on "
+                                 f"{died[0][0].episode_id} and {died[1][0].episode_id}); nothing was recorded")
+            if not alone:
+                done = {id(job) for job in [*finished, *suspects]}
+                queue = [job for job in queue if id(job) not in done]
+        if died:
+            names = ", ".join(spec.episode_id for spec, _ in died)
+            raise WorkerDied(f"{len(died)} episode(s) not recorded: the worker process recording {names} died, "
+                             "alone too (killed, e.g. for memory, or a crash in native code); every other episode "
+                             "was recorded, and the same command again records these")
+
+    def _pool(self, config: Config, jobs: list[Job], task: Task,
+              workers: int) -> Iterator[tuple[Job, EpisodeSummary] | list[Job]]:
+        """(job, summary) as each of `jobs` finishes, at most `workers` in flight, so that a
+        worker's death names the jobs it can have been running: then that list, last."""
         # spawn, not fork: a forked child inherits torch's and PyBullet's threads mid-state and can hang
         context = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(self.workers, mp_context=context, initializer=_init_pool_worker, initargs=(config.to_json(),)) as pool:
-            pending = {pool.submit(_work, job, task) for job in jobs}
+        waiting = iter(jobs)
+        with ProcessPoolExecutor(workers, mp_context=context, initializer=_init_pool_worker,
+                                 initargs=(config.to_json(),)) as pool:
+            pending: dict[Future, Job] = {}
+
+            def top_up() -> None:
+                while len(pending) < workers and (job := next(waiting, None)) is not None:
+                    pending[pool.submit(_work, job, task)] = job
+
+            top_up()
             while pending:
-                done, pending = wait(pending, return_when=FIRST_COMPLETED)
+                done, _ = wait(pending, return_when=FIRST_COMPLETED)
+                finished, lost = [], []
                 for future in done:
-                    yield future.result()
+                    job = pending.pop(future)
+                    try:
+                        finished.append((job, future.result()))
+                    except BrokenProcessPool:
+                        lost.append(job)
+                if not lost:
+                    top_up()  # before the caller's work on these results: the workers do not wait for it
+                yield from finished
+                if lost:
+                    yield [*lost, *pending.values()]
+                    return
 
 
 class RayExecutor:
