@@ -99,6 +99,7 @@ class Episode:
     scene_invalid: str = ""  # the runner could not make the scene: no stages, its event and the outcome
     monitor_pit: bool = True  # False: the monitor does not know the pit (logs made before it said where balls left)
     grasp_align_deg: float | None = None  # the grasp stage's turn into line with the pads (`grasping.align`; None: not enabled)
+    pinch_slope_deg: float | None = None  # what the pads pinch, its slope from level (`grasping.align`; None: not logged)
     held_turn_deg: float | None = None  # the container's turn in the hand over the lift (None: the monitor not told the hand's pose)
 
 
@@ -141,7 +142,8 @@ def _grasp(ep: Episode) -> GraspResult:
     candidates = t.PoseSet("grasp_candidates", positions, np.tile(turn, (3, 1)),
                            {"energy": np.array([0.05, 0.02, 0.01]), "feasible": np.array([1.0, 1.0, 0.0]),
                             "chosen": np.array([0.0, 1.0, 0.0]), "seat_advance": np.array([0.0, 0.007, 0.0]),
-                            **({"align_turn": np.array([0.0, np.deg2rad(ep.grasp_align_deg), 0.0])} if ep.grasp_align_deg is not None else {})})
+                            **({"align_turn": np.array([0.0, np.deg2rad(ep.grasp_align_deg), 0.0])} if ep.grasp_align_deg is not None else {}),
+                            **({"align_slope": np.array([np.nan, np.deg2rad(ep.pinch_slope_deg), np.nan])} if ep.pinch_slope_deg is not None else {})})
     return GraspResult(t.Pose(chosen, turn), candidates, candidates, np.zeros((2, 3)), np.zeros((4, 8), np.float32),
                        np.zeros((4, 8), np.float32), 1)
 

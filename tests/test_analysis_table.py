@@ -28,7 +28,7 @@ COLUMNS = [
     "success", "failure_mode", "secondary", "evidence", "cause_time_s", "failure_time_s", "warnings", "balls_total", "balls_in_pit", "complete", "recovered",
     "status_perception", "time_perception_s", "status_grasping", "time_grasping_s", "status_kinematics", "time_kinematics_s",
     "mask_iou", "cloud_precision", "cloud_coverage", "grasp_energy", "grasp_feasible", "grasp_feasible_candidates",
-    "grasp_seat_mm", "grasp_align_deg", "grasp_distance_mm", "grasp_angle_deg", "ik_position_error_max_mm", "ik_rotation_error_max_deg",
+    "grasp_seat_mm", "grasp_align_deg", "grasp_pinch_slope_deg", "grasp_distance_mm", "grasp_angle_deg", "ik_position_error_max_mm", "ik_rotation_error_max_deg",
     "manipulability_min", "exit_aim_mm", "pinch_turn_deg", "held_turn_deg",
     "contact_events", "exit_outside_pit_mm", "balls_bounced_out", "pour_miss", "events", "final_ball_positions",
     "code_version", "code_revision", "code_dirty", "weights_sha256", "world_sha256", "source_episode", "reused_stages", "path",
@@ -95,9 +95,10 @@ def test_the_exit_aim_column_reads_the_plans_event(tmp_path):
 
 
 def test_the_grasp_align_column_reads_the_chosen_candidates_turn(tmp_path):
-    aligned = episode_row(write_episode(tmp_path / "aligned.mcap", case(grasp_align_deg=-12.0)))
+    aligned = episode_row(write_episode(tmp_path / "aligned.mcap", case(grasp_align_deg=-12.0, pinch_slope_deg=7.0)))
     plain = episode_row(write_episode(tmp_path / "plain.mcap", case()))
     assert aligned["grasp_align_deg"] == pytest.approx(-12.0) and np.isnan(plain["grasp_align_deg"])
+    assert aligned["grasp_pinch_slope_deg"] == pytest.approx(7.0) and np.isnan(plain["grasp_pinch_slope_deg"])
 
 
 def test_the_held_turn_column_reads_the_recorders_measure(tmp_path):

@@ -5,6 +5,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from scipy.spatial.transform import Rotation
 
 from ballpit.log.types import PointCloud, Pose
 from ballpit.pipeline.grasping.config import GraspingConfig, LNDFConfig
@@ -340,12 +341,29 @@ def test_the_grasp_is_turned_into_line_with_what_its_pads_pinch(angle):
     from ballpit.pipeline.grasping.stage import _align_turn
 
     config = GraspingConfig(align={"enabled": True}, feasibility={"enabled": False})
-    turn = _align_turn(_bar_points(angle), torch.eye(3), torch.zeros(3), config)
-    assert math.degrees(turn) == pytest.approx(angle, abs=1.5)
-    # nothing between the pads, or nothing with a direction: not turned
-    assert _align_turn(_bar_points(angle) + torch.tensor([0.0, 0.0, 0.1]), torch.eye(3), torch.zeros(3), config) == 0.0
-    blob = torch.from_numpy(np.random.default_rng(1).normal(scale=0.008, size=(500, 3)).astype(np.float32))
-    assert _align_turn(blob, torch.eye(3), torch.zeros(3), config) == 0.0
+    turn, slope = _align_turn(_bar_points(angle), torch.eye(3), torch.zeros(3), config)
+    assert math.degrees(turn) == pytest.approx(angle, abs=1.5) and math.degrees(slope) < 1.5
+    # nothing between the pads, or nothing with a direction: not turned, no slope
+    for points in (_bar_points(angle) + torch.tensor([0.0, 0.0, 0.1]),
+                   torch.from_numpy(np.random.default_rng(1).normal(scale=0.008, size=(500, 3)).astype(np.float32))):
+        turn, slope = _align_turn(points, torch.eye(3), torch.zeros(3), config)
+        assert turn == 0.0 and math.isnan(slope)
+
+
+@pytest.mark.parametrize("tilt", [20.0, 45.0])
+def test_a_turn_is_taken_only_where_what_the_pads_pinch_lies_level_enough(tilt):
+    """The same bar across the pads at 30 deg, tilted `tilt` out of level (the world's z is the
+    grasp frame's here): taken within `max_slope_deg`, not beyond it, and the slope is reported
+    either way (a little under the bar's: the window cuts its ends aslant)."""
+    from ballpit.pipeline.grasping.stage import _align_turn
+
+    tilted = _bar_points(30.0) @ torch.from_numpy(Rotation.from_rotvec(
+        np.deg2rad(tilt) * np.array([-np.sin(np.pi / 6), np.cos(np.pi / 6), 0.0])).as_matrix().T.astype(np.float32))
+    for max_slope in (30.0, 90.0):
+        config = GraspingConfig(align={"enabled": True, "max_slope_deg": max_slope}, feasibility={"enabled": False})
+        turn, slope = _align_turn(tilted, torch.eye(3), torch.zeros(3), config)
+        assert tilt * 0.9 - 1.0 <= math.degrees(slope) <= tilt + 1.0
+        assert math.degrees(turn) == (pytest.approx(30.0, abs=1.5) if tilt <= max_slope else 0.0)
 
 
 def test_a_turn_that_puts_a_finger_into_the_cloud_is_not_taken():
@@ -367,18 +385,24 @@ def test_a_turn_that_puts_a_finger_into_the_cloud_is_not_taken():
     assert bool(feasibility.feasible(knobbed, hand[None], at[None], config.feasibility)[0])
     turned = (hand @ _about_z(math.radians(30.0)))[None]
     assert int(feasibility.check(knobbed, turned, at[None], config.feasibility).collisions[0]) > 0
-    assert math.degrees(_align_turn(plain, hand, at, config)) == pytest.approx(30.0, abs=1.5)
-    assert _align_turn(knobbed, hand, at, config) == 0.0
+    assert math.degrees(_align_turn(plain, hand, at, config)[0]) == pytest.approx(30.0, abs=1.5)
+    assert _align_turn(knobbed, hand, at, config)[0] == 0.0
 
 
 def test_with_align_the_chosen_grasp_is_the_plain_one_turned_and_logged(model):
-    plain = _predict(model)
-    aligned_config = CONFIG.model_copy(update={"align": CONFIG.align.model_copy(update={"enabled": True})})
+    assert CONFIG.align.enabled  # the default
+    plain = _predict(model, config=CONFIG.model_copy(update={"align": CONFIG.align.model_copy(update={"enabled": False})}))
+    # loose enough (a deep window, any slope) that the small model's grasp on the synthetic mug is turned
+    loose = {"enabled": True, "depth": 0.1, "min_points": 3, "min_elongation": 1.0, "max_slope_deg": 90.0}
+    aligned_config = CONFIG.model_copy(update={"align": CONFIG.align.model_copy(update=loose)})
     aligned = _predict(model, config=aligned_config)
-    assert "align_turn" not in plain.candidates.values
+    assert "align_turn" not in plain.candidates.values and "align_slope" not in plain.candidates.values
+    slopes = aligned.candidates.values["align_slope"]
+    assert np.isnan(np.delete(slopes, aligned.winner)).all()
     turns = aligned.candidates.values["align_turn"]
     assert np.count_nonzero(turns[np.arange(len(turns)) != aligned.winner]) == 0
     turn = float(turns[aligned.winner])
+    assert turn != 0.0 and 0.0 <= slopes[aligned.winner] <= np.pi / 2  # a real turn, so the pose below is a test
     c, s = math.cos(turn), math.sin(turn)
     expected = plain.grasp_pose.matrix()[:3, :3] @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
     np.testing.assert_allclose(aligned.grasp_pose.matrix()[:3, :3], expected, atol=1e-5)

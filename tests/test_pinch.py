@@ -11,6 +11,7 @@ from ballpit.configbase import as_recorded
 from ballpit.pipeline.kinematics.config import KinematicsConfig
 from ballpit.pipeline.kinematics.pinch import pinch_motion
 from ballpit.pipeline.kinematics.planner import build_pour_script, exit_point, transformed
+from ballpit.pipeline.pinch import pinched
 
 from test_planner import CONTAINER, PIT, _box_rim, _top_grasp
 
@@ -78,6 +79,33 @@ def test_a_bar_across_the_pads_is_turned_into_line_with_them_and_centred(hand, a
     # a rigid motion about the approach axis: heights along it and distances kept
     np.testing.assert_allclose(local[:, 2], ((bar - _grasp_point(hand)) @ hand[:3, :3])[:, 2], atol=1e-9)
     np.testing.assert_allclose(np.linalg.det(pinch.motion[:3, :3]), 1.0, atol=1e-9)
+
+
+@settings(max_examples=40, deadline=None)
+@given(angle=st.floats(-80.0, 80.0), tilt=st.floats(-40.0, 40.0),
+       rotvec=st.tuples(st.floats(-3.0, 3.0), st.floats(-3.0, 3.0), st.floats(-3.0, 3.0)))
+def test_the_pinched_parts_slope_is_its_direction_from_level(angle, tilt, rotvec):
+    """A bar through the grasp point at `angle` across the pads and `tilt` out of their plane, in a
+    grasp frame turned any way in the world: `slope` against the world's up (in the grasp frame)
+    is the bar's angle from level in the world, whichever way the grasp faces, to within the error
+    of the direction read (a steep bar's reads a little flatter: the window's depth cuts its
+    ends aslant, 28 deg for 30)."""
+    rng = np.random.default_rng(0)
+    a, t = np.deg2rad(angle), np.deg2rad(tilt)
+    direction = np.array([np.cos(a) * np.cos(t), np.sin(a) * np.cos(t), np.sin(t)])
+    side = np.cross(direction, [0.0, 0.0, 1.0])
+    side /= np.linalg.norm(side)
+    up_side = np.cross(direction, side)
+    along, around = rng.uniform(-0.1, 0.1, 4000), rng.uniform(0.0, 2 * np.pi, 4000)
+    local = (along[:, None] * direction + 0.005 * (np.cos(around)[:, None] * side + np.sin(around)[:, None] * up_side))
+    world_from_grasp = Rotation.from_rotvec(rotvec).as_matrix()
+    part = pinched(local, 0.04, 0.02, 20, 2.0)
+    assert part is not None
+    level = np.degrees(np.arcsin(abs((world_from_grasp @ direction)[2])))
+    error = np.degrees(np.arccos(min(1.0, abs(float(part.axis @ direction)))))
+    assert error <= 0.1 * abs(tilt) + 1.0
+    assert abs(np.degrees(part.slope(world_from_grasp[2])) - level) <= error + 1e-6
+    assert abs(np.degrees(part.slope(np.array([0.0, 0.0, 2.0]))) - abs(tilt)) <= error + 1e-6
 
 
 def test_a_bar_lying_along_the_pads_is_left_where_it_is():

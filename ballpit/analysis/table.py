@@ -33,6 +33,9 @@ Columns, in order:
     grasp_align_deg                        how far the grasp was turned about its approach into
                                            line with what its pads pinch (`grasping.align`;
                                            NaN: not enabled)
+    grasp_pinch_slope_deg                  how far what its pads pinch slopes from level
+                                           (`grasping.align.max_slope_deg`; NaN: not enabled
+                                           or nothing with a direction between them)
     grasp_distance_mm, grasp_angle_deg     chosen grasp to the nearest valid handle grasp
     ik_position_error_max_mm, ik_rotation_error_max_deg, manipulability_min   over the plan
     exit_aim_mm                            how far the plan moved the pivot to aim the exit
@@ -178,16 +181,17 @@ def _chosen_candidate(found: Found) -> dict[str, float]:
     the log has no verdict)."""
     pose, candidates = _last(found, topics.GRASP_POSE), _last(found, topics.GRASP_CANDIDATES)
     out = {"grasp_feasible": float("nan"), "grasp_feasible_candidates": float("nan"), "grasp_seat_mm": float("nan"),
-           "grasp_align_deg": float("nan")}
+           "grasp_align_deg": float("nan"), "grasp_pinch_slope_deg": float("nan")}
     if pose is None or candidates is None or "feasible" not in candidates.values or not len(candidates.positions):
         return out
     chosen = t.chosen_candidate(candidates, pose)
     feasible = np.asarray(candidates.values["feasible"])
     seat = candidates.values.get("seat_advance")
-    align = candidates.values.get("align_turn")
+    align, slope = candidates.values.get("align_turn"), candidates.values.get("align_slope")
     return {"grasp_feasible": float(feasible[chosen]), "grasp_feasible_candidates": float(np.sum(feasible == 1.0)),
             "grasp_seat_mm": float(seat[chosen]) * 1000.0 if seat is not None else float("nan"),
-            "grasp_align_deg": float(np.degrees(align[chosen])) if align is not None else float("nan")}
+            "grasp_align_deg": float(np.degrees(align[chosen])) if align is not None else float("nan"),
+            "grasp_pinch_slope_deg": float(np.degrees(slope[chosen])) if slope is not None else float("nan")}
 
 
 def _event_value(found: Found, kind: str, name: str, missing: float = float("nan")) -> float:

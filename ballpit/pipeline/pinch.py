@@ -23,12 +23,22 @@ class Pinched:
     """`angle` (rad, within (-pi/2, pi/2]): the pinched points' principal direction across the
     approach axis, from the pads' axis (the grasp frame's x); `centre` (3,) their centroid in
     the grasp frame; `points` how many; `elongation` the ratio of their two principal spreads
-    across the axis (inf for points on a line)."""
+    across the axis (inf for points on a line); `axis` (3,) their principal direction in 3D
+    (unit, grasp frame; its sign is arbitrary), which `slope` compares with the vertical."""
 
     angle: float
     centre: np.ndarray
     points: int
     elongation: float
+    axis: np.ndarray
+
+    def slope(self, up: np.ndarray) -> float:
+        """The angle (rad, [0, pi/2]) of the pinched part's 3D direction from level, `up` (3,)
+        the vertical in the grasp frame: 0 for a bar lying level (an arch's top), pi/2 for one
+        standing upright (a mug's handle seen from its side). A steep bar reads a little under
+        its slope (the window's depth cuts its ends aslant: 28 deg for a 1 cm bar at 30)."""
+        up = np.asarray(up, dtype=np.float64)
+        return float(np.arcsin(min(1.0, abs(float(self.axis @ up)) / float(np.linalg.norm(up)))))
 
 
 def pinched(local: np.ndarray, half_width: float, depth: float, min_points: int, min_elongation: float) -> Pinched | None:
@@ -48,4 +58,6 @@ def pinched(local: np.ndarray, half_width: float, depth: float, min_points: int,
     major = directions[:, 1]
     # A line, not a direction: the angle from the pads' axis within (-90, 90] degrees.
     angle = float((np.arctan2(major[1], major[0]) + np.pi / 2) % np.pi - np.pi / 2)
-    return Pinched(angle, centre, int(len(part)), elongation)
+    offsets = part - centre
+    axis = np.linalg.eigh(offsets.T @ offsets / len(offsets))[1][:, 2]
+    return Pinched(angle, centre, int(len(part)), elongation, axis)

@@ -209,13 +209,20 @@ class AlignConfig(Section):
     `finger_y[0]` of the approach axis, `depth` of the grasp point along it; at least
     `min_points`, elongated at least `min_elongation`), so the container is not; a turn that
     would put the fingers or the palm into the cloud where the chosen grasp had none is not
-    taken."""
+    taken, nor one where those points do not lie within `max_slope_deg` of level (the cloud's
+    frame's z is up): the pinch turns a bar lying across the pads, an arch's top; lower on an
+    arch it slopes through them and the fingers slide along it instead (real-size baskets
+    grasped 37-99 mm from the arch's top turned 0-60 % of the predicted angle). 30 deg was
+    chosen on session 28's runs (the dev basket: 18 fixed 3 broken ungated, 17 / 3 at 30; the
+    real-size baskets of eval seed 2066: 2 / 5 ungated, 1 / 1 at 30); 90 takes every turn.
+    On by default since session 29, by its pre-registered test on fresh runs (the 33 cm corpus
+    basket at corpus seed 23: 70 -> 85 / 100; 500 procedural episodes: 1 fixed, none broken)."""
 
-    enabled: bool = False
+    enabled: bool = True
     depth: float = Field(0.02, gt=0.0, le=0.1)
     min_points: int = Field(20, ge=3, le=100000)
     min_elongation: float = Field(2.0, ge=1.0, le=100.0)
-
+    max_slope_deg: float = Field(30.0, ge=0.0, le=90.0)
 
 class GraspingConfig(Section):
     """Energy minimisation over grasp poses (L-NDF), plus the query points' box.

@@ -151,14 +151,14 @@ def predict_grasp(
             rotation = trace.rotations[w]
             advance = seat.seat(points, rotation, trace.translations[w], config.seat, config.feasibility)
             translation = trace.translations[w] + advance * rotation[:, 2]
-            turn = _align_turn(points, rotation, translation, config) if config.align.enabled else None
+            turn, slope = _align_turn(points, rotation, translation, config) if config.align.enabled else (None, None)
             if turn:
                 rotation = rotation @ _about_z(turn)
             chosen = pose_descriptors(model, grid, q, rotation[None], translation[None])[0]
             verdict = feasibility.check(points, trace.rotations, trace.translations, config.feasibility)
             surface = seat.facing_surface(points, trace.rotations, trace.translations, config.seat, config.feasibility)
     return _result(trace, w, r_init, t_init, chosen, target, cloud.frame_id, verdict, surface, advance, reranked,
-                   allowed, turn)
+                   allowed, turn, slope)
 
 
 def _about_z(angle: float) -> torch.Tensor:
@@ -166,10 +166,13 @@ def _about_z(angle: float) -> torch.Tensor:
     return torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float32)
 
 
-def _align_turn(points: torch.Tensor, rotation: torch.Tensor, translation: torch.Tensor, config: GraspingConfig) -> float:
+def _align_turn(points: torch.Tensor, rotation: torch.Tensor, translation: torch.Tensor,
+                config: GraspingConfig) -> tuple[float, float]:
     """The turn (rad) about the grasp's approach axis that lays the points its pads will pinch
-    along them (`grasping.align`, `ballpit.pipeline.pinch`); 0 when nothing with a direction
-    lies between them, or when the turn would put the fingers or the palm into the cloud (more
+    along them (`grasping.align`, `ballpit.pipeline.pinch`), and those points' slope from level
+    (rad; NaN when nothing with a direction lies between the pads). The turn is 0 when nothing
+    with a direction lies between them, when they slope more than `align.max_slope_deg`, or
+    when the turn would put the fingers or the palm into the cloud (more
     than `feasibility.max_collision_points` of its points inside them) where the grasp as
     chosen had none there. The rest of the gripper check is not asked again: it judges what
     lies between the fingers, which a turn into line makes narrower (measured on the 33 cm
@@ -178,15 +181,18 @@ def _align_turn(points: torch.Tensor, rotation: torch.Tensor, translation: torch
     local = ((points - translation) @ rotation).double().numpy()
     part = pinched(local, config.feasibility.finger_y[0], config.align.depth, config.align.min_points,
                    config.align.min_elongation)
-    if part is None or part.angle == 0.0:
-        return 0.0
+    if part is None:
+        return 0.0, float("nan")
+    slope = part.slope(rotation[2].double().numpy())  # the cloud frame's z in the grasp frame
+    if part.angle == 0.0 or slope > math.radians(config.align.max_slope_deg):
+        return 0.0, slope
     if config.feasibility.enabled:
         poses = torch.stack([rotation, rotation @ _about_z(part.angle)])
         inside = feasibility.check(points, poses, translation.expand(2, 3), config.feasibility).collisions
         limit = config.feasibility.max_collision_points
         if bool(inside[0] <= limit) and not bool(inside[1] <= limit):
-            return 0.0
-    return part.angle
+            return 0.0, slope
+    return part.angle, slope
 
 
 def _rerank_energies(model: LNDF, grid: FeatureGrid, trace: Trace, points: np.ndarray, targets: np.ndarray,
@@ -305,6 +311,7 @@ def _result(
     reranked: torch.Tensor | None = None,
     allowed: torch.Tensor | None = None,
     turn: float | None = None,
+    slope: float | None = None,
 ) -> GraspResult:
     energies = trace.energies.numpy()
     finite = np.isfinite(energies)
@@ -343,6 +350,8 @@ def _result(
         values["rerank_energy"] = reranked.double().numpy()
     if turn is not None:  # the chosen grasp's turn about its approach axis (rad, `GraspingConfig.align`)
         values["align_turn"] = np.where(np.arange(energies.shape[1]) == winner, turn, 0.0)
+    if slope is not None:  # the chosen grasp's pinched part's slope from level (rad, NaN: none; `align`)
+        values["align_slope"] = np.where(np.arange(energies.shape[1]) == winner, slope, np.nan)
     candidates = _pose_set("grasp_candidates", trace.rotations, trace.translations, frame_id, values)
     seated = trace.translations.clone()
     seated[winner] += advance * trace.rotations[winner][:, 2]
