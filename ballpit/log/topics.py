@@ -37,7 +37,7 @@ TOPICS: tuple[Topic, ...] = (
     Topic("/perception/outliers", t.Tensor, "per camera: mask points, outliers removed, points cropped, kept, crop box"),
     Topic("/perception/quality", t.Tensor, "against the ground truth: mask_iou (per camera), cloud_precision, cloud_coverage"),
     Topic("/grasp/query_points", t.PointCloud, "query points in the gripper frame"),
-    Topic("/grasp/candidates", t.PoseSet, "each grasp candidate's result (world_from_grasp: its best feasible pose, else its last) with its energy, iteration, open-gripper verdict, the choice rules' verdict (`choice_ok`, with a rule set) and the chosen mark"),
+    Topic("/grasp/candidates", t.PoseSet, "each grasp candidate's result (world_from_grasp: its best feasible pose, else its last) with its energy, iteration, open-gripper verdict, the choice rules' verdict (`choice_ok`, with a rule set), the chosen mark, and for the chosen one its seat (`seat_advance`) and its turn into line with what its pads pinch (`align_turn`, rad) with that part's slope from level (`align_slope`, rad; NaN: nothing with a direction between the pads)"),
     Topic("/grasp/initial_candidates", t.PoseSet, "the candidates' random initial poses"),
     Topic("/grasp/energies", t.Tensor, "energy of every candidate at every iteration (iterations x candidates)"),
     Topic("/grasp/descriptors", t.Tensor, "descriptors at the chosen pose's query points"),

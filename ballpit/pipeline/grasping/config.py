@@ -224,6 +224,7 @@ class AlignConfig(Section):
     min_elongation: float = Field(2.0, ge=1.0, le=100.0)
     max_slope_deg: float = Field(30.0, ge=0.0, le=90.0)
 
+
 class GraspingConfig(Section):
     """Energy minimisation over grasp poses (L-NDF), plus the query points' box.
 
