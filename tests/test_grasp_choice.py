@@ -17,7 +17,7 @@ from ballpit.pipeline.opening import opening_height
 from tests.test_grasp_stage import _demos, _mug_cloud
 from tests.test_grasp_stage import model as model  # noqa: F401 (the module's trained model fixture)
 
-OFF = ChoiceConfig()  # the default: no rule
+OFF = ChoiceConfig(max_approach_up=None, arch_height=None)  # no rule (the default has both since session 29)
 
 
 @pytest.fixture(autouse=True)
@@ -57,7 +57,7 @@ def test_the_approach_may_rise_only_as_far_as_the_limit(dtype):
     cloud = _box_cloud(0.06, 0.05, 0.08, None).astype(np.float32)
     translations = torch.tensor([[0.5, 0.0, 0.05]] * len(up), dtype=dtype)
     rotations = _approaching(up).to(dtype)
-    allowed = choice.allowed(cloud, rotations, translations, ChoiceConfig(max_approach_up=0.2))
+    allowed = choice.allowed(cloud, rotations, translations, ChoiceConfig(max_approach_up=0.2, arch_height=None))
     assert allowed.tolist() == [True, True, True, False, False, False]
     assert choice.allowed(cloud, rotations, translations, OFF).all()
 
@@ -158,18 +158,18 @@ def test_the_rules_hold_with_the_rerank_too(model):  # noqa: F811
     assert free.winner == j != descent.winner
     ups = np.array([_approach_up(free, i) for i in range(24)])
     # The re-rank's winner meets the rule: still chosen, bit for bit.
-    same = run(ChoiceConfig(max_approach_up=float(ups[j]) + 1e-6))
+    same = run(ChoiceConfig(max_approach_up=float(ups[j]) + 1e-6, arch_height=None))
     assert same.grasp_pose == free.grasp_pose and same.candidates.values["choice_ok"][j] == 1.0
     # It does not, and another feasible result does: the allowed one with the lowest re-rank energy.
     limit = float(ups[j]) - 1e-6
-    values = run(ChoiceConfig(max_approach_up=limit)).candidates.values
+    values = run(ChoiceConfig(max_approach_up=limit, arch_height=None)).candidates.values
     allowed = feasible & (values["choice_ok"] == 1.0)
     assert allowed.any(), "the test needs a feasible result under the limit"
     chosen = int(np.flatnonzero(values["chosen"] == 1.0)[0])
     assert chosen != j and allowed[chosen]
     assert values["rerank_energy"][chosen] == values["rerank_energy"][allowed].min()
     # None is allowed: the re-rank's winner, as without the rules (not the descent's).
-    none = run(ChoiceConfig(max_approach_up=-1.0))
+    none = run(ChoiceConfig(max_approach_up=-1.0, arch_height=None))
     assert not none.candidates.values["choice_ok"].any() and none.grasp_pose == free.grasp_pose
 
 
@@ -178,12 +178,13 @@ def test_the_arch_rule_goes_through_the_stage(model):  # noqa: F811
     result is allowed and the grasp is the one chosen without it; with an arch so low that the
     mug's own rim counts, none at the rim is."""
     free = _predict(model, REACH_ONLY.model_copy(update={"choice": OFF}))
-    ruled = _predict(model, REACH_ONLY.model_copy(update={"choice": ChoiceConfig(arch_height=0.04)}))
+    ruled = _predict(model, REACH_ONLY.model_copy(update={"choice": ChoiceConfig(max_approach_up=None, arch_height=0.04)}))
     assert ruled.candidates.values["choice_ok"].all() and ruled.grasp_pose == free.grasp_pose
     cloud = _mug_cloud(yaw=0.7).astype(np.float64)
     opening = opening_height(cloud)
     assert cloud[:, 2].max() - opening < 0.04
-    low = ChoiceConfig(arch_height=max(1e-4, float(cloud[:, 2].max() - opening) / 2), min_above_opening=0.0)
+    low = ChoiceConfig(max_approach_up=None, arch_height=max(1e-4, float(cloud[:, 2].max() - opening) / 2),
+                       min_above_opening=0.0)
     lowered = _predict(model, REACH_ONLY.model_copy(update={"choice": low}))
     np.testing.assert_array_equal(lowered.candidates.values["choice_ok"] == 1.0,
                                   lowered.candidates.positions[:, 2] >= opening)

@@ -163,8 +163,8 @@ class RerankConfig(Section):
 
 
 class ChoiceConfig(Section):
-    """Rules on the grasp the stage chooses, off by default, judged on the descent's feasible
-    results only (the screening, the pruning and the descent never see them): the chosen grasp is
+    """Rules on the grasp the stage chooses (on by default since session 29), judged on the
+    descent's feasible results only (the screening, the pruning and the descent never see them): the chosen grasp is
     the best result (by descent energy, or the re-rank's) that meets them, or, when none does, the
     best feasible result as without them (with a rule set, each result's 1/0 verdict is logged as
     the candidates' "choice_ok"). When the grasp chosen without them meets them, it is still
@@ -188,10 +188,12 @@ class ChoiceConfig(Section):
     arch grasps that did not; three moved to within 50 mm of the true grasp and still failed, two of
     them with the arm falling behind its command in the pour). Not adopted: the rule written
     before was a net gain of at least 2 there. They move no chosen grasp of the compact library
-    (1050 logged episodes)."""
+    (1050 logged episodes). Adopted in session 29, on top of the aligned grasp (`align`), by its
+    pre-registered test on fresh runs: real-size baskets at eval seed 2072 85 -> 89 / 100 (4
+    fixed, none broken), compact baskets at 2068 and the mesh corpus at seed 25 unchanged."""
 
-    max_approach_up: float | None = Field(None, ge=-1.0, le=1.0)
-    arch_height: float | None = Field(None, gt=0.0)
+    max_approach_up: float | None = Field(0.2, ge=-1.0, le=1.0)
+    arch_height: float | None = Field(0.04, gt=0.0)
     min_above_opening: float = Field(0.03, ge=-0.5, le=0.5)
 
     @property
@@ -235,8 +237,10 @@ class GraspingConfig(Section):
     5 at iterations 10, 25, 50) on 150 lattice points; every candidate keeps its best feasible
     pose. Set `init_samples=0 num_inits=20 init_translations=bbox iterations=500
     num_query_points=1000 query_shape=box prune_at=[]` and `feasibility.enabled=false
-    translation_margin=null seat.enabled=false` for the paper's method. The chosen grasp is then
-    seated along its approach axis when it stops short of the handle (`seat`).
+    translation_margin=null seat.enabled=false align.enabled=false choice.max_approach_up=null
+    choice.arch_height=null` for the paper's method. The grasp is chosen among the results by the
+    `choice` rules, seated along its approach axis when it stops short of the handle (`seat`) and
+    turned into line with what its pads pinch (`align`).
     """
 
     num_inits: int = Field(40, ge=1, le=1024)
