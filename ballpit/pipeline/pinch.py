@@ -50,14 +50,15 @@ def pinched(local: np.ndarray, half_width: float, depth: float, min_points: int,
     if len(part) < max(min_points, 2):
         return None
     centre = part.mean(axis=0)
-    across = part[:, :2] - centre[:2]
-    spreads, directions = np.linalg.eigh(across.T @ across / len(across))
+    offsets = part - centre
+    covariance = offsets.T @ offsets / len(offsets)
+    # across the approach axis: the covariance's x-y block (the same bits as from x and y alone)
+    spreads, directions = np.linalg.eigh(covariance[:2, :2])
     elongation = float(np.sqrt(max(spreads[1], 0.0) / spreads[0])) if spreads[0] > 0.0 else float("inf")
     if elongation < min_elongation:
         return None
     major = directions[:, 1]
     # A line, not a direction: the angle from the pads' axis within (-90, 90] degrees.
     angle = float((np.arctan2(major[1], major[0]) + np.pi / 2) % np.pi - np.pi / 2)
-    offsets = part - centre
-    axis = np.linalg.eigh(offsets.T @ offsets / len(offsets))[1][:, 2]
+    axis = np.linalg.eigh(covariance)[1][:, 2]
     return Pinched(angle, centre, int(len(part)), elongation, axis)
