@@ -110,6 +110,10 @@ RECIPES: dict[str, Recipe] = {
     # says so, and how far off its edge.
     "pour_far_back": Recipe(f.POUR_MISSED_PIT, r"\(1 left the container during it: 1 beside the pit, up to \d+ mm off its edge\)",
                             ("kinematics.pour_lead=0.3", "episode.duration_s=20")),
+    # The pit's walls raised to 45 cm: the arm carrying the mug over them strikes them, at the
+    # joints' torque limits (no other rule matches: the mug stays in the hand, the ball in it).
+    "arm_into_the_pit": Recipe(f.KINEMATIC_COLLISION, r"panda_\w+ pressed on the ball pit with \d+ N during \w+",
+                               ("world.ball_pit_size=[0.3,0.3,0.45]", "episode.duration_s=20")),
     "no_balls": Recipe(f.UNEXPLAINED, "no rule matched", ("world.num_balls=0", "episode.duration_s=20")),
     "solid_container": Recipe(f.SCENE_INVALID, "no cavity that holds a ball", ("world.decomposition=vhacd",), mesh=brick),
     "poured": Recipe("", "", ("episode.duration_s=20",)),  # a success: the same scene, nothing changed

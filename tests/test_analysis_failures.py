@@ -101,6 +101,7 @@ class Episode:
     grasp_align_deg: float | None = None  # the grasp stage's turn into line with the pads (`grasping.align`; None: not enabled)
     pinch_slope_deg: float | None = None  # what the pads pinch, its slope from level (`grasping.align`; None: not logged)
     held_turn_deg: float | None = None  # the container's turn in the hand over the lift (None: the monitor not told the hand's pose)
+    strike: str = ""  # the state in which panda_link6 presses on the ball pit with 300 N (`robot_struck`)
 
 
 def case(**changes) -> Episode:
@@ -226,7 +227,8 @@ def _execute(log: EpisodeWriter, ep: Episode, plan: KinematicsPlan) -> dict[int,
         observation = Observation(now, state, position, state == ep.touch, np.array([now < x for x in leave], dtype=bool),
                                   np.array([in_pit[i] for i in range(len(ep.balls))], dtype=bool), 0.0,
                                   container_tilt_deg=ep.tilt_deg * tipping, ball_positions=balls,
-                                  held_pose=None if ep.held_turn_deg is None else _turned_z(ep.held_turn_deg * progress))
+                                  held_pose=None if ep.held_turn_deg is None else _turned_z(ep.held_turn_deg * progress),
+                                  robot_struck=("panda_link6", "ball_pit", 300.0) if state == ep.strike else None)
         for event in monitor.observe(observation):
             log.write(topics.EVENTS, event)
     for event in monitor.close(now):
@@ -321,6 +323,10 @@ CASES = {
     "pushed_container": (case(push_mm=15.0, **MISSED), f.KINEMATIC_COLLISION, (f.GRASP_MISSED_HANDLE,), "container moved 15 mm during grasp"),
     "bumped_then_slipped": (case(touch="grasp", drop_in="move_to_pit", balls=("stays",)),
                             f.KINEMATIC_COLLISION, (f.GRASP_SLIPPED,), "robot touched the container during grasp"),
+    "arm_struck_the_pit": (case(strike="pour", balls=("stays",)), f.KINEMATIC_COLLISION, (f.POUR_MISSED_PIT,),
+                           "panda_link6 pressed on the ball pit with 300 N during pour"),
+    "struck_after_the_failure_showed": (case(strike="return", **MISSED), f.GRASP_MISSED_HANDLE, (),
+                                        "the lift raised the container 0 mm only"),
     "lift_failed": (case(**MISSED), f.GRASP_MISSED_HANDLE, (), "the lift raised the container 0 mm only"),
     "slipped": (case(drop_in="move_to_pit", ball_out="move_to_pit", balls=("outside",)),
                 f.GRASP_SLIPPED, (f.BALL_LOST_BEFORE_POUR,), "container fell out of the hand during move_to_pit"),
@@ -350,6 +356,21 @@ def built_logs(tmp_path_factory) -> dict[str, Path]:
 
 
 # -- real recorded failures ----------------------------------------------------------------------
+
+
+@pytest.mark.slow
+def test_a_link_that_struck_the_pit_is_logged_as_a_contact_with_it(failure_run):
+    """The recorder logs the robot's contacts with the ball pit beside those with the container
+    (`/sim/contacts`, `body_b`), and its monitor the moment one pressed hard (`robot_struck`)."""
+    log = EpisodeReader(failure_run.paths["arm_into_the_pit"])
+    struck = [e for e in log.values(topics.EVENTS) if e.kind == ev.ROBOT_STRUCK]
+    assert len(struck) == 1
+    at_pit = [(c.stamp, a, f) for c in log.values(topics.CONTACTS) for a, b, f in zip(c.body_a, c.body_b, c.normal_forces)
+              if b == "ball_pit"]
+    assert at_pit and min(stamp for stamp, *_ in at_pit) <= struck[0].stamp
+    assert max(f for *_, f in at_pit) >= dict(struck[0].values)["force_n"] - 1e-6
+    poured = [e for e in EpisodeReader(failure_run.paths["poured"]).values(topics.EVENTS) if e.kind == ev.ROBOT_STRUCK]
+    assert poured == []
 
 
 @pytest.mark.slow

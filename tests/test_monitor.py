@@ -175,3 +175,19 @@ def test_no_turn_in_the_hand_is_reported_without_the_hands_pose_or_a_lift():
         dataclasses.replace(_look(float(k), s, [True], [False]), container_position=REST + [0.0, 0.0, 0.2], held_pose=_held(5.0 * k)))
         if e.kind == ev.HELD_TURN]
     assert len(said) == 1 and said[0].endswith("(planned as carried rigidly)")
+
+
+def test_a_robot_link_pressing_on_the_pit_or_the_floor_is_reported_once_when_it_first_presses_hard():
+    """`robot_struck`: the first look at which a link presses on the floor or the ball pit with
+    `struck_n` or more (a brush below it is not reported), named with the link, what it pressed
+    on, the force and the state; once per episode."""
+    monitor = EpisodeMonitor(REST.copy())
+    looks = [dataclasses.replace(_look(1.0, "grasp", [True], [False]), robot_struck=("panda_leftfinger", "floor", 5.0)),
+             dataclasses.replace(_look(2.0, "pour", [True], [False]), robot_struck=("panda_link6", "ball_pit", 314.2)),
+             dataclasses.replace(_look(3.0, "pour", [True], [False]), robot_struck=("panda_link5", "floor", 400.0))]
+    events = [e for o in looks for e in monitor.observe(o) if e.kind == ev.ROBOT_STRUCK]
+    assert len(events) == 1
+    struck = events[0]
+    assert struck.stamp == 2.0 and struck.severity == "warning"
+    assert struck.message == "panda_link6 pressed on the ball pit with 314 N during pour"
+    assert dict(struck.values) == {"force_n": 314.2, "ball_pit": 1.0}

@@ -220,6 +220,24 @@ def test_inverse_kinematics_reaches_a_top_down_pose():
         assert np.allclose(reached, goal.matrix()[:3, :3], atol=1e-3)
 
 
+def test_the_robot_pressed_into_the_ball_pit_is_a_contact_with_it():
+    """`robot_world_contacts`: nothing while the hand hangs over the pit; driven down into it,
+    its links touch the pit (and the floor inside it), pressing hard."""
+    with World.build(WorldConfig(num_balls=0), make_container("mug", 0), 0) as world:
+        down = world.hand_pose().quaternion
+        pit = np.array(world.config.ball_pit_position)
+        world.reset_arm(world.inverse_kinematics(Pose(pit + [0.0, 0.0, 0.30], down)))
+        world.step(60)
+        assert world.robot_world_contacts() == []
+        world.command_arm(world.inverse_kinematics(Pose(pit + [0.0, 0.0, 0.05], down)))
+        world.step(240)
+        contacts = world.robot_world_contacts()
+        assert {what for _, what, _ in contacts} <= {"ball_pit", "floor"} and any(what == "ball_pit" for _, what, _ in contacts)
+        assert max(c.normal_force for _, _, c in contacts) > 100.0
+        assert all(link.startswith("panda_") for link, _, _ in contacts)
+        assert world.gripper_contacts() == []  # the container is elsewhere
+
+
 def test_ball_pit_holds_a_dropped_ball():
     cfg = WorldConfig(num_balls=1)
     with World.build(cfg, make_container("mug", 1), 1) as world:

@@ -21,8 +21,9 @@ so they tell the same story; an old log is classified by the rules of today.
 | 9 | `grasp_slipped` | the container left the hand after the lift (`grasp_lost`) |
 | 10 | `ball_lost_before_pour` | a ball left the container (`ball_left_container`) before the planner entered `pour` |
 | 11 | `timeout_or_crash` | out of time: the robot was executing its plan, but the episode's duration ended before the pour had finished |
-| 12 | `pour_missed_pit` | the pour finished with the container in the hand (no `grasp_missed` or `grasp_lost`) and fewer balls are in the pit than were still in the container when the pour began: they stayed in it, left it beside the pit, or landed in the pit and bounced out (`ball_left_container`'s `outside_pit_m`, `ball_left_pit`; `pour_miss`) |
-| 13 | `unexplained` | failed, and none of the above |
+| 12 | `kinematic_collision` | a robot link pressed on the floor or the ball pit (`robot_struck`) no later than the failure showed: the arm driven into the pit or the floor, e.g. in the pour |
+| 13 | `pour_missed_pit` | the pour finished with the container in the hand (no `grasp_missed` or `grasp_lost`) and fewer balls are in the pit than were still in the container when the pour began: they stayed in it, left it beside the pit, or landed in the pit and bounced out (`ball_left_container`'s `outside_pit_m`, `ball_left_pit`; `pour_miss`) |
+| 14 | `unexplained` | failed, and none of the above |
 
 Kinematics events are relevant when they happened no later than the failure showed (the first
 `grasp_missed`, `grasp_lost` or ball lost before the pour; else the end of the pour; else the
@@ -248,6 +249,11 @@ def _collision(s: EpisodeSignals, th: Thresholds) -> Finding | None:
     return None
 
 
+def _struck(s: EpisodeSignals, th: Thresholds) -> Finding | None:
+    struck = _first(s.events, {ev.ROBOT_STRUCK})
+    return _event(struck) if struck and struck.stamp <= failure_time(s) else None
+
+
 def _event_rule(kind: str) -> Check:
     def check(s: EpisodeSignals, th: Thresholds) -> Finding | None:
         found = _first(s.events, {kind})
@@ -405,6 +411,7 @@ RULES: tuple[Rule, ...] = (
     Rule(GRASP_SLIPPED, _event_rule(ev.GRASP_LOST)),
     Rule(BALL_LOST_BEFORE_POUR, _ball_lost),
     Rule(TIMEOUT_OR_CRASH, _out_of_time),
+    Rule(KINEMATIC_COLLISION, _struck),
     Rule(POUR_MISSED_PIT, _pour_missed),
 )
 

@@ -29,6 +29,7 @@ BALL_LEFT_PIT = "ball_left_pit"  # a ball that had landed in the ball pit bounce
 HELD_TURN = "held_turn"  # how far the container had turned in the hand between the closing and the pour (info; turn_deg about the approach axis)
 POUR_TILT = "pour_tilt"  # how far the container tipped in the pour (info; short of the plan: it turned in the hand)
 TRACKING_ERROR = "tracking_error"  # measured joints far from the commanded ones
+ROBOT_STRUCK = "robot_struck"  # a robot link pressed on the floor or the ball pit (link, what, force_n)
 SETTLED = "settled"  # the plan had ended and everything was at rest: the episode stopped there
 POURED = "poured"  # the container level again after the pour and every ball still: nothing left to decide
 LANDED = "landed"  # once the pour had begun, every ball in the ball pit and still: the outcome is decided

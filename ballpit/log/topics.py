@@ -53,7 +53,7 @@ TOPICS: tuple[Topic, ...] = (
     Topic("/robot/initial_state", t.JointState, "joint state at the start of the episode"),
     Topic("/planner/state", t.PlannerTransition, "pour state machine transitions with reasons"),
     Topic("/events", t.Event, "IK not converged, joint limit, singularity, unexpected contact..."),
-    Topic("/sim/contacts", t.ContactSet, "ground-truth gripper-object contacts"),
+    Topic("/sim/contacts", t.ContactSet, "ground-truth contacts of the robot's links (`body_a`) with the container, the floor and the ball pit (`body_b`: container, floor, ball_pit), at each look where any touch"),
     Topic("/sim/objects", t.Transforms, "ground-truth poses of the container and the balls"),
     Topic("/stage/{name}", t.StageRecord, "stage record: config, inputs digest, wall time, status"),
     Topic("/episode/final_state", t.Transforms, "poses of the container and the balls at the end"),

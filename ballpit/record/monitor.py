@@ -32,6 +32,7 @@ class MonitorConfig:
     lifted_m: float = 0.03  # the container rose at least this much by the end of the lift
     dropped_m: float = 0.03  # while carrying, container this close to its resting height: dropped
     tracking_rad: float = 0.2  # measured arm joints this far from the commanded ones
+    struck_n: float = 20.0  # a robot link pressing on the floor or the ball pit this hard (N)
 
 
 @dataclass
@@ -48,6 +49,9 @@ class Observation:
     container_tilt_deg: float = 0.0  # between the container's z axis and the world's
     ball_positions: np.ndarray | None = None  # (N, 3) world centres of the balls
     held_pose: np.ndarray | None = None  # (4, 4) the container's pose in the hand's frame (panda_hand)
+    # The hardest a robot link pressed on the floor or the ball pit: (link, "floor" or
+    # "ball_pit", normal force N); None when none touched them.
+    robot_struck: tuple[str, str, float] | None = None
 
 
 @dataclass
@@ -101,6 +105,10 @@ class EpisodeMonitor:
             out += self._pour_tilt(o.stamp, "")
         if o.tracking_error > self.config.tracking_rad:
             out += self._once(ev.TRACKING_ERROR, f"arm {o.tracking_error:.2f} rad off its command during {o.state}", o.stamp, error_rad=o.tracking_error)
+        if o.robot_struck is not None and o.robot_struck[2] >= self.config.struck_n:
+            link, what, force = o.robot_struck
+            out += self._once(ev.ROBOT_STRUCK, f"{link} pressed on the {what.replace('_', ' ')} with {force:.0f} N "
+                              f"during {o.state}", o.stamp, force_n=force, ball_pit=float(what == "ball_pit"))
         out += self._balls(o)
         self._previous_state = o.state
         return out

@@ -304,6 +304,7 @@ class _Episode:
         the gripper's contacts with the container, and what the monitor saw."""
         w, log = self.world, self.log
         contacts = w.gripper_contacts()
+        struck = w.robot_world_contacts()
         container = w.container_pose()
         balls = w.ball_poses()
         obs = Observation(
@@ -317,14 +318,16 @@ class _Episode:
             container_tilt_deg=float(np.degrees(tilt(container))),
             ball_positions=balls.positions,
             held_pose=np.linalg.inv(w.hand_pose().matrix()) @ container.matrix(),
+            robot_struck=max(((link, what, c.normal_force) for link, what, c in struck), key=lambda x: x[2], default=None),
         )
         for event in monitor.observe(obs):
             log.write(topics.EVENTS, event)
         log.write(topics.OBJECTS, self._objects(container, balls))
-        if contacts:
+        touching = [(c.link, "container", c) for c in contacts] + struck
+        if touching:
             log.write(topics.CONTACTS, t.ContactSet(
-                [c.link for c in contacts], ["container"] * len(contacts),
-                np.array([c.position for c in contacts]), np.array([c.normal_force for c in contacts]), w.time,
+                [link for link, _, _ in touching], [what for _, what, _ in touching],
+                np.array([c.position for _, _, c in touching]), np.array([c.normal_force for _, _, c in touching]), w.time,
             ))
         return contacts, obs
 

@@ -464,6 +464,16 @@ class World:
             for cp in points
         ]
 
+    def robot_world_contacts(self) -> list[tuple[str, str, Contact]]:
+        """Contact points between any robot link and the floor or the ball pit: (link, "floor" or
+        "ball_pit", the contact, its position on that body and its normal towards the robot)."""
+        out = []
+        for body, name in ((self.floor, "floor"), (self.ball_pit, "ball_pit")):
+            for cp in p.getContactPoints(self.robot, body, physicsClientId=self.client):
+                link = self.link_names.get(cp[3], "panda_link0")
+                out.append((link, name, Contact(link, np.array(cp[6]), np.array(cp[7]), float(cp[9]), float(cp[8]))))
+        return out
+
     def fingers_touching(self) -> bool:
         """Both fingers touch the container."""
         links = {contact.link for contact in self.gripper_contacts()}
