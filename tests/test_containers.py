@@ -137,6 +137,33 @@ def test_handle_grasp_fits_the_open_panda_hand(cls, seed, size):
             assert 0.005 < 0.001 * (hits[-1] - hits[0]) < 0.04
 
 
+@settings(max_examples=30, deadline=None)
+@given(seeds, sizes)
+def test_a_baskets_handle_grasps_run_along_its_whole_arch(seed, size):
+    """The arch is the handle: its grasps are the top's (straight down, first: the oracle's) and
+    one at each vertex of its side but the feet's, each across the strip (closing along x) and
+    approaching along the arch's inward normal, none more than 6 cm along the arch from the next
+    (`test_handle_grasp_fits_the_open_panda_hand` checks each holds the strip in an open hand
+    that touches nothing else)."""
+    k = make_container("basket", seed, size)
+    frames = [f.object_from_grasp for f in k.grasps["handle"]]
+    assert len(frames) == 9
+    top = frames[0]
+    assert np.allclose(top[:3, 2], [0.0, 0.0, -1.0]) and np.allclose(top[:3, 3], [0.0, 0.0, k.params["height"] + k.params["handle_rise"]])
+    half_span = max(abs(f[1, 3]) for f in frames) / np.cos(np.radians(30.0))  # the outermost sit at 30 deg from the feet
+    base = k.params["height"] - 0.008
+    rise = top[2, 3] - base
+    ys = sorted(f[1, 3] for f in frames)
+    for f in frames:
+        assert np.allclose(f[:3, 1], [1.0, 0.0, 0.0]) and abs(f[0, 3]) < 1e-12  # across the strip, on its plane
+        _, y, z = f[:3, 3]
+        assert (y / half_span) ** 2 + ((z - base) / rise) ** 2 == pytest.approx(1.0)  # on the arch's centre line
+        normal = np.array([0.0, y / half_span**2, (z - base) / rise**2])
+        assert np.allclose(-f[:3, 2], normal / np.linalg.norm(normal))  # along its inward normal
+    along = np.array([[f[1, 3], f[2, 3]] for f in sorted(frames, key=lambda f: f[1, 3])])
+    assert np.linalg.norm(np.diff(along, axis=0), axis=1).max() < 0.06 and len(set(np.round(ys, 9))) == 9
+
+
 def test_grasp_frames_are_right_handed_with_a_flip_symmetry():
     for cls in CLASSES:
         k = make_container(cls, 3)

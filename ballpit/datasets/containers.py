@@ -248,6 +248,29 @@ def _arch_path(half_span: float, base: float, rise: float, segments: int = 12) -
     return np.column_stack([np.zeros(segments + 1), half_span * np.cos(theta), base + rise * np.sin(theta)])
 
 
+def arch_side_grasps(half_span: float, base: float, rise: float, segments: int = 12) -> tuple[GraspFrame, ...]:
+    """Grasps across the sides of an arch (`_arch_path`'s half ellipse in the yz plane, the strip
+    across x): at every vertex of the path but its top and the two at each foot (where the open
+    hand would touch the rim), each approaching along the arch's inward normal there, the fingers
+    closing across the strip (along x), as the top's grasp does straight down. A basket's handle
+    is the whole arch: a grasp on its side holds it as one on its top does (a 33 cm basket's arch
+    is half a metre long)."""
+    theta = np.linspace(np.pi, 0.0, segments + 1)[2:-2]
+    frames = []
+    for k, angle in enumerate(theta):
+        if 2 * k + 4 == segments:  # the top
+            continue
+        c, s = np.cos(angle), np.sin(angle)
+        outward = np.array([0.0, c / half_span, s / rise])
+        z = -outward / np.linalg.norm(outward)
+        y = np.array([1.0, 0.0, 0.0])
+        frame = np.eye(4)
+        frame[:3, :3] = np.column_stack([np.cross(y, z), y, z])
+        frame[:3, 3] = (0.0, half_span * c, base + rise * s)
+        frames.append(GraspFrame("handle", frame))
+    return tuple(frames)
+
+
 def _box_body(rng: np.random.Generator, half_x: float, half_y: float, height: float) -> tuple:
     wall = rng.uniform(0.004, 0.006)
     floor = rng.uniform(0.006, 0.009)
@@ -299,9 +322,11 @@ def _basket(rng: np.random.Generator, size: dict[str, tuple[float, float]]) -> _
     base = height - 0.008
     pieces += shapes.strip_chain(_arch_path(half_y + wall / 2, base, rise + 0.008), np.array([1.0, 0.0, 0.0]),
                                  thick, width)
-    handle = top_down_frame(np.array([0.0, 0.0, height + rise]), np.array([1.0, 0.0, 0.0]), "handle")
+    # The top's grasp first (`episode.grasp=ground_truth` takes the first), then the sides'.
+    handle = (top_down_frame(np.array([0.0, 0.0, height + rise]), np.array([1.0, 0.0, 0.0]), "handle"),
+              *arch_side_grasps(half_y + wall / 2, base, rise + 0.008))
     params.update(height=height, wall=wall, floor=floor, handle_thickness=thick, handle_width=width, handle_rise=rise)
-    return _Shape(pieces, cavity, {"handle": (handle,), "rim": rim}, params)
+    return _Shape(pieces, cavity, {"handle": handle, "rim": rim}, params)
 
 
 def _bowl(rng: np.random.Generator, size: dict[str, tuple[float, float]]) -> _Shape:

@@ -43,7 +43,7 @@ TOPICS: tuple[Topic, ...] = (
     Topic("/grasp/descriptors", t.Tensor, "descriptors at the chosen pose's query points"),
     Topic("/grasp/target_descriptors", t.Tensor, "demo-mean target descriptors"),
     Topic("/grasp/pose", t.Pose, "chosen grasp pose: world_from_grasp (hand axes, origin between the fingertips)"),
-    Topic("/grasp/ground_truth", t.PoseSet, "ground-truth handle grasp frames of the container"),
+    Topic("/grasp/ground_truth", t.PoseSet, "ground-truth handle grasp frames of the container, each with its symmetric twin (a basket's along its whole arch, its top's first)"),
     Topic("/demo/grasp_object", t.Pose, "a demonstration's grasp in the object frame (frame_id: the instance)"),
     Topic("/kinematics/plan", t.JointTrajectory, "planned joint trajectory"),
     Topic("/kinematics/keyframes", t.PoseSet, "Cartesian keyframes of the plan"),
