@@ -232,9 +232,9 @@ def test_the_robot_pressed_into_the_ball_pit_is_a_contact_with_it():
         world.command_arm(world.inverse_kinematics(Pose(pit + [0.0, 0.0, 0.05], down)))
         world.step(240)
         contacts = world.robot_world_contacts()
-        assert {what for _, what, _ in contacts} <= {"ball_pit", "floor"} and any(what == "ball_pit" for _, what, _ in contacts)
-        assert max(c.normal_force for _, _, c in contacts) > 100.0
-        assert all(link.startswith("panda_") for link, _, _ in contacts)
+        assert {what for what, _ in contacts} <= {"ball_pit", "floor"} and any(what == "ball_pit" for what, _ in contacts)
+        assert max(c.normal_force for _, c in contacts) > 100.0
+        assert all(c.link.startswith("panda_") for _, c in contacts)
         assert world.gripper_contacts() == []  # the container is elsewhere
 
 

@@ -318,16 +318,16 @@ class _Episode:
             container_tilt_deg=float(np.degrees(tilt(container))),
             ball_positions=balls.positions,
             held_pose=np.linalg.inv(w.hand_pose().matrix()) @ container.matrix(),
-            robot_struck=max(((link, what, c.normal_force) for link, what, c in struck), key=lambda x: x[2], default=None),
+            robot_struck=max(((c.link, what, c.normal_force) for what, c in struck), key=lambda x: x[2], default=None),
         )
         for event in monitor.observe(obs):
             log.write(topics.EVENTS, event)
         log.write(topics.OBJECTS, self._objects(container, balls))
-        touching = [(c.link, "container", c) for c in contacts] + struck
+        touching = [("container", c) for c in contacts] + struck
         if touching:
             log.write(topics.CONTACTS, t.ContactSet(
-                [link for link, _, _ in touching], [what for _, what, _ in touching],
-                np.array([c.position for _, _, c in touching]), np.array([c.normal_force for _, _, c in touching]), w.time,
+                [c.link for _, c in touching], [what for what, _ in touching],
+                np.array([c.position for _, c in touching]), np.array([c.normal_force for _, c in touching]), w.time,
             ))
         return contacts, obs
 

@@ -48,11 +48,12 @@ REST_ANGULAR = 2e-2
 
 @dataclass(frozen=True, eq=False)
 class Contact:
-    """One contact point between a robot link and the container, in the world frame."""
+    """One contact point between a robot link and another body (the container, the floor, the
+    ball pit), in the world frame."""
 
     link: str
-    position: np.ndarray  # on the container
-    normal: np.ndarray  # from the container towards the robot
+    position: np.ndarray  # on the other body
+    normal: np.ndarray  # from the other body towards the robot
     normal_force: float
     distance: float
 
@@ -454,25 +455,25 @@ class World:
             stamp=self.time,
         )
 
-    def gripper_contacts(self) -> list[Contact]:
-        """Contact points between any robot link and the container."""
-        points = p.getContactPoints(self.robot, self.container_body, physicsClientId=self.client)
+    def _robot_contacts(self, body: int) -> list[Contact]:
+        """Contact points between any robot link and `body`."""
+        points = p.getContactPoints(self.robot, body, physicsClientId=self.client)
         return [
-            # PyBullet's normal points from body B (the container) to body A (the robot).
+            # PyBullet's normal points from body B (`body`) to body A (the robot).
             Contact(self.link_names.get(cp[3], "panda_link0"), np.array(cp[6]), np.array(cp[7]), float(cp[9]),
                     float(cp[8]))
             for cp in points
         ]
 
-    def robot_world_contacts(self) -> list[tuple[str, str, Contact]]:
-        """Contact points between any robot link and the floor or the ball pit: (link, "floor" or
-        "ball_pit", the contact, its position on that body and its normal towards the robot)."""
-        out = []
-        for body, name in ((self.floor, "floor"), (self.ball_pit, "ball_pit")):
-            for cp in p.getContactPoints(self.robot, body, physicsClientId=self.client):
-                link = self.link_names.get(cp[3], "panda_link0")
-                out.append((link, name, Contact(link, np.array(cp[6]), np.array(cp[7]), float(cp[9]), float(cp[8]))))
-        return out
+    def gripper_contacts(self) -> list[Contact]:
+        """Contact points between any robot link and the container."""
+        return self._robot_contacts(self.container_body)
+
+    def robot_world_contacts(self) -> list[tuple[str, Contact]]:
+        """Contact points between any robot link and the floor or the ball pit, each with what it
+        touches ("floor" or "ball_pit")."""
+        return [(name, c) for body, name in ((self.floor, "floor"), (self.ball_pit, "ball_pit"))
+                for c in self._robot_contacts(body)]
 
     def fingers_touching(self) -> bool:
         """Both fingers touch the container."""
