@@ -29,7 +29,7 @@ COLUMNS = [
     "status_perception", "time_perception_s", "status_grasping", "time_grasping_s", "status_kinematics", "time_kinematics_s",
     "mask_iou", "cloud_precision", "cloud_coverage", "grasp_energy", "grasp_feasible", "grasp_feasible_candidates",
     "grasp_seat_mm", "grasp_align_deg", "grasp_pinch_slope_deg", "grasp_distance_mm", "grasp_angle_deg", "ik_position_error_max_mm", "ik_rotation_error_max_deg",
-    "manipulability_min", "exit_aim_mm", "pinch_turn_deg", "held_turn_deg",
+    "manipulability_min", "exit_aim_mm", "pour_raise_mm", "pinch_turn_deg", "held_turn_deg",
     "contact_events", "exit_outside_pit_mm", "balls_bounced_out", "pour_miss", "events", "final_ball_positions",
     "code_version", "code_revision", "code_dirty", "weights_sha256", "world_sha256", "source_episode", "reused_stages", "path",
 ]
@@ -94,6 +94,13 @@ def test_the_exit_aim_column_reads_the_plans_event(tmp_path):
     assert row["exit_aim_mm"] == pytest.approx(42.0) and row["success"]
 
 
+def test_the_pour_raise_column_reads_the_plans_event(tmp_path):
+    raised = Planned(ev.POUR_RAISED, "initial", "info", "pour raised 31 mm", (("raise_m", 0.031), ("lowest_m", 0.089)))
+    row = episode_row(write_episode(tmp_path / "ep.mcap", case(planned=(raised,))))
+    plain = episode_row(write_episode(tmp_path / "plain.mcap", case()))
+    assert row["pour_raise_mm"] == pytest.approx(31.0) and plain["pour_raise_mm"] == 0.0
+
+
 def test_the_grasp_align_column_reads_the_chosen_candidates_turn(tmp_path):
     aligned = episode_row(write_episode(tmp_path / "aligned.mcap", case(grasp_align_deg=-12.0, pinch_slope_deg=7.0)))
     plain = episode_row(write_episode(tmp_path / "plain.mcap", case()))
@@ -126,6 +133,7 @@ def test_a_stage_that_never_ran_is_empty(tmp_path):
     assert (row["status_perception"], row["status_grasping"], row["failure_mode"]) == ("failed", "", f.PERCEPTION)
     assert np.isnan(row["time_grasping_s"]) and np.isnan(row["grasp_distance_mm"]) and np.isnan(row["ik_position_error_max_mm"])
     assert np.isnan(row["grasp_seat_mm"]) and np.isnan(row["exit_aim_mm"]) and np.isnan(row["pinch_turn_deg"])
+    assert np.isnan(row["pour_raise_mm"])
     assert row["mask_iou"] == pytest.approx(0.94)  # the recorder measures a failed perception's masks too
     assert row["final_ball_positions"] == [[0.0, 0.2, 0.02]]
 

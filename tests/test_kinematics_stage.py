@@ -386,11 +386,12 @@ def test_variants_dropped_at_their_first_unreached_keyframe_give_the_same_plan(a
         return counted
 
     fast = {}
+    config = QUICK.model_copy(update={"min_arm_height": None})  # a raised pour is one more plan: not this test's
     for name, grasp in cases.items():
         monkeypatch.setattr(stage, "_assemble", assemble(name))
-        fast[name] = plan_pour(grasp, READY, PIT, QUICK, container_position=CONTAINER, arm=arm)
+        fast[name] = plan_pour(grasp, READY, PIT, config, container_position=CONTAINER, arm=arm)
     monkeypatch.setattr(stage, "_assemble", lambda ctx, q0, rescript=None, until_error=False: real(ctx, q0, rescript))
-    full = {name: plan_pour(g, READY, PIT, QUICK, container_position=CONTAINER, arm=arm) for name, g in cases.items()}
+    full = {name: plan_pour(g, READY, PIT, config, container_position=CONTAINER, arm=arm) for name, g in cases.items()}
     for name in cases:
         a, b = fast[name], full[name]
         assert np.array_equal(a.trajectory.positions, b.trajectory.positions) and a.states == b.states, name
@@ -445,3 +446,58 @@ def test_a_basket_whose_arch_lies_across_the_pads_is_planned_turned_and_the_log_
     direct = plan_pour(grasp, READY, PIT, off, container_position=pour_point(cloud), rim=rim_points(cloud), arm=arm)
     np.testing.assert_array_equal(rigid.trajectory.positions, direct.trajectory.positions)
     assert not np.allclose(rigid.keyframe("pit").hand_pose.position, plan.keyframe("pit").hand_pose.position, atol=0.01)
+
+
+def test_arm_lowest_reads_the_joints_from_joint_3_to_the_hand_as_the_urdf_places_them(arm):
+    """`arm_lowest` against the URDF model's own link frames (`RobotModel.link_poses`, another
+    path through the kinematics): the lowest of the joint-3-to-hand line and the hand's ends."""
+    from ballpit.pipeline.kinematics.stage import arm_lowest
+
+    config = KinematicsConfig(arm_radius=0.05, hand_radius=0.02)
+    rng = np.random.default_rng(0)
+    q = rng.uniform(arm.lower, arm.upper, size=(64, 7))
+    poses = robot.panda_model().link_poses(list(ARM_JOINTS), q)
+    line = np.stack([poses[name][:, :3, 3] for name in
+                     ("panda_link3", "panda_link4", "panda_link5", "panda_link6", "panda_link7", "panda_hand")], 1)
+    s = np.linspace(0.0, 1.0, 101)[None, None, :, None]
+    along = line[:, :-1, None] * (1.0 - s) + line[:, 1:, None] * s  # (B, 5, 101, 3)
+    hand = poses["panda_hand"]
+    ends = np.stack([hand[:, :3, 3] + k * 0.1 * hand[:, :3, 1] for k in (1.0, -1.0)], 1)
+    expected = np.minimum(along[..., 2].min(axis=(1, 2)) - 0.05, ends[..., 2].min(axis=1) - 0.02)
+    np.testing.assert_allclose(arm_lowest(arm, q, config), expected, atol=1e-9)
+
+
+def test_a_pour_that_takes_the_arm_down_is_raised_until_it_clears(arm):
+    """A basket held 30 cm above its opening's centre, by the top of its arch: tipped about that
+    point the hand swings down beside it. With `min_arm_height` above the arm's lowest point in
+    the pour, the plan is raised by the shortfall (a `pour_raised` event saying so) and its arm
+    stays at that height, within a few mm (the raised plan's IK differs); with it below the lowest
+    point, the plan is the one planned without it, bit for bit."""
+    from ballpit.pipeline.kinematics.stage import _pour_lowest
+
+    grasp = _grasp_for_hand(_top_hand(CONTAINER + [0.0, 0.0, 0.4], 30.0))
+    off = QUICK.model_copy(update={"min_arm_height": None})
+    plain = plan_pour(grasp, READY, PIT, off, container_position=CONTAINER, arm=arm)
+    assert plain.ok, [e.message for e in plain.events]
+    low = _pour_lowest(arm, plain, off)
+    assert low < 0.15, "the test needs a pour that takes the arm low"
+    target = low + 0.05
+    raised = plan_pour(grasp, READY, PIT, off.model_copy(update={"min_arm_height": target}),
+                       container_position=CONTAINER, arm=arm)
+    assert raised.ok
+    events = [e for e in raised.events if e.kind == "pour_raised"]
+    assert len(events) == 1 and events[0].severity == "info"
+    values = dict(events[0].values)
+    assert values["raise_m"] == pytest.approx(0.05) and values["lowest_m"] == pytest.approx(low)
+    assert _pour_lowest(arm, raised, off) == pytest.approx(values["lowest_after_m"])
+    assert _pour_lowest(arm, raised, off) > target - 0.01
+    up = raised.keyframe("pour").hand_pose.position[2] - plain.keyframe("pour").hand_pose.position[2]
+    assert up == pytest.approx(0.05, abs=1e-3)
+    same = plan_pour(grasp, READY, PIT, off.model_copy(update={"min_arm_height": low - 0.01}),
+                     container_position=CONTAINER, arm=arm)
+    np.testing.assert_array_equal(same.trajectory.positions, plain.trajectory.positions)
+    assert [e.kind for e in same.events] == [e.kind for e in plain.events]
+    # Raised by at most `max_pour_raise`.
+    capped = plan_pour(grasp, READY, PIT, off.model_copy(update={"min_arm_height": target, "max_pour_raise": 0.02}),
+                       container_position=CONTAINER, arm=arm)
+    assert dict(next(e for e in capped.events if e.kind == "pour_raised").values)["raise_m"] == pytest.approx(0.02)

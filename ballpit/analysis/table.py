@@ -39,6 +39,7 @@ Columns, in order:
     grasp_distance_mm, grasp_angle_deg     chosen grasp to the nearest valid handle grasp
     ik_position_error_max_mm, ik_rotation_error_max_deg, manipulability_min   over the plan
     exit_aim_mm                            how far the plan moved the pivot to aim the exit
+    pour_raise_mm                          how far the plan raised the pour to keep the arm clear of the pit (`pour_raised`)
                                            point (`kinematics.exit_aim`; 0: not moved)
     pinch_turn_deg                         the turn about the approach axis the plan expected
                                            the closing fingers to give the container
@@ -201,7 +202,7 @@ def _event_value(found: Found, kind: str, name: str, missing: float = float("nan
 
 
 def _planned_value(found: Found, kind: str, name: str) -> float:
-    """Value `name` of the plan's last event of `kind` (`exit_aim`, `pinch_turn`): 0 when the
+    """Value `name` of the plan's last event of `kind` (`exit_aim`, `pinch_turn`, `pour_raised`): 0 when the
     plan has none (it did not aim, or planned the container rigid), NaN for a log without a plan."""
     if topics.KINEMATICS_DIAGNOSTICS not in found:
         return float("nan")
@@ -296,6 +297,7 @@ def _measure_columns(found: Found, s: EpisodeSignals) -> dict[str, Any]:
         "ik_rotation_error_max_deg": _reduce(diagnostics("rotation_error_deg"), np.max),
         "manipulability_min": _reduce(diagnostics("manipulability"), np.min),
         "exit_aim_mm": _planned_value(found, ev.EXIT_AIM, "shift_m") * 1000.0,
+        "pour_raise_mm": _planned_value(found, ev.POUR_RAISED, "raise_m") * 1000.0,
         "pinch_turn_deg": _planned_value(found, ev.PINCH_TURN, "turn_deg"),
         "held_turn_deg": _event_value(found, ev.HELD_TURN, "turn_deg"),
     }

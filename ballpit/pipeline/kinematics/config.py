@@ -138,6 +138,25 @@ class KinematicsConfig(Section):
     pinch_depth: float = Field(0.02, gt=0.0, le=0.1)
     pinch_min_points: int = Field(20, ge=3, le=100000)
     pinch_min_elongation: float = Field(2.0, ge=1.0, le=100.0)
+    # The arm over the pit: tipping a container about its opening swings the hand around that
+    # point, and a container held high above its opening (a big basket by its arch's top) takes
+    # the wrist down with it, into the ball pit's walls or the floor (measured on real-size
+    # baskets grasped at the arch's top: the arm 0.2 rad off its command, the joints at their
+    # torque limits, panda_link5 and link6 pressed on the pit and the floor). With
+    # `min_arm_height` set, a plan whose arm comes lower than that during the pour and back
+    # (`arm_lowest`: the joint axes' line from joint 3 to the hand less `arm_radius`, and the
+    # hand's two ends less `hand_radius`; world z, m) is planned again with the pour raised by
+    # the shortfall (`pour_height`, by at most `max_pour_raise`), kept when it plans without
+    # errors; a "pour_raised" info event says by how much. None: the pour height as given.
+    # 0.12 (the pit's walls) is the default since session 30, by its pre-registered test on fresh
+    # runs (what-ifs from kinematics, paired): real-size baskets at eval seed 2075 94 -> 95 / 100
+    # (1 fixed, 0 broken; arm strikes on the pit 7 -> 0, 10 plans raised), compact baskets at 2076
+    # 100 -> 100 (strikes 3 -> 0), real-size mugs and bowls of 2073 unchanged (200 episodes); dev:
+    # real-size baskets at 2072 0 / 0, at 2073 86 -> 90 (5 / 1).
+    min_arm_height: float | None = Field(0.12, ge=-1.0, le=1.5)
+    max_pour_raise: float = Field(0.25, ge=0.0, le=1.0)
+    arm_radius: float = Field(0.08, ge=0.0, le=0.3)
+    hand_radius: float = Field(0.03, ge=0.0, le=0.3)
     # Equivalent variants tried, in turn, when the pour as given does not plan without errors.
     try_turned_grasp: bool = True  # the grasp turned 180 deg about its approach axis
     try_reversed_pour: bool = True  # the pour axis negated

@@ -425,7 +425,7 @@ def plan_pour(
     for variant in variants:
         plan = assemble(variant, until_error=True)
         if plan is not None and plan.ok:
-            return plan
+            return _clear_of_the_pit(arm, plan, variant, assemble)
     # None without errors: the one with the fewest, each planned to its end (IK keeps its best effort).
     for variant in variants:
         plan = assemble(variant, until_error=False)
@@ -433,6 +433,54 @@ def plan_pour(
         best = best if best is not None and _errors(best) <= _errors(plan) else plan
     assert best is not None  # pour_variants gives at least the pour as given
     return best
+
+
+def arm_lowest(arm: PandaArm, joints: np.ndarray, config: KinematicsConfig) -> np.ndarray:
+    """(B,) the lowest point (world z, m) of the arm at each of (B, 7) joint vectors: the line
+    through the joint axes' origins from joint 3 to the hand less `arm_radius`, and the hand's two
+    ends (10 cm either side of its origin along the closing direction) less `hand_radius`. A
+    coarse stand-in for the links' meshes, for `min_arm_height`."""
+    hand, _, origins = arm.chain.frames(np.asarray(joints, dtype=np.float64).reshape(-1, arm.dof))
+    line = np.concatenate([origins[:, 2:], hand[:, None, :3, 3]], axis=1)  # (B, 6, 3)
+    s = np.linspace(0.0, 1.0, 5)[None, None, :]
+    z = line[:, :-1, 2, None] * (1.0 - s) + line[:, 1:, 2, None] * s  # (B, 5, 5): along each link
+    ends = hand[:, 2, 3, None] + np.array([0.1, -0.1])[None, :] * hand[:, 2, 1, None]
+    return np.minimum(z.min(axis=(1, 2)) - config.arm_radius, ends.min(axis=1) - config.hand_radius)
+
+
+def _pour_lowest(arm: PandaArm, plan: KinematicsPlan, config: KinematicsConfig) -> float:
+    """The arm's lowest point (`arm_lowest`) from the pour's start to the return's; +inf for a
+    plan without a pour."""
+    pouring = np.zeros(len(plan.states), dtype=bool)
+    if "pour" in plan.states:
+        end = plan.states.index("return") if "return" in plan.states else len(plan.states)
+        pouring[plan.states.index("pour"):end] = True
+    if not pouring.any():
+        return math.inf
+    return float(arm_lowest(arm, plan.arm_positions[pouring], config).min())
+
+
+def _clear_of_the_pit(arm: PandaArm, plan: KinematicsPlan, variant, assemble) -> KinematicsPlan:
+    """`plan` (of `variant`, without errors) as it is, or with `min_arm_height` set and the arm
+    lower than that in the pour, planned again with the pour raised by the shortfall (at most
+    `max_pour_raise`) when that plans without errors too (with a "pour_raised" event)."""
+    config = variant.config
+    if config.min_arm_height is None:
+        return plan
+    lowest = _pour_lowest(arm, plan, config)
+    short = config.min_arm_height - lowest
+    if short <= 0.0 or config.max_pour_raise <= 0.0:
+        return plan
+    lift = min(short, config.max_pour_raise)
+    raised = assemble(replace(variant, config=config.model_copy(update={"pour_height": config.pour_height + lift})),
+                      until_error=True)
+    if raised is None or not raised.ok:
+        return plan
+    now = _pour_lowest(arm, raised, config)
+    raised.events.insert(0, Event(kinds.POUR_RAISED, f"pour raised {lift * 1000:.0f} mm: the arm came down to "
+                                  f"{lowest:.3f} m in it (now {now:.3f} m, min_arm_height {config.min_arm_height:g} m)",
+                                  "info", (("raise_m", lift), ("lowest_m", lowest), ("lowest_after_m", now))))
+    return raised
 
 
 def _reaches_from_home(arm: PandaArm, variant) -> bool:
