@@ -39,8 +39,9 @@ Columns, in order:
     grasp_distance_mm, grasp_angle_deg     chosen grasp to the nearest valid handle grasp
     ik_position_error_max_mm, ik_rotation_error_max_deg, manipulability_min   over the plan
     exit_aim_mm                            how far the plan moved the pivot to aim the exit
-    pour_raise_mm                          how far the plan raised the pour to keep the arm clear of the pit (`pour_raised`)
                                            point (`kinematics.exit_aim`; 0: not moved)
+    pour_raise_mm                          how far the plan raised the pour to keep the arm
+                                           clear of the pit (`kinematics.min_arm_height`; 0: not)
     pinch_turn_deg                         the turn about the approach axis the plan expected
                                            the closing fingers to give the container
                                            (`kinematics.pinch_turn`; 0: planned rigid)

@@ -382,7 +382,9 @@ def plan_pour(
     Variants whose pre-grasp IK converges straight from the home joints go first
     (`_reaches_from_home`): a first reach that needs the random restarts ends in a far, twisted
     posture, and the joint-space move there sweeps the hand well below the pre-grasp pose, into
-    the container. Never raises for an unreachable pose: the plan with the fewest errors is
+    the container. The first plan without errors is planned once more with the pour raised
+    when its arm comes below `config.min_arm_height` in the pour (`_clear_of_the_pit`; a
+    "pour_raised" info event). Never raises for an unreachable pose: the plan with the fewest errors is
     still complete and executable (IK keeps its best effort), and each failure is an
     "ik_not_converged" error event.
     """
