@@ -164,10 +164,16 @@ DOOMED = eval_specs("basket", 1, seed=5)[0]
 
 def _record_unless_doomed(spec, config, resources, path):
     """`record_episode`, but the worker recording DOOMED dies the way the kernel's OOM killer
-    kills one (SIGKILL: no clean-up, no exception), leaving a cut-short log behind."""
+    kills one (SIGKILL: no clean-up, no exception), leaving a cut-short log behind, once the
+    episode recorded beside it (SPECS[0]) has begun its log: that one is then cut short too (on a
+    loaded machine CI caught the re-run refusing the log it had left)."""
     if spec.episode_id == DOOMED.episode_id:
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_bytes(b"\x89MCAP0\r\n")
+        beside = path.with_name(f"{SPECS[0].episode_id}.mcap")
+        deadline = time.monotonic() + 120.0
+        while not beside.exists() and time.monotonic() < deadline:
+            time.sleep(0.01)
         os.kill(os.getpid(), signal.SIGKILL)
     return record_episode(spec, config, resources, path)
 
@@ -186,6 +192,8 @@ def test_a_worker_that_dies_loses_only_its_episode_and_the_run_goes_on(tmp_path,
     assert sorted(pd.read_parquet(out / "index.parquet")["episode_id"]) == sorted(s.episode_id for s in SPECS)
     assert_same_logs(serial, out)
     assert not finished(episode_path(out, DOOMED))
+    # what the episode in flight beside it had written is kept beside its new log
+    assert list((out / "episodes").glob(f"{SPECS[0].episode_id}.broken-0.*"))
     resumed = record_run(out, config, specs, progress=False, executor=ProcessExecutor(2))
     assert list(resumed["episode_id"]) == [s.episode_id for s in specs] and finished(episode_path(out, DOOMED))
     assert_same_logs(serial, out)

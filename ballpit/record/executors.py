@@ -25,6 +25,7 @@ from typing import TYPE_CHECKING, Protocol
 from ballpit import allocator
 from ballpit.config import Config
 from ballpit.errors import UserError, first_line
+from ballpit.record.aside import set_aside
 from ballpit.record.quiet import import_pybullet_quietly
 
 if TYPE_CHECKING:  # the runner and the resources import torch and the models: only where episodes run
@@ -125,7 +126,8 @@ class ProcessExecutor:
 
     A worker that dies (killed for memory, a crash in native code) loses only the episode it
     was recording: the pool is started again, the episodes that were in flight are recorded
-    again one at a time, each alone in a fresh worker, to tell which one it was, and the run
+    again one at a time, each alone in a fresh worker, to tell which one it was (what one had
+    written already is set aside first, as a resumed run does with a cut log), and the run
     goes on; at its end `WorkerDied` names the episodes whose worker died even alone. Workers
     that die alone on two episodes before any is recorded (they cannot start) stop the run."""
 
@@ -137,6 +139,8 @@ class ProcessExecutor:
         while queue or suspects:
             alone = bool(suspects)
             batch = [suspects.pop(0)] if alone else queue
+            if alone and batch[0][1].exists():  # what it wrote before the pool broke: kept, not in the way
+                set_aside(batch[0][1])
             finished: list[Job] = []
             for item in self._pool(config, batch, task, 1 if alone else self.workers):
                 if isinstance(item, list):  # the pool broke: these were in flight
