@@ -22,6 +22,7 @@ from pydantic import BaseModel, Field, ValidationError, model_validator
 from ballpit.configbase import RECORDED_BEFORE, Section, as_recorded  # noqa: F401 (re-exported: replay's entry points)
 from ballpit.errors import ConfigError
 from ballpit.pipeline.grasping.config import GraspingConfig
+from ballpit.pipeline.held.config import HeldConfig
 from ballpit.pipeline.kinematics.config import KinematicsConfig
 from ballpit.pipeline.perception.config import PerceptionConfig
 from ballpit.record.config import CamerasConfig, DemonstrationConfig, EpisodeConfig, WorldConfig
@@ -34,6 +35,7 @@ class Config(Section):
     perception: PerceptionConfig = Field(default_factory=PerceptionConfig)
     grasping: GraspingConfig = Field(default_factory=GraspingConfig)
     kinematics: KinematicsConfig = Field(default_factory=KinematicsConfig)
+    held: HeldConfig = Field(default_factory=HeldConfig)
     demo: DemonstrationConfig = Field(default_factory=DemonstrationConfig)
 
     @model_validator(mode="before")

@@ -30,7 +30,7 @@ COLUMNS = [
     "mask_iou", "cloud_precision", "cloud_coverage", "grasp_energy", "grasp_feasible", "grasp_feasible_candidates",
     "grasp_seat_mm", "grasp_align_deg", "grasp_pinch_slope_deg", "grasp_distance_mm", "grasp_angle_deg", "ik_position_error_max_mm", "ik_rotation_error_max_deg",
     "manipulability_min", "exit_aim_mm", "pour_raise_mm", "pinch_turn_deg", "held_turn_deg",
-    "contact_events", "exit_outside_pit_mm", "balls_bounced_out", "pour_miss", "events", "final_ball_positions",
+    "second_look_used", "second_look_turn_deg", "second_look_fitness", "contact_events", "exit_outside_pit_mm", "balls_bounced_out", "pour_miss", "events", "final_ball_positions",
     "code_version", "code_revision", "code_dirty", "weights_sha256", "world_sha256", "source_episode", "reused_stages", "path",
 ]
 

@@ -312,7 +312,12 @@ def test_messages_name_what_was_typed(cli, recorded, tmp_path):
 
     assert stage_overrides("grasping", ["seat.max_surface_z=0.01", "seat.surface_z=0.005"]) == [
         "grasping.seat.max_surface_z=0.01", "grasping.seat.surface_z=0.005"]
-    assert all(s.section == name for name, s in STAGES.items())  # what stage_overrides takes for each stage's section
+    from ballpit.stages.names import SECTIONS
+
+    assert all(s.section == SECTIONS[name] for name, s in STAGES.items())  # what stage_overrides takes for each stage's section
+    assert stage_overrides("repour", ["pour_angle_deg=100"]) == ["kinematics.pour_angle_deg=100"]
+    refused(cli("replay", "rerun", "repour", log, "held.min_fitness=0.5", "--out", tmp_path / "x.mcap"),
+            "a repour re-run changes only kinematics.* settings; held.* is the episode's")
     refused(cli("replay", "info", recorded), "is a directory: give an episode log")
     refused(cli("analysis", "report", log, "--out", tmp_path / "r"), "is a file, not a run directory")
     refused(cli("analysis", "report", recorded), "Missing option '--out'")

@@ -16,7 +16,7 @@ from ballpit.log.writer import EpisodeWriter
 from ballpit.pipeline.grasping.stage import demo_targets
 from ballpit.record.run import eval_specs, record_run
 from ballpit.stages.call import call_stage, recorded_scalars, recorded_world_inputs
-from ballpit.stages.table import KINEMATICS, PIPELINE, STAGES, MissingInput, stage_for
+from ballpit.stages.table import KINEMATICS, PIPELINE, SECOND_LOOK, STAGES, MissingInput, stage_for
 
 from conftest import make_card, tiny_resources
 
@@ -42,7 +42,7 @@ def test_the_grasping_stage_is_the_oracle_when_configured():
     assert stage_for("grasping", Config()) is STAGES["grasping"]
     oracle = stage_for("grasping", Config().override(["episode.grasp=ground_truth"]))
     assert oracle is not STAGES["grasping"] and oracle.name == "grasping"
-    assert tuple(STAGES) == PIPELINE
+    assert tuple(STAGES) == (*PIPELINE, *SECOND_LOOK)
 
 
 def _log(tmp_path, name: str) -> EpisodeWriter:

@@ -48,6 +48,11 @@ Columns, in order:
     held_turn_deg                          the container's turn in the hand about the approach
                                            axis between the grasp and the pour, as the recorder
                                            measured it (NaN: no pour, or logged before it)
+    second_look_used                       with `held.enabled`: 1 when the pour re-planned for
+                                           the second look's measure was followed, 0 when the
+                                           first plan went on (the event says why; NaN: no look)
+    second_look_turn_deg, second_look_fitness   the turn in the hand it measured, and its
+                                           registration's fitness (NaN: not used)
     contact_events                         unexpected contacts (touched or displaced the container)
     exit_outside_pit_mm, balls_bounced_out where the balls that left the container in the pour
                                            left it: the farthest beside the pit's footprint (mm;
@@ -301,6 +306,9 @@ def _measure_columns(found: Found, s: EpisodeSignals) -> dict[str, Any]:
         "pour_raise_mm": _planned_value(found, ev.POUR_RAISED, "raise_m") * 1000.0,
         "pinch_turn_deg": _planned_value(found, ev.PINCH_TURN, "turn_deg"),
         "held_turn_deg": _event_value(found, ev.HELD_TURN, "turn_deg"),
+        "second_look_used": _event_value(found, ev.SECOND_LOOK, "used"),
+        "second_look_turn_deg": _event_value(found, ev.SECOND_LOOK, "turn_deg"),
+        "second_look_fitness": _event_value(found, ev.SECOND_LOOK, "fitness"),
     }
 
 

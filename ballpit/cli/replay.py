@@ -163,15 +163,15 @@ def replay_view(
 
 
 def _check_stage(stage: str) -> None:
-    from ballpit.stages.names import PIPELINE
+    from ballpit.stages.names import PIPELINE, SECOND_LOOK
 
-    if stage not in PIPELINE:
-        raise UserError(f"unknown stage {stage!r}: one of {', '.join(PIPELINE)}")
+    if stage not in (*PIPELINE, *SECOND_LOOK):
+        raise UserError(f"unknown stage {stage!r}: one of {', '.join((*PIPELINE, *SECOND_LOOK))}")
 
 
 @app.command("rerun")
 def replay_rerun(
-    stage: Annotated[str, typer.Argument(help="perception, grasping or kinematics.")],
+    stage: Annotated[str, typer.Argument(help="perception, grasping or kinematics; held or repour (the second look).")],
     source: Annotated[Path, typer.Argument(help="An episode log, or a run directory (with --failed or --all).")],
     overrides: Overrides = None,
     out: Annotated[Path | None, typer.Option("--out", help="Derived log (one episode, must not exist) or directory (a run).")] = None,

@@ -13,6 +13,7 @@ POUR_VARIANT = "pour_variant"
 EXIT_AIM = "exit_aim"  # the pivot moved along the pour axis to put the exit point over the pit
 PINCH_TURN = "pinch_turn"  # the pour planned for the container turned by the closing fingers (turn_deg, shift_m)
 POUR_RAISED = "pour_raised"  # the pour planned higher to keep the arm clear of the pit and floor (raise_m, lowest_m)
+HELD_MEASURED = "held_measured"  # the pour re-planned for the held container as the second look measured it (turn_deg, shift_m)
 PLANNED = frozenset({IK_NOT_CONVERGED, JOINT_LIMIT, SINGULARITY, POUR_VARIANT, EXIT_AIM, PINCH_TURN, POUR_RAISED})
 
 # perception
@@ -27,6 +28,7 @@ GRASP_LOST = "grasp_lost"  # the container left the hand after the lift
 BALL_LEFT_CONTAINER = "ball_left_container"  # a ball left the container (state tells when; x, y, z and outside_pit_m where)
 BALL_IN_PIT = "ball_in_pit"
 BALL_LEFT_PIT = "ball_left_pit"  # a ball that had landed in the ball pit bounced or rolled off its footprint (ball_in_pit again if it comes back)
+SECOND_LOOK = "second_look"  # what the second look did: the pour re-planned and used, or why not (info or warning)
 HELD_TURN = "held_turn"  # how far the container had turned in the hand between the closing and the pour (info; turn_deg about the approach axis)
 POUR_TILT = "pour_tilt"  # how far the container tipped in the pour (info; short of the plan: it turned in the hand)
 TRACKING_ERROR = "tracking_error"  # measured joints far from the commanded ones

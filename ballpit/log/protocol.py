@@ -25,8 +25,9 @@ class EpisodeSource(Protocol):
         """The last value on `topic`, or `default` when it has none."""
         ...
 
-    def camera_frames(self) -> list[t.CameraFrame]:
-        """Each camera's capture, reassembled from its image, calibration and /tf topics."""
+    def camera_frames(self, look: str = "camera") -> list[t.CameraFrame]:
+        """Each camera's capture in `look` ("camera", or "held": the second look), reassembled
+        from its image, calibration and /tf topics."""
         ...
 
 
@@ -35,7 +36,7 @@ class EpisodeLog(EpisodeSource, Protocol):
 
     def write(self, topic: str, value: Any, stamp: float | None = None) -> None: ...
 
-    def camera_frame(self, frame: t.CameraFrame) -> None: ...
+    def camera_frame(self, frame: t.CameraFrame, look: str = ...) -> None: ...
 
     def joint_sample(self, topic: str, names: list[str], stamp: float, positions: np.ndarray | Sequence[float],
                      velocities: np.ndarray | Sequence[float] | None = None,

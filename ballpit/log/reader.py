@@ -273,11 +273,14 @@ class EpisodeReader:
         found = self.values(topic)
         return found[-1] if found else default
 
-    def camera_frames(self) -> list[t.CameraFrame]:
-        """The captures, reassembled from their rgb, depth, calibration, extrinsics and gt mask."""
+    def camera_frames(self, look: str = "camera") -> list[t.CameraFrame]:
+        """The captures of `look` (`topics.LOOKS`: "camera", the first look; "held", the second),
+        reassembled from their rgb, depth, calibration, extrinsics and gt mask."""
         parts: dict[tuple[str, int], dict[str, Any]] = {}
-        names = [n.split("/")[2] for n in self.topic_names() if topics.spec_for(n).pattern == "/camera/{name}/rgb"]
-        wanted = {f(n) for n in names for f in (topics.camera_rgb, topics.camera_depth, topics.camera_calibration, topics.camera_gt_mask)}
+        names = [n.split("/")[2] for n in self.topic_names() if topics.spec_for(n).pattern == f"/{look}/{{name}}/rgb"]
+        wanted = {f(n, look) for n in names for f in (topics.camera_rgb, topics.camera_depth, topics.camera_calibration)}
+        if look == "camera":
+            wanted |= {topics.camera_gt_mask(n) for n in names}
         extrinsics: dict[tuple[str, int], t.Pose] = {}
         for m in self.messages(wanted | {topics.TF}):
             if m.topic == topics.TF:

@@ -36,6 +36,18 @@ TOPICS: tuple[Topic, ...] = (
     Topic("/perception/sample", t.PointCloud, "the fixed-size sample of the merged cloud handed to grasping"),
     Topic("/perception/outliers", t.Tensor, "per camera: mask points, outliers removed, points cropped, kept, crop box"),
     Topic("/perception/quality", t.Tensor, "against the ground truth: mask_iou (per camera), cloud_precision, cloud_coverage"),
+    Topic("/held/{name}/rgb", t.Image, "the second look (`held.enabled`): a camera's RGB image once the container is lifted"),
+    Topic("/held/{name}/depth", t.Image, "the second look: metric depth in metres (32FC1, NaN where nothing was hit)"),
+    Topic("/held/{name}/calibration", t.CameraIntrinsics, "the second look: pinhole intrinsics"),
+    Topic("/held/cloud", t.PointCloud, "the second look's points of the held container: depth above the floor, near the hand, off the robot's own surface (world frame)"),
+    Topic("/held/motion", t.Pose, "the held container's motion since the first look as the second look measured it (a world transform; the rigid carry with the hand where not trusted)"),
+    Topic("/held/hand", t.Pose, "world_from_hand (panda_hand) at the second look, by the measured joints"),
+    Topic("/held/closed_hand", t.Pose, "world_from_hand (panda_hand) when the fingers had closed, by the measured joints"),
+    Topic("/held/estimate", t.Tensor, "the second look's registration: ok (1: trusted), fitness, rmse_m, points; turn_deg and moved_m: the container's move in the hand beyond the rigid carry (its turn about the approach axis, its centre's distance from the rigid carry's)"),
+    Topic("/repour/plan", t.JointTrajectory, "the pour re-planned for the held container as the second look measured it"),
+    Topic("/repour/keyframes", t.PoseSet, "Cartesian keyframes of the re-planned pour"),
+    Topic("/repour/diagnostics", t.Tensor, "per re-planned sample: IK position_error_mm, rotation_error_deg, manipulability"),
+    Topic("/repour/events", t.Event, "the re-planned pour's own events (IK not converged, pour variant, ...)"),
     Topic("/grasp/query_points", t.PointCloud, "query points in the gripper frame"),
     Topic("/grasp/candidates", t.PoseSet, "each grasp candidate's result (world_from_grasp: its best feasible pose, else its last) with its energy, iteration, open-gripper verdict, the choice rules' verdict (`choice_ok`, with a rule set), the chosen mark, and for the chosen one its seat (`seat_advance`) and its turn into line with what its pads pinch (`align_turn`, rad) with that part's slope from level (`align_slope`, rad; NaN: nothing with a direction between the pads)"),
     Topic("/grasp/initial_candidates", t.PoseSet, "the candidates' random initial poses"),
@@ -65,6 +77,15 @@ PERCEPTION_CLOUD = "/perception/cloud"
 PERCEPTION_QUALITY = "/perception/quality"
 PERCEPTION_SAMPLE = "/perception/sample"
 PERCEPTION_OUTLIERS = "/perception/outliers"
+HELD_CLOUD = "/held/cloud"
+HELD_MOTION = "/held/motion"
+HELD_HAND = "/held/hand"
+HELD_CLOSED_HAND = "/held/closed_hand"
+HELD_ESTIMATE = "/held/estimate"
+REPOUR_PLAN = "/repour/plan"
+REPOUR_KEYFRAMES = "/repour/keyframes"
+REPOUR_DIAGNOSTICS = "/repour/diagnostics"
+REPOUR_EVENTS = "/repour/events"
 GRASP_QUERY_POINTS = "/grasp/query_points"
 GRASP_CANDIDATES = "/grasp/candidates"
 GRASP_INITIAL_CANDIDATES = "/grasp/initial_candidates"
@@ -88,16 +109,21 @@ FINAL_STATE = "/episode/final_state"
 OUTCOME = "/episode/outcome"
 
 
-def camera_rgb(camera: str) -> str:
-    return f"/camera/{camera}/rgb"
+# A look is one capture of every camera: "camera", the first (before the stages run), and
+# "held", the second look once the container is lifted (`held.enabled`).
+LOOKS = ("camera", "held")
 
 
-def camera_depth(camera: str) -> str:
-    return f"/camera/{camera}/depth"
+def camera_rgb(camera: str, look: str = "camera") -> str:
+    return f"/{look}/{camera}/rgb"
 
 
-def camera_calibration(camera: str) -> str:
-    return f"/camera/{camera}/calibration"
+def camera_depth(camera: str, look: str = "camera") -> str:
+    return f"/{look}/{camera}/depth"
+
+
+def camera_calibration(camera: str, look: str = "camera") -> str:
+    return f"/{look}/{camera}/calibration"
 
 
 def camera_gt_mask(camera: str) -> str:

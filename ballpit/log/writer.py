@@ -91,7 +91,7 @@ class EpisodeWriter:
         self._joint_blocks: dict[str, _JointBlock] = {}
         self._joint_block_size = joint_block_size
         self._last: dict[str, Any] = {}
-        self._frames: dict[str, t.CameraFrame] = {}
+        self._frames: dict[str, dict[str, t.CameraFrame]] = {}  # look -> camera -> its last capture
         self.bytes_payload = 0
         self._mcap: Writer | None = None
         # A chunk is closed once a message's log time is this far past the first of the chunk.
@@ -158,18 +158,19 @@ class EpisodeWriter:
         elif self._chunk_interval_ns is not None and ns - self._chunk_start_ns >= self._chunk_interval_ns:
             self._close_chunk()
 
-    def camera_frame(self, frame: t.CameraFrame) -> None:
-        """Log a capture as its rgb, depth, calibration, extrinsics (on /tf) and gt mask."""
-        self._frames[frame.name] = frame
+    def camera_frame(self, frame: t.CameraFrame, look: str = "camera") -> None:
+        """Log a capture as its rgb, depth, calibration, extrinsics (on /tf) and gt mask; `look`
+        "held" logs the second look's on its own topics (`topics.LOOKS`), without the gt mask."""
+        self._frames.setdefault(look, {})[frame.name] = frame
         if self._mcap is None:
             return
         name, s = frame.name, frame.stamp
         optical = topics.camera_frame_id(name)
-        self.write(topics.camera_rgb(name), t.Image(optical, frame.rgb, s))
-        self.write(topics.camera_depth(name), t.Image(optical, np.asarray(frame.depth, np.float32), s))
-        self.write(topics.camera_calibration(name), frame.intrinsics, s)
+        self.write(topics.camera_rgb(name, look), t.Image(optical, frame.rgb, s))
+        self.write(topics.camera_depth(name, look), t.Image(optical, np.asarray(frame.depth, np.float32), s))
+        self.write(topics.camera_calibration(name, look), frame.intrinsics, s)
         self.write(topics.TF, t.Transforms([optical], [frame.extrinsics], s))
-        if frame.gt_mask is not None:
+        if frame.gt_mask is not None and look == "camera":
             self.write(topics.camera_gt_mask(name), t.Mask(name, frame.gt_mask, ground_truth=True, stamp=s))
 
     def joint_sample(
@@ -262,9 +263,9 @@ class EpisodeWriter:
         """The last value written on `topic` (the object itself), or `default`."""
         return self._last.get(topic, default)
 
-    def camera_frames(self) -> list[t.CameraFrame]:
-        """The last capture of each camera, in the order the cameras were first logged."""
-        return list(self._frames.values())
+    def camera_frames(self, look: str = "camera") -> list[t.CameraFrame]:
+        """The last capture of each camera in `look`, in the order the cameras were first logged."""
+        return list(self._frames.get(look, {}).values())
 
     def close(self) -> None:
         if self._closed:

@@ -16,7 +16,7 @@ import json
 import time
 import traceback
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -171,10 +171,15 @@ class _Episode:
         gt.stamp = self.world.time
         return gt
 
-    def call(self, name: StageName) -> StageRun:
-        """Run pipeline stage `name` on what the log holds so far (`ballpit.stages.call`)."""
+    def call(self, name: StageName, world_inputs: dict[str, Any] | None = None) -> StageRun:
+        """Run pipeline stage `name` on what the log holds so far (`ballpit.stages.call`);
+        `world_inputs`: the values the simulator gives it beyond the container's body and the
+        joints now."""
         stage = stage_for(name, self.config)
-        world = {"target_body_id": self.world.container_body, "initial_joints": self.world.joint_state().positions[:7]}
+        world = {"target_body_id": self.world.container_body, "initial_joints": self.world.joint_state().positions[:7],
+                 **(world_inputs or {})}
+        if name == "kinematics":
+            self.initial_joints = world["initial_joints"]
         run = call_stage(self.log, stage, self.config, self.res, world, stamp=self.now(),
                          function=self.replacements.get(name))
         self.stage_times[name] = run.record.wall_time_s
@@ -223,11 +228,29 @@ class _Episode:
         # time, as the world counts it), made ready for the simulator at once.
         first, chunk, names = w.step_count, _COMMAND_CHUNK_S * cfg.world.time_step_hz, list(JOINTS)
         commands, prepared = self._commands(plan, first, chunk, start)
+        chunk_at = 0  # the step (counted from `first`) the commands in hand start at
+        # The second look (`held.enabled`) at the end of the lift, once the fingers have closed.
+        relook, closed_joints = cfg.held.enabled and SECOND_LOOK_AT in plan.states, None
         while w.time < end - 1e-9:
-            i = k % chunk
-            if i == 0 and k:
+            i = k - chunk_at
+            if i == chunk:
                 commands, prepared = self._commands(plan, first + k, chunk, start)
+                chunk_at, i = k, 0
             command, sample_state = commands.positions[i], commands.states[i]
+            if sample_state != state and state == "close":
+                closed_joints = w.joint_state().positions
+            if sample_state != state and relook and sample_state == SECOND_LOOK_AT:
+                relook = False
+                replanned = self._second_look(plan, start, closed_joints) if closed_joints is not None else None
+                if replanned is not None:
+                    plan = replanned
+                    monitor.planned_held_turn_deg = _planned_held_turn_deg(plan)
+                    monitor.planned_tilt_deg = _planned_tilt_deg(plan)
+                    transitions = {tr.state: tr for tr in plan.transitions}
+                    plan_end = start + plan.duration
+                    commands, prepared = self._commands(plan, first + k, chunk, start)
+                    chunk_at, i = k, 0
+                    command, sample_state = commands.positions[i], commands.states[i]
             if sample_state != state:
                 reason = transitions[sample_state].reason if sample_state in transitions else ""
                 log.write(topics.PLANNER_STATE, t.PlannerTransition(state, sample_state, reason, w.time))
@@ -282,6 +305,35 @@ class _Episode:
             "execution", "ok", "", json.dumps(record_config),
             self.stage_times["execution"], code_version=code_revision()["revision"], stamp=self.now(),
         ))
+
+    def _second_look(self, plan: KinematicsPlan, start: float, closed_joints: np.ndarray) -> KinematicsPlan | None:
+        """At the end of the lift: capture again (the "held" look), measure the held container
+        (the `held` stage), plan the pour again for it (the `repour` stage), and return that plan
+        when it is the executed one up to now (it differs only from the lift on: otherwise the
+        first plan goes on). Logs a `second_look` event saying which, and why."""
+        w, log = self.world, self.log
+        for frame in capture(w, self.config.cameras):
+            log.camera_frame(replace(frame, gt_mask=None), "held")
+        held = self.call("held", {"closed_joints": closed_joints, "joints": w.joint_state().positions})
+        reason = held.reason if held.output is None or not held.ok else ""
+        replanned = None
+        if not reason:
+            repour = self.call("repour", {"initial_joints": self.initial_joints})
+            replanned = None if repour.output is None else repour.output.plan
+            reason = repour.reason if repour.output is None or not repour.ok else _agrees(plan, replanned, w.time - start)
+        if reason:
+            measured = () if held.output is None else (("fitness", held.output.fitness),)
+            log.write(topics.EVENTS, t.Event(ev.SECOND_LOOK, f"second look: the first plan goes on ({reason})",
+                                             "warning", (("used", 0.0), *measured), w.time))
+            return None
+        estimate = held.output
+        log.write(topics.EVENTS, t.Event(ev.SECOND_LOOK, (
+            f"second look: the container had turned {estimate.turn_deg:+.1f} deg in the hand, its centre "
+            f"{estimate.moved_m * 1000:.0f} mm from where a rigid carry puts it (fitness {estimate.fitness:.2f}); "
+            "the pour re-planned for it"),
+            "info", (("used", 1.0), ("turn_deg", estimate.turn_deg), ("moved_m", estimate.moved_m),
+                     ("fitness", estimate.fitness)), w.time))
+        return replanned
 
     def _commands(self, plan: KinematicsPlan, first: int, count: int, start: float) -> tuple[PlanSamples, PreparedCommands]:
         """The plan at the start of the `count` sim steps from step number `first` on (a plan
@@ -384,12 +436,36 @@ class _Settled(_Window):
 
 # The state from which the pour is over: the container is level again over the pit.
 POUR_OVER = "return"
+# The state the second look comes before: the lift has ended, the container hangs in the hand.
+SECOND_LOOK_AT = "move_to_pit"
+
+
+# How far (rad, any joint) the re-planned pour may command the arm from where the executed plan
+# does at the switch: the next sample is the re-planned motion's first (measured: under 1e-5).
+_SWITCH_STEP = 1e-3
+
+
+def _agrees(executed: KinematicsPlan, replanned: KinematicsPlan, until: float) -> str:
+    """"" when `replanned` has every sample of `executed` up to `until` (s from the plans' start)
+    and commands nearly the same there (`_SWITCH_STEP`), else why not."""
+    old, new = executed.trajectory, replanned.trajectory
+    count = int(np.searchsorted(old.times, until, side="right"))
+    if len(new.times) <= count or len(old.times) <= count:
+        return "the re-planned pour is shorter than what was executed"
+    if not (np.array_equal(old.times[:count], new.times[:count])
+            and np.array_equal(old.positions[:count], new.positions[:count])
+            and executed.states[:count] == replanned.states[:count]):
+        return "the re-planned pour differs from what was executed up to the lift (another grasp variant)"
+    step = float(np.max(np.abs(executed.sample(until).positions[:7] - replanned.sample(until).positions[:7])))
+    if step > _SWITCH_STEP:
+        return f"the re-planned pour starts {step:.4f} rad from the executed one"
+    return ""
 
 
 def _planned_held_turn_deg(plan: KinematicsPlan) -> float:
     """The turn in the hand about the approach axis the plan expected the closing fingers to give
     the container (its `pinch_turn` event, deg); 0 for a plan that carries it rigidly."""
-    turns = [dict(e.values)["turn_deg"] for e in plan.events if e.kind == ev.PINCH_TURN]
+    turns = [dict(e.values)["turn_deg"] for e in plan.events if e.kind in (ev.PINCH_TURN, ev.HELD_MEASURED)]
     return float(turns[-1]) if turns else 0.0
 
 

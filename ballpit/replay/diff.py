@@ -79,6 +79,7 @@ def _max_abs(a: np.ndarray, b: np.ndarray) -> float:
         return float("inf")
     if a.size == 0:
         return 0.0
+    a, b = np.atleast_1d(a), np.atleast_1d(b)  # a 0-d array's difference is a scalar, not an array
     diff = np.abs(a.astype(np.float64) - b.astype(np.float64))
     both_nan = np.isnan(a.astype(np.float64)) & np.isnan(b.astype(np.float64))
     diff[both_nan] = 0.0

@@ -10,12 +10,13 @@ from pydantic import BaseModel
 
 from ballpit.config import Config
 from ballpit.errors import ConfigError, UserError
+from ballpit.stages.names import SECTIONS
 
 
 def stage_overrides(stage: str, overrides: list[str]) -> list[str]:
     """Overrides of a stage re-run may omit the stage's section: `iterations=50` means
     `grasping.iterations=50`. Another section's keys are refused: a re-run changes only its stage."""
-    section = stage  # each stage is passed the config section of its name (`stages.table.STAGES`)
+    section = SECTIONS.get(stage, stage)  # the section the stage is passed (`stages.table.STAGES`)
     out = []
     for item in overrides:
         head = item.split("=", 1)[0].strip().split(".")[0]

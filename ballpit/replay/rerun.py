@@ -80,8 +80,8 @@ def copy_inputs(log: EpisodeReader, out: EpisodeWriter, stage: Stage) -> None:
     grasps, which the analysis compares any grasp with), so that `out` stands alone: the stage
     gathers its inputs from it as it did live, and `out` can be re-run itself."""
     if stage.reads_frames:
-        for frame in log.camera_frames():
-            out.camera_frame(frame)
+        for frame in log.camera_frames(stage.reads_frames):
+            out.camera_frame(frame, stage.reads_frames)
     for topic in dict.fromkeys((*stage.input_topics, topics.GRASP_GROUND_TRUTH)):
         value = log.last(topic)
         if value is None and topic in stage.input_topics:

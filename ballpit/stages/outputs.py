@@ -22,7 +22,8 @@ from ballpit.log import types as t
 from ballpit.log.protocol import EpisodeLog, EpisodeSource
 from ballpit.log.reader import EpisodeReader
 from ballpit.pipeline.grasping.stage import GraspResult
-from ballpit.pipeline.kinematics.stage import KinematicsPlan
+from ballpit.pipeline.held.stage import HeldEstimate
+from ballpit.pipeline.kinematics.stage import HeldPlan, KinematicsPlan
 from ballpit.pipeline.perception.crop import OutlierStats
 from ballpit.pipeline.perception.stage import PerceptionResult
 
@@ -104,15 +105,42 @@ def _restamp_set(poses: t.PoseSet, stamp: float) -> t.PoseSet:
 def log_kinematics(log: EpisodeLog, plan: KinematicsPlan, stamp: float) -> None:
     """The plan, its keyframes and diagnostics. The plan starts at `stamp`: its times are shifted
     by it, so every logged time is sim time."""
-    start = stamp
+    _log_plan(log, plan, stamp, (topics.KINEMATICS_PLAN, topics.KINEMATICS_KEYFRAMES, topics.KINEMATICS_DIAGNOSTICS,
+                                 topics.EVENTS))
+
+
+def log_repour(log: EpisodeLog, held: HeldPlan, stamp: float) -> None:
+    """The re-planned pour as `log_kinematics` logs a plan, on the /repour topics; its times
+    count from the first plan's start (`HeldPlan.start`), its events stamped so too."""
+    _log_plan(log, held.plan, held.start, (topics.REPOUR_PLAN, topics.REPOUR_KEYFRAMES, topics.REPOUR_DIAGNOSTICS,
+                                           topics.REPOUR_EVENTS), stamp)
+
+
+def log_held(log: EpisodeLog, estimate: HeldEstimate, stamp: float) -> None:
+    """The second look's points of the held container, and its measured motion with what says
+    how far to trust it (`/held/estimate`)."""
+    log.write(topics.HELD_CLOUD, estimate.cloud)
+    log.write(topics.HELD_MOTION, t.Pose.from_matrix(estimate.motion), stamp)
+    log.write(topics.HELD_HAND, t.Pose.from_matrix(estimate.hand), stamp)
+    log.write(topics.HELD_CLOSED_HAND, t.Pose.from_matrix(estimate.closed_hand), stamp)
+    for name, value in (("ok", float(estimate.ok)), ("fitness", estimate.fitness), ("rmse_m", estimate.rmse),
+                        ("points", float(estimate.points)), ("turn_deg", estimate.turn_deg),
+                        ("moved_m", estimate.moved_m)):
+        log.write(topics.HELD_ESTIMATE, t.Tensor(name, np.asarray(value, dtype=np.float64), stamp))
+
+
+def _log_plan(log: EpisodeLog, plan: KinematicsPlan, start: float, names: tuple[str, str, str, str],
+              stamp: float | None = None) -> None:
+    plan_topic, keyframes_topic, diagnostics_topic, events_topic = names
+    stamp = start if stamp is None else stamp
     traj = plan.trajectory
     log.write(
-        topics.KINEMATICS_PLAN,
+        plan_topic,
         t.JointTrajectory("planned", traj.names, traj.times + start, traj.positions, traj.velocities, None, stamp),
     )
     keyframes = plan.keyframes
     log.write(
-        topics.KINEMATICS_KEYFRAMES,
+        keyframes_topic,
         t.PoseSet(
             "keyframes",
             np.array([k.hand_pose.position for k in keyframes]).reshape(-1, 3),
@@ -127,9 +155,9 @@ def log_kinematics(log: EpisodeLog, plan: KinematicsPlan, stamp: float) -> None:
         ),
     )
     for name in ("position_error_mm", "rotation_error_deg", "manipulability"):
-        log.write(topics.KINEMATICS_DIAGNOSTICS, t.Tensor(name, np.asarray(getattr(plan, name)), stamp))
+        log.write(diagnostics_topic, t.Tensor(name, np.asarray(getattr(plan, name)), stamp))
     for event in plan.events:
-        log.write(topics.EVENTS, t.Event(event.kind, event.message, event.severity, event.values, event.stamp + start))
+        log.write(events_topic, t.Event(event.kind, event.message, event.severity, event.values, event.stamp + start))
 
 
 def read_grasp(log: EpisodeSource) -> GraspResult | None:

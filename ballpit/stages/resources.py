@@ -24,8 +24,9 @@ from ballpit.pipeline.grasping.config import GraspingConfig
 from ballpit.pipeline.grasping.model import LNDF, load_model
 from ballpit.pipeline.grasping.query_points import query_points_from_config, rerank_query_points
 from ballpit.pipeline.grasping.stage import GraspDemo, demo_targets
+from ballpit.pipeline.held.stage import robot_surface_points
 from ballpit.pipeline.perception.config import PerceptionConfig
-from ballpit.pipeline.robot import PandaArm
+from ballpit.pipeline.robot import PandaArm, RobotModel, panda_model
 from ballpit.stages.preflight import DEFAULT_WEIGHTS, demos_path, weights_path
 
 if TYPE_CHECKING:  # transformers takes 7 s to import: only the grounded_sam backend loads it
@@ -121,6 +122,19 @@ class KinematicsResources:
         return KinematicsResources(PandaArm.load())
 
 
+@dataclass(frozen=True, eq=False)
+class HeldResources:
+    """The second look's: the robot, and points on its links' surfaces (its self-filter)."""
+
+    robot: RobotModel
+    surface: dict[str, np.ndarray]
+
+    @staticmethod
+    def load() -> HeldResources:
+        robot = panda_model()
+        return HeldResources(robot, robot_surface_points(robot))
+
+
 class Resources:
     """The parts of every stage. A part not given is loaded from `config` when first used."""
 
@@ -134,12 +148,15 @@ class Resources:
     ) -> None:
         self.config = config
         self._perception, self._grasping, self._kinematics = perception, grasping, kinematics
+        self._held: HeldResources | None = None
 
     @staticmethod
     def load(config: Config) -> Resources:
         """Every part the config's stages use, loaded now: a bad path fails here, not mid-run."""
         resources = Resources(config)
         resources.perception, resources.grasping, resources.kinematics  # noqa: B018 (loads them)
+        if config.held.enabled:
+            resources.held  # noqa: B018
         return resources
 
     @property
@@ -159,6 +176,12 @@ class Resources:
         if self._kinematics is None:
             self._kinematics = KinematicsResources.load()
         return self._kinematics
+
+    @property
+    def held(self) -> HeldResources:
+        if self._held is None:
+            self._held = HeldResources.load()
+        return self._held
 
     def metadata(self) -> dict[str, str]:
         """The hashes and names of the weights, demos and models, for the log's `models` record."""

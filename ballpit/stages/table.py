@@ -29,10 +29,12 @@ from ballpit.log.protocol import EpisodeLog, EpisodeSource
 from ballpit.log.reader import EpisodeReader
 from ballpit.pipeline.grasping.ground_truth import ground_truth_grasp
 from ballpit.pipeline.grasping.stage import predict_grasp
-from ballpit.pipeline.kinematics.stage import KinematicsPlan, plan_episode
+from ballpit.pipeline.held.stage import HeldEstimate, measure_held
+from ballpit.pipeline.kinematics.stage import HeldPlan, KinematicsPlan, plan_episode, plan_held
 from ballpit.pipeline.perception.stage import PerceptionResult, perceive
 from ballpit.stages import outputs
 from ballpit.stages.names import PIPELINE as PIPELINE  # re-exported: the table's order of its stages
+from ballpit.stages.names import SECOND_LOOK as SECOND_LOOK  # re-exported
 from ballpit.stages.names import StageName
 from ballpit.stages.resources import Resources
 
@@ -69,7 +71,7 @@ class Stage:
     log_outputs: Callable[[EpisodeLog, Any, float], None]
     outputs: tuple[str, ...]  # topics (patterns with {name} for per-camera ones) replay compares
     input_topics: tuple[str, ...] = ()  # topics a derived log copies from its source
-    reads_frames: bool = False  # the camera captures are an input too
+    reads_frames: str | None = None  # the captures of this look (`topics.LOOKS`) are an input too
     world_inputs: tuple[str, ...] = ()  # scalars the simulator supplies at call time
     references: Callable[[Resources], dict[str, str]] = _none
     extra: Callable[[Resources], dict[str, Any]] = _none  # passed, not digested (loaded models)
@@ -110,7 +112,7 @@ PERCEPTION = Stage(
     section="perception",
     function=perceive,
     gather=_gather_perception,
-    reads_frames=True,
+    reads_frames="camera",
     world_inputs=("target_body_id",),  # the oracle backend's container in the ground-truth masks
     references=lambda r: r.perception.references(),
     extra=lambda r: {"models": r.perception.models},
@@ -208,7 +210,69 @@ KINEMATICS = Stage(
 )
 
 
-STAGES: dict[str, Stage] = {s.name: s for s in (PERCEPTION, GRASPING, KINEMATICS)}
+# -- the second look (`held.enabled`): run during execution, at the end of the lift -----------------
+
+
+def _gather_held(log: EpisodeSource, resources: Resources, config: Config) -> Gathered:
+    frames = log.camera_frames("held")
+    if not frames:
+        raise MissingInput("no frames of the second look in the log: the held stage has no input there")
+    return Gathered({"frames": frames, "cloud": required(log, topics.PERCEPTION_CLOUD, "held")})
+
+
+def _held_failed(estimate: HeldEstimate) -> str:
+    return "" if estimate.ok else estimate.reason
+
+
+HELD = Stage(
+    name="held",
+    section="held",
+    function=measure_held,
+    gather=_gather_held,
+    reads_frames="held",
+    input_topics=(topics.PERCEPTION_CLOUD,),
+    world_inputs=("closed_joints", "joints"),  # every joint, measured when the fingers closed and now
+    extra=lambda r: {"robot": r.held.robot, "surface": r.held.surface},
+    failed=_held_failed,
+    stops_episode_on_failure=False,  # the episode goes on with the first plan
+    log_outputs=outputs.log_held,
+    outputs=(topics.HELD_CLOUD, topics.HELD_MOTION, topics.HELD_HAND, topics.HELD_CLOSED_HAND, topics.HELD_ESTIMATE),
+)
+
+
+def _gather_repour(log: EpisodeSource, resources: Resources, config: Config) -> Gathered:
+    first = required(log, topics.stage("kinematics"), "repour")
+    return Gathered(
+        {"grasp_pose": required(log, topics.GRASP_POSE, "repour"),
+         "cloud": required(log, topics.PERCEPTION_CLOUD, "repour"),
+         "held_motion": required(log, topics.HELD_MOTION, "repour").matrix(),
+         "held_hand": required(log, topics.HELD_HAND, "repour").matrix(),
+         "closed_hand": required(log, topics.HELD_CLOSED_HAND, "repour").matrix()},
+        {"ball_pit_position": np.asarray(config.world.ball_pit_position, dtype=np.float64), "plan_start": first.stamp},
+    )
+
+
+def _repour_failed(held: HeldPlan) -> str:
+    return _kinematics_failed(held.plan)
+
+
+REPOUR = Stage(
+    name="repour",
+    section="kinematics",
+    function=plan_held,
+    gather=_gather_repour,
+    input_topics=(topics.GRASP_POSE, topics.PERCEPTION_CLOUD, topics.HELD_MOTION, topics.HELD_HAND,
+                  topics.HELD_CLOSED_HAND, topics.stage("kinematics")),
+    world_inputs=("initial_joints",),  # the first plan's
+    extra=lambda r: {"arm": r.kinematics.arm},
+    failed=_repour_failed,
+    stops_episode_on_failure=False,  # the episode goes on with the first plan
+    log_outputs=outputs.log_repour,
+    outputs=(topics.REPOUR_PLAN, topics.REPOUR_KEYFRAMES, topics.REPOUR_DIAGNOSTICS, topics.REPOUR_EVENTS),
+)
+
+
+STAGES: dict[str, Stage] = {s.name: s for s in (PERCEPTION, GRASPING, KINEMATICS, HELD, REPOUR)}
 
 
 def stage_for(name: str, config: Config) -> Stage:

@@ -342,7 +342,7 @@ def pour_variants(grasp_pose: np.ndarray, config: KinematicsConfig,
     then about the reversed one.
     """
     grasp = np.asarray(grasp_pose, dtype=np.float64)
-    turned = grasp @ rotation_about(np.array([0.0, 0.0, 1.0]), np.pi, np.zeros(3))
+    turned = turned_grasp(grasp)
     variants = [PourVariant("", grasp, config)]
     if config.try_turned_grasp:
         variants.append(PourVariant("grasp turned 180 deg about its approach axis", turned, config))
@@ -358,6 +358,12 @@ def pour_variants(grasp_pose: np.ndarray, config: KinematicsConfig,
     if config.try_turned_grasp and config.try_reversed_pour:
         variants.append(PourVariant("grasp turned and pour axis reversed", turned, config, reverse_pour=True))
     return variants
+
+
+def turned_grasp(grasp_pose: np.ndarray) -> np.ndarray:
+    """The grasp (world_from_hand) turned 180 deg about the hand's approach axis: the symmetric
+    fingers hold the same way (`pour_variants`)."""
+    return np.asarray(grasp_pose, dtype=np.float64) @ rotation_about(np.array([0.0, 0.0, 1.0]), np.pi, np.zeros(3))
 
 
 def tips_away_from_grip(grasp: np.ndarray, config: KinematicsConfig, container_position: np.ndarray | None) -> bool:

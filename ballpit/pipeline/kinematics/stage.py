@@ -33,6 +33,7 @@ from ballpit.pipeline.kinematics.planner import (
     build_pour_script,
     pour_variants,
     translation,
+    turned_grasp,
 )
 from ballpit.pipeline.kinematics.pour_point import pour_point, rim_points
 from ballpit.pipeline.robot import ARM_JOINTS, FINGER_JOINTS, PandaArm, gripper_width_to_fingers
@@ -348,6 +349,76 @@ def plan_episode(
                      container_position=pour_point(cloud), rim=rim_points(cloud), pinch=pinch)
 
 
+@dataclass(frozen=True, eq=False)
+class HeldPlan:
+    """The `repour` stage's result: the plan, and the sim time its times count from (the
+    episode's first plan's start, so that both share one clock)."""
+
+    plan: KinematicsPlan
+    start: float
+
+
+def plan_held(
+    grasp_pose: Pose,
+    cloud: PointCloud,
+    held_motion: np.ndarray,
+    held_hand: np.ndarray,
+    closed_hand: np.ndarray,
+    initial_joints: np.ndarray,
+    ball_pit_position: np.ndarray,
+    plan_start: float,
+    config: KinematicsConfig,
+    *,
+    arm: PandaArm,
+) -> HeldPlan:
+    """The `repour` stage: the episode's plan (`plan_episode`) made again for the container as the
+    second look measured it in the hand (`ballpit.pipeline.held`): `held_motion` (4, 4), the world
+    transform from the first look's cloud to the container now, with the hand at `held_hand`
+    (world_from_hand), and at `closed_hand` when the fingers had closed. The container is
+    planned as moved in the hand by as much since the first look (`config.held_motion`: by its
+    turn about the approach axis alone, or by all of it), with the hand back where it closed
+    (`plan_pour`'s `pinch`, for every container whatever `config.pinch_turn` says), and
+    held as it is held: only the variants with the grasp frame (the grasp as given or turned 180
+    deg, `pour_variants`) nearest the closed hand are tried. A "held_measured" info event says by
+    how much it had moved. Everything up to the end of the lift depends on the grasp alone, so
+    the runner can switch to this plan there when it equals the executed one so far.
+    `initial_joints` and `plan_start`: those of the first plan."""
+    closed = np.asarray(closed_hand, dtype=np.float64)
+    motion = closed @ np.linalg.inv(np.asarray(held_hand, dtype=np.float64)) @ np.asarray(held_motion, dtype=np.float64)
+    local = np.linalg.inv(closed) @ motion @ closed
+    turn = twist_about_z(local[:3, :3])
+    if config.held_motion == "turn":
+        # the turn alone, about the approach axis (the hand's z: the grasp point lies on it)
+        local = np.eye(4)
+        local[:3, :3] = Rotation.from_rotvec([0.0, 0.0, turn]).as_matrix()
+        motion = closed @ local @ np.linalg.inv(closed)
+    centre = np.asarray(cloud.xyz, dtype=np.float64).reshape(-1, 3).mean(axis=0)
+    moved = float(np.linalg.norm(motion[:3, :3] @ centre + motion[:3, 3] - centre))
+    pinch = Pinch(turn, float(local[1, 3]), motion, len(cloud.xyz), float("nan"))
+    hand = grasp_pose.matrix() @ translation(np.asarray(config.hand_offset, dtype=np.float64))
+    frames = (hand, turned_grasp(hand))
+    held = min(frames, key=lambda f: Rotation.from_matrix(f[:3, :3].T @ closed[:3, :3]).magnitude())
+    plan = plan_pour(grasp_pose, initial_joints, ball_pit_position, config.model_copy(update={"pinch_turn": "all"}),
+                     arm=arm, container_position=pour_point(cloud), rim=rim_points(cloud), pinch=pinch, grasp_frame=held)
+    for i, event in enumerate(plan.events):
+        if event.kind == kinds.PINCH_TURN:
+            plan.events[i] = Event(kinds.HELD_MEASURED, f"planned for the container as the second look measured it in the "
+                                   f"hand: turned {np.degrees(turn):+.0f} deg about the approach axis, its centre "
+                                   f"{moved * 1000:.0f} mm from where a rigid carry puts it", "info",
+                                   (("turn_deg", float(np.degrees(turn))), ("moved_m", moved)))
+    return HeldPlan(plan, float(plan_start))
+
+
+def twist_about_z(rotation: np.ndarray) -> float:
+    """The angle (rad) of a rotation's twist about z (its swing-twist decomposition: the
+    rotation is a turn about z followed by one about an axis across it)."""
+    quat = Rotation.from_matrix(rotation).as_quat()  # x, y, z, w
+    if abs(quat[2]) < 1e-12 and abs(quat[3]) < 1e-12:
+        return 0.0  # a half turn about an axis across z: no twist
+    angle = 2.0 * np.arctan2(quat[2], quat[3])
+    return float((angle + np.pi) % (2 * np.pi) - np.pi)
+
+
 def plan_pour(
     grasp_pose: Pose,
     initial_joints: np.ndarray,
@@ -358,6 +429,7 @@ def plan_pour(
     container_position: np.ndarray | None = None,
     rim: np.ndarray | None = None,
     pinch: Pinch | None = None,
+    grasp_frame: np.ndarray | None = None,
 ) -> KinematicsPlan:
     """Plan the whole pour for one episode.
 
@@ -375,6 +447,8 @@ def plan_pour(
         an "exit_aim" info event says how far it moved the pivot.
     pinch: the motion the closing fingers give the container (`pinch.pinch_motion`), planned
         for where `config.pinch_turn` says; a "pinch_turn" info event says by how much.
+    grasp_frame: (4, 4) world_from_hand: only the variants that grasp so (`plan_held`: the grasp
+        already made) are tried.
 
     The pour as given is planned first; if it has errors, the equivalent variants of
     `planner.pour_variants` (turned grasp, pour axis turned across or reversed) are tried in
@@ -392,6 +466,10 @@ def plan_pour(
     best: KinematicsPlan | None = None
     world_from_hand = grasp_pose.matrix() @ translation(np.asarray(config.hand_offset, dtype=np.float64))
     variants = pour_variants(world_from_hand, config, container_position)
+    if grasp_frame is not None:
+        variants = [v for v in variants if np.array_equal(v.grasp, grasp_frame)]
+        if not variants:
+            raise ValueError("no pour variant grasps with the given grasp frame")
     # stable: the given order among those that reach from home, then among those that do not;
     # solved once per grasp frame (the pour axis does not change the pre-grasp pose)
     reaches: dict[bytes, bool] = {}

@@ -122,12 +122,13 @@ def log_camera(rec: rr.RecordingStream, entity: str, camera: str, by_topic: dict
         at(rec, m.time)
         rec.log(entity, rr.Pinhole(image_from_camera=k.matrix(), resolution=[k.width, k.height],
                                    camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=0.15))
-    for m in by_topic.get(topics.camera_rgb(camera), []):
-        at(rec, m.time)
-        rec.log(f"{entity}/rgb", rr.Image(m.value.data))
-    for m in by_topic.get(topics.camera_depth(camera), []):
-        at(rec, m.time)
-        rec.log(f"{entity}/depth", rr.DepthImage(np.nan_to_num(m.value.data, nan=0.0), meter=1.0))  # 0 = no hit
+    for look in topics.LOOKS:  # the first look, and the second (`held.enabled`) where the log has one
+        for m in by_topic.get(topics.camera_rgb(camera, look), []):
+            at(rec, m.time)
+            rec.log(f"{entity}/rgb", rr.Image(m.value.data))
+        for m in by_topic.get(topics.camera_depth(camera, look), []):
+            at(rec, m.time)
+            rec.log(f"{entity}/depth", rr.DepthImage(np.nan_to_num(m.value.data, nan=0.0), meter=1.0))  # 0 = no hit
     _log_masks(rec, f"{entity}/mask", by_topic.get(topics.perception_mask(camera), []), body_ids=False)
     _log_masks(rec, f"{entity}/gt_mask", by_topic.get(topics.camera_gt_mask(camera), []), body_ids=True)
     for m in by_topic.get(topics.perception_detections(camera), []):
@@ -178,6 +179,14 @@ def _log_cloud(rec: rr.RecordingStream, entity: str, messages: list[LoggedMessag
 
 def log_clouds(rec: rr.RecordingStream, root: str, by_topic: dict[str, list[LoggedMessage]]) -> None:
     _log_cloud(rec, f"{root}/cloud", by_topic.get(topics.PERCEPTION_CLOUD, []))
+    # The second look: what it saw of the held container, and the first cloud moved as it measured.
+    _log_cloud(rec, f"{root}/held/cloud", by_topic.get(topics.HELD_CLOUD, []))
+    first = by_topic.get(topics.PERCEPTION_CLOUD, [])
+    for m in by_topic.get(topics.HELD_MOTION, []) if first else []:
+        motion, xyz = m.value.matrix(), np.asarray(first[-1].value.xyz, dtype=np.float64)
+        at(rec, m.time)
+        rec.log(f"{root}/held/first_cloud_moved", rr.Points3D(xyz @ motion[:3, :3].T + motion[:3, 3],
+                                                              colors=[[240, 140, 30]], radii=0.002))
     per_camera = re.compile(r"^/perception/([^/]+)/cloud$")
     for topic, messages in by_topic.items():
         if match := per_camera.match(topic):
