@@ -164,10 +164,18 @@ DOOMED = eval_specs("basket", 1, seed=5)[0]
 
 def _record_unless_doomed(spec, config, resources, path):
     """`record_episode`, but the worker recording DOOMED dies the way the kernel's OOM killer
-    kills one (SIGKILL: no clean-up, no exception), leaving a cut-short log behind."""
-    if spec.episode_id == DOOMED.episode_id:
+    kills one (SIGKILL: no clean-up, no exception), leaving a cut-short log behind, every time;
+    and the one recording SPECS[0] dies so on its first try only, its log begun: the pool breaks
+    with an episode in flight whose log is cut short, as when a sibling's death ends a worker
+    mid-log (CI caught the re-run alone refusing such a log: "exists already"). Nothing waits on
+    another process, so nothing can race or stall."""
+    first_try = path.with_name(f"{SPECS[0].episode_id}.first-try")
+    doomed = spec.episode_id == DOOMED.episode_id
+    if doomed or (spec.episode_id == SPECS[0].episode_id and not first_try.exists()):
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_bytes(b"\x89MCAP0\r\n")
+        if not doomed:
+            first_try.touch()
         os.kill(os.getpid(), signal.SIGKILL)
     return record_episode(spec, config, resources, path)
 
@@ -186,6 +194,9 @@ def test_a_worker_that_dies_loses_only_its_episode_and_the_run_goes_on(tmp_path,
     assert sorted(pd.read_parquet(out / "index.parquet")["episode_id"]) == sorted(s.episode_id for s in SPECS)
     assert_same_logs(serial, out)
     assert not finished(episode_path(out, DOOMED))
+    # SPECS[0]'s cut log from its first try was set aside, not in the way of its re-run, nor lost
+    (kept,) = (out / "episodes").glob(f"{SPECS[0].episode_id}.broken-*")
+    assert kept.read_bytes() == b"\x89MCAP0\r\n"
     resumed = record_run(out, config, specs, progress=False, executor=ProcessExecutor(2))
     assert list(resumed["episode_id"]) == [s.episode_id for s in specs] and finished(episode_path(out, DOOMED))
     assert_same_logs(serial, out)
