@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import atexit
 import hashlib
 import os
+import shutil
 import tempfile
 from pathlib import Path
 
@@ -16,8 +18,12 @@ from ballpit.log import topics
 from ballpit.log import types as t
 from ballpit.log.writer import EpisodeWriter
 
-# Derived meshes are cached by content; keep the tests' cache out of the user's home.
-os.environ.setdefault("BALLPIT_CACHE_DIR", tempfile.mkdtemp(prefix="ballpit-test-cache-"))
+# Derived meshes are cached by content; keep the tests' cache out of the user's home. Made only
+# where none is set (xdist's workers share their controller's) and removed when the process that
+# made it ends: 590 of them had piled up in /tmp over two sessions.
+if "BALLPIT_CACHE_DIR" not in os.environ:
+    os.environ["BALLPIT_CACHE_DIR"] = _CACHE = tempfile.mkdtemp(prefix="ballpit-test-cache-")
+    atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
 # As the `ballpit` command does: the tests' stages run at the speed a user's do.
 allocator.tune()
 
