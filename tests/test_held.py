@@ -272,3 +272,30 @@ def test_the_view_shows_the_second_look(logs, tmp_path):
         # two images on each camera: the first look's, and the second's at its moment
         times = [ts for ts, _ in rrd.timed(f"{prefix}/cameras/{camera}/rgb", "Image:buffer")]
         assert len(times) == 2 and abs(times[1] - look) < 1e6
+
+
+def test_the_failure_analysis_reads_the_plan_that_was_executed(tmp_path):
+    """Where the re-planned pour was followed, its planned events after the switch are what the
+    classifier reads (its singularity), not the first plan's there (its joint limit); where it
+    was not, the first plan's. Logs written by the real writer, with the events a run logs."""
+    from ballpit.analysis.table import executed_events, read_topics
+    from ballpit.log import types as t
+    from ballpit.log.writer import EpisodeWriter
+
+    from conftest import make_card
+
+    def write(name: str, used: float) -> dict:
+        with EpisodeWriter(tmp_path / f"{name}.mcap", make_card(), Config().to_json()) as log:
+            log.write(topics.EVENTS, t.Event(ev.JOINT_LIMIT, "first plan: joint 4 at its limit in the pour", "warning", (), 14.0))
+            log.write(topics.EVENTS, t.Event(ev.EXIT_AIM, "pivot moved", "info", (("shift_m", 0.01),), 0.5))
+            log.write(topics.EVENTS, t.Event(ev.SECOND_LOOK, "second look", "info" if used else "warning",
+                                             (("used", used),), 9.0))
+            log.write(topics.REPOUR_EVENTS, t.Event(ev.EXIT_AIM, "pivot moved", "info", (("shift_m", 0.01),), 0.5))
+            log.write(topics.REPOUR_EVENTS, t.Event(ev.SINGULARITY, "re-plan: near a singularity in the pour", "warning", (), 15.0))
+            log.write(topics.EVENTS, t.Event(ev.BALL_LEFT_CONTAINER, "ball 0 left", "info", (), 16.0))
+        return read_topics(EpisodeReader(tmp_path / f"{name}.mcap"))
+
+    followed = [e.message for e in executed_events(write("followed", 1.0))]
+    assert followed == ["pivot moved", "re-plan: near a singularity in the pour", "second look", "ball 0 left"]
+    kept = [e.message for e in executed_events(write("kept", 0.0))]
+    assert "first plan: joint 4 at its limit in the pour" in kept and "re-plan: near a singularity in the pour" not in kept

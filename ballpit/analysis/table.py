@@ -118,6 +118,7 @@ _TOPICS = frozenset({
     topics.OUTCOME,
     topics.PERCEPTION_QUALITY,
     topics.EVENTS,
+    topics.REPOUR_EVENTS,
     topics.GRASP_CANDIDATES,
     topics.GRASP_POSE,
     topics.GRASP_GROUND_TRUTH,
@@ -247,9 +248,23 @@ def signals_of(found: Found) -> EpisodeSignals:
         grasp_distance_mm=distance,
         grasp_angle_deg=angle,
         stage_stamp={s: r.stamp for s, r in records.items()},
-        events=tuple(found.get(topics.EVENTS, [])),
+        events=executed_events(found),
         transitions=tuple(found.get(topics.PLANNER_STATE, [])),
     )
+
+
+def executed_events(found: Found) -> tuple[t.Event, ...]:
+    """The events of what was executed: /events, but where the second look's re-planned pour was
+    followed (a `second_look` event with `used` 1), the first plan's own events after that moment
+    give way to the re-planned one's (`/repour/events`: up to it the two plans are the same)."""
+    events = list(found.get(topics.EVENTS, []))
+    switched = [e.stamp for e in events if e.kind == ev.SECOND_LOOK and dict(e.values).get("used") == 1.0]
+    if not switched:
+        return tuple(events)
+    at = switched[0]
+    planned = [e for e in events if e.kind in ev.PLANNED and e.stamp <= at]
+    planned += [e for e in found.get(topics.REPOUR_EVENTS, []) if e.kind in ev.PLANNED and e.stamp > at]
+    return (*planned, *(e for e in events if e.kind not in ev.PLANNED))  # the plan's first, as /events has them
 
 
 def _card_columns(card: t.EpisodeCard) -> dict[str, Any]:
