@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/stage_speed.py runs/t2-2052                      # grasping, 20 per class
     .venv/bin/python benchmarks/stage_speed.py runs/t2-2052 --stage kinematics --per-class 10
+    .venv/bin/python benchmarks/stage_speed.py runs/held --stage held           # a run with held.enabled=true
     .venv/bin/python benchmarks/stage_speed.py runs/t2-2052 --per-class 5 grasping.iterations=75   # a setting
     .venv/bin/python benchmarks/stage_speed.py runs/t2-2052 --against grasping.iterations=75      # both, interleaved
     python benchmarks/ab.py --baseline OLD_CHECKOUT -- stage_speed.py runs/t2-2052 --per-class 5   # other code
@@ -40,6 +41,7 @@ from scipy.spatial.transform import Rotation
 
 from ballpit.errors import UserError
 from ballpit.log import topics
+from ballpit.log import types as t
 from ballpit.log.reader import EpisodeReader
 from ballpit.replay.rerun import episode_config
 from ballpit.stages.call import recorded_world_inputs
@@ -48,15 +50,22 @@ from ballpit.stages.table import stage_for
 
 import _allocator
 
-TIMED = ("perception", "grasping", "kinematics")
+TIMED = ("perception", "grasping", "kinematics", "held", "repour")  # the last two: runs with `held.enabled`
 
 
-def choose(run: Path, per_class: int) -> pd.DataFrame:
-    """The first `per_class` episodes of each class in the run's index (by episode id)."""
+def choose(run: Path, per_class: int, stage: str = "grasping") -> pd.DataFrame:
+    """The first `per_class` episodes of each class in the run's index (by episode id) that ran
+    `stage` (the second look's stages run only where it was on, and `repour` only where the look
+    was trusted)."""
     index = run / "index.parquet"
     if not index.is_file():
         raise UserError(f"{run}: no index.parquet: give a run directory (`ballpit evaluate --out`)")
     table = pd.read_parquet(index).sort_values("episode_id")
+    if stage in ("held", "repour"):
+        ran = [EpisodeReader(run / rel).last(topics.stage(stage)) is not None for rel in table.path]
+        table = table[ran]
+        if table.empty:
+            raise UserError(f"{run}: no episode ran the {stage} stage (recorded with held.enabled=true?)")
     return table.groupby("object_class", sort=True).head(per_class)
 
 
@@ -65,6 +74,9 @@ def same_result(stage: str, log: EpisodeReader, output) -> bool | None:
     if stage == "grasping":
         recorded = log.last(topics.GRASP_POSE)
         return recorded is not None and recorded == output.grasp_pose
+    if stage == "held":
+        recorded = log.last(topics.HELD_MOTION)
+        return recorded is not None and recorded == t.Pose.from_matrix(output.motion)
     return None
 
 
@@ -155,7 +167,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.per_class < 1 or args.repeats < 1:
         parser.error("--per-class and --repeats: at least 1")
     try:
-        chosen = choose(args.run, args.per_class)
+        chosen = choose(args.run, args.per_class, args.stage)
         resources: dict = {}
         first = args.run / chosen.path.iloc[0]
         time_episode(first, args.stage, args.overrides, args.against, 1, resources, 0)  # warm-up: torch, caches

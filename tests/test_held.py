@@ -299,3 +299,27 @@ def test_the_failure_analysis_reads_the_plan_that_was_executed(tmp_path):
     assert followed == ["pivot moved", "re-plan: near a singularity in the pour", "second look", "ball 0 left"]
     kept = [e.message for e in executed_events(write("kept", 0.0))]
     assert "first plan: joint 4 at its limit in the pour" in kept and "re-plan: near a singularity in the pour" not in kept
+
+
+def test_undo_turns_the_hand_back_from_the_pit_on(logs, resources, tmp_path):
+    """`kinematics.held_motion=undo` (re-run on the recorded log): the re-planned pour is the
+    first plan with the hand turned back about its approach axis by the measured turn at the
+    pit, in the pour and level again; its keyframes before are the first plan's."""
+    log = logs["on"]
+    report = rerun_stage(log.path, "repour", ["held_motion=undo"], tmp_path / "undo.mcap", resources=resources)
+    assert report.status == "ok"
+    undone = EpisodeReader(tmp_path / "undo.mcap")
+    (event,) = [e for e in undone.values(topics.REPOUR_EVENTS) if e.kind == ev.HELD_MEASURED]
+    turn = np.radians(dict(event.values)["turn_deg"])
+    assert turn != 0.0 and "turned back" in event.message
+    first, again = log.last(topics.KINEMATICS_KEYFRAMES), undone.last(topics.REPOUR_KEYFRAMES)
+    assert len(first.positions) == len(again.positions)
+    back = Rotation.from_rotvec([0.0, 0.0, -turn])
+    moved = []
+    for i in range(len(first.positions)):
+        a, b = Rotation.from_quat(first.quaternions[i]), Rotation.from_quat(again.quaternions[i])
+        np.testing.assert_allclose(first.positions[i], again.positions[i], atol=1e-6)
+        if (a.inv() * b).magnitude() > 1e-6:
+            assert (b.inv() * a * back).magnitude() < 1e-6  # b = a turned back in the hand's frame
+            moved.append(i)
+    assert len(moved) == 3  # pit, pour, level

@@ -420,3 +420,28 @@ def test_exit_aim_leaves_other_pours_exactly_as_they_were():
             assert np.array_equal(hand, with_rim.hands[name])
     everyone = build_pour_script(beside, PIT, KinematicsConfig(exit_aim="all"), CONTAINER, rim=rim)
     assert abs((exit_point(everyone.hands, rim) - PIT) @ (everyone.pour_axis * [1, 1, 0])) < 1e-3
+
+
+@settings(max_examples=40, deadline=None)
+@given(grasp=grasps, turn_deg=st.floats(-60, 60))
+def test_a_turn_in_the_hand_taken_back_pours_the_container_where_the_plan_put_it(grasp, turn_deg):
+    """`hold_turn`: the container turned in the hand about the approach axis after the close (the
+    second look's measure); with the hand turned back by as much from the pit on, every point of
+    it is where the plan without the turn put it, at the pit, in the pour and level again; up to
+    the lift nothing changes, and the transport's IK seed turns joint 7 back."""
+    turn = np.radians(turn_deg)
+    plain = build_pour_script(grasp, PIT, KinematicsConfig(), CONTAINER)
+    held = build_pour_script(grasp, PIT, KinematicsConfig(), CONTAINER, hold_turn=turn)
+    for name in ("pregrasp", "grasp", "lift"):
+        np.testing.assert_array_equal(held.hands[name], plain.hands[name])
+    in_hand = np.eye(4)
+    in_hand[:3, :3] = Rotation.from_rotvec([0.0, 0.0, turn]).as_matrix()  # about the hand's approach axis
+    points = np.array([CONTAINER, CONTAINER + [0.05, 0.02, 0.04], grasp[:3, 3]])
+    for name in ("pit", "pour", "level"):
+        # a point of the container, turned in the hand at the grasp, then carried with the hand
+        turned = held.hands[name] @ in_hand @ np.linalg.inv(grasp)
+        planned = plain.hands[name] @ np.linalg.inv(grasp)
+        np.testing.assert_allclose(points @ turned[:3, :3].T + turned[:3, 3], points @ planned[:3, :3].T + planned[:3, 3],
+                                   atol=1e-9)
+    wrist = {s.state: s.wrist_turn for s in held.segments if s.motion == "joint"}
+    assert wrist["move_to_pit"] == pytest.approx({s.state: s.wrist_turn for s in plain.segments}["move_to_pit"] - turn)

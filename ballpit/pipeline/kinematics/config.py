@@ -135,13 +135,16 @@ class KinematicsConfig(Section):
     # half the open width of the axis), and how many points with how clear a direction (the
     # ratio of the two principal spreads) a prediction needs.
     pinch_turn: Literal["off", "hanging", "all"] = "off"
-    # What of the held container's move in the hand the second look measured (`held.enabled`,
-    # `stage.plan_held`) the re-planned pour takes: "turn", its turn about the approach axis
-    # alone, which the fingers hold it at (the rest is mostly its swing about the pads' axis, a
-    # pendulum the hanging rules plan for, and the pour meets it swung otherwise); "whole",
-    # the whole measured move. Session 31, real-size baskets at eval 2072 (dev): rigid 89,
-    # "whole" 93 (7 fixed, 3 broken: re-planned for a swing, a pour about the reversed axis).
-    held_motion: Literal["turn", "whole"] = "turn"
+    # What the re-planned pour does with the held container's move in the hand that the second
+    # look measured (`held.enabled`, `stage.plan_held`): "turn" plans the pour for the container
+    # turned about the approach axis by as much (the rest of the move is mostly its swing about
+    # the pads' axis, a pendulum the hanging rules plan for, and the pour meets it swung
+    # otherwise); "whole" for the whole measured move; "undo" keeps the first plan and turns the
+    # hand back by the measured turn from the pit on, so that the container is poured where that
+    # plan put it. Session 31, real-size baskets (paired what-ifs against the second look off):
+    # "whole" at eval 2072 (dev) 89 -> 93 (7 fixed, 3 broken); "turn" at 2072 89 -> 94 (7 / 2),
+    # compact baskets at 2068 98 -> 98, but at fresh 2077 90 -> 86 (2 / 6: pre-registered, failed).
+    held_motion: Literal["turn", "whole", "undo"] = "turn"
     pinch_depth: float = Field(0.02, gt=0.0, le=0.1)
     pinch_min_points: int = Field(20, ge=3, le=100000)
     pinch_min_elongation: float = Field(2.0, ge=1.0, le=100.0)

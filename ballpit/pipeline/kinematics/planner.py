@@ -68,7 +68,7 @@ footprint and still missed (9 of 24 misses of 100), and the smaller lead keeps m
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import numpy as np
@@ -395,6 +395,7 @@ def build_pour_script(
     reverse_pour: bool = False,
     rim: np.ndarray | None = None,
     pinch: np.ndarray | None = None,
+    hold_turn: float = 0.0,
 ) -> PourScript:
     """The keyframes and segments of one pour.
 
@@ -410,7 +411,10 @@ def build_pour_script(
     `pinch` (4, 4): the world transform the closing fingers give the container (`pinch.Pinch`);
     when `config.pinch_turn` applies to it (a hanging container, or "all"), the container point
     and the rim are moved by it before the pour is planned. Whether the container hangs is
-    judged before that move.
+    judged before that move. `hold_turn` (rad): the container has turned by so much in the hand
+    about its approach axis (the second look measured it): the hand is turned back by as much
+    from the pit on (the keyframes pit, pour and level, and joint 7 in the transport's IK seed),
+    so that the container is where the pour as planned for the grasp puts it.
     """
     grasp = np.asarray(grasp_pose, dtype=np.float64)
     grasp_point = _apply(grasp, -np.asarray(config.hand_offset, dtype=np.float64))
@@ -435,6 +439,12 @@ def build_pour_script(
             hands, pivot, axis, grip_turn = hand_keyframes(grasp, grasp_point, container, pit, config, hanging,
                                                            grip_half_turns, reverse_pour, aim)
     segments = _segments(config, hands, pivot, axis, grip_turn)
+    if hold_turn:
+        back = rotation_about(np.array([0.0, 0.0, 1.0]), -hold_turn, np.zeros(3))  # in the hand's frame
+        hands = {name: pose @ back if name in ("pit", "pour", "level") else pose for name, pose in hands.items()}
+        # joint 7 turns the hand about its own z: the transport's IK seed takes the turn back there
+        segments = tuple(replace(seg, wrist_turn=seg.wrist_turn - hold_turn) if seg.state == "move_to_pit" else seg
+                         for seg in segments)
     return PourScript(hands, segments, pivot, axis, hanging, grip_turn, aim, pinched)
 
 

@@ -387,6 +387,9 @@ def plan_held(
     motion = closed @ np.linalg.inv(np.asarray(held_hand, dtype=np.float64)) @ np.asarray(held_motion, dtype=np.float64)
     local = np.linalg.inv(closed) @ motion @ closed
     turn = twist_about_z(local[:3, :3])
+    if config.held_motion == "undo":
+        return _plan_held_undone(grasp_pose, cloud, closed, turn, initial_joints, ball_pit_position, plan_start,
+                                 config, arm)
     if config.held_motion == "turn":
         # the turn alone, about the approach axis (the hand's z: the grasp point lies on it)
         local = np.eye(4)
@@ -406,6 +409,22 @@ def plan_held(
                                    f"hand: turned {np.degrees(turn):+.0f} deg about the approach axis, its centre "
                                    f"{moved * 1000:.0f} mm from where a rigid carry puts it", "info",
                                    (("turn_deg", float(np.degrees(turn))), ("moved_m", moved)))
+    return HeldPlan(plan, float(plan_start))
+
+
+def _plan_held_undone(grasp_pose: Pose, cloud: PointCloud, closed: np.ndarray, turn: float, initial_joints: np.ndarray,
+                      ball_pit_position: np.ndarray, plan_start: float, config: KinematicsConfig,
+                      arm: PandaArm) -> HeldPlan:
+    """`plan_held` with `held_motion` "undo": the first plan, carried rigidly, but with the hand
+    turned back by the measured turn from the pit on, so the container is poured where that plan
+    put it."""
+    hand = grasp_pose.matrix() @ translation(np.asarray(config.hand_offset, dtype=np.float64))
+    held = min((hand, turned_grasp(hand)), key=lambda f: Rotation.from_matrix(f[:3, :3].T @ closed[:3, :3]).magnitude())
+    plan = plan_pour(grasp_pose, initial_joints, ball_pit_position, config, arm=arm, container_position=pour_point(cloud),
+                     rim=rim_points(cloud), grasp_frame=held, hold_turn=turn)
+    plan.events.insert(0, Event(kinds.HELD_MEASURED, f"the hand turned back {np.degrees(turn):+.0f} deg about the "
+                                "approach axis from the pit on: the second look measured the container turned so "
+                                "in the hand", "info", (("turn_deg", float(np.degrees(turn))), ("moved_m", 0.0))))
     return HeldPlan(plan, float(plan_start))
 
 
@@ -430,6 +449,7 @@ def plan_pour(
     rim: np.ndarray | None = None,
     pinch: Pinch | None = None,
     grasp_frame: np.ndarray | None = None,
+    hold_turn: float = 0.0,
 ) -> KinematicsPlan:
     """Plan the whole pour for one episode.
 
@@ -449,6 +469,8 @@ def plan_pour(
         for where `config.pinch_turn` says; a "pinch_turn" info event says by how much.
     grasp_frame: (4, 4) world_from_hand: only the variants that grasp so (`plan_held`: the grasp
         already made) are tried.
+    hold_turn: (rad) the container's turn in the hand about the approach axis, taken back by the
+        hand from the pit on (`planner.build_pour_script`).
 
     The pour as given is planned first; if it has errors, the equivalent variants of
     `planner.pour_variants` (turned grasp, pour axis turned across or reversed) are tried in
@@ -482,7 +504,7 @@ def plan_pour(
     def assemble(variant, until_error: bool) -> KinematicsPlan | None:
         def rescript(half_turns: int) -> PourScript:
             return build_pour_script(variant.grasp, ball_pit_position, variant.config, container_position, half_turns,
-                                     variant.reverse_pour, rim, None if pinch is None else pinch.motion)
+                                     variant.reverse_pour, rim, None if pinch is None else pinch.motion, hold_turn)
 
         plan = _assemble(_context(arm, variant.config, rescript(0)), q, rescript, until_error)
         if plan is None:
