@@ -25,8 +25,9 @@ class HeldConfig(Section):
     normal_radius: float = Field(0.02, gt=0.0, le=0.2)  # m: the normals of the second look's points
     min_points: int = Field(50, ge=3, le=1_000_000)  # fewer second-look points: no measurement
     # The share of the first cloud's points within the last distance of a second-look point:
-    # below it the registration is not trusted (measured: 0.9 and more when it found the turn,
-    # 0.31 and 0.49 for the two of 100 it did not).
+    # below it the registration is not trusted (session 30's study, with open3d's ICP: 0.9 and
+    # more where it found the turn, 0.31 and 0.49 for the two of 100 it did not; session 31, real-
+    # size baskets at 2077: 95 of 100 trusted, fitness 0.00-0.70 in the other 5).
     min_fitness: float = Field(0.8, ge=0.0, le=1.0)
 
     @field_validator("icp_distances")
