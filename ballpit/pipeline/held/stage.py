@@ -96,8 +96,8 @@ def measure_held(
                                f"(at least {config.min_points} needed)", rigid)
     if len(first) < config.min_points:
         return estimate(False, f"the first look's cloud has {len(first)} points (at least {config.min_points} needed)", rigid)
-    # The first cloud thinned as the second look's points are: tens of thousands of points
-    # register no better than a few thousand, and cost seconds.
+    # The first cloud thinned too (`source_voxel`): tens of thousands of points register no
+    # better than a few thousand, and cost seconds.
     source = _thinned(first, config.source_voxel) if config.source_voxel > 0 else first
     motion, fitness, rmse = register(source, points, rigid, config)
     if fitness < config.min_fitness:
