@@ -286,19 +286,25 @@ def test_the_failure_analysis_reads_the_plan_that_was_executed(tmp_path):
 
     def write(name: str, used: float) -> dict:
         with EpisodeWriter(tmp_path / f"{name}.mcap", make_card(), Config().to_json()) as log:
+            log.write(topics.KINEMATICS_DIAGNOSTICS, t.Tensor("position_error_mm", np.zeros(3), 0.5))  # a plan was made
             log.write(topics.EVENTS, t.Event(ev.JOINT_LIMIT, "first plan: joint 4 at its limit in the pour", "warning", (), 14.0))
-            log.write(topics.EVENTS, t.Event(ev.EXIT_AIM, "pivot moved", "info", (("shift_m", 0.01),), 0.5))
+            log.write(topics.EVENTS, t.Event(ev.EXIT_AIM, "first plan: pivot moved", "info", (("shift_m", 0.01),), 0.5))
             log.write(topics.EVENTS, t.Event(ev.SECOND_LOOK, "second look", "info" if used else "warning",
                                              (("used", used),), 9.0))
-            log.write(topics.REPOUR_EVENTS, t.Event(ev.EXIT_AIM, "pivot moved", "info", (("shift_m", 0.01),), 0.5))
+            log.write(topics.REPOUR_EVENTS, t.Event(ev.EXIT_AIM, "re-plan: pivot moved", "info", (("shift_m", 0.03),), 0.5))
+            log.write(topics.REPOUR_EVENTS, t.Event(ev.JOINT_LIMIT, "re-plan: joint 1 at its limit in the approach", "warning", (), 3.0))
             log.write(topics.REPOUR_EVENTS, t.Event(ev.SINGULARITY, "re-plan: near a singularity in the pour", "warning", (), 15.0))
             log.write(topics.EVENTS, t.Event(ev.BALL_LEFT_CONTAINER, "ball 0 left", "info", (), 16.0))
         return read_topics(EpisodeReader(tmp_path / f"{name}.mcap"))
 
     followed = [e.message for e in executed_events(write("followed", 1.0))]
-    assert followed == ["pivot moved", "re-plan: near a singularity in the pour", "second look", "ball 0 left"]
+    # the re-plan's exit aim (about its whole pour) and its events after the switch; before the
+    # switch the first plan's (the two are the same there: a re-plan's joint limit before it is none)
+    assert followed == ["re-plan: pivot moved", "re-plan: near a singularity in the pour", "second look", "ball 0 left"]
     kept = [e.message for e in executed_events(write("kept", 0.0))]
-    assert "first plan: joint 4 at its limit in the pour" in kept and "re-plan: near a singularity in the pour" not in kept
+    assert kept == ["first plan: joint 4 at its limit in the pour", "first plan: pivot moved", "second look", "ball 0 left"]
+    rows = {name: episode_row(tmp_path / f"{name}.mcap") for name in ("followed", "kept")}
+    assert rows["followed"]["exit_aim_mm"] == pytest.approx(30.0) and rows["kept"]["exit_aim_mm"] == pytest.approx(10.0)
 
 
 def test_undo_turns_the_hand_back_from_the_pit_on(logs, resources, tmp_path):

@@ -203,8 +203,9 @@ def _chosen_candidate(found: Found) -> dict[str, float]:
 
 
 def _event_value(found: Found, kind: str, name: str, missing: float = float("nan")) -> float:
-    """Value `name` of the last event of `kind`; `missing` when there is none."""
-    events = [e for e in found.get(topics.EVENTS, []) if e.kind == kind]
+    """Value `name` of the last event of `kind` of what was executed (`executed_events`);
+    `missing` when there is none."""
+    events = [e for e in executed_events(found) if e.kind == kind]
     return float(dict(events[-1].values).get(name, float("nan"))) if events else missing
 
 
@@ -253,17 +254,27 @@ def signals_of(found: Found) -> EpisodeSignals:
     )
 
 
+# A plan's events about the whole plan (stamped at its start), not about a moment of it.
+_WHOLE_PLAN = frozenset({ev.POUR_VARIANT, ev.EXIT_AIM, ev.PINCH_TURN, ev.POUR_RAISED})
+
+
 def executed_events(found: Found) -> tuple[t.Event, ...]:
     """The events of what was executed: /events, but where the second look's re-planned pour was
-    followed (a `second_look` event with `used` 1), the first plan's own events after that moment
-    give way to the re-planned one's (`/repour/events`: up to it the two plans are the same)."""
+    followed (a `second_look` event with `used` 1), the re-planned one's own events
+    (`/repour/events`) stand in for the first plan's: those about a moment after the switch (up to
+    it the two plans are the same) and those about the whole plan (the pour variant, the exit aim,
+    the raise: the pour executed is the re-planned one's)."""
     events = list(found.get(topics.EVENTS, []))
     switched = [e.stamp for e in events if e.kind == ev.SECOND_LOOK and dict(e.values).get("used") == 1.0]
     if not switched:
         return tuple(events)
     at = switched[0]
-    planned = [e for e in events if e.kind in ev.PLANNED and e.stamp <= at]
-    planned += [e for e in found.get(topics.REPOUR_EVENTS, []) if e.kind in ev.PLANNED and e.stamp > at]
+
+    def replaced(e: t.Event) -> bool:
+        return e.kind in _WHOLE_PLAN or e.stamp > at
+
+    planned = [e for e in events if e.kind in ev.PLANNED and not replaced(e)]
+    planned += [e for e in found.get(topics.REPOUR_EVENTS, []) if e.kind in ev.PLANNED and replaced(e)]
     return (*planned, *(e for e in events if e.kind not in ev.PLANNED))  # the plan's first, as /events has them
 
 
