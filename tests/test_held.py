@@ -91,6 +91,12 @@ def test_the_pour_is_replanned_and_followed_from_the_lift_on(logs):
     event = _second_look(on)
     assert dict(event.values)["used"] == 1.0 and event.severity == "info"
     assert on.last(topics.stage("repour")).status == "ok"
+    # the re-plan is the first plan made again: its start joints and clock are that plan's record's
+    from ballpit.stages.call import recorded_scalars
+
+    first, again = (recorded_scalars(on.last(topics.stage(n))) for n in ("kinematics", "repour"))
+    assert np.array_equal(again["initial_joints"], first["initial_joints"])
+    assert again["plan_start"] == on.last(topics.stage("kinematics")).stamp
     assert any(e.kind == ev.HELD_MEASURED for e in on.values(topics.REPOUR_EVENTS))
     times, on_commands = _commands(on)
     off_times, off_commands = _commands(off)

@@ -178,8 +178,6 @@ class _Episode:
         stage = stage_for(name, self.config)
         world = {"target_body_id": self.world.container_body, "initial_joints": self.world.joint_state().positions[:7],
                  **(world_inputs or {})}
-        if name == "kinematics":
-            self.initial_joints = world["initial_joints"]
         run = call_stage(self.log, stage, self.config, self.res, world, stamp=self.now(),
                          function=self.replacements.get(name))
         self.stage_times[name] = run.record.wall_time_s
@@ -318,7 +316,7 @@ class _Episode:
         reason = held.reason if held.output is None or not held.ok else ""
         replanned = None
         if not reason:
-            repour = self.call("repour", {"initial_joints": self.initial_joints})
+            repour = self.call("repour")
             replanned = None if repour.output is None else repour.output.plan
             reason = repour.reason if repour.output is None or not repour.ok else _agrees(plan, replanned, w.time - start)
         if reason:

@@ -241,14 +241,22 @@ HELD = Stage(
 
 
 def _gather_repour(log: EpisodeSource, resources: Resources, config: Config) -> Gathered:
+    from ballpit.stages.call import recorded_scalars  # (call imports this table)
+
+    # The first plan's start and initial joints, as its stage record kept them: the re-plan is that
+    # plan made again, on one clock with it.
     first = required(log, topics.stage("kinematics"), "repour")
+    initial = recorded_scalars(first).get("initial_joints")
+    if initial is None:
+        raise MissingInput("the kinematics stage record keeps no initial joints: the repour stage has no input there")
     return Gathered(
         {"grasp_pose": required(log, topics.GRASP_POSE, "repour"),
          "cloud": required(log, topics.PERCEPTION_CLOUD, "repour"),
          "held_motion": required(log, topics.HELD_MOTION, "repour").matrix(),
          "held_hand": required(log, topics.HELD_HAND, "repour").matrix(),
          "closed_hand": required(log, topics.HELD_CLOSED_HAND, "repour").matrix()},
-        {"ball_pit_position": np.asarray(config.world.ball_pit_position, dtype=np.float64), "plan_start": first.stamp},
+        {"ball_pit_position": np.asarray(config.world.ball_pit_position, dtype=np.float64), "plan_start": first.stamp,
+         "initial_joints": initial},
     )
 
 
@@ -263,7 +271,6 @@ REPOUR = Stage(
     gather=_gather_repour,
     input_topics=(topics.GRASP_POSE, topics.PERCEPTION_CLOUD, topics.HELD_MOTION, topics.HELD_HAND,
                   topics.HELD_CLOSED_HAND, topics.stage("kinematics")),
-    world_inputs=("initial_joints",),  # the first plan's
     extra=lambda r: {"arm": r.kinematics.arm},
     failed=_repour_failed,
     stops_episode_on_failure=False,  # the episode goes on with the first plan

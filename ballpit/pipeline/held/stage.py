@@ -220,8 +220,9 @@ def _normals(points: np.ndarray, tree: cKDTree, radius: float, neighbours: int =
 
 def in_hand_move(motion: np.ndarray, rigid: np.ndarray, closed_hand: np.ndarray, centre: np.ndarray) -> tuple[float, float]:
     """How far `motion` moved the container in the hand beyond the rigid carry: its turn about
-    the hand's approach axis (deg, in the frame of the hand when the fingers closed) and how far
-    its point `centre` (3,) lies from where the rigid carry puts it (m)."""
+    the hand's approach axis (deg, in the frame of the hand when the fingers closed: the z of its
+    rotation vector, as the monitor's `held_turn` reads it) and how far its point `centre` (3,)
+    lies from where the rigid carry puts it (m)."""
     extra = np.linalg.inv(rigid) @ motion  # world: the container at the close, moved in the hand
     local = np.linalg.inv(closed_hand) @ extra @ closed_hand
     turn = float(np.degrees(Rotation.from_matrix(local[:3, :3]).as_rotvec()[2]))

@@ -377,7 +377,8 @@ def plan_held(
     (world_from_hand), and at `closed_hand` when the fingers had closed. The container is
     planned as moved in the hand by as much since the first look (`config.held_motion`: by its
     turn about the approach axis alone, or by all of it), with the hand back where it closed
-    (`plan_pour`'s `pinch`, for every container whatever `config.pinch_turn` says), and
+    (`plan_pour`'s `pinch`, for every container whatever `config.pinch_turn` says), or ("undo")
+    carried rigidly with the hand turned back by that turn from the pit on (`hold_turn`), and
     held as it is held: only the variants with the grasp frame (the grasp as given or turned 180
     deg, `pour_variants`) nearest the closed hand are tried. A "held_measured" info event says by
     how much it had moved. Everything up to the end of the lift depends on the grasp alone, so
@@ -386,10 +387,21 @@ def plan_held(
     closed = np.asarray(closed_hand, dtype=np.float64)
     motion = closed @ np.linalg.inv(np.asarray(held_hand, dtype=np.float64)) @ np.asarray(held_motion, dtype=np.float64)
     local = np.linalg.inv(closed) @ motion @ closed
+    # The twist about the approach axis (a pure turn; the held stage's `turn_deg`, like the
+    # monitor's `held_turn`, reads the rotation vector's z, which a swing about the pads' axis
+    # also moves a little).
     turn = twist_about_z(local[:3, :3])
+    hand = grasp_pose.matrix() @ translation(np.asarray(config.hand_offset, dtype=np.float64))
+    held = min((hand, turned_grasp(hand)), key=lambda f: Rotation.from_matrix(f[:3, :3].T @ closed[:3, :3]).magnitude())
     if config.held_motion == "undo":
-        return _plan_held_undone(grasp_pose, cloud, closed, turn, initial_joints, ball_pit_position, plan_start,
-                                 config, arm)
+        # The first plan, carried rigidly, with the hand turned back by the turn from the pit on,
+        # so that the container is poured where that plan put it.
+        plan = plan_pour(grasp_pose, initial_joints, ball_pit_position, config, arm=arm,
+                         container_position=pour_point(cloud), rim=rim_points(cloud), grasp_frame=held, hold_turn=turn)
+        plan.events.insert(0, Event(kinds.HELD_MEASURED, f"the hand turned back {np.degrees(turn):+.0f} deg about the "
+                                    "approach axis from the pit on: the second look measured the container turned so "
+                                    "in the hand", "info", (("turn_deg", float(np.degrees(turn))), ("moved_m", 0.0))))
+        return HeldPlan(plan, float(plan_start))
     if config.held_motion == "turn":
         # the turn alone, about the approach axis (the hand's z: the grasp point lies on it)
         local = np.eye(4)
@@ -398,9 +410,6 @@ def plan_held(
     centre = np.asarray(cloud.xyz, dtype=np.float64).reshape(-1, 3).mean(axis=0)
     moved = float(np.linalg.norm(motion[:3, :3] @ centre + motion[:3, 3] - centre))
     pinch = Pinch(turn, float(local[1, 3]), motion, len(cloud.xyz), float("nan"))
-    hand = grasp_pose.matrix() @ translation(np.asarray(config.hand_offset, dtype=np.float64))
-    frames = (hand, turned_grasp(hand))
-    held = min(frames, key=lambda f: Rotation.from_matrix(f[:3, :3].T @ closed[:3, :3]).magnitude())
     plan = plan_pour(grasp_pose, initial_joints, ball_pit_position, config.model_copy(update={"pinch_turn": "all"}),
                      arm=arm, container_position=pour_point(cloud), rim=rim_points(cloud), pinch=pinch, grasp_frame=held)
     for i, event in enumerate(plan.events):
@@ -409,22 +418,6 @@ def plan_held(
                                    f"hand: turned {np.degrees(turn):+.0f} deg about the approach axis, its centre "
                                    f"{moved * 1000:.0f} mm from where a rigid carry puts it", "info",
                                    (("turn_deg", float(np.degrees(turn))), ("moved_m", moved)))
-    return HeldPlan(plan, float(plan_start))
-
-
-def _plan_held_undone(grasp_pose: Pose, cloud: PointCloud, closed: np.ndarray, turn: float, initial_joints: np.ndarray,
-                      ball_pit_position: np.ndarray, plan_start: float, config: KinematicsConfig,
-                      arm: PandaArm) -> HeldPlan:
-    """`plan_held` with `held_motion` "undo": the first plan, carried rigidly, but with the hand
-    turned back by the measured turn from the pit on, so the container is poured where that plan
-    put it."""
-    hand = grasp_pose.matrix() @ translation(np.asarray(config.hand_offset, dtype=np.float64))
-    held = min((hand, turned_grasp(hand)), key=lambda f: Rotation.from_matrix(f[:3, :3].T @ closed[:3, :3]).magnitude())
-    plan = plan_pour(grasp_pose, initial_joints, ball_pit_position, config, arm=arm, container_position=pour_point(cloud),
-                     rim=rim_points(cloud), grasp_frame=held, hold_turn=turn)
-    plan.events.insert(0, Event(kinds.HELD_MEASURED, f"the hand turned back {np.degrees(turn):+.0f} deg about the "
-                                "approach axis from the pit on: the second look measured the container turned so "
-                                "in the hand", "info", (("turn_deg", float(np.degrees(turn))), ("moved_m", 0.0))))
     return HeldPlan(plan, float(plan_start))
 
 
