@@ -56,6 +56,7 @@ RECORDED_BEFORE: dict[tuple[str, ...], Any] = {
     ("grasping", "feasibility", "max_fraction_beyond"): None,  # before the rule (session 16)
     ("episode", "stop_when_landed"): False,  # before the stop (session 17)
     ("kinematics", "hanging_pour_lead"): None,  # before a hanging container's own lead (session 23): pour_lead
+    ("grasping", "feasibility", "approach_distance"): 0.0,  # before the approach was judged (session 32)
 }
 
 

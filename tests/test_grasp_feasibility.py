@@ -57,6 +57,43 @@ def test_closing_on_air_is_infeasible():
     assert v.between.item() == 0 and v.collisions.item() == 0 and not v.feasible.item()
 
 
+def test_the_approach_must_be_clear_when_it_is_judged():
+    """A top-down grasp straddling the plate with a sheet 16 cm above the grasp point: clear at
+    the pose (the palm reaches 12.8 cm back), not with the approach swept back 10 cm, where the
+    palm comes down through the sheet on its way in; the batched verdict agrees, and the sheet
+    raised past the sweep's reach is clear again."""
+    r, t = top_down((0.5, 0.0, 0.10))
+
+    def sheet(z):
+        xs, ys = np.meshgrid(np.arange(0.47, 0.53, 0.003), np.arange(-0.02, 0.02, 0.003))
+        return torch.tensor(np.stack([xs.ravel(), ys.ravel(), np.full(xs.size, z)], 1), dtype=torch.float32)
+
+    swept = CFG.model_copy(update={"approach_distance": 0.1})
+    assert feasibility.check(plate(), r, t, swept).feasible.item()  # nothing in the way
+    cloud = torch.cat([plate(), sheet(0.26)])
+    assert feasibility.check(cloud, r, t, CFG.model_copy(update={"approach_distance": 0.0})).feasible.item()
+    verdict = feasibility.check(cloud, r, t, swept)
+    assert verdict.collisions.item() > 0 and not verdict.feasible.item()
+    assert not feasibility.feasible(cloud, r, t, swept).item()
+    assert feasibility.check(torch.cat([plate(), sheet(0.34)]), r, t, swept).feasible.item()
+
+
+def test_the_swept_boxes_reach_back_by_the_approach_and_the_penalty_keeps_the_pose():
+    """`checked_boxes` are `gripper_boxes` with each lower z moved back by `approach_distance`
+    (the same boxes at 0), and the descent's penalty does not see the sweep."""
+    at_pose = CFG.model_copy(update={"approach_distance": 0.0})
+    assert feasibility.checked_boxes(at_pose) == feasibility.gripper_boxes(at_pose)
+    swept = CFG.model_copy(update={"approach_distance": 0.07})
+    for (lo, hi), (lo0, hi0) in zip(feasibility.checked_boxes(swept), feasibility.gripper_boxes(swept), strict=True):
+        assert hi == hi0 and lo[:2] == lo0[:2] and lo[2] == pytest.approx(lo0[2] - 0.07)
+    g = torch.Generator().manual_seed(1)
+    cloud = plate()
+    rotations = random_rotations(20, g).float()
+    translations = cloud[torch.randint(len(cloud), (20,), generator=g)]
+    assert torch.equal(feasibility.collision_penalty(cloud, rotations, translations, swept),
+                       feasibility.collision_penalty(cloud, rotations, translations, at_pose))
+
+
 @pytest.mark.parametrize("angle_deg, pinchable", [(0, True), (30, True), (60, False), (75, False)])
 def test_a_plate_crossing_the_fingers_askew_spans_too_much_to_pinch(angle_deg, pinchable):
     """Closing at `angle_deg` from the plate's normal: across the fingers' 22 mm width the 6 mm
@@ -357,6 +394,7 @@ VERDICT_CONFIGS = [
     FeasibilityConfig(max_points_beyond=3, max_between_span=None, min_points_between=1),
     FeasibilityConfig(max_points_beyond=None, max_fraction_beyond=0.05),
     FeasibilityConfig(max_fraction_beyond=0.2, min_area_between=1e-4),
+    CFG.model_copy(update={"approach_distance": 0.0}),  # the boxes at the pose alone
 ]
 
 
@@ -437,7 +475,7 @@ def _penalty_left_to_autograd(cloud, rotations, translations, config):
     for lo, hi in feasibility.gripper_boxes(config):
         depth = torch.minimum(local - local.new_tensor(lo), local.new_tensor(hi) - local).min(-1).values
         total = total + depth.clamp(min=0.0).sum(-1)
-    heights = feasibility._corner_heights(rotations, translations, config)
+    heights = feasibility._corner_heights(rotations, translations, config, feasibility.gripper_boxes)
     return total + (cloud[:, 2].min() - heights).clamp(min=0.0).sum(-1)
 
 

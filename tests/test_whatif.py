@@ -399,22 +399,25 @@ def test_a_run_recorded_before_the_library_was_widened_replays_its_own_container
     record_run(tmp_path / "old", old, eval_specs("mug", 1, seed=3), progress=False, resources=resources)
 
 
-@pytest.mark.parametrize("key", ["max_points_beyond", "max_fraction_beyond"])
-def test_a_log_recorded_before_the_points_beyond_rule_replays_its_grasp_without_it(resources, tmp_path, monkeypatch, key):
-    """A log written before `grasping.feasibility.max_points_beyond` (or `max_fraction_beyond`)
-    existed (recorded here with that rule off and its key left out of every recorded config)
-    re-runs its learned grasp as it ran, with no rule, whatever the default is; told otherwise by
-    RECORDED_BEFORE, it does not."""
-    old = Config().override(["perception.backend=oracle", "episode.duration_s=20", f"grasping.feasibility.{key}=null"])
+@pytest.mark.parametrize("key, off, strict", [("max_points_beyond", None, 0), ("max_fraction_beyond", None, 0),
+                                              ("approach_distance", 0.0, 0.5)])
+def test_a_log_recorded_before_a_grasp_rule_replays_its_grasp_without_it(resources, tmp_path, monkeypatch, key, off, strict):
+    """A log written before `grasping.feasibility.max_points_beyond` (or `max_fraction_beyond`,
+    or `approach_distance`) existed (recorded here with that rule off and its key left out of
+    every recorded config) re-runs its learned grasp as it ran, with no rule, whatever the
+    default is; told otherwise by RECORDED_BEFORE (a value strict enough to move the grasp), it
+    does not."""
+    cli = "null" if off is None else off
+    old = Config().override(["perception.backend=oracle", "episode.duration_s=20", f"grasping.feasibility.{key}={cli}"])
     log = _recorded_without(("grasping", "feasibility", key), old, tmp_path / "old", resources, monkeypatch)
     assert key not in EpisodeReader(log).config["grasping"]["feasibility"]
-    assert as_recorded({"grasping": {"feasibility": {}}})["grasping"]["feasibility"][key] is None
-    assert getattr(episode_config(EpisodeReader(log), []).grasping.feasibility, key) is None
-    assert getattr(Config().grasping.feasibility, key) is not None  # the default has the rule
+    assert as_recorded({"grasping": {"feasibility": {}}})["grasping"]["feasibility"][key] == off
+    assert getattr(episode_config(EpisodeReader(log), []).grasping.feasibility, key) == off
+    assert getattr(Config().grasping.feasibility, key) != off  # the default has the rule
     again = rerun_stage(log, "grasping", [], tmp_path / "again.mcap", resources=resources)
     assert again.identical, [d.summary() for d in again.diffs if not d.identical]
-    monkeypatch.setitem(RECORDED_BEFORE, ("grasping", "feasibility", key), 0)
-    assert getattr(episode_config(EpisodeReader(log), []).grasping.feasibility, key) == 0
+    monkeypatch.setitem(RECORDED_BEFORE, ("grasping", "feasibility", key), strict)
+    assert getattr(episode_config(EpisodeReader(log), []).grasping.feasibility, key) == strict
     assert not rerun_stage(log, "grasping", [], tmp_path / "strict.mcap", resources=resources).identical
 
 

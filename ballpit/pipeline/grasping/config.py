@@ -114,6 +114,17 @@ class FeasibilityConfig(Section):
     beyond_depth: float = Field(0.01, gt=0.0, le=0.1)
     # The part of the fingers' length (grasp-frame z) that the points between must lie in.
     between_z: tuple[float, float] = (-0.044, 0.014)
+    # The approach, judged too (m; 0: the grasp pose alone): the fingers' and the palm's boxes
+    # are swept back along -z by this distance for every verdict (the cloud, the floor), so a
+    # candidate is feasible only when the open gripper can also come in from the pre-grasp pose
+    # along its approach axis without meeting the cloud (the kinematics stage backs off
+    # `kinematics.pregrasp_distance`, 0.10 m, and moves in straight from there: the default is
+    # that distance, set a priori). The descent's collision penalty keeps the unswept boxes.
+    # Found on real-size baskets (train split, seeds 3010-3011): 6 of the 15 failures of 160
+    # episodes were the hand (or link 7) pushing the basket on its way to the pre-grasp pose,
+    # each with that pose itself in the cloud; there 145 -> 150 / 160 with it. Pre-registered
+    # fresh tests (session 32, eval seeds 2081-2084, the corpus at seed 26): README's figures.
+    approach_distance: float = Field(0.1, ge=0.0, le=0.5)
     robot_base_xy: tuple[float, float] = (0.0, 0.0)
     max_approach_up: float = Field(0.5, ge=-1.0, le=1.0)
     max_approach_toward_base: float = Field(0.5, ge=-1.0, le=1.0)

@@ -26,11 +26,16 @@ margin does not count): two fingers and the palm. A candidate is feasible when
   and at most `max_fraction_beyond` of the points between the fingers, however dense the cloud;
 - the arm can approach that way: the approach axis (z) rises at most `max_approach_up` and
   points back toward the robot's base at most `max_approach_toward_base` (cosines).
+
+With `approach_distance` set, the boxes of the cloud and floor tests are swept back along the
+approach axis by it (`checked_boxes`): the open gripper must also come in clear from the
+pre-grasp pose. The collision penalty of the descent keeps the boxes at the pose.
 """
 
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -65,14 +70,26 @@ def gripper_boxes(config: FeasibilityConfig) -> list[Box]:
     return fingers + [config.palm_box]
 
 
+def checked_boxes(config: FeasibilityConfig) -> list[Box]:
+    """The boxes the verdict judges: `gripper_boxes` swept back along -z by
+    `approach_distance`, the volume the open gripper passes through from the pre-grasp pose
+    (the boxes themselves when it is 0)."""
+    d = config.approach_distance
+    if d == 0.0:
+        return gripper_boxes(config)
+    return [((lo[0], lo[1], lo[2] - d), hi) for lo, hi in gripper_boxes(config)]
+
+
 def _in_grasp_frames(cloud: torch.Tensor, rotations: torch.Tensor, translations: torch.Tensor) -> torch.Tensor:
     """The (N, 3) cloud in each of B grasp frames: (B, N, 3)."""
     return (cloud.unsqueeze(0) - translations.unsqueeze(1)) @ rotations
 
 
-def _corner_heights(rotations: torch.Tensor, translations: torch.Tensor, config: FeasibilityConfig) -> torch.Tensor:
-    """World z (B, C) of every corner of the gripper's boxes, in each of B grasp frames."""
-    corners = _box_corners(tuple(gripper_boxes(config)), rotations.dtype)
+def _corner_heights(rotations: torch.Tensor, translations: torch.Tensor, config: FeasibilityConfig,
+                    boxes: Callable[[FeasibilityConfig], list[Box]] = checked_boxes) -> torch.Tensor:
+    """World z (B, C) of every corner of the gripper's `boxes` (those the verdict judges, by
+    default), in each of B grasp frames."""
+    corners = _box_corners(tuple(boxes(config)), rotations.dtype)
     return (corners @ rotations.transpose(1, 2) + translations.unsqueeze(1))[..., 2]
 
 
@@ -110,9 +127,10 @@ def check(cloud: torch.Tensor, rotations: torch.Tensor, translations: torch.Tens
 
 
 def _collisions(local: torch.Tensor, config: FeasibilityConfig) -> torch.Tensor:
-    """(B,) cloud points (`local`, (B, N, 3) in each grasp frame) inside the gripper's boxes."""
+    """(B,) cloud points (`local`, (B, N, 3) in each grasp frame) inside the gripper's boxes
+    (swept along the approach: `checked_boxes`)."""
     collisions = torch.zeros(local.shape[0], dtype=torch.long)
-    for lo, hi in gripper_boxes(config):
+    for lo, hi in checked_boxes(config):
         collisions += ((local >= local.new_tensor(lo)) & (local <= local.new_tensor(hi))).all(-1).sum(-1)
     return collisions
 
@@ -217,7 +235,7 @@ def feasible(cloud: torch.Tensor, rotations: torch.Tensor, translations: torch.T
     if len(rows) and subsample > 1 and len(sparse):
         margin = _rounding_margin(cloud, translations)
         boxes = [(torch.tensor(lo, dtype=cloud.dtype) + margin, torch.tensor(hi, dtype=cloud.dtype) - margin)
-                 for lo, hi in gripper_boxes(config)]
+                 for lo, hi in checked_boxes(config)]
         survivors = []
         for part in rows.split(chunk):
             local = _in_grasp_frames(sparse, rotations[part], translations[part])
@@ -261,7 +279,7 @@ def collision_penalty(cloud: torch.Tensor, rotations: torch.Tensor, translations
     local = _in_grasp_frames(cloud, rotations, translations)
     lo, hi = _box_bounds(tuple(gripper_boxes(config)), local.dtype)
     total = _BoxDepth.apply(local, lo, hi)
-    heights = _corner_heights(rotations, translations, config)
+    heights = _corner_heights(rotations, translations, config, gripper_boxes)
     return total + (cloud[:, 2].min() - heights).clamp(min=0.0).sum(-1)
 
 
