@@ -61,6 +61,25 @@ class Config(Section):
             return data
         return {**data, "perception": {**perception, "geometric": {**geometric, **changed}}}
 
+    @model_validator(mode="before")
+    @classmethod
+    def _approach_follows_pregrasp(cls, data: Any) -> Any:
+        """The grasp check's way in (`grasping.feasibility.approach_distance`) follows the
+        kinematics stage's back-off (`kinematics.pregrasp_distance`) unless it is given
+        explicitly, so that a longer approach is also judged clear of the cloud. A config read
+        back from a log or a run holds both, so it keeps what it recorded."""
+        if not isinstance(data, dict):
+            return data
+        kinematics = data.get("kinematics") or {}
+        grasping = data.get("grasping") or {}
+        if not isinstance(kinematics, dict) or not isinstance(grasping, dict) or "pregrasp_distance" not in kinematics:
+            return data  # a section given as something else: validation says so
+        feasibility = grasping.get("feasibility") or {}
+        if not isinstance(feasibility, dict) or "approach_distance" in feasibility:
+            return data
+        feasibility = {**feasibility, "approach_distance": kinematics["pregrasp_distance"]}
+        return {**data, "grasping": {**grasping, "feasibility": feasibility}}
+
     def to_json(self) -> str:
         return self.model_dump_json()
 

@@ -108,3 +108,13 @@ def test_perception_prior_follows_the_world_unless_set():
     pinned = load_config([], ["world.container_position=[0.45,0.1,0]", "perception.geometric.expected_position=[0.5,0,0]"])
     assert pinned.perception.geometric.expected_position == (0.5, 0.0, 0.0)
     assert Config.from_json(pinned.to_json()) == pinned
+
+
+def test_the_grasp_checks_way_in_follows_the_pre_grasp_distance_unless_set():
+    assert Config().grasping.feasibility.approach_distance == Config().kinematics.pregrasp_distance
+    longer = load_config([], ["kinematics.pregrasp_distance=0.15"])
+    assert longer.grasping.feasibility.approach_distance == 0.15
+    pinned = load_config([], ["kinematics.pregrasp_distance=0.15", "grasping.feasibility.approach_distance=0"])
+    assert pinned.grasping.feasibility.approach_distance == 0.0
+    assert Config.from_json(pinned.to_json()) == pinned  # a recorded config keeps both as recorded
+    assert Config.from_json(longer.to_json()) == longer

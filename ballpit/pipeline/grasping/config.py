@@ -119,8 +119,9 @@ class FeasibilityConfig(Section):
     # candidate is feasible only when the open gripper can also come in from the pre-grasp pose
     # along its approach axis without meeting the cloud (the kinematics stage backs off
     # `kinematics.pregrasp_distance`, 0.10 m, and moves in straight from there: the default is
-    # that distance, set a priori; it does not follow that key: a changed pre-grasp distance
-    # wants this changed with it). The descent's collision penalty keeps the unswept boxes.
+    # that distance, set a priori; a config that sets that key and not this one takes that
+    # distance here too, `Config._approach_follows_pregrasp`; a recorded config holds both and
+    # keeps them). The descent's collision penalty keeps the unswept boxes.
     # Found on real-size baskets (train split, seeds 3010-3011): 6 of the 15 failures of 160
     # episodes were the hand (or link 7) pushing the basket on its way to the pre-grasp pose,
     # each with that pose itself in the cloud; there 145 -> 150 / 160 with it. Pre-registered
