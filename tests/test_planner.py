@@ -445,3 +445,26 @@ def test_a_turn_in_the_hand_taken_back_pours_the_container_where_the_plan_put_it
                                    atol=1e-9)
     wrist = {s.state: s.wrist_turn for s in held.segments if s.motion == "joint"}
     assert wrist["move_to_pit"] == pytest.approx({s.state: s.wrist_turn for s in plain.segments}["move_to_pit"] - turn)
+
+
+@settings(max_examples=30, deadline=None)
+@given(yaw=st.floats(-np.pi, np.pi), angle=st.floats(60.0, 170.0), hanging_angle=st.floats(60.0, 170.0))
+def test_a_hanging_container_is_tilted_by_its_own_angle_and_no_other_is(yaw, angle, hanging_angle):
+    config = KinematicsConfig(pour_angle_deg=angle, hanging_pour_angle_deg=hanging_angle)
+    script = build_pour_script(_hanging_grasp(yaw), PIT, config, CONTAINER)
+    assert script.hanging
+    assert _angle_deg(script.hands["pour"], script.hands["pit"]) == pytest.approx(hanging_angle, abs=1e-6)
+    tilts = [seg.path for seg in script.segments if seg.motion == "cartesian" and seg.state in ("pour", "unpour")]
+    assert [np.rad2deg(path.angle) for path in tilts] == pytest.approx([hanging_angle, -hanging_angle])
+    # Unset, the hanging container takes the pour angle, as every other does.
+    unset = build_pour_script(_hanging_grasp(yaw), PIT, KinematicsConfig(pour_angle_deg=angle), CONTAINER)
+    assert _angle_deg(unset.hands["pour"], unset.hands["pit"]) == pytest.approx(angle, abs=1e-6)
+    # A mug held by its handle does not hang: its plan is the same bits as without the key.
+    handle = _top_grasp(CONTAINER + np.array([0.045, 0.0, 0.1 - 0.012]), yaw)
+    mug = build_pour_script(handle, PIT, config, CONTAINER)
+    plain = build_pour_script(handle, PIT, KinematicsConfig(pour_angle_deg=angle), CONTAINER)
+    assert not mug.hanging
+    for name, hand in mug.hands.items():
+        assert np.array_equal(hand, plain.hands[name]), name
+    assert [(seg.state, seg.path.angle if seg.path else None) for seg in mug.segments] == \
+        [(seg.state, seg.path.angle if seg.path else None) for seg in plain.segments]

@@ -82,6 +82,12 @@ class KinematicsConfig(Section):
     # (1 / 0). Mugs and bowls held by a handle do not hang: their plans are the same bits.
     hanging_pour_lead: float | None = Field(0.04, ge=0.0, le=0.5)
     pour_angle_deg: float = Field(120.0, ge=0.0, le=180.0)
+    # The tilt (deg) of a container that hangs under the hand (see `hanging_radius`); None:
+    # `pour_angle_deg`. A basket held by its arch turns in the grip under its own weight as it
+    # tips (the pads hold it about their normal by friction alone): at eval seed 2084 the real-size
+    # baskets that kept their ball had turned 40-60 deg in the hand by the end of the hold and
+    # tipped 62-91 deg while the hand turned 120; those that poured tipped 113-133.
+    hanging_pour_angle_deg: float | None = Field(None, ge=0.0, le=180.0)
     pour_axis: Vec3 = (1.0, 0.0, 0.0)
     pour_axis_frame: Literal["world", "base", "handle"] = "base"
     # A container hanging under the hand (its grasp point at least `hanging_height` m above the

@@ -18,7 +18,8 @@ Frames (all `world_from_*` 4x4 matrices):
 - `pit`: the lift keyframe moved rigidly so that the container point (the pour pivot) sits
   `pour_height` above the ball pit, and turned about world z by the change in bearing from the
   robot base (container -> pit), so that the arm keeps the same posture relative to its base.
-- `pour`: the pit keyframe rotated by `pour_angle_deg` about `pour_axis` through the pivot.
+- `pour`: the pit keyframe rotated by `pour_angle_deg` about `pour_axis` through the pivot
+  (`hanging_pour_angle_deg` for a container that hangs under the hand, when set).
   `pour_axis_frame` "world" reads the axis in world axes; "base" in a frame with z up and x the
   horizontal direction from the robot base to the pivot, so (1, 0, 0) tips the container
   sideways as seen from the robot; "handle" in a frame with z up and x the horizontal direction
@@ -210,6 +211,14 @@ def _transport(lifted: np.ndarray, pivot: np.ndarray, extra_turn: float = 0.0) -
     return translation(pivot) @ rotation_about(np.array([0.0, 0.0, 1.0]), turn, np.zeros(3)) @ translation(-lifted)
 
 
+def pour_angle_deg(config: KinematicsConfig, hanging: bool) -> float:
+    """The tilt of the pour (deg): `hanging_pour_angle_deg` for a container that hangs under the
+    hand (`hangs_under_hand`) when set, else `pour_angle_deg`."""
+    if hanging and config.hanging_pour_angle_deg is not None:
+        return config.hanging_pour_angle_deg
+    return config.pour_angle_deg
+
+
 def hangs_under_hand(grasp_point: np.ndarray, container: np.ndarray, config: KinematicsConfig) -> bool:
     """Whether the container hangs under the hand: its grasp point lies at least
     `config.hanging_height` above the container point (the opening's centre) and within
@@ -292,7 +301,7 @@ def hand_keyframes(
     grip_turn = 0.0
     if turned:
         grip_turn = _grip_turn(config, _transport(lifted, above) @ lift @ grasp, above) + grip_half_turns * np.pi
-    angle = config.pour_angle_deg
+    angle = pour_angle_deg(config, hanging)
     # The axis is read with the container above the pit; the pivot is then set back against
     # the way the opening tips, and the container poured about that same axis through it.
     over_pit = _transport(lifted, above, grip_turn) @ lift
@@ -438,7 +447,7 @@ def build_pour_script(
             aim = aim - float((exit_point(hands, rim) - pit) @ along) * along
             hands, pivot, axis, grip_turn = hand_keyframes(grasp, grasp_point, container, pit, config, hanging,
                                                            grip_half_turns, reverse_pour, aim)
-    segments = _segments(config, hands, pivot, axis, grip_turn)
+    segments = _segments(config, hands, pivot, axis, grip_turn, pour_angle_deg(config, hanging))
     if hold_turn:
         back = rotation_about(np.array([0.0, 0.0, 1.0]), -hold_turn, np.zeros(3))  # in the hand's frame
         hands = {name: pose @ back if name in ("pit", "pour", "level") else pose for name, pose in hands.items()}
@@ -449,7 +458,7 @@ def build_pour_script(
 
 
 def _segments(config: KinematicsConfig, hands: dict[str, np.ndarray], pivot: np.ndarray, axis: np.ndarray,
-              grip_turn: float = 0.0):
+              grip_turn: float, angle_deg: float):
     d = config.durations
     # The transport is a pure turn about world z: R_pit = Rz(turn) R_lift; the grip turn is
     # left to the wrist (joint 7, whose axis is the hand's z) in the IK seed, the rest to the base.
@@ -457,7 +466,7 @@ def _segments(config: KinematicsConfig, hands: dict[str, np.ndarray], pivot: np.
     turn = float(np.arctan2(turn_matrix[1, 0], turn_matrix[0, 0]))
     wrist = grip_turn * float(hands["lift"][2, 2])
     opened, closed = config.gripper_open_width, config.gripper_closed_width
-    angle = np.deg2rad(config.pour_angle_deg)
+    angle = np.deg2rad(angle_deg)
     approach = RigidMotion.straight(hands["grasp"][:3, 3] - hands["pregrasp"][:3, 3])
     lift = RigidMotion.straight(np.array([0.0, 0.0, config.lift_height]))
     tilt = RigidMotion(np.zeros(3), axis, angle, pivot)
