@@ -57,6 +57,7 @@ RECORDED_BEFORE: dict[tuple[str, ...], Any] = {
     ("episode", "stop_when_landed"): False,  # before the stop (session 17)
     ("kinematics", "hanging_pour_lead"): None,  # before a hanging container's own lead (session 23): pour_lead
     ("grasping", "feasibility", "approach_distance"): 0.0,  # before the approach was judged (session 32)
+    ("kinematics", "hanging_pour_angle_deg"): None,  # before a hanging container's own tilt (session 33): pour_angle_deg
 }
 
 

@@ -340,7 +340,7 @@ CASES = {
     "stayed_in_container": (case(balls=("pit", "stays")), f.POUR_MISSED_PIT, (), "1 of 2 balls"),
     "turned_in_hand": (case(balls=("stays",), tilt_deg=62.0), f.POUR_MISSED_PIT, (),
                        ("0 of 1 balls in the pit after the pour (0 left the container during it); "
-                        "the container tipped at most 62 deg of the 120 planned")),
+                        "the container tipped at most 62 deg of the 140 planned")),
     "no_balls": (case(balls=()), f.UNEXPLAINED, (), "no rule matched"),
 }
 

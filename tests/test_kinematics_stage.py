@@ -143,7 +143,9 @@ def test_pour_turns_the_held_container_over_the_pit(typical, arm):
     assert (config.hanging_pour_lead, config.pour_lead) == (0.04, 0.08)
     assert np.linalg.norm(plan.pour_pivot[:2] - plan.aim[:2] - above[:2]) == pytest.approx(lead)
     up = carry[:3, :3] @ np.array([0.0, 0.0, 1.0])
-    assert up[2] == pytest.approx(np.cos(np.deg2rad(config.pour_angle_deg)), abs=0.02)  # opening down
+    tilt = config.hanging_pour_angle_deg if side else config.pour_angle_deg  # the hanging one's own tilt
+    assert (config.hanging_pour_angle_deg, config.pour_angle_deg) == (140.0, 120.0)
+    assert up[2] == pytest.approx(np.cos(np.deg2rad(tilt)), abs=0.02)  # opening down
 
 
 def test_container_stays_upright_on_the_way_to_the_pit(typical, arm):

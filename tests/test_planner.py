@@ -97,7 +97,8 @@ def test_container_is_carried_over_the_pit_and_tipped_about_the_pivot(grasp, pit
     # Pouring turns it by the pour angle about the pivot: the pivot stays, its up axis tips.
     tip = hands["pour"] @ np.linalg.inv(hands["pit"])
     np.testing.assert_allclose(tip[:3, :3] @ script.pivot + tip[:3, 3], script.pivot, atol=1e-9)
-    assert _angle_deg(hands["pour"], hands["pit"]) == pytest.approx(angle, abs=1e-6)
+    tilt = config.hanging_pour_angle_deg if script.hanging else angle  # a hanging container's own tilt
+    assert _angle_deg(hands["pour"], hands["pit"]) == pytest.approx(tilt, abs=1e-6)
     if frame != "world":
         assert abs(script.pour_axis[2]) < 1e-12  # both named frames keep the axis horizontal
     np.testing.assert_allclose(hands["level"], hands["pit"])
@@ -238,8 +239,9 @@ def test_only_a_container_hanging_under_the_hand_gets_a_grip_turn():
     for grasp, container in ((beside, CONTAINER), (below, CONTAINER), (handle, CONTAINER), (_hanging_grasp(0.4), None)):
         script = build_pour_script(grasp, PIT, config, container)
         assert not script.hanging and script.grip_turn == 0.0
-    # Not turned, a hanging container plans as one that does not hang, its own lead aside.
-    off = build_pour_script(_hanging_grasp(0.4), PIT, KinematicsConfig(hanging_grip_deg=None, hanging_pour_lead=None), CONTAINER)
+    # Not turned, a hanging container plans as one that does not hang, its own lead and tilt aside.
+    plain = KinematicsConfig(hanging_grip_deg=None, hanging_pour_lead=None, hanging_pour_angle_deg=None)
+    off = build_pour_script(_hanging_grasp(0.4), PIT, plain, CONTAINER)
     assert off.hanging and off.grip_turn == 0.0
     untouched = build_pour_script(_hanging_grasp(0.4), PIT, KinematicsConfig(hanging_radius=0.0), CONTAINER)
     assert not untouched.hanging
@@ -457,7 +459,8 @@ def test_a_hanging_container_is_tilted_by_its_own_angle_and_no_other_is(yaw, ang
     tilts = [seg.path for seg in script.segments if seg.motion == "cartesian" and seg.state in ("pour", "unpour")]
     assert [np.rad2deg(path.angle) for path in tilts] == pytest.approx([hanging_angle, -hanging_angle])
     # Unset, the hanging container takes the pour angle, as every other does.
-    unset = build_pour_script(_hanging_grasp(yaw), PIT, KinematicsConfig(pour_angle_deg=angle), CONTAINER)
+    unset = build_pour_script(_hanging_grasp(yaw), PIT, KinematicsConfig(pour_angle_deg=angle, hanging_pour_angle_deg=None),
+                              CONTAINER)
     assert _angle_deg(unset.hands["pour"], unset.hands["pit"]) == pytest.approx(angle, abs=1e-6)
     # A mug held by its handle does not hang: its plan is the same bits as without the key.
     handle = _top_grasp(CONTAINER + np.array([0.045, 0.0, 0.1 - 0.012]), yaw)

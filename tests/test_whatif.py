@@ -43,6 +43,9 @@ from ballpit.stages.table import PIPELINE, stage_for
 from conftest import tiny_resources
 
 ORACLES = ["episode.grasp=ground_truth", "perception.backend=oracle", "episode.duration_s=20"]
+# The source run's: every container tilted by `pour_angle_deg` (a basket too: it hangs), so that
+# the what-ifs below that change it move all three.
+SOURCE = [*ORACLES, "kinematics.hanging_pour_angle_deg=null"]
 BALLPIT = str(Path(sys.executable).with_name("ballpit"))
 
 
@@ -55,7 +58,7 @@ def resources():
 def source(tmp_path_factory, resources) -> Path:
     run = tmp_path_factory.mktemp("whatif") / "source"
     specs = [s for cls in ("mug", "basket", "bowl") for s in eval_specs(cls, 1, seed=3)]
-    index = record_run(run, Config().override(ORACLES), specs, progress=False, resources=resources)
+    index = record_run(run, Config().override(SOURCE), specs, progress=False, resources=resources)
     assert index["success"].all(), "the source run's episodes all pour (the oracle grasp)"
     return run
 
@@ -437,19 +440,21 @@ def test_a_run_recorded_before_the_landed_stop_replays_running_on(resources, tmp
     assert row.success and not row.same_trajectory
 
 
-def test_a_basket_recorded_before_its_own_pour_lead_replays_its_pour_with_the_common_one(resources, tmp_path, monkeypatch):
-    """A log written before `kinematics.hanging_pour_lead` existed (a basket held by its arch,
-    recorded here with the key null and left out of every recorded config) re-plans its pour as it
-    ran, set back by `pour_lead`, whatever the default is; told otherwise by RECORDED_BEFORE, it
-    does not."""
-    old = Config().override([*ORACLES, "kinematics.hanging_pour_lead=null"])
-    log = _recorded_without(("kinematics", "hanging_pour_lead"), old, tmp_path / "old", resources, monkeypatch, "basket")
-    assert "hanging_pour_lead" not in EpisodeReader(log).config["kinematics"]
-    assert Config().kinematics.hanging_pour_lead == 0.04
-    assert episode_config(EpisodeReader(log), []).kinematics.hanging_pour_lead is None
+@pytest.mark.parametrize("key, default", [("hanging_pour_lead", 0.04), ("hanging_pour_angle_deg", 140.0)])
+def test_a_basket_recorded_before_its_own_pour_rule_replays_its_pour_with_the_common_one(resources, tmp_path, monkeypatch,
+                                                                                         key, default):
+    """A log written before `kinematics.hanging_pour_lead` (or `hanging_pour_angle_deg`) existed
+    (a basket held by its arch, recorded here with the key null and left out of every recorded
+    config) re-plans its pour as it ran, with `pour_lead` (`pour_angle_deg`), whatever the default
+    is; told otherwise by RECORDED_BEFORE, it does not."""
+    old = Config().override([*ORACLES, f"kinematics.{key}=null"])
+    log = _recorded_without(("kinematics", key), old, tmp_path / "old", resources, monkeypatch, "basket")
+    assert key not in EpisodeReader(log).config["kinematics"]
+    assert getattr(Config().kinematics, key) == default
+    assert getattr(episode_config(EpisodeReader(log), []).kinematics, key) is None
     again = rerun_stage(log, "kinematics", [], tmp_path / "again.mcap", resources=resources)
     assert again.identical, [d.summary() for d in again.diffs if not d.identical]
-    monkeypatch.setitem(RECORDED_BEFORE, ("kinematics", "hanging_pour_lead"), 0.04)
+    monkeypatch.setitem(RECORDED_BEFORE, ("kinematics", key), default)
     assert not rerun_stage(log, "kinematics", [], tmp_path / "new.mcap", resources=resources).identical  # the basket hangs
 
 
@@ -534,7 +539,7 @@ def test_a_resumed_run_records_again_an_episode_whose_log_is_another_episodes(so
     foreign = basket.read_bytes()
     mug.write_bytes(foreign)
     specs = [s for cls in ("mug", "basket", "bowl") for s in eval_specs(cls, 1, seed=3)]
-    index = record_run(run, Config().override(ORACLES), specs, progress=False, resources=resources)
+    index = record_run(run, Config().override(SOURCE), specs, progress=False, resources=resources)
     assert list(index["episode_id"]) == [s.episode_id for s in specs]
     assert EpisodeReader(mug).card.episode_id == "eval-mug-s3-0000"
     assert mug.with_name("eval-mug-s3-0000.broken-0.raw").read_bytes() == foreign  # the user's bytes, kept

@@ -86,8 +86,15 @@ class KinematicsConfig(Section):
     # `pour_angle_deg`. A basket held by its arch turns in the grip under its own weight as it
     # tips (the pads hold it about their normal by friction alone): at eval seed 2084 the real-size
     # baskets that kept their ball had turned 40-60 deg in the hand by the end of the hold and
-    # tipped 62-91 deg while the hand turned 120; those that poured tipped 113-133.
-    hanging_pour_angle_deg: float | None = Field(None, ge=0.0, le=180.0)
+    # tipped 62-91 deg while the hand turned 120; those that poured tipped 113-133. 140 chosen
+    # in session 33 on real-size baskets of the train split (seeds 3010-3011, what-ifs from
+    # kinematics: 3 fixed, 0 broken of 160; 155 and 170 broke 2 each) and pre-registered: real-
+    # size baskets at eval 2085 93 -> 95 (4 fixed, 2 broken), 2086 88 -> 89 (1 / 0), compact
+    # baskets at 2087 100 -> 99 (0 / 1), the corpus at seed 27 the same on every mesh; mugs and
+    # bowls do not hang, their plans are the same bits. Small: 5 fixed, 3 broken of 315 fresh
+    # basket episodes. What it breaks: a ball that leaves at 143-154 deg can come to rest on the
+    # hand. None: `pour_angle_deg`.
+    hanging_pour_angle_deg: float | None = Field(140.0, ge=0.0, le=180.0)
     pour_axis: Vec3 = (1.0, 0.0, 0.0)
     pour_axis_frame: Literal["world", "base", "handle"] = "base"
     # A container hanging under the hand (its grasp point at least `hanging_height` m above the
