@@ -260,14 +260,21 @@ def test_a_hanging_container_is_set_back_by_its_own_lead_and_no_other_is(yaw, le
     assert np.linalg.norm(back) == pytest.approx(hanging_lead, abs=1e-9)
     if hanging_lead > 1e-6:
         assert np.dot(back, _tip(script)[:2]) > 0  # against the way the opening tips
-    # A mug held by its handle does not hang: its plan is the same bits as without the key.
+    _mug_plans_the_same(yaw, config, KinematicsConfig(pour_lead=lead))
+
+
+def _mug_plans_the_same(yaw: float, config: KinematicsConfig, without: KinematicsConfig) -> None:
+    """A mug held by its handle does not hang: its plan with `config` (a hanging rule's key set)
+    is the same bits as with `without` (the key left at its default)."""
     handle = _top_grasp(CONTAINER + np.array([0.045, 0.0, 0.1 - 0.012]), yaw)
     mug = build_pour_script(handle, PIT, config, CONTAINER)
-    plain = build_pour_script(handle, PIT, KinematicsConfig(pour_lead=lead), CONTAINER)
+    plain = build_pour_script(handle, PIT, without, CONTAINER)
     assert not mug.hanging
     for name, hand in mug.hands.items():
         assert np.array_equal(hand, plain.hands[name]), name
     assert np.array_equal(mug.pivot, plain.pivot)
+    assert [(seg.state, seg.path.angle if seg.path else None) for seg in mug.segments] == \
+        [(seg.state, seg.path.angle if seg.path else None) for seg in plain.segments]
 
 
 def _tip(script) -> np.ndarray:
@@ -462,12 +469,4 @@ def test_a_hanging_container_is_tilted_by_its_own_angle_and_no_other_is(yaw, ang
     unset = build_pour_script(_hanging_grasp(yaw), PIT, KinematicsConfig(pour_angle_deg=angle, hanging_pour_angle_deg=None),
                               CONTAINER)
     assert _angle_deg(unset.hands["pour"], unset.hands["pit"]) == pytest.approx(angle, abs=1e-6)
-    # A mug held by its handle does not hang: its plan is the same bits as without the key.
-    handle = _top_grasp(CONTAINER + np.array([0.045, 0.0, 0.1 - 0.012]), yaw)
-    mug = build_pour_script(handle, PIT, config, CONTAINER)
-    plain = build_pour_script(handle, PIT, KinematicsConfig(pour_angle_deg=angle), CONTAINER)
-    assert not mug.hanging
-    for name, hand in mug.hands.items():
-        assert np.array_equal(hand, plain.hands[name]), name
-    assert [(seg.state, seg.path.angle if seg.path else None) for seg in mug.segments] == \
-        [(seg.state, seg.path.angle if seg.path else None) for seg in plain.segments]
+    _mug_plans_the_same(yaw, config, KinematicsConfig(pour_angle_deg=angle))
