@@ -84,7 +84,7 @@ class KinematicsConfig(Section):
     pour_angle_deg: float = Field(120.0, ge=0.0, le=180.0)
     # The tilt (deg) of a container that hangs under the hand (see `hanging_radius`); None:
     # `pour_angle_deg`. A basket held by its arch turns in the grip under its own weight as it
-    # tips (the pads hold it about their normal by friction alone): at eval seed 2084 the real-size
+    # tips (the pads hold it by friction): at eval seed 2084 the real-size
     # baskets that kept their ball had turned 40-60 deg in the hand by the end of the hold and
     # tipped 62-91 deg while the hand turned 120; those that poured tipped 113-133. 140 chosen
     # in session 33 on real-size baskets of the train split (seeds 3010-3011, what-ifs from
