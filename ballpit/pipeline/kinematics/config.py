@@ -85,8 +85,9 @@ class KinematicsConfig(Section):
     # The tilt (deg) of a container that hangs under the hand (see `hanging_radius`); None:
     # `pour_angle_deg`. A basket held by its arch turns in the grip under its own weight as it
     # tips (the pads hold it by friction): at eval seed 2084 the real-size
-    # baskets that kept their ball had turned 40-60 deg in the hand by the end of the hold and
-    # tipped 62-91 deg while the hand turned 120; those that poured tipped 113-133. 140 chosen
+    # baskets that kept their ball (9) had turned 30-106 deg in the hand by the end of the hold
+    # (7 of them 40-61) and tipped 50-92 deg while the hand turned 120; those that poured had
+    # tipped 94-139 by their end (9 in 10 over 112), turning a median 11 deg. 140 chosen
     # in session 33 on real-size baskets of the train split (seeds 3010-3011, what-ifs from
     # kinematics: 3 fixed, 0 broken of 160; 155 and 170 broke 2 each) and pre-registered: real-
     # size baskets at eval 2085 93 -> 95 (4 fixed, 2 broken), 2086 88 -> 89 (1 / 0), compact
