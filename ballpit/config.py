@@ -27,6 +27,41 @@ from ballpit.pipeline.kinematics.config import KinematicsConfig
 from ballpit.pipeline.perception.config import PerceptionConfig
 from ballpit.record.config import CamerasConfig, DemonstrationConfig, EpisodeConfig, WorldConfig
 
+# Keys that follow another unless given: (key, the key it follows). The geometric backend's
+# workspace prior follows `world`, so that moving the container or resizing the balls does not
+# leave perception looking elsewhere; the grasp check's way in follows the kinematics stage's
+# back-off, so that a longer approach is also judged clear of the cloud.
+FOLLOWS: tuple[tuple[tuple[str, ...], tuple[str, ...]], ...] = (
+    (("perception", "geometric", "expected_position"), ("world", "container_position")),
+    (("perception", "geometric", "ball_radius"), ("world", "ball_radius")),
+    (("grasping", "feasibility", "approach_distance"), ("kinematics", "pregrasp_distance")),
+)
+_MISSING = object()
+
+
+def _lookup(node: Any, path: tuple[str, ...]) -> Any:
+    """The value at `path` in a raw config (sections given as dicts or models), or `_MISSING`."""
+    for part in path:
+        if isinstance(node, BaseModel):
+            node = node.model_dump()
+        if not isinstance(node, dict) or part not in node:
+            return _MISSING
+        node = node[part]
+    return node
+
+
+def _with_default(node: Any, path: tuple[str, ...], value: Any) -> Any:
+    """`node` with `value` at `path` where nothing is there (copies along the path, never
+    mutates); a section given as something other than a dict is left to validation."""
+    if not isinstance(node, dict):
+        return node
+    head, rest = path[0], path[1:]
+    if not rest:
+        return node if head in node else {**node, head: value}
+    child = node.get(head) or {}
+    changed = _with_default(child, rest, value)
+    return node if changed is child else {**node, head: changed}
+
 
 class Config(Section):
     world: WorldConfig = Field(default_factory=WorldConfig)
@@ -40,45 +75,15 @@ class Config(Section):
 
     @model_validator(mode="before")
     @classmethod
-    def _prior_follows_world(cls, data: Any) -> Any:
-        """The geometric backend's workspace prior (where the container should be, how big the
-        balls are) follows `world` unless it is given explicitly, so that moving the container
-        or resizing the balls does not silently leave perception looking elsewhere."""
-        if not isinstance(data, dict):
-            return data
-        world = data.get("world") or {}
-        world = world.model_dump() if isinstance(world, BaseModel) else world
-        perception = data.get("perception") or {}
-        if isinstance(perception, BaseModel) or not isinstance(world, dict) or not isinstance(perception, dict):
-            return data  # a section given as something else: validation says so
-        geometric = perception.get("geometric") or {}
-        if not isinstance(geometric, dict):
-            return data
-        geometric = dict(geometric)
-        follows = {"expected_position": "container_position", "ball_radius": "ball_radius"}
-        changed = {k: world[w] for k, w in follows.items() if k not in geometric and w in world}
-        if not changed:
-            return data
-        return {**data, "perception": {**perception, "geometric": {**geometric, **changed}}}
-
-    @model_validator(mode="before")
-    @classmethod
-    def _approach_follows_pregrasp(cls, data: Any) -> Any:
-        """The grasp check's way in (`grasping.feasibility.approach_distance`) follows the
-        kinematics stage's back-off (`kinematics.pregrasp_distance`) unless it is given
-        explicitly, so that a longer approach is also judged clear of the cloud. A config read
-        back from a log or a run holds both, so it keeps what it recorded."""
-        if not isinstance(data, dict):
-            return data
-        kinematics = data.get("kinematics") or {}
-        grasping = data.get("grasping") or {}
-        if not isinstance(kinematics, dict) or not isinstance(grasping, dict) or "pregrasp_distance" not in kinematics:
-            return data  # a section given as something else: validation says so
-        feasibility = grasping.get("feasibility") or {}
-        if not isinstance(feasibility, dict) or "approach_distance" in feasibility:
-            return data
-        feasibility = {**feasibility, "approach_distance": kinematics["pregrasp_distance"]}
-        return {**data, "grasping": {**grasping, "feasibility": feasibility}}
+    def _keys_follow(cls, data: Any) -> Any:
+        """Each key of `FOLLOWS` takes the value of the key it follows unless it is given
+        explicitly (a config read back from a log or a run holds both, so it keeps what it
+        recorded)."""
+        for key, source in FOLLOWS:
+            value = _lookup(data, source)
+            if value is not _MISSING:
+                data = _with_default(data, key, value)
+        return data
 
     def to_json(self) -> str:
         return self.model_dump_json()

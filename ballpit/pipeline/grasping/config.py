@@ -120,7 +120,7 @@ class FeasibilityConfig(Section):
     # along its approach axis without meeting the cloud (the kinematics stage backs off
     # `kinematics.pregrasp_distance`, 0.10 m, and moves in straight from there: the default is
     # that distance, set a priori; a config that sets that key and not this one takes that
-    # distance here too, `Config._approach_follows_pregrasp`; a recorded config holds both and
+    # distance here too, `ballpit.config.FOLLOWS`; a recorded config holds both and
     # keeps them). The descent's collision penalty keeps the unswept boxes.
     # Found on real-size baskets (train split, seeds 3010-3011): 6 of the 15 failures of 160
     # episodes were the hand (or link 7) pushing the basket on its way to the pre-grasp pose,
