@@ -28,12 +28,12 @@ from scipy.stats import binomtest
 from ballpit.analysis.compare import compare_runs, compare_tables, render_comparison
 from ballpit.analysis.select import Selection
 from ballpit.analysis.stats import mcnemar_exact, paired_difference_interval
-from ballpit.analysis.table import episode_table
+from ballpit.analysis.table import episode_table, run_progress
 from ballpit.config import RECORDED_BEFORE, Config, as_recorded
 from ballpit.errors import UserError
 from ballpit.log import topics
 from ballpit.log.reader import EpisodeReader
-from ballpit.record.run import eval_specs, record_run
+from ballpit.record.run import eval_specs, plan_run, record_run
 from ballpit.replay.diff import diff_topics
 from ballpit.replay.rerun import episode_config, rerun_stage
 from ballpit.replay.whatif import first_rerun, summary_lines, touched, whatif_run
@@ -529,6 +529,21 @@ def test_a_what_if_names_a_source_run_json_it_cannot_read_or_whose_config_is_bad
     with pytest.raises(UserError, match="is not a run directory: a what-if takes the directory a recording wrote"):
         whatif_run(run / "episodes" / "eval-mug-s3-0000.mcap", [], tmp_path / "c", resources=resources, progress=False)
     assert not any((tmp_path / n).exists() for n in "abc")
+
+
+@pytest.mark.parametrize("content", ["{}", "[]", "null", '{"config": {}}', '{"config": {}, "episodes": [1]}'])
+def test_every_reader_of_a_run_json_refuses_the_same_shapes(source, resources, tmp_path, content):
+    """run.json had three readers that judged it three ways: a what-if took a record with a
+    config and no episode list, and said "holds no run config" of one without; the recorder
+    refused both. One reader (`ballpit.log.runs`) now judges the shape for all of them."""
+    run = _copy(source, tmp_path)
+    (run / "run.json").write_text(content)
+    with pytest.raises(UserError, match=r"run.json is not a run record \("):
+        whatif_run(run, [], tmp_path / "a", resources=resources, progress=False)
+    with pytest.raises(UserError, match=r"run.json is not a run record \(.*choose another --out"):
+        plan_run(run, Config().override(SOURCE), eval_specs("mug", 1, seed=3))
+    assert run_progress(run) is None  # the analysis reads the logs there are and says nothing of a plan
+    assert not (tmp_path / "a").exists()
 
 
 def test_a_resumed_run_records_again_an_episode_whose_log_is_another_episodes(source, resources, tmp_path):

@@ -111,6 +111,7 @@ from ballpit.log import events as ev
 from ballpit.log import topics
 from ballpit.log import types as t
 from ballpit.log.reader import EpisodeReader
+from ballpit.log.runs import RunRecordError, read_run_json
 
 PIPELINE_STAGES = ("perception", "grasping", "kinematics")
 _STAGE_PREFIX = topics.stage("")
@@ -452,9 +453,8 @@ def _indexed(run: Path, paths: Iterable[object]) -> list[Path]:
 def _planned_ids(run: Path) -> list[str] | None:
     """The episode ids a run's run.json plans, in its order; None without a readable one."""
     try:
-        episodes = json.loads((run / "run.json").read_text())["episodes"]
-        ids = [str(e["episode_id"]) for e in episodes]
-    except (OSError, UnicodeDecodeError, ValueError, KeyError, TypeError):
+        ids = [str(e["episode_id"]) for e in read_run_json(run / "run.json")["episodes"]]
+    except (OSError, RunRecordError, KeyError):
         return None
     return ids if all(Path(i).name == i and i not in ("", ".", "..") for i in ids) else None
 

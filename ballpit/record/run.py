@@ -32,6 +32,7 @@ from ballpit.errors import SceneError, UserError
 from ballpit.log import topics
 from ballpit.log.files import whole_file
 from ballpit.log.reader import EpisodeReader
+from ballpit.log.runs import RunRecordError, read_run_json
 from ballpit.record.aside import set_aside
 from ballpit.record.executors import Executor, SerialExecutor, Task, record_episode
 from ballpit.record.runner import EpisodeSpec
@@ -144,16 +145,17 @@ def _run_record(config: Config, specs: list[EpisodeSpec], extra: dict | None = N
 
 
 def read_run_record(path: Path) -> dict:
-    """An existing run.json, checked to be one: {"config": {...}, "episodes": [spec, ...]}."""
+    """An existing run.json, checked to be one (`read_run_json`, and every episode entry an
+    episode card's fields), with its config's keys of `RECORDED_BEFORE` filled in."""
     fix = "remove it (the command that made the run writes it again) or choose another --out"
     try:
-        record = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        record = read_run_json(path)
+    except RunRecordError as err:
+        raise UserError(f"{path} {err}: {fix}") from None
+    except OSError as err:  # gone since it was seen
         raise UserError(f"{path} is unreadable ({err}): {fix}") from None
-    if not isinstance(record, dict) or not isinstance(record.get("config"), dict) or not isinstance(record.get("episodes"), list):
-        raise UserError(f"{path} is not a run record (no config and episode list): {fix}")
     for entry in record["episodes"]:
-        if not isinstance(entry, dict) or set(entry) != set(SPEC_FIELDS):
+        if set(entry) != set(SPEC_FIELDS):
             raise UserError(f"{path} is not a run record (an episode entry without {', '.join(SPEC_FIELDS)}): {fix}")
     return {**record, "config": as_recorded(record["config"])}
 

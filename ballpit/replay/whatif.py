@@ -47,6 +47,7 @@ from ballpit.config import Config, apply_overrides, as_recorded, build_config
 from ballpit.errors import ConfigError, UserError
 from ballpit.log import topics
 from ballpit.log.reader import EpisodeReader
+from ballpit.log.runs import RunRecordError, read_run_json
 from ballpit.record.executors import Executor
 from ballpit.record.run import config_difference, index_row, record_run
 from ballpit.record.runner import EpisodeSpec, EpisodeSummary, Recorded, run_episode
@@ -243,13 +244,11 @@ def _source_config(run: Path) -> dict:
                         "(its episodes/ and run.json)")
     path = run / "run.json"
     try:
-        record = json.loads(path.read_text())
+        record = read_run_json(path)
     except FileNotFoundError:
         raise UserError(f"{run}: no run.json: a what-if needs a recorded run directory") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise UserError(f"{path} is unreadable ({err})") from None
-    if not isinstance(record, dict) or not isinstance(record.get("config"), dict):
-        raise UserError(f"{path} holds no run config")
+    except RunRecordError as err:
+        raise UserError(f"{path} {err}") from None
     config = as_recorded(record["config"])
     try:
         build_config(config)
