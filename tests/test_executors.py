@@ -308,6 +308,50 @@ def test_ray_worker_errors_reach_the_driver_as_themselves(ray, tmp_path, config,
     assert not ray.is_initialized() and not (tmp_path / "refused").exists()
 
 
+@pytest.fixture(scope="module")
+def ray_tasks(ray):
+    """Ray, with this module's functions sent to the workers by value (they cannot import the
+    tests), so that a test can run its own task there."""
+    import test_executors
+
+    ray.cloudpickle.register_pickle_by_value(test_executors)
+    return ray
+
+
+@pytest.mark.slow
+def test_a_ray_worker_that_dies_loses_only_its_episode_and_the_run_goes_on(ray_tasks, tmp_path, config, serial, ray_cluster):
+    """As in the pool (above): a Ray actor killed mid-episode (SIGKILL) was the whole run's
+    traceback (ActorDiedError). Now SPECS[0], whose actor dies on its first try, is recorded on a
+    fresh one (its cut log set aside), DOOMED, whose actors die every time, is named at the end,
+    and the rest are recorded bit for bit as in one process."""
+    import pandas as pd
+
+    out = tmp_path / "run"
+    specs = [SPECS[0], DOOMED, SPECS[1]]
+    with pytest.raises(WorkerDied, match=f"1 episode\\(s\\) not recorded: the Ray worker recording {DOOMED.episode_id} died"):
+        record_run(out, config, specs, progress=False, executor=RayExecutor(ray_cluster, workers=2), task=_record_unless_doomed)
+    assert sorted(pd.read_parquet(out / "index.parquet")["episode_id"]) == sorted(s.episode_id for s in SPECS)
+    assert_same_logs(serial, out)
+    assert not finished(episode_path(out, DOOMED))
+    (kept,) = (out / "episodes").glob(f"{SPECS[0].episode_id}.broken-*")
+    assert kept.read_bytes() == b"\x89MCAP0\r\n"
+    assert not ray_tasks.is_initialized() and _reachable(ray_cluster)
+
+
+@pytest.mark.slow
+def test_ray_workers_that_cannot_work_stop_the_run(ray_tasks, tmp_path, config, ray_cluster):
+    jobs = [(spec, episode_path(tmp_path / "run", spec)) for spec in eval_specs("basket", 3, seed=5)]
+    jobs[0][1].parent.mkdir(parents=True)
+    with pytest.raises(WorkerDied, match="the Ray workers die before recording any episode") as err:
+        list(RayExecutor(ray_cluster, workers=1).run(config, jobs, task=_die))
+    assert jobs[2][0].episode_id not in str(err.value)  # stopped after two, each tried twice
+    assert not ray_tasks.is_initialized() and _reachable(ray_cluster)
+
+
+def _die(spec, config, resources, path):
+    os.kill(os.getpid(), signal.SIGKILL)
+
+
 def test_make_executor():
     assert isinstance(make_executor("process", 1), SerialExecutor)
     assert isinstance(make_executor("process", 2), ProcessExecutor)

@@ -204,6 +204,12 @@ class RayExecutor:
     process already had is used as it is and left open. The workers write each log at the run
     directory's absolute path: on a cluster, a filesystem every node mounts at the same path.
 
+    A worker that dies (its process killed, e.g. for memory, or a crash in native code) loses
+    only the episode it was recording, as in the process pool: an actor records one episode at a
+    time, so that episode is known; it is recorded again on a fresh actor (what the dead one
+    wrote set aside first), and at the run's end `WorkerDied` names those whose worker died there
+    too. Two episodes lost so before any is recorded (workers that cannot start) stop the run.
+
     Speed against the process pool (issue 20 saw the grasp stage take 2.5 s here against 0.9 s
     there, on 2 cores): an actor does the same work on the same threads. Its tasks run on the
     actor's main thread, with one torch intra-op thread (Ray sets OMP_NUM_THREADS=1 for a 1-CPU
@@ -244,10 +250,30 @@ class RayExecutor:
             for actor in actors:
                 if todo:
                     submit(actor)
+            tried, died, recorded = set(), [], False  # ids of jobs whose actor died once; those that died again
             while running:
                 (ref,), _ = ray.wait(list(running), num_returns=1)
-                actor, (spec, path) = running.pop(ref)
-                summary = _ray_result(ray, ref)
+                actor, job = running.pop(ref)
+                spec, path = job
+                try:
+                    summary = _ray_result(ray, ref)
+                except ray.exceptions.RayActorError:  # its process died: killed (e.g. for memory), a native crash
+                    actors.remove(actor)
+                    if id(job) in tried:
+                        died.append(job)
+                    else:  # again on a fresh actor, after what it wrote is set aside (as a resumed run does)
+                        tried.add(id(job))
+                        if Path(path).exists():
+                            set_aside(Path(path))
+                        todo.append(job)
+                    if len(died) >= 2 and not recorded:  # not one episode's death: the workers cannot work
+                        raise WorkerDied(f"the Ray workers die before recording any episode (twice on "
+                                         f"{died[0][0].episode_id} and on {died[1][0].episode_id}); nothing was recorded") from None
+                    if todo:
+                        actors.append(worker.remote(config.to_json()))
+                        submit(actors[-1])
+                    continue
+                recorded = True
                 if todo:
                     submit(actor)  # one episode at a time per actor: the fast ones take more
                 else:
@@ -255,6 +281,11 @@ class RayExecutor:
                     actors.remove(actor)
                 summary.path = path  # as the job named it (the worker got it absolute)
                 yield summary
+            if died:
+                names = ", ".join(spec.episode_id for spec, _ in died)
+                raise WorkerDied(f"{len(died)} episode(s) not recorded: the Ray worker recording {names} died, on a "
+                                 "fresh worker too (killed, e.g. for memory, or a crash in native code); every other "
+                                 "episode was recorded, and the same command again records these")
         finally:
             for actor in actors:
                 ray.kill(actor)
