@@ -313,14 +313,17 @@ def _top_hand(position, yaw_deg: float) -> Pose:
 def test_a_grasp_the_wrist_cannot_reach_from_home_is_turned_first(arm):
     # Turned 135 deg, the hand needs joint 7 past its limit from the home posture: IK only finds a
     # far, twisted posture, and the joint-space move there sweeps the hand below the pre-grasp.
+    # The grasp point lies 10 cm beside the container point, above it: a container that does not
+    # hang is meant (hanging_radius 0: none does), so that no grip turn is planned.
     grasp = _grasp_for_hand(_top_hand([0.5, 0.1, 0.2], 135.0))
-    plan = plan_pour(grasp, READY, PIT, QUICK, container_position=CONTAINER, arm=arm)
+    config = QUICK.model_copy(update={"hanging_radius": 0.0})
+    plan = plan_pour(grasp, READY, PIT, config, container_position=CONTAINER, arm=arm)
     assert plan.ok and plan.events[0].kind == "pour_variant" and "turned" in plan.events[0].message
     rows = [i for i, s in enumerate(plan.states) if s == "pregrasp"]
     hands = arm.forward(plan.arm_positions[rows])
     end = plan.keyframe("pregrasp").hand_pose.matrix()
     assert ((hands[:, :3, 3] - end[:3, 3]) @ end[:3, 2]).max() < 0.01  # never past the pre-grasp pose
-    plain = plan_pour(grasp, READY, PIT, QUICK.model_copy(update={"try_turned_grasp": False}),
+    plain = plan_pour(grasp, READY, PIT, config.model_copy(update={"try_turned_grasp": False}),
                          container_position=CONTAINER, arm=arm)
     assert abs(plain.keyframe("pregrasp").joints - READY).max() > abs(plan.keyframe("pregrasp").joints - READY).max()
 

@@ -226,13 +226,14 @@ def test_a_basket_held_by_the_side_of_its_arch_hangs_and_a_grasp_level_with_the_
     assert hangs_under_hand(CONTAINER + [0.0, 0.04, 0.05], CONTAINER, config)  # the arch's side
     assert hangs_under_hand(CONTAINER + [0.0, 0.0, 0.12], CONTAINER, config)  # its top
     assert not hangs_under_hand(CONTAINER + [0.0, 0.04, 0.01], CONTAINER, config)  # about level: a tab
-    assert not hangs_under_hand(CONTAINER + [0.085, 0.0, 0.05], CONTAINER, config)  # too far out
+    assert hangs_under_hand(CONTAINER + [0.1, 0.0, 0.05], CONTAINER, config)  # the side of a big basket's arch
+    assert not hangs_under_hand(CONTAINER + [0.125, 0.0, 0.05], CONTAINER, config)  # too far out
     assert not hangs_under_hand(CONTAINER + [0.0, 0.04, 0.05], CONTAINER, KinematicsConfig(hanging_height=0.06))
 
 
 def test_only_a_container_hanging_under_the_hand_gets_a_grip_turn():
     config = KinematicsConfig()
-    beside = _top_grasp(CONTAINER + np.array([0.09, 0.0, 0.15]), 0.4)  # beside the opening, above it
+    beside = _top_grasp(CONTAINER + np.array([0.13, 0.0, 0.15]), 0.4)  # beside the opening, above it
     below = _top_grasp(CONTAINER + np.array([0.0, 0.0, 0.05]), 0.4)  # grasp point under the container point
     # A mug's handle: beside the opening and below its rim (both measured on logs).
     handle = _top_grasp(CONTAINER + np.array([0.045, 0.0, 0.1 - 0.012]), 0.4)

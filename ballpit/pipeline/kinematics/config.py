@@ -108,8 +108,15 @@ class KinematicsConfig(Section):
     # 0 m: nothing counts as hanging. Measured on logs: baskets' grasp points lie 38-89 mm above
     # the container point and up to 62 mm beside it (the grasp stage takes the arch's side as
     # often as its top); mugs' and bowls' lie 3-40 mm below it. 0.015 m (the arch's top only)
-    # poured 69 of 80 train-split baskets, 0.08 m 73 of 80.
-    hanging_radius: float = Field(0.08, ge=0.0, le=0.2)
+    # poured 69 of 80 train-split baskets, 0.08 m 73 of 80. Real-size baskets reach further: over
+    # eval 2081, 2083-2086 the 69 of 500 held more than 8 cm beside the opening's centre (the side
+    # of a big arch, 4-9 cm above the opening), so not hanging, poured 74 %, the hanging ones 93 %.
+    # 0.12 (session 34): on runs already read (train 3010-3011, eval 2085-2089) 10 fixed, 3 broken
+    # of 560; pre-registered fresh, real-size baskets at eval 2091 95 -> 96 and 2092 93 -> 94
+    # (2 fixed, 0 broken), compact baskets at 2093 and the corpus at seed 29 unchanged (0 / 0).
+    # Small, as the counts say. Mugs' and bowls' grasp points lie below the opening: their plans
+    # are the same bits.
+    hanging_radius: float = Field(0.12, ge=0.0, le=0.2)
     hanging_height: float = Field(0.02, ge=0.0, le=0.5)
     hanging_grip_deg: float | None = Field(15.0, ge=-90.0, le=90.0)
     # A hanging container whose grasp point lies at least this far (m) off its vertical (horizontally
