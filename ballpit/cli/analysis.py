@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from ballpit.cli.common import Force, check_not_in_run, check_output
+from ballpit.cli.common import Force, check_output
 from ballpit.errors import UserError
 
 app = typer.Typer(help="Failure-mode analysis of recorded runs (pandas).", no_args_is_help=True)
@@ -31,8 +31,7 @@ def analysis_table(
     if out is not None:
         if out.suffix not in (".parquet", ".csv"):
             raise UserError(f"--out {out}: use a .parquet or .csv file name")
-        check_not_in_run(out, "--out")  # before check_output: --force does not lift it
-        check_output(out, "--out", new=True, force=force)
+        check_output(out, "--out", new=True, force=force)  # --force does not lift the run's own files
     paths = log_paths(run)
     if not paths:
         raise UserError(f"{run}: no episode logs (*.mcap) found")
@@ -82,7 +81,6 @@ def analysis_report(
     if not run.is_dir():
         raise UserError(f"{run}: no such run directory")
     check_output(out, "--out", directory=True)
-    check_not_in_run(out, "--out")
     check_report_dir(out, overwrite=force)
     report = write_report(run, out, workers=workers, overwrite=force)
     note = unfinished_note(run)
@@ -109,7 +107,6 @@ def analysis_compare(
     from ballpit.analysis.compare import compare_runs, render_comparison
 
     check_output(out, "--out", directory=True)
-    check_not_in_run(out, "--out")
     if (out / "report.md").exists() and not force:
         raise UserError(f"{out} holds a report.md already (a comparison's, or a run's report): choose another --out, "
                         "or --force to overwrite it")

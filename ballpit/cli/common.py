@@ -105,7 +105,9 @@ def check_output(path: Path, flag: str, *, directory: bool = False, new: bool = 
     `new`: a file output must not exist yet, unless `force` (a command with `--force` passes its
     value; None: the command has no such flag). Whether an existing folder may be reused is the
     command's to say. (A disk that fills up while writing is the top-level `OSError` handler's:
-    `ballpit.cli.main`.)"""
+    `ballpit.cli.main`.) Every output is first refused inside a run's own files
+    (`check_not_in_run`), whatever `force` says."""
+    check_not_in_run(path, flag)
     try:
         _check_output(path, flag, directory, new, force)
     except OSError as err:  # e.g. a name too long to even look up

@@ -61,12 +61,15 @@ def main_job(
     from ballpit.record.run import eval_specs, record_run
     from ballpit.replay.view import build_view
 
+    check_output(out, "--out", directory=True)
+    rrd = out / "main.rrd"
+    if rrd.exists() and not (out / "run.json").is_file():  # not a recording this command made: not its to replace
+        raise UserError(f"--out {out} holds a main.rrd but no run (no run.json): choose another --out")
     cfg = _run_config(config or [], overrides or [])
     specs = [s for cls in MAIN_CLASSES for s in eval_specs(cls, 1, seed)]
     index = record_run(out, cfg, specs, on_plan=_say_plan)
     _print_outcomes(out, index)
     logs = [out / p for p in index["path"]]
-    rrd = out / "main.rrd"
     if rrd.exists():
         rrd.unlink()  # derived from the run's logs, like its index: rebuilt every time
     build_view(logs, rrd, "save")
