@@ -107,6 +107,22 @@ def test_a_full_disk_during_recover_leaves_no_half_file_and_names_it(cli, cut, t
     assert sorted(p.name for p in tmp_path.iterdir()) == ["cut.mcap"]
 
 
+def test_an_error_of_another_kind_inside_a_whole_file_is_not_blamed_on_the_output(tmp_path):
+    """Session 34's audit: weights that could not be read while a re-run wrote its log said
+    "n4.mcap: [Errno None] None: 'n4.mcap'" (safetensors' FileNotFoundError names no file, and
+    every error without a file name was labelled with the output's). Only a write's are."""
+    from ballpit.log.files import whole_file
+
+    out = tmp_path / "out.mcap"
+    with pytest.raises(FileNotFoundError) as err, whole_file(out):
+        raise FileNotFoundError()  # as a reader raises it, with neither errno nor name
+    assert err.value.filename is None
+    with pytest.raises(OSError) as err, whole_file(out):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+    assert err.value.filename == str(out)
+    assert not any(tmp_path.iterdir())
+
+
 def test_any_oserror_is_one_line_naming_the_file(cli, episode, tmp_path, monkeypatch):
     """The top-level handler: the system's refusal is the user's to act on, not a bug."""
     import ballpit.log.recover as recover_module

@@ -14,7 +14,6 @@ from ballpit.cli.common import (
     Force,
     Overrides,
     RayAddress,
-    check_not_in_run,
     check_output,
     given_keys,
     refuse_keys,
@@ -130,7 +129,6 @@ def replay_view(
         # first what no --force lifts: its advice would lead to another refusal
         if save.suffix != ".rrd":  # e.g. a log's name: --force would have overwritten it
             raise UserError(f"--save {save}: use a .rrd file name (a Rerun recording)")
-        check_not_in_run(save, "--save")
         check_output(save, "--save", new=True, force=force)
     from ballpit.log.reader import EpisodeReader
     from ballpit.replay.view import build_view
@@ -169,6 +167,24 @@ def _check_stage(stage: str) -> None:
         raise UserError(f"unknown stage {stage!r}: one of {', '.join((*PIPELINE, *SECOND_LOOK))}")
 
 
+def _check_stage_files(stage: str, paths: list[Path], overrides: list[str]) -> None:
+    """The files the stage loads, as the first log's config with the overrides names them, are
+    refused at once (`check_stage_files`) rather than by every re-run of the batch; a first log
+    that cannot be read is left to its own re-run's line."""
+    from ballpit.log.reader import EpisodeReader
+    from ballpit.replay.overrides import stage_overrides
+    from ballpit.replay.rerun import episode_config
+    from ballpit.stages.preflight import check_stage_files
+
+    if not paths:
+        return
+    try:
+        config = episode_config(EpisodeReader(paths[0]), stage_overrides(stage, overrides))
+    except UserError:
+        return
+    check_stage_files(stage, config)
+
+
 @app.command("rerun")
 def replay_rerun(
     stage: Annotated[str, typer.Argument(help="perception, grasping or kinematics; held or repour (the second look).")],
@@ -189,13 +205,13 @@ def replay_rerun(
         if failed == all_:
             raise UserError("with a run directory, say which episodes: --failed or --all")
         check_output(out or source / f"rerun-{stage}", "--out", directory=True)
-        check_not_in_run(out or source / f"rerun-{stage}", "--out")
         from ballpit.analysis.select import Selection, select_episodes
         from ballpit.analysis.table import log_paths
         from ballpit.replay.rerun import rerun_batch
 
         # --all reads no log here (each re-run opens its own); --failed reads the index or the logs
         paths = [Path(p) for p in select_episodes(source, Selection("failed"))["path"]] if failed else log_paths(source)
+        _check_stage_files(stage, paths, overrides or [])
         results = rerun_batch(paths, stage, overrides or [], out or source / f"rerun-{stage}", workers)
         for item in results:
             verdict = "ERROR    " if item.status == "error" else "identical" if item.identical else "CHANGED  "
@@ -212,7 +228,6 @@ def replay_rerun(
                         "episode's log")
     if out is None:
         raise UserError("say where the derived log goes: --out NEW.mcap")
-    check_not_in_run(out, "--out")
     check_output(out, "--out", new=True)
     from ballpit.log.reader import EpisodeReader
 
@@ -232,7 +247,6 @@ def replay_resim(
 ) -> None:
     """Re-simulate an episode from its log (same scene), optionally re-configured or with another
     log's grasp, and compare outcome and joint trajectory with the original."""
-    check_not_in_run(out, "--out")
     check_output(out, "--out", new=True)
     refuse_keys(given_keys([], overrides or []), PER_EPISODE, "comes from the recorded episode: resim re-simulates its scene")
     from ballpit.config import apply_overrides, as_recorded, build_config

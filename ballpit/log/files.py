@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import errno
 import os
 from collections.abc import Iterator
 from contextlib import contextmanager, suppress
 from pathlib import Path
+
+_WRITE_ERRORS = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EIO, errno.EROFS}
 
 
 @contextmanager
@@ -26,6 +29,8 @@ def whole_file(path: str | Path) -> Iterator[Path]:
     except BaseException as err:
         with suppress(OSError):
             partial.unlink(missing_ok=True)
-        if isinstance(err, OSError) and err.filename is None:  # a full disk names no file: say which
+        # A full disk names no file: say which. Only a write's errors: an error of another kind
+        # that names no file (a reader's FileNotFoundError without its path) is not the output's.
+        if isinstance(err, OSError) and err.filename is None and err.errno in _WRITE_ERRORS:
             raise OSError(err.errno, err.strerror, str(path)) from err
         raise

@@ -30,6 +30,7 @@ from ballpit.log.writer import EpisodeWriter
 from ballpit.replay.diff import TopicDiff, diff_topics
 from ballpit.replay.overrides import stage_overrides
 from ballpit.stages.call import call_stage, recorded_world_inputs
+from ballpit.stages.preflight import check_stage_files
 from ballpit.stages.resources import Resources
 from ballpit.stages.table import STAGES, MissingInput, Stage, stage_for
 
@@ -117,7 +118,9 @@ def rerun_stage(
     config = episode_config(log, full)
     spec = stage_for(stage, config)
     world = recorded_world_inputs(record, spec, source)
-    resources = resources or Resources(config)
+    if resources is None:
+        check_stage_files(stage, config)  # what the stage loads, before anything is written
+        resources = Resources(config)
     with whole_file(out) as partial, EpisodeWriter(partial, log.card, config.to_json()) as w:
         w.metadata("provenance", {
             "source": str(source), "source_sha256": file_sha256(source), "stage": stage,

@@ -1,6 +1,7 @@
 """What can be checked of a config before anything runs or is written: the files it names.
 
     check_files(config)       # weights, demos, object mesh, detector, segmenter
+    check_stage_files(stage, config)   # those one stage loads (a re-run of it)
 
 A command that runs episodes calls it (and `ballpit.record.run.check_classes`) before it creates its run directory, so a wrong path
 or class is refused in a second with one line, and leaves nothing behind (not minutes later, when
@@ -64,11 +65,7 @@ def check_weights(path: Path) -> None:
 
 def check_files(config: Config) -> None:
     """Every file the config names is there and of its kind; raises `UserError` naming the key."""
-    check_weights(weights_path(config.grasping.weights))
-    try:
-        DemoSet.load(demos_path(config.grasping.demos))
-    except DemoSetError as err:
-        raise DemoSetError(f"grasping.demos: {err}") from None
+    check_stage_files("grasping", config)
     mesh = config.world.object_mesh
     if mesh:
         path = Path(mesh)
@@ -76,7 +73,21 @@ def check_files(config: Config) -> None:
             raise ConfigError(f"world.object_mesh: no mesh file at {path}")
         if path.suffix.lower() not in MESH_SUFFIXES:
             raise ConfigError(f"world.object_mesh: {path} is not a mesh of a kind we read ({', '.join(MESH_SUFFIXES)})")
-    if config.perception.backend == "grounded_sam":
+    check_stage_files("perception", config)
+
+
+def check_stage_files(stage: str, config: Config) -> None:
+    """The files `stage` loads (`ballpit.stages.resources`) are there and of their kind: the
+    grasp stage's weights and demos, the perception stage's detector and segmenter (grounded_sam)
+    and its device; the other stages load none. For a re-run of one stage, which needs no mesh
+    file (the log holds the container's)."""
+    if stage == "grasping":
+        check_weights(weights_path(config.grasping.weights))
+        try:
+            DemoSet.load(demos_path(config.grasping.demos))
+        except DemoSetError as err:
+            raise DemoSetError(f"grasping.demos: {err}") from None
+    if stage == "perception" and config.perception.backend == "grounded_sam":
         for key, name in (("detector", config.perception.detector), ("segmenter", config.perception.segmenter)):
             _check_model(f"perception.{key}", name, config.perception.allow_download)
         _check_device(config.perception.device)
@@ -123,6 +134,10 @@ def _check_model(key: str, name: str, allow_download: bool) -> None:
     if path.exists() or name.startswith((".", "/", "~")) or name.count("/") > 1:
         if not (path / "config.json").is_file():
             raise ConfigError(f"{key}: {path} is not a model directory (no config.json in it)")
+        try:
+            json.loads((path / "config.json").read_bytes())
+        except (UnicodeDecodeError, json.JSONDecodeError) as err:
+            raise ConfigError(f"{key}: {path / 'config.json'} is not a model's config ({err})") from None
         return
     if allow_download:
         return
