@@ -18,7 +18,7 @@ train_app = typer.Typer(help="Train models: the L-NDF occupancy network.", no_ar
 @datasets_app.command("shapes")
 def datasets_shapes(
     out: Annotated[Path, typer.Option("--out", help="Directory for the shards (resumed when it exists).")] = Path("runs/shapes-seed0"),
-    count: Annotated[int, typer.Option(min=1, help="Samples (partial cloud + occupancy queries) to make.")] = 3250,
+    count: Annotated[int, typer.Option(min=1, max=1_000_000, help="Samples (partial cloud + occupancy queries) to make.")] = 3250,
     seed: Annotated[int, typer.Option(min=0, help="Seed of the data set.")] = 0,
     workers: Annotated[int, typer.Option(min=1, help="Processes.")] = 1,
     sizes: Annotated[str, typer.Option("--sizes", help="The train split's size ranges: compact (what the shipped weights were trained on) or real (`world.object_sizes`).")] = "compact",

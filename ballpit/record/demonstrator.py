@@ -161,13 +161,19 @@ def record_demo(
     )
 
 
+def demo_split(object_class: str) -> str:
+    """The split demos of `object_class` are recorded on: mugs the demo split's, other classes
+    (e.g. bowls for rim demos) the training split's, so that demos never touch evaluation
+    instances."""
+    return "demo" if object_class in SPLIT_CLASSES["demo"] else "train"
+
+
 def attempt_demos(config: Config, demo: DemonstrationConfig, cache_dir: Path | None = None) -> Iterator[DemoResult]:
     """Attempts on instances of `demo.object_class`, from `demo.first_index` on, until
-    `demo.num_demos` have held or `demo.max_attempts` were made. Mugs come from the demo split;
-    other classes (e.g. bowls for rim demos) from the training split, so that demos never touch
-    evaluation instances. The scene of each attempt is drawn from the instance's seed."""
+    `demo.num_demos` have held or `demo.max_attempts` were made, on the instances of
+    `demo_split`. The scene of each attempt is drawn from the instance's seed."""
     query_points = query_points_from_config(config.grasping)
-    split = "demo" if demo.object_class in SPLIT_CLASSES["demo"] else "train"
+    split = demo_split(demo.object_class)
     kept = 0
     for index in range(demo.first_index, demo.first_index + demo.max_attempts):
         if kept == demo.num_demos:

@@ -14,11 +14,12 @@ from tqdm import tqdm
 
 from ballpit.config import Config
 from ballpit.datasets.containers import EVAL_CLASSES
+from ballpit.datasets.splits import SPLIT_SEEDS
 from ballpit.errors import UserError
 from ballpit.log import topics
 from ballpit.log import types as t
 from ballpit.log.writer import EpisodeWriter
-from ballpit.record.demonstrator import DemoResult, attempt_demos, make_demo_set
+from ballpit.record.demonstrator import DemoResult, attempt_demos, demo_split, make_demo_set
 
 
 def log_demo(path: Path, result: DemoResult, config: Config) -> None:
@@ -44,6 +45,13 @@ def record_demos(out: Path, config: Config, progress: bool = True) -> tuple[Path
     if config.demo.target == "handle" and config.demo.object_class not in EVAL_CLASSES:  # failed on its first instance
         raise UserError(f"demo.object_class={config.demo.object_class}: a {config.demo.object_class} has no handle; "
                         f"demo.target=handle takes {', '.join(EVAL_CLASSES)} (demo.target=rim takes every class)")
+    split = demo_split(config.demo.object_class)
+    size = SPLIT_SEEDS[split][1] - SPLIT_SEEDS[split][0]
+    last = config.demo.first_index + config.demo.max_attempts
+    if last > size:  # the attempts would run past the split's instances
+        raise UserError(f"demo.first_index={config.demo.first_index} with demo.max_attempts={config.demo.max_attempts} "
+                        f"runs past the {split} split's {size} {config.demo.object_class} instances (indices 0-{size - 1}): "
+                        "lower either")
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise UserError(f"--out {out} is a file: give a directory for the demos")

@@ -301,6 +301,10 @@ def whatif_run(
     first_rerun(plan.overrides, takes, rerun_from)  # a bad --from is refused before anything runs
     check_takes(takes, list(sources), config)
     specs = [spec_of(EpisodeReader(path)) for path in sources.values()]
+    for (episode_id, path), spec in zip(sources.items(), specs, strict=True):
+        if spec.episode_id != episode_id:  # its index and the log disagree: copied or renamed in
+            raise UserError(f"{path} holds episode {spec.episode_id}, not {episode_id} as {source_run} lists it: "
+                            "a log copied or renamed into the run; put that episode's own log back, or record it again")
     if sources:  # a run has one config, so one mesh file: its first episode's card speaks for every one
         first = EpisodeReader(next(iter(sources.values())))
         _check_logs_ran(source_run, recorded, first)
