@@ -470,3 +470,99 @@ def test_a_bug_is_one_line_naming_a_file_with_its_traceback_never_a_traceback(cl
         from ballpit.cli import main
 
         main(["record", "eval", "--object", "mug", "--out", str(tmp_path / "run")])
+
+
+# -- session 34's audit: what still reached "internal error", or was accepted ---------------------
+
+
+@pytest.fixture(scope="module")
+def bad_weights(tmp_path_factory) -> dict[str, Path]:
+    from safetensors.torch import save_file
+
+    folder = tmp_path_factory.mktemp("bad")
+    files = {"random": folder / "random.safetensors", "empty": folder / "empty.safetensors",
+             "foreign": folder / "foreign.safetensors"}
+    files["random"].write_bytes(np.random.default_rng(1).bytes(5000))
+    files["empty"].write_bytes(b"")
+    save_file({"x": torch.zeros(3)}, str(files["foreign"]))  # a safetensors file, not an L-NDF's
+    return files
+
+
+@pytest.mark.parametrize("kind, message", [("random", "it is not a safetensors file"), ("empty", "it is not a safetensors file"),
+                                           ("foreign", "without an L-NDF architecture")])
+def test_replay_rerun_checks_the_weights_its_stage_loads(cli, run_copy, tmp_path, bad_weights, kind, message):
+    """They reached the grasp stage's loader: SafetensorError and TypeError, as internal errors."""
+    log = sorted((run_copy / "episodes").glob("*.mcap"))[0]
+    weights = f"grasping.weights={bad_weights[kind]}"
+    refused(cli("replay", "rerun", "grasping", log, weights, "--out", tmp_path / "n.mcap"), "grasping.weights: ", message)
+    before = snapshot(run_copy)
+    refused(cli("replay", "rerun", "grasping", run_copy, "--all", weights, "--out", tmp_path / "n"), "grasping.weights: ", message)
+    assert snapshot(run_copy) == before and not (tmp_path / "n.mcap").exists() and not (tmp_path / "n").exists()
+
+
+def test_replay_rerun_checks_the_detector_its_stage_loads(cli, run_copy, tmp_path):
+    log = sorted((run_copy / "episodes").glob("*.mcap"))[0]
+    (tmp_path / "det").mkdir()
+    (tmp_path / "det" / "config.json").write_text("{not json")
+    (tmp_path / "rand.bin").write_bytes(np.random.default_rng(2).bytes(300))
+    for detector, message in ((tmp_path / "det", "config.json is not a model's config"), (tmp_path / "rand.bin", "is not a model directory")):
+        refused(cli("replay", "rerun", "perception", log, "perception.backend=grounded_sam", f"perception.detector={detector}",
+                    "--out", tmp_path / "n.mcap"), "perception.detector: ", message)
+    assert not (tmp_path / "n.mcap").exists()
+
+
+@pytest.mark.parametrize("first", ["99999999", "990"])
+def test_record_demos_refuses_attempts_past_the_demo_split(cli, tmp_path, first):
+    """first_index 99999999 was a ValueError from the split (an internal error, and an empty
+    episodes/ left behind); 990 with the default 30 attempts ran off the split's end part-way."""
+    refused(cli("record", "demos", "--n", "1", f"demo.first_index={first}", "--out", tmp_path / "d"),
+            f"demo.first_index={first} with demo.max_attempts=30 runs past the demo split's 1000 mug instances")
+    assert not (tmp_path / "d").exists()
+
+
+def test_datasets_shapes_refuses_a_count_it_cannot_make(cli, tmp_path):
+    """A count of 10^20 planned its shards for ever, in silence, until memory ran out."""
+    refused(cli("datasets", "shapes", "--count", "99999999999999999999", "--out", tmp_path / "s"), "--count")
+    refused(cli("datasets", "shapes", "--count", "1000001", "--out", tmp_path / "s"), "--count")
+    assert not (tmp_path / "s").exists()
+
+
+def test_a_what_if_refuses_a_source_log_that_holds_another_episode(cli, run_copy, tmp_path):
+    """A run whose log of one episode was replaced by another's (a copy under its name) was a
+    KeyError, after the what-if's run.json was written."""
+    first, second = sorted((run_copy / "episodes").glob("*.mcap"))
+    shutil.copyfile(second, first)
+    before = snapshot(run_copy)
+    refused(cli("replay", "whatif", run_copy, "grasping.num_inits=5", "--out", tmp_path / "wi"),
+            f"holds episode {second.stem}, not {first.stem}")
+    assert snapshot(run_copy) == before and not (tmp_path / "wi").exists()
+
+
+@pytest.mark.parametrize("command", [
+    ["record", "eval", "--object", "mug", "--out", "{run}/episodes"],
+    ["evaluate", "classes=mug", "episodes=1", "--out", "{run}/episodes/zz"],
+    ["main", "--out", "{run}/episodes/mm"],
+    ["replay", "whatif", "{other}", "--out", "{run}/episodes/wz"],
+    ["replay", "recover", "{log}", "{run}/episodes/new.mcap"],
+    ["analysis", "table", "{other}", "--out", "{run}/index.parquet", "--force"],
+])
+def test_no_command_writes_into_a_runs_own_files(cli, run_copy, recorded, tmp_path, command):
+    """Four commands wrote a run (or a log) into another run's episodes/, whose logs `evaluate`,
+    `replay` and `analysis` read as its episodes: every output is now checked so."""
+    other = tmp_path / "other"
+    shutil.copytree(recorded, other)
+    log = sorted((other / "episodes").glob("*.mcap"))[0]
+    words = [w.format(run=run_copy, other=other, log=log) for w in command]
+    before = snapshot(run_copy, other)
+    refused(cli(*words), "own ", "choose a path outside them")
+    assert snapshot(run_copy, other) == before
+
+
+def test_main_does_not_replace_a_main_rrd_it_did_not_make(cli, tmp_path):
+    """It unlinked any main.rrd in --out, a folder of the user's that was no run."""
+    folder = tmp_path / "mine"
+    folder.mkdir()
+    (folder / "main.rrd").write_text("user data")
+    before = snapshot(folder)
+    refused(cli("main", "--out", folder), "holds a main.rrd but no run")
+    assert snapshot(folder) == before
