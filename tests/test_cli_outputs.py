@@ -408,6 +408,7 @@ def test_outputs_inside_a_source_run_are_refused(cli, tmp_path, episode):
     shutil.copy(episode, run / "episodes" / "ep.mcap")
     (run / "run.json").write_text("{}")
     before = snapshot(run)
-    refused(cli("replay", "whatif", run, "--out", run / "episodes" / "w"), "lies inside the source run")
+    refused(cli("replay", "whatif", run, "--out", run / "episodes" / "w"), "own logs")  # as every output in a run's files
+    refused(cli("replay", "whatif", run, "--out", run / "w"), "lies inside the source run")
     refused(cli("record", "demos", "--n", "1", "--out", run), "is an evaluation run")
     assert snapshot(run) == before
