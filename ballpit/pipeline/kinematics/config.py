@@ -111,7 +111,7 @@ class KinematicsConfig(Section):
     # poured 69 of 80 train-split baskets, 0.08 m 73 of 80. Real-size baskets reach further: over
     # eval 2081, 2083-2086 the 69 of 500 held more than 8 cm beside the opening's centre (the side
     # of a big arch, 4-9 cm above the opening), so not hanging, poured 74 %, the hanging ones 93 %.
-    # 0.12 (session 34): on runs already read (train 3010-3011, eval 2085-2089) 10 fixed, 3 broken
+    # 0.12 (session 34): on runs already read (train 3010-3011, eval 2085, 2086, 2088, 2089) 10 fixed, 3 broken
     # of 560; pre-registered fresh, real-size baskets at eval 2091 94 -> 95 and 2092 92 -> 93
     # (2 fixed, 0 broken), compact baskets at 2093 and the corpus at seed 29 unchanged (0 / 0).
     # Small, as the counts say. Mugs' and bowls' grasp points lie below the opening: their plans
