@@ -566,3 +566,45 @@ def test_main_does_not_replace_a_main_rrd_it_did_not_make(cli, tmp_path):
     before = snapshot(folder)
     refused(cli("main", "--out", folder), "holds a main.rrd but no run")
     assert snapshot(folder) == before
+
+
+def test_a_file_given_for_a_run_directory_is_named_a_file(cli, run_copy, tmp_path):
+    """"ep.mcap: no such run directory" was said of a log that exists."""
+    log = sorted((run_copy / "episodes").glob("*.mcap"))[0]
+    refused(cli("analysis", "compare", run_copy, log, "--out", tmp_path / "cmp"), f"{log} is a file, not a run directory")
+    refused(cli("replay", "whatif", run_copy, "--grasp-from", log, "--out", tmp_path / "wi"),
+            f"--grasp-from {log} is a file, not a run directory")
+    assert not (tmp_path / "cmp").exists() and not (tmp_path / "wi").exists()
+
+
+def test_an_index_that_cannot_be_read_is_not_called_damaged(cli, run_copy, monkeypatch):
+    """A run's index.parquet without read permission was "damaged" (root reads any file, so the
+    refusal is the reader's, raised here)."""
+    def refuse(*args, **kwargs):
+        raise PermissionError(13, "Permission denied")
+
+    monkeypatch.setattr(pd, "read_parquet", refuse)
+    refused(cli("analysis", "table", run_copy), "index.parquet: cannot read it (Permission denied)")
+
+
+def test_a_recording_refuses_a_folder_of_logs_that_is_no_run(cli, recorded, tmp_path):
+    """`record eval --out DEMOS` wrote a run beside a demo set's logs (`record demos` refuses an
+    evaluation run the other way round)."""
+    demos = tmp_path / "demos"
+    (demos / "episodes").mkdir(parents=True)
+    shutil.copyfile(sorted((recorded / "episodes").glob("*.mcap"))[0], demos / "episodes" / "demo-0000-mug-1.mcap")
+    before = snapshot(demos)
+    refused(cli("record", "eval", "--object", "mug", "--out", demos), "holds episode logs but no run.json")
+    refused(cli("evaluate", "classes=mug", "episodes=1", "--out", demos), "holds episode logs but no run.json")
+    assert snapshot(demos) == before
+
+
+def test_shapes_and_training_refuse_a_run_directory_or_their_own_data(cli, run_copy, tmp_path):
+    data = tmp_path / "shapes"
+    data.mkdir()
+    (data / "manifest.json").write_text("{}")
+    before = snapshot(run_copy, data)
+    refused(cli("datasets", "shapes", "--count", "2", "--out", run_copy), "is a run directory: choose another folder for the shapes")
+    refused(cli("train", "lndf", "--data", data, "--out", run_copy), "is a run directory")
+    refused(cli("train", "lndf", "--data", data, "--out", data), "is the --data folder")
+    assert snapshot(run_copy, data) == before

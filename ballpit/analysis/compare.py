@@ -29,6 +29,7 @@ from ballpit.analysis.failures import MODES
 from ballpit.analysis.stats import mcnemar_exact, paired_difference_interval
 from ballpit.analysis.table import episode_table, unfinished_note
 from ballpit.errors import UserError
+from ballpit.log.runs import check_run_dir
 
 OVERALL = "all"
 PLOT = "comparison_by_class.png"
@@ -118,8 +119,7 @@ def compare_runs(run_a: str | Path, run_b: str | Path, *, workers: int = 1) -> C
     """Read both runs' episode tables and pair them."""
     tables = []
     for run in (run_a, run_b):
-        if not Path(run).is_dir():
-            raise UserError(f"{run}: no such run directory")
+        check_run_dir(run)
         table = episode_table(run, workers=workers)
         if table.empty:
             raise UserError(f"{run}: no episode logs (*.mcap) found")

@@ -20,6 +20,7 @@ import pandas as pd
 from ballpit.analysis.failures import MODES
 from ballpit.analysis.table import episode_row, episode_table, log_paths, read_index
 from ballpit.errors import UserError
+from ballpit.log.runs import check_run_dir
 
 Which = Literal["failed", "all", "episodes"]
 COLUMNS = ["episode_id", "object_class", "success", "failure_mode", "path"]
@@ -75,9 +76,7 @@ def _index(run: Path) -> pd.DataFrame:
 def select_episodes(run: str | Path, chosen: Selection) -> pd.DataFrame:
     """The episodes of `run` that `chosen` names, in the run's order (columns `COLUMNS`;
     `failure_mode` is filled for the failed ones when the logs were read to classify them)."""
-    run = Path(run)
-    if not run.is_dir():
-        raise UserError(f"{run}: no such run directory")
+    run = check_run_dir(run)
     table = everything = _index(run)
     if chosen.which == "episodes":
         missing = [i for i in chosen.episodes if i not in set(table["episode_id"])]

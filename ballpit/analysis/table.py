@@ -491,6 +491,8 @@ def read_index(run: Path, columns: list[str]) -> pd.DataFrame:
     index = run / "index.parquet"
     try:
         return pd.read_parquet(index, columns=columns)
+    except PermissionError as err:  # not damaged: not ours to read
+        raise UserError(f"{index}: cannot read it ({err.strerror})") from None
     except (OSError, ValueError, KeyError) as err:  # pyarrow's ArrowInvalid is a ValueError
         first = str(err).splitlines()[0] if str(err) else type(err).__name__
         raise UserError(f"{index} is damaged ({first}): resuming the run with the command that made it rewrites it; "

@@ -114,6 +114,13 @@ def check_output(path: Path, flag: str, *, directory: bool = False, new: bool = 
         raise UserError(f"{flag} {path}: {err.strerror or err}") from None
 
 
+def refuse_run_folder(out: Path, what: str) -> None:
+    """Refuse an --out that is a recorded run's folder (its run.json, or an episodes/ of logs), for
+    a command whose output is of another kind: `what` names it ("the shapes")."""
+    if (out / "run.json").exists() or (out / "episodes").is_dir():
+        raise UserError(f"--out {out} is a run directory: choose another folder for {what}")
+
+
 def check_not_in_run(path: Path, flag: str) -> None:
     """Refuse an output that is, or (through a link) writes to, a run's own files: its run.json,
     its index.parquet, or anything in its episodes/ folder (the logs `evaluate`, `replay` and

@@ -8,7 +8,7 @@ from typing import Annotated
 
 import typer
 
-from ballpit.cli.common import ConfigFiles, Overrides, check_output, given_keys
+from ballpit.cli.common import ConfigFiles, Overrides, check_output, given_keys, refuse_run_folder
 from ballpit.errors import UserError
 
 datasets_app = typer.Typer(help="Data sets: the occupancy training shapes; container meshes.", no_args_is_help=True)
@@ -32,6 +32,7 @@ def datasets_shapes(
         raise UserError(f"--sizes {sizes}: not one of {', '.join(SIZES)}")
 
     check_output(out, "--out", directory=True)
+    refuse_run_folder(out, "the shapes")
     try:
         shards = build_shapes(out, count, seed, workers, ShapesSettings(object_sizes=sizes), progress=True)
     except ValueError as err:
@@ -80,6 +81,9 @@ def train_lndf_cmd(
     if not (data / "manifest.json").exists():
         raise UserError(f"{data}: no training shapes here: make them with `ballpit datasets shapes --out {data}`")
     check_output(out, "--out", directory=True)
+    refuse_run_folder(out, "the training")
+    if out.resolve() == data.resolve():  # its checkpoints among the shards it reads
+        raise UserError(f"--out {out} is the --data folder: give the training a folder of its own")
     from ballpit.training.lndf import SHIPPED_RECIPE, train_lndf
 
     settings = replace(SHIPPED_RECIPE, steps=steps or SHIPPED_RECIPE.steps, checkpoint_every=checkpoint_every or SHIPPED_RECIPE.checkpoint_every)

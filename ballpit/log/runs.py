@@ -13,6 +13,8 @@ import json
 from pathlib import Path
 from typing import Any
 
+from ballpit.errors import UserError
+
 
 class RunRecordError(ValueError):
     """A run.json that is not a run's record; its text says what is wrong, to follow the path."""
@@ -33,3 +35,14 @@ def read_run_json(path: str | Path) -> dict[str, Any]:
     if not all(isinstance(entry, dict) for entry in record["episodes"]):
         raise RunRecordError("is not a run record (an episode entry that is not an object)")
     return record
+
+
+def check_run_dir(run: str | Path, flag: str = "") -> Path:
+    """`run` as a Path, refused (`UserError`, naming `flag` when given) unless it is a folder: a
+    file given for a run is told apart from a path with nothing there."""
+    path, named = Path(run), f"{flag} {run}" if flag else str(run)
+    if path.is_file():
+        raise UserError(f"{named} is a file, not a run directory (give the folder a recording wrote)")
+    if not path.is_dir():
+        raise UserError(f"{named}: no such run directory")
+    return path

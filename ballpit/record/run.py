@@ -194,6 +194,9 @@ def plan_run(out: Path, config: Config, specs: list[EpisodeSpec], extra: dict | 
         raise UserError(f"--out {out} is a file: give a directory for the run")
     path = out / "run.json"
     if not path.exists():
+        if _has_logs(out):  # a run writes its run.json before any log: these are another command's (demos, a copy)
+            raise UserError(f"--out {out} holds episode logs but no run.json (demonstrations, or logs put there): "
+                            "choose another --out")
         return RunPlan(list(specs), len(specs), 0)
     old = read_run_record(path)
     if not _has_logs(out):

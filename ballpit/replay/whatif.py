@@ -47,7 +47,7 @@ from ballpit.config import Config, apply_overrides, as_recorded, build_config
 from ballpit.errors import ConfigError, UserError
 from ballpit.log import topics
 from ballpit.log.reader import EpisodeReader
-from ballpit.log.runs import RunRecordError, read_run_json
+from ballpit.log.runs import RunRecordError, check_run_dir, read_run_json
 from ballpit.record.executors import Executor
 from ballpit.record.run import config_difference, index_row, record_run
 from ballpit.record.runner import EpisodeSpec, EpisodeSummary, Recorded, run_episode
@@ -295,8 +295,9 @@ def whatif_run(
     sources = {row.episode_id: Path(row.path).resolve() for row in table.itertuples()}
     takes = {stage: Path(run).resolve() for stage, run in (takes or {}).items()}
     for stage, run in takes.items():
+        check_run_dir(run, TAKE_FLAGS.get(stage, stage))
         if not (run / "episodes").is_dir():
-            raise UserError(f"{TAKE_FLAGS.get(stage, stage)} {run}: no such run directory")
+            raise UserError(f"{TAKE_FLAGS.get(stage, stage)} {run}: not a run directory (no episodes/ in it)")
     plan = WhatIf(source_run, sources, tuple(overrides), takes, rerun_from)
     first_rerun(plan.overrides, takes, rerun_from)  # a bad --from is refused before anything runs
     check_takes(takes, list(sources), config)
