@@ -410,5 +410,5 @@ def test_outputs_inside_a_source_run_are_refused(cli, tmp_path, episode):
     before = snapshot(run)
     refused(cli("replay", "whatif", run, "--out", run / "episodes" / "w"), "own logs")  # as every output in a run's files
     refused(cli("replay", "whatif", run, "--out", run / "w"), "lies inside the source run")
-    refused(cli("record", "demos", "--n", "1", "--out", run), "is an evaluation run")
+    refused(cli("record", "demos", "--n", "1", "--out", run), "is a run directory: choose another folder for the demos")
     assert snapshot(run) == before

@@ -115,9 +115,10 @@ def check_output(path: Path, flag: str, *, directory: bool = False, new: bool = 
 
 
 def refuse_run_folder(out: Path, what: str) -> None:
-    """Refuse an --out that is a recorded run's folder (its run.json, or an episodes/ of logs), for
-    a command whose output is of another kind: `what` names it ("the shapes")."""
-    if (out / "run.json").exists() or (out / "episodes").is_dir():
+    """Refuse an --out that is a recorded run's folder (it holds a run.json, which a run writes
+    before anything else), for a command whose output is of another kind: `what` names it ("the
+    shapes")."""
+    if (out / "run.json").exists():
         raise UserError(f"--out {out} is a run directory: choose another folder for {what}")
 
 

@@ -26,6 +26,7 @@ from ballpit.cli.common import (
     given_keys,
     refuse_disagreement,
     refuse_keys,
+    refuse_run_folder,
     setting,
     split_settings,
 )
@@ -133,8 +134,7 @@ def record_demos_cmd(
         refuse_disagreement(given_keys(config or [], overrides), "demo.num_demos", n, f"--n {n}")
         overrides = [*overrides, f"demo.num_demos={n}"]
     check_output(out, "--out", directory=True)
-    if (out / "run.json").exists():  # its demo logs would join that run's episodes
-        raise UserError(f"--out {out} is an evaluation run: give the demos a folder of their own")
+    refuse_run_folder(out, "the demos")  # their logs would join that run's episodes
     cfg = load_config(config or [], overrides)
     path, kept, attempts = record_demos(out, cfg)
     typer.echo(f"{kept} of {attempts} attempts held; demo set: {path} (use it with grasping.demos={path})")
