@@ -608,3 +608,60 @@ def test_shapes_and_training_refuse_a_run_directory_or_their_own_data(cli, run_c
     refused(cli("train", "lndf", "--data", data, "--out", run_copy), "is a run directory")
     refused(cli("train", "lndf", "--data", data, "--out", data), "is the --data folder")
     assert snapshot(run_copy, data) == before
+
+
+# -- session 35: what session 34's audit left ------------------------------------------------------
+
+
+@pytest.mark.parametrize("args, message", [
+    (["config", "show", "world.num_balls=3", "world.num_balls=5"], "world.num_balls is set twice"),
+    (["config", "show", "world.num_balls=3", " world.num_balls =5"], "world.num_balls is set twice"),
+    (["config", "show", "world.ball_radius=0.02", "world={ball_radius: 0.03}"], "one sets a key inside the other"),
+    (["evaluate", "--episodes", "1", "world.num_balls=1", "world.num_balls=2", "--out", "{out}"], "world.num_balls is set twice"),
+    (["evaluate", "workers=1", "workers=2", "--out", "{out}"], "workers is given twice"),
+    (["replay", "whatif", "{run}", "kinematics.pour_s=1", "kinematics.pour_s=2", "--out", "{out}"], "kinematics.pour_s is set twice"),
+    (["replay", "rerun", "kinematics", "{log}", "kinematics.damping=0.1", "kinematics.damping=0.2", "--out", "{out}.mcap"],
+     "kinematics.damping is set twice"),
+])
+def test_a_key_set_twice_on_the_command_line_is_refused(cli, run_copy, tmp_path, args, message):
+    """The last setting used to win silently over the first the user typed."""
+    log = sorted((run_copy / "episodes").glob("*.mcap"))[0]
+    out = tmp_path / "out"
+    args = [a.replace("{run}", str(run_copy)).replace("{log}", str(log)).replace("{out}", str(out)) for a in args]
+    before = snapshot(run_copy, tmp_path)
+    refused(cli(*args), message)
+    assert snapshot(run_copy, tmp_path) == before
+
+
+def test_a_key_repeated_with_the_same_value_is_taken(cli):
+    result = cli("config", "show", "world.num_balls=3", "world.num_balls=3.0", "world.num_balls=3")
+    assert result.code == 0, result.err
+    assert "num_balls: 3" in result.out
+
+
+def test_a_config_file_and_an_override_are_layers_not_repeats(cli, tmp_path):
+    layer = tmp_path / "layer.yaml"
+    layer.write_text("world:\n  num_balls: 2\n")
+    result = cli("config", "show", "-c", layer, "world.num_balls=4")
+    assert result.code == 0, result.err
+    assert "num_balls: 4" in result.out
+
+
+@pytest.mark.parametrize("form", ["slash", "existing"])
+def test_recover_into_a_folder_writes_the_log_there_under_its_name(cli, run_copy, tmp_path, form):
+    """`replay recover cut.mcap dir/` wrote a file named `dir` (Path drops the slash)."""
+    log = sorted((run_copy / "episodes").glob("*.mcap"))[0]
+    cut = tmp_path / log.name
+    data = log.read_bytes()
+    cut.write_bytes(data[: len(data) * 2 // 3])
+    folder = tmp_path / "fixed"
+    if form == "existing":
+        folder.mkdir()
+        arg = str(folder)
+    else:
+        arg = str(folder) + "/"
+    result = cli("replay", "recover", cut, arg)  # "slash": a folder not there yet, made as other outputs' are
+    assert result.code == 0, result.err
+    assert sorted(p.name for p in folder.iterdir()) == [log.name]
+    assert EpisodeReader(folder / log.name).card.episode_id == EpisodeReader(log).card.episode_id
+    refused(cli("replay", "recover", cut, arg), f"{folder / log.name} exists already")

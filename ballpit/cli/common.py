@@ -14,7 +14,34 @@ import typer
 from ballpit.errors import UserError
 
 ConfigFiles = Annotated[list[Path] | None, typer.Option("--config", "-c", help="YAML config file (repeatable, applied in order).")]
-Overrides = Annotated[list[str] | None, typer.Argument(help="key=value overrides, e.g. world.num_balls=7")]
+
+
+def refuse_repeated(overrides: list[str] | None) -> list[str] | None:
+    """Refuse a config key the overrides set twice with different values (`a.b=1 a.b=2`), or a key
+    beside a key inside it (`world.ball={radius: 0.02}` and `world.ball.radius=0.03`): applied in
+    order, the last would win silently over what the user also typed. Repeating a setting to the
+    same value says one thing, and is taken. (Config files are layers: a key a later file or an
+    override sets again is not refused.)"""
+    from ballpit.config import parse_value
+
+    seen: dict[str, tuple[str, object]] = {}
+    for item in overrides or []:
+        key, sep, value = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            continue  # malformed: `apply_overrides` says so
+        parsed = parse_value(value)
+        if key in seen and seen[key][1] != parsed:
+            raise UserError(f"{seen[key][0]} and {item}: {key} is set twice; give it once")
+        for other, (first, _) in seen.items():
+            if other.startswith(key + ".") or key.startswith(other + "."):
+                raise UserError(f"{first} and {item}: one sets a key inside the other; give one of them")
+        seen.setdefault(key, (item, parsed))
+    return overrides
+
+
+Overrides = Annotated[list[str] | None, typer.Argument(help="key=value overrides, e.g. world.num_balls=7",
+                                                       callback=refuse_repeated)]
 Force = Annotated[bool, typer.Option("--force", help="Overwrite the output if it exists.")]
 # The executor of a command that runs episodes (`evaluate`, `replay whatif`), also taken as words.
 ExecutorKind = Annotated[str | None, typer.Option("--executor", help="process (default), serial or ray.")]
@@ -86,15 +113,19 @@ def setting(words: dict[str, str], key: str, flag: str, given, kind: type = str)
 def split_settings(args: list[str], keys: set[str], what: str) -> tuple[dict[str, str], list[str]]:
     """Bare `key=value` words naming one of a command's settings `keys` (no dot), and the config
     overrides (dotted keys); a bare word that is neither is refused, naming `what` it would be."""
-    settings, overrides = {}, []
+    settings: dict[str, str] = {}
+    overrides: list[str] = []
     for arg in args:
         key, sep, value = arg.partition("=")
         if sep and "." not in key and key in keys:
+            if key in settings and settings[key] != value:
+                raise UserError(f"{key}={settings[key]} and {arg}: {key} is given twice; give it once")
             settings[key] = value
         elif sep and "." not in key:
             raise UserError(f"unknown {what} setting {key!r} (known: {', '.join(sorted(keys))}); config keys have dots")
         else:
             overrides.append(arg)
+    refuse_repeated(overrides)
     return settings, overrides
 
 

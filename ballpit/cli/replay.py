@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import shlex
 from pathlib import Path
 from typing import Annotated
@@ -59,15 +60,27 @@ def recovered_line(note: dict) -> str:
     return f"from {note.get('source', '?')} ({note.get('state', '?')}{what})"
 
 
+def recovered_path(broken: Path, out: str) -> Path:
+    """Where `replay recover` writes: FIXED itself, or a file of BROKEN's name in the folder FIXED
+    names (`cp`'s rule: an existing folder, or a name ending in /, which `Path` would drop)."""
+    if not out:
+        raise UserError("FIXED is empty: give the path of the file to write")
+    if out.endswith(("/", os.sep)) or Path(out).is_dir():
+        return Path(out) / broken.name
+    return Path(out)
+
+
 @app.command("recover")
 def replay_recover(
     broken: Annotated[Path, typer.Argument(help="A log cut short (the writer was killed).")],
-    fixed: Annotated[Path, typer.Argument(help="Where to write the valid file (must not exist).")],
+    out: Annotated[str, typer.Argument(metavar="FIXED", help="Where to write the valid file (must not exist); a folder "
+                                        "(existing, or named with a trailing /): the file goes into it, under BROKEN's name.")],
 ) -> None:
     """Write a valid, complete log holding every message of the broken file's completed chunks."""
     from ballpit.log.recover import recover
 
-    check_output(fixed, "OUT")
+    fixed = recovered_path(broken, out)
+    check_output(fixed, "FIXED")
     report = recover(broken, fixed)
     for damage in report.dropped:
         typer.echo(f"dropped: {damage.describe()}")
