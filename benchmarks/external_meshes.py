@@ -34,15 +34,21 @@ from pathlib import Path
 
 import numpy as np
 
-from ballpit.analysis.stats import wilson_interval
-from ballpit.config import Config
-from ballpit.datasets.cavity import cavity_from_mesh
-from ballpit.datasets.corpus import write_corpus
-from ballpit.datasets.external import cavity_voxel, decompose, load_external
-from ballpit.errors import SceneError, UserError
-from ballpit.record.world import World
+from ballpit.record.quiet import import_pybullet_quietly
 
-import _allocator
+# Before the imports below bring PyBullet in with its banner: here, and in every worker the pool
+# spawns (a spawned worker imports this script again).
+import_pybullet_quietly()
+
+from ballpit.analysis.stats import wilson_interval  # noqa: E402
+from ballpit.config import Config  # noqa: E402
+from ballpit.datasets.cavity import cavity_from_mesh  # noqa: E402
+from ballpit.datasets.corpus import write_corpus  # noqa: E402
+from ballpit.datasets.external import cavity_voxel, decompose, load_external  # noqa: E402
+from ballpit.errors import SceneError, UserError  # noqa: E402
+from ballpit.record.world import World  # noqa: E402
+
+import _allocator  # noqa: E402
 
 
 def _row(entry, method: str, config: Config) -> dict:

@@ -16,7 +16,8 @@ def test_external_meshes_refuses_a_bad_override_in_one_line(tmp_path, override, 
     done = subprocess.run([sys.executable, str(BENCHMARKS / "external_meshes.py"), "--out", str(tmp_path / "out"),
                            "--episodes", "1", override], capture_output=True, text=True, timeout=300,
                           env={**os.environ, "BALLPIT_CACHE_DIR": str(tmp_path / "cache")})
-    lines = [line for line in done.stderr.splitlines() if line and not line.startswith("pybullet build time")]
-    assert done.returncode == 2 and len(lines) == 1, done.stderr
+    lines = [line for line in done.stderr.splitlines() if line]
+    assert done.returncode == 2 and len(lines) == 1, done.stderr  # and no PyBullet banner
+    assert "pybullet build time" not in done.stdout
     assert lines[0].startswith("external_meshes: error: ") and says in lines[0]
     assert not (tmp_path / "out").exists()  # refused before anything is written
