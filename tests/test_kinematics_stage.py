@@ -334,6 +334,9 @@ def test_a_grasp_the_wrist_cannot_reach_from_home_is_turned_first(arm):
 # plans without errors is taken), found by this test in session 34 (it had passed by the luck of
 # its 4 random yaws) and pinned by the xfail below; fixing it changes plans, so it needs its own
 # measured change. Left out of the property so that CI does not pass or fail by the draw.
+# `kinematics.max_transport_tilt_deg` carries them level when set below 8 deg
+# (`test_with_a_tilt_limit_the_tilted_transports_are_carried_level_and_the_log_says_so`); its
+# measured setting is for the tilts that spill and drop baskets (tens of degrees), not these.
 TILTED_TRANSPORT = ((-15.0, -10.5), (165.0, 169.5))
 
 
@@ -525,3 +528,78 @@ def test_a_pour_that_takes_the_arm_down_is_raised_until_it_clears(arm):
     capped = plan_pour(grasp, READY, PIT, off.model_copy(update={"min_arm_height": target, "max_pour_raise": 0.02}),
                        container_position=CONTAINER, arm=arm)
     assert dict(next(e for e in capped.events if e.kind == "pour_raised").values)["raise_m"] == pytest.approx(0.02)
+
+
+# -- the move to the pit kept level (`max_transport_tilt_deg`, session 35) ------------------------
+
+# The lift and pit joints of two recorded real-size basket transports (eval 2088, episodes 63 and
+# 18): the first's joint line tilts the hand 79 deg on the way, with the arm turning joint 1 and
+# trading joints 2-3 across; the second's 167 deg, the arm turned over through its wrist.
+TURNING = (np.array([1.263, -1.574, -1.494, -2.363, -0.113, 2.295, -0.331]),
+           np.array([-0.11, 1.085, 1.45, -1.953, 0.309, 1.493, -0.769]))
+TURNED_OVER = (np.array([0.796, -0.857, -1.023, -2.791, 2.893, 2.528, 0.934]),
+               np.array([0.182, -1.354, 1.602, -2.128, -0.3, 2.157, 0.053]))
+
+
+def _tilts(arm, start, joints) -> np.ndarray:
+    up = arm.forward(np.vstack([start[None], joints]))[:, 2, :3]  # world z in the hand's axes
+    return np.degrees(np.arccos(np.clip(up @ up[0], -1.0, 1.0)))
+
+
+def test_a_level_path_keeps_the_hand_level_and_where_the_joint_line_puts_it(arm):
+    from ballpit.pipeline.kinematics.stage import level_path
+
+    start, goal = TURNING
+    line = start + np.linspace(0.0, 1.0, 81)[:, None] * (goal - start)
+    assert _tilts(arm, start, line).max() > 70.0  # the joint move this replaces
+    lower, upper = arm.lower + 0.02, arm.upper - 0.02
+    path = level_path(arm, start, goal, 80, lower, upper, 0.2, 1.0, 1.0)
+    assert path is not None and path.shape == (81, 7)
+    assert np.array_equal(path[0], start) and np.abs(path[-1] - goal).max() < 1e-3
+    assert _tilts(arm, start, path).max() < 1.5  # level (the goal's own tilt is 0 here: a turn about z)
+    places = arm.forward(path)[:, :3, 3] - arm.forward(line)[:, :3, 3]
+    assert np.linalg.norm(places, axis=1).max() < 1e-3  # the hand goes where the joint move takes it
+    assert np.abs(np.diff(path, axis=0)).max() <= 0.2 and (path >= lower).all() and (path <= upper).all()
+
+
+def test_no_level_path_is_made_up_where_the_arm_turns_over(arm):
+    from ballpit.pipeline.kinematics.stage import level_path
+
+    start, goal = TURNED_OVER
+    assert level_path(arm, start, goal, 80, arm.lower + 0.02, arm.upper - 0.02, 0.2, 1.0, 1.0) is None
+
+
+@pytest.mark.parametrize("yaw", [-12.0, 168.0])
+def test_with_a_tilt_limit_the_tilted_transports_are_carried_level_and_the_log_says_so(arm, yaw):
+    """The yaws of `TILTED_TRANSPORT`: the joint move tilts the hand 8 deg on the way; with
+    `max_transport_tilt_deg` 2 the plan carries it level, and a "transport_levelled" event says by
+    how much it was planned otherwise. Everything else of the plan is the same."""
+    grasp = _grasp_for_hand(_top_hand(CONTAINER + [0.0, 0.0, 0.22], yaw))
+    plain = plan_pour(grasp, READY, PIT, QUICK, container_position=CONTAINER, arm=arm)
+    level = plan_pour(grasp, READY, PIT, QUICK.model_copy(update={"max_transport_tilt_deg": 2.0}),
+                      container_position=CONTAINER, arm=arm)
+    assert plain.ok and level.ok
+    moving = [i for i, s in enumerate(plain.states) if s == "move_to_pit"]
+    start = plain.arm_positions[moving[0] - 1]
+    assert _tilts(arm, start, plain.arm_positions[moving]).max() > 5.0
+    moving_level = [i for i, s in enumerate(level.states) if s == "move_to_pit"]
+    assert _tilts(arm, start, level.arm_positions[moving_level]).max() < 1.5
+    [event] = [e for e in level.events if e.kind == "transport_levelled"]
+    values = dict(event.values)
+    assert values["joint_tilt_deg"] > 5.0 and values["tilt_deg"] < 1.5
+    assert event.stamp == pytest.approx(level.trajectory.times[moving_level[0] - 1])
+    assert not [e for e in plain.events if e.kind == "transport_levelled"]
+    # the same keyframes: only the way between lift and pit differs
+    for a, b in zip(plain.keyframes, level.keyframes, strict=True):
+        assert a.name == b.name and np.abs(a.joints - b.joints).max() < 1e-9
+    before = [i for i, s in enumerate(plain.states) if s not in ("move_to_pit",)][: moving[0]]
+    assert np.array_equal(plain.arm_positions[before], level.arm_positions[before])
+
+
+def test_a_transport_within_the_limit_is_the_same_plan(arm):
+    grasp = _grasp_for_hand(_top_hand(CONTAINER + [0.0, 0.0, 0.22], 40.0))
+    plain = plan_pour(grasp, READY, PIT, QUICK, container_position=CONTAINER, arm=arm)
+    limited = plan_pour(grasp, READY, PIT, QUICK.model_copy(update={"max_transport_tilt_deg": 30.0}),
+                        container_position=CONTAINER, arm=arm)
+    assert np.array_equal(plain.trajectory.positions, limited.trajectory.positions)
+    assert [e.kind for e in plain.events] == [e.kind for e in limited.events]

@@ -13,8 +13,10 @@ POUR_VARIANT = "pour_variant"
 EXIT_AIM = "exit_aim"  # the pivot moved along the pour axis to put the exit point over the pit
 PINCH_TURN = "pinch_turn"  # the pour planned for the container turned by the closing fingers (turn_deg, shift_m)
 POUR_RAISED = "pour_raised"  # the pour planned higher to keep the arm clear of the pit and floor (raise_m, lowest_m)
+TRANSPORT_LEVELLED = "transport_levelled"  # the move to the pit planned along a level path: the joint move tilted the hand (joint_tilt_deg, tilt_deg)
 HELD_MEASURED = "held_measured"  # the pour re-planned for the held container as the second look measured it (turn_deg, shift_m)
-PLANNED = frozenset({IK_NOT_CONVERGED, JOINT_LIMIT, SINGULARITY, POUR_VARIANT, EXIT_AIM, PINCH_TURN, POUR_RAISED})
+PLANNED = frozenset({IK_NOT_CONVERGED, JOINT_LIMIT, SINGULARITY, POUR_VARIANT, EXIT_AIM, PINCH_TURN, POUR_RAISED,
+                     TRANSPORT_LEVELLED})
 
 # perception
 PERCEPTION_WARNING = "perception_warning"  # e.g. a camera saw no valid depth

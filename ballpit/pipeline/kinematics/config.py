@@ -188,6 +188,28 @@ class KinematicsConfig(Section):
     max_pour_raise: float = Field(0.25, ge=0.0, le=1.0)
     arm_radius: float = Field(0.08, ge=0.0, le=0.3)
     hand_radius: float = Field(0.03, ge=0.0, le=0.3)
+    # The move to the pit is a joint-space move (quintic in the joints), whose ends put the hand
+    # where the script says and whose middle leaves its orientation free: when the pit's joints lie
+    # far from the lift's (joints 1-5 moving 0.5-2 rad between the two postures), the hand tilts
+    # on the way: on eval 2088-2095's real-size baskets more than 40 deg in 20 of
+    # 700 transports, up to 167 (a basket hanging by its arch swings under it), and 9 of those 20
+    # failed (a ball spilled, the basket slipped, swung or missed the pit); of the 23 between 10
+    # and 40 deg none failed. With `max_transport_tilt_deg` set, a move whose hand tilts more than
+    # that (world z as the hand sees it, against the lift) is planned instead along a level path
+    # near it (`stage.level_path`: each of `transport_waypoints` points of the joint line moved
+    # until the hand is level and where the line puts it), kept when every point gets there
+    # without a jump (where the arm turns over, 100-175 deg, none does); a "transport_levelled"
+    # info event says which. None (the default): the joint move as it comes. Session 35, what-ifs
+    # from kinematics, paired: dev (eval 2091, 2092, 2094, 2095 real-size baskets) 2 fixed, 0
+    # broken of 400 at 45 and at 30, compact baskets (2096) and real-size mugs and bowls (2097)
+    # 0 / 0; pre-registered fresh at 45: real-size baskets at eval 2098-2099 0 fixed, 1 broken of
+    # 200 (2098-0099: levelled, the basket then slipped out of the hand on the way), compact
+    # baskets (2100) and real-size mugs and bowls (2101) 0 / 0. Failed its rule (+2): not the
+    # default. Of the transports over 45 deg in those 1200 episodes, the 16 levelled poured 11
+    # without it, 12 with; the 10 where the arm turns over (no level path) poured 2: those are
+    # what is left, and want another grasp or posture, not a path.
+    max_transport_tilt_deg: float | None = Field(None, ge=0.0, le=180.0)
+    transport_waypoints: int = Field(80, ge=2, le=1000)
     # Equivalent variants tried, in turn, when the pour as given does not plan without errors.
     try_turned_grasp: bool = True  # the grasp turned 180 deg about its approach axis
     try_reversed_pour: bool = True  # the pour axis negated

@@ -291,6 +291,99 @@ def _run_segment(ctx: _Context, seg: Segment, previous_goal: str, q: np.ndarray,
     return _cartesian_move(ctx, seg, q, width, ctx.script.hands[previous_goal])
 
 
+def _hand_tilt_deg(ctx: _Context, start: np.ndarray, joints: np.ndarray) -> float:
+    """The most the hand tilts (deg) over the (N, 7) `joints` from its orientation at `start`:
+    the angle world z turns through as the hand sees it (a turn about the vertical is none)."""
+    hands = ctx.arm.chain.frames(np.vstack([start[None], joints]))[0]
+    up = hands[:, 2, :3]  # world z in the hand's axes: the third row of world_from_hand's rotation
+    return float(np.degrees(np.arccos(np.clip(up[1:] @ up[0], -1.0, 1.0))).max())
+
+
+def level_path(arm: PandaArm, start: np.ndarray, goal: np.ndarray, count: int, lower: np.ndarray, upper: np.ndarray,
+               max_step: float, tolerance_mm: float, tolerance_deg: float) -> np.ndarray | None:
+    """(count + 1, 7) joints from `start` to `goal` (7,) along which the hand stays level: each of
+    the joint line's points (evenly spaced), moved by damped least squares until the hand sees world
+    z where it does at the start (turned towards where it does at the goal by the same fraction)
+    and sits where the joint line puts it; each point starts from the line's point plus the last
+    one's move, fading to none at the goal. None when a point stays off by more than the
+    tolerances, or when a joint would turn more than `max_step` (rad) between two points (the
+    level path jumps: there the joint move turns the arm over, and no path near it stays level)."""
+    up = np.array([0.0, 0.0, 1.0])
+    ends = arm.forward(np.stack([start, goal]))
+    u0, u1 = ends[0, :3, :3].T @ up, ends[1, :3, :3].T @ up  # world z in the hand's axes
+    line = start[None] + np.linspace(0.0, 1.0, count + 1)[:, None] * (goal - start)[None]
+    places = arm.forward(line)[:, :3, 3]
+    path, offset = [np.asarray(start, dtype=np.float64)], np.zeros(len(start))
+    for k in range(1, count + 1):
+        f = k / count
+        aim = (1.0 - f) * u0 + f * u1
+        aim /= np.linalg.norm(aim)
+        q = np.clip(line[k] + offset * (1.0 - f) / (1.0 - f + 1.0 / count), lower, upper)
+        for _ in range(40):
+            jac, pose = arm.jacobian(q)
+            hand = pose[0, :3, :3] @ aim  # the hand's "up", in the world
+            tilt_error = hand - up
+            place_error = pose[0, :3, 3] - places[k]
+            if (np.linalg.norm(place_error) * 1e3 <= tolerance_mm
+                    and np.degrees(np.arccos(np.clip(hand @ up, -1.0, 1.0))) <= tolerance_deg):
+                break
+            # d(hand)/dt = omega x hand = -[hand]x omega
+            skew = np.array([[0.0, -hand[2], hand[1]], [hand[2], 0.0, -hand[0]], [-hand[1], hand[0], 0.0]])
+            task = np.vstack([-skew @ jac[0, 3:], jac[0, :3]])
+            error = np.concatenate([tilt_error, place_error])
+            q = np.clip(q - task.T @ np.linalg.solve(task @ task.T + 1e-4 * np.eye(6), error), lower, upper)
+        else:
+            return None
+        if float(np.max(np.abs(q - path[-1]))) > max_step:
+            return None
+        offset = q - line[k]
+        path.append(q)
+    return np.asarray(path)
+
+
+def _level_transport(ctx: _Context, seg: Segment, q: np.ndarray, width: float, goal: np.ndarray) -> _Samples | None:
+    """The joint move from `q` to `goal` along `level_path` (`transport_waypoints` points), timed
+    as a quintic along it within the joint speed limits; None where there is no such path."""
+    config = ctx.config
+    n = config.transport_waypoints
+    path = level_path(ctx.arm, q, goal, n, ctx.lower, ctx.upper, config.ik_max_step,
+                      config.ik_position_tolerance_mm, config.ik_rotation_tolerance_deg)
+    if path is None:
+        return None
+    # u runs 0..n over the points; along the quintic u(t) a joint moves at most 15/8 n |dq| / T.
+    fastest = _QUINTIC_PEAK * n * float(np.max(np.abs(np.diff(path, axis=0)) / ctx.max_velocity))
+    count = _sample_count(ctx, max(seg.min_duration, fastest))
+    u = _quintic(np.arange(1, count + 1) / max(count, 1)) * n
+    k = np.minimum(np.floor(u).astype(np.int64), n - 1)
+    f = (u - k)[:, None]
+    joints = (1.0 - f) * path[k] + f * path[k + 1]
+    joints[-1] = path[-1]
+    nan = np.full(count, np.nan)
+    return _Samples(joints, _ramp(width, seg.gripper_width, count), nan, nan)
+
+
+def _levelled(ctx: _Context, seg: Segment, q: np.ndarray, width: float, samples: _Samples,
+              stamp: float) -> tuple[_Samples, Event | None]:
+    """The move to the pit (`samples`, a joint move from `q`) as it is, or along a level path
+    (`_level_transport`) when the joint move tilts the hand more than `max_transport_tilt_deg`
+    and the level path plans; a "transport_levelled" event says which."""
+    limit = ctx.config.max_transport_tilt_deg
+    if limit is None or seg.state != "move_to_pit" or seg.motion != "joint" or not len(samples.width):
+        return samples, None
+    tilt = _hand_tilt_deg(ctx, q, samples.joints)
+    if tilt <= limit:
+        return samples, None
+    level = _level_transport(ctx, seg, q, width, samples.joints[-1])
+    if level is None:
+        message = (f"the move to the pit tilts the hand {tilt:.0f} deg (max_transport_tilt_deg {limit:g}) and no level "
+                   "path near it reaches the pit (the arm turns over): kept")
+        return samples, Event(kinds.TRANSPORT_LEVELLED, message, "info", (("joint_tilt_deg", tilt), ("tilt_deg", tilt)), stamp)
+    now = _hand_tilt_deg(ctx, q, level.joints)
+    message = (f"moved to the pit along a level path: the joint move tilted the hand {tilt:.0f} deg "
+               f"(max_transport_tilt_deg {limit:g}), the path {now:.0f}")
+    return level, Event(kinds.TRANSPORT_LEVELLED, message, "info", (("joint_tilt_deg", tilt), ("tilt_deg", now)), stamp)
+
+
 def _keyframe(ctx: _Context, name: str, state: str, stamp: float, q: np.ndarray) -> Keyframe:
     reached = ctx.arm.forward(q)
     target = ctx.script.hands.get(name, reached)
@@ -618,6 +711,7 @@ def _assemble(ctx: _Context, q0: np.ndarray, rescript=None, until_error: bool = 
     keyframes = [_keyframe(ctx, "initial", "initial", 0.0, q0)]
     solved = {"initial": q0}
     q, previous = q0, None
+    notes: list[Event] = []  # what the plan did otherwise than the script, for its events
     for index in range(len(ctx.script.segments)):
         seg = ctx.script.segments[index]
         if seg.state == "move_to_pit" and rescript is not None:
@@ -628,6 +722,9 @@ def _assemble(ctx: _Context, q0: np.ndarray, rescript=None, until_error: bool = 
             transitions.append(PlannerTransition(previous.state, seg.state, reason, (len(states) - 1) * ctx.dt))
         start_goal = previous.goal if previous is not None else "initial"
         samples = _run_segment(ctx, seg, start_goal, q, width, solved)
+        samples, levelled = _levelled(ctx, seg, q, width, samples, (len(states) - 1) * ctx.dt)
+        if levelled is not None:
+            notes.append(levelled)
         chunks.append(samples)
         states += [seg.state] * len(samples.width)
         if len(samples.width):
@@ -638,7 +735,7 @@ def _assemble(ctx: _Context, q0: np.ndarray, rescript=None, until_error: bool = 
             if until_error and not keyframes[-1].converged:
                 return None
         previous = seg
-    return _finish(ctx, chunks, tuple(states), transitions, keyframes)
+    return _finish(ctx, chunks, tuple(states), transitions, keyframes, notes)
 
 
 def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
@@ -705,7 +802,7 @@ def _manipulability(arm: PandaArm, joints: np.ndarray) -> np.ndarray:
     return manipulability(jac)[0]
 
 
-def _finish(ctx: _Context, chunks: list[_Samples], states, transitions, keyframes) -> KinematicsPlan:
+def _finish(ctx: _Context, chunks: list[_Samples], states, transitions, keyframes, notes=()) -> KinematicsPlan:
     arm_joints = np.concatenate([c.joints for c in chunks])
     width = np.concatenate([c.width for c in chunks])
     pos_err = np.concatenate([c.position_error_mm for c in chunks])
@@ -715,7 +812,7 @@ def _finish(ctx: _Context, chunks: list[_Samples], states, transitions, keyframe
     velocities = np.gradient(positions, times, axis=0) if len(times) > 1 else np.zeros_like(positions)
     manip = _manipulability(ctx.arm, arm_joints)
     ik = _ik_events(ctx, keyframes, times, pos_err, rot_err, states)
-    events = ik + _limit_events(ctx, times, arm_joints, states) + _singularity_events(ctx, times, manip, states)
+    events = [*ik, *_limit_events(ctx, times, arm_joints, states), *_singularity_events(ctx, times, manip, states), *notes]
     return KinematicsPlan(
         keyframes=keyframes,
         trajectory=JointTrajectory("planned", [*ARM_JOINTS, *FINGER_JOINTS], times, positions, velocities),
