@@ -62,7 +62,8 @@ def recovered_line(note: dict) -> str:
 
 def recovered_path(broken: Path, out: str) -> Path:
     """Where `replay recover` writes: FIXED itself, or a file of BROKEN's name in the folder FIXED
-    names (`cp`'s rule: an existing folder, or a name ending in /, which `Path` would drop)."""
+    names: an existing folder (as `cp` takes it), or a name ending in / (which `Path` would drop;
+    the folder is made if need be, as other outputs' folders are)."""
     if not out:
         raise UserError("FIXED is empty: give the path of the file to write")
     if out.endswith(("/", os.sep)) or Path(out).is_dir():
