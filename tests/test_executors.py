@@ -128,7 +128,9 @@ def test_a_killed_multi_worker_evaluate_resumes_with_nothing_lost_or_doubled(tmp
 
     out = tmp_path / "run"
     specs = eval_specs("mug", 4, seed=5)
-    longer = [*overrides, "episode.duration_s=20"]  # an episode outlasts the 5 s a killed worker is given below
+    # an episode outlasts the 5 s a killed worker is given below (the duration replaced: the command
+    # line refuses a key set twice)
+    longer = [*(o for o in overrides if not o.startswith("episode.duration_s=")), "episode.duration_s=20"]
     config = Config().override(longer)
     command = [BALLPIT, "evaluate", "classes=mug", "episodes=4", "seed=5", "workers=2", *longer, "--out", str(out)]
     proc = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
