@@ -17,7 +17,6 @@ def test_external_meshes_refuses_a_bad_override_in_one_line(tmp_path, override, 
                            "--episodes", "1", override], capture_output=True, text=True, timeout=300,
                           env={**os.environ, "BALLPIT_CACHE_DIR": str(tmp_path / "cache")})
     lines = [line for line in done.stderr.splitlines() if line]
-    assert done.returncode == 2 and len(lines) == 1, done.stderr  # and no PyBullet banner
-    assert "pybullet build time" not in done.stdout
+    assert done.returncode == 2 and len(lines) == 1, done.stderr  # PyBullet's banner (on stderr) would be a second
     assert lines[0].startswith("external_meshes: error: ") and says in lines[0]
     assert not (tmp_path / "out").exists()  # refused before anything is written

@@ -190,15 +190,16 @@ class KinematicsConfig(Section):
     hand_radius: float = Field(0.03, ge=0.0, le=0.3)
     # The move to the pit is a joint-space move (quintic in the joints), whose ends put the hand
     # where the script says and whose middle leaves its orientation free: when the pit's joints lie
-    # far from the lift's (joints 1-5 moving 0.5-2 rad between the two postures), the hand tilts
-    # on the way: on eval 2088-2095's real-size baskets more than 40 deg in 20 of
-    # 700 transports, up to 167 (a basket hanging by its arch swings under it), and 9 of those 20
-    # failed (a ball spilled, the basket slipped, swung or missed the pit); of the 23 between 10
-    # and 40 deg none failed. With `max_transport_tilt_deg` set, a move whose hand tilts more than
-    # that (world z as the hand sees it, against the lift) is planned instead along a level path
+    # far from the lift's (in eval 2088-0063's, joint 1 moves 1.4 rad, joints 2 and 3 about 3),
+    # the hand tilts on the way: over the real-size baskets of eval 2088, 2089, 2091, 2092, 2094
+    # and 2095 more than 40 deg in 19 of 600 transports, up to 167 (a basket hanging by its arch
+    # swings under it), and 8 of those 19 failed (a ball spilled, the basket slipped, swung or
+    # missed the pit); of the 13 between 10 and 40 deg none failed, of the 568 under 10 deg 26
+    # (4.6 %). With `max_transport_tilt_deg` set, a move whose hand tilts more than that (world z
+    # as the hand sees it, against the lift) is planned instead along a level path
     # near it (`stage.level_path`: each of `transport_waypoints` points of the joint line moved
     # until the hand is level and where the line puts it), kept when every point gets there
-    # without a jump (where the arm turns over, 100-175 deg, none does); a "transport_levelled"
+    # without a jump (where the arm turns over, 75-175 deg, none does); a "transport_levelled"
     # info event says which. None (the default): the joint move as it comes. Session 35, what-ifs
     # from kinematics, paired: dev (eval 2091, 2092, 2094, 2095 real-size baskets) 2 fixed, 0
     # broken of 400 at 45 and at 30, compact baskets (2096) and real-size mugs and bowls (2097)
