@@ -321,6 +321,7 @@ def test_messages_name_what_was_typed(cli, recorded, tmp_path):
     refused(cli("replay", "info", recorded), "is a directory: give an episode log")
     refused(cli("analysis", "report", log, "--out", tmp_path / "r"), "is a file, not a run directory")
     refused(cli("analysis", "report", recorded), "Missing option '--out'")
+    refused(cli("analysis", "report", tmp_path / "gone", "--out", tmp_path / "r"), "gone: no such run directory")
     assert not (tmp_path / "x.mcap").exists() and not (tmp_path / "r").exists()
 
 

@@ -534,7 +534,8 @@ def test_a_pour_that_takes_the_arm_down_is_raised_until_it_clears(arm):
 
 # The lift and pit joints of two recorded real-size basket transports (eval 2088, episodes 63 and
 # 18): the first's joint line tilts the hand 79 deg on the way, with the arm turning joint 1 and
-# trading joints 2-3 across; the second's 167 deg, the arm turned over through its wrist.
+# trading joints 2-3 across (each about 3 rad); the second's 167 deg, the arm turned over through
+# its wrist (joint 5 turning 3.2 rad).
 TURNING = (np.array([1.263, -1.574, -1.494, -2.363, -0.113, 2.295, -0.331]),
            np.array([-0.11, 1.085, 1.45, -1.953, 0.309, 1.493, -0.769]))
 TURNED_OVER = (np.array([0.796, -0.857, -1.023, -2.791, 2.893, 2.528, 0.934]),

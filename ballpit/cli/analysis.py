@@ -75,11 +75,11 @@ def analysis_report(
     """Table II (success per class with Wilson intervals), failure modes, stage timing, plots."""
     from ballpit.analysis.report import check_report_dir, write_report
     from ballpit.analysis.table import unfinished_note
+    from ballpit.log.runs import check_run_dir
 
     if run.is_file():
         raise UserError(f"{run} is a file, not a run directory: a report is of a run (`ballpit analysis table {run}` reads one log)")
-    if not run.is_dir():
-        raise UserError(f"{run}: no such run directory")
+    check_run_dir(run)
     check_output(out, "--out", directory=True)
     check_report_dir(out, overwrite=force)
     report = write_report(run, out, workers=workers, overwrite=force)

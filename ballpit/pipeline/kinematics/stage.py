@@ -802,7 +802,7 @@ def _manipulability(arm: PandaArm, joints: np.ndarray) -> np.ndarray:
     return manipulability(jac)[0]
 
 
-def _finish(ctx: _Context, chunks: list[_Samples], states, transitions, keyframes, notes=()) -> KinematicsPlan:
+def _finish(ctx: _Context, chunks: list[_Samples], states, transitions, keyframes, notes: list[Event]) -> KinematicsPlan:
     arm_joints = np.concatenate([c.joints for c in chunks])
     width = np.concatenate([c.width for c in chunks])
     pos_err = np.concatenate([c.position_error_mm for c in chunks])
